@@ -1,0 +1,1 @@
+//! Recorded-run CSV format (in progress)

@@ -1,0 +1,33 @@
+//! # microswim
+//!
+//! State estimation and tracking control for an acoustic bubble-powered micro-swimmer
+//! tracked by ultrasound (x and y from two transducers at 30 frames/s, heading unseen).
+//!
+//! ## Layout
+//! | module | layer | what it holds |
+//! |---|---|---|
+//! | [`units`] | core | SI ↔ internal mm·mg·s conversions |
+//! | [`model`] | core | parameters and presets, world-frame dynamics f(q,u) and Jacobian, SDC factorisations, propulsion and input switch |
+//! | [`linalg`] | core | continuous algebraic Riccati solver, Lyapunov solver, discretisation |
+//! | [`estimate`] | core | `Estimator` trait, SDC estimator, EKF |
+//! | [`control`] | core | tracking controller (thesis §5.1 / App. A), reference trajectories |
+//! | [`sim`] | core | stiff-safe plant integration, sensor models, scenarios |
+//! | [`data`] | core | the recorded-run CSV format of `shared/data` (parsing only, no I/O) |
+//!
+//! The core has no async, no HTTP, no clock and no I/O: time and inputs are arguments.
+//! Dependencies point inward only; the core never imports the service layers.
+//!
+//! ## Symbols
+//! q = [x, ẋ, y, ẏ, φ, φ̇] the state; u = (F, τ) the generalised force; P the state
+//! covariance; Q process-noise spectral density; R measurement covariance; ρ the SDC weights;
+//! α the prescribed degree of stability.
+
+#![allow(non_snake_case)]
+
+pub mod control;
+pub mod data;
+pub mod estimate;
+pub mod linalg;
+pub mod model;
+pub mod sim;
+pub mod units;

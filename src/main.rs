@@ -1,0 +1,2 @@
+//! The `microswim` command line.
+fn main() {}

@@ -1,0 +1,29 @@
+//! The swimmer model: parameters, world-frame dynamics, SDC factorisations, propulsion and
+//! the input switch. Pure functions of their arguments; internal mm·mg·s units.
+
+pub mod dynamics;
+pub mod params;
+pub mod propulsion;
+pub mod sdc;
+
+pub use dynamics::{GeneralizedForce, body_velocity, f, jacobian};
+pub use params::{Geometry, Plant, Preset, SwimmerParams, Tube, TubeSet};
+
+/// Estimator / plant state q = [x, ẋ, y, ẏ, φ, φ̇].
+pub type State = nalgebra::SVector<f64, 6>;
+/// 6×6 matrix on the state (covariances, Jacobians, SDC matrices).
+pub type StateCov = nalgebra::SMatrix<f64, 6, 6>;
+
+/// Invalid model parameters or inputs.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum ModelError {
+    /// A value that must be finite was NaN or infinite.
+    #[error("{0} must be finite")]
+    NonFinite(&'static str),
+    /// A value that must be strictly positive was not.
+    #[error("{0} must be positive (got {1})")]
+    NotPositive(&'static str, f64),
+    /// A value that must be non-negative was negative.
+    #[error("{0} must not be negative (got {1})")]
+    Negative(&'static str, f64),
+}

@@ -1,0 +1,1 @@
+//! Propulsion and input switch (in progress)

@@ -1,0 +1,2 @@
+//! sim (in progress)
+pub mod rng;
