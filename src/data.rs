@@ -165,8 +165,21 @@ pub struct CameraSample {
 }
 
 const US_COLUMNS: [&str; 15] = [
-    "t", "x", "vx", "y", "vy", "x_valid", "y_valid", "F", "tau", "true_x", "true_y", "true_phi", "true_vx",
-    "true_vy", "true_phid",
+    "t",
+    "x",
+    "vx",
+    "y",
+    "vy",
+    "x_valid",
+    "y_valid",
+    "F",
+    "tau",
+    "true_x",
+    "true_y",
+    "true_phi",
+    "true_vx",
+    "true_vy",
+    "true_phid",
 ];
 
 fn field(line: usize, column: &str, s: &str) -> Result<f64, DataError> {
@@ -176,13 +189,21 @@ fn field(line: usize, column: &str, s: &str) -> Result<f64, DataError> {
         reason: format!("`{}` is not a number", s.trim()),
     })?;
     if !v.is_finite() {
-        return Err(DataError::Field { line, column: column.to_string(), reason: "not finite".into() });
+        return Err(DataError::Field {
+            line,
+            column: column.to_string(),
+            reason: "not finite".into(),
+        });
     }
     Ok(v)
 }
 
 /// Maps header names to column indices; rejects unknown names and checks required ones.
-fn columns<'a>(header: &str, known: &[&'a str], required: &[&'static str]) -> Result<Vec<Option<usize>>, DataError> {
+fn columns<'a>(
+    header: &str,
+    known: &[&'a str],
+    required: &[&'static str],
+) -> Result<Vec<Option<usize>>, DataError> {
     let names: Vec<&str> = header.split(',').map(str::trim).collect();
     for n in &names {
         if !known.contains(n) {
@@ -194,17 +215,31 @@ fn columns<'a>(header: &str, known: &[&'a str], required: &[&'static str]) -> Re
             return Err(DataError::MissingColumn(r));
         }
     }
-    Ok(known.iter().map(|k| names.iter().position(|n| n == k)).collect())
+    Ok(known
+        .iter()
+        .map(|k| names.iter().position(|n| n == k))
+        .collect())
 }
 
 impl UltrasoundRun {
     /// Parses the ultrasound CSV text (JSON header line, column header, rows).
     pub fn parse(text: &str) -> Result<Self, DataError> {
-        let mut lines = text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty());
-        let (_, first) = lines.next().ok_or_else(|| DataError::Header("empty file".into()))?;
-        let json = first.strip_prefix('#').ok_or_else(|| DataError::Header("expected `# {json}`".into()))?;
-        let header: RunHeader = serde_json::from_str(json.trim()).map_err(|e| DataError::Header(e.to_string()))?;
-        header.params().validate().map_err(|e| DataError::Header(e.to_string()))?;
+        let mut lines = text
+            .lines()
+            .enumerate()
+            .filter(|(_, l)| !l.trim().is_empty());
+        let (_, first) = lines
+            .next()
+            .ok_or_else(|| DataError::Header("empty file".into()))?;
+        let json = first
+            .strip_prefix('#')
+            .ok_or_else(|| DataError::Header("expected `# {json}`".into()))?;
+        let header: RunHeader =
+            serde_json::from_str(json.trim()).map_err(|e| DataError::Header(e.to_string()))?;
+        header
+            .params()
+            .validate()
+            .map_err(|e| DataError::Header(e.to_string()))?;
         let (_, cols) = lines.next().ok_or(DataError::MissingColumn("t"))?;
         let idx = columns(cols, &US_COLUMNS, &["t", "x", "y", "F", "tau"])?;
         let mut frames = Vec::new();
@@ -264,7 +299,11 @@ impl UltrasoundRun {
     pub fn to_csv(&self) -> String {
         use std::fmt::Write;
         let mut s = String::new();
-        let _ = writeln!(s, "# {}", serde_json::to_string(&self.header).unwrap_or_default());
+        let _ = writeln!(
+            s,
+            "# {}",
+            serde_json::to_string(&self.header).unwrap_or_default()
+        );
         let truth = self.frames.iter().all(|f| f.truth.is_some());
         s.push_str("t,x,vx,y,vy,x_valid,y_valid,F,tau");
         if truth {
@@ -301,7 +340,10 @@ impl UltrasoundRun {
 /// Parses a camera CSV (`t,x,y,phi`).
 pub fn parse_camera(text: &str) -> Result<Vec<CameraSample>, DataError> {
     const COLS: [&str; 4] = ["t", "x", "y", "phi"];
-    let mut lines = text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty() && !l.starts_with('#'));
+    let mut lines = text
+        .lines()
+        .enumerate()
+        .filter(|(_, l)| !l.trim().is_empty() && !l.starts_with('#'));
     let (_, head) = lines.next().ok_or(DataError::MissingColumn("t"))?;
     let idx = columns(head, &COLS, &COLS)?;
     let mut out = Vec::new();
@@ -320,10 +362,19 @@ pub fn parse_camera(text: &str) -> Result<Vec<CameraSample>, DataError> {
             v[k] = field(n, COLS[k], s)?;
         }
         if v[0] <= prev {
-            return Err(DataError::TimeNotIncreasing { line: n, t: v[0], prev });
+            return Err(DataError::TimeNotIncreasing {
+                line: n,
+                t: v[0],
+                prev,
+            });
         }
         prev = v[0];
-        out.push(CameraSample { t: v[0], x: v[1], y: v[2], phi: v[3] });
+        out.push(CameraSample {
+            t: v[0],
+            x: v[1],
+            y: v[2],
+            phi: v[3],
+        });
     }
     if out.len() < 2 {
         return Err(DataError::TooFewRows(out.len(), 2));
@@ -364,13 +415,25 @@ t,x,vx,y,vy,x_valid,y_valid,F,tau\n\
 
     #[test]
     fn rejects_bad_input() {
-        assert!(matches!(UltrasoundRun::parse(&SAMPLE.replace("vy,", "vq,")), Err(DataError::UnknownColumn(_))));
+        assert!(matches!(
+            UltrasoundRun::parse(&SAMPLE.replace("vy,", "vq,")),
+            Err(DataError::UnknownColumn(_))
+        ));
         assert!(matches!(
             UltrasoundRun::parse(&SAMPLE.replace("0.033333", "0.0")),
             Err(DataError::TimeNotIncreasing { line: 4, .. })
         ));
-        assert!(matches!(UltrasoundRun::parse(&SAMPLE.replace("1.1e-3", "NaN")), Err(DataError::Field { line: 4, .. })));
-        assert!(matches!(UltrasoundRun::parse(&SAMPLE.replace("\"m\": 1.5e-07", "\"m\": -1")), Err(DataError::Header(_))));
-        assert!(matches!(parse_camera("t,x,y,phi\n0,1,2,3\n"), Err(DataError::TooFewRows(1, 2))));
+        assert!(matches!(
+            UltrasoundRun::parse(&SAMPLE.replace("1.1e-3", "NaN")),
+            Err(DataError::Field { line: 4, .. })
+        ));
+        assert!(matches!(
+            UltrasoundRun::parse(&SAMPLE.replace("\"m\": 1.5e-07", "\"m\": -1")),
+            Err(DataError::Header(_))
+        ));
+        assert!(matches!(
+            parse_camera("t,x,y,phi\n0,1,2,3\n"),
+            Err(DataError::TooFewRows(1, 2))
+        ));
     }
 }

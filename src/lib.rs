@@ -27,6 +27,7 @@
 pub mod control;
 pub mod data;
 pub mod estimate;
+pub mod eval;
 pub mod linalg;
 pub mod model;
 pub mod sim;

@@ -6,21 +6,31 @@ use microswim::model::{GeneralizedForce, State, integrate::propagate};
 use microswim::units;
 
 fn shared(name: &str) -> String {
-    let dir = std::env::var("MICROSWIM_SHARED").unwrap_or_else(|_| format!("{}/../shared", env!("CARGO_MANIFEST_DIR")));
-    std::fs::read_to_string(format!("{dir}/data/{name}")).unwrap_or_else(|e| panic!("{dir}/data/{name}: {e}"))
+    let dir = std::env::var("MICROSWIM_SHARED")
+        .unwrap_or_else(|_| format!("{}/../shared", env!("CARGO_MANIFEST_DIR")));
+    std::fs::read_to_string(format!("{dir}/data/{name}"))
+        .unwrap_or_else(|e| panic!("{dir}/data/{name}: {e}"))
 }
 
 fn max_position_error(name: &str, substep: f64) -> (f64, f64) {
     let run = UltrasoundRun::parse(&shared(name)).unwrap();
     let p = run.header.params().to_plant();
     let t0 = run.frames[0].truth.unwrap();
-    let mut q = State::new(t0.x * units::LENGTH, 0.0, t0.y * units::LENGTH, 0.0, t0.phi, 0.0);
+    let mut q = State::new(
+        t0.x * units::LENGTH,
+        0.0,
+        t0.y * units::LENGTH,
+        0.0,
+        t0.phi,
+        0.0,
+    );
     let (mut worst, mut worst_phi) = (0.0f64, 0.0f64);
     for w in run.frames.windows(2) {
         let u = GeneralizedForce::from_si(w[0].force, w[0].torque);
         q = propagate(&p, &q, u, w[1].t - w[0].t, substep);
         let tr = w[1].truth.unwrap();
-        let e = ((q[0] / units::LENGTH - tr.x).powi(2) + (q[2] / units::LENGTH - tr.y).powi(2)).sqrt();
+        let e =
+            ((q[0] / units::LENGTH - tr.x).powi(2) + (q[2] / units::LENGTH - tr.y).powi(2)).sqrt();
         worst = worst.max(e);
         worst_phi = worst_phi.max((q[4] - tr.phi).abs());
     }
@@ -29,14 +39,21 @@ fn max_position_error(name: &str, substep: f64) -> (f64, f64) {
 
 #[test]
 fn simulator_reproduces_golden_default_run() {
-    let (e, ephi) = max_position_error("circle_default.ultrasound.csv", microswim::sim::SIM_SUBSTEP);
-    eprintln!("circle_default: max position error {:.3e} m, max heading error {:.3e} rad", e, ephi);
+    let (e, ephi) =
+        max_position_error("circle_default.ultrasound.csv", microswim::sim::SIM_SUBSTEP);
+    eprintln!(
+        "circle_default: max position error {:.3e} m, max heading error {:.3e} rad",
+        e, ephi
+    );
     assert!(e < 1e-6, "max position error {e} m");
 }
 
 #[test]
 fn simulator_reproduces_golden_thesis_run() {
     let (e, ephi) = max_position_error("circle_thesis.ultrasound.csv", microswim::sim::SIM_SUBSTEP);
-    eprintln!("circle_thesis: max position error {:.3e} m, max heading error {:.3e} rad", e, ephi);
+    eprintln!(
+        "circle_thesis: max position error {:.3e} m, max heading error {:.3e} rad",
+        e, ephi
+    );
     assert!(e < 1e-6, "max position error {e} m");
 }

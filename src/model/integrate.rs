@@ -96,8 +96,18 @@ mod tests {
             q = propagate(&p, &q, GeneralizedForce::new(0.0, tau), dt, dt);
             let t = k as f64 * dt;
             let phi_exact = 0.2 + w_ss * t - w_ss * (1.0 - (-a * t).exp()) / a;
-            assert!((q[5] - w_ss).abs() < 1e-12 * w_ss, "ω = {} vs {}", q[5], w_ss);
-            assert!((q[4] - phi_exact).abs() < 1e-12, "φ = {} vs {}", q[4], phi_exact);
+            assert!(
+                (q[5] - w_ss).abs() < 1e-12 * w_ss,
+                "ω = {} vs {}",
+                q[5],
+                w_ss
+            );
+            assert!(
+                (q[4] - phi_exact).abs() < 1e-12,
+                "φ = {} vs {}",
+                q[4],
+                phi_exact
+            );
         }
     }
 
@@ -109,7 +119,13 @@ mod tests {
         let a = p.nv3 / p.i0;
         let (tau, w0, dt) = (0.944, -0.3, 1.0 / 30.0);
         let w_ss = tau / p.nv3;
-        let q = propagate(&p, &State::new(0.0, 0.0, 0.0, 0.0, 1.0, w0), GeneralizedForce::new(0.0, tau), dt, dt);
+        let q = propagate(
+            &p,
+            &State::new(0.0, 0.0, 0.0, 0.0, 1.0, w0),
+            GeneralizedForce::new(0.0, tau),
+            dt,
+            dt,
+        );
         let e = (-a * dt).exp();
         assert!((q[5] - (w_ss + (w0 - w_ss) * e)).abs() < 1e-12);
         assert!((q[4] - (1.0 + w_ss * dt + (w0 - w_ss) * (1.0 - e) / a)).abs() < 1e-12);

@@ -1,0 +1,313 @@
+//! Estimator configuration (SI units, serde with documented defaults).
+
+use serde::{Deserialize, Serialize};
+
+use super::EstimateError;
+use crate::model::sdc::Rho;
+
+/// Measurement and process noise (SI).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct NoiseConfig {
+    /// Ultrasound position noise σ per axis, m (default 5e-5).
+    pub sigma_pos: f64,
+    /// Fuse finite-difference velocities as measurements (default false: positions only,
+    /// model.md §3.5 — their noise √2σ/Δt ≈ 2 mm/s dwarfs a 0.5 mm/s swimmer).
+    pub use_velocity: bool,
+    /// Velocity noise σ, m/s; `None` → √2 σ_pos / Δt.
+    pub sigma_vel: Option<f64>,
+    /// Thrust uncertainty as a fraction of |F| (white acceleration noise, default 0.05).
+    pub thrust_noise: f64,
+    /// Torque uncertainty as a fraction of |τ| (default 0.05).
+    pub torque_noise: f64,
+    /// Correlation time of the actuation fluctuations, s (default 0.02).
+    pub correlation_time: f64,
+    /// Floor of the acceleration noise spectral density, m²/s³ (default 1e-9).
+    pub accel_psd: f64,
+    /// Floor of the yaw acceleration noise spectral density, rad²/s³ (default 1e-4).
+    pub yaw_accel_psd: f64,
+    /// Position random-walk density keeping P well conditioned, m²/s (default 1e-12).
+    pub position_psd: f64,
+    /// Heading random-walk density, rad²/s (default 1e-6).
+    pub heading_psd: f64,
+}
+
+impl Default for NoiseConfig {
+    fn default() -> Self {
+        NoiseConfig {
+            sigma_pos: 5e-5,
+            use_velocity: false,
+            sigma_vel: None,
+            thrust_noise: 0.05,
+            torque_noise: 0.05,
+            correlation_time: 0.02,
+            accel_psd: 1e-9,
+            yaw_accel_psd: 1e-4,
+            position_psd: 1e-12,
+            heading_psd: 1e-6,
+        }
+    }
+}
+
+/// χ² innovation gate per scalar channel.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct GateConfig {
+    /// Gate on (default true).
+    pub enabled: bool,
+    /// Threshold on ν²/s (1 degree of freedom; default 16, i.e. 4σ).
+    pub threshold: f64,
+    /// After this many consecutive rejections on a channel the next frame is accepted with
+    /// an inflated covariance (re-acquisition instead of lock-out; default 10).
+    pub reacquire_after: u32,
+}
+
+impl Default for GateConfig {
+    fn default() -> Self {
+        GateConfig {
+            enabled: true,
+            threshold: 16.0,
+            reacquire_after: 10,
+        }
+    }
+}
+
+/// Settings shared by both estimators.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct FilterConfig {
+    /// Noise model.
+    pub noise: NoiseConfig,
+    /// Innovation gate.
+    pub gate: GateConfig,
+    /// Largest accepted gap between frames, s (default 10).
+    pub max_gap: f64,
+    /// Largest substep of the nonlinear prediction, s (default 1/600).
+    pub max_substep: f64,
+}
+
+impl Default for FilterConfig {
+    fn default() -> Self {
+        FilterConfig {
+            noise: NoiseConfig::default(),
+            gate: GateConfig::default(),
+            max_gap: 10.0,
+            max_substep: 1.0 / 600.0,
+        }
+    }
+}
+
+impl FilterConfig {
+    /// Validates every field.
+    pub fn validate(&self) -> Result<(), EstimateError> {
+        let n = &self.noise;
+        let positive = [
+            ("noise.sigma_pos", n.sigma_pos),
+            ("noise.correlation_time", n.correlation_time),
+            ("max_gap", self.max_gap),
+            ("max_substep", self.max_substep),
+            ("gate.threshold", self.gate.threshold),
+        ];
+        for (name, v) in positive {
+            if !(v.is_finite() && v > 0.0) {
+                return Err(EstimateError::Config(format!(
+                    "{name} must be positive and finite (got {v})"
+                )));
+            }
+        }
+        let non_negative = [
+            ("noise.thrust_noise", n.thrust_noise),
+            ("noise.torque_noise", n.torque_noise),
+            ("noise.accel_psd", n.accel_psd),
+            ("noise.yaw_accel_psd", n.yaw_accel_psd),
+            ("noise.position_psd", n.position_psd),
+            ("noise.heading_psd", n.heading_psd),
+        ];
+        for (name, v) in non_negative {
+            if !(v.is_finite() && v >= 0.0) {
+                return Err(EstimateError::Config(format!(
+                    "{name} must be non-negative and finite (got {v})"
+                )));
+            }
+        }
+        if let Some(v) = n.sigma_vel
+            && !(v.is_finite() && v > 0.0)
+        {
+            return Err(EstimateError::Config(format!(
+                "noise.sigma_vel must be positive (got {v})"
+            )));
+        }
+        if n.accel_psd + n.thrust_noise == 0.0 || n.yaw_accel_psd + n.torque_noise == 0.0 {
+            return Err(EstimateError::Config(
+                "process noise must not vanish".into(),
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// EKF configuration.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, Default)]
+#[serde(default, deny_unknown_fields)]
+pub struct EkfConfig {
+    /// Shared filter settings.
+    pub filter: FilterConfig,
+}
+
+/// How the SDC estimator obtains P each frame (model.md §3.4).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum SdcMode {
+    /// Propagate P with Φ = e^{A(ρ,q)Δt} (SDC-KF; recommended, the default).
+    #[default]
+    Propagate,
+    /// Solve the filter-form CARE with A(ρ, q) every frame (the thesis's SDRE observer).
+    Care,
+}
+
+/// Which matrix provides the SDC estimator's gain (model.md §2.4).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum SdcGain {
+    /// Σρ_i A_i(q) with the ε-blend (the thesis's estimator).
+    #[default]
+    Sdc,
+    /// A1 velocity block plus the Jacobian heading column (rotation invariant).
+    Hybrid,
+}
+
+/// SDC estimator configuration.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct SdcConfig {
+    /// Convex weights of A1–A5 (default uniform).
+    pub rho: Rho,
+    /// ε of the singularity-free blend, rad (default 0.1).
+    pub eps_phi: f64,
+    /// Prescribed degree of stability α, 1/s (default 0).
+    pub alpha: f64,
+    /// Riccati factor c ∈ {1, 2} of the CARE's quadratic term (default 1).
+    pub riccati_factor: u8,
+    /// Propagated or per-frame CARE covariance.
+    pub mode: SdcMode,
+    /// Gain matrix.
+    pub gain: SdcGain,
+    /// Shared filter settings.
+    pub filter: FilterConfig,
+}
+
+impl Default for SdcConfig {
+    fn default() -> Self {
+        SdcConfig {
+            rho: Rho::UNIFORM,
+            eps_phi: 0.1,
+            alpha: 0.0,
+            riccati_factor: 1,
+            mode: SdcMode::Propagate,
+            gain: SdcGain::Sdc,
+            filter: FilterConfig::default(),
+        }
+    }
+}
+
+impl SdcConfig {
+    /// Validates every field.
+    pub fn validate(&self) -> Result<(), EstimateError> {
+        self.filter.validate()?;
+        if !(self.eps_phi.is_finite() && self.eps_phi > 0.0) {
+            return Err(EstimateError::Config(format!(
+                "eps_phi must be positive (got {})",
+                self.eps_phi
+            )));
+        }
+        if !(self.alpha.is_finite() && (0.0..=50.0).contains(&self.alpha)) {
+            return Err(EstimateError::Config(format!(
+                "alpha must be in [0, 50] 1/s (got {})",
+                self.alpha
+            )));
+        }
+        if !matches!(self.riccati_factor, 1 | 2) {
+            return Err(EstimateError::Config(format!(
+                "riccati_factor must be 1 or 2 (got {})",
+                self.riccati_factor
+            )));
+        }
+        Ok(())
+    }
+}
+
+/// Initial state and its uncertainty (SI). Velocities default to zero.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct InitialState {
+    /// x, m.
+    pub x: f64,
+    /// y, m.
+    pub y: f64,
+    /// Heading prior, rad.
+    pub phi: f64,
+    /// ẋ, m/s.
+    pub vx: f64,
+    /// ẏ, m/s.
+    pub vy: f64,
+    /// φ̇, rad/s.
+    pub omega: f64,
+    /// σ of the position prior, m (default 1e-4).
+    pub sigma_pos: f64,
+    /// σ of the velocity prior, m/s (default 1e-3).
+    pub sigma_vel: f64,
+    /// σ of the heading prior, rad (default 0.5).
+    pub sigma_phi: f64,
+    /// σ of the yaw-rate prior, rad/s (default 0.5).
+    pub sigma_omega: f64,
+}
+
+impl Default for InitialState {
+    fn default() -> Self {
+        InitialState {
+            x: 3.645e-3,
+            y: 3.645e-3,
+            phi: 0.0,
+            vx: 0.0,
+            vy: 0.0,
+            omega: 0.0,
+            sigma_pos: 1e-4,
+            sigma_vel: 1e-3,
+            sigma_phi: 0.5,
+            sigma_omega: 0.5,
+        }
+    }
+}
+
+impl InitialState {
+    /// Validates every field.
+    pub fn validate(&self) -> Result<(), EstimateError> {
+        for (name, v) in [
+            ("x", self.x),
+            ("y", self.y),
+            ("phi", self.phi),
+            ("vx", self.vx),
+            ("vy", self.vy),
+            ("omega", self.omega),
+        ] {
+            if !v.is_finite() {
+                return Err(EstimateError::Config(format!(
+                    "initial.{name} must be finite"
+                )));
+            }
+        }
+        for (name, v) in [
+            ("sigma_pos", self.sigma_pos),
+            ("sigma_vel", self.sigma_vel),
+            ("sigma_phi", self.sigma_phi),
+            ("sigma_omega", self.sigma_omega),
+        ] {
+            if !(v.is_finite() && v > 0.0) {
+                return Err(EstimateError::Config(format!(
+                    "initial.{name} must be positive (got {v})"
+                )));
+            }
+        }
+        Ok(())
+    }
+}

@@ -1,0 +1,73 @@
+//! The EKF baseline (model.md §4): covariance propagated with the analytic Jacobian
+//! ∂f/∂q, discretised per frame (Φ = e^{JΔt}, Q_d of [`super::process`]).
+
+use super::filter::{Belief, Filter};
+use super::process::discretize;
+use super::{
+    AppliedInput, EkfConfig, Estimate, EstimateError, Estimator, EstimatorKind, GainMethod,
+    InitialState, Measurement,
+};
+use crate::model::{SwimmerParams, jacobian};
+
+/// Continuous–discrete extended Kalman filter on the swimmer model.
+#[derive(Debug, Clone)]
+pub struct Ekf {
+    filter: Filter,
+}
+
+impl Ekf {
+    /// A new EKF at the prior `init`.
+    pub fn new(
+        params: &SwimmerParams,
+        cfg: &EkfConfig,
+        init: &InitialState,
+    ) -> Result<Self, EstimateError> {
+        Ok(Ekf {
+            filter: Filter::new(params, &cfg.filter, init)?,
+        })
+    }
+
+    /// The shared filter (posterior in internal units).
+    pub fn filter(&self) -> &Filter {
+        &self.filter
+    }
+}
+
+impl Estimator for Ekf {
+    fn step(
+        &mut self,
+        t: f64,
+        u: AppliedInput,
+        z: &Measurement,
+    ) -> Result<Estimate, EstimateError> {
+        let input = self.filter.check(t, u, z)?;
+        let (prior, gain) = if input.dt == 0.0 {
+            (*self.filter.belief(), GainMethod::Initial)
+        } else {
+            let post = self.filter.belief();
+            let a = jacobian(self.filter.plant(), &post.q, input.u);
+            if a.iter().any(|v| !v.is_finite()) {
+                return Err(EstimateError::Numerical("non-finite Jacobian"));
+            }
+            let d = discretize(&a, &self.filter.process_noise(input.u), input.dt);
+            let q = self.filter.predict_mean(input.u, input.dt);
+            (
+                Belief {
+                    q,
+                    p: d.phi * post.p * d.phi.transpose() + d.qd,
+                },
+                GainMethod::EkfJacobian,
+            )
+        };
+        let upd = self.filter.update(prior, z, input.dt);
+        self.filter.commit(t, input.dt, input.u, upd, gain, None)
+    }
+
+    fn latest(&self) -> Estimate {
+        self.filter.latest()
+    }
+
+    fn kind(&self) -> EstimatorKind {
+        EstimatorKind::Ekf
+    }
+}

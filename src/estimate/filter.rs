@@ -1,0 +1,305 @@
+//! The continuous–discrete filter pipeline shared by the SDC estimator and the EKF
+//! (model.md §3.5): input validation, nonlinear prediction, sequential scalar updates with
+//! a χ² gate and the Joseph form, and a commit that refuses non-finite or indefinite results.
+
+use super::process::ProcessNoise;
+use super::{
+    AppliedInput, CareStats, Channel, ChannelOutcome, Estimate, EstimateError, FilterConfig,
+    GainMethod, InitialState, Measurement,
+};
+use crate::model::{GeneralizedForce, Plant, State, StateCov, SwimmerParams, integrate::propagate};
+use crate::units;
+
+/// Prior or posterior mean and covariance (internal units).
+#[derive(Debug, Clone, Copy)]
+pub struct Belief {
+    /// Mean.
+    pub q: State,
+    /// Covariance.
+    pub p: StateCov,
+}
+
+/// Result of the measurement update.
+#[derive(Debug, Clone, Copy)]
+pub struct Update {
+    /// Posterior.
+    pub belief: Belief,
+    nis: f64,
+    dof: u8,
+    channels: [ChannelOutcome; 4],
+    innovation: [f64; 4],
+    streak: [u32; 4],
+}
+
+/// A validated step request.
+#[derive(Debug, Clone, Copy)]
+pub struct StepInput {
+    /// Time since the previous step, s (0 on the first step).
+    pub dt: f64,
+    /// Applied generalised force, internal units.
+    pub u: GeneralizedForce,
+}
+
+/// Filter state and configuration shared by both estimators.
+#[derive(Debug, Clone)]
+pub struct Filter {
+    plant: Plant,
+    cfg: FilterConfig,
+    belief: Belief,
+    t: Option<f64>,
+    last_dt: f64,
+    streak: [u32; 4],
+    last: Estimate,
+}
+
+impl Filter {
+    /// A filter at the prior `init`.
+    pub fn new(
+        params: &SwimmerParams,
+        cfg: &FilterConfig,
+        init: &InitialState,
+    ) -> Result<Self, EstimateError> {
+        params
+            .validate()
+            .map_err(|e| EstimateError::Config(e.to_string()))?;
+        cfg.validate()?;
+        init.validate()?;
+        let q = units::state_from_si(&State::new(
+            init.x, init.vx, init.y, init.vy, init.phi, init.omega,
+        ));
+        let sd = [
+            init.sigma_pos * units::LENGTH,
+            init.sigma_vel * units::LENGTH,
+            init.sigma_pos * units::LENGTH,
+            init.sigma_vel * units::LENGTH,
+            init.sigma_phi,
+            init.sigma_omega,
+        ];
+        let p = StateCov::from_diagonal(&State::from(sd.map(|s| s * s)));
+        let belief = Belief { q, p };
+        let last = Estimate {
+            t: f64::NAN,
+            state: units::state_to_si(&q),
+            covariance: units::cov_to_si(&p),
+            nis: 0.0,
+            nis_dof: 0,
+            channels: [ChannelOutcome::Absent; 4],
+            normalized_innovation: [0.0; 4],
+            gain: GainMethod::Initial,
+            care: None,
+            heading_observable: false,
+        };
+        Ok(Filter {
+            plant: params.to_plant(),
+            cfg: *cfg,
+            belief,
+            t: None,
+            last_dt: 1.0 / 30.0,
+            streak: [0; 4],
+            last,
+        })
+    }
+
+    /// Plant coefficients (internal units).
+    pub fn plant(&self) -> &Plant {
+        &self.plant
+    }
+
+    /// Configuration.
+    pub fn config(&self) -> &FilterConfig {
+        &self.cfg
+    }
+
+    /// Current posterior (internal units).
+    pub fn belief(&self) -> &Belief {
+        &self.belief
+    }
+
+    /// Latest estimate.
+    pub fn latest(&self) -> Estimate {
+        self.last
+    }
+
+    /// Validates a step and converts its input; nothing changes.
+    pub fn check(
+        &self,
+        t: f64,
+        u: AppliedInput,
+        z: &Measurement,
+    ) -> Result<StepInput, EstimateError> {
+        if !t.is_finite() {
+            return Err(EstimateError::NonFinite("t"));
+        }
+        for (name, v) in [("x", z.x), ("y", z.y), ("vx", z.vx), ("vy", z.vy)] {
+            if v.is_some_and(|v| !v.is_finite()) {
+                return Err(EstimateError::NonFinite(name));
+            }
+        }
+        if !u.force.is_finite() {
+            return Err(EstimateError::NonFinite("force"));
+        }
+        if !u.torque.is_finite() {
+            return Err(EstimateError::NonFinite("torque"));
+        }
+        let dt = match self.t {
+            None => 0.0,
+            Some(last) if t <= last => return Err(EstimateError::TimeNotIncreasing { t, last }),
+            Some(last) => t - last,
+        };
+        if dt > self.cfg.max_gap {
+            return Err(EstimateError::GapTooLarge {
+                dt,
+                max: self.cfg.max_gap,
+            });
+        }
+        Ok(StepInput {
+            dt,
+            u: GeneralizedForce::from_si(u.force, u.torque),
+        })
+    }
+
+    /// Nonlinear state prediction with f(q̂, u) over `dt`.
+    pub fn predict_mean(&self, u: GeneralizedForce, dt: f64) -> State {
+        propagate(&self.plant, &self.belief.q, u, dt, self.cfg.max_substep)
+    }
+
+    /// Process noise for the input `u`: actuation uncertainty as white acceleration noise
+    /// (model.md §3.5, "Default tuning"), plus floors.
+    pub fn process_noise(&self, u: GeneralizedForce) -> ProcessNoise {
+        let n = &self.cfg.noise;
+        let p = &self.plant;
+        let l2 = units::LENGTH * units::LENGTH;
+        let qv = (n.thrust_noise * u.force / p.m).powi(2) * n.correlation_time + n.accel_psd * l2;
+        let qw = (n.torque_noise * u.torque / p.i0).powi(2) * n.correlation_time + n.yaw_accel_psd;
+        let qp = n.position_psd * l2;
+        ProcessNoise {
+            diag: [qp, qv, qp, qv, n.heading_psd, qw],
+        }
+    }
+
+    /// Measurement variance of a channel, internal units.
+    pub fn measurement_variance(&self, ch: Channel, dt: f64) -> f64 {
+        let sp = self.cfg.noise.sigma_pos * units::LENGTH;
+        match ch {
+            Channel::X | Channel::Y => sp * sp,
+            Channel::Vx | Channel::Vy => match self.cfg.noise.sigma_vel {
+                Some(s) => (s * units::LENGTH).powi(2),
+                None => 2.0 * sp * sp / (dt * dt),
+            },
+        }
+    }
+
+    /// Sequential scalar updates of `prior` with the frame `z` (SI), gated and in Joseph form.
+    pub fn update(&self, prior: Belief, z: &Measurement, dt: f64) -> Update {
+        let Belief { mut q, mut p } = prior;
+        let dt_v = if dt > 0.0 { dt } else { self.last_dt };
+        let values = [z.x, z.y, z.vx, z.vy];
+        let gate = &self.cfg.gate;
+        let mut out = Update {
+            belief: prior,
+            nis: 0.0,
+            dof: 0,
+            channels: [ChannelOutcome::Absent; 4],
+            innovation: [0.0; 4],
+            streak: self.streak,
+        };
+        for (k, ch) in Channel::ALL.into_iter().enumerate() {
+            let Some(zv) = values[k] else { continue };
+            if matches!(ch, Channel::Vx | Channel::Vy) && !self.cfg.noise.use_velocity {
+                continue;
+            }
+            let j = ch.state_index();
+            let r = self.measurement_variance(ch, dt_v);
+            let nu = zv * units::LENGTH - q[j];
+            let mut s = p[(j, j)] + r;
+            let d2 = nu * nu / s;
+            let mut outcome = ChannelOutcome::Accepted;
+            if gate.enabled && d2 > gate.threshold {
+                if out.streak[k] < gate.reacquire_after {
+                    out.streak[k] += 1;
+                    out.channels[k] = ChannelOutcome::Gated;
+                    out.innovation[k] = nu / s.sqrt();
+                    continue;
+                }
+                // Re-acquire: the prior is evidently wrong on this axis; widen it so that
+                // this measurement is believed, then fuse normally.
+                p[(j, j)] += nu * nu;
+                let jv = if j == 0 || j == 2 { j + 1 } else { j };
+                p[(jv, jv)] += (nu / dt_v.max(1e-3)).powi(2);
+                s = p[(j, j)] + r;
+                outcome = ChannelOutcome::Reacquired;
+            }
+            out.streak[k] = 0;
+            // Joseph form for H = e_jᵀ: P' = (I − K H) P (I − K H)ᵀ + r K Kᵀ.
+            let pj = p.column(j).into_owned();
+            let kg = pj / s;
+            q += kg * nu;
+            p = p - kg * pj.transpose() - pj * kg.transpose()
+                + kg * kg.transpose() * (p[(j, j)] + r);
+            p = (p + p.transpose()) * 0.5;
+            out.nis += nu * nu / s;
+            out.dof += 1;
+            out.channels[k] = outcome;
+            out.innovation[k] = nu / s.sqrt();
+        }
+        out.belief = Belief { q, p };
+        out
+    }
+
+    /// Accepts the posterior of a step if it is finite and positive definite.
+    pub fn commit(
+        &mut self,
+        t: f64,
+        dt: f64,
+        u: GeneralizedForce,
+        upd: Update,
+        gain: GainMethod,
+        care: Option<CareStats>,
+    ) -> Result<Estimate, EstimateError> {
+        let Belief { q, p } = upd.belief;
+        if q.iter().any(|v| !v.is_finite()) {
+            return Err(EstimateError::Numerical("non-finite state"));
+        }
+        if p.iter().any(|v| !v.is_finite()) {
+            return Err(EstimateError::Numerical("non-finite covariance"));
+        }
+        if p.cholesky().is_none() {
+            return Err(EstimateError::Numerical("covariance not positive definite"));
+        }
+        if !upd.nis.is_finite() {
+            return Err(EstimateError::Numerical("non-finite innovation"));
+        }
+        self.belief = upd.belief;
+        self.t = Some(t);
+        if dt > 0.0 {
+            self.last_dt = dt;
+        }
+        self.streak = upd.streak;
+        self.last = Estimate {
+            t,
+            state: units::state_to_si(&q),
+            covariance: units::cov_to_si(&p),
+            nis: upd.nis,
+            nis_dof: upd.dof,
+            channels: upd.channels,
+            normalized_innovation: upd.innovation,
+            gain,
+            care,
+            heading_observable: heading_observable(&q, &p, u),
+        };
+        Ok(self.last)
+    }
+}
+
+/// Heading is observable from positions only through the thrust direction and the velocity
+/// direction: it needs thrust and a speed well above its uncertainty (model.md §4).
+fn heading_observable(q: &State, p: &StateCov, u: GeneralizedForce) -> bool {
+    let speed2 = q[1] * q[1] + q[3] * q[3];
+    if u.force <= 1e-6 || speed2 <= 0.0 {
+        return false;
+    }
+    let var = (q[1] * q[1] * p[(1, 1)] + 2.0 * q[1] * q[3] * p[(1, 3)] + q[3] * q[3] * p[(3, 3)])
+        / speed2;
+    let speed = speed2.sqrt();
+    speed > 0.02 && speed > 3.0 * var.max(0.0).sqrt()
+}

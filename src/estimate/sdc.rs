@@ -1,0 +1,110 @@
+//! The SDC estimator (thesis §4.3, eq. 4.3.9–4.3.11 corrected per model.md §3).
+//!
+//! The mean is predicted with f(q̂, u) itself (4.3.9); the SDC combination
+//! A(ρ, q̂) = Σρ_i A_i(q̂) (with the ε-blend of model.md §2.4) only shapes the gain, through P:
+//! - [`SdcMode::Propagate`] (default, the SDC-KF of model.md §3.4.2):
+//!   P⁻ = e^{2αΔt} Φ P Φᵀ + Q_d with Φ = e^{A(ρ,q̂)Δt};
+//! - [`SdcMode::Care`] (the thesis's SDRE observer): P⁻ solves the filter-form CARE
+//!   (A + αI) P + P (A + αI)ᵀ − c P Cᵀ S_c⁻¹ C P + Q_c = 0 with S_c = R Δt each frame,
+//!   warm-started from the previous frame; when no verified stabilising solution exists
+//!   (e.g. A1 alone leaves φ undetectable, model.md §2.3) the step falls back to propagation
+//!   and says so ([`GainMethod::SdcCareFallback`]).
+
+use super::filter::{Belief, Filter};
+use super::process::discretize;
+use super::{
+    AppliedInput, Estimate, EstimateError, Estimator, EstimatorKind, GainMethod, InitialState,
+    Measurement, SdcConfig, SdcGain, SdcMode,
+};
+use crate::model::{State, StateCov, SwimmerParams, jacobian, sdc};
+
+/// The state-dependent coefficient estimator.
+#[derive(Debug, Clone)]
+pub struct SdcEstimator {
+    filter: Filter,
+    cfg: SdcConfig,
+    /// Last verified CARE solution (warm start), internal units.
+    care_warm: Option<StateCov>,
+}
+
+impl SdcEstimator {
+    /// A new SDC estimator at the prior `init`.
+    pub fn new(
+        params: &SwimmerParams,
+        cfg: &SdcConfig,
+        init: &InitialState,
+    ) -> Result<Self, EstimateError> {
+        cfg.validate()?;
+        Ok(SdcEstimator {
+            filter: Filter::new(params, &cfg.filter, init)?,
+            cfg: *cfg,
+            care_warm: None,
+        })
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &SdcConfig {
+        &self.cfg
+    }
+
+    /// The gain matrix A at q̂ (internal units).
+    pub fn gain_matrix(&self, q: &State, u: crate::model::GeneralizedForce) -> StateCov {
+        let p = self.filter.plant();
+        match self.cfg.gain {
+            SdcGain::Sdc => sdc::sdc_matrix(p, q, &self.cfg.rho, self.cfg.eps_phi),
+            SdcGain::Hybrid => sdc::hybrid_matrix(p, q, &jacobian(p, q, u)),
+        }
+    }
+
+    fn propagated(&self, a: &StateCov, u: crate::model::GeneralizedForce, dt: f64) -> StateCov {
+        let d = discretize(a, &self.filter.process_noise(u), dt);
+        let post = self.filter.belief();
+        (d.phi * post.p * d.phi.transpose()) * (2.0 * self.cfg.alpha * dt).exp() + d.qd
+    }
+}
+
+impl Estimator for SdcEstimator {
+    fn step(
+        &mut self,
+        t: f64,
+        u: AppliedInput,
+        z: &Measurement,
+    ) -> Result<Estimate, EstimateError> {
+        let input = self.filter.check(t, u, z)?;
+        let (prior, gain) = if input.dt == 0.0 {
+            (*self.filter.belief(), GainMethod::Initial)
+        } else {
+            let a = self.gain_matrix(&self.filter.belief().q, input.u);
+            if a.iter().any(|v| !v.is_finite()) {
+                return Err(EstimateError::Numerical("non-finite SDC matrix"));
+            }
+            let q = self.filter.predict_mean(input.u, input.dt);
+            match self.cfg.mode {
+                SdcMode::Propagate => (
+                    Belief {
+                        q,
+                        p: self.propagated(&a, input.u, input.dt),
+                    },
+                    GainMethod::SdcPropagated,
+                ),
+                SdcMode::Care => (
+                    Belief {
+                        q,
+                        p: self.propagated(&a, input.u, input.dt),
+                    },
+                    GainMethod::SdcCareFallback,
+                ),
+            }
+        };
+        let upd = self.filter.update(prior, z, input.dt);
+        self.filter.commit(t, input.dt, input.u, upd, gain, None)
+    }
+
+    fn latest(&self) -> Estimate {
+        self.filter.latest()
+    }
+
+    fn kind(&self) -> EstimatorKind {
+        EstimatorKind::Sdc
+    }
+}

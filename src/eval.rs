@@ -1,0 +1,165 @@
+//! Replaying an estimator over a recorded run and scoring it (thesis Fig. 10 metric).
+//!
+//! Position RMSE is normalised by the swimmer width (0.46 mm) as in the thesis; heading RMSE
+//! uses wrapped differences. Scores skip an initial transient (default 1 s) so that the
+//! prior does not dominate.
+
+use serde::Serialize;
+
+use crate::data::{Truth, UltrasoundRun};
+use crate::estimate::{
+    AppliedInput, Estimate, EstimateError, Estimator, EstimatorConfig, InitialState, Measurement,
+    wrap_angle,
+};
+use crate::model::SwimmerParams;
+
+/// Accuracy of a replay against ground truth (SI).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct Accuracy {
+    /// Position RMSE, m.
+    pub position_rmse: f64,
+    /// Position RMSE / swimmer width.
+    pub position_rmse_widths: f64,
+    /// Heading RMSE, rad (None for the raw measurement).
+    pub heading_rmse: Option<f64>,
+    /// Scored frames.
+    pub frames: usize,
+}
+
+/// Per-frame estimates of a replay plus bookkeeping.
+#[derive(Debug, Clone)]
+pub struct Replay {
+    /// One estimate per accepted frame.
+    pub estimates: Vec<Estimate>,
+    /// Frames refused by the estimator (should be 0 on clean data).
+    pub refused: Vec<(usize, EstimateError)>,
+    /// Channels rejected by the gate.
+    pub gated: usize,
+}
+
+/// The initial state the data README prescribes: the first row's truth, velocities zero;
+/// without truth, the first measurement with an uninformative heading.
+pub fn initial_from_run(run: &UltrasoundRun, sigma_phi: f64) -> InitialState {
+    let f0 = &run.frames[0];
+    let sigma = run.header.noise.sigma.unwrap_or(5e-5);
+    match f0.truth {
+        Some(tr) => InitialState {
+            x: tr.x,
+            y: tr.y,
+            phi: tr.phi,
+            sigma_pos: sigma,
+            sigma_phi,
+            ..Default::default()
+        },
+        None => InitialState {
+            x: f0.x.unwrap_or(0.0),
+            y: f0.y.unwrap_or(0.0),
+            phi: 0.0,
+            sigma_pos: sigma,
+            sigma_phi: sigma_phi.max(std::f64::consts::PI),
+            ..Default::default()
+        },
+    }
+}
+
+/// Runs an estimator over every frame. Input ZOH: frame k's (F, τ) acts until frame k+1.
+pub fn replay(run: &UltrasoundRun, est: &mut impl Estimator) -> Replay {
+    let mut out = Replay {
+        estimates: Vec::with_capacity(run.frames.len()),
+        refused: Vec::new(),
+        gated: 0,
+    };
+    let mut u = AppliedInput {
+        force: run.frames[0].force,
+        torque: run.frames[0].torque,
+    };
+    for (k, f) in run.frames.iter().enumerate() {
+        let z = Measurement {
+            x: f.x,
+            y: f.y,
+            vx: f.vx,
+            vy: f.vy,
+        };
+        match est.step(f.t, u, &z) {
+            Ok(e) => {
+                out.gated += e
+                    .channels
+                    .iter()
+                    .filter(|c| matches!(c, crate::estimate::ChannelOutcome::Gated))
+                    .count();
+                out.estimates.push(e);
+            }
+            Err(e) => out.refused.push((k, e)),
+        }
+        u = AppliedInput {
+            force: f.force,
+            torque: f.torque,
+        };
+    }
+    out
+}
+
+/// Builds the configured estimator for a run (plant from the header) and replays it.
+pub fn replay_config(
+    run: &UltrasoundRun,
+    cfg: &EstimatorConfig,
+    init: &InitialState,
+) -> Result<Replay, EstimateError> {
+    let params = run.header.params();
+    let mut est = cfg.build(&params, init)?;
+    Ok(replay(run, &mut est))
+}
+
+/// Scores estimates against the run's truth after `skip` seconds.
+pub fn accuracy(
+    run: &UltrasoundRun,
+    estimates: &[Estimate],
+    skip: f64,
+    params: &SwimmerParams,
+) -> Option<Accuracy> {
+    let t0 = run.frames.first()?.t;
+    let truth: std::collections::HashMap<u64, Truth> = run
+        .frames
+        .iter()
+        .filter_map(|f| f.truth.map(|tr| (f.t.to_bits(), tr)))
+        .collect();
+    let (mut se, mut sh, mut n) = (0.0, 0.0, 0usize);
+    for e in estimates.iter().filter(|e| e.t - t0 >= skip) {
+        let Some(tr) = truth.get(&e.t.to_bits()) else {
+            continue;
+        };
+        se += (e.state[0] - tr.x).powi(2) + (e.state[2] - tr.y).powi(2);
+        sh += wrap_angle(e.state[4] - tr.phi).powi(2);
+        n += 1;
+    }
+    (n > 0).then(|| {
+        let rmse = (se / n as f64).sqrt();
+        Accuracy {
+            position_rmse: rmse,
+            position_rmse_widths: rmse / params.width,
+            heading_rmse: Some((sh / n as f64).sqrt()),
+            frames: n,
+        }
+    })
+}
+
+/// RMSE of the raw ultrasound positions against truth (frames where both axes are valid).
+pub fn raw_accuracy(run: &UltrasoundRun, skip: f64, params: &SwimmerParams) -> Option<Accuracy> {
+    let t0 = run.frames.first()?.t;
+    let (mut se, mut n) = (0.0, 0usize);
+    for f in run.frames.iter().filter(|f| f.t - t0 >= skip) {
+        if let (Some(x), Some(y), Some(tr)) = (f.x, f.y, f.truth) {
+            se += (x - tr.x).powi(2) + (y - tr.y).powi(2);
+            n += 1;
+        }
+    }
+    (n > 0).then(|| {
+        let rmse = (se / n as f64).sqrt();
+        Accuracy {
+            position_rmse: rmse,
+            position_rmse_widths: rmse / params.width,
+            heading_rmse: None,
+            frames: n,
+        }
+    })
+}
