@@ -1,0 +1,1 @@
+//! `microswim optimize` (in progress)

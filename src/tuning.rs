@@ -1,0 +1,1 @@
+//! ρ-weight fitting (in progress)
