@@ -13,6 +13,9 @@
 //! | [`control`] | core | tracking controller (thesis §5.1 / App. A), reference trajectories |
 //! | [`sim`] | core | stiff-safe plant integration, sensor models, scenarios |
 //! | [`data`] | core | the recorded-run CSV format of `shared/data` (parsing only, no I/O) |
+//! | [`session`] | service | per-swimmer sessions (estimator + controller) and the capped, expiring registry |
+//! | [`metrics`] | service | Prometheus metrics |
+//! | [`config`] | service | service settings (file, environment, flags) |
 //!
 //! The core has no async, no HTTP, no clock and no I/O: time and inputs are arguments.
 //! Dependencies point inward only; the core never imports the service layers.
@@ -35,3 +38,7 @@ pub mod tuning;
 pub mod units;
 
 pub mod cli;
+
+pub mod config;
+pub mod metrics;
+pub mod session;

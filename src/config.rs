@@ -1,0 +1,344 @@
+//! Service configuration: documented defaults ← TOML file ← environment ← command-line flags.
+//!
+//! Every key can be set in the file (`--config PATH` / `MICROSWIM_CONFIG`), as an environment
+//! variable `MICROSWIM_<KEY>` (upper case, e.g. `MICROSWIM_MAX_SESSIONS=2048`) or as a flag of
+//! `microswim serve` (`--max-sessions 2048`); later sources win. Environment values are read as
+//! TOML values (`10`, `1.5`, `true`) and fall back to a string (`127.0.0.1:8080`, `json`).
+//!
+//! | key | default | meaning |
+//! |---|---|---|
+//! | `listen` | `127.0.0.1:8080` | HTTP + WebSocket listen address |
+//! | `max_sessions` | 4096 | sessions held at once; `POST /v1/sessions` beyond it gets 503 |
+//! | `session_ttl_secs` | 900 | a session untouched this long (and not streaming) is dropped |
+//! | `max_ws_message_bytes` | 8192 | largest WebSocket message/frame; larger closes with 1009 |
+//! | `ws_queue_depth` | 64 | replies buffered per WebSocket; beyond it replies are dropped and the client told |
+//! | `ws_ping_interval_secs` | 15 | server ping period; no traffic for 3 periods closes with 1008 |
+//! | `request_timeout_secs` | 30 | REST request timeout (503 problem) |
+//! | `shutdown_grace_secs` | 10 | on SIGTERM: time for requests and sockets to finish |
+//! | `log_format` | auto | `json` or `pretty`; auto = pretty on a terminal, else json |
+//! | `max_batch_frames` | 1024 | frames per batch (REST and WebSocket); the body limit follows from it |
+//! | `db_path` | none | reserved for the durable store of a later issue (accepted, unused) |
+//! | `job_concurrency` | 1 | reserved for tuning jobs (accepted, unused) |
+//! | `job_queue_depth` | 8 | reserved for tuning jobs (accepted, unused) |
+
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+use serde::{Deserialize, Serialize};
+
+/// Log line format.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum LogFormat {
+    /// One JSON object per line (for collectors).
+    Json,
+    /// Human-readable, multi-line.
+    Pretty,
+}
+
+/// The service settings (see the module docs for every key and its default).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ServiceConfig {
+    /// Listen address.
+    pub listen: SocketAddr,
+    /// Largest number of live sessions.
+    pub max_sessions: usize,
+    /// Idle time after which a session expires, s.
+    pub session_ttl_secs: f64,
+    /// Largest WebSocket message and frame, bytes.
+    pub max_ws_message_bytes: usize,
+    /// Outbound WebSocket queue depth, messages.
+    pub ws_queue_depth: usize,
+    /// Server ping interval, s.
+    pub ws_ping_interval_secs: f64,
+    /// REST request timeout, s.
+    pub request_timeout_secs: f64,
+    /// Graceful shutdown budget, s.
+    pub shutdown_grace_secs: f64,
+    /// Log format; `None` = pretty on a terminal, JSON otherwise.
+    pub log_format: Option<LogFormat>,
+    /// Largest batch, frames.
+    pub max_batch_frames: usize,
+    /// Reserved: path of the durable store (a later issue).
+    pub db_path: Option<PathBuf>,
+    /// Reserved: concurrent tuning jobs (a later issue).
+    pub job_concurrency: usize,
+    /// Reserved: queued tuning jobs (a later issue).
+    pub job_queue_depth: usize,
+}
+
+impl Default for ServiceConfig {
+    fn default() -> Self {
+        ServiceConfig {
+            listen: SocketAddr::from(([127, 0, 0, 1], 8080)),
+            max_sessions: 4096,
+            session_ttl_secs: 900.0,
+            max_ws_message_bytes: 8192,
+            ws_queue_depth: 64,
+            ws_ping_interval_secs: 15.0,
+            request_timeout_secs: 30.0,
+            shutdown_grace_secs: 10.0,
+            log_format: None,
+            max_batch_frames: 1024,
+            db_path: None,
+            job_concurrency: 1,
+            job_queue_depth: 8,
+        }
+    }
+}
+
+/// Every configuration key, in documentation order.
+pub const KEYS: [&str; 13] = [
+    "listen",
+    "max_sessions",
+    "session_ttl_secs",
+    "max_ws_message_bytes",
+    "ws_queue_depth",
+    "ws_ping_interval_secs",
+    "request_timeout_secs",
+    "shutdown_grace_secs",
+    "log_format",
+    "max_batch_frames",
+    "db_path",
+    "job_concurrency",
+    "job_queue_depth",
+];
+
+/// Prefix of the environment variables.
+pub const ENV_PREFIX: &str = "MICROSWIM_";
+
+/// A configuration problem, naming where the bad value came from.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum ConfigError {
+    /// The file could not be read or parsed.
+    #[error("config file {path}: {message}")]
+    File {
+        /// The file.
+        path: PathBuf,
+        /// What went wrong.
+        message: String,
+    },
+    /// An environment variable holds a bad value.
+    #[error("environment variable {var}: {message}")]
+    Env {
+        /// The variable.
+        var: String,
+        /// What went wrong.
+        message: String,
+    },
+    /// A command-line flag holds a bad value.
+    #[error("flag --{flag}: {message}")]
+    Flag {
+        /// The flag (key with `-` for `_`).
+        flag: String,
+        /// What went wrong.
+        message: String,
+    },
+    /// A value is out of range.
+    #[error("{key}: {message}")]
+    Invalid {
+        /// The key.
+        key: &'static str,
+        /// What is wrong.
+        message: String,
+    },
+}
+
+impl ServiceConfig {
+    /// Loads defaults ← `file` ← environment (through `env`) ← `flags` (a table of key →
+    /// value, e.g. from clap), then validates.
+    pub fn load(
+        file: Option<&Path>,
+        env: &dyn Fn(&str) -> Option<String>,
+        flags: &toml::Table,
+    ) -> Result<Self, ConfigError> {
+        let mut table = match file {
+            None => toml::Table::new(),
+            Some(path) => {
+                let text = std::fs::read_to_string(path).map_err(|e| ConfigError::File {
+                    path: path.to_path_buf(),
+                    message: e.to_string(),
+                })?;
+                let t: toml::Table = toml::from_str(&text).map_err(|e| ConfigError::File {
+                    path: path.to_path_buf(),
+                    message: e.to_string(),
+                })?;
+                Self::from_table(&t).map_err(|message| ConfigError::File {
+                    path: path.to_path_buf(),
+                    message,
+                })?;
+                t
+            }
+        };
+        for key in KEYS {
+            let var = format!("{ENV_PREFIX}{}", key.to_ascii_uppercase());
+            if let Some(raw) = env(&var) {
+                table.insert(key.to_string(), env_value(&raw));
+                Self::from_table(&table).map_err(|message| ConfigError::Env {
+                    var: var.clone(),
+                    message,
+                })?;
+            }
+        }
+        for (key, value) in flags {
+            table.insert(key.clone(), value.clone());
+            Self::from_table(&table).map_err(|message| ConfigError::Flag {
+                flag: key.replace('_', "-"),
+                message,
+            })?;
+        }
+        let cfg = Self::from_table(&table).map_err(|message| ConfigError::Invalid {
+            key: "config",
+            message,
+        })?;
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    fn from_table(t: &toml::Table) -> Result<Self, String> {
+        ServiceConfig::deserialize(toml::Value::Table(t.clone())).map_err(|e| e.to_string())
+    }
+
+    /// Checks ranges.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let positive = [
+            ("session_ttl_secs", self.session_ttl_secs),
+            ("ws_ping_interval_secs", self.ws_ping_interval_secs),
+            ("request_timeout_secs", self.request_timeout_secs),
+            ("shutdown_grace_secs", self.shutdown_grace_secs),
+        ];
+        for (key, v) in positive {
+            if !(v.is_finite() && v > 0.0 && v < 1e9) {
+                return Err(ConfigError::Invalid {
+                    key,
+                    message: format!("must be a positive number of seconds (got {v})"),
+                });
+            }
+        }
+        let at_least = [
+            ("max_sessions", self.max_sessions, 1),
+            ("max_ws_message_bytes", self.max_ws_message_bytes, 256),
+            ("ws_queue_depth", self.ws_queue_depth, 1),
+            ("max_batch_frames", self.max_batch_frames, 1),
+        ];
+        for (key, v, min) in at_least {
+            if v < min {
+                return Err(ConfigError::Invalid {
+                    key,
+                    message: format!("must be at least {min} (got {v})"),
+                });
+            }
+        }
+        Ok(())
+    }
+
+    /// Session TTL.
+    pub fn session_ttl(&self) -> Duration {
+        Duration::from_secs_f64(self.session_ttl_secs)
+    }
+
+    /// WebSocket ping interval.
+    pub fn ws_ping_interval(&self) -> Duration {
+        Duration::from_secs_f64(self.ws_ping_interval_secs)
+    }
+
+    /// REST timeout.
+    pub fn request_timeout(&self) -> Duration {
+        Duration::from_secs_f64(self.request_timeout_secs)
+    }
+
+    /// Shutdown budget.
+    pub fn shutdown_grace(&self) -> Duration {
+        Duration::from_secs_f64(self.shutdown_grace_secs)
+    }
+
+    /// Largest REST body, bytes: room for a full batch of frames with applied inputs
+    /// (≈ 512 bytes each) plus 16 KiB.
+    pub fn max_body_bytes(&self) -> usize {
+        self.max_batch_frames
+            .saturating_mul(512)
+            .saturating_add(16 * 1024)
+    }
+
+    /// The log format to use, resolving "auto" with `stderr_is_tty`.
+    pub fn resolved_log_format(&self, stderr_is_tty: bool) -> LogFormat {
+        self.log_format.unwrap_or(if stderr_is_tty {
+            LogFormat::Pretty
+        } else {
+            LogFormat::Json
+        })
+    }
+}
+
+/// An environment value as TOML (number, bool, array…) or else as a string.
+fn env_value(raw: &str) -> toml::Value {
+    format!("v = {raw}")
+        .parse::<toml::Table>()
+        .ok()
+        .and_then(|mut t| t.remove("v"))
+        .unwrap_or_else(|| toml::Value::String(raw.to_string()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn no_env(_: &str) -> Option<String> {
+        None
+    }
+
+    #[test]
+    fn defaults_are_documented_values() {
+        let c = ServiceConfig::load(None, &no_env, &toml::Table::new()).unwrap();
+        assert_eq!(c, ServiceConfig::default());
+        assert_eq!(c.listen.to_string(), "127.0.0.1:8080");
+        assert_eq!(c.max_body_bytes(), 1024 * 512 + 16 * 1024);
+    }
+
+    #[test]
+    fn file_then_env_then_flags() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("c.toml");
+        std::fs::write(
+            &path,
+            "max_sessions = 10\nlog_format = \"json\"\nsession_ttl_secs = 5\ndb_path = \"x.db\"\n",
+        )
+        .unwrap();
+        let env = |k: &str| match k {
+            "MICROSWIM_MAX_SESSIONS" => Some("20".to_string()),
+            "MICROSWIM_LISTEN" => Some("0.0.0.0:9000".to_string()),
+            _ => None,
+        };
+        let mut flags = toml::Table::new();
+        flags.insert("listen".into(), toml::Value::String("127.0.0.1:0".into()));
+        let c = ServiceConfig::load(Some(&path), &env, &flags).unwrap();
+        assert_eq!(c.max_sessions, 20);
+        assert_eq!(c.listen.to_string(), "127.0.0.1:0");
+        assert_eq!(c.session_ttl_secs, 5.0);
+        assert_eq!(c.log_format, Some(LogFormat::Json));
+        assert_eq!(c.db_path.as_deref(), Some(Path::new("x.db")));
+    }
+
+    #[test]
+    fn errors_name_their_source() {
+        let env = |k: &str| (k == "MICROSWIM_WS_QUEUE_DEPTH").then(|| "lots".to_string());
+        let e = ServiceConfig::load(None, &env, &toml::Table::new()).unwrap_err();
+        assert!(matches!(&e, ConfigError::Env { var, .. } if var == "MICROSWIM_WS_QUEUE_DEPTH"));
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("c.toml");
+        std::fs::write(&path, "max_sesions = 3\n").unwrap();
+        let e = ServiceConfig::load(Some(&path), &no_env, &toml::Table::new()).unwrap_err();
+        assert!(e.to_string().contains("max_sesions"), "{e}");
+        let env = |k: &str| (k == "MICROSWIM_SESSION_TTL_SECS").then(|| "-1".to_string());
+        let e = ServiceConfig::load(None, &env, &toml::Table::new()).unwrap_err();
+        assert!(matches!(
+            e,
+            ConfigError::Invalid {
+                key: "session_ttl_secs",
+                ..
+            }
+        ));
+    }
+}

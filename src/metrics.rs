@@ -1,0 +1,310 @@
+//! Prometheus metrics: one [`Metrics`] of typed handles owned by the app state.
+//!
+//! Naming follows the Prometheus conventions (base units, `_total` counters) and labels stay
+//! low-cardinality: `method`, `route` (the axum route template, never a raw path or a
+//! session id), `status`, `kind`, `outcome`, `reason`, `state`. Label values used on the hot
+//! path are resolved once at start-up so that recording a step costs a few atomic adds.
+
+use std::time::Instant;
+
+use axum::extract::{MatchedPath, Request, State};
+use axum::middleware::Next;
+use axum::response::Response;
+use prometheus::{
+    Encoder, Histogram, HistogramOpts, HistogramVec, IntCounter, IntCounterVec, IntGauge, Opts,
+    Registry, TextEncoder,
+};
+
+use crate::estimate::{ChannelOutcome, Estimate, EstimatorKind, GainMethod};
+
+/// Buckets of HTTP latency, s (0.5 ms – 10 s).
+const HTTP_BUCKETS: [f64; 14] = [
+    0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0,
+];
+/// Buckets of one estimator step, s (1 µs – 25 ms).
+const STEP_BUCKETS: [f64; 14] = [
+    1e-6, 2.5e-6, 5e-6, 1e-5, 2.5e-5, 5e-5, 1e-4, 2.5e-4, 5e-4, 1e-3, 2.5e-3, 5e-3, 1e-2, 2.5e-2,
+];
+/// Buckets of the normalised innovation squared (χ² with 1–4 degrees of freedom).
+const NIS_BUCKETS: [f64; 12] = [
+    0.1, 0.5, 1.0, 2.0, 3.0, 4.0, 6.0, 9.21, 13.28, 20.0, 50.0, 100.0,
+];
+/// Buckets of a tuning job, s (1 s – 1 h).
+const JOB_BUCKETS: [f64; 10] = [
+    1.0, 5.0, 15.0, 30.0, 60.0, 120.0, 300.0, 600.0, 1800.0, 3600.0,
+];
+
+/// Outcome of one received frame, for `microswim_measurements_total`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum FrameOutcome {
+    /// Fused with no channel gated.
+    Accepted,
+    /// Accepted, but at least one channel was rejected by the χ² gate.
+    Gated,
+    /// Refused by the service (bad value, time, gap, numerical failure); nothing changed.
+    Rejected,
+}
+
+/// Every metric the service exports.
+#[derive(Debug, Clone)]
+pub struct Metrics {
+    registry: Registry,
+    /// `microswim_http_requests_total{method,route,status}`.
+    pub http_requests: IntCounterVec,
+    /// `microswim_http_request_duration_seconds{method,route}`.
+    pub http_duration: HistogramVec,
+    step_ekf: Histogram,
+    step_sdc: Histogram,
+    care_ok: IntCounter,
+    care_fallback: IntCounter,
+    care_failed: IntCounter,
+    frames_accepted: IntCounter,
+    frames_gated: IntCounter,
+    frames_rejected: IntCounter,
+    nis: Histogram,
+    /// `microswim_sessions_active`.
+    pub sessions_active: IntGauge,
+    /// `microswim_sessions_max` (the configured cap, for alerting on saturation).
+    pub sessions_max: IntGauge,
+    /// `microswim_sessions_rejected_total`.
+    pub sessions_rejected: IntCounter,
+    /// `microswim_ws_connections_active`.
+    pub ws_connections: IntGauge,
+    /// `microswim_ws_messages_dropped_total`.
+    pub ws_dropped: IntCounter,
+    /// `microswim_estimator_resets_total{reason}`.
+    pub resets: IntCounterVec,
+    /// `microswim_jobs_total{state}` (used by the tuning jobs of a later issue).
+    pub jobs: IntCounterVec,
+    /// `microswim_job_duration_seconds` (used by the tuning jobs of a later issue).
+    pub job_duration: Histogram,
+}
+
+/// Reset reasons (label values of `microswim_estimator_resets_total`).
+pub mod reset_reason {
+    /// A client asked for it (`POST …/reset` or the `reset` WebSocket op).
+    pub const CLIENT: &str = "client";
+    /// A channel was re-acquired after repeated gating (the covariance was inflated).
+    pub const REACQUIRED: &str = "reacquired";
+}
+
+impl Metrics {
+    /// Registers every metric (and the `process_*` collector on Linux).
+    pub fn new() -> Result<Self, prometheus::Error> {
+        let registry = Registry::new();
+        let counter_vec = |name: &str, help: &str, labels: &[&str]| {
+            let c = IntCounterVec::new(Opts::new(name, help), labels)?;
+            registry.register(Box::new(c.clone()))?;
+            Ok::<_, prometheus::Error>(c)
+        };
+        let histogram = |name: &str, help: &str, buckets: &[f64]| {
+            let h = Histogram::with_opts(HistogramOpts::new(name, help).buckets(buckets.to_vec()))?;
+            registry.register(Box::new(h.clone()))?;
+            Ok::<_, prometheus::Error>(h)
+        };
+        let counter = |name: &str, help: &str| {
+            let c = IntCounter::new(name, help)?;
+            registry.register(Box::new(c.clone()))?;
+            Ok::<_, prometheus::Error>(c)
+        };
+        let gauge = |name: &str, help: &str| {
+            let g = IntGauge::new(name, help)?;
+            registry.register(Box::new(g.clone()))?;
+            Ok::<_, prometheus::Error>(g)
+        };
+
+        let http_requests = counter_vec(
+            "microswim_http_requests_total",
+            "HTTP requests by method, route template and status code.",
+            &["method", "route", "status"],
+        )?;
+        let http_duration = HistogramVec::new(
+            HistogramOpts::new(
+                "microswim_http_request_duration_seconds",
+                "HTTP request latency by method and route template.",
+            )
+            .buckets(HTTP_BUCKETS.to_vec()),
+            &["method", "route"],
+        )?;
+        registry.register(Box::new(http_duration.clone()))?;
+        let step = HistogramVec::new(
+            HistogramOpts::new(
+                "microswim_estimator_step_duration_seconds",
+                "Wall time of one estimator step by estimator kind.",
+            )
+            .buckets(STEP_BUCKETS.to_vec()),
+            &["kind"],
+        )?;
+        registry.register(Box::new(step.clone()))?;
+        let care = counter_vec(
+            "microswim_care_solves_total",
+            "Per-frame CARE solves of SDC sessions in care mode by outcome (ok, fallback, failed).",
+            &["outcome"],
+        )?;
+        let frames = counter_vec(
+            "microswim_measurements_total",
+            "Received frames by outcome: accepted, gated (accepted with a channel gated) or rejected (refused, nothing changed).",
+            &["outcome"],
+        )?;
+        let resets = counter_vec(
+            "microswim_estimator_resets_total",
+            "Estimator re-initialisations by reason (client, reacquired).",
+            &["reason"],
+        )?;
+        let jobs = counter_vec(
+            "microswim_jobs_total",
+            "Tuning jobs by final state.",
+            &["state"],
+        )?;
+        for r in [reset_reason::CLIENT, reset_reason::REACQUIRED] {
+            resets.with_label_values(&[r]);
+        }
+        for s in ["succeeded", "failed", "cancelled"] {
+            jobs.with_label_values(&[s]);
+        }
+        let process = prometheus::process_collector::ProcessCollector::for_self();
+        registry.register(Box::new(process))?;
+
+        Ok(Metrics {
+            http_requests,
+            http_duration,
+            step_ekf: step.with_label_values(&["ekf"]),
+            step_sdc: step.with_label_values(&["sdc"]),
+            care_ok: care.with_label_values(&["ok"]),
+            care_fallback: care.with_label_values(&["fallback"]),
+            care_failed: care.with_label_values(&["failed"]),
+            frames_accepted: frames.with_label_values(&["accepted"]),
+            frames_gated: frames.with_label_values(&["gated"]),
+            frames_rejected: frames.with_label_values(&["rejected"]),
+            nis: histogram(
+                "microswim_nis",
+                "Normalised innovation squared of fused frames (chi-squared with nis_dof degrees of freedom).",
+                &NIS_BUCKETS,
+            )?,
+            sessions_active: gauge("microswim_sessions_active", "Live estimation sessions.")?,
+            sessions_max: gauge(
+                "microswim_sessions_max",
+                "Configured maximum number of sessions.",
+            )?,
+            sessions_rejected: counter(
+                "microswim_sessions_rejected_total",
+                "Session creations refused because the session cap was reached.",
+            )?,
+            ws_connections: gauge("microswim_ws_connections_active", "Open WebSocket streams.")?,
+            ws_dropped: counter(
+                "microswim_ws_messages_dropped_total",
+                "Outbound WebSocket messages dropped because a client read too slowly.",
+            )?,
+            resets,
+            jobs,
+            job_duration: histogram(
+                "microswim_job_duration_seconds",
+                "Wall time of finished tuning jobs.",
+                &JOB_BUCKETS,
+            )?,
+            registry,
+        })
+    }
+
+    /// Records the wall time of one estimator step.
+    pub fn observe_step(&self, kind: EstimatorKind, seconds: f64) {
+        match kind {
+            EstimatorKind::Ekf => self.step_ekf.observe(seconds),
+            EstimatorKind::Sdc => self.step_sdc.observe(seconds),
+        }
+    }
+
+    /// Records a committed estimate: frame outcome, NIS, CARE outcome, re-acquisitions.
+    pub fn observe_estimate(&self, e: &Estimate) {
+        let gated = e.channels.contains(&ChannelOutcome::Gated);
+        self.observe_frame(if gated {
+            FrameOutcome::Gated
+        } else {
+            FrameOutcome::Accepted
+        });
+        if e.nis_dof > 0 {
+            self.nis.observe(e.nis);
+        }
+        match e.gain {
+            GainMethod::SdcCare => self.care_ok.inc(),
+            GainMethod::SdcCareFallback => self.care_fallback.inc(),
+            _ => {}
+        }
+        let reacquired = e
+            .channels
+            .iter()
+            .filter(|c| **c == ChannelOutcome::Reacquired)
+            .count();
+        if reacquired > 0 {
+            self.resets
+                .with_label_values(&[reset_reason::REACQUIRED])
+                .inc_by(reacquired as u64);
+        }
+    }
+
+    /// Counts one frame.
+    pub fn observe_frame(&self, outcome: FrameOutcome) {
+        match outcome {
+            FrameOutcome::Accepted => self.frames_accepted.inc(),
+            FrameOutcome::Gated => self.frames_gated.inc(),
+            FrameOutcome::Rejected => self.frames_rejected.inc(),
+        }
+    }
+
+    /// Counts a CARE step that failed outright (the frame was refused).
+    pub fn observe_care_failure(&self) {
+        self.care_failed.inc();
+    }
+
+    /// The text exposition format (version 0.0.4).
+    pub fn encode(&self) -> String {
+        let mut buf = Vec::with_capacity(16 * 1024);
+        let encoder = TextEncoder::new();
+        if let Err(e) = encoder.encode(&self.registry.gather(), &mut buf) {
+            tracing::error!(error = %e, "encoding metrics failed");
+        }
+        String::from_utf8(buf).unwrap_or_default()
+    }
+}
+
+/// Content type of [`Metrics::encode`].
+pub const TEXT_FORMAT: &str = "text/plain; version=0.0.4; charset=utf-8";
+
+/// The standard methods by name; anything else is `other` (bounded label values).
+fn method_label(m: &axum::http::Method) -> &'static str {
+    use axum::http::Method;
+    match *m {
+        Method::GET => "GET",
+        Method::POST => "POST",
+        Method::PUT => "PUT",
+        Method::DELETE => "DELETE",
+        Method::PATCH => "PATCH",
+        Method::HEAD => "HEAD",
+        Method::OPTIONS => "OPTIONS",
+        Method::TRACE => "TRACE",
+        Method::CONNECT => "CONNECT",
+        _ => "other",
+    }
+}
+
+/// Middleware counting requests and their latency by method, route template and status.
+pub async fn track_http(State(metrics): State<Metrics>, req: Request, next: Next) -> Response {
+    let start = Instant::now();
+    let route = req
+        .extensions()
+        .get::<MatchedPath>()
+        .map(|p| p.as_str().to_owned());
+    let method = req.method().clone();
+    let response = next.run(req).await;
+    let route = route.as_deref().unwrap_or("unmatched");
+    let method = method_label(&method);
+    metrics
+        .http_requests
+        .with_label_values(&[method, route, response.status().as_str()])
+        .inc();
+    metrics
+        .http_duration
+        .with_label_values(&[method, route])
+        .observe(start.elapsed().as_secs_f64());
+    response
+}

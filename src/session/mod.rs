@@ -1,0 +1,429 @@
+//! Swimmer sessions: one estimator (and optionally one controller) per swimmer, and the
+//! [`Registry`] that holds them with a cap and an idle TTL.
+//!
+//! A session's mutable state sits behind a `std::sync::Mutex` that is held only for the
+//! synchronous estimator step, never across an `.await`. Every step is atomic: a refused frame
+//! (or a batch with one refused frame) changes nothing — the estimator guarantees it for a
+//! single step, and batches run on a copy that is committed only when every frame succeeded.
+
+pub mod command;
+pub mod registry;
+
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::{Arc, Mutex, MutexGuard, OnceLock, PoisonError};
+use std::time::Instant;
+
+use tokio_util::sync::CancellationToken;
+use uuid::Uuid;
+
+pub use command::{Command, CommandSource, ControlLoop, ControllerSpec, TubeAmplitudes};
+pub use registry::{CreateError, Registry};
+
+use crate::estimate::{
+    AnyEstimator, AppliedInput, Estimate, EstimateError, Estimator, EstimatorConfig, InitialState,
+    Measurement, SdcMode,
+};
+use crate::metrics::{FrameOutcome, Metrics};
+use crate::model::{Preset, SwimmerParams};
+
+/// The resolved, validated configuration of a session (immutable after creation).
+#[derive(Debug, Clone, PartialEq)]
+pub struct SessionSpec {
+    /// Preset the parameters started from.
+    pub preset: Preset,
+    /// Swimmer parameters (SI).
+    pub params: SwimmerParams,
+    /// Estimator settings.
+    pub estimator: EstimatorConfig,
+    /// Initial state and heading prior.
+    pub initial: InitialState,
+    /// Controller settings.
+    pub controller: Option<ControllerSpec>,
+}
+
+/// The input a frame says was applied since the previous frame.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum AppliedSpec {
+    /// Generalised force (SI).
+    Force(AppliedInput),
+    /// Per-tube amplitudes (m), mapped through the swimmer's tubes.
+    Amplitudes(TubeAmplitudes),
+}
+
+/// One validated frame.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FrameInput {
+    /// Time, s (strictly increasing per session).
+    pub t: f64,
+    /// Positions and optional velocities (SI).
+    pub z: Measurement,
+    /// Input applied over (t_prev, t]; `None` = the session's last issued command.
+    pub applied: Option<AppliedSpec>,
+}
+
+/// Where a step's applied input came from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum AppliedSource {
+    /// Given in the frame.
+    Frame,
+    /// The session's last issued command (zero without a controller).
+    LastCommand,
+}
+
+/// Everything one accepted frame produced (SI; `Copy`, no allocation).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct StepOutput {
+    /// Number of frames accepted by the session so far, this one included.
+    pub frame: u64,
+    /// The estimate.
+    pub estimate: Estimate,
+    /// The input used for the prediction.
+    pub applied: AppliedInput,
+    /// Its origin.
+    pub applied_source: AppliedSource,
+    /// The command issued for the next interval.
+    pub command: Command,
+    /// CARE fallbacks of this session so far.
+    pub care_fallbacks: u64,
+}
+
+/// Why a frame was refused. Nothing changed.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error(transparent)]
+pub struct FrameError(#[from] pub EstimateError);
+
+impl FrameError {
+    /// The offending field of the frame (`t`, `x`, `applied.force`, …); empty when the frame
+    /// as a whole was refused (numerical failure).
+    pub fn field(&self) -> &'static str {
+        match &self.0 {
+            EstimateError::NonFinite("force") => "applied.force",
+            EstimateError::NonFinite("torque") => "applied.torque",
+            EstimateError::NonFinite(name) => name,
+            EstimateError::TimeNotIncreasing { .. } | EstimateError::GapTooLarge { .. } => "t",
+            EstimateError::Numerical(_) | EstimateError::Config(_) => "",
+        }
+    }
+}
+
+/// A refused batch: the index of the first bad frame and why. Nothing changed.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("frame {index}: {error}")]
+pub struct BatchError {
+    /// Index of the failing frame in the batch.
+    pub index: usize,
+    /// Why it failed.
+    pub error: FrameError,
+}
+
+/// A read-only view of a session's progress.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Snapshot {
+    /// Accepted frames.
+    pub frames: u64,
+    /// Client resets.
+    pub resets: u64,
+    /// CARE fallbacks.
+    pub care_fallbacks: u64,
+    /// The latest step, if any since creation or the last reset.
+    pub last: Option<StepOutput>,
+}
+
+/// The mutable part of a session.
+#[derive(Debug, Clone)]
+struct SessionState {
+    estimator: AnyEstimator,
+    control: Option<ControlLoop>,
+    last_command: Command,
+    frames: u64,
+    resets: u64,
+    care_fallbacks: u64,
+    last: Option<StepOutput>,
+}
+
+/// One swimmer: its configuration, estimator and controller.
+#[derive(Debug)]
+pub struct Session {
+    id: Uuid,
+    spec: SessionSpec,
+    care_mode: bool,
+    created_ms: u64,
+    last_seen_ms: AtomicU64,
+    streaming: AtomicBool,
+    closed: CancellationToken,
+    state: Mutex<SessionState>,
+}
+
+/// Milliseconds since the first call (a monotonic clock for idle accounting).
+pub fn now_ms() -> u64 {
+    static EPOCH: OnceLock<Instant> = OnceLock::new();
+    EPOCH.get_or_init(Instant::now).elapsed().as_millis() as u64
+}
+
+impl Session {
+    /// Builds the estimator (and controller) of `spec`.
+    pub fn new(id: Uuid, spec: SessionSpec) -> Result<Self, EstimateError> {
+        let estimator = spec.estimator.build(&spec.params, &spec.initial)?;
+        let now = now_ms();
+        Ok(Session {
+            id,
+            care_mode: matches!(&spec.estimator, EstimatorConfig::Sdc(c) if c.mode == SdcMode::Care),
+            created_ms: now,
+            last_seen_ms: AtomicU64::new(now),
+            streaming: AtomicBool::new(false),
+            closed: CancellationToken::new(),
+            state: Mutex::new(SessionState {
+                estimator,
+                control: None,
+                last_command: Command::idle(&spec.params.tubes),
+                frames: 0,
+                resets: 0,
+                care_fallbacks: 0,
+                last: None,
+            }),
+            spec,
+        })
+    }
+
+    /// The id.
+    pub fn id(&self) -> Uuid {
+        self.id
+    }
+
+    /// The configuration.
+    pub fn spec(&self) -> &SessionSpec {
+        &self.spec
+    }
+
+    /// Seconds since creation.
+    pub fn age_secs(&self) -> f64 {
+        now_ms().saturating_sub(self.created_ms) as f64 / 1e3
+    }
+
+    /// Seconds since the last request touched the session.
+    pub fn idle_secs(&self) -> f64 {
+        now_ms().saturating_sub(self.last_seen_ms.load(Ordering::Relaxed)) as f64 / 1e3
+    }
+
+    /// Marks the session as used now.
+    pub fn touch(&self) {
+        self.last_seen_ms.store(now_ms(), Ordering::Relaxed);
+    }
+
+    /// True while a WebSocket stream is attached.
+    pub fn is_streaming(&self) -> bool {
+        self.streaming.load(Ordering::Acquire)
+    }
+
+    /// Attaches a stream; `None` if one is attached already. Detaches on drop.
+    pub fn attach_stream(self: &Arc<Self>) -> Option<StreamGuard> {
+        self.streaming
+            .compare_exchange(false, true, Ordering::AcqRel, Ordering::Acquire)
+            .ok()
+            .map(|_| StreamGuard(Arc::clone(self)))
+    }
+
+    /// Cancelled when the session is deleted or expires.
+    pub fn closed(&self) -> &CancellationToken {
+        &self.closed
+    }
+
+    fn lock(&self) -> MutexGuard<'_, SessionState> {
+        // A panic inside a step cannot leave a half-applied state (steps commit at the end),
+        // so a poisoned lock is still consistent.
+        self.state.lock().unwrap_or_else(PoisonError::into_inner)
+    }
+
+    /// Progress counters and the latest step.
+    pub fn snapshot(&self) -> Snapshot {
+        let st = self.lock();
+        Snapshot {
+            frames: st.frames,
+            resets: st.resets,
+            care_fallbacks: st.care_fallbacks,
+            last: st.last,
+        }
+    }
+
+    /// Fuses one frame. On error nothing changes.
+    pub fn step(&self, frame: &FrameInput, metrics: &Metrics) -> Result<StepOutput, FrameError> {
+        self.touch();
+        let result = self.lock().step(&self.spec, frame, metrics);
+        match &result {
+            Ok(out) => metrics.observe_estimate(&out.estimate),
+            Err(e) => self.observe_refusal(e, metrics),
+        }
+        result
+    }
+
+    /// Fuses a batch atomically: every frame or none. Outputs are appended to `out`.
+    pub fn step_batch(
+        &self,
+        frames: &[FrameInput],
+        metrics: &Metrics,
+        out: &mut Vec<StepOutput>,
+    ) -> Result<(), BatchError> {
+        self.touch();
+        let start = out.len();
+        {
+            let mut st = self.lock();
+            let mut scratch = st.clone();
+            for (index, f) in frames.iter().enumerate() {
+                match scratch.step(&self.spec, f, metrics) {
+                    Ok(o) => out.push(o),
+                    Err(error) => {
+                        out.truncate(start);
+                        drop(st);
+                        self.observe_refusal(&error, metrics);
+                        return Err(BatchError { index, error });
+                    }
+                }
+            }
+            *st = scratch;
+        }
+        for o in &out[start..] {
+            metrics.observe_estimate(&o.estimate);
+        }
+        Ok(())
+    }
+
+    /// Re-initialises the estimator (and controller) at `initial` (default: the session's).
+    pub fn reset(&self, initial: Option<&InitialState>) -> Result<(), EstimateError> {
+        self.touch();
+        let init = initial.unwrap_or(&self.spec.initial);
+        let estimator = self.spec.estimator.build(&self.spec.params, init)?;
+        let mut st = self.lock();
+        st.estimator = estimator;
+        st.control = None;
+        st.last_command = Command::idle(&self.spec.params.tubes);
+        st.last = None;
+        st.resets += 1;
+        Ok(())
+    }
+
+    fn observe_refusal(&self, e: &FrameError, metrics: &Metrics) {
+        metrics.observe_frame(FrameOutcome::Rejected);
+        if self.care_mode && matches!(e.0, EstimateError::Numerical(_)) {
+            metrics.observe_care_failure();
+        }
+    }
+}
+
+/// Holds a session's stream slot.
+#[derive(Debug)]
+pub struct StreamGuard(Arc<Session>);
+
+impl StreamGuard {
+    /// The session.
+    pub fn session(&self) -> &Arc<Session> {
+        &self.0
+    }
+}
+
+impl Drop for StreamGuard {
+    fn drop(&mut self) {
+        self.0.touch();
+        self.0.streaming.store(false, Ordering::Release);
+    }
+}
+
+impl SessionState {
+    fn step(
+        &mut self,
+        spec: &SessionSpec,
+        frame: &FrameInput,
+        metrics: &Metrics,
+    ) -> Result<StepOutput, FrameError> {
+        let (applied, applied_source) = match frame.applied {
+            Some(AppliedSpec::Force(u)) => (u, AppliedSource::Frame),
+            Some(AppliedSpec::Amplitudes(a)) => (
+                command::delivered(&spec.params.tubes, &a),
+                AppliedSource::Frame,
+            ),
+            None => (self.last_command.delivered, AppliedSource::LastCommand),
+        };
+        let kind = self.estimator.kind();
+        let start = Instant::now();
+        let result = self.estimator.step(frame.t, applied, &frame.z);
+        metrics.observe_step(kind, start.elapsed().as_secs_f64());
+        let estimate = result?;
+        // Everything below is infallible, so a refused frame never leaves a partial update.
+        let command = match &mut self.control {
+            None => Command::idle(&spec.params.tubes),
+            Some(c) => match *c {},
+        };
+        if estimate.gain == crate::estimate::GainMethod::SdcCareFallback {
+            self.care_fallbacks += 1;
+        }
+        self.frames += 1;
+        self.last_command = command;
+        let out = StepOutput {
+            frame: self.frames,
+            estimate,
+            applied,
+            applied_source,
+            command,
+            care_fallbacks: self.care_fallbacks,
+        };
+        self.last = Some(out);
+        Ok(out)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn spec() -> SessionSpec {
+        SessionSpec {
+            preset: Preset::Default,
+            params: SwimmerParams::default_preset(),
+            estimator: EstimatorConfig::default(),
+            initial: InitialState::default(),
+            controller: None,
+        }
+    }
+
+    fn frame(t: f64) -> FrameInput {
+        FrameInput {
+            t,
+            z: Measurement::position(3.645e-3, 3.645e-3),
+            applied: None,
+        }
+    }
+
+    #[test]
+    fn refused_frames_and_batches_change_nothing() {
+        let m = Metrics::new().unwrap();
+        let s = Session::new(Uuid::new_v4(), spec()).unwrap();
+        let first = s.step(&frame(0.0), &m).unwrap();
+        assert_eq!(first.frame, 1);
+        let before = s.snapshot();
+        let e = s.step(&frame(0.0), &m).unwrap_err();
+        assert_eq!(e.field(), "t");
+        assert_eq!(s.snapshot(), before);
+        let mut out = Vec::new();
+        let err = s
+            .step_batch(&[frame(0.1), frame(0.2), frame(0.15)], &m, &mut out)
+            .unwrap_err();
+        assert_eq!(err.index, 2);
+        assert!(out.is_empty());
+        assert_eq!(s.snapshot(), before);
+        s.step_batch(&[frame(0.1), frame(0.2)], &m, &mut out)
+            .unwrap();
+        assert_eq!(out.len(), 2);
+        assert_eq!(s.snapshot().frames, 3);
+        assert_eq!(s.snapshot().last, Some(out[1]));
+    }
+
+    #[test]
+    fn one_stream_at_a_time() {
+        let s = Arc::new(Session::new(Uuid::new_v4(), spec()).unwrap());
+        let g = s.attach_stream().unwrap();
+        assert!(s.is_streaming());
+        assert!(s.attach_stream().is_none());
+        drop(g);
+        assert!(!s.is_streaming());
+        assert!(s.attach_stream().is_some());
+    }
+}

@@ -1,0 +1,236 @@
+//! The session registry: a capped map of live sessions with idle expiry.
+//!
+//! Lookups take a read lock just long enough to clone an `Arc`; creation checks the cap and
+//! inserts under one write lock, so the cap can never be overshot. A session expires when no
+//! request touched it for the TTL and no stream is attached; [`Registry::reap`] removes expired
+//! sessions (run periodically by the app) and lookups treat them as gone right away.
+
+use std::collections::HashMap;
+use std::sync::{Arc, PoisonError, RwLock};
+use std::time::Duration;
+
+use uuid::Uuid;
+
+use super::{Session, SessionSpec, now_ms};
+use crate::estimate::EstimateError;
+use crate::metrics::Metrics;
+
+/// Why a session could not be created.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum CreateError {
+    /// The cap is reached.
+    #[error("the service holds its maximum of {max} sessions")]
+    Full {
+        /// The cap.
+        max: usize,
+    },
+    /// The estimator refused the configuration.
+    #[error(transparent)]
+    Build(#[from] EstimateError),
+}
+
+/// Live sessions.
+#[derive(Debug)]
+pub struct Registry {
+    sessions: RwLock<HashMap<Uuid, Arc<Session>>>,
+    max: usize,
+    ttl_ms: u64,
+    metrics: Metrics,
+}
+
+impl Registry {
+    /// An empty registry holding at most `max` sessions that expire after `ttl` idle.
+    pub fn new(max: usize, ttl: Duration, metrics: Metrics) -> Self {
+        metrics.sessions_max.set(max as i64);
+        metrics.sessions_active.set(0);
+        Registry {
+            sessions: RwLock::new(HashMap::new()),
+            max,
+            ttl_ms: ttl.as_millis().max(1) as u64,
+            metrics,
+        }
+    }
+
+    /// The cap.
+    pub fn max(&self) -> usize {
+        self.max
+    }
+
+    /// Number of sessions held (expired ones included until reaped).
+    pub fn len(&self) -> usize {
+        self.sessions
+            .read()
+            .unwrap_or_else(PoisonError::into_inner)
+            .len()
+    }
+
+    /// True when no session is held.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// Builds and registers a session.
+    pub fn create(&self, spec: SessionSpec) -> Result<Arc<Session>, CreateError> {
+        if self.len() >= self.max {
+            // Cheap early refusal before building an estimator; re-checked under the lock.
+            self.reap();
+        }
+        let session = Arc::new(Session::new(Uuid::new_v4(), spec)?);
+        let mut map = self
+            .sessions
+            .write()
+            .unwrap_or_else(PoisonError::into_inner);
+        if map.len() >= self.max {
+            drop(map);
+            self.metrics.sessions_rejected.inc();
+            return Err(CreateError::Full { max: self.max });
+        }
+        map.insert(session.id(), Arc::clone(&session));
+        self.metrics.sessions_active.set(map.len() as i64);
+        Ok(session)
+    }
+
+    /// The live session `id`, marked as used.
+    pub fn get(&self, id: &Uuid) -> Option<Arc<Session>> {
+        let s = self
+            .sessions
+            .read()
+            .unwrap_or_else(PoisonError::into_inner)
+            .get(id)
+            .cloned()?;
+        if self.expired(&s, now_ms()) {
+            self.remove_if(id, |s| self.expired(s, now_ms()));
+            return None;
+        }
+        s.touch();
+        Some(s)
+    }
+
+    /// Removes `id`; its streams are told to close.
+    pub fn remove(&self, id: &Uuid) -> Option<Arc<Session>> {
+        let s = self.get(id)?;
+        self.remove_if(id, |_| true);
+        Some(s)
+    }
+
+    /// All live sessions (unordered).
+    pub fn list(&self) -> Vec<Arc<Session>> {
+        let now = now_ms();
+        self.sessions
+            .read()
+            .unwrap_or_else(PoisonError::into_inner)
+            .values()
+            .filter(|s| !self.expired(s, now))
+            .cloned()
+            .collect()
+    }
+
+    /// Removes expired sessions; returns how many.
+    pub fn reap(&self) -> usize {
+        let now = now_ms();
+        let expired: Vec<Uuid> = self
+            .sessions
+            .read()
+            .unwrap_or_else(PoisonError::into_inner)
+            .values()
+            .filter(|s| self.expired(s, now))
+            .map(|s| s.id())
+            .collect();
+        let mut n = 0;
+        for id in &expired {
+            if self.remove_if(id, |s| self.expired(s, now)) {
+                tracing::info!(session = %id, "session expired");
+                n += 1;
+            }
+        }
+        n
+    }
+
+    /// Drops every session (shutdown).
+    pub fn clear(&self) {
+        let mut map = self
+            .sessions
+            .write()
+            .unwrap_or_else(PoisonError::into_inner);
+        for s in map.values() {
+            s.closed().cancel();
+        }
+        map.clear();
+        self.metrics.sessions_active.set(0);
+    }
+
+    fn expired(&self, s: &Session, now: u64) -> bool {
+        !s.is_streaming()
+            && now.saturating_sub(s.last_seen_ms.load(std::sync::atomic::Ordering::Relaxed))
+                > self.ttl_ms
+    }
+
+    fn remove_if(&self, id: &Uuid, pred: impl Fn(&Session) -> bool) -> bool {
+        let mut map = self
+            .sessions
+            .write()
+            .unwrap_or_else(PoisonError::into_inner);
+        let removed = match map.get(id) {
+            Some(s) if pred(s) => map.remove(id),
+            _ => None,
+        };
+        self.metrics.sessions_active.set(map.len() as i64);
+        drop(map);
+        match removed {
+            Some(s) => {
+                s.closed().cancel();
+                true
+            }
+            None => false,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::estimate::{EstimatorConfig, InitialState};
+    use crate::model::{Preset, SwimmerParams};
+
+    fn spec() -> SessionSpec {
+        SessionSpec {
+            preset: Preset::Default,
+            params: SwimmerParams::default_preset(),
+            estimator: EstimatorConfig::default(),
+            initial: InitialState::default(),
+            controller: None,
+        }
+    }
+
+    #[test]
+    fn cap_and_removal() {
+        let m = Metrics::new().unwrap();
+        let r = Registry::new(2, Duration::from_secs(60), m.clone());
+        let a = r.create(spec()).unwrap();
+        r.create(spec()).unwrap();
+        assert!(matches!(
+            r.create(spec()),
+            Err(CreateError::Full { max: 2 })
+        ));
+        assert_eq!(m.sessions_rejected.get(), 1);
+        assert_eq!(m.sessions_active.get(), 2);
+        assert!(r.remove(&a.id()).is_some());
+        assert!(a.closed().is_cancelled());
+        assert!(r.get(&a.id()).is_none());
+        r.create(spec()).unwrap();
+        assert_eq!(r.len(), 2);
+    }
+
+    #[test]
+    fn idle_sessions_expire_unless_streaming() {
+        let m = Metrics::new().unwrap();
+        let r = Registry::new(8, Duration::from_millis(30), m);
+        let a = r.create(spec()).unwrap();
+        let b = r.create(spec()).unwrap();
+        let _g = b.attach_stream().unwrap();
+        std::thread::sleep(Duration::from_millis(60));
+        assert_eq!(r.reap(), 1);
+        assert!(r.get(&a.id()).is_none());
+        assert!(r.get(&b.id()).is_some());
+    }
+}
