@@ -14,8 +14,10 @@
 //! | [`sim`] | core | stiff-safe plant integration, sensor models, scenarios |
 //! | [`data`] | core | the recorded-run CSV format of `shared/data` (parsing only, no I/O) |
 //! | [`session`] | service | per-swimmer sessions (estimator + controller) and the capped, expiring registry |
+//! | [`api`] | service | REST and WebSocket routes, wire DTOs, RFC 9457 problems, OpenAPI |
 //! | [`metrics`] | service | Prometheus metrics |
 //! | [`config`] | service | service settings (file, environment, flags) |
+//! | [`app`] | service | router, middleware, graceful shutdown |
 //!
 //! The core has no async, no HTTP, no clock and no I/O: time and inputs are arguments.
 //! Dependencies point inward only; the core never imports the service layers.
@@ -39,6 +41,8 @@ pub mod units;
 
 pub mod cli;
 
+pub mod api;
+pub mod app;
 pub mod config;
 pub mod metrics;
 pub mod session;

@@ -1,0 +1,741 @@
+//! Wire types of a session's configuration (SI units) and their validation.
+//!
+//! The estimator settings have exactly the serde shape of the core's `EstimatorConfig`
+//! (`{"kind": "sdc", "rho": [...], "filter": {"noise": {...}}}`), so a config file written
+//! for the CLI can be posted as is; every member is optional and defaults to the core's value.
+
+use serde::{Deserialize, Serialize};
+use utoipa::ToSchema;
+
+use crate::api::problem::{ApiError, ProblemType, join_path};
+use crate::estimate::{
+    EkfConfig, EstimateError, EstimatorConfig, FilterConfig, GateConfig, InitialState, NoiseConfig,
+    SdcConfig, SdcGain, SdcMode,
+};
+use crate::model::sdc::{Rho, RhoError};
+use crate::model::{ModelError, Preset, SwimmerParams};
+
+/// Named parameter set.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, ToSchema)]
+#[serde(rename_all = "lowercase")]
+pub enum PresetDto {
+    /// The self-consistent parameters of model.md §7.6 (production default).
+    #[default]
+    Default,
+    /// Thesis Tables 2–5 as printed (physically inconsistent; for reproduction).
+    Thesis,
+}
+
+impl From<PresetDto> for Preset {
+    fn from(p: PresetDto) -> Self {
+        match p {
+            PresetDto::Default => Preset::Default,
+            PresetDto::Thesis => Preset::Thesis,
+        }
+    }
+}
+
+impl From<Preset> for PresetDto {
+    fn from(p: Preset) -> Self {
+        match p {
+            Preset::Default => PresetDto::Default,
+            Preset::Thesis => PresetDto::Thesis,
+        }
+    }
+}
+
+/// Swimmer: a preset plus optional overrides (SI). `{}` is the default preset.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(default, deny_unknown_fields)]
+pub struct SwimmerRequest {
+    /// Preset the parameters start from.
+    pub preset: PresetDto,
+    /// Mass, kg.
+    pub mass: Option<f64>,
+    /// Yaw inertia, kg·m².
+    pub inertia: Option<f64>,
+    /// Surge drag, N·s/m.
+    pub xv1: Option<f64>,
+    /// Sway drag, N·s/m.
+    pub yv2: Option<f64>,
+    /// Yaw drag, N·m·s.
+    pub nv3: Option<f64>,
+    /// Coulomb friction [surge N, sway N, yaw N·m].
+    #[schema(min_items = 3, max_items = 3)]
+    pub friction: Option<[f64; 3]>,
+    /// Friction smoothing [m/s, rad/s].
+    #[schema(min_items = 2, max_items = 2)]
+    pub friction_eps: Option<[f64; 2]>,
+}
+
+/// The swimmer parameters a session uses (SI).
+#[derive(Debug, Clone, PartialEq, Serialize, ToSchema)]
+pub struct SwimmerParamsDto {
+    /// Preset the parameters started from.
+    pub preset: PresetDto,
+    /// Mass, kg.
+    pub mass: f64,
+    /// Yaw inertia, kg·m².
+    pub inertia: f64,
+    /// Surge drag, N·s/m.
+    pub xv1: f64,
+    /// Sway drag, N·s/m.
+    pub yv2: f64,
+    /// Yaw drag, N·m·s.
+    pub nv3: f64,
+    /// Coulomb friction [surge N, sway N, yaw N·m].
+    #[schema(min_items = 3, max_items = 3)]
+    pub friction: [f64; 3],
+    /// Friction smoothing [m/s, rad/s].
+    #[schema(min_items = 2, max_items = 2)]
+    pub friction_eps: [f64; 2],
+    /// Body width, m.
+    pub width: f64,
+    /// Body length, m.
+    pub length: f64,
+}
+
+impl SwimmerParamsDto {
+    /// The wire form of `p`.
+    pub fn new(preset: Preset, p: &SwimmerParams) -> Self {
+        SwimmerParamsDto {
+            preset: preset.into(),
+            mass: p.mass,
+            inertia: p.inertia,
+            xv1: p.xv1,
+            yv2: p.yv2,
+            nv3: p.nv3,
+            friction: p.friction,
+            friction_eps: p.friction_eps,
+            width: p.width,
+            length: p.length,
+        }
+    }
+}
+
+impl SwimmerRequest {
+    /// The validated parameters; errors name `swimmer.<field>`.
+    pub fn resolve(&self) -> Result<(Preset, SwimmerParams), ApiError> {
+        let preset = Preset::from(self.preset);
+        let mut p = SwimmerParams::preset(preset);
+        let set = |dst: &mut f64, v: Option<f64>| {
+            if let Some(v) = v {
+                *dst = v;
+            }
+        };
+        set(&mut p.mass, self.mass);
+        set(&mut p.inertia, self.inertia);
+        set(&mut p.xv1, self.xv1);
+        set(&mut p.yv2, self.yv2);
+        set(&mut p.nv3, self.nv3);
+        if let Some(f) = self.friction {
+            p.friction = f;
+        }
+        if let Some(f) = self.friction_eps {
+            p.friction_eps = f;
+        }
+        p.validate().map_err(|e| model_error(&e, "swimmer"))?;
+        Ok((preset, p))
+    }
+}
+
+/// A `ModelError` as a problem about `prefix.<field>`.
+pub fn model_error(e: &ModelError, prefix: &str) -> ApiError {
+    let name = match e {
+        ModelError::NonFinite(n) | ModelError::NotPositive(n, _) | ModelError::Negative(n, _) => n,
+    };
+    ApiError::new(
+        ProblemType::InvalidField,
+        format!("{prefix}.{e}"),
+        &join_path(prefix, name),
+    )
+}
+
+/// Estimator kinds.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, ToSchema)]
+#[serde(rename_all = "lowercase")]
+pub enum KindDto {
+    /// Extended Kalman filter (baseline; the default).
+    #[default]
+    Ekf,
+    /// State-dependent coefficient estimator (thesis §4.3).
+    Sdc,
+}
+
+/// Estimator settings of a new session: `kind` plus that kind's settings, every member
+/// optional (core defaults). The members marked SDC are refused for `ekf`. The shape is the
+/// serde shape of the core's `EstimatorConfig`.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(default, deny_unknown_fields)]
+pub struct EstimatorRequest {
+    /// Estimator kind.
+    pub kind: KindDto,
+    /// SDC: convex weights ρ of A1–A5, non-negative, summing to 1 (default uniform 0.2).
+    #[schema(min_items = 5, max_items = 5)]
+    pub rho: Option<[f64; 5]>,
+    /// SDC: ε of the singularity-free blend, rad (default 0.1).
+    pub eps_phi: Option<f64>,
+    /// SDC: prescribed degree of stability α, 1/s, in [0, 50] (default 0).
+    pub alpha: Option<f64>,
+    /// SDC: Riccati factor c ∈ {1, 2} (default 1).
+    pub riccati_factor: Option<u8>,
+    /// SDC: covariance mode (default `propagate`).
+    pub mode: Option<SdcModeDto>,
+    /// SDC: gain matrix (default `sdc`).
+    pub gain: Option<SdcGainDto>,
+    /// Shared filter settings.
+    pub filter: FilterDto,
+}
+
+impl EstimatorRequest {
+    /// The validated core configuration; errors name `estimator.<field>`.
+    pub fn resolve(&self) -> Result<EstimatorConfig, ApiError> {
+        let dto = match self.kind {
+            KindDto::Ekf => {
+                let sdc_only = [
+                    ("rho", self.rho.is_some()),
+                    ("eps_phi", self.eps_phi.is_some()),
+                    ("alpha", self.alpha.is_some()),
+                    ("riccati_factor", self.riccati_factor.is_some()),
+                    ("mode", self.mode.is_some()),
+                    ("gain", self.gain.is_some()),
+                ];
+                if let Some((name, _)) = sdc_only.iter().find(|(_, set)| *set) {
+                    return Err(ApiError::new(
+                        ProblemType::InvalidField,
+                        format!("`{name}` is a setting of the sdc estimator, not of ekf"),
+                        &format!("estimator.{name}"),
+                    ));
+                }
+                EstimatorDto::Ekf(EkfDto {
+                    filter: self.filter.clone(),
+                })
+            }
+            KindDto::Sdc => {
+                let d = SdcDto::default();
+                EstimatorDto::Sdc(SdcDto {
+                    rho: self.rho.unwrap_or(d.rho),
+                    eps_phi: self.eps_phi.unwrap_or(d.eps_phi),
+                    alpha: self.alpha.unwrap_or(d.alpha),
+                    riccati_factor: self.riccati_factor.unwrap_or(d.riccati_factor),
+                    mode: self.mode.unwrap_or(d.mode),
+                    gain: self.gain.unwrap_or(d.gain),
+                    filter: self.filter.clone(),
+                })
+            }
+        };
+        dto.resolve()
+    }
+}
+
+/// Estimator settings, tagged by `kind` (default `{"kind": "ekf"}` with core defaults).
+///
+/// The schema is written by hand (below) so that `kind` sits in the same object as the
+/// variant's fields: the derived `allOf` would combine `additionalProperties: false` with a
+/// separate `kind`, which no document satisfies.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+#[serde(tag = "kind", rename_all = "lowercase")]
+pub enum EstimatorDto {
+    /// Extended Kalman filter (baseline).
+    Ekf(EkfDto),
+    /// State-dependent coefficient estimator (thesis §4.3).
+    Sdc(SdcDto),
+}
+
+impl Default for EstimatorDto {
+    fn default() -> Self {
+        EstimatorConfig::default().into()
+    }
+}
+
+impl utoipa::PartialSchema for EstimatorDto {
+    fn schema() -> utoipa::openapi::RefOr<utoipa::openapi::schema::Schema> {
+        use utoipa::openapi::RefOr;
+        use utoipa::openapi::schema::{ObjectBuilder, OneOfBuilder, Schema, Type};
+        let variant = |kind: &str, doc: &str, s: RefOr<Schema>| match s {
+            RefOr::T(Schema::Object(mut o)) => {
+                let tag = ObjectBuilder::new()
+                    .schema_type(Type::String)
+                    .enum_values(Some([kind]))
+                    .description(Some("Estimator kind."));
+                o.properties.insert("kind".into(), tag.into());
+                o.required.insert(0, "kind".into());
+                o.description = Some(doc.into());
+                RefOr::T(Schema::Object(o))
+            }
+            other => other,
+        };
+        OneOfBuilder::new()
+            .item(variant(
+                "ekf",
+                "Extended Kalman filter (baseline).",
+                <EkfDto as utoipa::PartialSchema>::schema(),
+            ))
+            .item(variant(
+                "sdc",
+                "State-dependent coefficient estimator (thesis §4.3).",
+                <SdcDto as utoipa::PartialSchema>::schema(),
+            ))
+            .description(Some(
+                "Estimator settings, tagged by `kind`; every other member is optional (core defaults).",
+            ))
+            .into()
+    }
+}
+
+impl ToSchema for EstimatorDto {
+    fn schemas(
+        schemas: &mut Vec<(
+            String,
+            utoipa::openapi::RefOr<utoipa::openapi::schema::Schema>,
+        )>,
+    ) {
+        <EkfDto as ToSchema>::schemas(schemas);
+        <SdcDto as ToSchema>::schemas(schemas);
+    }
+}
+
+/// EKF settings.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize, ToSchema)]
+#[serde(default, deny_unknown_fields)]
+pub struct EkfDto {
+    /// Shared filter settings.
+    pub filter: FilterDto,
+}
+
+/// How the SDC estimator obtains P each frame.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, ToSchema)]
+#[serde(rename_all = "lowercase")]
+pub enum SdcModeDto {
+    /// Propagate P with Φ = e^{A(ρ,q)Δt} (SDC-KF; default).
+    #[default]
+    Propagate,
+    /// Solve the filter-form CARE every frame (the thesis's SDRE observer).
+    Care,
+}
+
+/// Which matrix provides the SDC gain.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, ToSchema)]
+#[serde(rename_all = "lowercase")]
+pub enum SdcGainDto {
+    /// Σρ_i A_i(q) with the ε-blend (default).
+    #[default]
+    Sdc,
+    /// A1 velocity block plus the Jacobian heading column.
+    Hybrid,
+}
+
+/// SDC estimator settings.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(default, deny_unknown_fields)]
+pub struct SdcDto {
+    /// Convex weights ρ of A1–A5: non-negative, summing to 1 (default uniform 0.2).
+    #[schema(min_items = 5, max_items = 5)]
+    pub rho: [f64; 5],
+    /// ε of the singularity-free blend, rad (default 0.1).
+    pub eps_phi: f64,
+    /// Prescribed degree of stability α, 1/s, in [0, 50] (default 0).
+    pub alpha: f64,
+    /// Riccati factor c ∈ {1, 2} (default 1).
+    pub riccati_factor: u8,
+    /// Covariance mode.
+    pub mode: SdcModeDto,
+    /// Gain matrix.
+    pub gain: SdcGainDto,
+    /// Shared filter settings.
+    pub filter: FilterDto,
+}
+
+impl Default for SdcDto {
+    fn default() -> Self {
+        SdcConfig::default().into()
+    }
+}
+
+/// Settings shared by both estimators.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(default, deny_unknown_fields)]
+pub struct FilterDto {
+    /// Noise model.
+    pub noise: NoiseDto,
+    /// χ² innovation gate.
+    pub gate: GateDto,
+    /// Largest accepted gap between frames, s (default 10).
+    pub max_gap: f64,
+    /// Largest substep of the nonlinear prediction, s (default 1/600).
+    pub max_substep: f64,
+}
+
+impl Default for FilterDto {
+    fn default() -> Self {
+        FilterConfig::default().into()
+    }
+}
+
+/// Measurement and process noise (SI).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(default, deny_unknown_fields)]
+pub struct NoiseDto {
+    /// Ultrasound position noise σ per axis, m (default 5e-5).
+    pub sigma_pos: f64,
+    /// Fuse finite-difference velocities (default false).
+    pub use_velocity: bool,
+    /// Velocity noise σ, m/s; null → √2 σ_pos / Δt.
+    pub sigma_vel: Option<f64>,
+    /// Thrust uncertainty as a fraction of |F| (default 0.05).
+    pub thrust_noise: f64,
+    /// Torque uncertainty as a fraction of |τ| (default 0.05).
+    pub torque_noise: f64,
+    /// Correlation time of the actuation fluctuations, s (default 0.02).
+    pub correlation_time: f64,
+    /// Floor of the acceleration noise density, m²/s³ (default 1e-9).
+    pub accel_psd: f64,
+    /// Floor of the yaw acceleration noise density, rad²/s³ (default 1e-4).
+    pub yaw_accel_psd: f64,
+    /// Position random-walk density, m²/s (default 1e-12).
+    pub position_psd: f64,
+    /// Heading random-walk density, rad²/s (default 1e-6).
+    pub heading_psd: f64,
+}
+
+impl Default for NoiseDto {
+    fn default() -> Self {
+        NoiseConfig::default().into()
+    }
+}
+
+/// χ² innovation gate per scalar channel.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(default, deny_unknown_fields)]
+pub struct GateDto {
+    /// Gate on (default true).
+    pub enabled: bool,
+    /// Threshold on ν²/s (default 16, i.e. 4σ).
+    pub threshold: f64,
+    /// Consecutive rejections after which a channel is re-acquired (default 10).
+    pub reacquire_after: u32,
+}
+
+impl Default for GateDto {
+    fn default() -> Self {
+        GateConfig::default().into()
+    }
+}
+
+/// Initial state and its uncertainty (SI; heading prior `phi` ± `sigma_phi`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(default, deny_unknown_fields)]
+pub struct InitialDto {
+    /// x, m (default 3.645e-3).
+    pub x: f64,
+    /// y, m (default 3.645e-3).
+    pub y: f64,
+    /// Heading prior, rad (default 0).
+    pub phi: f64,
+    /// ẋ, m/s (default 0).
+    pub vx: f64,
+    /// ẏ, m/s (default 0).
+    pub vy: f64,
+    /// φ̇, rad/s (default 0).
+    pub omega: f64,
+    /// σ of the position prior, m (default 1e-4).
+    pub sigma_pos: f64,
+    /// σ of the velocity prior, m/s (default 1e-3).
+    pub sigma_vel: f64,
+    /// σ of the heading prior, rad (default 0.5).
+    pub sigma_phi: f64,
+    /// σ of the yaw-rate prior, rad/s (default 0.5).
+    pub sigma_omega: f64,
+}
+
+impl Default for InitialDto {
+    fn default() -> Self {
+        InitialState::default().into()
+    }
+}
+
+// === conversions core → wire ===
+
+impl From<EstimatorConfig> for EstimatorDto {
+    fn from(c: EstimatorConfig) -> Self {
+        match c {
+            EstimatorConfig::Ekf(c) => EstimatorDto::Ekf(EkfDto {
+                filter: c.filter.into(),
+            }),
+            EstimatorConfig::Sdc(c) => EstimatorDto::Sdc(c.into()),
+        }
+    }
+}
+
+impl From<SdcConfig> for SdcDto {
+    fn from(c: SdcConfig) -> Self {
+        SdcDto {
+            rho: c.rho.weights(),
+            eps_phi: c.eps_phi,
+            alpha: c.alpha,
+            riccati_factor: c.riccati_factor,
+            mode: match c.mode {
+                SdcMode::Propagate => SdcModeDto::Propagate,
+                SdcMode::Care => SdcModeDto::Care,
+            },
+            gain: match c.gain {
+                SdcGain::Sdc => SdcGainDto::Sdc,
+                SdcGain::Hybrid => SdcGainDto::Hybrid,
+            },
+            filter: c.filter.into(),
+        }
+    }
+}
+
+impl From<FilterConfig> for FilterDto {
+    fn from(c: FilterConfig) -> Self {
+        FilterDto {
+            noise: c.noise.into(),
+            gate: c.gate.into(),
+            max_gap: c.max_gap,
+            max_substep: c.max_substep,
+        }
+    }
+}
+
+impl From<NoiseConfig> for NoiseDto {
+    fn from(n: NoiseConfig) -> Self {
+        NoiseDto {
+            sigma_pos: n.sigma_pos,
+            use_velocity: n.use_velocity,
+            sigma_vel: n.sigma_vel,
+            thrust_noise: n.thrust_noise,
+            torque_noise: n.torque_noise,
+            correlation_time: n.correlation_time,
+            accel_psd: n.accel_psd,
+            yaw_accel_psd: n.yaw_accel_psd,
+            position_psd: n.position_psd,
+            heading_psd: n.heading_psd,
+        }
+    }
+}
+
+impl From<GateConfig> for GateDto {
+    fn from(g: GateConfig) -> Self {
+        GateDto {
+            enabled: g.enabled,
+            threshold: g.threshold,
+            reacquire_after: g.reacquire_after,
+        }
+    }
+}
+
+impl From<InitialState> for InitialDto {
+    fn from(i: InitialState) -> Self {
+        InitialDto {
+            x: i.x,
+            y: i.y,
+            phi: i.phi,
+            vx: i.vx,
+            vy: i.vy,
+            omega: i.omega,
+            sigma_pos: i.sigma_pos,
+            sigma_vel: i.sigma_vel,
+            sigma_phi: i.sigma_phi,
+            sigma_omega: i.sigma_omega,
+        }
+    }
+}
+
+// === conversions wire → core (validated) ===
+
+impl EstimatorDto {
+    /// The validated core configuration; errors name `estimator.<field>`.
+    pub fn resolve(&self) -> Result<EstimatorConfig, ApiError> {
+        let cfg = match self {
+            EstimatorDto::Ekf(e) => EstimatorConfig::Ekf(EkfConfig {
+                filter: e.filter.to_core(),
+            }),
+            EstimatorDto::Sdc(s) => {
+                let rho = Rho::new(s.rho).map_err(|e| {
+                    let field = match e {
+                        RhoError::BadWeight(i, _) => format!("estimator.rho[{i}]"),
+                        RhoError::NotNormalized(_) => "estimator.rho".to_string(),
+                    };
+                    ApiError::new(
+                        ProblemType::InvalidField,
+                        format!("{e} (rho must lie on the probability simplex)"),
+                        &field,
+                    )
+                })?;
+                EstimatorConfig::Sdc(SdcConfig {
+                    rho,
+                    eps_phi: s.eps_phi,
+                    alpha: s.alpha,
+                    riccati_factor: s.riccati_factor,
+                    mode: match s.mode {
+                        SdcModeDto::Propagate => SdcMode::Propagate,
+                        SdcModeDto::Care => SdcMode::Care,
+                    },
+                    gain: match s.gain {
+                        SdcGainDto::Sdc => SdcGain::Sdc,
+                        SdcGainDto::Hybrid => SdcGain::Hybrid,
+                    },
+                    filter: s.filter.to_core(),
+                })
+            }
+        };
+        let checked = match &cfg {
+            EstimatorConfig::Ekf(c) => c.filter.validate(),
+            EstimatorConfig::Sdc(c) => c.validate(),
+        };
+        checked.map_err(|e| estimate_config_error(&e))?;
+        Ok(cfg)
+    }
+}
+
+impl FilterDto {
+    fn to_core(&self) -> FilterConfig {
+        let n = &self.noise;
+        FilterConfig {
+            noise: NoiseConfig {
+                sigma_pos: n.sigma_pos,
+                use_velocity: n.use_velocity,
+                sigma_vel: n.sigma_vel,
+                thrust_noise: n.thrust_noise,
+                torque_noise: n.torque_noise,
+                correlation_time: n.correlation_time,
+                accel_psd: n.accel_psd,
+                yaw_accel_psd: n.yaw_accel_psd,
+                position_psd: n.position_psd,
+                heading_psd: n.heading_psd,
+            },
+            gate: GateConfig {
+                enabled: self.gate.enabled,
+                threshold: self.gate.threshold,
+                reacquire_after: self.gate.reacquire_after,
+            },
+            max_gap: self.max_gap,
+            max_substep: self.max_substep,
+        }
+    }
+}
+
+impl InitialDto {
+    /// The validated initial state; errors name `initial.<field>`.
+    pub fn resolve(&self) -> Result<InitialState, ApiError> {
+        let i = InitialState {
+            x: self.x,
+            y: self.y,
+            phi: self.phi,
+            vx: self.vx,
+            vy: self.vy,
+            omega: self.omega,
+            sigma_pos: self.sigma_pos,
+            sigma_vel: self.sigma_vel,
+            sigma_phi: self.sigma_phi,
+            sigma_omega: self.sigma_omega,
+        };
+        i.validate().map_err(|e| estimate_config_error(&e))?;
+        Ok(i)
+    }
+}
+
+/// The field a core validation message is about: messages read `<field> must …`.
+fn message_field(msg: &str) -> Option<&str> {
+    let mut words = msg.split_whitespace();
+    let first = words.next()?;
+    (words.next() == Some("must")).then_some(first)
+}
+
+/// A configuration error of the estimator as a problem naming the wire field.
+pub fn estimate_config_error(e: &EstimateError) -> ApiError {
+    let msg = match e {
+        EstimateError::Config(m) => m.as_str(),
+        _ => "",
+    };
+    let field = match message_field(msg) {
+        Some(f) if f.starts_with("initial.") => f.to_string(),
+        Some(f @ ("eps_phi" | "alpha" | "riccati_factor")) => format!("estimator.{f}"),
+        Some(f) => format!("estimator.filter.{f}"),
+        None if msg.starts_with("process noise") => "estimator.filter.noise".to_string(),
+        None => "estimator".to_string(),
+    };
+    ApiError::new(ProblemType::InvalidField, e.to_string(), &field)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn estimator_wire_shape_is_the_core_shape() {
+        let mut sdc = SdcConfig::default();
+        sdc.filter.noise.sigma_pos = 6e-5;
+        sdc.mode = SdcMode::Care;
+        for cfg in [EstimatorConfig::Sdc(sdc), EstimatorConfig::default()] {
+            let core = serde_json::to_value(&cfg).unwrap();
+            let req: EstimatorRequest = serde_json::from_value(core.clone()).unwrap();
+            assert_eq!(req.resolve().unwrap(), cfg);
+            assert_eq!(serde_json::to_value(EstimatorDto::from(cfg)).unwrap(), core);
+        }
+        let d: EstimatorRequest = serde_json::from_str(r#"{"kind": "sdc"}"#).unwrap();
+        assert_eq!(
+            d.resolve().unwrap(),
+            EstimatorConfig::Sdc(SdcConfig::default())
+        );
+        let d: EstimatorRequest = serde_json::from_str(r#"{}"#).unwrap();
+        assert_eq!(d.resolve().unwrap(), EstimatorConfig::default());
+        let d: EstimatorRequest = serde_json::from_str(r#"{"rho": [1, 0, 0, 0, 0]}"#).unwrap();
+        assert_eq!(
+            d.resolve().unwrap_err().problem.errors[0].field,
+            "estimator.rho"
+        );
+    }
+
+    #[test]
+    fn validation_names_fields() {
+        let bad_rho: EstimatorRequest =
+            serde_json::from_str(r#"{"kind": "sdc", "rho": [0.5, 0.5, 0.5, 0, 0]}"#).unwrap();
+        let e = bad_rho.resolve().unwrap_err();
+        assert_eq!(e.problem.errors[0].field, "estimator.rho");
+        let neg: EstimatorRequest =
+            serde_json::from_str(r#"{"kind": "sdc", "rho": [1.2, -0.2, 0, 0, 0]}"#).unwrap();
+        assert_eq!(
+            neg.resolve().unwrap_err().problem.errors[0].field,
+            "estimator.rho[1]"
+        );
+        let sigma: EstimatorRequest =
+            serde_json::from_str(r#"{"kind": "ekf", "filter": {"noise": {"sigma_pos": -1}}}"#)
+                .unwrap();
+        assert_eq!(
+            sigma.resolve().unwrap_err().problem.errors[0].field,
+            "estimator.filter.noise.sigma_pos"
+        );
+        let alpha: EstimatorRequest =
+            serde_json::from_str(r#"{"kind": "sdc", "alpha": 99}"#).unwrap();
+        assert_eq!(
+            alpha.resolve().unwrap_err().problem.errors[0].field,
+            "estimator.alpha"
+        );
+        let init = InitialDto {
+            sigma_phi: 0.0,
+            ..Default::default()
+        };
+        assert_eq!(
+            init.resolve().unwrap_err().problem.errors[0].field,
+            "initial.sigma_phi"
+        );
+        let sw = SwimmerRequest {
+            mass: Some(-1.0),
+            ..Default::default()
+        };
+        assert_eq!(
+            sw.resolve().unwrap_err().problem.errors[0].field,
+            "swimmer.mass"
+        );
+        let sw = SwimmerRequest {
+            friction: Some([0.0, -1.0, 0.0]),
+            ..Default::default()
+        };
+        assert_eq!(
+            sw.resolve().unwrap_err().problem.errors[0].field,
+            "swimmer.friction[1]"
+        );
+    }
+}

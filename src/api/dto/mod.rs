@@ -1,0 +1,179 @@
+//! Wire types (serde + OpenAPI schemas) and their conversions to and from the core.
+//! SI units throughout; nalgebra types never appear on the wire.
+
+pub mod config;
+pub mod frame;
+pub mod reply;
+pub mod ws;
+
+use serde::{Deserialize, Serialize};
+use utoipa::ToSchema;
+use uuid::Uuid;
+
+pub use config::{
+    EstimatorDto, EstimatorRequest, InitialDto, KindDto, SwimmerParamsDto, SwimmerRequest,
+};
+pub use frame::{FrameDto, FrameOrBatch, Frames, MeasurementRequest};
+pub use reply::{BatchReply, EstimateReply};
+
+use crate::api::problem::{ApiError, ProblemType};
+use crate::session::{Session, SessionSpec};
+
+/// Body of `POST /v1/sessions`; every member is optional.
+#[derive(Debug, Clone, Default, PartialEq, Deserialize, ToSchema)]
+#[serde(default, deny_unknown_fields)]
+pub struct CreateSession {
+    /// Swimmer preset and overrides (default: the `default` preset).
+    pub swimmer: SwimmerRequest,
+    /// Estimator (default `{"kind": "ekf"}`).
+    pub estimator: EstimatorRequest,
+    /// Initial state and heading prior.
+    pub initial: InitialDto,
+    /// Tracking controller (reference trajectory and gains). Not available in this build yet:
+    /// any value other than null is refused with 422.
+    #[schema(value_type = Option<Object>)]
+    pub controller: Option<serde_json::Value>,
+}
+
+impl CreateSession {
+    /// The validated session configuration.
+    pub fn resolve(&self) -> Result<SessionSpec, ApiError> {
+        let (preset, params) = self.swimmer.resolve()?;
+        let estimator = self.estimator.resolve()?;
+        let initial = self.initial.resolve()?;
+        if self.controller.is_some() {
+            return Err(ApiError::new(
+                ProblemType::InvalidField,
+                "the tracking controller is not available in this build yet",
+                "controller",
+            ));
+        }
+        Ok(SessionSpec {
+            preset,
+            params,
+            estimator,
+            initial,
+            controller: None,
+        })
+    }
+}
+
+/// A session: its configuration, progress and latest reply.
+#[derive(Debug, Clone, PartialEq, Serialize, ToSchema)]
+pub struct SessionDto {
+    /// Session id.
+    pub id: Uuid,
+    /// Swimmer parameters in use.
+    pub swimmer: SwimmerParamsDto,
+    /// Estimator settings in use.
+    pub estimator: EstimatorDto,
+    /// Initial state the estimator starts from (and resets to).
+    pub initial: InitialDto,
+    /// Controller settings (null: none).
+    #[schema(value_type = Option<Object>)]
+    pub controller: Option<serde_json::Value>,
+    /// Frames accepted so far.
+    pub frames: u64,
+    /// Client resets so far.
+    pub resets: u64,
+    /// CARE fallbacks so far.
+    pub care_fallbacks: u64,
+    /// A WebSocket stream is attached.
+    pub streaming: bool,
+    /// Seconds since creation.
+    pub age_secs: f64,
+    /// Seconds since the last request.
+    pub idle_secs: f64,
+    /// Physical-consistency warnings about the parameters (e.g. the thesis preset).
+    pub warnings: Vec<String>,
+    /// The latest reply (null before the first frame and after a reset).
+    pub latest: Option<EstimateReply>,
+}
+
+impl SessionDto {
+    /// Describes `s`.
+    pub fn new(s: &Session) -> Self {
+        let spec = s.spec();
+        let snap = s.snapshot();
+        SessionDto {
+            id: s.id(),
+            swimmer: SwimmerParamsDto::new(spec.preset, &spec.params),
+            estimator: spec.estimator.clone().into(),
+            initial: spec.initial.into(),
+            controller: None,
+            frames: snap.frames,
+            resets: snap.resets,
+            care_fallbacks: snap.care_fallbacks,
+            streaming: s.is_streaming(),
+            age_secs: s.age_secs(),
+            idle_secs: s.idle_secs(),
+            warnings: spec.params.consistency_warnings(),
+            latest: snap.last.map(|o| EstimateReply::new(&o, false)),
+        }
+    }
+}
+
+/// One line of the session list.
+#[derive(Debug, Clone, PartialEq, Serialize, ToSchema)]
+pub struct SessionSummary {
+    /// Session id.
+    pub id: Uuid,
+    /// Estimator kind.
+    pub kind: KindDto,
+    /// Frames accepted.
+    pub frames: u64,
+    /// Time of the latest estimate, s.
+    pub last_t: Option<f64>,
+    /// A stream is attached.
+    pub streaming: bool,
+    /// Seconds since the last request.
+    pub idle_secs: f64,
+}
+
+impl SessionSummary {
+    /// Summarises `s`.
+    pub fn new(s: &Session) -> Self {
+        let snap = s.snapshot();
+        SessionSummary {
+            id: s.id(),
+            kind: match s.spec().estimator.kind() {
+                crate::estimate::EstimatorKind::Ekf => KindDto::Ekf,
+                crate::estimate::EstimatorKind::Sdc => KindDto::Sdc,
+            },
+            frames: snap.frames,
+            last_t: snap.last.map(|o| o.estimate.t),
+            streaming: s.is_streaming(),
+            idle_secs: s.idle_secs(),
+        }
+    }
+}
+
+/// All sessions.
+#[derive(Debug, Clone, PartialEq, Serialize, ToSchema)]
+pub struct SessionList {
+    /// Number of sessions.
+    pub count: usize,
+    /// The cap.
+    pub max_sessions: usize,
+    /// Sessions, oldest first.
+    pub sessions: Vec<SessionSummary>,
+}
+
+/// Body of `POST /v1/sessions/{id}/reset` (optional).
+#[derive(Debug, Clone, Default, PartialEq, Deserialize, ToSchema)]
+#[serde(default, deny_unknown_fields)]
+pub struct ResetRequest {
+    /// New initial state (default: the session's).
+    pub initial: Option<InitialDto>,
+}
+
+/// Liveness / readiness answer.
+#[derive(Debug, Clone, PartialEq, Serialize, ToSchema)]
+pub struct Health {
+    /// `ok` or `ready`.
+    pub status: String,
+    /// Live sessions.
+    pub sessions: usize,
+    /// The cap.
+    pub max_sessions: usize,
+}

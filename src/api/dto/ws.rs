@@ -1,0 +1,187 @@
+//! The WebSocket protocol of `/v1/sessions/{id}/stream`: JSON text messages with a
+//! rosbridge-style envelope `{"op": …, "seq": …, …payload}`.
+//!
+//! Client → server: `frame` (one frame, fields inline), `frames` (an atomic batch), `reset`.
+//! Server → client: `estimate` (answers `frame` with the same `seq`), `estimates` (answers
+//! `frames`), `reset` (acknowledges), `error` (a problem document; the session is unchanged
+//! and the connection stays open), `dropped` (replies dropped because the client reads too
+//! slowly; sent before the next reply that fits).
+
+use serde::{Deserialize, Serialize};
+use utoipa::ToSchema;
+
+use super::config::InitialDto;
+use super::frame::{AppliedDto, FrameDto};
+use super::reply::EstimateReply;
+use crate::api::problem::Problem;
+
+/// Client operations.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
+#[serde(rename_all = "lowercase")]
+pub enum WsOp {
+    /// One frame.
+    Frame,
+    /// A batch.
+    Frames,
+    /// Re-initialise the estimator.
+    Reset,
+}
+
+/// What the parser accepts from clients (one struct, so errors carry field paths).
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct WsRequest {
+    /// Operation.
+    pub op: WsOp,
+    /// Client sequence number, echoed in the answer.
+    #[serde(default)]
+    pub seq: Option<u64>,
+    /// Frame time (op `frame`).
+    #[serde(default)]
+    pub t: Option<f64>,
+    /// x (op `frame`).
+    #[serde(default)]
+    pub x: Option<f64>,
+    /// y (op `frame`).
+    #[serde(default)]
+    pub y: Option<f64>,
+    /// ẋ (op `frame`).
+    #[serde(default)]
+    pub vx: Option<f64>,
+    /// ẏ (op `frame`).
+    #[serde(default)]
+    pub vy: Option<f64>,
+    /// Applied input (op `frame`).
+    #[serde(default)]
+    pub applied: Option<AppliedDto>,
+    /// Batch (op `frames`).
+    #[serde(default)]
+    pub frames: Option<Vec<FrameDto>>,
+    /// New initial state (op `reset`).
+    #[serde(default)]
+    pub initial: Option<InitialDto>,
+}
+
+/// Just the `seq` of a message that failed to parse (to echo it in the error).
+#[derive(Debug, Deserialize)]
+pub struct SeqOnly {
+    /// Sequence number.
+    #[serde(default)]
+    pub seq: Option<u64>,
+}
+
+/// `{"op": "frame", "seq": n, "t": …, "x": …}`: a frame (see `FrameDto`) with `seq`.
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct WsFrame {
+    /// Sequence number, echoed in the answer.
+    pub seq: Option<u64>,
+    /// Time, s; strictly increasing per session.
+    pub t: f64,
+    /// x, m.
+    pub x: Option<f64>,
+    /// y, m.
+    pub y: Option<f64>,
+    /// ẋ, m/s.
+    pub vx: Option<f64>,
+    /// ẏ, m/s.
+    pub vy: Option<f64>,
+    /// Input applied over (t_prev, t].
+    pub applied: Option<AppliedDto>,
+}
+
+/// `{"op": "frames", "seq": n, "frames": [...]}`.
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct WsFrames {
+    /// Sequence number.
+    pub seq: Option<u64>,
+    /// The batch (atomic).
+    pub frames: Vec<FrameDto>,
+}
+
+/// `{"op": "reset", "seq": n, "initial": {...}}`.
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct WsReset {
+    /// Sequence number.
+    pub seq: Option<u64>,
+    /// New initial state (default: the session's).
+    pub initial: Option<InitialDto>,
+}
+
+/// Messages a client sends.
+#[derive(Debug, Clone, Serialize, ToSchema)]
+#[serde(tag = "op", rename_all = "lowercase")]
+pub enum WsClientMessage {
+    /// One frame.
+    Frame(WsFrame),
+    /// A batch.
+    Frames(WsFrames),
+    /// Reset.
+    Reset(WsReset),
+}
+
+/// `{"op": "estimate", "seq": n, "t": …, "estimate": …, "command": …, "diagnostics": …}`.
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct WsEstimate {
+    /// The `seq` of the frame.
+    pub seq: Option<u64>,
+    /// The reply, inline.
+    #[serde(flatten)]
+    pub reply: EstimateReply,
+}
+
+/// `{"op": "estimates", "seq": n, "results": [...]}`.
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct WsEstimates {
+    /// The `seq` of the batch.
+    pub seq: Option<u64>,
+    /// One reply per frame.
+    pub results: Vec<EstimateReply>,
+}
+
+/// `{"op": "error", "seq": n, "error": {problem}}`.
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct WsError {
+    /// The `seq` of the refused message (null if it could not be read).
+    pub seq: Option<u64>,
+    /// What was wrong (RFC 9457 problem document).
+    pub error: Problem,
+}
+
+/// `{"op": "dropped", "count": n, …}`.
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct WsDropped {
+    /// Replies dropped since the previous notice.
+    pub count: u64,
+    /// `seq` of the first dropped reply.
+    pub first_seq: Option<u64>,
+    /// `seq` of the last dropped reply.
+    pub last_seq: Option<u64>,
+    /// Replies dropped on this connection so far.
+    pub total: u64,
+}
+
+/// `{"op": "reset", "seq": n, "frames": n}`.
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct WsResetDone {
+    /// The `seq` of the reset.
+    pub seq: Option<u64>,
+    /// Frames accepted by the session so far.
+    pub frames: u64,
+}
+
+/// Messages the server sends.
+#[derive(Debug, Clone, Serialize, ToSchema)]
+#[serde(tag = "op", rename_all = "lowercase")]
+#[allow(clippy::large_enum_variant)] // built and serialised at once, never stored
+pub enum WsServerMessage {
+    /// Answer to `frame`.
+    Estimate(WsEstimate),
+    /// Answer to `frames`.
+    Estimates(WsEstimates),
+    /// Answer to `reset`.
+    Reset(WsResetDone),
+    /// A refused message; nothing changed.
+    Error(WsError),
+    /// Replies dropped for a slow reader.
+    Dropped(WsDropped),
+}

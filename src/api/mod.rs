@@ -1,0 +1,78 @@
+//! The HTTP/WebSocket surface: routes (every one registered through `utoipa_axum::routes!`,
+//! so none escapes the OpenAPI document), wire types, problem documents, the stream.
+//!
+//! | route | what |
+//! |---|---|
+//! | `POST /v1/sessions` | create a session |
+//! | `GET /v1/sessions` | list sessions |
+//! | `GET /v1/sessions/{id}` | configuration, progress, latest estimate |
+//! | `DELETE /v1/sessions/{id}` | delete |
+//! | `POST /v1/sessions/{id}/reset` | re-initialise the estimator |
+//! | `POST /v1/sessions/{id}/measurements` | one frame or an atomic batch |
+//! | `GET /v1/sessions/{id}/stream` | WebSocket stream |
+//! | `GET /healthz`, `/readyz`, `/metrics`, `/openapi.json` | operations |
+
+pub mod dto;
+pub mod problem;
+pub mod routes;
+pub mod ws;
+
+use utoipa::OpenApi;
+use utoipa_axum::router::OpenApiRouter;
+use utoipa_axum::routes;
+
+use crate::app::AppState;
+
+#[derive(OpenApi)]
+#[openapi(
+    info(
+        title = "microswim",
+        description = "State estimation (SDC / EKF) and tracking control for an acoustic \
+bubble-powered micro-swimmer tracked by ultrasound. SI units throughout. Errors are RFC 9457 \
+`application/problem+json` documents naming the offending field in `errors[].field`. The \
+WebSocket protocol of `/v1/sessions/{id}/stream` is described by the `WsClientMessage` and \
+`WsServerMessage` schemas.",
+        license(name = "MIT OR Apache-2.0", identifier = "MIT OR Apache-2.0"),
+    ),
+    tags(
+        (name = "sessions", description = "One estimator (and optionally one controller) per swimmer"),
+        (name = "measurements", description = "Frames in, estimates and commands out"),
+        (name = "stream", description = "The same over a WebSocket, with a rosbridge-style op/seq envelope"),
+        (name = "operations", description = "Health, readiness, metrics, this document"),
+    ),
+    components(schemas(
+        dto::ws::WsClientMessage,
+        dto::ws::WsServerMessage,
+        dto::EstimateReply,
+        dto::BatchReply,
+    ))
+)]
+struct ApiDoc;
+
+/// Every route with its documentation (state still to be supplied).
+pub fn api_router() -> OpenApiRouter<AppState> {
+    OpenApiRouter::with_openapi(ApiDoc::openapi())
+        .routes(routes!(routes::create_session, routes::list_sessions))
+        .routes(routes!(routes::get_session, routes::delete_session))
+        .routes(routes!(routes::reset_session))
+        .routes(routes!(routes::post_measurements))
+        .routes(routes!(ws::stream))
+        .routes(routes!(routes::healthz))
+        .routes(routes!(routes::readyz))
+        .routes(routes!(routes::metrics))
+        .routes(routes!(routes::openapi_json))
+}
+
+/// The OpenAPI document generated from the code.
+pub fn openapi() -> utoipa::openapi::OpenApi {
+    api_router().split_for_parts().1
+}
+
+/// The OpenAPI document as committed in `openapi/openapi.json` (pretty, trailing newline).
+pub fn openapi_json() -> String {
+    let mut s = openapi()
+        .to_pretty_json()
+        .unwrap_or_else(|e| format!("{{\"error\": \"{e}\"}}"));
+    s.push('\n');
+    s
+}

@@ -1,0 +1,344 @@
+//! REST handlers: sessions, measurements, health, metrics and the OpenAPI document.
+
+use std::sync::Arc;
+
+use axum::Json;
+use axum::extract::{FromRequest, Path, Query, Request, State};
+use axum::http::{HeaderValue, StatusCode, header};
+use axum::response::{IntoResponse, Response};
+use serde::Deserialize;
+use serde::de::DeserializeOwned;
+use utoipa::IntoParams;
+use uuid::Uuid;
+
+use super::dto::config::estimate_config_error;
+use super::dto::{
+    BatchReply, CreateSession, EstimateReply, FrameOrBatch, Frames, Health, ResetRequest,
+    SessionDto, SessionList, SessionSummary,
+};
+use super::problem::{ApiError, ApiJson, Problem, ProblemType, check_json_content_type, read_body};
+use crate::app::AppState;
+use crate::estimate::EstimateError;
+use crate::session::{BatchError, CreateError, FrameError, Session};
+
+/// `?covariance=true` adds the full covariance to each estimate.
+#[derive(Debug, Clone, Copy, Default, Deserialize, IntoParams)]
+#[into_params(parameter_in = Query)]
+pub struct CovarianceQuery {
+    /// Include the full 6×6 covariance (default false).
+    #[serde(default)]
+    pub covariance: bool,
+}
+
+/// A JSON body that may be empty (then `T::default()`).
+#[derive(Debug, Clone)]
+pub struct OptionalJson<T>(pub T);
+
+impl<T: DeserializeOwned + Default, S: Send + Sync> FromRequest<S> for OptionalJson<T> {
+    type Rejection = ApiError;
+
+    async fn from_request(req: Request, state: &S) -> Result<Self, Self::Rejection> {
+        let headers = req.headers().clone();
+        let bytes = read_body(req, state).await?;
+        if bytes.iter().all(u8::is_ascii_whitespace) {
+            return Ok(OptionalJson(T::default()));
+        }
+        check_json_content_type(&headers)?;
+        super::problem::parse_json(&bytes).map(OptionalJson)
+    }
+}
+
+/// The live session `id` (404 problem naming `id` otherwise).
+pub fn lookup(app: &AppState, id: &str) -> Result<Arc<Session>, ApiError> {
+    let not_found = || {
+        ApiError::new(
+            ProblemType::SessionNotFound,
+            format!("no session `{id}` (it may have expired or been deleted)"),
+            "id",
+        )
+    };
+    let uuid = Uuid::parse_str(id).map_err(|_| not_found())?;
+    app.registry.get(&uuid).ok_or_else(not_found)
+}
+
+/// A refused frame as a problem.
+pub fn frame_problem(e: &FrameError) -> ApiError {
+    let t = match &e.0 {
+        EstimateError::NonFinite(_) => ProblemType::NonFinite,
+        EstimateError::TimeNotIncreasing { .. } => ProblemType::TimeNotIncreasing,
+        EstimateError::GapTooLarge { .. } => ProblemType::GapTooLarge,
+        EstimateError::Numerical(_) | EstimateError::Config(_) => ProblemType::NumericalFailure,
+    };
+    ApiError::new(t, format!("{e}; the session is unchanged"), e.field())
+}
+
+/// A refused batch as a problem (fields under `frames[i]`).
+pub fn batch_problem(e: &BatchError) -> ApiError {
+    let mut p = frame_problem(&e.error);
+    if p.problem.errors.is_empty() {
+        p.problem.errors.push(super::problem::FieldError {
+            field: String::new(),
+            message: p.problem.detail.clone(),
+        });
+    }
+    p.problem.detail = format!(
+        "frame {}: {}; the batch was refused as a whole",
+        e.index, p.problem.detail
+    );
+    p.under(&format!("frames[{}]", e.index)).at_index(e.index)
+}
+
+fn shutting_down() -> ApiError {
+    ApiError::new(
+        ProblemType::ShuttingDown,
+        "the service is shutting down",
+        "",
+    )
+    .retry_after(1)
+}
+
+/// Create a session.
+///
+/// Every member is optional: `{}` (or an empty body) gives the default swimmer, an EKF and the
+/// default initial state. Parameters are validated; the answer echoes the resolved
+/// configuration (with physical-consistency warnings for the thesis preset).
+#[utoipa::path(
+    post, path = "/v1/sessions", tag = "sessions",
+    request_body(content = CreateSession, description = "Session configuration (SI units)"),
+    responses(
+        (status = 201, description = "Created", body = SessionDto,
+            headers(("location" = String, description = "URL of the new session"))),
+        (status = 400, description = "Malformed JSON", body = Problem, content_type = "application/problem+json"),
+        (status = 413, description = "Body too large", body = Problem, content_type = "application/problem+json"),
+        (status = 415, description = "Not JSON", body = Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Invalid configuration (e.g. negative mass, rho off the simplex)", body = Problem, content_type = "application/problem+json"),
+        (status = 503, description = "Session cap reached or shutting down", body = Problem, content_type = "application/problem+json",
+            headers(("retry-after" = u32, description = "Seconds to wait"))),
+    )
+)]
+pub async fn create_session(
+    State(app): State<AppState>,
+    OptionalJson(req): OptionalJson<CreateSession>,
+) -> Result<Response, ApiError> {
+    if app.shutdown.is_cancelled() {
+        return Err(shutting_down());
+    }
+    let spec = req.resolve()?;
+    let session = app.registry.create(spec).map_err(|e| match e {
+        CreateError::Full { max } => ApiError::new(
+            ProblemType::SessionLimit,
+            format!("the service holds its maximum of {max} sessions; delete one or retry later"),
+            "",
+        )
+        .retry_after(5),
+        CreateError::Build(e) => estimate_config_error(&e),
+    })?;
+    let id = session.id();
+    let dto = SessionDto::new(&session);
+    for w in &dto.warnings {
+        tracing::warn!(session = %id, warning = %w, "swimmer parameters are physically inconsistent");
+    }
+    tracing::info!(session = %id, kind = session.spec().estimator.kind().as_str(), "session created");
+    let location = HeaderValue::from_str(&format!("/v1/sessions/{id}"))
+        .unwrap_or_else(|_| HeaderValue::from_static("/v1/sessions"));
+    Ok((
+        StatusCode::CREATED,
+        [(header::LOCATION, location)],
+        Json(dto),
+    )
+        .into_response())
+}
+
+/// List sessions.
+#[utoipa::path(
+    get, path = "/v1/sessions", tag = "sessions",
+    responses((status = 200, description = "All live sessions, oldest first", body = SessionList))
+)]
+pub async fn list_sessions(State(app): State<AppState>) -> Json<SessionList> {
+    let mut sessions = app.registry.list();
+    sessions.sort_by(|a, b| b.age_secs().total_cmp(&a.age_secs()));
+    Json(SessionList {
+        count: sessions.len(),
+        max_sessions: app.registry.max(),
+        sessions: sessions.iter().map(|s| SessionSummary::new(s)).collect(),
+    })
+}
+
+/// Get a session: configuration, progress and the latest estimate.
+#[utoipa::path(
+    get, path = "/v1/sessions/{id}", tag = "sessions",
+    params(("id" = String, Path, description = "Session id (UUID)")),
+    responses(
+        (status = 200, description = "The session", body = SessionDto),
+        (status = 404, description = "Unknown session", body = Problem, content_type = "application/problem+json"),
+    )
+)]
+pub async fn get_session(
+    State(app): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<Json<SessionDto>, ApiError> {
+    let s = lookup(&app, &id)?;
+    Ok(Json(SessionDto::new(&s)))
+}
+
+/// Delete a session (an attached stream is closed with code 1000).
+#[utoipa::path(
+    delete, path = "/v1/sessions/{id}", tag = "sessions",
+    params(("id" = String, Path, description = "Session id (UUID)")),
+    responses(
+        (status = 204, description = "Deleted"),
+        (status = 404, description = "Unknown session", body = Problem, content_type = "application/problem+json"),
+    )
+)]
+pub async fn delete_session(
+    State(app): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<StatusCode, ApiError> {
+    let s = lookup(&app, &id)?;
+    app.registry.remove(&s.id());
+    tracing::info!(session = %s.id(), "session deleted");
+    Ok(StatusCode::NO_CONTENT)
+}
+
+/// Re-initialise a session's estimator (at its own or a new initial state).
+#[utoipa::path(
+    post, path = "/v1/sessions/{id}/reset", tag = "sessions",
+    params(("id" = String, Path, description = "Session id (UUID)")),
+    request_body(content = ResetRequest, description = "Optional new initial state"),
+    responses(
+        (status = 200, description = "Reset", body = SessionDto),
+        (status = 400, description = "Malformed JSON", body = Problem, content_type = "application/problem+json"),
+        (status = 404, description = "Unknown session", body = Problem, content_type = "application/problem+json"),
+        (status = 413, description = "Body too large", body = Problem, content_type = "application/problem+json"),
+        (status = 415, description = "Not JSON", body = Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Invalid initial state", body = Problem, content_type = "application/problem+json"),
+    )
+)]
+pub async fn reset_session(
+    State(app): State<AppState>,
+    Path(id): Path<String>,
+    OptionalJson(req): OptionalJson<ResetRequest>,
+) -> Result<Json<SessionDto>, ApiError> {
+    let s = lookup(&app, &id)?;
+    let initial = req.initial.as_ref().map(|i| i.resolve()).transpose()?;
+    s.reset(initial.as_ref())
+        .map_err(|e| estimate_config_error(&e))?;
+    app.metrics
+        .resets
+        .with_label_values(&[crate::metrics::reset_reason::CLIENT])
+        .inc();
+    Ok(Json(SessionDto::new(&s)))
+}
+
+/// Fuse one frame or a batch of frames.
+///
+/// A frame is `{"t", "x"?, "y"?, "vx"?, "vy"?, "applied"?}` (SI); a batch `{"frames": [...]}`.
+/// A batch is atomic: it is validated frame by frame in order and either every frame is
+/// fused or none is (the problem names the first failing frame in `index` and
+/// `errors[].field`). A refused frame changes nothing.
+#[utoipa::path(
+    post, path = "/v1/sessions/{id}/measurements", tag = "measurements",
+    params(("id" = String, Path, description = "Session id (UUID)"), CovarianceQuery),
+    request_body(content = super::dto::MeasurementRequest, description = "One frame or a batch"),
+    responses(
+        (status = 200, description = "The reply to the frame (`EstimateReply`) or to the batch (`BatchReply`)",
+            body = super::dto::reply::MeasurementReply),
+        (status = 400, description = "Malformed JSON or query", body = Problem, content_type = "application/problem+json"),
+        (status = 404, description = "Unknown session", body = Problem, content_type = "application/problem+json"),
+        (status = 413, description = "Body too large", body = Problem, content_type = "application/problem+json"),
+        (status = 415, description = "Not JSON", body = Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Refused frame: non-finite value, time not increasing, gap too large, bad field; nothing changed",
+            body = Problem, content_type = "application/problem+json"),
+    )
+)]
+pub async fn post_measurements(
+    State(app): State<AppState>,
+    Path(id): Path<String>,
+    Query(q): Query<CovarianceQuery>,
+    ApiJson(body): ApiJson<FrameOrBatch>,
+) -> Result<Response, ApiError> {
+    let session = lookup(&app, &id)?;
+    match body.into_frames(app.config.max_batch_frames)? {
+        Frames::Single(f) => {
+            let out = session
+                .step(&f, &app.metrics)
+                .map_err(|e| frame_problem(&e))?;
+            Ok(Json(EstimateReply::new(&out, q.covariance)).into_response())
+        }
+        Frames::Batch(frames) => {
+            let mut out = Vec::with_capacity(frames.len());
+            session
+                .step_batch(&frames, &app.metrics, &mut out)
+                .map_err(|e| batch_problem(&e))?;
+            let results = out
+                .iter()
+                .map(|o| EstimateReply::new(o, q.covariance))
+                .collect();
+            Ok(Json(BatchReply { results }).into_response())
+        }
+    }
+}
+
+/// Liveness: the process serves requests.
+#[utoipa::path(
+    get, path = "/healthz", tag = "operations",
+    responses((status = 200, description = "Alive", body = Health))
+)]
+pub async fn healthz(State(app): State<AppState>) -> Json<Health> {
+    Json(Health {
+        status: "ok".into(),
+        sessions: app.registry.len(),
+        max_sessions: app.registry.max(),
+    })
+}
+
+/// Readiness: 200 while accepting work, 503 once shutdown began.
+#[utoipa::path(
+    get, path = "/readyz", tag = "operations",
+    responses(
+        (status = 200, description = "Ready", body = Health),
+        (status = 503, description = "Shutting down", body = Problem, content_type = "application/problem+json"),
+    )
+)]
+pub async fn readyz(State(app): State<AppState>) -> Result<Json<Health>, ApiError> {
+    if !app.is_ready() {
+        return Err(shutting_down());
+    }
+    Ok(Json(Health {
+        status: "ready".into(),
+        sessions: app.registry.len(),
+        max_sessions: app.registry.max(),
+    }))
+}
+
+/// Prometheus metrics (text exposition format 0.0.4).
+#[utoipa::path(
+    get, path = "/metrics", tag = "operations",
+    responses((status = 200, description = "Metrics", body = String, content_type = "text/plain"))
+)]
+pub async fn metrics(State(app): State<AppState>) -> Response {
+    (
+        [(
+            header::CONTENT_TYPE,
+            HeaderValue::from_static(crate::metrics::TEXT_FORMAT),
+        )],
+        app.metrics.encode(),
+    )
+        .into_response()
+}
+
+/// This API's OpenAPI 3.1 document (the same as `openapi/openapi.json`).
+#[utoipa::path(
+    get, path = "/openapi.json", tag = "operations",
+    responses((status = 200, description = "OpenAPI document", body = Object, content_type = "application/json"))
+)]
+pub async fn openapi_json(State(app): State<AppState>) -> Response {
+    (
+        [(
+            header::CONTENT_TYPE,
+            HeaderValue::from_static("application/json"),
+        )],
+        app.openapi_json.clone(),
+    )
+        .into_response()
+}

@@ -1,0 +1,262 @@
+//! Building and running the service: state, middleware stack, graceful shutdown.
+//!
+//! [`Application::build`] binds the listener (port 0 picks a free port, see
+//! [`Application::local_addr`]); [`Application::run_until_stopped`] serves until the given
+//! signal. Shutdown: readiness turns 503, the shared [`CancellationToken`] is cancelled (every
+//! WebSocket closes with 1001 — axum's graceful shutdown does not wait for upgraded sockets, so
+//! they are tracked in a [`TaskTracker`]), axum drains in-flight requests, and everything is
+//! given `shutdown_grace_secs` in total.
+
+use std::future::Future;
+use std::net::SocketAddr;
+use std::ops::Deref;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Duration;
+
+use axum::Router;
+use axum::body::Bytes;
+use axum::extract::DefaultBodyLimit;
+use axum::http::{HeaderName, Request, StatusCode};
+use tokio::net::TcpListener;
+use tokio_util::sync::CancellationToken;
+use tokio_util::task::TaskTracker;
+use tower_http::catch_panic::CatchPanicLayer;
+use tower_http::request_id::{MakeRequestUuid, PropagateRequestIdLayer, SetRequestIdLayer};
+use tower_http::timeout::TimeoutLayer;
+use tower_http::trace::{DefaultOnResponse, TraceLayer};
+use tracing::Level;
+
+use crate::api;
+use crate::config::ServiceConfig;
+use crate::metrics::Metrics;
+use crate::session::Registry;
+
+/// Everything handlers share.
+#[derive(Debug)]
+pub struct Shared {
+    /// Settings.
+    pub config: ServiceConfig,
+    /// Metric handles.
+    pub metrics: Metrics,
+    /// Live sessions.
+    pub registry: Registry,
+    /// Cancelled when shutdown begins.
+    pub shutdown: CancellationToken,
+    /// WebSocket connection tasks.
+    pub tracker: TaskTracker,
+    /// The OpenAPI document served at `/openapi.json`.
+    pub openapi_json: Bytes,
+    ready: AtomicBool,
+}
+
+/// Cheaply clonable handle on [`Shared`].
+#[derive(Debug, Clone)]
+pub struct AppState(Arc<Shared>);
+
+impl Deref for AppState {
+    type Target = Shared;
+    fn deref(&self) -> &Shared {
+        &self.0
+    }
+}
+
+impl AppState {
+    /// Fresh state for `config`.
+    pub fn new(config: ServiceConfig) -> Result<Self, prometheus::Error> {
+        let metrics = Metrics::new()?;
+        let registry = Registry::new(config.max_sessions, config.session_ttl(), metrics.clone());
+        Ok(AppState(Arc::new(Shared {
+            config,
+            metrics,
+            registry,
+            shutdown: CancellationToken::new(),
+            tracker: TaskTracker::new(),
+            openapi_json: Bytes::from(api::openapi_json()),
+            ready: AtomicBool::new(true),
+        })))
+    }
+
+    /// True until shutdown begins.
+    pub fn is_ready(&self) -> bool {
+        self.ready.load(Ordering::Acquire)
+    }
+
+    /// Begins shutdown: readiness off, streams and the server told to stop.
+    pub fn begin_shutdown(&self) {
+        if self.ready.swap(false, Ordering::AcqRel) {
+            tracing::info!("shutdown requested");
+        }
+        self.shutdown.cancel();
+    }
+}
+
+/// The router with every layer (outermost first: request id, trace, request-id propagation,
+/// problem rewriting, metrics, panic catching, timeout, body limit).
+pub fn router(state: AppState) -> Router {
+    let (routes, _) = api::api_router().split_for_parts();
+    let x_request_id = HeaderName::from_static("x-request-id");
+    let config = &state.config;
+    routes
+        .fallback(api::problem::not_found)
+        .layer(DefaultBodyLimit::max(config.max_body_bytes()))
+        .layer(TimeoutLayer::with_status_code(
+            StatusCode::SERVICE_UNAVAILABLE,
+            config.request_timeout(),
+        ))
+        .layer(CatchPanicLayer::new())
+        .layer(axum::middleware::from_fn_with_state(
+            state.metrics.clone(),
+            crate::metrics::track_http,
+        ))
+        .layer(axum::middleware::map_response(
+            api::problem::problem_responses,
+        ))
+        .layer(PropagateRequestIdLayer::new(x_request_id.clone()))
+        .layer(
+            TraceLayer::new_for_http()
+                .make_span_with(|req: &Request<_>| {
+                    let route = req
+                        .extensions()
+                        .get::<axum::extract::MatchedPath>()
+                        .map(|p| p.as_str().to_owned())
+                        .unwrap_or_default();
+                    let id = req
+                        .headers()
+                        .get("x-request-id")
+                        .and_then(|v| v.to_str().ok())
+                        .unwrap_or("");
+                    tracing::info_span!(
+                        "request",
+                        method = %req.method(),
+                        path = %req.uri().path(),
+                        route = %route,
+                        request_id = %id,
+                    )
+                })
+                .on_response(DefaultOnResponse::new().level(Level::INFO)),
+        )
+        .layer(SetRequestIdLayer::new(x_request_id, MakeRequestUuid))
+        .with_state(state)
+}
+
+/// A bound, not yet running service.
+#[derive(Debug)]
+pub struct Application {
+    listener: TcpListener,
+    state: AppState,
+}
+
+impl Application {
+    /// Binds `config.listen` and builds the state.
+    pub async fn build(config: ServiceConfig) -> std::io::Result<Self> {
+        let listener = TcpListener::bind(config.listen).await?;
+        let state = AppState::new(config).map_err(std::io::Error::other)?;
+        Ok(Application { listener, state })
+    }
+
+    /// The bound address.
+    pub fn local_addr(&self) -> std::io::Result<SocketAddr> {
+        self.listener.local_addr()
+    }
+
+    /// The shared state (for tests and embedding).
+    pub fn state(&self) -> &AppState {
+        &self.state
+    }
+
+    /// Serves until `signal` resolves (or [`AppState::begin_shutdown`] is called), then shuts
+    /// down gracefully within `shutdown_grace_secs`.
+    pub async fn run_until_stopped(
+        self,
+        signal: impl Future<Output = ()> + Send + 'static,
+    ) -> std::io::Result<()> {
+        let Application { listener, state } = self;
+        let addr = listener.local_addr()?;
+        tracing::info!(
+            addr = %addr,
+            max_sessions = state.config.max_sessions,
+            "listening"
+        );
+        let on_signal = state.clone();
+        tokio::spawn(async move {
+            tokio::select! {
+                () = signal => on_signal.begin_shutdown(),
+                () = on_signal.shutdown.cancelled() => {}
+            }
+        });
+        let reaper = spawn_reaper(state.clone());
+        let token = state.shutdown.clone();
+        let grace = state.config.shutdown_grace();
+        let serve = axum::serve(listener, router(state.clone()))
+            .with_graceful_shutdown(token.clone().cancelled_owned());
+        let started = tokio::sync::OnceCell::<tokio::time::Instant>::new();
+        let drained = async {
+            token.cancelled().await;
+            let _ = started.set(tokio::time::Instant::now());
+            tokio::time::sleep(grace).await;
+        };
+        tokio::select! {
+            r = serve => r?,
+            () = drained => tracing::warn!("grace period over with requests still in flight"),
+        }
+        let t0 = started
+            .get()
+            .copied()
+            .unwrap_or_else(tokio::time::Instant::now);
+        state.tracker.close();
+        let left = grace.saturating_sub(t0.elapsed());
+        if tokio::time::timeout(left, state.tracker.wait())
+            .await
+            .is_err()
+        {
+            tracing::warn!(
+                open = state.tracker.len(),
+                "grace period over with WebSocket streams still open"
+            );
+        }
+        reaper.abort();
+        state.registry.clear();
+        tracing::info!("stopped");
+        Ok(())
+    }
+}
+
+fn spawn_reaper(state: AppState) -> tokio::task::JoinHandle<()> {
+    let every =
+        (state.config.session_ttl() / 4).clamp(Duration::from_millis(50), Duration::from_secs(30));
+    tokio::spawn(async move {
+        let mut tick = tokio::time::interval(every);
+        tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+        loop {
+            tokio::select! {
+                _ = tick.tick() => { state.registry.reap(); }
+                () = state.shutdown.cancelled() => break,
+            }
+        }
+    })
+}
+
+/// Resolves on SIGTERM or Ctrl-C.
+pub async fn shutdown_signal() {
+    let ctrl_c = async {
+        if tokio::signal::ctrl_c().await.is_err() {
+            std::future::pending::<()>().await;
+        }
+    };
+    #[cfg(unix)]
+    let term = async {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut s) => {
+                s.recv().await;
+            }
+            Err(_) => std::future::pending::<()>().await,
+        }
+    };
+    #[cfg(not(unix))]
+    let term = std::future::pending::<()>();
+    tokio::select! {
+        () = ctrl_c => {}
+        () = term => {}
+    }
+}

@@ -1,0 +1,307 @@
+//! Shared helpers of the integration tests: boot the real server on 127.0.0.1:0, talk to it
+//! with reqwest and tokio-tungstenite, and check bodies against the OpenAPI schemas.
+#![allow(dead_code)]
+
+use std::net::SocketAddr;
+use std::time::Duration;
+
+use futures_util::{SinkExt, StreamExt};
+use microswim::app::{AppState, Application};
+use microswim::config::ServiceConfig;
+use serde_json::{Value, json};
+use tokio_tungstenite::tungstenite::Message;
+
+/// A running server.
+pub struct TestApp {
+    pub addr: SocketAddr,
+    pub client: reqwest::Client,
+    pub state: AppState,
+    handle: tokio::task::JoinHandle<std::io::Result<()>>,
+}
+
+/// Test defaults: loopback, port 0, short grace.
+pub fn config() -> ServiceConfig {
+    ServiceConfig {
+        listen: "127.0.0.1:0".parse().unwrap(),
+        shutdown_grace_secs: 3.0,
+        ..ServiceConfig::default()
+    }
+}
+
+/// Boots the server.
+pub async fn spawn(cfg: ServiceConfig) -> TestApp {
+    let app = Application::build(cfg).await.unwrap();
+    let addr = app.local_addr().unwrap();
+    let state = app.state().clone();
+    let handle = tokio::spawn(app.run_until_stopped(std::future::pending()));
+    TestApp {
+        addr,
+        client: reqwest::Client::new(),
+        state,
+        handle,
+    }
+}
+
+/// A WebSocket client connection.
+pub type Ws =
+    tokio_tungstenite::WebSocketStream<tokio_tungstenite::MaybeTlsStream<tokio::net::TcpStream>>;
+
+impl TestApp {
+    pub fn url(&self, path: &str) -> String {
+        format!("http://{}{path}", self.addr)
+    }
+
+    pub fn ws_url(&self, path: &str) -> String {
+        format!("ws://{}{path}", self.addr)
+    }
+
+    /// Shuts down and waits for the server to finish.
+    pub async fn stop(self) {
+        self.state.begin_shutdown();
+        tokio::time::timeout(Duration::from_secs(10), self.handle)
+            .await
+            .expect("server did not stop")
+            .unwrap()
+            .unwrap();
+    }
+
+    /// Creates a session (asserting 201) and returns its id.
+    pub async fn create(&self, body: Value) -> String {
+        let res = self
+            .client
+            .post(self.url("/v1/sessions"))
+            .json(&body)
+            .send()
+            .await
+            .unwrap();
+        let status = res.status();
+        let v: Value = res.json().await.unwrap();
+        assert_eq!(status, 201, "{v}");
+        v["id"].as_str().unwrap().to_string()
+    }
+
+    /// GET a session (asserting 200).
+    pub async fn session(&self, id: &str) -> Value {
+        let res = self
+            .client
+            .get(self.url(&format!("/v1/sessions/{id}")))
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(res.status(), 200);
+        res.json().await.unwrap()
+    }
+
+    /// POST a raw body to the measurements endpoint; returns (status, content type, body).
+    pub async fn post_raw(&self, id: &str, body: &str) -> (u16, String, Value) {
+        let res = self
+            .client
+            .post(self.url(&format!("/v1/sessions/{id}/measurements")))
+            .header("content-type", "application/json")
+            .body(body.to_string())
+            .send()
+            .await
+            .unwrap();
+        let status = res.status().as_u16();
+        let ct = res
+            .headers()
+            .get("content-type")
+            .map(|v| v.to_str().unwrap().to_string())
+            .unwrap_or_default();
+        let v = res.json().await.unwrap_or(Value::Null);
+        (status, ct, v)
+    }
+
+    /// POST JSON frames.
+    pub async fn post(&self, id: &str, body: Value) -> (u16, String, Value) {
+        self.post_raw(id, &body.to_string()).await
+    }
+
+    /// Opens the stream of a session.
+    pub async fn ws(&self, id: &str) -> Ws {
+        let (ws, _) =
+            tokio_tungstenite::connect_async(self.ws_url(&format!("/v1/sessions/{id}/stream")))
+                .await
+                .unwrap();
+        ws
+    }
+
+    /// The metrics text.
+    pub async fn metrics(&self) -> String {
+        self.client
+            .get(self.url("/metrics"))
+            .send()
+            .await
+            .unwrap()
+            .text()
+            .await
+            .unwrap()
+    }
+}
+
+/// Sends a JSON text message.
+pub async fn send(ws: &mut Ws, v: Value) {
+    ws.send(Message::text(v.to_string())).await.unwrap();
+}
+
+/// The next text message as JSON (answering pings on the way), within 10 s.
+pub async fn recv(ws: &mut Ws) -> Value {
+    loop {
+        let m = tokio::time::timeout(Duration::from_secs(10), ws.next())
+            .await
+            .expect("no message within 10 s")
+            .expect("stream ended")
+            .expect("websocket error");
+        match m {
+            Message::Text(t) => return serde_json::from_str(t.as_str()).unwrap(),
+            Message::Ping(_) | Message::Pong(_) => continue,
+            other => panic!("unexpected message {other:?}"),
+        }
+    }
+}
+
+/// Reads until a close frame arrives; returns its code.
+pub async fn close_code(ws: &mut Ws) -> Option<u16> {
+    loop {
+        match tokio::time::timeout(Duration::from_secs(10), ws.next()).await {
+            Err(_) => panic!("no close within 10 s"),
+            Ok(None) => return None,
+            Ok(Some(Err(e))) => panic!("websocket error before close: {e}"),
+            Ok(Some(Ok(Message::Close(f)))) => return f.map(|f| u16::from(f.code)),
+            Ok(Some(Ok(_))) => continue,
+        }
+    }
+}
+
+/// A frame at `t` with both positions.
+pub fn frame(t: f64) -> Value {
+    json!({"t": t, "x": 3.645e-3, "y": 3.645e-3})
+}
+
+/// The session's state to compare before/after a refused request.
+pub fn state_of(session: &Value) -> (Value, Value) {
+    (session["frames"].clone(), session["latest"].clone())
+}
+
+/// The generated OpenAPI document.
+pub fn spec() -> Value {
+    serde_json::from_str(&microswim::api::openapi_json()).unwrap()
+}
+
+/// Checks `value` against `#/components/schemas/<name>` (a strict subset of JSON Schema:
+/// `$ref`, `type` (incl. arrays with "null"), `properties` + `required` (undeclared
+/// properties are errors), `items`, `prefixItems`, `enum`, `oneOf`, `allOf`).
+pub fn validate(spec: &Value, name: &str, value: &Value) -> Result<(), String> {
+    let schema = json!({"$ref": format!("#/components/schemas/{name}")});
+    check(spec, &schema, value, "$")
+}
+
+fn check(spec: &Value, s: &Value, v: &Value, at: &str) -> Result<(), String> {
+    if let Some(r) = s.get("$ref").and_then(Value::as_str) {
+        let name = r.trim_start_matches("#/components/schemas/");
+        let target = &spec["components"]["schemas"][name];
+        if target.is_null() {
+            return Err(format!("{at}: dangling {r}"));
+        }
+        return check(spec, target, v, at);
+    }
+    if let Some(all) = s.get("allOf").and_then(Value::as_array) {
+        // allOf with object parts: merge properties, then check once (undeclared = error).
+        let mut merged = json!({"type": "object", "properties": {}, "required": []});
+        for part in all {
+            let part = resolve(spec, part);
+            if let Some(p) = part.get("properties").and_then(Value::as_object) {
+                for (k, ps) in p {
+                    merged["properties"][k] = ps.clone();
+                }
+            }
+            if let Some(r) = part.get("required").and_then(Value::as_array) {
+                merged["required"]
+                    .as_array_mut()
+                    .unwrap()
+                    .extend(r.iter().cloned());
+            }
+        }
+        return check(spec, &merged, v, at);
+    }
+    if let Some(one) = s.get("oneOf").and_then(Value::as_array) {
+        let ok: Vec<_> = one
+            .iter()
+            .filter(|o| check(spec, o, v, at).is_ok())
+            .collect();
+        return match ok.len() {
+            1 => Ok(()),
+            0 => Err(format!("{at}: matches no oneOf alternative: {v}")),
+            _ if v.is_null() => Ok(()),
+            n => Err(format!("{at}: matches {n} oneOf alternatives")),
+        };
+    }
+    if let Some(e) = s.get("enum").and_then(Value::as_array)
+        && !e.contains(v)
+    {
+        return Err(format!("{at}: {v} not in {e:?}"));
+    }
+    if let Some(t) = s.get("type") {
+        let types: Vec<&str> = match t {
+            Value::String(t) => vec![t.as_str()],
+            Value::Array(a) => a.iter().filter_map(Value::as_str).collect(),
+            _ => vec![],
+        };
+        let actual = match v {
+            Value::Null => "null",
+            Value::Bool(_) => "boolean",
+            Value::Number(n) if n.is_i64() || n.is_u64() => "integer",
+            Value::Number(_) => "number",
+            Value::String(_) => "string",
+            Value::Array(_) => "array",
+            Value::Object(_) => "object",
+        };
+        let ok = types.contains(&actual) || (actual == "integer" && types.contains(&"number"));
+        if !ok {
+            return Err(format!("{at}: {actual} is not {types:?}"));
+        }
+    }
+    match v {
+        Value::Object(map) => {
+            let props = s.get("properties").and_then(Value::as_object);
+            if let Some(req) = s.get("required").and_then(Value::as_array) {
+                for r in req.iter().filter_map(Value::as_str) {
+                    if !map.contains_key(r) {
+                        return Err(format!("{at}: missing required `{r}`"));
+                    }
+                }
+            }
+            if let Some(props) = props {
+                for (k, val) in map {
+                    let ps = props
+                        .get(k)
+                        .ok_or_else(|| format!("{at}: undeclared property `{k}`"))?;
+                    check(spec, ps, val, &format!("{at}.{k}"))?;
+                }
+            }
+        }
+        Value::Array(items) => {
+            if let Some(prefix) = s.get("prefixItems").and_then(Value::as_array) {
+                for (i, (ps, item)) in prefix.iter().zip(items).enumerate() {
+                    check(spec, ps, item, &format!("{at}[{i}]"))?;
+                }
+            } else if let Some(is) = s.get("items") {
+                for (i, item) in items.iter().enumerate() {
+                    check(spec, is, item, &format!("{at}[{i}]"))?;
+                }
+            }
+        }
+        _ => {}
+    }
+    Ok(())
+}
+
+fn resolve<'a>(spec: &'a Value, s: &'a Value) -> &'a Value {
+    match s.get("$ref").and_then(Value::as_str) {
+        Some(r) => resolve(
+            spec,
+            &spec["components"]["schemas"][r.trim_start_matches("#/components/schemas/")],
+        ),
+        None => s,
+    }
+}
