@@ -1,2 +1,250 @@
-//! The `microswim` command line.
-fn main() {}
+//! The `microswim` command line: `serve` runs the estimation service, `healthcheck` probes
+//! it (for container HEALTHCHECKs, where there is no curl). The offline subcommands
+//! (`simulate`, `estimate`, `closed-loop`, `optimize`) live in `microswim::cli` and are added
+//! as further [`Command`] variants.
+
+use std::io::{Read, Write};
+use std::net::{SocketAddr, TcpStream, ToSocketAddrs};
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::time::Duration;
+
+use clap::{Args, Parser, Subcommand};
+use microswim::app::{Application, shutdown_signal};
+use microswim::config::{LogFormat, ServiceConfig};
+
+#[derive(Debug, Parser)]
+#[command(
+    name = "microswim",
+    version,
+    about = "Micro-swimmer state estimation and control"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Run the HTTP/WebSocket estimation service.
+    Serve(ServeArgs),
+    /// Probe a running service: exit 0 iff `GET URL` answers 200.
+    Healthcheck(HealthcheckArgs),
+    // Offline subcommands go here, each calling into `microswim::cli`, e.g.
+    // `Simulate(microswim::cli::simulate::Args)` dispatched in `main` below.
+}
+
+/// Flags override the environment (`MICROSWIM_<KEY>`), which overrides the config file.
+#[derive(Debug, Args)]
+struct ServeArgs {
+    /// TOML config file (keys as in the documentation of `microswim::config`).
+    #[arg(long, env = "MICROSWIM_CONFIG")]
+    config: Option<PathBuf>,
+    /// Listen address [default: 127.0.0.1:8080].
+    #[arg(long, env = "MICROSWIM_LISTEN")]
+    listen: Option<SocketAddr>,
+    /// Largest number of sessions [default: 4096].
+    #[arg(long)]
+    max_sessions: Option<usize>,
+    /// Idle time after which a session expires, s [default: 900].
+    #[arg(long)]
+    session_ttl_secs: Option<f64>,
+    /// Largest WebSocket message, bytes [default: 8192].
+    #[arg(long)]
+    max_ws_message_bytes: Option<usize>,
+    /// Replies buffered per WebSocket [default: 64].
+    #[arg(long)]
+    ws_queue_depth: Option<usize>,
+    /// WebSocket ping interval, s [default: 15].
+    #[arg(long)]
+    ws_ping_interval_secs: Option<f64>,
+    /// REST request timeout, s [default: 30].
+    #[arg(long)]
+    request_timeout_secs: Option<f64>,
+    /// Graceful shutdown budget, s [default: 10].
+    #[arg(long)]
+    shutdown_grace_secs: Option<f64>,
+    /// Log format [default: pretty on a terminal, else json].
+    #[arg(long, value_parser = ["json", "pretty"])]
+    log_format: Option<String>,
+    /// Largest batch, frames [default: 1024].
+    #[arg(long)]
+    max_batch_frames: Option<usize>,
+    /// Reserved: durable store path (not used yet).
+    #[arg(long)]
+    db_path: Option<PathBuf>,
+}
+
+impl ServeArgs {
+    /// The flags that were given, as config keys.
+    fn flags(&self) -> toml::Table {
+        let mut t = toml::Table::new();
+        let mut put = |k: &str, v: Option<toml::Value>| {
+            if let Some(v) = v {
+                t.insert(k.to_string(), v);
+            }
+        };
+        let int = |v: Option<usize>| v.map(|v| toml::Value::Integer(v as i64));
+        let float = |v: Option<f64>| v.map(toml::Value::Float);
+        let string = |v: Option<String>| v.map(toml::Value::String);
+        put("listen", string(self.listen.map(|a| a.to_string())));
+        put("max_sessions", int(self.max_sessions));
+        put("session_ttl_secs", float(self.session_ttl_secs));
+        put("max_ws_message_bytes", int(self.max_ws_message_bytes));
+        put("ws_queue_depth", int(self.ws_queue_depth));
+        put("ws_ping_interval_secs", float(self.ws_ping_interval_secs));
+        put("request_timeout_secs", float(self.request_timeout_secs));
+        put("shutdown_grace_secs", float(self.shutdown_grace_secs));
+        put("log_format", string(self.log_format.clone()));
+        put("max_batch_frames", int(self.max_batch_frames));
+        put(
+            "db_path",
+            string(self.db_path.as_ref().map(|p| p.display().to_string())),
+        );
+        t
+    }
+}
+
+#[derive(Debug, Args)]
+struct HealthcheckArgs {
+    /// URL to probe (plain http).
+    #[arg(long, default_value = "http://127.0.0.1:8080/healthz")]
+    url: String,
+    /// Connect and read timeout, s.
+    #[arg(long, default_value_t = 3.0)]
+    timeout_secs: f64,
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    match cli.command {
+        Command::Serve(args) => serve(&args),
+        Command::Healthcheck(args) => healthcheck(&args),
+    }
+}
+
+fn serve(args: &ServeArgs) -> ExitCode {
+    let env = |k: &str| std::env::var(k).ok();
+    let config = match ServiceConfig::load(args.config.as_deref(), &env, &args.flags()) {
+        Ok(c) => c,
+        Err(e) => {
+            eprintln!("microswim serve: {e}");
+            return ExitCode::from(2);
+        }
+    };
+    init_logging(&config);
+    if config.db_path.is_some() {
+        tracing::info!("db_path is reserved for the durable store and not used yet");
+    }
+    let runtime = match tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
+    {
+        Ok(r) => r,
+        Err(e) => {
+            tracing::error!(error = %e, "cannot start the runtime");
+            return ExitCode::FAILURE;
+        }
+    };
+    let result = runtime.block_on(async move {
+        let app = Application::build(config).await?;
+        app.run_until_stopped(shutdown_signal()).await
+    });
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            tracing::error!(error = %e, "service failed");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn init_logging(config: &ServiceConfig) {
+    use std::io::IsTerminal;
+    use tracing_subscriber::EnvFilter;
+    let filter = EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new("info"));
+    let builder = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr);
+    match config.resolved_log_format(std::io::stderr().is_terminal()) {
+        LogFormat::Json => builder
+            .json()
+            .flatten_event(true)
+            .with_current_span(true)
+            .with_span_list(false)
+            .init(),
+        LogFormat::Pretty => builder.pretty().init(),
+    }
+}
+
+fn healthcheck(args: &HealthcheckArgs) -> ExitCode {
+    match probe(
+        &args.url,
+        Duration::from_secs_f64(args.timeout_secs.max(0.1)),
+    ) {
+        Ok(200) => ExitCode::SUCCESS,
+        Ok(status) => {
+            eprintln!("healthcheck: {} answered {status}", args.url);
+            ExitCode::FAILURE
+        }
+        Err(e) => {
+            eprintln!("healthcheck: {}: {e}", args.url);
+            ExitCode::FAILURE
+        }
+    }
+}
+
+/// `GET url` over HTTP/1.1 on a plain TCP stream; returns the status code.
+fn probe(url: &str, timeout: Duration) -> std::io::Result<u16> {
+    let invalid = |m: &str| std::io::Error::new(std::io::ErrorKind::InvalidInput, m.to_string());
+    let rest = url
+        .strip_prefix("http://")
+        .ok_or_else(|| invalid("only http:// URLs are supported"))?;
+    let (authority, path) = match rest.find('/') {
+        Some(i) => (&rest[..i], &rest[i..]),
+        None => (rest, "/"),
+    };
+    if authority.is_empty() {
+        return Err(invalid("missing host"));
+    }
+    let with_port = if authority
+        .rsplit_once(':')
+        .is_some_and(|(_, p)| p.parse::<u16>().is_ok())
+    {
+        authority.to_string()
+    } else {
+        format!("{authority}:80")
+    };
+    let addr = with_port
+        .to_socket_addrs()?
+        .next()
+        .ok_or_else(|| invalid("host did not resolve"))?;
+    let mut stream = TcpStream::connect_timeout(&addr, timeout)?;
+    stream.set_read_timeout(Some(timeout))?;
+    stream.set_write_timeout(Some(timeout))?;
+    write!(
+        stream,
+        "GET {path} HTTP/1.1\r\nHost: {authority}\r\nUser-Agent: microswim-healthcheck\r\nConnection: close\r\n\r\n"
+    )?;
+    let mut head = [0u8; 64];
+    let mut n = 0;
+    while n < 12 {
+        let k = stream.read(&mut head[n..])?;
+        if k == 0 {
+            break;
+        }
+        n += k;
+    }
+    let line = String::from_utf8_lossy(&head[..n]);
+    let mut parts = line.split_whitespace();
+    match (
+        parts.next(),
+        parts.next().and_then(|s| s.parse::<u16>().ok()),
+    ) {
+        (Some(v), Some(code)) if v.starts_with("HTTP/1.") => Ok(code),
+        _ => Err(std::io::Error::new(
+            std::io::ErrorKind::InvalidData,
+            "not an HTTP response",
+        )),
+    }
+}
