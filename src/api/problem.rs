@@ -277,8 +277,9 @@ fn json_error(bytes: &[u8], e: &serde_path_to_error::Error<serde_json::Error>) -
     let inner = e.inner();
     let message = inner.to_string();
     let mut field = e.path().to_string();
-    if field == "." {
-        field.clear();
+    // `.` is the root, `?` a position serde_path_to_error could not name.
+    while field == "." || field == "?" || field.ends_with(".?") {
+        field.truncate(field.len().saturating_sub(2));
     }
     for marker in ["missing field `", "unknown field `"] {
         if let Some(rest) = message.strip_prefix(marker)

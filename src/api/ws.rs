@@ -106,8 +106,7 @@ pub async fn stream(
         .max_message_size(max)
         .max_frame_size(max)
         .read_buffer_size(max.clamp(4096, 64 * 1024))
-        .write_buffer_size(0)
-        .max_write_buffer_size((max * 8).max(64 * 1024));
+        .write_buffer_size(0);
     let tracker = app.tracker.clone();
     Ok(ws.on_upgrade(move |socket| tracker.track_future(run(socket, guard, app, q.covariance))))
 }
@@ -453,7 +452,10 @@ async fn write_loop(
                 let interrupted = tokio::select! {
                     biased;
                     changed = close_rx.changed() => Some(close_requested(changed, &mut close_rx)),
-                    r = sink.send(m) => r.err().map(|_| Next::Stop),
+                    r = sink.send(m) => r.err().map(|e| {
+                        tracing::debug!(error = %e, "stream send failed");
+                        Next::Stop
+                    }),
                 };
                 match interrupted {
                     None => {}

@@ -208,30 +208,21 @@ fn check(spec: &Value, s: &Value, v: &Value, at: &str) -> Result<(), String> {
     if let Some(all) = s.get("allOf").and_then(Value::as_array) {
         // allOf with object parts: merge properties, then check once (undeclared = error).
         let mut merged = json!({"type": "object", "properties": {}, "required": []});
-        for part in all {
-            let part = resolve(spec, part);
-            if let Some(p) = part.get("properties").and_then(Value::as_object) {
-                for (k, ps) in p {
-                    merged["properties"][k] = ps.clone();
-                }
-            }
-            if let Some(r) = part.get("required").and_then(Value::as_array) {
-                merged["required"]
-                    .as_array_mut()
-                    .unwrap()
-                    .extend(r.iter().cloned());
-            }
-        }
+        merge_all_of(spec, all, &mut merged);
         return check(spec, &merged, v, at);
     }
     if let Some(one) = s.get("oneOf").and_then(Value::as_array) {
-        let ok: Vec<_> = one
-            .iter()
-            .filter(|o| check(spec, o, v, at).is_ok())
-            .collect();
-        return match ok.len() {
+        let results: Vec<_> = one.iter().map(|o| check(spec, o, v, at)).collect();
+        let ok = results.iter().filter(|r| r.is_ok()).count();
+        return match ok {
             1 => Ok(()),
-            0 => Err(format!("{at}: matches no oneOf alternative: {v}")),
+            0 => Err(format!(
+                "{at}: matches no oneOf alternative ({:?}): {v}",
+                results
+                    .iter()
+                    .filter_map(|r| r.as_ref().err())
+                    .collect::<Vec<_>>()
+            )),
             _ if v.is_null() => Ok(()),
             n => Err(format!("{at}: matches {n} oneOf alternatives")),
         };
@@ -294,6 +285,26 @@ fn check(spec: &Value, s: &Value, v: &Value, at: &str) -> Result<(), String> {
         _ => {}
     }
     Ok(())
+}
+
+fn merge_all_of(spec: &Value, parts: &[Value], merged: &mut Value) {
+    for part in parts {
+        let part = resolve(spec, part);
+        if let Some(nested) = part.get("allOf").and_then(Value::as_array) {
+            merge_all_of(spec, nested, merged);
+        }
+        if let Some(p) = part.get("properties").and_then(Value::as_object) {
+            for (k, ps) in p {
+                merged["properties"][k] = ps.clone();
+            }
+        }
+        if let Some(r) = part.get("required").and_then(Value::as_array) {
+            merged["required"]
+                .as_array_mut()
+                .unwrap()
+                .extend(r.iter().cloned());
+        }
+    }
 }
 
 fn resolve<'a>(spec: &'a Value, s: &'a Value) -> &'a Value {

@@ -1,0 +1,132 @@
+//! The `microswim` binary: `serve` exits cleanly on SIGTERM after closing streams with 1001;
+//! `healthcheck` exits 0 iff the URL answers 200; bad configuration exits 2.
+
+mod common;
+
+use std::io::{BufRead, BufReader};
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+use common::{close_code, recv, send};
+use serde_json::{Value, json};
+
+const BIN: &str = env!("CARGO_BIN_EXE_microswim");
+
+/// Starts `microswim serve` on a free port; returns the child and its address.
+fn serve(extra: &[&str]) -> (std::process::Child, String) {
+    let mut child = Command::new(BIN)
+        .args(["serve", "--listen", "127.0.0.1:0", "--log-format", "json"])
+        .args(extra)
+        .env_remove("MICROSWIM_CONFIG")
+        .env_remove("MICROSWIM_LISTEN")
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let stderr = child.stderr.take().unwrap();
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        for line in BufReader::new(stderr).lines().map_while(Result::ok) {
+            if let Ok(v) = serde_json::from_str::<Value>(&line)
+                && v["message"] == "listening"
+            {
+                let _ = tx.send(v["addr"].as_str().unwrap().to_string());
+            }
+        }
+    });
+    let addr = rx
+        .recv_timeout(Duration::from_secs(20))
+        .expect("no `listening` log line");
+    (child, addr)
+}
+
+fn healthcheck(url: &str) -> i32 {
+    Command::new(BIN)
+        .args(["healthcheck", "--url", url, "--timeout-secs", "2"])
+        .status()
+        .unwrap()
+        .code()
+        .unwrap()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn sigterm_closes_streams_with_1001_and_exits() {
+    let (mut child, addr) = serve(&["--shutdown-grace-secs", "5"]);
+    let client = reqwest::Client::new();
+    let res = client
+        .post(format!("http://{addr}/v1/sessions"))
+        .json(&json!({}))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(res.status(), 201);
+    let id = res.json::<Value>().await.unwrap()["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    let (mut ws, _) =
+        tokio_tungstenite::connect_async(format!("ws://{addr}/v1/sessions/{id}/stream"))
+            .await
+            .unwrap();
+    send(
+        &mut ws,
+        json!({"op": "frame", "seq": 1, "t": 0.0, "x": 3.6e-3, "y": 3.6e-3}),
+    )
+    .await;
+    assert_eq!(recv(&mut ws).await["seq"], 1);
+
+    let t0 = Instant::now();
+    let ok = Command::new("kill")
+        .args(["-TERM", &child.id().to_string()])
+        .status()
+        .unwrap()
+        .success();
+    assert!(ok);
+    assert_eq!(close_code(&mut ws).await, Some(1001));
+    let status = loop {
+        if let Some(s) = child.try_wait().unwrap() {
+            break s;
+        }
+        assert!(t0.elapsed() < Duration::from_secs(10), "did not exit");
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    };
+    assert!(status.success(), "{status:?}");
+    assert!(t0.elapsed() < Duration::from_secs(5), "{:?}", t0.elapsed());
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn healthcheck_probes_the_service() {
+    let (mut child, addr) = serve(&[]);
+    let code = tokio::task::spawn_blocking({
+        let addr = addr.clone();
+        move || healthcheck(&format!("http://{addr}/healthz"))
+    })
+    .await
+    .unwrap();
+    assert_eq!(code, 0);
+    let code = tokio::task::spawn_blocking({
+        let addr = addr.clone();
+        move || healthcheck(&format!("http://{addr}/nothing-here"))
+    })
+    .await
+    .unwrap();
+    assert_eq!(code, 1);
+    child.kill().unwrap();
+    child.wait().unwrap();
+    // Nothing listens there any more.
+    let code = tokio::task::spawn_blocking(move || healthcheck(&format!("http://{addr}/healthz")))
+        .await
+        .unwrap();
+    assert_eq!(code, 1);
+}
+
+#[test]
+fn bad_configuration_exits_2() {
+    let out = Command::new(BIN)
+        .args(["serve", "--listen", "127.0.0.1:0"])
+        .env("MICROSWIM_MAX_SESSIONS", "many")
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("MICROSWIM_MAX_SESSIONS"), "{err}");
+}
