@@ -163,3 +163,22 @@ pub fn raw_accuracy(run: &UltrasoundRun, skip: f64, params: &SwimmerParams) -> O
         }
     })
 }
+
+/// The configuration `microswim estimate` uses for a run: plant from the header, default
+/// EKF and SDC settings with the header's ultrasound σ, and the README's initial state
+/// with a 0.1 rad heading prior. The service's golden test sends the same over the wire.
+pub fn default_setup(run: &UltrasoundRun) -> (SwimmerParams, [EstimatorConfig; 2], InitialState) {
+    use crate::estimate::{EkfConfig, SdcConfig};
+    let params = run.header.params();
+    let mut ekf = EkfConfig::default();
+    let mut sdc = SdcConfig::default();
+    if let Some(s) = run.header.noise.sigma {
+        ekf.filter.noise.sigma_pos = s;
+        sdc.filter.noise.sigma_pos = s;
+    }
+    (
+        params,
+        [EstimatorConfig::Ekf(ekf), EstimatorConfig::Sdc(sdc)],
+        initial_from_run(run, 0.1),
+    )
+}

@@ -1,2 +1,38 @@
 //! The `microswim` command line.
-fn main() {}
+
+use clap::{Parser, Subcommand};
+use microswim::cli;
+
+#[derive(Debug, Parser)]
+#[command(
+    name = "microswim",
+    version,
+    about = "State estimation and tracking control for an acoustic micro-swimmer"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Simulate a scenario: CSV of truth, measurements and estimates.
+    Simulate(cli::simulate::SimulateArgs),
+    /// Run SDC and EKF over a recorded run and compare them with the raw measurement.
+    Estimate(cli::estimate::EstimateArgs),
+}
+
+fn main() -> std::process::ExitCode {
+    let cli = Cli::parse();
+    let result = match &cli.command {
+        Command::Simulate(a) => cli::simulate::run(a),
+        Command::Estimate(a) => cli::estimate::run(a),
+    };
+    match result {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e}");
+            std::process::ExitCode::from(2)
+        }
+    }
+}

@@ -1,0 +1,200 @@
+//! `microswim estimate FILE`: SDC and EKF over a recorded run, compared with the raw
+//! ultrasound against the run's ground truth.
+
+use std::fmt::Write as _;
+use std::path::PathBuf;
+
+use serde::Serialize;
+
+use crate::data::UltrasoundRun;
+use crate::estimate::Estimate;
+use crate::eval::{self, Accuracy};
+
+/// Arguments of `microswim estimate`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct EstimateArgs {
+    /// Recorded ultrasound run in the shared/data format (`NAME.ultrasound.csv`).
+    pub file: PathBuf,
+    /// Print the comparison table as JSON.
+    #[arg(long)]
+    pub json: bool,
+    /// Write `DIR/ekf.csv` and `DIR/sdc.csv` (one row per frame: t,x,vx,y,vy,phi,omega, SI).
+    #[arg(long, value_name = "DIR")]
+    pub out: Option<PathBuf>,
+    /// Seconds of initial transient left out of the scores.
+    #[arg(long, default_value_t = 1.0)]
+    pub skip: f64,
+}
+
+/// One row of the comparison.
+#[derive(Debug, Clone, Serialize)]
+pub struct Row {
+    /// `raw`, `ekf` or `sdc`.
+    pub method: String,
+    /// Accuracy against truth.
+    #[serde(flatten)]
+    pub accuracy: Accuracy,
+    /// Position RMSE as a fraction of the raw measurement's.
+    pub vs_raw: f64,
+    /// Frames the estimator refused (0 on valid data).
+    pub refused: usize,
+    /// Channels rejected by the innovation gate.
+    pub gated: usize,
+}
+
+/// The whole comparison.
+#[derive(Debug, Clone, Serialize)]
+pub struct Comparison {
+    /// Input file.
+    pub file: String,
+    /// Frames in the run.
+    pub frames: usize,
+    /// Seconds skipped before scoring.
+    pub skip: f64,
+    /// Rows: raw, ekf, sdc.
+    pub rows: Vec<Row>,
+    /// Which estimator has the lower position RMSE.
+    pub better_position: String,
+    /// Which estimator has the lower heading RMSE.
+    pub better_heading: String,
+}
+
+/// Runs both estimators over `run` and returns their estimates and the comparison.
+pub fn compare(
+    run: &UltrasoundRun,
+    file: &str,
+    skip: f64,
+) -> Result<(Comparison, Vec<(String, Vec<Estimate>)>), String> {
+    let (params, configs, init) = eval::default_setup(run);
+    let raw = eval::raw_accuracy(run, skip, &params)
+        .ok_or("the run has no ground truth (true_x, true_y) to score against")?;
+    let mut rows = vec![Row {
+        method: "raw".into(),
+        accuracy: raw,
+        vs_raw: 1.0,
+        refused: 0,
+        gated: 0,
+    }];
+    let mut series = Vec::new();
+    for cfg in &configs {
+        let rep = eval::replay_config(run, cfg, &init).map_err(|e| e.to_string())?;
+        let acc = eval::accuracy(run, &rep.estimates, skip, &params).ok_or("no frames to score")?;
+        let name = cfg.kind().as_str().to_string();
+        rows.push(Row {
+            method: name.clone(),
+            vs_raw: acc.position_rmse / raw.position_rmse,
+            accuracy: acc,
+            refused: rep.refused.len(),
+            gated: rep.gated,
+        });
+        series.push((name, rep.estimates));
+    }
+    let pick = |f: &dyn Fn(&Row) -> f64| {
+        let (a, b) = (&rows[1], &rows[2]);
+        if f(a) <= f(b) {
+            a.method.clone()
+        } else {
+            b.method.clone()
+        }
+    };
+    let better_position = pick(&|r| r.accuracy.position_rmse);
+    let better_heading = pick(&|r| r.accuracy.heading_rmse.unwrap_or(f64::INFINITY));
+    Ok((
+        Comparison {
+            file: file.into(),
+            frames: run.frames.len(),
+            skip,
+            rows,
+            better_position,
+            better_heading,
+        },
+        series,
+    ))
+}
+
+/// Formats the comparison as a table.
+pub fn table(c: &Comparison) -> String {
+    let mut s = String::new();
+    let _ = writeln!(
+        s,
+        "{}: {} frames, scored after {:.1} s",
+        c.file, c.frames, c.skip
+    );
+    let _ = writeln!(
+        s,
+        "{:<8} {:>14} {:>10} {:>9} {:>13} {:>8} {:>6}",
+        "method", "position RMSE", "/ width", "vs raw", "heading RMSE", "refused", "gated"
+    );
+    for r in &c.rows {
+        let h = r
+            .accuracy
+            .heading_rmse
+            .map_or("—".to_string(), |h| format!("{:.3}°", h.to_degrees()));
+        let _ = writeln!(
+            s,
+            "{:<8} {:>11.2} µm {:>10.4} {:>8.1}% {:>13} {:>8} {:>6}",
+            r.method,
+            r.accuracy.position_rmse * 1e6,
+            r.accuracy.position_rmse_widths,
+            r.vs_raw * 100.0,
+            h,
+            r.refused,
+            r.gated
+        );
+    }
+    let (e, d) = (&c.rows[1], &c.rows[2]);
+    let ratio = |a: f64, b: f64| if a <= b { b / a } else { a / b };
+    let _ = writeln!(
+        s,
+        "better position: {} ({:.2}x lower RMSE); better heading: {} ({:.2}x lower RMSE)",
+        c.better_position,
+        ratio(e.accuracy.position_rmse, d.accuracy.position_rmse),
+        c.better_heading,
+        ratio(
+            e.accuracy.heading_rmse.unwrap_or(0.0),
+            d.accuracy.heading_rmse.unwrap_or(0.0)
+        )
+    );
+    s
+}
+
+/// One CSV per estimator: `t,x,vx,y,vy,phi,omega` (SI; φ unwrapped).
+pub fn estimates_csv(est: &[Estimate]) -> String {
+    let mut s = String::from("t,x,vx,y,vy,phi,omega\n");
+    for e in est {
+        let q = e.state;
+        let _ = writeln!(
+            s,
+            "{:.6},{:.12e},{:.12e},{:.12e},{:.12e},{:.12e},{:.12e}",
+            e.t, q[0], q[1], q[2], q[3], q[4], q[5]
+        );
+    }
+    s
+}
+
+/// Entry point of `microswim estimate`.
+pub fn run(args: &EstimateArgs) -> Result<(), String> {
+    let text =
+        std::fs::read_to_string(&args.file).map_err(|e| format!("{}: {e}", args.file.display()))?;
+    let run = UltrasoundRun::parse(&text).map_err(|e| format!("{}: {e}", args.file.display()))?;
+    for w in run.header.params().consistency_warnings() {
+        eprintln!("warning: {w}");
+    }
+    let (cmp, series) = compare(&run, &args.file.display().to_string(), args.skip)?;
+    if let Some(dir) = &args.out {
+        std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
+        for (name, est) in &series {
+            let path = dir.join(format!("{name}.csv"));
+            super::write_atomic(&path, &estimates_csv(est))?;
+        }
+    }
+    if args.json {
+        println!(
+            "{}",
+            serde_json::to_string_pretty(&cmp).map_err(|e| e.to_string())?
+        );
+    } else {
+        print!("{}", table(&cmp));
+    }
+    Ok(())
+}
