@@ -82,7 +82,9 @@ pub struct FilterConfig {
     pub gate: GateConfig,
     /// Largest accepted gap between frames, s (default 10).
     pub max_gap: f64,
-    /// Largest substep of the nonlinear prediction, s (default 1/600).
+    /// Largest substep of the nonlinear prediction, s (default 1/60: two exponential Rosenbrock steps per
+    /// 30 FPS frame; the SDC estimator's heading is sensitive to it, 2.0° → 0.34° RMSE on
+    /// circle_default going from one to two).
     pub max_substep: f64,
 }
 
@@ -92,7 +94,7 @@ impl Default for FilterConfig {
             noise: NoiseConfig::default(),
             gate: GateConfig::default(),
             max_gap: 10.0,
-            max_substep: 1.0 / 600.0,
+            max_substep: 1.0 / 60.0,
         }
     }
 }
@@ -147,11 +149,23 @@ impl FilterConfig {
 }
 
 /// EKF configuration.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct EkfConfig {
-    /// Shared filter settings.
+    /// Shared filter settings (default `max_substep` 1/30 s: one Rosenbrock step per frame,
+    /// which is as accurate as four on the golden runs).
     pub filter: FilterConfig,
+}
+
+impl Default for EkfConfig {
+    fn default() -> Self {
+        EkfConfig {
+            filter: FilterConfig {
+                max_substep: 1.0 / 30.0,
+                ..FilterConfig::default()
+            },
+        }
+    }
 }
 
 /// How the SDC estimator obtains P each frame (model.md §3.4).

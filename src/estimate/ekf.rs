@@ -1,13 +1,13 @@
 //! The EKF baseline (model.md §4): covariance propagated with the analytic Jacobian
-//! ∂f/∂q, discretised per frame (Φ = e^{JΔt}, Q_d of [`super::process`]).
+//! ∂f/∂q: Φ = e^{JΔt} from the same exponential Rosenbrock step that predicts the mean
+//! ([`super::filter::Filter::predict`]).
 
 use super::filter::{Belief, Filter};
-use super::process::discretize;
 use super::{
     AppliedInput, EkfConfig, Estimate, EstimateError, Estimator, EstimatorKind, GainMethod,
     InitialState, Measurement,
 };
-use crate::model::{SwimmerParams, jacobian};
+use crate::model::SwimmerParams;
 
 /// Continuous–discrete extended Kalman filter on the swimmer model.
 #[derive(Debug, Clone)]
@@ -45,19 +45,10 @@ impl Estimator for Ekf {
             (*self.filter.belief(), GainMethod::Initial)
         } else {
             let post = self.filter.belief();
-            let a = jacobian(self.filter.plant(), &post.q, input.u);
-            if a.iter().any(|v| !v.is_finite()) {
-                return Err(EstimateError::Numerical("non-finite Jacobian"));
-            }
-            let d = discretize(&a, &self.filter.process_noise(input.u), input.dt);
-            let q = self.filter.predict_mean(input.u, input.dt);
-            (
-                Belief {
-                    q,
-                    p: d.phi * post.p * d.phi.transpose() + d.qd,
-                },
-                GainMethod::EkfJacobian,
-            )
+            let noise = self.filter.process_noise(input.u);
+            let pred = self.filter.predict(input.u, input.dt, Some(&noise));
+            let p = pred.phi * post.p * pred.phi.transpose() + pred.qd;
+            (Belief { q: pred.q, p }, GainMethod::EkfJacobian)
         };
         let upd = self.filter.update(prior, z, input.dt);
         self.filter.commit(t, input.dt, input.u, upd, gain, None)

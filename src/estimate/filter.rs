@@ -7,7 +7,9 @@ use super::{
     AppliedInput, CareStats, Channel, ChannelOutcome, Estimate, EstimateError, FilterConfig,
     GainMethod, InitialState, Measurement,
 };
-use crate::model::{GeneralizedForce, Plant, State, StateCov, SwimmerParams, integrate::propagate};
+use crate::model::{
+    GeneralizedForce, Plant, State, StateCov, SwimmerParams, integrate::rosenbrock_step, jacobian,
+};
 use crate::units;
 
 /// Prior or posterior mean and covariance (internal units).
@@ -29,6 +31,17 @@ pub struct Update {
     channels: [ChannelOutcome; 4],
     innovation: [f64; 4],
     streak: [u32; 4],
+}
+
+/// Output of [`Filter::predict`] (internal units).
+#[derive(Debug, Clone, Copy)]
+pub struct Prediction {
+    /// Predicted mean.
+    pub q: State,
+    /// Jacobian transition matrix over the interval.
+    pub phi: StateCov,
+    /// Discrete process noise (zero when not requested).
+    pub qd: StateCov,
 }
 
 /// A validated step request.
@@ -158,9 +171,44 @@ impl Filter {
         })
     }
 
-    /// Nonlinear state prediction with f(q̂, u) over `dt`.
-    pub fn predict_mean(&self, u: GeneralizedForce, dt: f64) -> State {
-        propagate(&self.plant, &self.belief.q, u, dt, self.cfg.max_substep)
+    /// Nonlinear state prediction with f(q̂, u) over `dt` by exponential Rosenbrock–Euler
+    /// substeps (at most `max_substep` long), which also yield the Jacobian transition
+    /// Φ = Π e^{J_k h} and, when `noise` is given, Q_d by the composite trapezoid
+    /// `Q_d ← Φ_k Q_d Φ_kᵀ + (Q + Φ_k Q Φ_kᵀ) h/2` with the stiff yaw-rate noise in closed form.
+    pub fn predict(
+        &self,
+        u: GeneralizedForce,
+        dt: f64,
+        noise: Option<&ProcessNoise>,
+    ) -> Prediction {
+        let n = (dt / self.cfg.max_substep - 1e-9).ceil().max(1.0) as usize;
+        let h = dt / n as f64;
+        let mut q = self.belief.q;
+        let mut phi = StateCov::identity();
+        let mut qd = StateCov::zeros();
+        let qc = noise.map(|nz| {
+            let mut m = StateCov::from_diagonal(&State::from(nz.diag));
+            m[(5, 5)] = 0.0;
+            m
+        });
+        let mut yaw_rate = 0.0;
+        for k in 0..n {
+            let jac = jacobian(&self.plant, &q, u);
+            if k == 0 {
+                yaw_rate = -jac[(5, 5)];
+            }
+            let (next, phi_k) = rosenbrock_step(&self.plant, &q, u, &jac, h);
+            q = next;
+            phi = phi_k * phi;
+            if let Some(qc) = &qc {
+                qd = phi_k * qd * phi_k.transpose()
+                    + (qc + phi_k * qc * phi_k.transpose()) * (0.5 * h);
+            }
+        }
+        if let Some(nz) = noise {
+            super::process::add_yaw_noise(&mut qd, yaw_rate, nz.diag[5], dt);
+        }
+        Prediction { q, phi, qd }
     }
 
     /// Process noise for the input `u`: actuation uncertainty as white acceleration noise

@@ -41,12 +41,17 @@ pub fn discretize(a: &StateCov, noise: &ProcessNoise, dt: f64) -> Discretized {
         (q + 4.0 * half * q * half.transpose() + phi * q * phi.transpose()) * (dt / 6.0);
     let mut qd = qd_simpson;
     // Closed-form yaw block for the φ̇ noise, with a = −A[5,5] (> 0 for a damped yaw).
-    let (pp, pw, ww) = yaw_noise(-a[(5, 5)], q_w, dt);
+    add_yaw_noise(&mut qd, -a[(5, 5)], q_w, dt);
+    Discretized { phi, qd }
+}
+
+/// Adds the closed-form contribution of yaw-rate noise `q_w` with damping rate `a` (1/s).
+pub fn add_yaw_noise(qd: &mut StateCov, a: f64, q_w: f64, dt: f64) {
+    let (pp, pw, ww) = yaw_noise(a, q_w, dt);
     qd[(4, 4)] += pp;
     qd[(4, 5)] += pw;
     qd[(5, 4)] += pw;
     qd[(5, 5)] += ww;
-    Discretized { phi, qd }
 }
 
 /// ∫₀^Δt g(s) g(s)ᵀ q ds with g(s) = [(1−e^{−as})/a, e^{−as}] (heading, yaw rate).

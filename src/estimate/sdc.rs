@@ -78,7 +78,7 @@ impl Estimator for SdcEstimator {
             if a.iter().any(|v| !v.is_finite()) {
                 return Err(EstimateError::Numerical("non-finite SDC matrix"));
             }
-            let q = self.filter.predict_mean(input.u, input.dt);
+            let q = self.filter.predict(input.u, input.dt, None).q;
             match self.cfg.mode {
                 SdcMode::Propagate => (
                     Belief {
