@@ -42,7 +42,7 @@ impl Estimator for Ekf {
     ) -> Result<Estimate, EstimateError> {
         let input = self.filter.check(t, u, z)?;
         let (prior, gain) = if input.dt == 0.0 {
-            (*self.filter.belief(), GainMethod::Initial)
+            (*self.filter.belief(), GainMethod::UpdateOnly)
         } else {
             let post = self.filter.belief();
             let noise = self.filter.process_noise(input.u);

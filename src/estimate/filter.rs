@@ -12,6 +12,9 @@ use crate::model::{
 };
 use crate::units;
 
+/// Cap on the substeps of one prediction (reached only while friction stops the swimmer).
+const MAX_SUBSTEPS: usize = 64;
+
 /// Prior or posterior mean and covariance (internal units).
 #[derive(Debug, Clone, Copy)]
 pub struct Belief {
@@ -61,6 +64,8 @@ pub struct Filter {
     belief: Belief,
     t: Option<f64>,
     last_dt: f64,
+    /// Channels fused (or gated) at the last accepted time.
+    last_channels: [bool; 4],
     streak: [u32; 4],
     last: Estimate,
 }
@@ -98,7 +103,7 @@ impl Filter {
             nis_dof: 0,
             channels: [ChannelOutcome::Absent; 4],
             normalized_innovation: [0.0; 4],
-            gain: GainMethod::Initial,
+            gain: GainMethod::UpdateOnly,
             care: None,
             heading_observable: false,
         };
@@ -108,6 +113,7 @@ impl Filter {
             belief,
             t: None,
             last_dt: 1.0 / 30.0,
+            last_channels: [false; 4],
             streak: [0; 4],
             last,
         })
@@ -156,6 +162,7 @@ impl Filter {
         }
         let dt = match self.t {
             None => 0.0,
+            Some(last) if t == last && !self.overlaps_last(z) => 0.0,
             Some(last) if t <= last => return Err(EstimateError::TimeNotIncreasing { t, last }),
             Some(last) => t - last,
         };
@@ -171,6 +178,12 @@ impl Filter {
         })
     }
 
+    /// True if `z` carries a channel already used at the last accepted time.
+    fn overlaps_last(&self, z: &Measurement) -> bool {
+        let present = [z.x.is_some(), z.y.is_some(), z.vx.is_some(), z.vy.is_some()];
+        !present.iter().any(|p| *p) || present.iter().zip(self.last_channels).any(|(a, b)| *a && b)
+    }
+
     /// Nonlinear state prediction with f(q̂, u) over `dt` by exponential Rosenbrock–Euler
     /// substeps (at most `max_substep` long), which also yield the Jacobian transition
     /// Φ = Π e^{J_k h} and, when `noise` is given, Q_d by the composite trapezoid
@@ -181,7 +194,26 @@ impl Filter {
         dt: f64,
         noise: Option<&ProcessNoise>,
     ) -> Prediction {
-        let n = (dt / self.cfg.max_substep - 1e-9).ceil().max(1.0) as usize;
+        let mut n = (dt / self.cfg.max_substep - 1e-9).ceil().max(1.0) as usize;
+        loop {
+            let (pred, friction_reversal) = self.predict_with(u, dt, noise, n);
+            // A linearised step cannot see Coulomb friction stop the swimmer: it carries the
+            // constant friction force past v = 0 and the velocity chatters in sign from frame
+            // to frame. When that happens, redo the interval with finer substeps.
+            if !friction_reversal || n >= MAX_SUBSTEPS {
+                return pred;
+            }
+            n = (n * 4).min(MAX_SUBSTEPS);
+        }
+    }
+
+    fn predict_with(
+        &self,
+        u: GeneralizedForce,
+        dt: f64,
+        noise: Option<&ProcessNoise>,
+        n: usize,
+    ) -> (Prediction, bool) {
         let h = dt / n as f64;
         let mut q = self.belief.q;
         let mut phi = StateCov::identity();
@@ -192,12 +224,14 @@ impl Filter {
             m
         });
         let mut yaw_rate = 0.0;
+        let mut reversal = false;
         for k in 0..n {
             let jac = jacobian(&self.plant, &q, u);
             if k == 0 {
                 yaw_rate = -jac[(5, 5)];
             }
             let (next, phi_k) = rosenbrock_step(&self.plant, &q, u, &jac, h);
+            reversal |= self.friction_reversal(&q, &next);
             q = next;
             phi = phi_k * phi;
             if let Some(qc) = &qc {
@@ -208,7 +242,20 @@ impl Filter {
         if let Some(nz) = noise {
             super::process::add_yaw_noise(&mut qd, yaw_rate, nz.diag[5], dt);
         }
-        Prediction { q, phi, qd }
+        (Prediction { q, phi, qd }, reversal)
+    }
+
+    /// True when a body velocity with friction crossed zero from outside the smoothing band.
+    fn friction_reversal(&self, a: &State, b: &State) -> bool {
+        let p = &self.plant;
+        let (a1, a2) = crate::model::body_velocity(a);
+        let (b1, b2) = crate::model::body_velocity(b);
+        let crossed = |ffr: f64, eps: f64, va: f64, vb: f64| {
+            ffr > 0.0 && va.abs() > 1.5 * eps && va * vb < 0.0
+        };
+        crossed(p.ffr[0], p.v_eps, a1, b1)
+            || crossed(p.ffr[1], p.v_eps, a2, b2)
+            || crossed(p.ffr[2], p.w_eps, a[5], b[5])
     }
 
     /// Process noise for the input `u`: actuation uncertainty as white acceleration noise
@@ -316,6 +363,14 @@ impl Filter {
         }
         if !upd.nis.is_finite() {
             return Err(EstimateError::Numerical("non-finite innovation"));
+        }
+        let present = upd.channels.map(|c| c != ChannelOutcome::Absent);
+        if self.t == Some(t) {
+            for (l, p) in self.last_channels.iter_mut().zip(present) {
+                *l |= p;
+            }
+        } else {
+            self.last_channels = present;
         }
         self.belief = upd.belief;
         self.t = Some(t);

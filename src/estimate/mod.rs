@@ -103,8 +103,9 @@ pub enum ChannelOutcome {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum GainMethod {
-    /// First frame: no prediction, update from the prior.
-    Initial,
+    /// No prediction: the first frame, or a second transducer's reading at the same
+    /// timestamp as the previous frame (asynchronous axes, fused in time order).
+    UpdateOnly,
     /// P propagated through Φ = e^{AΔt} with the EKF Jacobian.
     EkfJacobian,
     /// P propagated with the SDC combination A(ρ, q) (the SDC-KF form, model.md §3.4.2).
@@ -179,7 +180,8 @@ pub enum EstimateError {
     /// An input value was NaN or infinite.
     #[error("{0} must be finite")]
     NonFinite(&'static str),
-    /// The timestamp does not increase.
+    /// The timestamp does not increase (a repeated time is allowed only for a channel not yet
+    /// fused at that time).
     #[error("time {t} s is not after the previous frame at {last} s")]
     TimeNotIncreasing {
         /// The offending time.
@@ -309,3 +311,6 @@ impl Estimator for AnyEstimator {
         }
     }
 }
+
+#[cfg(test)]
+mod tests;

@@ -124,7 +124,8 @@ mod tests {
         );
         let d = discretize(&a, &NOISE, dt);
         assert!(d.phi.iter().chain(d.qd.iter()).all(|v| v.is_finite()));
-        let rate = p.nv3 / p.i0;
+        let rate = -a[(5, 5)]; // Nv3/I0 plus the yaw friction stiffness
+        assert!(rate > 8e5);
         // Stationary yaw-rate variance q/(2a) and Φ66 = e^{−aΔt} = 0.
         assert!((d.qd[(5, 5)] - 2.0 / (2.0 * rate)).abs() < 1e-12);
         assert!(d.phi[(5, 5)].abs() < 1e-300);

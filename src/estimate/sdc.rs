@@ -72,7 +72,7 @@ impl Estimator for SdcEstimator {
     ) -> Result<Estimate, EstimateError> {
         let input = self.filter.check(t, u, z)?;
         let (prior, gain) = if input.dt == 0.0 {
-            (*self.filter.belief(), GainMethod::Initial)
+            (*self.filter.belief(), GainMethod::UpdateOnly)
         } else {
             let a = self.gain_matrix(&self.filter.belief().q, input.u);
             if a.iter().any(|v| !v.is_finite()) {

@@ -1,0 +1,256 @@
+//! Behavioural tests of both estimators on simulated data.
+
+use super::*;
+use crate::model::{Preset, SwimmerParams};
+use crate::sim::OpenLoop;
+
+fn configs() -> [EstimatorConfig; 2] {
+    [
+        EstimatorConfig::Ekf(EkfConfig::default()),
+        EstimatorConfig::Sdc(SdcConfig::default()),
+    ]
+}
+
+fn circle(seed: u64) -> crate::data::UltrasoundRun {
+    let mut sim = OpenLoop::circle(SwimmerParams::preset(Preset::Default), seed);
+    sim.duration = 6.0;
+    sim.run().0
+}
+
+fn build(cfg: &EstimatorConfig, run: &crate::data::UltrasoundRun) -> AnyEstimator {
+    let init = crate::eval::initial_from_run(run, 0.1);
+    cfg.build(&run.header.params(), &init).unwrap()
+}
+
+fn input(f: &crate::data::UltrasoundFrame) -> AppliedInput {
+    AppliedInput {
+        force: f.force,
+        torque: f.torque,
+    }
+}
+
+#[test]
+fn bad_input_is_refused_and_changes_nothing() {
+    let run = circle(1);
+    for cfg in configs() {
+        let mut est = build(&cfg, &run);
+        for f in &run.frames[..30] {
+            est.step(
+                f.t,
+                input(f),
+                &Measurement::position(f.x.unwrap(), f.y.unwrap()),
+            )
+            .unwrap();
+        }
+        let before = est.latest();
+        let t = before.t;
+        let u = input(&run.frames[30]);
+        let cases: [(f64, Measurement, AppliedInput); 6] = [
+            (t, Measurement::position(1e-3, 1e-3), u),
+            (t - 0.1, Measurement::position(1e-3, 1e-3), u),
+            (f64::NAN, Measurement::position(1e-3, 1e-3), u),
+            (t + 0.03, Measurement::position(f64::NAN, 1e-3), u),
+            (
+                t + 0.03,
+                Measurement::position(1e-3, 1e-3),
+                AppliedInput {
+                    force: f64::INFINITY,
+                    torque: 0.0,
+                },
+            ),
+            (t + 100.0, Measurement::position(1e-3, 1e-3), u),
+        ];
+        for (t2, z, u2) in cases {
+            assert!(
+                est.step(t2, u2, &z).is_err(),
+                "{:?} accepted t = {t2}",
+                cfg.kind()
+            );
+            assert_eq!(
+                est.latest(),
+                before,
+                "{:?}: state changed after a refused step",
+                cfg.kind()
+            );
+        }
+        // And it keeps working afterwards.
+        let f = &run.frames[30];
+        assert!(
+            est.step(f.t, u, &Measurement::position(f.x.unwrap(), f.y.unwrap()))
+                .is_ok()
+        );
+    }
+}
+
+#[test]
+fn asynchronous_axes_at_one_timestamp_are_fused_in_order() {
+    let run = circle(2);
+    for cfg in configs() {
+        let mut split = build(&cfg, &run);
+        let mut joint = build(&cfg, &run);
+        let mut u = input(&run.frames[0]);
+        for f in &run.frames[..90] {
+            let (x, y) = (f.x.unwrap(), f.y.unwrap());
+            let a = joint.step(f.t, u, &Measurement::position(x, y)).unwrap();
+            split
+                .step(
+                    f.t,
+                    u,
+                    &Measurement {
+                        x: Some(x),
+                        ..Default::default()
+                    },
+                )
+                .unwrap();
+            let b = split
+                .step(
+                    f.t,
+                    u,
+                    &Measurement {
+                        y: Some(y),
+                        ..Default::default()
+                    },
+                )
+                .unwrap();
+            assert_eq!(b.gain, GainMethod::UpdateOnly);
+            // Sequential scalar updates: splitting the frame gives the same posterior.
+            assert!((a.state - b.state).abs().max() < 1e-12, "{:?}", cfg.kind());
+            // The same axis twice at one time is a repeated timestamp.
+            assert!(matches!(
+                split.step(
+                    f.t,
+                    u,
+                    &Measurement {
+                        y: Some(y),
+                        ..Default::default()
+                    }
+                ),
+                Err(EstimateError::TimeNotIncreasing { .. })
+            ));
+            u = input(f);
+        }
+    }
+}
+
+#[test]
+fn gate_rejects_a_ten_sigma_outlier_and_reacquires_after_a_streak() {
+    let run = circle(3);
+    for cfg in configs() {
+        let mut est = build(&cfg, &run);
+        let mut u = input(&run.frames[0]);
+        for (k, f) in run.frames.iter().enumerate().take(150) {
+            let mut x = f.x.unwrap();
+            if k == 60 {
+                x += 10.0 * 5e-5;
+            }
+            // From frame 100 on the x tracker jumps by 2 mm for good: re-acquire.
+            if k >= 100 {
+                x += 2e-3;
+            }
+            let e = est
+                .step(f.t, u, &Measurement::position(x, f.y.unwrap()))
+                .unwrap();
+            if k == 60 {
+                assert_eq!(e.channels[0], ChannelOutcome::Gated, "{:?}", cfg.kind());
+                assert_eq!(e.channels[1], ChannelOutcome::Accepted);
+            }
+            if k == 110 {
+                assert_eq!(
+                    e.channels[0],
+                    ChannelOutcome::Reacquired,
+                    "{:?}",
+                    cfg.kind()
+                );
+            }
+            if k > 120 {
+                assert_eq!(
+                    e.channels[0],
+                    ChannelOutcome::Accepted,
+                    "{:?} at {k}",
+                    cfg.kind()
+                );
+                assert!((e.state[0] - f.truth.unwrap().x - 2e-3).abs() < 2e-4);
+            }
+            u = input(f);
+        }
+    }
+}
+
+#[test]
+fn heading_is_recovered_from_a_wrong_prior_by_the_ekf() {
+    let run = circle(4);
+    let init = InitialState {
+        phi: run.frames[0].truth.unwrap().phi + 0.8,
+        sigma_phi: 1.0,
+        ..crate::eval::initial_from_run(&run, 1.0)
+    };
+    let mut est = EstimatorConfig::Ekf(EkfConfig::default())
+        .build(&run.header.params(), &init)
+        .unwrap();
+    let rep = crate::eval::replay(&run, &mut est);
+    let last = rep.estimates.last().unwrap();
+    let truth = run.frames.last().unwrap().truth.unwrap();
+    assert!(
+        wrap_angle(last.state[4] - truth.phi).abs() < 0.05,
+        "heading error {}",
+        last.state[4] - truth.phi
+    );
+    assert!(last.heading_observable);
+}
+
+#[test]
+fn heading_is_flagged_unobservable_and_stops_being_learned_while_coasting() {
+    let mut sim = OpenLoop::circle(SwimmerParams::preset(Preset::Default), 5);
+    sim.duration = 8.0;
+    sim.inputs = crate::sim::InputSchedule {
+        segments: vec![
+            crate::sim::InputSegment {
+                t: 0.0,
+                force: 3.433e-9,
+                torque: 9.44e-13,
+            },
+            crate::sim::InputSegment {
+                t: 4.0,
+                force: 0.0,
+                torque: 0.0,
+            },
+        ],
+    };
+    let run = sim.run().0;
+    for cfg in configs() {
+        let rep = crate::eval::replay(&run, &mut build(&cfg, &run));
+        let at = |t: f64| {
+            rep.estimates
+                .iter()
+                .find(|e| (e.t - t).abs() < 1e-6)
+                .unwrap()
+        };
+        assert!(at(3.9).heading_observable, "{:?}", cfg.kind());
+        assert!(!at(6.0).heading_observable, "{:?}", cfg.kind());
+        // Powered: σφ falls fast. Stopped and unpowered: only the residual correlation with
+        // the measured positions remains, so σφ stays nearly flat.
+        let (s1, s39, s5, s79) = (
+            at(1.0).std()[4],
+            at(3.9).std()[4],
+            at(5.0).std()[4],
+            at(7.9).std()[4],
+        );
+        assert!(
+            s39 < 0.8 * s1,
+            "{:?}: σφ {s1} → {s39} while observable",
+            cfg.kind()
+        );
+        assert!(
+            s79 > 0.85 * s5,
+            "{:?}: σφ {s5} → {s79} while unobservable",
+            cfg.kind()
+        );
+        let speed = |e: &Estimate| e.state[1].hypot(e.state[3]);
+        assert!(
+            speed(at(7.9)) < 1e-6,
+            "{:?}: estimated speed {} after stopping",
+            cfg.kind(),
+            speed(at(7.9))
+        );
+    }
+}
