@@ -1,0 +1,136 @@
+//! Cheap structural predicates on square matrices, shared by the Riccati solver and the
+//! estimators (covariance sanity checks). Generic over the dimension so that a reduced
+//! 5-state model (model.md §3.3, "model reduction") can use them too.
+
+use nalgebra::{Cholesky, SMatrix, Schur};
+
+use crate::model::StateCov;
+
+/// `(P + Pᵀ) / 2`: the nearest symmetric matrix in the Frobenius norm.
+pub fn symmetrize<const N: usize>(p: &SMatrix<f64, N, N>) -> SMatrix<f64, N, N> {
+    (p + p.transpose()) * 0.5
+}
+
+/// True when `‖P − Pᵀ‖_F ≤ tol · ‖P‖_F` (relative symmetry) and every entry is finite.
+///
+/// The zero matrix is symmetric for any `tol ≥ 0`.
+pub fn is_symmetric<const N: usize>(p: &SMatrix<f64, N, N>, tol: f64) -> bool {
+    if !all_finite(p) {
+        return false;
+    }
+    (p - p.transpose()).norm() <= tol * p.norm()
+}
+
+/// True when `P` is symmetric positive definite, decided by a Cholesky factorisation.
+///
+/// Only the lower triangle is read by the factorisation, so the caller should have checked
+/// (or enforced) symmetry; non-finite entries give `false`.
+pub fn is_positive_definite<const N: usize>(p: &SMatrix<f64, N, N>) -> bool {
+    all_finite(p) && Cholesky::new(*p).is_some()
+}
+
+/// True when `P + δ I` is positive definite with `δ = rtol · max(‖P‖_F, f64::MIN_POSITIVE)`:
+/// positive semi-definite up to a relative rounding allowance `rtol` (e.g. 1e-9).
+pub fn is_positive_semidefinite<const N: usize>(p: &SMatrix<f64, N, N>, rtol: f64) -> bool {
+    let delta = rtol * p.norm().max(f64::MIN_POSITIVE);
+    let shifted = p + SMatrix::<f64, N, N>::identity() * delta;
+    is_positive_definite(&shifted)
+}
+
+/// True when every entry is finite (no NaN, no ±∞).
+pub fn all_finite<const R: usize, const C: usize>(m: &SMatrix<f64, R, C>) -> bool {
+    m.iter().all(|v| v.is_finite())
+}
+
+/// Iteration cap of the real Schur QR iteration (typically 2–4 sweeps per eigenvalue).
+const SCHUR_MAX_ITER: usize = 2000;
+
+/// Spectral abscissa `max_i Re λ_i(M)` of a 6×6 matrix, from the real Schur form after a
+/// Parlett–Reinsch balancing (which keeps the eigenvalues and improves their accuracy for
+/// badly scaled matrices such as the stiff yaw block, 8.55e5 s⁻¹, of the thesis preset).
+///
+/// `None` when `M` has non-finite entries or the QR iteration fails to converge.
+pub fn spectral_abscissa(m: &StateCov) -> Option<f64> {
+    if !all_finite(m) {
+        return None;
+    }
+    let mut b = *m;
+    nalgebra::linalg::balancing::balance_parlett_reinsch(&mut b);
+    let schur = Schur::try_new(b, f64::EPSILON, SCHUR_MAX_ITER)?;
+    let s = schur
+        .complex_eigenvalues()
+        .iter()
+        .map(|z| z.re)
+        .fold(f64::NEG_INFINITY, f64::max);
+    s.is_finite().then_some(s)
+}
+
+/// True when every eigenvalue of `M` has a strictly negative real part (as computed; see
+/// [`spectral_abscissa`]). Conservative: a failed eigenvalue computation gives `false`.
+///
+/// Cost: one 6×6 real Schur decomposition, a few µs. A margin-aware test is
+/// `spectral_abscissa(m).is_some_and(|s| s < -margin)`.
+pub fn is_hurwitz(m: &StateCov) -> bool {
+    spectral_abscissa(m).is_some_and(|s| s < 0.0)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::Matrix3;
+
+    #[test]
+    fn symmetrize_gives_symmetric_and_keeps_symmetric_part() {
+        let p = Matrix3::new(1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0, 10.0);
+        let s = symmetrize(&p);
+        assert_eq!(s, s.transpose());
+        assert_eq!(s[(0, 1)], 3.0);
+        assert!(is_symmetric(&s, 0.0));
+        assert!(!is_symmetric(&p, 1e-3));
+        assert!(is_symmetric(&Matrix3::zeros(), 0.0));
+    }
+
+    #[test]
+    fn symmetry_rejects_non_finite() {
+        let mut p = Matrix3::identity();
+        p[(1, 1)] = f64::NAN;
+        assert!(!is_symmetric(&p, 1.0));
+        assert!(!is_positive_definite(&p));
+    }
+
+    #[test]
+    fn definiteness() {
+        let spd = Matrix3::new(4.0, 1.0, 0.0, 1.0, 3.0, 0.5, 0.0, 0.5, 2.0);
+        assert!(is_positive_definite(&spd));
+        let psd = Matrix3::from_diagonal(&nalgebra::Vector3::new(1.0, 0.0, 2.0));
+        assert!(!is_positive_definite(&psd));
+        assert!(is_positive_semidefinite(&psd, 1e-12));
+        let indefinite = Matrix3::from_diagonal(&nalgebra::Vector3::new(1.0, -1e-3, 2.0));
+        assert!(!is_positive_semidefinite(&indefinite, 1e-9));
+        assert!(is_positive_semidefinite(&Matrix3::zeros(), 1e-9));
+    }
+
+    #[test]
+    fn hurwitz_test_on_known_spectra() {
+        // Stiff but stable: eigenvalues -8.55e5, -1, a complex pair -0.01 ± 2i, -3, -7.
+        let mut m = StateCov::from_diagonal(&nalgebra::SVector::<f64, 6>::from_row_slice(&[
+            -8.55e5, -1.0, -0.01, -0.01, -3.0, -7.0,
+        ]));
+        m[(2, 3)] = 2.0;
+        m[(3, 2)] = -2.0;
+        m[(0, 5)] = 1e3;
+        let s = spectral_abscissa(&m).unwrap();
+        assert!((s + 0.01).abs() < 1e-9, "{s}");
+        assert!(is_hurwitz(&m));
+        // Move the complex pair onto the imaginary axis, then just across it.
+        m[(2, 2)] = 0.0;
+        m[(3, 3)] = 0.0;
+        assert!(!is_hurwitz(&m));
+        m[(2, 2)] = 1e-6;
+        m[(3, 3)] = 1e-6;
+        assert!(!is_hurwitz(&m));
+        m[(0, 0)] = f64::NAN;
+        assert_eq!(spectral_abscissa(&m), None);
+        assert!(!is_hurwitz(&m));
+    }
+}
