@@ -3,14 +3,21 @@
 //!
 //! - [`reference`](mod@reference): analytic paths (figure-8, circle, hold) and the reference signals of
 //!   model.md §6.2 (`φ_r`, `v_3r`, `v̇_3r`, `v_1r`, `v_2r`, `F_1r`, feed-forward).
+//! - [`tracking`](mod@tracking): the controller of model.md §6.5 (Dixon's unified transformation,
+//!   `z_d` oscillator, one backstepping step through `η`), with its gains.
 //!
 //! Symbols renamed from the thesis (model.md §1.4, §6.7): the filtered-error gain μ of
 //! thesis eq. 6.1.2 is `lambda_r`; the auxiliary error ω of eq. 6.1.5 is `w_aux`.
 //! Everything is in internal units (mm, mg, s; nN, nN·mm) and pure: time is an argument.
 
+mod dual;
+mod law;
 pub mod reference;
+mod step;
+pub mod tracking;
 
 pub use reference::{Circle, Figure8, Hold, PathDerivatives, Reference, ReferenceSignals};
+pub use tracking::{AuxErrors, ControlOutput, TrackingController, TrackingErrors, TrackingGains};
 
 /// Errors of the control layer.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]

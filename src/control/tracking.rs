@@ -1,0 +1,299 @@
+//! The tracking controller of model.md §6.5 (thesis §5.1 and Appendix A, corrected).
+//!
+//! One evaluation per frame, output held (ZOH) until the next. With true-state feedback the
+//! Lyapunov function `V = ½w² + ½‖z̃‖² + ½η²` satisfies `V̇ = −k1 w² − k2‖z̃‖² − k3 η²` as long
+//! as the thrust is not clipped, so all errors end up GUUB in a ball set by ε1
+//! (position error ≲ ε1/λ_r mm).
+
+use nalgebra::Vector2;
+use serde::{Deserialize, Serialize};
+
+use super::law::{Law, delta_d};
+use super::step::{advance, evaluate};
+use super::{ControlError, Reference};
+use crate::model::{GeneralizedForce, Plant, State};
+
+type V2 = Vector2<f64>;
+
+/// Controller gains (model.md §6.6 defaults, tested at 30 Hz with true-state feedback).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct TrackingGains {
+    /// λ_r, 1/s: filtered error `r = p̃̇ + λ_r p̃` (the thesis's μ of eq. 6.1.2).
+    pub lambda_r: f64,
+    /// k1: gain on `w_aux`.
+    pub k1: f64,
+    /// k2: gain on `z`.
+    pub k2: f64,
+    /// k3: gain on the backstepping error η.
+    pub k3: f64,
+    /// γ0: initial excess of `δ_d` over ε1.
+    pub gamma0: f64,
+    /// γ1, 1/s: decay rate of `δ_d`.
+    pub gamma1: f64,
+    /// ε1: ultimate size of `‖z_d‖`; keep ≥ 0.2 at 30 Hz (model.md §6.6: ≤ 0.1 diverged).
+    pub eps1: f64,
+}
+
+impl Default for TrackingGains {
+    /// λ_r = 1, k1 = k2 = 1, k3 = 3, γ0 = 0.5, γ1 = 0.1, ε1 = 0.2 (model.md §6.6).
+    fn default() -> Self {
+        TrackingGains {
+            lambda_r: 1.0,
+            k1: 1.0,
+            k2: 1.0,
+            k3: 3.0,
+            gamma0: 0.5,
+            gamma1: 0.1,
+            eps1: 0.2,
+        }
+    }
+}
+
+impl TrackingGains {
+    /// All gains must be finite and strictly positive.
+    pub fn validate(&self) -> Result<(), ControlError> {
+        for (name, v) in [
+            ("lambda_r", self.lambda_r),
+            ("k1", self.k1),
+            ("k2", self.k2),
+            ("k3", self.k3),
+            ("gamma0", self.gamma0),
+            ("gamma1", self.gamma1),
+            ("eps1", self.eps1),
+        ] {
+            positive(name, v)?;
+        }
+        Ok(())
+    }
+}
+
+/// Tracking errors for logging.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct TrackingErrors {
+    /// ‖p − p_r‖, mm.
+    pub position: f64,
+    /// φ − φ_r wrapped to (−π, π], rad (0 for `Hold`).
+    pub heading: f64,
+}
+
+/// The controller's internal signals at one evaluation (model.md §6.3–6.5).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AuxErrors {
+    /// `w_aux` (the thesis's ω of eq. 6.1.5).
+    pub w_aux: f64,
+    /// `z = [φ̃, r_∥]` (rad, mm/s).
+    pub z: [f64; 2],
+    /// Oscillator state `z_d` at this evaluation (before the advance).
+    pub z_d: [f64; 2],
+    /// η = u_d1 − u1, rad/s.
+    pub eta: f64,
+    /// δ_d(t).
+    pub delta_d: f64,
+    /// Reference heading φ_r, continuously unwrapped over successive calls, rad.
+    pub phi_r: f64,
+    /// Drift `f` of model.md §6.4.
+    pub drift: f64,
+    /// `u̇_d1` from the directional derivative, rad/s².
+    pub u_d1_dot: f64,
+    /// Feed-forward (F_r, τ_r) of the reference (model.md §6.2), nN and nN·mm.
+    pub feedforward: GeneralizedForce,
+}
+
+/// One control evaluation (internal units).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ControlOutput {
+    /// What to apply: thrust F ≥ 0 (nN) and torque (nN·mm).
+    pub force: GeneralizedForce,
+    /// The law's output before the forward-only clip.
+    pub unclipped: GeneralizedForce,
+    /// True when the law asked for negative thrust and got 0 (the GUUB proof then no
+    /// longer applies to this frame).
+    pub thrust_clipped: bool,
+    /// Position and heading errors.
+    pub errors: TrackingErrors,
+    /// Internal signals; `None` for `Hold`.
+    pub aux: Option<AuxErrors>,
+}
+
+/// The tracking controller (model.md §6.5). Stateful only in the oscillator `z_d` and the
+/// unwrapping of `φ_r`; time is an argument.
+#[derive(Debug, Clone)]
+pub struct TrackingController {
+    law: Law,
+    reference: Reference,
+    z_d: V2,
+    phi_r_prev: Option<f64>,
+}
+
+impl TrackingController {
+    /// A controller for `plant` (internal units) tracking `reference`. Validates all three.
+    /// The drift `f` is that of model.md §6.5 as written (see
+    /// [`Self::with_sway_friction_in_drift`] for the alternative).
+    pub fn new(
+        plant: Plant,
+        reference: Reference,
+        gains: TrackingGains,
+    ) -> Result<Self, ControlError> {
+        validate_plant(&plant)?;
+        gains.validate()?;
+        reference.validate(&plant)?;
+        let mut c = TrackingController {
+            law: Law {
+                plant,
+                gains,
+                sway_friction_in_drift: false,
+            },
+            reference,
+            z_d: V2::zeros(),
+            phi_r_prev: None,
+        };
+        c.reset();
+        Ok(c)
+    }
+
+    /// Whether the drift `f` uses `a v2 + Ffr2 σ(v2)/m` (on: makes the error dynamics of
+    /// model.md §6.4 exact for a plant with sway friction) or `a v2` only (off, the default:
+    /// §6.5 as written, sway friction left to the loop as a disturbance). No effect when
+    /// `ffr[1] = 0`. On gives a smoother torque in the nominal figure-8 run but adds a gain
+    /// `2 Ffr2/(m v_eps)` (≈ 1850 s⁻¹ for the default preset) on v2 inside `f`, which made the
+    /// loop fragile to large initial errors and to φ̇ errors in our tests; keep it off unless
+    /// v2 is known very precisely.
+    pub fn with_sway_friction_in_drift(mut self, on: bool) -> Self {
+        self.law.sway_friction_in_drift = on;
+        self
+    }
+
+    /// Restarts the oscillator (`z_d = [δ_d(0), 0]`, model.md §6.5 init) and the unwrapping.
+    pub fn reset(&mut self) {
+        self.z_d = V2::new(delta_d(&self.law.gains, 0.0).0, 0.0);
+        self.phi_r_prev = None;
+    }
+
+    /// Replaces the reference (validated) and resets; time restarts at the caller's t = 0.
+    pub fn set_reference(&mut self, reference: Reference) -> Result<(), ControlError> {
+        reference.validate(&self.law.plant)?;
+        self.reference = reference;
+        self.reset();
+        Ok(())
+    }
+
+    /// The reference being tracked.
+    pub fn reference(&self) -> &Reference {
+        &self.reference
+    }
+
+    /// The gains.
+    pub fn gains(&self) -> &TrackingGains {
+        &self.law.gains
+    }
+
+    /// The plant model.
+    pub fn plant(&self) -> &Plant {
+        &self.law.plant
+    }
+
+    /// The oscillator state `z_d`.
+    pub fn z_d(&self) -> [f64; 2] {
+        [self.z_d.x, self.z_d.y]
+    }
+
+    /// Evaluates the law at trajectory time `t` (s, measured from the start of tracking:
+    /// `δ_d` decays from t = 0) on the state `q_hat`, then advances `z_d` to `t + dt`.
+    /// Errors (and leaves the state untouched) on non-finite inputs, an infeasible reference
+    /// or a non-finite result.
+    pub fn command(
+        &mut self,
+        t: f64,
+        q_hat: &State,
+        dt: f64,
+    ) -> Result<ControlOutput, ControlError> {
+        if !t.is_finite() {
+            return Err(ControlError::NonFinite("t"));
+        }
+        if !(dt.is_finite() && dt >= 0.0) {
+            return Err(ControlError::NonFinite("dt (finite, >= 0)"));
+        }
+        if q_hat.iter().any(|v| !v.is_finite()) {
+            return Err(ControlError::NonFinite("q_hat"));
+        }
+        if let Reference::Hold(h) = self.reference {
+            let e = V2::new(q_hat[0] - h.point[0], q_hat[2] - h.point[1]);
+            return Ok(ControlOutput {
+                force: GeneralizedForce::default(),
+                unclipped: GeneralizedForce::default(),
+                thrust_clipped: false,
+                errors: TrackingErrors {
+                    position: e.norm(),
+                    heading: 0.0,
+                },
+                aux: None,
+            });
+        }
+        let ev = evaluate(
+            &self.law,
+            &self.reference,
+            t,
+            q_hat,
+            self.z_d,
+            self.phi_r_prev,
+        )?;
+        let (st, sig, z_d) = (&ev.stage, &ev.sig, ev.z_d);
+        let z_next = advance(&self.law.gains, st, z_d, t, dt);
+        if !z_next.norm().is_finite() {
+            return Err(ControlError::NonFiniteOutput("z_d"));
+        }
+        let f_cmd = st.force.max(0.0);
+        self.z_d = z_next;
+        self.phi_r_prev = Some(sig.phi);
+        let c = &st.core;
+        let eta = c.u_d[0] - (c.tr.v3 - sig.v3);
+        Ok(ControlOutput {
+            force: GeneralizedForce::new(f_cmd, ev.torque),
+            unclipped: GeneralizedForce::new(st.force, ev.torque),
+            thrust_clipped: st.force < 0.0,
+            errors: TrackingErrors {
+                position: c.tr.p_err[0].hypot(c.tr.p_err[1]),
+                heading: c.tr.z[0],
+            },
+            aux: Some(AuxErrors {
+                w_aux: c.tr.w,
+                z: c.tr.z,
+                z_d: [z_d.x, z_d.y],
+                eta,
+                delta_d: c.delta,
+                phi_r: sig.phi,
+                drift: c.f,
+                u_d1_dot: ev.u_d1_dot,
+                feedforward: sig.feedforward(&self.law.plant),
+            }),
+        })
+    }
+}
+
+fn positive(name: &'static str, v: f64) -> Result<(), ControlError> {
+    if !v.is_finite() {
+        Err(ControlError::NonFinite(name))
+    } else if v <= 0.0 {
+        Err(ControlError::NotPositive(name, v))
+    } else {
+        Ok(())
+    }
+}
+
+fn validate_plant(p: &Plant) -> Result<(), ControlError> {
+    for (name, v) in [
+        ("plant.m", p.m),
+        ("plant.i0", p.i0),
+        ("plant.xv1", p.xv1),
+        ("plant.yv2", p.yv2),
+        ("plant.nv3", p.nv3),
+        ("plant.v_eps", p.v_eps),
+        ("plant.w_eps", p.w_eps),
+    ] {
+        positive(name, v)?;
+    }
+    if p.ffr.iter().any(|v| !(v.is_finite() && *v >= 0.0)) {
+        return Err(ControlError::NonFinite("plant.ffr (finite, >= 0)"));
+    }
+    Ok(())
+}
