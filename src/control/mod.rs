@@ -65,3 +65,36 @@ pub fn unwrap_near(angle: f64, near: f64) -> f64 {
 
 #[cfg(test)]
 mod tests;
+
+/// Replaces the body sway velocity of `q` by its quasi-static value, the root of
+/// `Yv2 v2 + Ffr2 σ(v2) = −m v1 v3` (the sway row of model.md §1.1 with v̇2 = 0).
+///
+/// Why: the law's drift `f` and `u̇_d1` weigh v2 with gains of order 2a‖z_d‖/δ² ≈ 300, and v2
+/// is the least observable velocity (it is the sideways slip, ≈ 4 µm/s, while the estimator's
+/// velocity error is ≈ 10 µm/s and a heading error δφ adds speed·δφ). Sway relaxes in
+/// m/Yv2 = 33 ms (1 ms with friction), so the quasi-static value is accurate to the estimate
+/// of v1 and v3, which are well observed. Used for estimator-only feedback.
+pub fn quasi_static_sway(
+    plant: &crate::model::Plant,
+    q: &crate::model::State,
+) -> crate::model::State {
+    let (s, c) = q[4].sin_cos();
+    let (v1, _) = crate::model::body_velocity(q);
+    let rhs = -plant.m * v1 * q[5];
+    // Newton on a monotone scalar function, started from the friction-free solution.
+    let mut v2 = rhs / plant.yv2;
+    for _ in 0..30 {
+        let (sig, dsig) = crate::model::dynamics::smooth_sign(v2, plant.v_eps);
+        let g = plant.yv2 * v2 + plant.ffr[1] * sig - rhs;
+        let dg = plant.yv2 + plant.ffr[1] * dsig;
+        let step = g / dg;
+        v2 -= step;
+        if step.abs() <= 1e-15 * (1.0 + v2.abs()) {
+            break;
+        }
+    }
+    let mut out = *q;
+    out[1] = c * v1 - s * v2;
+    out[3] = s * v1 + c * v2;
+    out
+}

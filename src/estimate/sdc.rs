@@ -16,7 +16,10 @@ use super::{
     AppliedInput, Estimate, EstimateError, Estimator, EstimatorKind, GainMethod, InitialState,
     Measurement, SdcConfig, SdcGain, SdcMode,
 };
-use crate::model::{State, StateCov, SwimmerParams, jacobian, sdc};
+use super::{CareStats, Channel};
+use crate::linalg::{CareError, CareMethod, CareOptions, solve_filter_care};
+use crate::model::{GeneralizedForce, State, StateCov, SwimmerParams, jacobian, sdc};
+use nalgebra::SMatrix;
 
 /// The state-dependent coefficient estimator.
 #[derive(Debug, Clone)]
@@ -48,7 +51,7 @@ impl SdcEstimator {
     }
 
     /// The gain matrix A at q̂ (internal units).
-    pub fn gain_matrix(&self, q: &State, u: crate::model::GeneralizedForce) -> StateCov {
+    pub fn gain_matrix(&self, q: &State, u: GeneralizedForce) -> StateCov {
         let p = self.filter.plant();
         match self.cfg.gain {
             SdcGain::Sdc => sdc::sdc_matrix(p, q, &self.cfg.rho, self.cfg.eps_phi),
@@ -56,7 +59,39 @@ impl SdcEstimator {
         }
     }
 
-    fn propagated(&self, a: &StateCov, u: crate::model::GeneralizedForce, dt: f64) -> StateCov {
+    /// P⁻ from the filter-form CARE (thesis 4.3.11 corrected, model.md §3.1):
+    /// (A + αI) P + P (A + αI)ᵀ − c P Cᵀ S_c⁻¹ C P + Q_c = 0 with S_c = R Δt, C = positions.
+    fn care_prior(
+        &self,
+        a: &StateCov,
+        u: GeneralizedForce,
+        dt: f64,
+    ) -> Result<(StateCov, CareStats), CareError> {
+        let mut c = SMatrix::<f64, 2, 6>::zeros();
+        c[(0, 0)] = 1.0;
+        c[(1, 2)] = 1.0;
+        let r = self.filter.measurement_variance(Channel::X, dt);
+        let s_inv =
+            SMatrix::<f64, 2, 2>::identity() * (f64::from(self.cfg.riccati_factor) / (r * dt));
+        let qc = StateCov::from_diagonal(&State::from(self.filter.process_noise(u).diag));
+        let shifted = a + StateCov::identity() * self.cfg.alpha;
+        let sol = solve_filter_care(
+            &shifted,
+            &c,
+            &s_inv,
+            &qc,
+            self.care_warm.as_ref(),
+            &CareOptions::default(),
+        )?;
+        let stats = CareStats {
+            iterations: (sol.sign_iterations + sol.newton_steps) as u32,
+            residual: sol.residual,
+            warm: sol.method == CareMethod::NewtonKleinman,
+        };
+        Ok((sol.p, stats))
+    }
+
+    fn propagated(&self, a: &StateCov, u: GeneralizedForce, dt: f64) -> StateCov {
         let d = discretize(a, &self.filter.process_noise(u), dt);
         let post = self.filter.belief();
         (d.phi * post.p * d.phi.transpose()) * (2.0 * self.cfg.alpha * dt).exp() + d.qd
@@ -71,6 +106,7 @@ impl Estimator for SdcEstimator {
         z: &Measurement,
     ) -> Result<Estimate, EstimateError> {
         let input = self.filter.check(t, u, z)?;
+        let mut care = None;
         let (prior, gain) = if input.dt == 0.0 {
             (*self.filter.belief(), GainMethod::UpdateOnly)
         } else {
@@ -80,24 +116,28 @@ impl Estimator for SdcEstimator {
             }
             let q = self.filter.predict(input.u, input.dt, None).q;
             match self.cfg.mode {
-                SdcMode::Propagate => (
-                    Belief {
-                        q,
-                        p: self.propagated(&a, input.u, input.dt),
-                    },
-                    GainMethod::SdcPropagated,
-                ),
-                SdcMode::Care => (
-                    Belief {
-                        q,
-                        p: self.propagated(&a, input.u, input.dt),
-                    },
-                    GainMethod::SdcCareFallback,
-                ),
+                SdcMode::Propagate => {
+                    let p = self.propagated(&a, input.u, input.dt);
+                    (Belief { q, p }, GainMethod::SdcPropagated)
+                }
+                SdcMode::Care => match self.care_prior(&a, input.u, input.dt) {
+                    Ok((p, stats)) => {
+                        care = Some(stats);
+                        (Belief { q, p }, GainMethod::SdcCare)
+                    }
+                    Err(_) => {
+                        let p = self.propagated(&a, input.u, input.dt);
+                        (Belief { q, p }, GainMethod::SdcCareFallback)
+                    }
+                },
             }
         };
         let upd = self.filter.update(prior, z, input.dt);
-        self.filter.commit(t, input.dt, input.u, upd, gain, None)
+        let est = self.filter.commit(t, input.dt, input.u, upd, gain, care)?;
+        if gain == GainMethod::SdcCare {
+            self.care_warm = Some(prior.p);
+        }
+        Ok(est)
     }
 
     fn latest(&self) -> Estimate {

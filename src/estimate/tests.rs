@@ -254,3 +254,57 @@ fn heading_is_flagged_unobservable_and_stops_being_learned_while_coasting() {
         );
     }
 }
+
+#[test]
+fn sdre_mode_solves_the_care_each_frame_and_falls_back_when_undetectable() {
+    let run = circle(6);
+    let mut cfg = SdcConfig {
+        mode: SdcMode::Care,
+        ..SdcConfig::default()
+    };
+    let rep = crate::eval::replay(&run, &mut build(&EstimatorConfig::Sdc(cfg), &run));
+    assert!(rep.refused.is_empty());
+    let solved = rep
+        .estimates
+        .iter()
+        .filter(|e| e.gain == GainMethod::SdcCare)
+        .count();
+    let warm = rep
+        .estimates
+        .iter()
+        .filter(|e| e.care.is_some_and(|c| c.warm))
+        .count();
+    assert!(
+        solved > rep.estimates.len() * 9 / 10,
+        "CARE solved on {solved} of {} frames",
+        rep.estimates.len()
+    );
+    assert!(warm > solved / 2, "warm starts {warm} of {solved}");
+    for e in rep.estimates.iter().filter_map(|e| e.care) {
+        assert!(e.residual < 1e-9);
+    }
+    let acc = crate::eval::accuracy(&run, &rep.estimates, 1.0, &run.header.params()).unwrap();
+    let raw = crate::eval::raw_accuracy(&run, 1.0, &run.header.params()).unwrap();
+    assert!(
+        acc.position_rmse < raw.position_rmse,
+        "SDRE mode {} vs raw {}",
+        acc.position_rmse,
+        raw.position_rmse
+    );
+    // ρ1 = 1 (A1 alone) leaves heading undetectable: no stabilising CARE solution with α > 0,
+    // so every predicted frame falls back to propagation and says so (model.md §2.3).
+    cfg.rho = crate::model::sdc::Rho::new([1.0, 0.0, 0.0, 0.0, 0.0]).unwrap();
+    cfg.alpha = 0.5;
+    let rep = crate::eval::replay(&run, &mut build(&EstimatorConfig::Sdc(cfg), &run));
+    assert!(rep.refused.is_empty());
+    assert!(
+        rep.estimates[1..]
+            .iter()
+            .all(|e| e.gain == GainMethod::SdcCareFallback)
+    );
+    assert!(
+        rep.estimates
+            .iter()
+            .all(|e| e.state.iter().all(|v| v.is_finite()))
+    );
+}

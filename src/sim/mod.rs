@@ -3,6 +3,7 @@
 //! The plant is integrated with the stiff-safe scheme of [`crate::model::integrate`] at
 //! [`SIM_SUBSTEP`]; it reproduces the independent golden runs of `shared/data` to < 10 nm.
 
+pub mod closed_loop;
 pub mod rng;
 pub mod scenario;
 pub mod sensors;
