@@ -20,6 +20,8 @@ enum Command {
     Simulate(cli::simulate::SimulateArgs),
     /// Run SDC and EKF over a recorded run and compare them with the raw measurement.
     Estimate(cli::estimate::EstimateArgs),
+    /// Figure-8 tracking with estimator-only feedback (thesis §5.2).
+    ClosedLoop(cli::closed_loop::ClosedLoopArgs),
 }
 
 fn main() -> std::process::ExitCode {
@@ -27,6 +29,7 @@ fn main() -> std::process::ExitCode {
     let result = match &cli.command {
         Command::Simulate(a) => cli::simulate::run(a),
         Command::Estimate(a) => cli::estimate::run(a),
+        Command::ClosedLoop(a) => cli::closed_loop::run(a),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

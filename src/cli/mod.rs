@@ -1,6 +1,7 @@
 //! The command-line front ends of the core: `simulate`, `estimate`, `closed-loop`,
 //! `optimize`. Thin: they read files, call the core and print tables.
 
+pub mod closed_loop;
 pub mod estimate;
 pub mod optimize;
 pub mod simulate;
