@@ -20,7 +20,7 @@ PIP_PKGS=(
   "schemathesis==4.32.5"
   "websockets==17.4"
 )
-APT_PKGS=(prometheus yamllint curl ca-certificates)
+APT_PKGS=(prometheus yamllint shellcheck curl ca-certificates)
 CONTAINER_PKGS=(podman buildah runc debootstrap skopeo uidmap fuse-overlayfs slirp4netns)
 
 want_containers=0
