@@ -1,0 +1,151 @@
+#!/usr/bin/env bash
+# Lint and validate everything around the service: Dockerfile, Kubernetes manifests, example config,
+# Prometheus config/rules (+ rule unit tests), the OpenAPI document and the shell scripts.
+# Runs every check, then exits non-zero if any failed. Needs the tools from .ci/tools.sh (it runs
+# that first when they are missing). Offline; takes a few seconds.
+#
+#   bash .ci/lint-deploy.sh
+set -euo pipefail
+
+ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+VENV="${MICROSWIM_VENV:-$ROOT/.venv}"
+# Kubernetes versions whose schemas the manifests must satisfy (oldest supported + newest bundled).
+KUBE_VERSIONS="${MICROSWIM_KUBE_VERSIONS:-1.29.0 1.37.0}"
+cd "$ROOT"
+
+if [[ ! -x "$VENV/bin/hadolint" || ! -x "$VENV/bin/kubernetes-validate" ]] || ! command -v promtool >/dev/null; then
+  echo "[lint-deploy] tools missing; running .ci/tools.sh"
+  bash "$ROOT/.ci/tools.sh"
+fi
+PY="$VENV/bin/python"
+
+passed=0 failed=0 failures=()
+TMP="$(mktemp -d)"
+trap 'rm -rf "$TMP"' EXIT
+
+check() {  # check NAME CMD...
+  local name="$1"; shift
+  printf '\n[lint-deploy] === %s\n' "$name"
+  local t=$SECONDS
+  if "$@"; then
+    passed=$((passed + 1)); printf '[lint-deploy] PASS %s (%ds)\n' "$name" "$((SECONDS - t))"
+  else
+    failed=$((failed + 1)); failures+=("$name"); printf '[lint-deploy] FAIL %s\n' "$name"
+  fi
+}
+skip() { printf '\n[lint-deploy] === %s\n[lint-deploy] SKIP %s: %s\n' "$1" "$1" "$2"; }
+
+# ---- Dockerfile -------------------------------------------------------------------------------
+check "hadolint Dockerfile" "$VENV/bin/hadolint" --no-color --failure-threshold warning Dockerfile
+
+# ---- Kubernetes -------------------------------------------------------------------------------
+mapfile -t MANIFESTS < <(find deploy/k8s -name '*.yaml' ! -name 'kustomization.yaml' | sort)
+k8s_files() {
+  local v rc=0
+  for v in $KUBE_VERSIONS; do
+    echo "kubernetes-validate --strict -k $v ${MANIFESTS[*]}"
+    "$VENV/bin/kubernetes-validate" --strict --quiet -k "$v" "${MANIFESTS[@]}" || rc=1
+  done
+  return $rc
+}
+check "kubernetes-validate --strict (each manifest)" k8s_files
+
+k8s_kustomize() {
+  local v rc=0
+  kubectl kustomize deploy/k8s >"$TMP/rendered.yaml" || return 1
+  # Every manifest file must be listed in kustomization.yaml (no forgotten resources).
+  local n_files n_docs
+  n_files=${#MANIFESTS[@]}
+  n_docs=$(grep -c '^kind:' "$TMP/rendered.yaml")
+  echo "kustomize rendered $n_docs objects from $n_files manifest files"
+  [[ $n_docs -eq $n_files ]] || { echo "kustomization.yaml does not list every file in deploy/k8s"; rc=1; }
+  for v in $KUBE_VERSIONS; do
+    "$VENV/bin/kubernetes-validate" --strict --quiet -k "$v" "$TMP/rendered.yaml" || rc=1
+  done
+  return $rc
+}
+if command -v kubectl >/dev/null; then
+  check "kubectl kustomize deploy/k8s | kubernetes-validate --strict" k8s_kustomize
+else
+  skip "kubectl kustomize deploy/k8s" "kubectl not installed (manifests were validated one by one above)"
+fi
+
+if command -v yamllint >/dev/null; then
+  check "yamllint deploy/" yamllint -s -d '{extends: relaxed, rules: {line-length: disable}}' deploy/
+else
+  skip "yamllint deploy/" "yamllint not installed"
+fi
+
+# ---- config -----------------------------------------------------------------------------------
+config_keys() {
+  "$PY" - <<'EOF'
+import re, sys, tomllib, yaml
+example = tomllib.load(open("deploy/config.example.toml", "rb"))
+cm = yaml.safe_load(open("deploy/k8s/configmap.yaml"))
+k8s = tomllib.loads(cm["data"]["config.toml"])
+print(f"config.example.toml: {len(example)} keys: {', '.join(example)}")
+unknown = sorted(set(k8s) - set(example))
+if unknown:
+    sys.exit(f"configmap config.toml has keys missing from config.example.toml: {unknown}")
+print(f"configmap config.toml: {len(k8s)} keys, all documented")
+# The fallback session cap in the alert rule must match the ConfigMap.
+rules = open("deploy/prometheus/alerts.yml").read()
+m = re.search(r"microswim_sessions_active > 0\.9 \* (\d+)", rules)
+if not m or int(m.group(1)) != k8s.get("max_sessions"):
+    sys.exit(f"alerts.yml fallback cap {m and m.group(1)} != configmap max_sessions {k8s.get('max_sessions')}")
+print(f"alerts.yml fallback session cap matches max_sessions = {k8s['max_sessions']}")
+EOF
+}
+check "config keys (example vs ConfigMap vs alert cap)" config_keys
+
+# ---- Prometheus -------------------------------------------------------------------------------
+check "promtool check config deploy/prometheus/prometheus.yml" promtool check config deploy/prometheus/prometheus.yml
+
+# Debian's Prometheus is built without Kubernetes service discovery, so its promtool rejects
+# kubernetes_sd_configs. When that happens, check a copy with the SD block replaced by a static
+# target: everything else (relabelling, rule files) is still validated.
+prom_k8s() {
+  local f=deploy/prometheus/prometheus-kubernetes.yml
+  if promtool check config "$f" >"$TMP/pk.out" 2>&1; then cat "$TMP/pk.out"; return 0; fi
+  if ! grep -q 'field kubernetes_sd_configs not found' "$TMP/pk.out"; then cat "$TMP/pk.out"; return 1; fi
+  echo "note: this promtool has no Kubernetes SD; checking $f with kubernetes_sd_configs -> static_configs"
+  "$PY" - "$f" "deploy/prometheus/.prometheus-kubernetes.check.yml" <<'EOF'
+import sys, yaml
+d = yaml.safe_load(open(sys.argv[1]))
+for sc in d["scrape_configs"]:
+    if sc.pop("kubernetes_sd_configs", None) is not None:
+        sc["static_configs"] = [{"targets": ["127.0.0.1:8080"]}]
+yaml.safe_dump(d, open(sys.argv[2], "w"))
+EOF
+  local rc=0
+  promtool check config deploy/prometheus/.prometheus-kubernetes.check.yml || rc=1
+  rm -f deploy/prometheus/.prometheus-kubernetes.check.yml
+  return $rc
+}
+check "promtool check config deploy/prometheus/prometheus-kubernetes.yml" prom_k8s
+check "promtool check rules deploy/prometheus/alerts.yml" promtool check rules deploy/prometheus/alerts.yml
+check "promtool test rules deploy/prometheus/alerts_test.yml" promtool test rules deploy/prometheus/alerts_test.yml
+
+# ---- OpenAPI ----------------------------------------------------------------------------------
+if [[ -f openapi/openapi.json ]]; then
+  check "openapi-spec-validator openapi/openapi.json" "$VENV/bin/openapi-spec-validator" openapi/openapi.json
+else
+  skip "openapi-spec-validator openapi/openapi.json" "openapi/openapi.json does not exist yet"
+fi
+
+# ---- shell scripts ----------------------------------------------------------------------------
+mapfile -t SCRIPTS < <(ls .ci/*.sh deploy/*.sh 2>/dev/null)
+shell_syntax() { local s rc=0; for s in "${SCRIPTS[@]}"; do bash -n "$s" || rc=1; done; return $rc; }
+check "bash -n ${SCRIPTS[*]}" shell_syntax
+if command -v shellcheck >/dev/null; then
+  check "shellcheck ${SCRIPTS[*]}" shellcheck "${SCRIPTS[@]}"
+else
+  skip "shellcheck" "shellcheck not installed"
+fi
+
+echo
+if ((failed)); then
+  printf '[lint-deploy] failed checks:\n'; printf '  - %s\n' "${failures[@]}"
+fi
+echo "lint-deploy: $passed passed, $failed failed"
+((failed == 0))
