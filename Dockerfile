@@ -1,6 +1,6 @@
-# syntax=docker/dockerfile:1
-#
 # microswim service image.
+# (No "# syntax=" line on purpose: it would make BuildKit pull a frontend image from a registry; the
+# built-in frontend of Docker >= 23 and buildah/podman >= 1.24/4.0 support RUN --mount and COPY --chmod.)
 #
 #   docker build -t microswim .                       # BuildKit (Docker >= 23 default)
 #   podman build --format docker -t microswim .       # podman >= 4.3; --format docker keeps HEALTHCHECK
