@@ -9,6 +9,7 @@
 #   --port N           host port published on 127.0.0.1 (default 18080)
 #   --wait SECS        how long to wait for /healthz to answer 200 (default 90)
 #   --images-only      only make the local base images (debian:bookworm-slim, rust:1.95-slim-bookworm)
+#   --build-only       make the images and build localhost/microswim:smoke, but do not run it
 #   --keep             leave the container running at the end (it is removed on the next run)
 #   --reset-storage    wipe this script's private podman storage ($STATE) and exit
 #
@@ -28,6 +29,7 @@ MODE=dockerfile
 PORT=18080
 WAIT_SECS=90
 IMAGES_ONLY=0
+BUILD_ONLY=0
 KEEP=0
 RESET=0
 STATE="${MICROSWIM_SMOKE_STATE:-/var/tmp/microswim-smoke}"
@@ -46,9 +48,10 @@ while (($#)); do
     --port) PORT="$2"; shift ;;
     --wait) WAIT_SECS="$2"; shift ;;
     --images-only) IMAGES_ONLY=1 ;;
+    --build-only) BUILD_ONLY=1 ;;
     --keep) KEEP=1 ;;
     --reset-storage) RESET=1 ;;
-    -h|--help) sed -n '2,22p' "$0"; exit 0 ;;
+    -h|--help) sed -n '2,23p' "$0"; exit 0 ;;
     *) echo "container-smoke: unknown argument: $1 (try --help)" >&2; exit 2 ;;
   esac
   shift
@@ -56,6 +59,9 @@ done
 
 T0=$SECONDS
 STEP_T=$SECONDS
+TMP_ROOTFS=""      # debootstrap dir being built (removed on exit)
+TMP_BUILDAH=""     # buildah working container being built (removed on exit)
+RUN_STARTED=0      # container/volume to remove on exit
 log()  { printf '[smoke %4ds] %s\n' "$((SECONDS - T0))" "$*"; }
 step() { STEP_T=$SECONDS; log "== $*"; }
 done_step() { log "   done in $((SECONDS - STEP_T)) s"; }
@@ -134,6 +140,7 @@ ensure_base_image() {
   local mirror rootfs
   mirror="$(debian_mirror)"
   rootfs="$STATE/rootfs.$$"
+  TMP_ROOTFS="$rootfs"
   step "making $BASE_IMAGE with debootstrap --variant=minbase from $mirror"
   rm -rf "$rootfs"
   debootstrap --variant=minbase bookworm "$rootfs" "$mirror" >"$STATE/debootstrap.log" 2>&1 \
@@ -145,6 +152,7 @@ ensure_base_image() {
     --change 'ENV PATH=/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin' \
     - "$BASE_IMAGE" >/dev/null
   rm -rf "$rootfs"
+  TMP_ROOTFS=""
   done_step
 }
 
@@ -159,6 +167,7 @@ ensure_rust_image() {
   [[ $ver == 1.95.* ]] || log "WARNING: host rustc is $ver, the image is tagged rust:1.95 anyway"
   step "making $RUST_IMAGE from $BASE_IMAGE + host toolchain $ver ($sysroot, without share/doc)"
   c="$(buildah from --pull-never "$BASE_IMAGE")"
+  TMP_BUILDAH="$c"
   # Same packages as the official rust:*-slim image's build deps.
   buildah run --network host "$c" -- sh -c \
     'apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends gcc libc6-dev ca-certificates >/dev/null && rm -rf /var/lib/apt/lists/*'
@@ -174,6 +183,7 @@ ensure_rust_image() {
     "$c"
   buildah run "$c" -- cargo --version
   buildah commit --quiet --rm "$c" "$RUST_IMAGE" >/dev/null
+  TMP_BUILDAH=""
   done_step
 }
 
@@ -213,21 +223,26 @@ podman_quiet() {
   return "$rc"
 }
 
-cleanup() {
+on_exit() {
   local rc=$?
-  if [[ $KEEP == 1 && $rc == 0 ]]; then
-    log "--keep: container $CTR left running on 127.0.0.1:$PORT (podman with CONTAINERS_CONF=$CONTAINERS_CONF CONTAINERS_STORAGE_CONF=$CONTAINERS_STORAGE_CONF)"
-  else
-    podman rm -f -t 0 "$CTR" >/dev/null 2>&1 || true
-    podman volume rm -f "$VOL" >/dev/null 2>&1 || true
+  [[ -n $TMP_BUILDAH ]] && { buildah rm "$TMP_BUILDAH" >/dev/null 2>&1 || true; }
+  [[ -n $TMP_ROOTFS ]] && rm -rf "$TMP_ROOTFS"
+  if [[ $RUN_STARTED == 1 ]]; then
+    if [[ $KEEP == 1 && $rc == 0 ]]; then
+      log "--keep: container $CTR left running on 127.0.0.1:$PORT (use podman with CONTAINERS_CONF=$CONTAINERS_CONF CONTAINERS_STORAGE_CONF=$CONTAINERS_STORAGE_CONF)"
+    else
+      podman rm -f -t 0 "$CTR" >/dev/null 2>&1 || true
+      podman volume rm -f "$VOL" >/dev/null 2>&1 || true
+    fi
   fi
   if [[ $rc == 0 ]]; then log "OK (total $((SECONDS - T0)) s)"; else log "FAILED with exit code $rc (total $((SECONDS - T0)) s)"; fi
 }
+trap on_exit EXIT
 
 run_and_probe() {
   podman rm -f -t 0 "$CTR" >/dev/null 2>&1 || true
   podman volume rm -f "$VOL" >/dev/null 2>&1 || true
-  trap cleanup EXIT
+  RUN_STARTED=1
 
   step "podman run -d -p 127.0.0.1:$PORT:8080 (read-only rootfs, data volume at /var/lib/microswim)"
   podman_quiet run -d --name "$CTR" \
@@ -284,8 +299,11 @@ ensure_base_image
 [[ $MODE == dockerfile || $IMAGES_ONLY == 1 ]] && ensure_rust_image
 if [[ $IMAGES_ONLY == 1 ]]; then
   podman image ls | sed 's/^/    /'
-  log "OK (total $((SECONDS - T0)) s)"
   exit 0
 fi
 build_image
+if [[ $BUILD_ONLY == 1 ]]; then
+  log "built $IMAGE"
+  exit 0
+fi
 run_and_probe
