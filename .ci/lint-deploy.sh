@@ -127,10 +127,13 @@ check "promtool check rules deploy/prometheus/alerts.yml" promtool check rules d
 check "promtool test rules deploy/prometheus/alerts_test.yml" promtool test rules deploy/prometheus/alerts_test.yml
 
 # ---- OpenAPI ----------------------------------------------------------------------------------
-if [[ -f openapi/openapi.json ]]; then
-  check "openapi-spec-validator openapi/openapi.json" "$VENV/bin/openapi-spec-validator" openapi/openapi.json
+# MICROSWIM_OPENAPI: another path, e.g. a document dumped from a running server with
+#   curl -s http://127.0.0.1:8080/openapi.json > /tmp/openapi.json
+OPENAPI="${MICROSWIM_OPENAPI:-openapi/openapi.json}"
+if [[ -f "$OPENAPI" ]]; then
+  check "openapi-spec-validator $OPENAPI" "$VENV/bin/openapi-spec-validator" "$OPENAPI"
 else
-  skip "openapi-spec-validator openapi/openapi.json" "openapi/openapi.json does not exist yet"
+  skip "openapi-spec-validator $OPENAPI" "$OPENAPI does not exist yet"
 fi
 
 # ---- shell scripts ----------------------------------------------------------------------------
