@@ -10,6 +10,7 @@ pub mod config;
 pub mod ekf;
 pub mod filter;
 pub mod process;
+pub mod robust;
 pub mod sdc;
 
 pub use config::{
