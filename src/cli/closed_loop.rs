@@ -24,7 +24,7 @@ pub struct ClosedLoopArgs {
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
     /// Start offset from the reference: dx,dy (m) and dφ (rad), e.g. `--offset 3e-4,-3e-4,0.3`.
-    #[arg(long, value_delimiter = ',', num_args = 3, allow_hyphen_values = true)]
+    #[arg(long, value_delimiter = ',', allow_hyphen_values = true)]
     pub offset: Option<Vec<f64>>,
     /// Write one CSV row per frame (truth, estimate, reference, applied force, amplitudes).
     #[arg(long)]
@@ -58,6 +58,9 @@ pub fn run(args: &ClosedLoopArgs) -> Result<(), String> {
         cl.feedback = Feedback::Truth;
     }
     if let Some(o) = &args.offset {
+        if o.len() != 3 || o.iter().any(|v| !v.is_finite()) {
+            return Err("--offset takes dx,dy,dphi (m, m, rad)".into());
+        }
         cl.offset = [o[0], o[1], o[2]];
     }
     let (samples, summary) = cl

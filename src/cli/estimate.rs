@@ -24,6 +24,69 @@ pub struct EstimateArgs {
     /// Seconds of initial transient left out of the scores.
     #[arg(long, default_value_t = 1.0)]
     pub skip: f64,
+    /// SDC weights ρ1..ρ5 (on the simplex), e.g. `--rho 0.0004,0.5986,0.0006,0.3999,0.0005`.
+    #[arg(long, value_delimiter = ',', allow_hyphen_values = true)]
+    pub rho: Option<Vec<f64>>,
+    /// SDC covariance: propagated (SDC-KF, default) or per-frame CARE (the thesis's SDRE).
+    #[arg(long, value_enum)]
+    pub sdc_mode: Option<SdcModeArg>,
+    /// SDC gain matrix: the SDC combination (default) or the hybrid Jacobian heading column.
+    #[arg(long, value_enum)]
+    pub sdc_gain: Option<SdcGainArg>,
+    /// Prescribed degree of stability α of the SDC estimator, 1/s.
+    #[arg(long)]
+    pub alpha: Option<f64>,
+}
+
+/// `--sdc-mode` values.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum SdcModeArg {
+    /// P propagated with Φ = e^{A(ρ,q)Δt}.
+    Propagate,
+    /// P from the filter-form CARE each frame.
+    Care,
+}
+
+/// `--sdc-gain` values.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum SdcGainArg {
+    /// Σρ_i A_i with the ε-blend.
+    Sdc,
+    /// A1 plus the Jacobian heading column.
+    Hybrid,
+}
+
+impl EstimateArgs {
+    /// Applies the SDC options to `cfg`.
+    pub fn apply_sdc(&self, cfg: &mut crate::estimate::SdcConfig) -> Result<(), String> {
+        use crate::estimate::{SdcGain, SdcMode};
+        if let Some(r) = &self.rho {
+            if r.len() != 5 {
+                return Err(format!(
+                    "--rho takes 5 comma-separated weights (got {})",
+                    r.len()
+                ));
+            }
+            cfg.rho = crate::model::sdc::Rho::new([r[0], r[1], r[2], r[3], r[4]])
+                .map_err(|e| format!("--rho: {e}"))?;
+        }
+        if let Some(m) = self.sdc_mode {
+            cfg.mode = match m {
+                SdcModeArg::Propagate => SdcMode::Propagate,
+                SdcModeArg::Care => SdcMode::Care,
+            };
+        }
+        if let Some(g) = self.sdc_gain {
+            cfg.gain = match g {
+                SdcGainArg::Sdc => SdcGain::Sdc,
+                SdcGainArg::Hybrid => SdcGain::Hybrid,
+            };
+        }
+        if let Some(a) = self.alpha {
+            cfg.alpha = a;
+        }
+        cfg.validate().map_err(|e| e.to_string())
+    }
 }
 
 /// One row of the comparison.
@@ -65,7 +128,20 @@ pub fn compare(
     file: &str,
     skip: f64,
 ) -> Result<(Comparison, Vec<(String, Vec<Estimate>)>), String> {
-    let (params, configs, init) = eval::default_setup(run);
+    compare_with(run, file, skip, &|_| Ok(()))
+}
+
+/// As [`compare`], with the SDC configuration adjusted by `tweak`.
+pub fn compare_with(
+    run: &UltrasoundRun,
+    file: &str,
+    skip: f64,
+    tweak: &dyn Fn(&mut crate::estimate::SdcConfig) -> Result<(), String>,
+) -> Result<(Comparison, Vec<(String, Vec<Estimate>)>), String> {
+    let (params, mut configs, init) = eval::default_setup(run);
+    if let crate::estimate::EstimatorConfig::Sdc(c) = &mut configs[1] {
+        tweak(c)?;
+    }
     let raw = eval::raw_accuracy(run, skip, &params)
         .ok_or("the run has no ground truth (true_x, true_y) to score against")?;
     let mut rows = vec![Row {
@@ -180,7 +256,9 @@ pub fn run(args: &EstimateArgs) -> Result<(), String> {
     for w in run.header.params().consistency_warnings() {
         eprintln!("warning: {w}");
     }
-    let (cmp, series) = compare(&run, &args.file.display().to_string(), args.skip)?;
+    let (cmp, series) = compare_with(&run, &args.file.display().to_string(), args.skip, &|c| {
+        args.apply_sdc(c)
+    })?;
     if let Some(dir) = &args.out {
         std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
         for (name, est) in &series {
