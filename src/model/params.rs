@@ -342,3 +342,69 @@ impl Plant {
         self.ffr.iter().any(|&f| f != 0.0)
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn presets_validate_and_the_thesis_preset_is_flagged() {
+        let d = SwimmerParams::default_preset();
+        d.validate().unwrap();
+        assert!(
+            d.consistency_warnings().is_empty(),
+            "{:?}",
+            d.consistency_warnings()
+        );
+        let t = SwimmerParams::thesis();
+        t.validate().unwrap();
+        let w = t.consistency_warnings();
+        assert_eq!(w.len(), 3, "{w:?}"); // μ1, μ3 and Nv3 (model.md §7.4)
+        // Derived mass and inertia of Table 2 (model.md §3.3).
+        assert!((d.mass - 1.5007e-7).abs() < 1e-11);
+        assert!((d.inertia - 1.3932e-14).abs() < 1e-18);
+        // Time constants of model.md §7.6: m/Xv1 = 0.114 s, I0/Nv3 = 0.0139 s.
+        let p = d.to_plant();
+        assert!((p.m / p.xv1 - 0.1144).abs() < 1e-3);
+        assert!((1.0 / p.yaw_rate_constant() - 0.0139).abs() < 1e-4);
+    }
+
+    #[test]
+    fn invalid_parameters_are_typed_errors_naming_the_field() {
+        let ok = SwimmerParams::default_preset();
+        let cases: [(SwimmerParams, ModelError); 5] = [
+            (
+                SwimmerParams { mass: -1e-7, ..ok },
+                ModelError::NotPositive("mass", -1e-7),
+            ),
+            (
+                SwimmerParams {
+                    inertia: f64::NAN,
+                    ..ok
+                },
+                ModelError::NonFinite("inertia"),
+            ),
+            (
+                SwimmerParams { nv3: 0.0, ..ok },
+                ModelError::NotPositive("nv3", 0.0),
+            ),
+            (
+                SwimmerParams {
+                    friction: [0.0, -1.0, 0.0],
+                    ..ok
+                },
+                ModelError::Negative("friction[1]", -1.0),
+            ),
+            (
+                SwimmerParams {
+                    friction_eps: [f64::INFINITY, 0.05],
+                    ..ok
+                },
+                ModelError::NonFinite("friction_eps[0]"),
+            ),
+        ];
+        for (p, want) in cases {
+            assert_eq!(p.validate(), Err(want));
+        }
+    }
+}
