@@ -1,7 +1,6 @@
 //! The `microswim` command line: `serve` runs the estimation service, `healthcheck` probes
-//! it (for container HEALTHCHECKs, where there is no curl). The offline subcommands
-//! (`simulate`, `estimate`, `closed-loop`, `optimize`) live in `microswim::cli` and are added
-//! as further [`Command`] variants.
+//! it (for container HEALTHCHECKs, where there is no curl); the offline subcommands
+//! (`simulate`, `estimate`, `closed-loop`, …) live in `microswim::cli`.
 
 use std::io::{Read, Write};
 use std::net::{SocketAddr, TcpStream, ToSocketAddrs};
@@ -11,6 +10,7 @@ use std::time::Duration;
 
 use clap::{Args, Parser, Subcommand};
 use microswim::app::{Application, shutdown_signal};
+use microswim::cli;
 use microswim::config::{LogFormat, ServiceConfig};
 
 #[derive(Debug, Parser)]
@@ -30,8 +30,12 @@ enum Command {
     Serve(ServeArgs),
     /// Probe a running service: exit 0 iff `GET URL` answers 200.
     Healthcheck(HealthcheckArgs),
-    // Offline subcommands go here, each calling into `microswim::cli`, e.g.
-    // `Simulate(microswim::cli::simulate::Args)` dispatched in `main` below.
+    /// Simulate a scenario: CSV of truth, measurements and estimates.
+    Simulate(cli::simulate::SimulateArgs),
+    /// Run SDC and EKF over a recorded run and compare them with the raw measurement.
+    Estimate(cli::estimate::EstimateArgs),
+    /// Figure-8 tracking with estimator-only feedback (thesis §5.2).
+    ClosedLoop(cli::closed_loop::ClosedLoopArgs),
 }
 
 /// Flags override the environment (`MICROSWIM_<KEY>`), which overrides the config file.
@@ -116,10 +120,20 @@ struct HealthcheckArgs {
 }
 
 fn main() -> ExitCode {
-    let cli = Cli::parse();
-    match cli.command {
-        Command::Serve(args) => serve(&args),
-        Command::Healthcheck(args) => healthcheck(&args),
+    let args = Cli::parse();
+    let offline = match &args.command {
+        Command::Serve(a) => return serve(a),
+        Command::Healthcheck(a) => return healthcheck(a),
+        Command::Simulate(a) => cli::simulate::run(a),
+        Command::Estimate(a) => cli::estimate::run(a),
+        Command::ClosedLoop(a) => cli::closed_loop::run(a),
+    };
+    match offline {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e}");
+            ExitCode::from(2)
+        }
     }
 }
 

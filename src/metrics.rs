@@ -84,8 +84,10 @@ pub struct Metrics {
 pub mod reset_reason {
     /// A client asked for it (`POST …/reset` or the `reset` WebSocket op).
     pub const CLIENT: &str = "client";
-    /// A channel was re-acquired after repeated gating (the covariance was inflated).
-    pub const REACQUIRED: &str = "reacquired";
+    /// A step produced non-finite numbers or an indefinite covariance (robust wrapper).
+    pub const NUMERICAL: &str = "numerical";
+    /// The windowed NIS exploded (robust wrapper).
+    pub const NIS_EXPLOSION: &str = "nis_explosion";
 }
 
 impl Metrics {
@@ -148,7 +150,7 @@ impl Metrics {
         )?;
         let resets = counter_vec(
             "microswim_estimator_resets_total",
-            "Estimator re-initialisations by reason (client, reacquired).",
+            "Estimator re-initialisations by reason (client, numerical, nis_explosion).",
             &["reason"],
         )?;
         let jobs = counter_vec(
@@ -156,7 +158,11 @@ impl Metrics {
             "Tuning jobs by final state.",
             &["state"],
         )?;
-        for r in [reset_reason::CLIENT, reset_reason::REACQUIRED] {
+        for r in [
+            reset_reason::CLIENT,
+            reset_reason::NUMERICAL,
+            reset_reason::NIS_EXPLOSION,
+        ] {
             resets.with_label_values(&[r]);
         }
         for s in ["succeeded", "failed", "cancelled"] {
@@ -230,16 +236,11 @@ impl Metrics {
             GainMethod::SdcCareFallback => self.care_fallback.inc(),
             _ => {}
         }
-        let reacquired = e
-            .channels
-            .iter()
-            .filter(|c| **c == ChannelOutcome::Reacquired)
-            .count();
-        if reacquired > 0 {
-            self.resets
-                .with_label_values(&[reset_reason::REACQUIRED])
-                .inc_by(reacquired as u64);
-        }
+    }
+
+    /// Counts an estimator reset (`reason` is one of [`reset_reason`]).
+    pub fn observe_reset(&self, reason: &str) {
+        self.resets.with_label_values(&[reason]).inc();
     }
 
     /// Counts one frame.

@@ -150,7 +150,7 @@ async fn single_frames_and_batches() {
     validate(&spec, "MeasurementReply", &r.2).unwrap();
     assert_eq!(r.2["frame"], 1);
     assert_eq!(r.2["t"], 0.0);
-    assert_eq!(r.2["diagnostics"]["gain"], "initial");
+    assert_eq!(r.2["diagnostics"]["gain"], "update_only");
     assert_eq!(r.2["diagnostics"]["channels"]["x"], "accepted");
     assert_eq!(r.2["diagnostics"]["channels"]["vx"], "absent");
     assert_eq!(r.2["diagnostics"]["applied"]["source"], "last_command");
@@ -476,10 +476,34 @@ async fn bad_configurations_create_nothing() {
             "initial.x",
         ),
         (
-            r#"{"controller": {"reference": {"kind": "circle"}}}"#,
+            r#"{"controller": {"gains": {"k1": -1}}}"#,
             422,
             "invalid-field",
-            "controller",
+            "controller.gains.k1",
+        ),
+        (
+            r#"{"controller": {"reference": {"kind": "hold", "ax": 1e-3}}}"#,
+            422,
+            "invalid-field",
+            "controller.reference.ax",
+        ),
+        (
+            r#"{"controller": {"reference": {"kind": "spiral"}}}"#,
+            422,
+            "invalid-field",
+            "controller.reference.kind",
+        ),
+        (
+            r#"{"controller": {"switch": {"max_amplitude": 0}}}"#,
+            422,
+            "invalid-field",
+            "controller.switch.max_amplitude",
+        ),
+        (
+            r#"{"robust": {"nis_window": 0}}"#,
+            422,
+            "invalid-field",
+            "robust.nis_window",
         ),
         (r#"{"swimer": {}}"#, 422, "invalid-field", "swimer"),
         (r#"{"swimmer": "#, 400, "malformed-json", "swimmer"),
@@ -578,7 +602,7 @@ async fn reset_restarts_the_estimator() {
     // Time restarts with the estimator.
     let r = app.post(&id, json!({"t": 0.0, "x": 1e-3, "y": 1e-3})).await;
     assert_eq!(r.0, 200);
-    assert_eq!(r.2["diagnostics"]["gain"], "initial");
+    assert_eq!(r.2["diagnostics"]["gain"], "update_only");
     let r = app
         .client
         .post(app.url(&format!("/v1/sessions/{id}/reset")))
@@ -735,4 +759,60 @@ fn promtool_check(text: &str) {
     );
     assert!(out.status.success(), "promtool failed: {said}");
     assert!(said.trim().is_empty(), "promtool warnings: {said}");
+}
+
+#[tokio::test]
+async fn controller_sessions_issue_commands() {
+    let app = spawn(common::config()).await;
+    let spec = common::spec();
+    let id = app
+        .create(
+            json!({"controller": {"reference": {"kind": "circle", "radius": 1.5e-3},
+            "switch": {"max_amplitude": 4e-5}}}),
+        )
+        .await;
+    let s = app.session(&id).await;
+    validate(&spec, "SessionDto", &s).unwrap();
+    assert_eq!(s["controller"]["reference"]["kind"], "circle");
+    assert_eq!(s["controller"]["reference"]["radius"], 1.5e-3);
+    assert_eq!(s["controller"]["switch"]["max_amplitude"], 4e-5);
+    assert_eq!(s["controller"]["gains"]["k3"], 3.0);
+    let mut previous: Option<Value> = None;
+    for k in 0..5 {
+        let r = app.post(&id, frame(k as f64 / 30.0)).await;
+        assert_eq!(r.0, 200, "{}", r.2);
+        validate(&spec, "EstimateReply", &r.2).unwrap();
+        let c = &r.2["command"];
+        assert_eq!(c["source"], "controller");
+        assert!(c["tracking"]["position_error"].as_f64().unwrap() > 0.0);
+        let amps = &c["amplitudes"];
+        for tube in ["fwd", "ccw", "cw"] {
+            let a = amps[tube].as_f64().unwrap();
+            assert!((0.0..=4e-5).contains(&a), "{tube} = {a}");
+        }
+        // Without `applied`, the previous command is what was applied.
+        let applied = &r.2["diagnostics"]["applied"];
+        assert_eq!(applied["source"], "last_command");
+        match &previous {
+            None => assert_eq!(applied["force"], 0.0),
+            Some(p) => {
+                assert_eq!(applied["force"], p["force"]);
+                assert_eq!(applied["torque"], p["torque"]);
+            }
+        }
+        previous = Some(c.clone());
+    }
+    assert!(previous.unwrap()["force"].as_f64().unwrap() > 0.0);
+    // A reset restarts the controller too; the first command after it is issued again.
+    let res = app
+        .client
+        .post(app.url(&format!("/v1/sessions/{id}/reset")))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(res.status(), 200);
+    let r = app.post(&id, frame(0.0)).await;
+    assert_eq!(r.2["diagnostics"]["applied"]["force"], 0.0);
+    assert_eq!(r.2["command"]["source"], "controller");
+    app.stop().await;
 }

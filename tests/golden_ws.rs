@@ -1,9 +1,9 @@
 //! Streaming a recorded run through the WebSocket gives the same estimates as the library
 //! replay (`eval::replay_config`, what `microswim estimate` runs) with the same configuration.
 //!
-//! Configuration as in the CLI: swimmer = the file header's parameters, EKF and SDC with
-//! defaults except `filter.noise.sigma_pos = header.noise.sigma`, initial =
-//! `eval::initial_from_run(&run, 0.1)`, inputs zero-order hold: frame k's (F, τ) acts over
+//! Configuration as in the CLI (`eval::default_setup`): swimmer = the file header's
+//! parameters, EKF and SDC with defaults except `filter.noise.sigma_pos = header.noise.sigma`,
+//! initial = `eval::initial_from_run(&run, 0.1)`, inputs zero-order hold: frame k's (F, τ) acts over
 //! (t_k, t_{k+1}], so it is sent as `applied` with frame k+1 (frame 0 carries its own).
 
 mod common;
@@ -11,7 +11,7 @@ mod common;
 use approx::assert_relative_eq;
 use common::{recv, send, spawn};
 use microswim::data::UltrasoundRun;
-use microswim::estimate::{EkfConfig, Estimate, EstimatorConfig, SdcConfig};
+use microswim::estimate::Estimate;
 use microswim::eval;
 use serde_json::{Value, json};
 
@@ -28,15 +28,6 @@ fn shared_data(name: &str) -> String {
         }
     }
     panic!("shared/data/{name} not found (set MICROSWIM_SHARED)");
-}
-
-fn configs(run: &UltrasoundRun) -> [EstimatorConfig; 2] {
-    let sigma = run.header.noise.sigma.expect("header noise sigma");
-    let mut ekf = EkfConfig::default();
-    ekf.filter.noise.sigma_pos = sigma;
-    let mut sdc = SdcConfig::default();
-    sdc.filter.noise.sigma_pos = sigma;
-    [EstimatorConfig::Ekf(ekf), EstimatorConfig::Sdc(sdc)]
 }
 
 /// Asserts agreement to 1e-9 (relative); returns whether the state is bit-identical.
@@ -65,10 +56,11 @@ fn assert_same(reply: &Value, lib: &Estimate, k: usize) -> bool {
 
 async fn stream_matches_library(file: &str) {
     let run = UltrasoundRun::parse(&shared_data(file)).unwrap();
-    let init = eval::initial_from_run(&run, 0.1);
+    let (params, configs, init) = eval::default_setup(&run);
+    assert_eq!(params, run.header.params());
     let h = &run.header;
     let app = spawn(common::config()).await;
-    for cfg in configs(&run) {
+    for cfg in configs {
         let lib = eval::replay_config(&run, &cfg, &init).unwrap();
         assert!(lib.refused.is_empty(), "{:?}", lib.refused);
         let id = app
@@ -96,6 +88,7 @@ async fn stream_matches_library(file: &str) {
             assert_eq!(r["seq"], k);
             identical += usize::from(assert_same(&r, &lib.estimates[k], k));
         }
+        assert_eq!(identical, run.frames.len(), "not bit-identical");
         let s = app.session(&id).await;
         assert_eq!(s["frames"], run.frames.len());
         eprintln!(
@@ -115,4 +108,77 @@ async fn circle_default_stream_equals_library_replay() {
 #[tokio::test]
 async fn circle_thesis_stream_equals_library_replay() {
     stream_matches_library("circle_thesis.ultrasound.csv").await;
+}
+
+/// The closed loop of `sim::closed_loop` (figure-8, EKF feedback, the service's controller and
+/// input switch) driven through the WebSocket: the simulator's measurements go in without
+/// `applied` (so the session's own last command is assumed applied, as the lab's hardware
+/// would), and the estimates, amplitudes and delivered inputs must match the simulator's.
+#[tokio::test]
+async fn closed_loop_through_the_stream_equals_the_simulator() {
+    use microswim::model::SwimmerParams;
+    use microswim::sim::UltrasoundTracker;
+    use microswim::sim::closed_loop::ClosedLoop;
+    let params = SwimmerParams::default_preset();
+    let seed = 7;
+    let setup = ClosedLoop::figure8(params, seed);
+    let (samples, summary) = setup.run(|_, _| {}).unwrap();
+    // The simulator's initial state (closed_loop.rs): the reference's start pose.
+    let plant = params.to_plant();
+    let sig0 = setup.reference.signals(&plant, 0.0).unwrap();
+    let app = spawn(common::config()).await;
+    let id = app
+        .create(json!({
+            "estimator": serde_json::to_value(&setup.estimator).unwrap(),
+            "initial": {"x": samples[0].truth[0], "y": samples[0].truth[2], "phi": sig0.phi,
+                "sigma_pos": setup.ultrasound.sigma.max(1e-6), "sigma_phi": 0.1},
+            "controller": {"reference": {"kind": "figure8"}},
+        }))
+        .await;
+    let mut ws = app.ws(&id).await;
+    let mut tracker = UltrasoundTracker::new(setup.ultrasound, seed);
+    let mut worst = 0.0f64;
+    for (k, s) in samples.iter().enumerate() {
+        let reading = tracker.read(s.t, [s.truth[0], s.truth[2]]);
+        let mut msg = json!({"op": "frame", "seq": k, "t": s.t});
+        if let Some(x) = reading.pos[0] {
+            msg["x"] = json!(x);
+        }
+        if let Some(y) = reading.pos[1] {
+            msg["y"] = json!(y);
+        }
+        send(&mut ws, msg).await;
+        let r = recv(&mut ws).await;
+        assert_eq!(r["op"], "estimate", "frame {k}: {r}");
+        assert_eq!(r["command"]["source"], "controller", "frame {k}: {r}");
+        let got = |v: &Value| v.as_f64().unwrap();
+        let e = &r["estimate"];
+        let c = &r["command"];
+        let pairs = [
+            (got(&e["x"]), s.estimate[0], 1e-9),
+            (got(&e["vx"]), s.estimate[1], 1e-12),
+            (got(&e["y"]), s.estimate[2], 1e-9),
+            (got(&e["vy"]), s.estimate[3], 1e-12),
+            (got(&e["phi_unwrapped"]), s.estimate[4], 1e-6),
+            (got(&c["amplitudes"]["fwd"]), s.amplitudes[0], 1e-12),
+            (got(&c["amplitudes"]["ccw"]), s.amplitudes[1], 1e-12),
+            (got(&c["amplitudes"]["cw"]), s.amplitudes[2], 1e-12),
+            (got(&c["force"]), s.applied[0], 1e-16),
+            (got(&c["torque"]), s.applied[1], 1e-19),
+        ];
+        for (i, (a, b, abs)) in pairs.into_iter().enumerate() {
+            worst = worst.max((a - b).abs() / abs);
+            assert!(
+                (a - b).abs() <= abs + 1e-6 * b.abs(),
+                "frame {k} quantity {i}: service {a} vs simulator {b}"
+            );
+        }
+    }
+    eprintln!(
+        "closed loop: {} frames match the simulator (worst error {worst:.2e} of tolerance); \
+         simulator RMS tracking error {:.1} µm",
+        samples.len(),
+        summary.rms_second_half * 1e6
+    );
+    app.stop().await;
 }

@@ -96,7 +96,7 @@ async fn batches_resets_and_covariance() {
     send(&mut ws, with_op(frame(0.0), "frame", 4)).await;
     let r = recv(&mut ws).await;
     assert_eq!(r["op"], "estimate");
-    assert_eq!(r["diagnostics"]["gain"], "initial");
+    assert_eq!(r["diagnostics"]["gain"], "update_only");
     app.stop().await;
 }
 

@@ -19,6 +19,8 @@ use super::dto::{
 use super::problem::{ApiError, ApiJson, Problem, ProblemType, check_json_content_type, read_body};
 use crate::app::AppState;
 use crate::estimate::EstimateError;
+use crate::estimate::robust::RobustError;
+use crate::session::SessionError;
 use crate::session::{BatchError, CreateError, FrameError, Session};
 
 /// `?covariance=true` adds the full covariance to each estimate.
@@ -64,10 +66,13 @@ pub fn lookup(app: &AppState, id: &str) -> Result<Arc<Session>, ApiError> {
 /// A refused frame as a problem.
 pub fn frame_problem(e: &FrameError) -> ApiError {
     let t = match &e.0 {
-        EstimateError::NonFinite(_) => ProblemType::NonFinite,
-        EstimateError::TimeNotIncreasing { .. } => ProblemType::TimeNotIncreasing,
-        EstimateError::GapTooLarge { .. } => ProblemType::GapTooLarge,
-        EstimateError::Numerical(_) | EstimateError::Config(_) => ProblemType::NumericalFailure,
+        RobustError::TooLate { .. } => ProblemType::TimeNotIncreasing,
+        RobustError::Estimate(e) => match e {
+            EstimateError::NonFinite(_) => ProblemType::NonFinite,
+            EstimateError::TimeNotIncreasing { .. } => ProblemType::TimeNotIncreasing,
+            EstimateError::GapTooLarge { .. } => ProblemType::GapTooLarge,
+            EstimateError::Numerical(_) | EstimateError::Config(_) => ProblemType::NumericalFailure,
+        },
     };
     ApiError::new(t, format!("{e}; the session is unchanged"), e.field())
 }
@@ -131,7 +136,10 @@ pub async fn create_session(
             "",
         )
         .retry_after(5),
-        CreateError::Build(e) => estimate_config_error(&e),
+        CreateError::Build(SessionError::Estimate(e)) => estimate_config_error(&e),
+        CreateError::Build(SessionError::Control(e)) => {
+            ApiError::new(ProblemType::InvalidField, e.to_string(), "controller")
+        }
     })?;
     let id = session.id();
     let dto = SessionDto::new(&session);

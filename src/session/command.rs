@@ -1,70 +1,22 @@
-//! The command a session issues each frame and the per-session control loop.
+//! The command a session issues each frame and the per-session control loop (tracking
+//! controller + input switch).
 //!
-//! The tracking controller and the input switch live in `microswim::control` and
-//! `microswim::model::propulsion` (branch `control`). Until they are merged, a session has no
-//! controller ([`ControlLoop`] is uninhabited, so `Option<ControlLoop>` is always `None`) and
-//! issues the idle command: every tube off. The types below mirror the propulsion module's
-//! (same names and meaning) so that wiring the controller replaces them with re-exports.
+//! Without a controller a session issues the idle command: every tube off. With one, after
+//! each accepted estimate the controller is evaluated at trajectory time `t − t0` (`t0` is
+//! the first frame after creation or reset) on the estimate, with the quasi-static sway
+//! velocity substituted as in the closed-loop simulation (`sim::closed_loop`,
+//! `Feedback::Estimate`), and its (F, τ) goes through the input switch to per-tube
+//! amplitudes. The oscillator of the law is advanced by the last frame interval (1/30 s
+//! before the second frame).
 
-use crate::estimate::AppliedInput;
-use crate::model::{Tube, TubeSet};
-
-/// Bubble oscillation amplitude per tube set, m.
-#[derive(Debug, Clone, Copy, PartialEq, Default)]
-pub struct TubeAmplitudes {
-    /// Forward tube, m.
-    pub fwd: f64,
-    /// Counter-clockwise torque set, m.
-    pub ccw: f64,
-    /// Clockwise torque set, m.
-    pub cw: f64,
-}
-
-/// Drive frequency per tube set, Hz.
-#[derive(Debug, Clone, Copy, PartialEq, Default)]
-pub struct TubeFrequencies {
-    /// Forward tube, Hz.
-    pub fwd: f64,
-    /// Counter-clockwise torque set, Hz.
-    pub ccw: f64,
-    /// Clockwise torque set, Hz.
-    pub cw: f64,
-}
-
-/// The torque sign held by the input switch.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
-pub enum TorqueSign {
-    /// Counter-clockwise set selected.
-    #[default]
-    Ccw,
-    /// Clockwise set selected.
-    Cw,
-}
-
-/// Whether the torque sets are driven.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
-pub enum TorqueGate {
-    /// The selected set delivers the commanded torque.
-    Active,
-    /// |τ| below the deadband: both sets off.
-    #[default]
-    Deadband,
-    /// τ opposes the held sign but has not crossed the hysteresis threshold.
-    Hysteresis,
-}
-
-/// What the allocation had to give up.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
-pub struct SaturationFlags {
-    /// Negative thrust was commanded (the forward tube cannot reverse).
-    pub thrust_clipped_negative: bool,
-    /// Forward amplitude clipped.
-    pub fwd: bool,
-    /// Counter-clockwise amplitude clipped.
-    pub ccw: bool,
-    /// Clockwise amplitude clipped.
-    pub cw: bool,
-}
+use crate::control::{ControlError, Reference, TrackingController, TrackingGains};
+use crate::estimate::{AppliedInput, Estimate};
+use crate::model::propulsion::{InputSwitch, SwitchConfig};
+pub use crate::model::propulsion::{
+    SaturationFlags, TorqueGate, TorqueSign, TubeAmplitudes, TubeFrequencies,
+};
+use crate::model::{ModelError, Plant, SwimmerParams, TubeSet};
+use crate::units;
 
 /// Who produced a command.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -73,6 +25,19 @@ pub enum CommandSource {
     None,
     /// The session's tracking controller.
     Controller,
+    /// The controller refused this frame (see the diagnostics); every tube off.
+    ControllerFailed,
+}
+
+/// Tracking errors of a controlled frame (SI).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Tracking {
+    /// ‖p̂ − p_r‖, m.
+    pub position_error: f64,
+    /// φ̂ − φ_r wrapped, rad (0 for `hold`).
+    pub heading_error: f64,
+    /// The law asked for negative thrust and got 0.
+    pub thrust_clipped: bool,
 }
 
 /// The command issued after a frame; what the hardware should apply until the next frame.
@@ -83,7 +48,7 @@ pub struct Command {
     /// Generalised force the amplitudes deliver (SI: N, N·m); assumed applied over the next
     /// interval when the next frame carries no `applied`.
     pub delivered: AppliedInput,
-    /// Torque sign.
+    /// Torque sign held by the switch.
     pub sign: TorqueSign,
     /// Torque gate.
     pub torque_gate: TorqueGate,
@@ -93,15 +58,17 @@ pub struct Command {
     pub frequencies: TubeFrequencies,
     /// Saturation.
     pub saturated: SaturationFlags,
+    /// Tracking errors (controlled frames only).
+    pub tracking: Option<Tracking>,
 }
 
 impl Command {
     /// Every tube off.
-    pub fn idle(tubes: &TubeSet) -> Self {
+    pub fn idle(tubes: &TubeSet, sign: TorqueSign) -> Self {
         Command {
             source: CommandSource::None,
             delivered: AppliedInput::default(),
-            sign: TorqueSign::Ccw,
+            sign,
             torque_gate: TorqueGate::Deadband,
             amplitudes: TubeAmplitudes::default(),
             frequencies: TubeFrequencies {
@@ -110,30 +77,121 @@ impl Command {
                 cw: tubes.cw.frequency,
             },
             saturated: SaturationFlags::default(),
+            tracking: None,
         }
     }
 }
 
-/// Configuration of a session's controller (uninhabited until `microswim::control` lands).
+/// Configuration of a session's controller (internal units, as the core takes it).
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub enum ControllerSpec {}
+pub struct ControllerSpec {
+    /// Reference trajectory (mm, rad, s).
+    pub reference: Reference,
+    /// Gains.
+    pub gains: TrackingGains,
+    /// Input switch settings (torque thresholds in nN·mm).
+    pub switch: SwitchConfig,
+}
 
-/// A session's controller and input switch (uninhabited until `microswim::control` lands).
+/// Why a controller could not be built.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum ControlSetupError {
+    /// The controller refused gains, reference or plant.
+    #[error(transparent)]
+    Control(#[from] ControlError),
+    /// The input switch refused its settings.
+    #[error(transparent)]
+    Switch(#[from] ModelError),
+}
+
+/// A session's controller and input switch.
 #[derive(Debug, Clone)]
-pub enum ControlLoop {}
+pub struct ControlLoop {
+    controller: TrackingController,
+    switch: InputSwitch,
+    plant: Plant,
+    t0: Option<f64>,
+    last_t: Option<f64>,
+    dt: f64,
+}
 
-/// Forward map amplitudes (m) → generalised force (SI), thesis eq. 3.2.10 with the corrected
-/// allocation of model.md §7.2: `F = k_F (A f)²` per tube, `τ = n d (F_ccw − F_cw)`.
+/// Frame interval assumed before the second frame, s.
+const NOMINAL_DT: f64 = 1.0 / 30.0;
+
+impl ControlLoop {
+    /// Builds (and so validates) the loop for `params`.
+    pub fn new(params: &SwimmerParams, spec: &ControllerSpec) -> Result<Self, ControlSetupError> {
+        let plant = params.to_plant();
+        Ok(ControlLoop {
+            controller: TrackingController::new(plant, spec.reference, spec.gains)?,
+            switch: InputSwitch::new(params.tubes, spec.switch)?,
+            plant,
+            t0: None,
+            last_t: None,
+            dt: NOMINAL_DT,
+        })
+    }
+
+    /// Restarts tracking at the next frame.
+    pub fn reset(&mut self) {
+        self.controller.reset();
+        self.switch.reset();
+        self.t0 = None;
+        self.last_t = None;
+        self.dt = NOMINAL_DT;
+    }
+
+    /// The command after `estimate`. On a controller error nothing changes: the idle command
+    /// is returned with the error.
+    pub fn command(&mut self, e: &Estimate) -> (Command, Option<ControlError>) {
+        let t0 = self.t0.unwrap_or(e.t);
+        let dt = match self.last_t {
+            Some(prev) if e.t > prev => e.t - prev,
+            _ => self.dt,
+        };
+        let fed = crate::control::quasi_static_sway(&self.plant, &units::state_from_si(&e.state));
+        let out = match self.controller.command(e.t - t0, &fed, dt) {
+            Ok(out) => out,
+            Err(err) => {
+                let mut idle = Command::idle(self.switch.tubes(), self.switch.sign());
+                idle.source = CommandSource::ControllerFailed;
+                return (idle, Some(err));
+            }
+        };
+        self.t0 = Some(t0);
+        self.last_t = Some(e.t);
+        self.dt = dt;
+        let alloc = self.switch.allocate(out.force);
+        let (force, torque) = alloc.delivered.to_si();
+        let mut saturated = alloc.saturated;
+        saturated.thrust_clipped_negative |= out.thrust_clipped;
+        let command = Command {
+            source: CommandSource::Controller,
+            delivered: AppliedInput { force, torque },
+            sign: alloc.sign,
+            torque_gate: alloc.torque_gate,
+            amplitudes: alloc.amplitudes,
+            frequencies: alloc.frequencies,
+            saturated,
+            tracking: Some(Tracking {
+                position_error: out.errors.position / units::LENGTH,
+                heading_error: out.errors.heading,
+                thrust_clipped: out.thrust_clipped,
+            }),
+        };
+        (command, None)
+    }
+
+    /// The idle command with the switch's current sign.
+    pub fn idle(&self) -> Command {
+        Command::idle(self.switch.tubes(), self.switch.sign())
+    }
+}
+
+/// Forward map amplitudes (m) → generalised force (SI) through the swimmer's tubes.
 pub fn delivered(tubes: &TubeSet, a: &TubeAmplitudes) -> AppliedInput {
-    fn thrust(t: &Tube, amp: f64) -> f64 {
-        t.thrust_coefficient() * (amp * t.frequency).powi(2)
-    }
-    let arm = |t: &Tube| f64::from(t.count) * t.lever_arm;
-    AppliedInput {
-        force: thrust(&tubes.fwd, a.fwd),
-        torque: arm(&tubes.ccw) * thrust(&tubes.ccw, a.ccw)
-            - arm(&tubes.cw) * thrust(&tubes.cw, a.cw),
-    }
+    let (force, torque) = InputSwitch::forward(tubes, a).to_si();
+    AppliedInput { force, torque }
 }
 
 #[cfg(test)]
@@ -152,7 +210,45 @@ mod tests {
         let kf = tubes.fwd.thrust_coefficient();
         approx::assert_relative_eq!(u.force, kf * (10e-6 * 5300.0f64).powi(2));
         let f_ccw = tubes.ccw.thrust_coefficient() * (5e-6 * 8300.0f64).powi(2);
-        approx::assert_relative_eq!(u.torque, 2.0 * 3.5e-4 * f_ccw);
+        approx::assert_relative_eq!(u.torque, 2.0 * 3.5e-4 * f_ccw, max_relative = 1e-12);
         assert_eq!(delivered(&tubes, &TubeAmplitudes::default()).force, 0.0);
+    }
+
+    #[test]
+    fn controller_commands_through_the_switch() {
+        let params = SwimmerParams::default_preset();
+        let spec = ControllerSpec {
+            reference: Reference::default(),
+            gains: TrackingGains::default(),
+            switch: SwitchConfig::default(),
+        };
+        let mut cl = ControlLoop::new(&params, &spec).unwrap();
+        let init = crate::estimate::InitialState::default();
+        let est = crate::estimate::EstimatorConfig::default()
+            .build(&params, &init)
+            .unwrap();
+        use crate::estimate::Estimator;
+        let mut e = est.latest();
+        e.t = 0.0;
+        let (c, err) = cl.command(&e);
+        assert!(err.is_none());
+        assert_eq!(c.source, CommandSource::Controller);
+        assert!(c.tracking.is_some());
+        let u = delivered(&params.tubes, &c.amplitudes);
+        approx::assert_relative_eq!(u.force, c.delivered.force, max_relative = 1e-12);
+        let bad = ControllerSpec {
+            gains: TrackingGains {
+                k1: -1.0,
+                ..TrackingGains::default()
+            },
+            ..spec
+        };
+        assert!(matches!(
+            ControlLoop::new(&params, &bad),
+            Err(ControlSetupError::Control(ControlError::NotPositive(
+                "k1",
+                _
+            )))
+        ));
     }
 }

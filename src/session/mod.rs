@@ -16,12 +16,19 @@ use std::time::Instant;
 use tokio_util::sync::CancellationToken;
 use uuid::Uuid;
 
-pub use command::{Command, CommandSource, ControlLoop, ControllerSpec, TubeAmplitudes};
+pub use command::{
+    Command, CommandSource, ControlLoop, ControlSetupError, ControllerSpec, Tracking,
+    TubeAmplitudes,
+};
 pub use registry::{CreateError, Registry};
 
+use crate::control::ControlError;
+use crate::estimate::robust::{
+    Counters, Health, NisWindow, ResetReason, RobustConfig, RobustError, RobustEstimator,
+};
 use crate::estimate::{
-    AnyEstimator, AppliedInput, Estimate, EstimateError, Estimator, EstimatorConfig, InitialState,
-    Measurement, SdcMode,
+    AppliedInput, Estimate, EstimateError, Estimator, EstimatorConfig, InitialState, Measurement,
+    SdcMode,
 };
 use crate::metrics::{FrameOutcome, Metrics};
 use crate::model::{Preset, SwimmerParams};
@@ -37,8 +44,20 @@ pub struct SessionSpec {
     pub estimator: EstimatorConfig,
     /// Initial state and heading prior.
     pub initial: InitialState,
+    /// Robust wrapper settings (rewind window, divergence reset, stale detection).
+    pub robust: RobustConfig,
     /// Controller settings.
     pub controller: Option<ControllerSpec>,
+}
+
+/// The robust wrapper settings a session uses by default: the core's, but with the rewind
+/// window off, so that timestamps must increase strictly (the wire contract); a session may
+/// opt in to accepting late frames with `rewind_frames > 0`.
+pub fn default_robust() -> RobustConfig {
+    RobustConfig {
+        rewind_frames: 0,
+        ..RobustConfig::default()
+    }
 }
 
 /// The input a frame says was applied since the previous frame.
@@ -70,13 +89,23 @@ pub enum AppliedSource {
     LastCommand,
 }
 
-/// Everything one accepted frame produced (SI; `Copy`, no allocation).
-#[derive(Debug, Clone, Copy, PartialEq)]
+/// Everything one accepted frame produced (SI; no allocation).
+#[derive(Debug, Clone, PartialEq)]
 pub struct StepOutput {
     /// Number of frames accepted by the session so far, this one included.
     pub frame: u64,
     /// The estimate.
     pub estimate: Estimate,
+    /// Health after this frame.
+    pub health: Health,
+    /// A late frame made the rewind window re-run (the estimate was revised).
+    pub revised: bool,
+    /// Set when the filter diverged and was re-initialised this frame.
+    pub reset: Option<ResetReason>,
+    /// NIS consistency window.
+    pub nis_window: NisWindow,
+    /// Axes (x, y) whose reading was ignored as a frozen tracker.
+    pub stale: [bool; 2],
     /// The input used for the prediction.
     pub applied: AppliedInput,
     /// Its origin.
@@ -85,23 +114,34 @@ pub struct StepOutput {
     pub command: Command,
     /// CARE fallbacks of this session so far.
     pub care_fallbacks: u64,
+    /// Why the controller refused this frame (the estimate stands; the command is idle).
+    pub controller_error: Option<ControlError>,
 }
 
 /// Why a frame was refused. Nothing changed.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 #[error(transparent)]
-pub struct FrameError(#[from] pub EstimateError);
+pub struct FrameError(#[from] pub RobustError);
+
+impl From<EstimateError> for FrameError {
+    fn from(e: EstimateError) -> Self {
+        FrameError(RobustError::Estimate(e))
+    }
+}
 
 impl FrameError {
     /// The offending field of the frame (`t`, `x`, `applied.force`, …); empty when the frame
     /// as a whole was refused (numerical failure).
     pub fn field(&self) -> &'static str {
         match &self.0 {
-            EstimateError::NonFinite("force") => "applied.force",
-            EstimateError::NonFinite("torque") => "applied.torque",
-            EstimateError::NonFinite(name) => name,
-            EstimateError::TimeNotIncreasing { .. } | EstimateError::GapTooLarge { .. } => "t",
-            EstimateError::Numerical(_) | EstimateError::Config(_) => "",
+            RobustError::TooLate { .. } => "t",
+            RobustError::Estimate(e) => match e {
+                EstimateError::NonFinite("force") => "applied.force",
+                EstimateError::NonFinite("torque") => "applied.torque",
+                EstimateError::NonFinite(name) => name,
+                EstimateError::TimeNotIncreasing { .. } | EstimateError::GapTooLarge { .. } => "t",
+                EstimateError::Numerical(_) | EstimateError::Config(_) => "",
+            },
         }
     }
 }
@@ -117,7 +157,7 @@ pub struct BatchError {
 }
 
 /// A read-only view of a session's progress.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct Snapshot {
     /// Accepted frames.
     pub frames: u64,
@@ -125,6 +165,8 @@ pub struct Snapshot {
     pub resets: u64,
     /// CARE fallbacks.
     pub care_fallbacks: u64,
+    /// Counters of the robust wrapper (since creation or the last reset).
+    pub robust: Counters,
     /// The latest step, if any since creation or the last reset.
     pub last: Option<StepOutput>,
 }
@@ -132,7 +174,7 @@ pub struct Snapshot {
 /// The mutable part of a session.
 #[derive(Debug, Clone)]
 struct SessionState {
-    estimator: AnyEstimator,
+    estimator: RobustEstimator,
     control: Option<ControlLoop>,
     last_command: Command,
     frames: u64,
@@ -160,10 +202,27 @@ pub fn now_ms() -> u64 {
     EPOCH.get_or_init(Instant::now).elapsed().as_millis() as u64
 }
 
+/// Why a session could not be built.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum SessionError {
+    /// The estimator refused its configuration.
+    #[error(transparent)]
+    Estimate(#[from] EstimateError),
+    /// The controller or input switch refused theirs.
+    #[error(transparent)]
+    Control(#[from] ControlSetupError),
+}
+
 impl Session {
     /// Builds the estimator (and controller) of `spec`.
-    pub fn new(id: Uuid, spec: SessionSpec) -> Result<Self, EstimateError> {
-        let estimator = spec.estimator.build(&spec.params, &spec.initial)?;
+    pub fn new(id: Uuid, spec: SessionSpec) -> Result<Self, SessionError> {
+        let estimator =
+            RobustEstimator::new(&spec.params, &spec.estimator, &spec.initial, spec.robust)?;
+        let control = spec
+            .controller
+            .as_ref()
+            .map(|c| ControlLoop::new(&spec.params, c))
+            .transpose()?;
         let now = now_ms();
         Ok(Session {
             id,
@@ -174,8 +233,8 @@ impl Session {
             closed: CancellationToken::new(),
             state: Mutex::new(SessionState {
                 estimator,
-                control: None,
-                last_command: Command::idle(&spec.params.tubes),
+                control,
+                last_command: Command::idle(&spec.params.tubes, Default::default()),
                 frames: 0,
                 resets: 0,
                 care_fallbacks: 0,
@@ -241,7 +300,8 @@ impl Session {
             frames: st.frames,
             resets: st.resets,
             care_fallbacks: st.care_fallbacks,
-            last: st.last,
+            robust: st.estimator.counters(),
+            last: st.last.clone(),
         }
     }
 
@@ -250,7 +310,7 @@ impl Session {
         self.touch();
         let result = self.lock().step(&self.spec, frame, metrics);
         match &result {
-            Ok(out) => metrics.observe_estimate(&out.estimate),
+            Ok(out) => self.observe_step(out, metrics),
             Err(e) => self.observe_refusal(e, metrics),
         }
         result
@@ -282,7 +342,7 @@ impl Session {
             *st = scratch;
         }
         for o in &out[start..] {
-            metrics.observe_estimate(&o.estimate);
+            self.observe_step(o, metrics);
         }
         Ok(())
     }
@@ -291,11 +351,21 @@ impl Session {
     pub fn reset(&self, initial: Option<&InitialState>) -> Result<(), EstimateError> {
         self.touch();
         let init = initial.unwrap_or(&self.spec.initial);
-        let estimator = self.spec.estimator.build(&self.spec.params, init)?;
+        let estimator = RobustEstimator::new(
+            &self.spec.params,
+            &self.spec.estimator,
+            init,
+            self.spec.robust,
+        )?;
         let mut st = self.lock();
         st.estimator = estimator;
-        st.control = None;
-        st.last_command = Command::idle(&self.spec.params.tubes);
+        if let Some(c) = &mut st.control {
+            c.reset();
+        }
+        st.last_command = match &st.control {
+            Some(c) => c.idle(),
+            None => Command::idle(&self.spec.params.tubes, Default::default()),
+        };
         st.last = None;
         st.resets += 1;
         Ok(())
@@ -303,8 +373,18 @@ impl Session {
 
     fn observe_refusal(&self, e: &FrameError, metrics: &Metrics) {
         metrics.observe_frame(FrameOutcome::Rejected);
-        if self.care_mode && matches!(e.0, EstimateError::Numerical(_)) {
+        if self.care_mode && matches!(e.0, RobustError::Estimate(EstimateError::Numerical(_))) {
             metrics.observe_care_failure();
+        }
+    }
+
+    fn observe_step(&self, o: &StepOutput, metrics: &Metrics) {
+        metrics.observe_estimate(&o.estimate);
+        if let Some(r) = o.reset {
+            metrics.observe_reset(r.as_str());
+            if self.care_mode && r == ResetReason::Numerical {
+                metrics.observe_care_failure();
+            }
         }
     }
 }
@@ -342,15 +422,17 @@ impl SessionState {
             ),
             None => (self.last_command.delivered, AppliedSource::LastCommand),
         };
-        let kind = self.estimator.kind();
+        let kind = self.estimator.inner().kind();
         let start = Instant::now();
         let result = self.estimator.step(frame.t, applied, &frame.z);
         metrics.observe_step(kind, start.elapsed().as_secs_f64());
-        let estimate = result?;
-        // Everything below is infallible, so a refused frame never leaves a partial update.
-        let command = match &mut self.control {
-            None => Command::idle(&spec.params.tubes),
-            Some(c) => match *c {},
+        let tracked = result?;
+        let estimate = tracked.estimate;
+        // Everything below is infallible (a controller failure yields the idle command and
+        // is reported), so a refused frame never leaves a partial update.
+        let (command, controller_error) = match &mut self.control {
+            None => (Command::idle(&spec.params.tubes, Default::default()), None),
+            Some(c) => c.command(&estimate),
         };
         if estimate.gain == crate::estimate::GainMethod::SdcCareFallback {
             self.care_fallbacks += 1;
@@ -360,12 +442,18 @@ impl SessionState {
         let out = StepOutput {
             frame: self.frames,
             estimate,
+            health: tracked.health,
+            revised: tracked.revised,
+            reset: tracked.reset,
+            nis_window: tracked.nis,
+            stale: tracked.stale,
             applied,
             applied_source,
             command,
             care_fallbacks: self.care_fallbacks,
+            controller_error,
         };
-        self.last = Some(out);
+        self.last = Some(out.clone());
         Ok(out)
     }
 }
@@ -380,6 +468,7 @@ mod tests {
             params: SwimmerParams::default_preset(),
             estimator: EstimatorConfig::default(),
             initial: InitialState::default(),
+            robust: default_robust(),
             controller: None,
         }
     }
@@ -413,7 +502,7 @@ mod tests {
             .unwrap();
         assert_eq!(out.len(), 2);
         assert_eq!(s.snapshot().frames, 3);
-        assert_eq!(s.snapshot().last, Some(out[1]));
+        assert_eq!(s.snapshot().last.as_ref(), Some(&out[1]));
     }
 
     #[test]

@@ -11,8 +11,7 @@ use std::time::Duration;
 
 use uuid::Uuid;
 
-use super::{Session, SessionSpec, now_ms};
-use crate::estimate::EstimateError;
+use super::{Session, SessionError, SessionSpec, now_ms};
 use crate::metrics::Metrics;
 
 /// Why a session could not be created.
@@ -24,9 +23,9 @@ pub enum CreateError {
         /// The cap.
         max: usize,
     },
-    /// The estimator refused the configuration.
+    /// The estimator or controller refused the configuration.
     #[error(transparent)]
-    Build(#[from] EstimateError),
+    Build(#[from] SessionError),
 }
 
 /// Live sessions.
@@ -198,6 +197,7 @@ mod tests {
             params: SwimmerParams::default_preset(),
             estimator: EstimatorConfig::default(),
             initial: InitialState::default(),
+            robust: super::super::default_robust(),
             controller: None,
         }
     }

@@ -173,9 +173,11 @@ pub async fn close_code(ws: &mut Ws) -> Option<u16> {
     }
 }
 
-/// A frame at `t` with both positions.
+/// A frame at `t` with both positions near the field-of-view centre (a deterministic
+/// micrometre jitter: exactly repeated values would be flagged as a frozen tracker).
 pub fn frame(t: f64) -> Value {
-    json!({"t": t, "x": 3.645e-3, "y": 3.645e-3})
+    let (jx, jy) = ((t * 37.0).sin() * 2e-6, (t * 53.0).cos() * 2e-6);
+    json!({"t": t, "x": 3.645e-3 + jx, "y": 3.645e-3 + jy})
 }
 
 /// The session's state to compare before/after a refused request.

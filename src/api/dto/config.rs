@@ -184,7 +184,7 @@ pub struct EstimatorRequest {
     /// SDC: gain matrix (default `sdc`).
     pub gain: Option<SdcGainDto>,
     /// Shared filter settings.
-    pub filter: FilterDto,
+    pub filter: FilterRequest,
 }
 
 impl EstimatorRequest {
@@ -208,7 +208,7 @@ impl EstimatorRequest {
                     ));
                 }
                 EstimatorDto::Ekf(EkfDto {
-                    filter: self.filter.clone(),
+                    filter: self.filter.over(EkfConfig::default().filter),
                 })
             }
             KindDto::Sdc => {
@@ -220,7 +220,7 @@ impl EstimatorRequest {
                     riccati_factor: self.riccati_factor.unwrap_or(d.riccati_factor),
                     mode: self.mode.unwrap_or(d.mode),
                     gain: self.gain.unwrap_or(d.gain),
-                    filter: self.filter.clone(),
+                    filter: self.filter.over(SdcConfig::default().filter),
                 })
             }
         };
@@ -369,6 +369,31 @@ pub struct FilterDto {
 impl Default for FilterDto {
     fn default() -> Self {
         FilterConfig::default().into()
+    }
+}
+
+/// Shared filter settings of a new session; absent members take the kind's defaults.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize, ToSchema)]
+#[serde(default, deny_unknown_fields)]
+pub struct FilterRequest {
+    /// Noise model.
+    pub noise: NoiseDto,
+    /// χ² innovation gate.
+    pub gate: GateDto,
+    /// Largest accepted gap between frames, s (default 10).
+    pub max_gap: Option<f64>,
+    /// Largest substep of the nonlinear prediction, s (default 1/30 for ekf, 1/60 for sdc).
+    pub max_substep: Option<f64>,
+}
+
+impl FilterRequest {
+    fn over(&self, base: FilterConfig) -> FilterDto {
+        FilterDto {
+            noise: self.noise.clone(),
+            gate: self.gate.clone(),
+            max_gap: self.max_gap.unwrap_or(base.max_gap),
+            max_substep: self.max_substep.unwrap_or(base.max_substep),
+        }
     }
 }
 
@@ -681,6 +706,17 @@ mod tests {
         );
         let d: EstimatorRequest = serde_json::from_str(r#"{}"#).unwrap();
         assert_eq!(d.resolve().unwrap(), EstimatorConfig::default());
+        // A partial filter keeps the kind's other defaults.
+        let d: EstimatorRequest =
+            serde_json::from_str(r#"{"filter": {"noise": {"sigma_pos": 6e-5}}}"#).unwrap();
+        let EstimatorConfig::Ekf(e) = d.resolve().unwrap() else {
+            panic!()
+        };
+        assert_eq!(
+            e.filter.max_substep,
+            EkfConfig::default().filter.max_substep
+        );
+        assert_eq!(e.filter.noise.sigma_pos, 6e-5);
         let d: EstimatorRequest = serde_json::from_str(r#"{"rho": [1, 0, 0, 0, 0]}"#).unwrap();
         assert_eq!(
             d.resolve().unwrap_err().problem.errors[0].field,

@@ -2,6 +2,7 @@
 //! SI units throughout; nalgebra types never appear on the wire.
 
 pub mod config;
+pub mod control;
 pub mod frame;
 pub mod reply;
 pub mod ws;
@@ -16,7 +17,7 @@ pub use config::{
 pub use frame::{FrameDto, FrameOrBatch, Frames, MeasurementRequest};
 pub use reply::{BatchReply, EstimateReply};
 
-use crate::api::problem::{ApiError, ProblemType};
+use crate::api::problem::ApiError;
 use crate::session::{Session, SessionSpec};
 
 /// Body of `POST /v1/sessions`; every member is optional.
@@ -29,10 +30,11 @@ pub struct CreateSession {
     pub estimator: EstimatorRequest,
     /// Initial state and heading prior.
     pub initial: InitialDto,
-    /// Tracking controller (reference trajectory and gains). Not available in this build yet:
-    /// any value other than null is refused with 422.
-    #[schema(value_type = Option<Object>)]
-    pub controller: Option<serde_json::Value>,
+    /// Robust wrapper (late frames, divergence reset, frozen-tracker detection).
+    pub robust: control::RobustDto,
+    /// Tracking controller (reference trajectory, gains, input switch); null/absent: none,
+    /// every command is "all tubes off".
+    pub controller: Option<control::ControllerDto>,
 }
 
 impl CreateSession {
@@ -41,19 +43,19 @@ impl CreateSession {
         let (preset, params) = self.swimmer.resolve()?;
         let estimator = self.estimator.resolve()?;
         let initial = self.initial.resolve()?;
-        if self.controller.is_some() {
-            return Err(ApiError::new(
-                ProblemType::InvalidField,
-                "the tracking controller is not available in this build yet",
-                "controller",
-            ));
-        }
+        let robust = self.robust.resolve()?;
+        let controller = self
+            .controller
+            .as_ref()
+            .map(|c| c.resolve(&params))
+            .transpose()?;
         Ok(SessionSpec {
             preset,
             params,
             estimator,
             initial,
-            controller: None,
+            robust,
+            controller,
         })
     }
 }
@@ -69,9 +71,12 @@ pub struct SessionDto {
     pub estimator: EstimatorDto,
     /// Initial state the estimator starts from (and resets to).
     pub initial: InitialDto,
+    /// Robust wrapper settings in use.
+    pub robust: control::RobustDto,
     /// Controller settings (null: none).
-    #[schema(value_type = Option<Object>)]
-    pub controller: Option<serde_json::Value>,
+    pub controller: Option<control::ControllerDto>,
+    /// Counters of the robust wrapper since creation or the last reset.
+    pub robust_counters: RobustCountersDto,
     /// Frames accepted so far.
     pub frames: u64,
     /// Client resets so far.
@@ -100,7 +105,14 @@ impl SessionDto {
             swimmer: SwimmerParamsDto::new(spec.preset, &spec.params),
             estimator: spec.estimator.clone().into(),
             initial: spec.initial.into(),
-            controller: None,
+            robust: spec.robust.into(),
+            controller: spec.controller.as_ref().map(control::ControllerDto::new),
+            robust_counters: RobustCountersDto {
+                late_accepted: snap.robust.late_accepted,
+                too_late: snap.robust.too_late,
+                resets: snap.robust.resets,
+                stale_readings: snap.robust.stale_readings,
+            },
             frames: snap.frames,
             resets: snap.resets,
             care_fallbacks: snap.care_fallbacks,
@@ -108,9 +120,22 @@ impl SessionDto {
             age_secs: s.age_secs(),
             idle_secs: s.idle_secs(),
             warnings: spec.params.consistency_warnings(),
-            latest: snap.last.map(|o| EstimateReply::new(&o, false)),
+            latest: snap.last.as_ref().map(|o| EstimateReply::new(o, false)),
         }
     }
+}
+
+/// Counters of the robust wrapper.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, ToSchema)]
+pub struct RobustCountersDto {
+    /// Late frames inserted into the rewind window.
+    pub late_accepted: u64,
+    /// Late frames refused as older than the window.
+    pub too_late: u64,
+    /// Divergence resets.
+    pub resets: u64,
+    /// Readings ignored as a frozen tracker.
+    pub stale_readings: u64,
 }
 
 /// One line of the session list.
@@ -141,7 +166,7 @@ impl SessionSummary {
                 crate::estimate::EstimatorKind::Sdc => KindDto::Sdc,
             },
             frames: snap.frames,
-            last_t: snap.last.map(|o| o.estimate.t),
+            last_t: snap.last.as_ref().map(|o| o.estimate.t),
             streaming: s.is_streaming(),
             idle_secs: s.idle_secs(),
         }

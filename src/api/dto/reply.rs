@@ -4,6 +4,7 @@ use serde::Serialize;
 use utoipa::ToSchema;
 
 use super::frame::AmplitudesDto;
+use crate::estimate::robust::{Health, ResetReason};
 use crate::estimate::{ChannelOutcome, GainMethod};
 use crate::session::command::{TorqueGate, TorqueSign};
 use crate::session::{AppliedSource, CommandSource, StepOutput};
@@ -60,6 +61,19 @@ pub enum CommandSourceDto {
     None,
     /// The session's tracking controller.
     Controller,
+    /// The controller refused this frame (see `diagnostics.controller_error`): all tubes off.
+    ControllerFailed,
+}
+
+/// Tracking errors of a controlled frame.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, ToSchema)]
+pub struct TrackingDto {
+    /// Distance of the estimate from the reference, m.
+    pub position_error: f64,
+    /// Heading error wrapped to (−π, π], rad (0 for `hold`).
+    pub heading_error: f64,
+    /// The law asked for negative thrust and got 0.
+    pub thrust_clipped: bool,
 }
 
 /// Which torque set the switch holds.
@@ -127,6 +141,8 @@ pub struct CommandDto {
     pub frequencies: FrequenciesDto,
     /// Saturation flags.
     pub saturated: SaturationDto,
+    /// Tracking errors (null without a controller).
+    pub tracking: Option<TrackingDto>,
 }
 
 /// Outcome of one measurement channel.
@@ -198,8 +214,9 @@ pub enum ChannelDto {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, ToSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum GainDto {
-    /// First frame: update from the prior.
-    Initial,
+    /// No prediction: the first frame, or the other transducer's reading at the previous
+    /// frame's time.
+    UpdateOnly,
     /// EKF Jacobian propagation.
     EkfJacobian,
     /// SDC combination propagation.
@@ -213,7 +230,7 @@ pub enum GainDto {
 impl From<GainMethod> for GainDto {
     fn from(g: GainMethod) -> Self {
         match g {
-            GainMethod::Initial => Self::Initial,
+            GainMethod::UpdateOnly => Self::UpdateOnly,
             GainMethod::EkfJacobian => Self::EkfJacobian,
             GainMethod::SdcPropagated => Self::SdcPropagated,
             GainMethod::SdcCare => Self::SdcCare,
@@ -254,6 +271,54 @@ pub struct AppliedOutDto {
     pub source: AppliedSourceDto,
 }
 
+/// Session health derived from the innovations.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, ToSchema)]
+#[serde(rename_all = "lowercase")]
+pub enum HealthDto {
+    /// Innovations consistent with the noise model.
+    Ok,
+    /// Inconsistent NIS window, gated or stale channels.
+    Degraded,
+    /// No accepted measurement for longer than `robust.lost_after`.
+    Lost,
+    /// The filter diverged this frame and was re-initialised.
+    Diverged,
+}
+
+/// Why the filter was re-initialised.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum ResetReasonDto {
+    /// A step produced non-finite numbers or an indefinite covariance.
+    Numerical,
+    /// The windowed NIS was far above its bound.
+    NisExplosion,
+}
+
+/// Windowed NIS statistics with two-sided 99 % χ² bounds.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, ToSchema)]
+pub struct NisWindowDto {
+    /// Mean NIS per fused channel over the window.
+    pub mean: f64,
+    /// Lower bound of the mean for a consistent filter.
+    pub lower: f64,
+    /// Upper bound (null while the window is empty).
+    pub upper: Option<f64>,
+    /// Degrees of freedom in the window.
+    pub dof: u32,
+    /// `lower ≤ mean ≤ upper`.
+    pub consistent: bool,
+}
+
+/// Axes whose reading was ignored as a frozen tracker.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, ToSchema)]
+pub struct StaleDto {
+    /// x repeated the same value too often.
+    pub x: bool,
+    /// y repeated the same value too often.
+    pub y: bool,
+}
+
 /// Filter diagnostics of one frame.
 #[derive(Debug, Clone, PartialEq, Serialize, ToSchema)]
 pub struct DiagnosticsDto {
@@ -277,6 +342,18 @@ pub struct DiagnosticsDto {
     pub care_fallbacks: u64,
     /// Input used for the prediction.
     pub applied: AppliedOutDto,
+    /// Session health.
+    pub health: HealthDto,
+    /// A late frame was inserted and the rewind window re-run.
+    pub revised: bool,
+    /// Set when the filter diverged and was re-initialised this frame.
+    pub reset: Option<ResetReasonDto>,
+    /// NIS consistency window.
+    pub nis_window: NisWindowDto,
+    /// Readings ignored as a frozen tracker.
+    pub stale: StaleDto,
+    /// Why the controller refused this frame (the estimate stands; all tubes off).
+    pub controller_error: Option<String>,
 }
 
 /// Everything a frame produces.
@@ -345,6 +422,7 @@ impl EstimateReply {
                 source: match c.source {
                     CommandSource::None => CommandSourceDto::None,
                     CommandSource::Controller => CommandSourceDto::Controller,
+                    CommandSource::ControllerFailed => CommandSourceDto::ControllerFailed,
                 },
                 force: c.delivered.force,
                 torque: c.delivered.torque,
@@ -373,6 +451,11 @@ impl EstimateReply {
                     ccw: c.saturated.ccw,
                     cw: c.saturated.cw,
                 },
+                tracking: c.tracking.map(|t| TrackingDto {
+                    position_error: t.position_error,
+                    heading_error: t.heading_error,
+                    thrust_clipped: t.thrust_clipped,
+                }),
             },
             diagnostics: DiagnosticsDto {
                 nis: e.nis,
@@ -406,6 +489,29 @@ impl EstimateReply {
                         AppliedSource::LastCommand => AppliedSourceDto::LastCommand,
                     },
                 },
+                health: match o.health {
+                    Health::Ok => HealthDto::Ok,
+                    Health::Degraded => HealthDto::Degraded,
+                    Health::Lost => HealthDto::Lost,
+                    Health::Diverged => HealthDto::Diverged,
+                },
+                revised: o.revised,
+                reset: o.reset.map(|r| match r {
+                    ResetReason::Numerical => ResetReasonDto::Numerical,
+                    ResetReason::NisExplosion => ResetReasonDto::NisExplosion,
+                }),
+                nis_window: NisWindowDto {
+                    mean: o.nis_window.mean,
+                    lower: o.nis_window.lower,
+                    upper: o.nis_window.upper.is_finite().then_some(o.nis_window.upper),
+                    dof: o.nis_window.dof,
+                    consistent: o.nis_window.consistent,
+                },
+                stale: StaleDto {
+                    x: o.stale[0],
+                    y: o.stale[1],
+                },
+                controller_error: o.controller_error.as_ref().map(ToString::to_string),
             },
         }
     }

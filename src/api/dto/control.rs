@@ -1,0 +1,410 @@
+//! Wire types of a session's controller (SI) and of the robust wrapper, with validation.
+//!
+//! The reference is given in metres; the core's controller works in millimetres, so
+//! positions are scaled by 1e3 on the way in and back on the way out. Gains are the
+//! dimensionless/1/s gains of model.md §6.6 as the core takes them. Switch torque thresholds
+//! are in N·m on the wire (nN·mm inside).
+
+use serde::{Deserialize, Serialize};
+use utoipa::ToSchema;
+
+use crate::api::problem::{ApiError, ProblemType};
+use crate::control::{Circle, ControlError, Figure8, Hold, Reference, TrackingGains};
+use crate::estimate::robust::RobustConfig;
+use crate::model::propulsion::SwitchConfig;
+use crate::model::{ModelError, SwimmerParams};
+use crate::session::command::{ControlLoop, ControlSetupError, ControllerSpec};
+use crate::units::{LENGTH, TORQUE};
+
+/// Reference trajectory kinds.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, ToSchema)]
+#[serde(rename_all = "lowercase")]
+pub enum ReferenceKind {
+    /// `x = cx + ax sin(Ωt)`, `y = cy + ay sin(2Ωt)` (default).
+    #[default]
+    Figure8,
+    /// `p = c + R [cos(ωt + phase), sin(ωt + phase)]`.
+    Circle,
+    /// All tubes off; the swimmer coasts to rest (errors measured from `point`).
+    Hold,
+}
+
+/// A reference trajectory (SI). Members not used by `kind` must be absent; missing ones
+/// take the defaults of that kind (figure-8: 2.5 × 1.5 mm, Ω = 2π/40 rad/s; circle: R = 2 mm,
+/// ω = 0.25 rad/s, phase −π/2; both centred in the 7.29 mm field of view).
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize, ToSchema)]
+#[serde(default, deny_unknown_fields)]
+pub struct ReferenceDto {
+    /// Kind.
+    pub kind: ReferenceKind,
+    /// Centre [x, y], m (figure-8, circle).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    #[schema(min_items = 2, max_items = 2)]
+    pub center: Option<[f64; 2]>,
+    /// x amplitude, m (figure-8).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub ax: Option<f64>,
+    /// y amplitude, m (figure-8).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub ay: Option<f64>,
+    /// Ω (figure-8) or ω (circle; sign = direction), rad/s.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub omega: Option<f64>,
+    /// Radius, m (circle).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub radius: Option<f64>,
+    /// Phase at t = 0, rad (circle).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub phase: Option<f64>,
+    /// Point the errors are measured from [x, y], m (hold).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    #[schema(min_items = 2, max_items = 2)]
+    pub point: Option<[f64; 2]>,
+}
+
+/// Controller gains (model.md §6.6; all positive).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(default, deny_unknown_fields)]
+pub struct GainsDto {
+    /// λ_r, 1/s (default 1).
+    pub lambda_r: f64,
+    /// k1 (default 1).
+    pub k1: f64,
+    /// k2 (default 1).
+    pub k2: f64,
+    /// k3 (default 3).
+    pub k3: f64,
+    /// γ0 (default 0.5).
+    pub gamma0: f64,
+    /// γ1, 1/s (default 0.1).
+    pub gamma1: f64,
+    /// ε1 (default 0.2; keep ≥ 0.2 at 30 Hz).
+    pub eps1: f64,
+}
+
+impl Default for GainsDto {
+    fn default() -> Self {
+        let g = TrackingGains::default();
+        GainsDto {
+            lambda_r: g.lambda_r,
+            k1: g.k1,
+            k2: g.k2,
+            k3: g.k3,
+            gamma0: g.gamma0,
+            gamma1: g.gamma1,
+            eps1: g.eps1,
+        }
+    }
+}
+
+/// Input switch settings (SI; absent thresholds take the core defaults exactly).
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize, ToSchema)]
+#[serde(default, deny_unknown_fields)]
+pub struct SwitchDto {
+    /// |τ| below this switches both torque sets off, N·m (default 1e-14).
+    pub torque_deadband: Option<f64>,
+    /// The held torque sign flips only beyond ±this, N·m (default 2e-14).
+    pub torque_hysteresis: Option<f64>,
+    /// Largest bubble amplitude of every tube, m; null = each tube's radius (default).
+    pub max_amplitude: Option<f64>,
+}
+
+/// A tracking controller: reference, gains, input switch.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize, ToSchema)]
+#[serde(default, deny_unknown_fields)]
+pub struct ControllerDto {
+    /// Reference trajectory (default figure-8).
+    pub reference: ReferenceDto,
+    /// Gains.
+    pub gains: GainsDto,
+    /// Input switch.
+    pub switch: SwitchDto,
+}
+
+fn invalid(detail: impl Into<String>, field: &str) -> ApiError {
+    ApiError::new(ProblemType::InvalidField, detail, field)
+}
+
+fn mm2(v: [f64; 2]) -> [f64; 2] {
+    [v[0] * LENGTH, v[1] * LENGTH]
+}
+
+fn m2(v: [f64; 2]) -> [f64; 2] {
+    [v[0] / LENGTH, v[1] / LENGTH]
+}
+
+impl ReferenceDto {
+    fn to_core(&self) -> Result<Reference, ApiError> {
+        let members = [
+            ("center", self.center.is_some()),
+            ("ax", self.ax.is_some()),
+            ("ay", self.ay.is_some()),
+            ("omega", self.omega.is_some()),
+            ("radius", self.radius.is_some()),
+            ("phase", self.phase.is_some()),
+            ("point", self.point.is_some()),
+        ];
+        let allowed: &[&str] = match self.kind {
+            ReferenceKind::Figure8 => &["center", "ax", "ay", "omega"],
+            ReferenceKind::Circle => &["center", "radius", "omega", "phase"],
+            ReferenceKind::Hold => &["point"],
+        };
+        if let Some((name, _)) = members
+            .iter()
+            .find(|(name, set)| *set && !allowed.contains(name))
+        {
+            return Err(invalid(
+                format!("`{name}` is not a member of a {:?} reference", self.kind),
+                &format!("controller.reference.{name}"),
+            ));
+        }
+        Ok(match self.kind {
+            ReferenceKind::Figure8 => {
+                let d = Figure8::default();
+                Reference::Figure8(Figure8 {
+                    center: self.center.map_or(d.center, mm2),
+                    ax: self.ax.map_or(d.ax, |v| v * LENGTH),
+                    ay: self.ay.map_or(d.ay, |v| v * LENGTH),
+                    omega: self.omega.unwrap_or(d.omega),
+                })
+            }
+            ReferenceKind::Circle => {
+                let d = Circle::default();
+                Reference::Circle(Circle {
+                    center: self.center.map_or(d.center, mm2),
+                    radius: self.radius.map_or(d.radius, |v| v * LENGTH),
+                    omega: self.omega.unwrap_or(d.omega),
+                    phase: self.phase.unwrap_or(d.phase),
+                })
+            }
+            ReferenceKind::Hold => Reference::Hold(Hold {
+                point: self
+                    .point
+                    .map_or(crate::control::reference::FOV_CENTER, mm2),
+            }),
+        })
+    }
+
+    fn from_core(r: &Reference) -> Self {
+        match r {
+            Reference::Figure8(f) => ReferenceDto {
+                kind: ReferenceKind::Figure8,
+                center: Some(m2(f.center)),
+                ax: Some(f.ax / LENGTH),
+                ay: Some(f.ay / LENGTH),
+                omega: Some(f.omega),
+                ..Default::default()
+            },
+            Reference::Circle(c) => ReferenceDto {
+                kind: ReferenceKind::Circle,
+                center: Some(m2(c.center)),
+                radius: Some(c.radius / LENGTH),
+                omega: Some(c.omega),
+                phase: Some(c.phase),
+                ..Default::default()
+            },
+            Reference::Hold(h) => ReferenceDto {
+                kind: ReferenceKind::Hold,
+                point: Some(m2(h.point)),
+                ..Default::default()
+            },
+        }
+    }
+}
+
+impl ControllerDto {
+    /// The validated controller for `params` (built once to check everything); errors name
+    /// `controller.<field>`.
+    pub fn resolve(&self, params: &SwimmerParams) -> Result<ControllerSpec, ApiError> {
+        let g = &self.gains;
+        let spec = ControllerSpec {
+            reference: self.reference.to_core()?,
+            gains: TrackingGains {
+                lambda_r: g.lambda_r,
+                k1: g.k1,
+                k2: g.k2,
+                k3: g.k3,
+                gamma0: g.gamma0,
+                gamma1: g.gamma1,
+                eps1: g.eps1,
+            },
+            switch: {
+                let d = SwitchConfig::default();
+                SwitchConfig {
+                    torque_deadband: self
+                        .switch
+                        .torque_deadband
+                        .map_or(d.torque_deadband, |v| v * TORQUE),
+                    torque_hysteresis: self
+                        .switch
+                        .torque_hysteresis
+                        .map_or(d.torque_hysteresis, |v| v * TORQUE),
+                    max_amplitude: self.switch.max_amplitude,
+                }
+            },
+        };
+        spec.gains
+            .validate()
+            .map_err(|e| control_error(&e, "gains"))?;
+        ControlLoop::new(params, &spec).map_err(|e| match e {
+            ControlSetupError::Control(e) => control_error(&e, "reference"),
+            ControlSetupError::Switch(e) => {
+                let name = match &e {
+                    ModelError::NonFinite(n)
+                    | ModelError::NotPositive(n, _)
+                    | ModelError::Negative(n, _) => *n,
+                };
+                invalid(
+                    format!("controller.switch.{e}"),
+                    &format!("controller.switch.{name}"),
+                )
+            }
+        })?;
+        Ok(spec)
+    }
+
+    /// The wire form of `spec`.
+    pub fn new(spec: &ControllerSpec) -> Self {
+        let g = spec.gains;
+        ControllerDto {
+            reference: ReferenceDto::from_core(&spec.reference),
+            gains: GainsDto {
+                lambda_r: g.lambda_r,
+                k1: g.k1,
+                k2: g.k2,
+                k3: g.k3,
+                gamma0: g.gamma0,
+                gamma1: g.gamma1,
+                eps1: g.eps1,
+            },
+            switch: SwitchDto {
+                torque_deadband: Some(spec.switch.torque_deadband / TORQUE),
+                torque_hysteresis: Some(spec.switch.torque_hysteresis / TORQUE),
+                max_amplitude: spec.switch.max_amplitude,
+            },
+        }
+    }
+}
+
+/// A controller error as a problem about `controller.<part>.<name>`.
+fn control_error(e: &ControlError, part: &str) -> ApiError {
+    let name = match e {
+        ControlError::NonFinite(n) | ControlError::NotPositive(n, _) | ControlError::Zero(n) => {
+            n.split(' ').next().unwrap_or(n)
+        }
+        ControlError::InfeasibleReference { .. } | ControlError::NonFiniteOutput(_) => "",
+    };
+    let name = name.strip_prefix("center.").map_or(name, |_| "center");
+    let field = if name.is_empty() {
+        format!("controller.{part}")
+    } else if name.starts_with("plant.") {
+        "swimmer".to_string()
+    } else {
+        format!("controller.{part}.{name}")
+    };
+    invalid(e.to_string(), &field)
+}
+
+/// Robust wrapper settings.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(default, deny_unknown_fields)]
+pub struct RobustDto {
+    /// Late frames up to this many frames old are inserted and the window re-run (flagged
+    /// `revised`); 0 (the default) refuses any frame not after the previous one.
+    pub rewind_frames: usize,
+    /// Frames in the NIS consistency window (default 30).
+    pub nis_window: usize,
+    /// Health is `lost` when no channel was accepted for this long, s (default 1).
+    pub lost_after: f64,
+    /// Windowed mean NIS per channel above this is divergence: the filter is re-initialised
+    /// from recent measurements (default 25).
+    pub diverged_nis: f64,
+    /// An axis repeating exactly the same value this many times is a frozen tracker; its
+    /// readings are ignored until it changes (default 3).
+    pub stale_repeats: u32,
+    /// Accepted measurements kept to re-initialise after divergence (default 10).
+    pub reset_history: usize,
+}
+
+impl Default for RobustDto {
+    fn default() -> Self {
+        crate::session::default_robust().into()
+    }
+}
+
+impl From<RobustConfig> for RobustDto {
+    fn from(c: RobustConfig) -> Self {
+        RobustDto {
+            rewind_frames: c.rewind_frames,
+            nis_window: c.nis_window,
+            lost_after: c.lost_after,
+            diverged_nis: c.diverged_nis,
+            stale_repeats: c.stale_repeats,
+            reset_history: c.reset_history,
+        }
+    }
+}
+
+impl RobustDto {
+    /// The validated settings; errors name `robust.<field>`.
+    pub fn resolve(&self) -> Result<RobustConfig, ApiError> {
+        if self.rewind_frames > 300 {
+            return Err(invalid("must be at most 300", "robust.rewind_frames"));
+        }
+        if self.nis_window == 0 || self.nis_window > 10_000 {
+            return Err(invalid("must be in 1 ..= 10000", "robust.nis_window"));
+        }
+        if self.reset_history > 10_000 {
+            return Err(invalid("must be at most 10000", "robust.reset_history"));
+        }
+        if !(self.lost_after.is_finite() && self.lost_after > 0.0) {
+            return Err(invalid("must be positive", "robust.lost_after"));
+        }
+        if !(self.diverged_nis.is_finite() && self.diverged_nis > 1.0) {
+            return Err(invalid("must be greater than 1", "robust.diverged_nis"));
+        }
+        Ok(RobustConfig {
+            rewind_frames: self.rewind_frames,
+            nis_window: self.nis_window,
+            lost_after: self.lost_after,
+            diverged_nis: self.diverged_nis,
+            stale_repeats: self.stale_repeats,
+            reset_history: self.reset_history,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn controller_round_trip_and_field_names() {
+        let params = SwimmerParams::default_preset();
+        let spec = ControllerDto::default().resolve(&params).unwrap();
+        assert_eq!(spec.gains, TrackingGains::default());
+        assert_eq!(spec.switch, SwitchConfig::default());
+        let dto = ControllerDto::new(&spec);
+        assert_eq!(dto.reference.kind, ReferenceKind::Figure8);
+        approx::assert_relative_eq!(dto.reference.ax.unwrap(), 2.5e-3);
+        let field = |json: &str| {
+            let d: ControllerDto = serde_json::from_str(json).unwrap();
+            d.resolve(&params).unwrap_err().problem.errors[0]
+                .field
+                .clone()
+        };
+        assert_eq!(field(r#"{"gains": {"k3": 0}}"#), "controller.gains.k3");
+        assert_eq!(
+            field(r#"{"reference": {"kind": "circle", "radius": 0}}"#),
+            "controller.reference.radius"
+        );
+        assert_eq!(
+            field(r#"{"reference": {"kind": "hold", "radius": 1e-3}}"#),
+            "controller.reference.radius"
+        );
+        assert_eq!(
+            field(r#"{"switch": {"torque_deadband": -1}}"#),
+            "controller.switch.torque_deadband"
+        );
+    }
+}
