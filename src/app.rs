@@ -18,6 +18,7 @@ use axum::Router;
 use axum::body::Bytes;
 use axum::extract::DefaultBodyLimit;
 use axum::http::{HeaderName, Request, StatusCode};
+use axum::serve::ListenerExt;
 use tokio::net::TcpListener;
 use tokio_util::sync::CancellationToken;
 use tokio_util::task::TaskTracker;
@@ -188,6 +189,12 @@ impl Application {
         let reaper = spawn_reaper(state.clone());
         let token = state.shutdown.clone();
         let grace = state.config.shutdown_grace();
+        // Small request/response messages: no Nagle delay (axum leaves it on).
+        let listener = listener.tap_io(|tcp| {
+            if let Err(e) = tcp.set_nodelay(true) {
+                tracing::debug!(error = %e, "TCP_NODELAY not set");
+            }
+        });
         let serve = axum::serve(listener, router(state.clone()))
             .with_graceful_shutdown(token.clone().cancelled_owned());
         let started = tokio::sync::OnceCell::<tokio::time::Instant>::new();

@@ -246,7 +246,13 @@ async fn slow_readers_are_told_what_was_dropped() {
         tx
     });
     let mut tx = writer.await.unwrap();
-    tokio::time::sleep(Duration::from_millis(500)).await;
+    // Read nothing until the server has fused every frame (~38 MB of replies against socket
+    // buffers of a few MB): most replies must have been dropped by then.
+    let deadline = std::time::Instant::now() + Duration::from_secs(120);
+    while app.session(&id).await["frames"] != messages * per {
+        assert!(std::time::Instant::now() < deadline, "server too slow");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
     let (mut answered, mut dropped, mut notices) = (0u64, 0u64, 0u64);
     let mut last_total = 0;
     while answered + dropped < messages {

@@ -1,12 +1,13 @@
 //! `GET /v1/sessions/{id}/stream`: the WebSocket stream of a session (protocol in
 //! [`super::dto::ws`]).
 //!
-//! Each connection runs a reader and a writer joined in one task. The reader parses a
-//! message, steps the session (sync, under the session lock) and queues the reply with
-//! `try_send` on a bounded channel; it never waits for the client to read. When the queue is
-//! full the reply is dropped, counted, and a `dropped` notice is queued as soon as there is
-//! room, so a slow reader costs at most `ws_queue_depth` messages of memory. The writer sends
-//! queued messages, pings every `ws_ping_interval_secs` and closes the socket when asked.
+//! Each connection is one task and one loop over the socket (no split, no channel): it
+//! writes queued messages as far as the socket accepts them, watches for close requests,
+//! the ping timer and incoming messages. An incoming frame is parsed, the session stepped
+//! (sync, under the session lock) and the reply queued; the loop never waits for the client
+//! to read. The queue holds at most `ws_queue_depth` messages: beyond that replies are
+//! dropped, counted, and a `dropped` notice is queued as soon as there is room, so a slow
+//! reader costs bounded memory. The server pings every `ws_ping_interval_secs`.
 //!
 //! Close codes: 1000 session deleted/expired, 1001 server shutting down, 1003 binary message,
 //! 1008 no traffic (not even a pong) for three ping intervals, 1009 message larger than
@@ -14,7 +15,6 @@
 //! message and the connection stays open.
 
 use std::sync::Arc;
-use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::Duration;
 
 use axum::body::Bytes;
@@ -22,11 +22,9 @@ use axum::extract::ws::rejection::WebSocketUpgradeRejection;
 use axum::extract::ws::{CloseFrame, Message, Utf8Bytes, WebSocket, WebSocketUpgrade};
 use axum::extract::{Path, Query, State};
 use axum::response::{IntoResponse, Response};
-use futures_util::stream::{SplitSink, SplitStream};
 use futures_util::{SinkExt, StreamExt};
-use tokio::sync::{mpsc, watch};
+use tokio::sync::mpsc;
 use tokio::time::Instant;
-use tokio_util::sync::CancellationToken;
 
 use super::dto::frame::FrameOrBatch;
 use super::dto::ws::{
@@ -37,7 +35,7 @@ use super::problem::{ApiError, Problem, ProblemType, parse_json};
 use super::routes::{CovarianceQuery, batch_problem, frame_problem, lookup};
 use crate::api::dto::config::estimate_config_error;
 use crate::app::AppState;
-use crate::session::{Session, StreamGuard, now_ms};
+use crate::session::{Session, StreamGuard};
 
 /// WebSocket close codes used by the stream.
 pub mod close_code {
@@ -112,37 +110,246 @@ pub async fn stream(
 }
 
 /// One connection, until either side closes it.
-async fn run(socket: WebSocket, guard: StreamGuard, app: AppState, covariance: bool) {
+async fn run(mut socket: WebSocket, guard: StreamGuard, app: AppState, covariance: bool) {
     let session = Arc::clone(guard.session());
     app.metrics.ws_connections.inc();
     tracing::info!(session = %session.id(), "stream opened");
-    let (sink, stream) = socket.split();
-    let (tx, rx) = mpsc::channel(app.config.ws_queue_depth);
-    let (close_tx, close_rx) = watch::channel(None);
-    let writer_done = CancellationToken::new();
-    let last_rx = AtomicU64::new(now_ms());
-    let reader = Reader {
+    let (close_tx, mut close_rx) = mpsc::channel(1);
+    // Shutdown and session deletion are watched by a small task of their own, so that the
+    // per-message loop never polls a cancellation token (each poll takes the token's lock).
+    let watcher = {
+        let shutdown = app.shutdown.clone();
+        let deleted = session.closed().clone();
+        tokio::spawn(async move {
+            let frame = tokio::select! {
+                () = shutdown.cancelled() => close_frame(close_code::GOING_AWAY, "server shutting down"),
+                () = deleted.cancelled() => close_frame(close_code::NORMAL, "session deleted or expired"),
+                () = close_tx.closed() => return,
+            };
+            let _ = close_tx.try_send(frame);
+        })
+    };
+    let handler = Handler {
         app: &app,
         session: &session,
         covariance,
-        tx,
-        close_tx,
-        last_rx: &last_rx,
-        writer_done: &writer_done,
-        drops: Drops::default(),
     };
-    let writer = write_loop(
-        sink,
-        rx,
-        close_rx,
-        app.config.ws_ping_interval(),
-        &last_rx,
-        &writer_done,
-    );
-    let ((), dropped) = tokio::join!(writer, reader.run(stream));
+    let mut out = Outbox::new(app.config.ws_queue_depth);
+    let every = app.config.ws_ping_interval();
+    let mut ping = tokio::time::interval_at(Instant::now() + every, every);
+    ping.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    let idle_limit = 3 * every;
+    let mut last_rx = Instant::now();
+    let linger = tokio::time::sleep(Duration::from_secs(365 * 24 * 3600));
+    tokio::pin!(linger);
+    let mut closing = false;
+    loop {
+        let event = std::future::poll_fn(|cx| {
+            out.poll_event(
+                cx,
+                &mut socket,
+                &mut close_rx,
+                &mut ping,
+                closing.then_some(linger.as_mut()),
+            )
+        })
+        .await;
+        let close = match event {
+            Event::Incoming(Message::Text(text)) => {
+                last_rx = Instant::now();
+                if !closing {
+                    let (reply, seq) = handler.handle(text.as_str());
+                    out.push(reply, seq, &app.metrics);
+                }
+                None
+            }
+            Event::Incoming(Message::Ping(_) | Message::Pong(_)) => {
+                last_rx = Instant::now();
+                None
+            }
+            Event::Incoming(Message::Binary(_)) => close_frame(
+                close_code::UNSUPPORTED_DATA,
+                "binary messages are not supported; send JSON text",
+            ),
+            Event::Incoming(Message::Close(_)) | Event::Ended | Event::WriteFailed => break,
+            Event::ReadFailed(e) => {
+                if is_too_big(e) && !closing {
+                    // The frame codec is mid-frame: stop reading, send the close frame, give
+                    // the client a moment to read it before the socket drops.
+                    out.close_now(close_frame(close_code::TOO_BIG, "message too big"));
+                    let _ = tokio::time::timeout(
+                        CLOSE_LINGER,
+                        std::future::poll_fn(|cx| out.poll_drain(cx, &mut socket)),
+                    )
+                    .await;
+                    tokio::time::sleep(Duration::from_millis(50)).await;
+                }
+                break;
+            }
+            Event::CloseRequested(frame) => frame,
+            Event::Tick if last_rx.elapsed() > idle_limit => {
+                close_frame(close_code::POLICY, "keepalive timeout")
+            }
+            Event::Tick => {
+                out.push_control(Message::Ping(Bytes::from_static(b"keepalive")));
+                None
+            }
+            Event::LingerOver => break,
+        };
+        if let Some(frame) = close
+            && !closing
+        {
+            out.close_now(Some(frame));
+            closing = true;
+            linger.as_mut().reset(Instant::now() + CLOSE_LINGER);
+        }
+    }
+    watcher.abort();
     drop(guard);
     app.metrics.ws_connections.dec();
-    tracing::info!(session = %session.id(), dropped, "stream closed");
+    tracing::info!(session = %session.id(), dropped = out.drops.total, "stream closed");
+}
+
+/// What woke the connection loop.
+enum Event {
+    Incoming(Message),
+    ReadFailed(axum::Error),
+    Ended,
+    WriteFailed,
+    CloseRequested(Option<CloseFrame>),
+    Tick,
+    LingerOver,
+}
+
+/// Outbound queue of one connection (bounded; drops with notices beyond `depth`).
+struct Outbox {
+    queue: std::collections::VecDeque<Message>,
+    depth: usize,
+    unflushed: bool,
+    drops: Drops,
+}
+
+impl Outbox {
+    fn new(depth: usize) -> Self {
+        Outbox {
+            queue: std::collections::VecDeque::new(),
+            depth: depth.max(1),
+            unflushed: false,
+            drops: Drops::default(),
+        }
+    }
+
+    /// Queues a reply; a full queue drops it (the notice follows when there is room).
+    fn push(&mut self, msg: Message, seq: Option<u64>, metrics: &crate::metrics::Metrics) {
+        self.notice_if_room();
+        if self.drops.pending > 0 || self.queue.len() >= self.depth {
+            self.drops.add(seq);
+            metrics.ws_dropped.inc();
+        } else {
+            self.queue.push_back(msg);
+        }
+    }
+
+    /// Queues a control message unless the queue is full.
+    fn push_control(&mut self, msg: Message) {
+        if self.queue.len() < self.depth {
+            self.queue.push_back(msg);
+        }
+    }
+
+    /// Replaces everything queued by a close frame.
+    fn close_now(&mut self, frame: Option<CloseFrame>) {
+        self.queue.clear();
+        self.queue.push_back(Message::Close(frame));
+    }
+
+    fn notice_if_room(&mut self) {
+        if self.drops.pending > 0 && self.queue.len() < self.depth {
+            self.queue.push_back(self.drops.notice());
+            self.drops.clear();
+        }
+    }
+
+    /// Writes as much of the queue as the socket takes; `Err` when the socket failed.
+    fn poll_write(
+        &mut self,
+        cx: &mut std::task::Context<'_>,
+        ws: &mut WebSocket,
+    ) -> Result<(), axum::Error> {
+        use std::task::Poll;
+        while !self.queue.is_empty() {
+            match ws.poll_ready_unpin(cx) {
+                Poll::Ready(Ok(())) => {
+                    if let Some(m) = self.queue.pop_front() {
+                        ws.start_send_unpin(m)?;
+                        self.unflushed = true;
+                    }
+                    self.notice_if_room();
+                }
+                Poll::Ready(Err(e)) => return Err(e),
+                Poll::Pending => break,
+            }
+        }
+        if self.unflushed {
+            match ws.poll_flush_unpin(cx) {
+                Poll::Ready(Ok(())) => self.unflushed = false,
+                Poll::Ready(Err(e)) => return Err(e),
+                Poll::Pending => {}
+            }
+        }
+        Ok(())
+    }
+
+    /// Ready once everything queued is written (or the socket failed).
+    fn poll_drain(
+        &mut self,
+        cx: &mut std::task::Context<'_>,
+        ws: &mut WebSocket,
+    ) -> std::task::Poll<()> {
+        match self.poll_write(cx, ws) {
+            Err(_) => std::task::Poll::Ready(()),
+            Ok(()) if self.queue.is_empty() && !self.unflushed => std::task::Poll::Ready(()),
+            Ok(()) => std::task::Poll::Pending,
+        }
+    }
+
+    /// Makes write progress, then reports the first event: a close request, the linger
+    /// deadline (while closing) or a ping tick (otherwise), an incoming message.
+    fn poll_event(
+        &mut self,
+        cx: &mut std::task::Context<'_>,
+        ws: &mut WebSocket,
+        close_rx: &mut mpsc::Receiver<Option<CloseFrame>>,
+        ping: &mut tokio::time::Interval,
+        linger: Option<std::pin::Pin<&mut tokio::time::Sleep>>,
+    ) -> std::task::Poll<Event> {
+        use std::future::Future;
+        use std::task::Poll;
+        if self.poll_write(cx, ws).is_err() {
+            return Poll::Ready(Event::WriteFailed);
+        }
+        match linger {
+            Some(linger) => {
+                if linger.poll(cx).is_ready() {
+                    return Poll::Ready(Event::LingerOver);
+                }
+            }
+            None => {
+                if let Poll::Ready(Some(frame)) = close_rx.poll_recv(cx) {
+                    return Poll::Ready(Event::CloseRequested(frame));
+                }
+                if ping.poll_tick(cx).is_ready() {
+                    return Poll::Ready(Event::Tick);
+                }
+            }
+        }
+        match ws.poll_next_unpin(cx) {
+            Poll::Ready(Some(Ok(m))) => Poll::Ready(Event::Incoming(m)),
+            Poll::Ready(Some(Err(e))) => Poll::Ready(Event::ReadFailed(e)),
+            Poll::Ready(None) => Poll::Ready(Event::Ended),
+            Poll::Pending => Poll::Pending,
+        }
+    }
 }
 
 /// Reply drops since the last notice.
@@ -180,10 +387,14 @@ impl Drops {
     }
 }
 
+/// Serialises a server message (one allocation sized for a typical reply).
 fn encode(m: &WsServerMessage) -> Message {
-    Message::Text(Utf8Bytes::from(
-        serde_json::to_string(m).unwrap_or_default(),
-    ))
+    let mut buf = Vec::with_capacity(2048);
+    let text = match serde_json::to_writer(&mut buf, m) {
+        Ok(()) => String::from_utf8(buf).unwrap_or_default(),
+        Err(_) => String::new(),
+    };
+    Message::Text(Utf8Bytes::from(text))
 }
 
 fn close_frame(code: u16, reason: &'static str) -> Option<CloseFrame> {
@@ -193,108 +404,14 @@ fn close_frame(code: u16, reason: &'static str) -> Option<CloseFrame> {
     })
 }
 
-struct Reader<'a> {
+/// Executes client messages against the session.
+struct Handler<'a> {
     app: &'a AppState,
     session: &'a Arc<Session>,
     covariance: bool,
-    tx: mpsc::Sender<Message>,
-    close_tx: watch::Sender<Option<CloseFrame>>,
-    last_rx: &'a AtomicU64,
-    writer_done: &'a CancellationToken,
-    drops: Drops,
 }
 
-impl Reader<'_> {
-    /// Reads until the connection ends; returns the number of dropped replies.
-    async fn run(mut self, mut stream: SplitStream<WebSocket>) -> u64 {
-        let mut deadline: Option<Instant> = None;
-        loop {
-            let closing = deadline.is_some();
-            let far = Instant::now() + Duration::from_secs(3600);
-            let msg = tokio::select! {
-                biased;
-                _ = self.app.shutdown.cancelled(), if !closing => {
-                    deadline = Some(self.close(close_code::GOING_AWAY, "server shutting down"));
-                    continue;
-                }
-                _ = self.session.closed().cancelled(), if !closing => {
-                    deadline = Some(self.close(close_code::NORMAL, "session deleted or expired"));
-                    continue;
-                }
-                _ = self.writer_done.cancelled(), if !closing => {
-                    deadline = Some(Instant::now() + CLOSE_LINGER);
-                    continue;
-                }
-                _ = tokio::time::sleep_until(deadline.unwrap_or(far)), if closing => break,
-                permit = self.tx.reserve(), if self.drops.pending > 0 && !closing => {
-                    if let Ok(p) = permit {
-                        p.send(self.drops.notice());
-                        self.drops.clear();
-                    }
-                    continue;
-                }
-                m = stream.next() => m,
-            };
-            match msg {
-                None | Some(Ok(Message::Close(_))) => break,
-                Some(Err(e)) => {
-                    if is_too_big(e) && !closing {
-                        self.close(close_code::TOO_BIG, "message too big");
-                        // The frame codec is mid-frame: stop reading, let the writer send the
-                        // close frame, then give the client a moment to read it.
-                        let _ =
-                            tokio::time::timeout(CLOSE_LINGER, self.writer_done.cancelled()).await;
-                        tokio::time::sleep(Duration::from_millis(50)).await;
-                    }
-                    break;
-                }
-                Some(Ok(Message::Text(text))) => {
-                    self.last_rx.store(now_ms(), Ordering::Relaxed);
-                    if !closing {
-                        let (reply, seq) = self.handle(text.as_str());
-                        self.enqueue(reply, seq);
-                    }
-                }
-                Some(Ok(Message::Binary(_))) => {
-                    if !closing {
-                        deadline = Some(self.close(
-                            close_code::UNSUPPORTED_DATA,
-                            "binary messages are not supported; send JSON text",
-                        ));
-                    }
-                }
-                Some(Ok(Message::Ping(_) | Message::Pong(_))) => {
-                    self.last_rx.store(now_ms(), Ordering::Relaxed);
-                }
-            }
-        }
-        self.drops.total
-    }
-
-    /// Asks the writer to close with `code`; returns the linger deadline.
-    fn close(&self, code: u16, reason: &'static str) -> Instant {
-        let _ = self.close_tx.send(close_frame(code, reason));
-        Instant::now() + CLOSE_LINGER
-    }
-
-    /// Queues `msg` without waiting; a full queue drops it (and queues a notice later).
-    fn enqueue(&mut self, msg: Message, seq: Option<u64>) {
-        if self.drops.pending > 0 {
-            match self.tx.try_send(self.drops.notice()) {
-                Ok(()) => self.drops.clear(),
-                Err(_) => {
-                    self.drops.add(seq);
-                    self.app.metrics.ws_dropped.inc();
-                    return;
-                }
-            }
-        }
-        if let Err(mpsc::error::TrySendError::Full(_)) = self.tx.try_send(msg) {
-            self.drops.add(seq);
-            self.app.metrics.ws_dropped.inc();
-        }
-    }
-
+impl Handler<'_> {
     /// Parses and executes one message; returns the answer and the `seq` it answers.
     fn handle(&self, text: &str) -> (Message, Option<u64>) {
         let req: WsRequest = match parse_json(text.as_bytes()) {
@@ -403,77 +520,4 @@ fn is_too_big(e: axum::Error) -> bool {
         e.into_inner().downcast::<tungstenite::Error>().map(|b| *b),
         Ok(tungstenite::Error::Capacity(_))
     )
-}
-
-/// What the writer does next.
-enum Next {
-    Send(Message),
-    Close(Option<CloseFrame>),
-    Stop,
-}
-
-fn close_requested(
-    changed: Result<(), watch::error::RecvError>,
-    rx: &mut watch::Receiver<Option<CloseFrame>>,
-) -> Next {
-    match changed {
-        Ok(()) => Next::Close(rx.borrow_and_update().clone()),
-        Err(_) => Next::Stop,
-    }
-}
-
-async fn write_loop(
-    mut sink: SplitSink<WebSocket, Message>,
-    mut rx: mpsc::Receiver<Message>,
-    mut close_rx: watch::Receiver<Option<CloseFrame>>,
-    ping_every: Duration,
-    last_rx: &AtomicU64,
-    done: &CancellationToken,
-) {
-    let mut ping = tokio::time::interval_at(Instant::now() + ping_every, ping_every);
-    ping.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
-    let idle_limit_ms = (3 * ping_every).as_millis() as u64;
-    loop {
-        let next = tokio::select! {
-            biased;
-            changed = close_rx.changed() => close_requested(changed, &mut close_rx),
-            m = rx.recv() => m.map_or(Next::Stop, Next::Send),
-            _ = ping.tick() => {
-                if now_ms().saturating_sub(last_rx.load(Ordering::Relaxed)) > idle_limit_ms {
-                    Next::Close(close_frame(close_code::POLICY, "keepalive timeout"))
-                } else {
-                    Next::Send(Message::Ping(Bytes::from_static(b"keepalive")))
-                }
-            }
-        };
-        match next {
-            Next::Send(m) => {
-                // A blocked send (slow reader) must not delay a close request.
-                let interrupted = tokio::select! {
-                    biased;
-                    changed = close_rx.changed() => Some(close_requested(changed, &mut close_rx)),
-                    r = sink.send(m) => r.err().map(|e| {
-                        tracing::debug!(error = %e, "stream send failed");
-                        Next::Stop
-                    }),
-                };
-                match interrupted {
-                    None => {}
-                    Some(Next::Close(frame)) => {
-                        let _ =
-                            tokio::time::timeout(CLOSE_LINGER, sink.send(Message::Close(frame)))
-                                .await;
-                        break;
-                    }
-                    Some(_) => break,
-                }
-            }
-            Next::Close(frame) => {
-                let _ = tokio::time::timeout(CLOSE_LINGER, sink.send(Message::Close(frame))).await;
-                break;
-            }
-            Next::Stop => break,
-        }
-    }
-    done.cancel();
 }
