@@ -321,6 +321,32 @@ mod tests {
         assert_eq!(c.db_path.as_deref(), Some(Path::new("x.db")));
     }
 
+    /// The deploy files' configs must load (they are what operations ships).
+    #[test]
+    fn deploy_configs_load() {
+        let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+        let example = root.join("deploy/config.example.toml");
+        if !example.exists() {
+            eprintln!("NOTE: no deploy/config.example.toml; skipped");
+            return;
+        }
+        let c = ServiceConfig::load(Some(&example), &no_env, &toml::Table::new()).unwrap();
+        assert_eq!(c.log_format, Some(LogFormat::Json));
+        let cm = std::fs::read_to_string(root.join("deploy/k8s/configmap.yaml")).unwrap();
+        let body: String = cm
+            .lines()
+            .skip_while(|l| !l.trim_start().starts_with("config.toml: |"))
+            .skip(1)
+            .take_while(|l| l.starts_with("    ") || l.trim().is_empty())
+            .map(|l| format!("{}\n", l.trim()))
+            .collect();
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("cm.toml");
+        std::fs::write(&path, body).unwrap();
+        let c = ServiceConfig::load(Some(&path), &no_env, &toml::Table::new()).unwrap();
+        assert_eq!(c.max_sessions, 1024);
+    }
+
     #[test]
     fn errors_name_their_source() {
         let env = |k: &str| (k == "MICROSWIM_WS_QUEUE_DEPTH").then(|| "lots".to_string());
