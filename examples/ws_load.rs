@@ -1,0 +1,378 @@
+//! Load generator: N concurrent WebSocket sessions against a running `microswim serve`.
+//!
+//! ```text
+//! cargo build --release --bin microswim --example ws_load
+//! target/release/microswim serve --listen 127.0.0.1:8080 --log-format json 2>/dev/null &
+//! target/release/examples/ws_load --sessions 1000 --rate 30 --duration 30     # paced, 30 Hz each
+//! target/release/examples/ws_load --sessions 64 --flood --window 8 --duration 20  # max throughput
+//! ```
+//!
+//! Each session streams a synthetic circle (with a micrometre jitter and the circle run's
+//! thrust/torque as `applied`) at `--rate` Hz with staggered phases, or, with `--flood`, keeps
+//! `--window` frames in flight and sends the next as soon as a reply arrives. Latency is the
+//! round trip from sending a frame to receiving the reply with its `seq`. Before the run it
+//! measures the server's memory per idle session (`--idle-sessions` created and deleted) from
+//! the server's own `process_resident_memory_bytes`. Loopback only; bounded in time (≤ 300 s)
+//! and in sessions (≤ 4096).
+
+use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::time::{Duration, Instant};
+
+use clap::Parser;
+use futures_util::{SinkExt, StreamExt};
+use tokio_tungstenite::tungstenite::Message;
+
+#[derive(Debug, Parser)]
+#[command(about = "WebSocket load generator for microswim (loopback only)")]
+struct Args {
+    /// Server base URL (must be loopback).
+    #[arg(long, default_value = "http://127.0.0.1:8080")]
+    url: String,
+    /// Concurrent streaming sessions (≤ 4096).
+    #[arg(long, default_value_t = 1000)]
+    sessions: usize,
+    /// Frames per second per session (paced mode).
+    #[arg(long, default_value_t = 30.0)]
+    rate: f64,
+    /// Measured duration, s (≤ 300).
+    #[arg(long, default_value_t = 20.0)]
+    duration: f64,
+    /// Warm-up before measuring, s.
+    #[arg(long, default_value_t = 3.0)]
+    warmup: f64,
+    /// Estimator kind of the sessions (ekf or sdc).
+    #[arg(long, default_value = "ekf")]
+    estimator: String,
+    /// Send as fast as replies come back, with `--window` frames in flight per session.
+    #[arg(long)]
+    flood: bool,
+    /// Frames in flight per session in flood mode.
+    #[arg(long, default_value_t = 8)]
+    window: usize,
+    /// Idle sessions created (and deleted) to measure memory per idle session (0: skip).
+    #[arg(long, default_value_t = 2000)]
+    idle_sessions: usize,
+    /// Client runtime worker threads.
+    #[arg(long, default_value_t = 2)]
+    threads: usize,
+}
+
+const RING: usize = 4096;
+
+/// What one connection measured.
+#[derive(Default)]
+struct ConnStats {
+    latencies_us: Vec<u32>,
+    replies: u64,
+    errors: u64,
+    dropped: u64,
+}
+
+fn main() {
+    let args = Args::parse();
+    assert!(
+        args.url.starts_with("http://127.") || args.url.starts_with("http://localhost"),
+        "loopback targets only"
+    );
+    assert!(
+        args.sessions >= 1 && args.sessions <= 4096,
+        "--sessions in 1..=4096"
+    );
+    assert!(
+        args.duration > 0.0 && args.duration <= 300.0,
+        "--duration in (0, 300]"
+    );
+    assert!(
+        args.rate > 0.0 && args.rate <= 1000.0,
+        "--rate in (0, 1000]"
+    );
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(args.threads.max(1))
+        .enable_all()
+        .build()
+        .unwrap();
+    rt.block_on(run(args));
+}
+
+async fn rss(client: &reqwest::Client, base: &str) -> f64 {
+    let text = client
+        .get(format!("{base}/metrics"))
+        .send()
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
+    text.lines()
+        .find_map(|l| l.strip_prefix("process_resident_memory_bytes "))
+        .and_then(|v| v.trim().parse().ok())
+        .unwrap_or(f64::NAN)
+}
+
+async fn create_sessions(
+    client: &reqwest::Client,
+    base: &str,
+    n: usize,
+    kind: &str,
+) -> Vec<String> {
+    let body = format!(r#"{{"estimator": {{"kind": "{kind}"}}}}"#);
+    let mut ids = Vec::with_capacity(n);
+    for chunk in (0..n).collect::<Vec<_>>().chunks(64) {
+        let futs = chunk.iter().map(|_| {
+            let req = client
+                .post(format!("{base}/v1/sessions"))
+                .header("content-type", "application/json")
+                .body(body.clone());
+            async move {
+                let res = req.send().await.unwrap();
+                assert_eq!(
+                    res.status(),
+                    201,
+                    "create failed: {}",
+                    res.text().await.unwrap()
+                );
+                let v: serde_json::Value = res.json().await.unwrap();
+                v["id"].as_str().unwrap().to_string()
+            }
+        });
+        ids.extend(futures_util::future::join_all(futs).await);
+    }
+    ids
+}
+
+async fn delete_sessions(client: &reqwest::Client, base: &str, ids: &[String]) {
+    for chunk in ids.chunks(64) {
+        let futs = chunk
+            .iter()
+            .map(|id| client.delete(format!("{base}/v1/sessions/{id}")).send());
+        for r in futures_util::future::join_all(futs).await {
+            r.unwrap();
+        }
+    }
+}
+
+async fn run(args: Args) {
+    let base = args.url.trim_end_matches('/').to_string();
+    let client = reqwest::Client::new();
+    println!(
+        "ws_load: {} sessions, {}, {} s (+{} s warm-up), estimator {}",
+        args.sessions,
+        if args.flood {
+            format!("flood with {} in flight", args.window)
+        } else {
+            format!("{} Hz each", args.rate)
+        },
+        args.duration,
+        args.warmup,
+        args.estimator
+    );
+
+    // Memory per idle session.
+    if args.idle_sessions > 0 {
+        let before = rss(&client, &base).await;
+        let ids = create_sessions(&client, &base, args.idle_sessions, &args.estimator).await;
+        tokio::time::sleep(Duration::from_millis(300)).await;
+        let after = rss(&client, &base).await;
+        println!(
+            "idle sessions: {} created, server RSS {:.1} → {:.1} MiB: {:.0} bytes per idle session",
+            ids.len(),
+            before / 1048576.0,
+            after / 1048576.0,
+            (after - before) / ids.len() as f64
+        );
+        delete_sessions(&client, &base, &ids).await;
+    }
+
+    let rss_start = rss(&client, &base).await;
+    let ids = create_sessions(&client, &base, args.sessions, &args.estimator).await;
+    let ws_base = base.replacen("http://", "ws://", 1);
+    let mut sockets = Vec::with_capacity(ids.len());
+    for id in &ids {
+        let (ws, _) = tokio_tungstenite::connect_async_with_config(
+            format!("{ws_base}/v1/sessions/{id}/stream"),
+            None,
+            true,
+        )
+        .await
+        .expect("websocket connect");
+        sockets.push(ws);
+    }
+    let rss_connected = rss(&client, &base).await;
+    println!(
+        "{} sessions streaming; server RSS {:.1} MiB ({:.1} KiB per session with an open stream)",
+        sockets.len(),
+        rss_connected / 1048576.0,
+        (rss_connected - rss_start) / 1024.0 / sockets.len() as f64
+    );
+
+    let t0 = Instant::now();
+    let warm = Duration::from_secs_f64(args.warmup);
+    let stop = warm + Duration::from_secs_f64(args.duration);
+    let n = sockets.len();
+    let mut tasks = Vec::with_capacity(n);
+    for (i, ws) in sockets.into_iter().enumerate() {
+        let phase = Duration::from_secs_f64(i as f64 / n as f64 / args.rate);
+        tasks.push(tokio::spawn(connection(
+            ws,
+            i,
+            t0,
+            warm,
+            stop,
+            phase,
+            args.rate,
+            args.flood.then_some(args.window.max(1)),
+        )));
+    }
+    let mut all = ConnStats::default();
+    for t in tasks {
+        let s = t.await.unwrap();
+        all.latencies_us.extend(s.latencies_us);
+        all.replies += s.replies;
+        all.errors += s.errors;
+        all.dropped += s.dropped;
+    }
+    let rss_end = rss(&client, &base).await;
+    let measured = all.latencies_us.len();
+    all.latencies_us.sort_unstable();
+    let pct = |p: f64| {
+        if measured == 0 {
+            return f64::NAN;
+        }
+        let k = ((p / 100.0) * (measured - 1) as f64).round() as usize;
+        f64::from(all.latencies_us[k]) / 1000.0
+    };
+    println!(
+        "throughput: {:.0} measurements/s over {} s ({} replies measured, {} total, {} errors, {} dropped)",
+        measured as f64 / args.duration,
+        args.duration,
+        measured,
+        all.replies,
+        all.errors,
+        all.dropped
+    );
+    println!(
+        "round trip: p50 {:.2} ms, p90 {:.2} ms, p99 {:.2} ms, max {:.2} ms",
+        pct(50.0),
+        pct(90.0),
+        pct(99.0),
+        measured
+            .checked_sub(1)
+            .map_or(f64::NAN, |k| f64::from(all.latencies_us[k]) / 1000.0)
+    );
+    println!(
+        "server RSS: {:.1} MiB at start, {:.1} MiB connected, {:.1} MiB at the end",
+        rss_start / 1048576.0,
+        rss_connected / 1048576.0,
+        rss_end / 1048576.0
+    );
+    delete_sessions(&client, &base, &ids).await;
+}
+
+/// A frame of a 2 mm circle at 0.25 rad/s with a micrometre jitter.
+fn frame_json(buf: &mut String, seq: u64, t: f64) {
+    use std::fmt::Write;
+    let w = 0.25 * t - std::f64::consts::FRAC_PI_2;
+    let jx = (t * 37.0 + seq as f64).sin() * 5e-6;
+    let jy = (t * 53.0).cos() * 5e-6;
+    let x = 3.645e-3 + 2e-3 * w.cos() + jx;
+    let y = 3.645e-3 + 2e-3 * w.sin() + jy;
+    buf.clear();
+    let _ = write!(
+        buf,
+        r#"{{"op":"frame","seq":{seq},"t":{t},"x":{x},"y":{y},"applied":{{"force":3.433e-9,"torque":9.44e-13}}}}"#
+    );
+}
+
+/// Finds `"seq":N` in a reply without parsing the whole document.
+fn seq_of(text: &str) -> Option<u64> {
+    let i = text.find("\"seq\":")? + 6;
+    let rest = &text[i..];
+    let end = rest
+        .find(|c: char| !c.is_ascii_digit())
+        .unwrap_or(rest.len());
+    rest[..end].parse().ok()
+}
+
+#[allow(clippy::too_many_arguments)]
+async fn connection(
+    ws: tokio_tungstenite::WebSocketStream<
+        tokio_tungstenite::MaybeTlsStream<tokio::net::TcpStream>,
+    >,
+    index: usize,
+    t0: Instant,
+    warm: Duration,
+    stop: Duration,
+    phase: Duration,
+    rate: f64,
+    flood: Option<usize>,
+) -> ConnStats {
+    let (mut tx, mut rx) = ws.split();
+    let sent: Arc<Vec<AtomicU64>> = Arc::new((0..RING).map(|_| AtomicU64::new(0)).collect());
+    let in_flight = Arc::new(tokio::sync::Semaphore::new(flood.unwrap_or(RING / 2)));
+    let dt = 1.0 / rate;
+    let writer = {
+        let sent = Arc::clone(&sent);
+        let in_flight = Arc::clone(&in_flight);
+        tokio::spawn(async move {
+            let mut buf = String::with_capacity(256);
+            let mut seq = 0u64;
+            let mut tick = tokio::time::interval_at(
+                tokio::time::Instant::from_std(t0 + phase),
+                Duration::from_secs_f64(dt),
+            );
+            tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+            while t0.elapsed() < stop {
+                if flood.is_none() {
+                    tick.tick().await;
+                }
+                let Ok(permit) = in_flight.acquire().await else {
+                    break;
+                };
+                permit.forget();
+                frame_json(&mut buf, seq, seq as f64 * dt + index as f64 * 1e-9);
+                sent[seq as usize % RING].store(t0.elapsed().as_nanos() as u64, Ordering::Relaxed);
+                if tx.send(Message::text(buf.clone())).await.is_err() {
+                    break;
+                }
+                seq += 1;
+            }
+            seq
+        })
+    };
+    let mut stats = ConnStats::default();
+    let deadline = tokio::time::Instant::from_std(t0 + stop + Duration::from_secs(2));
+    loop {
+        let m = match tokio::time::timeout_at(deadline, rx.next()).await {
+            Ok(Some(Ok(m))) => m,
+            _ => break,
+        };
+        let Message::Text(text) = m else { continue };
+        let text = text.as_str();
+        // The server writes `op` first.
+        if text.starts_with(r#"{"op":"dropped""#) {
+            stats.dropped += 1;
+            continue;
+        }
+        let now = t0.elapsed();
+        let Some(seq) = seq_of(text) else { continue };
+        in_flight.add_permits(1);
+        if !text.starts_with(r#"{"op":"estimate""#) {
+            stats.errors += 1;
+            continue;
+        }
+        stats.replies += 1;
+        let at = Duration::from_nanos(sent[seq as usize % RING].load(Ordering::Relaxed));
+        if at >= warm && at < stop {
+            stats
+                .latencies_us
+                .push(now.saturating_sub(at).as_micros().min(u32::MAX as u128) as u32);
+        }
+        if writer.is_finished() && now > stop {
+            break;
+        }
+    }
+    in_flight.close();
+    let _ = writer.await;
+    stats
+}
