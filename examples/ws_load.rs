@@ -15,8 +15,6 @@
 //! the server's own `process_resident_memory_bytes`. Loopback only; bounded in time (≤ 300 s)
 //! and in sessions (≤ 4096).
 
-use std::sync::Arc;
-use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
 use clap::Parser;
@@ -294,9 +292,10 @@ fn seq_of(text: &str) -> Option<u64> {
     rest[..end].parse().ok()
 }
 
+/// One connection in one task: send on the tick (or on each reply in flood mode), read replies.
 #[allow(clippy::too_many_arguments)]
 async fn connection(
-    ws: tokio_tungstenite::WebSocketStream<
+    mut ws: tokio_tungstenite::WebSocketStream<
         tokio_tungstenite::MaybeTlsStream<tokio::net::TcpStream>,
     >,
     index: usize,
@@ -307,72 +306,75 @@ async fn connection(
     rate: f64,
     flood: Option<usize>,
 ) -> ConnStats {
-    let (mut tx, mut rx) = ws.split();
-    let sent: Arc<Vec<AtomicU64>> = Arc::new((0..RING).map(|_| AtomicU64::new(0)).collect());
-    let in_flight = Arc::new(tokio::sync::Semaphore::new(flood.unwrap_or(RING / 2)));
+    let mut sent = vec![Duration::ZERO; RING];
     let dt = 1.0 / rate;
-    let writer = {
-        let sent = Arc::clone(&sent);
-        let in_flight = Arc::clone(&in_flight);
-        tokio::spawn(async move {
-            let mut buf = String::with_capacity(256);
-            let mut seq = 0u64;
-            let mut tick = tokio::time::interval_at(
-                tokio::time::Instant::from_std(t0 + phase),
-                Duration::from_secs_f64(dt),
-            );
-            tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
-            while t0.elapsed() < stop {
-                if flood.is_none() {
-                    tick.tick().await;
-                }
-                let Ok(permit) = in_flight.acquire().await else {
-                    break;
-                };
-                permit.forget();
-                frame_json(&mut buf, seq, seq as f64 * dt + index as f64 * 1e-9);
-                sent[seq as usize % RING].store(t0.elapsed().as_nanos() as u64, Ordering::Relaxed);
-                if tx.send(Message::text(buf.clone())).await.is_err() {
-                    break;
-                }
-                seq += 1;
-            }
-            seq
-        })
-    };
+    let mut buf = String::with_capacity(256);
+    let mut seq = 0u64;
+    let mut tick = tokio::time::interval_at(
+        tokio::time::Instant::from_std(t0 + phase),
+        Duration::from_secs_f64(dt),
+    );
+    tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
     let mut stats = ConnStats::default();
-    let deadline = tokio::time::Instant::from_std(t0 + stop + Duration::from_secs(2));
-    loop {
-        let m = match tokio::time::timeout_at(deadline, rx.next()).await {
-            Ok(Some(Ok(m))) => m,
-            _ => break,
-        };
-        let Message::Text(text) = m else { continue };
-        let text = text.as_str();
-        // The server writes `op` first.
-        if text.starts_with(r#"{"op":"dropped""#) {
-            stats.dropped += 1;
-            continue;
-        }
-        let now = t0.elapsed();
-        let Some(seq) = seq_of(text) else { continue };
-        in_flight.add_permits(1);
-        if !text.starts_with(r#"{"op":"estimate""#) {
-            stats.errors += 1;
-            continue;
-        }
-        stats.replies += 1;
-        let at = Duration::from_nanos(sent[seq as usize % RING].load(Ordering::Relaxed));
-        if at >= warm && at < stop {
-            stats
-                .latencies_us
-                .push(now.saturating_sub(at).as_micros().min(u32::MAX as u128) as u32);
-        }
-        if writer.is_finished() && now > stop {
-            break;
+    let end = tokio::time::Instant::from_std(t0 + stop);
+    let drain = tokio::time::sleep_until(end + Duration::from_secs(2));
+    tokio::pin!(drain);
+    let mut outstanding = 0usize;
+    macro_rules! send_one {
+        () => {{
+            frame_json(&mut buf, seq, seq as f64 * dt + index as f64 * 1e-9);
+            sent[seq as usize % RING] = t0.elapsed();
+            if ws.send(Message::text(buf.clone())).await.is_err() {
+                break;
+            }
+            seq += 1;
+            outstanding += 1;
+        }};
+    }
+    if let Some(w) = flood {
+        for _ in 0..w {
+            send_one!();
         }
     }
-    in_flight.close();
-    let _ = writer.await;
+    loop {
+        let sending = tokio::time::Instant::now() < end;
+        tokio::select! {
+            _ = tick.tick(), if sending && flood.is_none() && outstanding < RING / 2 => {
+                send_one!();
+            }
+            () = &mut drain, if !sending => break,
+            m = ws.next() => {
+                let Some(Ok(m)) = m else { break };
+                let Message::Text(text) = m else { continue };
+                let text = text.as_str();
+                // The server writes `op` first.
+                if text.starts_with(r#"{"op":"dropped""#) {
+                    stats.dropped += 1;
+                    continue;
+                }
+                let now = t0.elapsed();
+                let Some(rseq) = seq_of(text) else { continue };
+                outstanding = outstanding.saturating_sub(1);
+                if !text.starts_with(r#"{"op":"estimate""#) {
+                    stats.errors += 1;
+                } else {
+                    stats.replies += 1;
+                    let at = sent[rseq as usize % RING];
+                    if at >= warm && at < stop {
+                        stats
+                            .latencies_us
+                            .push(now.saturating_sub(at).as_micros().min(u32::MAX as u128) as u32);
+                    }
+                }
+                if !sending && outstanding == 0 {
+                    break;
+                }
+                if sending && flood.is_some() {
+                    send_one!();
+                }
+            }
+        }
+    }
+    let _ = ws.close(None).await;
     stats
 }

@@ -25,6 +25,7 @@ use axum::response::{IntoResponse, Response};
 use futures_util::{SinkExt, StreamExt};
 use tokio::sync::mpsc;
 use tokio::time::Instant;
+use tracing::Instrument;
 
 use super::dto::frame::FrameOrBatch;
 use super::dto::ws::{
@@ -106,7 +107,11 @@ pub async fn stream(
         .read_buffer_size(max.clamp(4096, 64 * 1024))
         .write_buffer_size(0);
     let tracker = app.tracker.clone();
-    Ok(ws.on_upgrade(move |socket| tracker.track_future(run(socket, guard, app, q.covariance))))
+    // The connection's logs carry the upgrade request's span (method, path, request id).
+    let span = tracing::Span::current();
+    Ok(ws.on_upgrade(move |socket| {
+        tracker.track_future(run(socket, guard, app, q.covariance).instrument(span))
+    }))
 }
 
 /// One connection, until either side closes it.

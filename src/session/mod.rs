@@ -516,3 +516,20 @@ mod tests {
         assert!(s.attach_stream().is_some());
     }
 }
+
+#[cfg(test)]
+mod size_tests {
+    use super::*;
+
+    /// The inline part of a session stays far below the 16 KiB budget per idle session
+    /// (the benchmark measures the whole, heap included, from the server's RSS).
+    #[test]
+    fn sessions_are_small() {
+        let inline = std::mem::size_of::<Session>();
+        let sdc = std::mem::size_of::<crate::estimate::SdcEstimator>();
+        eprintln!(
+            "Session {inline} B inline; an SDC estimator {sdc} B on the heap (x2 with the robust base)"
+        );
+        assert!(inline + 2 * sdc < 12 * 1024, "{inline} + 2 x {sdc}");
+    }
+}
