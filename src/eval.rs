@@ -26,6 +26,21 @@ pub struct Accuracy {
     pub frames: usize,
 }
 
+impl Accuracy {
+    /// From sums of squared position and heading errors over `n` frames.
+    fn from_sums(se: f64, sh: Option<f64>, n: usize, width: f64) -> Option<Self> {
+        (n > 0).then(|| {
+            let rmse = (se / n as f64).sqrt();
+            Accuracy {
+                position_rmse: rmse,
+                position_rmse_widths: rmse / width,
+                heading_rmse: sh.map(|sh| (sh / n as f64).sqrt()),
+                frames: n,
+            }
+        })
+    }
+}
+
 /// Per-frame estimates of a replay plus bookkeeping.
 #[derive(Debug, Clone)]
 pub struct Replay {
@@ -132,15 +147,7 @@ pub fn accuracy(
         sh += wrap_angle(e.state[4] - tr.phi).powi(2);
         n += 1;
     }
-    (n > 0).then(|| {
-        let rmse = (se / n as f64).sqrt();
-        Accuracy {
-            position_rmse: rmse,
-            position_rmse_widths: rmse / params.width,
-            heading_rmse: Some((sh / n as f64).sqrt()),
-            frames: n,
-        }
-    })
+    Accuracy::from_sums(se, Some(sh), n, params.width)
 }
 
 /// RMSE of the raw ultrasound positions against truth (frames where both axes are valid).
@@ -153,15 +160,7 @@ pub fn raw_accuracy(run: &UltrasoundRun, skip: f64, params: &SwimmerParams) -> O
             n += 1;
         }
     }
-    (n > 0).then(|| {
-        let rmse = (se / n as f64).sqrt();
-        Accuracy {
-            position_rmse: rmse,
-            position_rmse_widths: rmse / params.width,
-            heading_rmse: None,
-            frames: n,
-        }
-    })
+    Accuracy::from_sums(se, None, n, params.width)
 }
 
 /// The configuration `microswim estimate` uses for a run: plant from the header, default

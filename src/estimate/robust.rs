@@ -632,16 +632,20 @@ mod tests {
         }
     }
 
-    #[test]
-    fn frames_older_than_the_window_are_refused_and_change_nothing() {
-        let s = stream(12, false);
-        let cfg = EstimatorConfig::Ekf(EkfConfig::default());
+    fn ekf_at_start(s: &Stream) -> (EstimatorConfig, InitialState) {
         let init = InitialState {
             x: 3.645e-3,
             y: 1.645e-3,
             phi: s.phi0,
             ..InitialState::default()
         };
+        (EstimatorConfig::Ekf(EkfConfig::default()), init)
+    }
+
+    #[test]
+    fn frames_older_than_the_window_are_refused_and_change_nothing() {
+        let s = stream(12, false);
+        let (cfg, init) = ekf_at_start(&s);
         let mut est =
             RobustEstimator::new(&s.params, &cfg, &init, RobustConfig::default()).unwrap();
         for (t, u, z) in &s.frames[..100] {
@@ -660,13 +664,7 @@ mod tests {
     #[test]
     fn a_diverged_filter_is_reset_from_recent_measurements() {
         let s = stream(13, false);
-        let cfg = EstimatorConfig::Ekf(EkfConfig::default());
-        let init = InitialState {
-            x: 3.645e-3,
-            y: 1.645e-3,
-            phi: s.phi0,
-            ..InitialState::default()
-        };
+        let (cfg, init) = ekf_at_start(&s);
         let robust = RobustConfig {
             diverged_nis: 4.0,
             ..RobustConfig::default()
