@@ -1,1 +1,0 @@
-//! ρ-weight fitting (in progress)

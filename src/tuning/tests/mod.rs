@@ -1,0 +1,3 @@
+//! Unit tests of the tuning module.
+
+mod simplex;
