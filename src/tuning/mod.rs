@@ -1,12 +1,64 @@
 //! ρ-weight fitting (thesis Table 6, model.md §5).
 //!
-//! In progress: the simplex maps the optimiser will work in.
+//! J(ρ) = (1/W)·RMS position error of the SDC estimate against the camera benchmark
+//! [+ w_φ·(L/2W)·RMS wrapped heading error], to be minimised over the simplex of the five
+//! SDC weights (the optimiser follows).
 //!
 //! | module | what it holds |
 //! |---|---|
 //! | [`simplex`] | log-ratio / softmax and projection maps, the simplex grid |
+//! | [`benchmark`] | camera → ultrasound-time interpolation, lag estimate, validation |
+//! | [`objective`] | J, one deterministic estimator run per evaluation |
+//! | [`job`] | recordings (the optimiser's job spec follows) |
 
+pub mod benchmark;
+pub mod job;
+pub mod objective;
 pub mod simplex;
+mod track;
 
 #[cfg(test)]
 mod tests;
+
+pub use benchmark::{
+    Benchmark, BenchmarkConfig, BenchmarkError, BenchmarkSample, LagEstimate, LagMode,
+};
+pub use job::Recording;
+pub use objective::{EvalError, Objective, ObjectiveConfig, Score};
+
+/// Serde for costs that may be +∞ (a diverged run): JSON `null` ↔ +∞, since JSON has no
+/// infinity.
+pub(crate) mod finite_or_null {
+    use serde::{Deserialize, Deserializer, Serializer};
+
+    /// Non-finite values are written as `null`.
+    pub fn serialize<S: Serializer>(v: &f64, s: S) -> Result<S::Ok, S::Error> {
+        if v.is_finite() {
+            s.serialize_f64(*v)
+        } else {
+            s.serialize_none()
+        }
+    }
+
+    /// `null` reads back as +∞.
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
+        Ok(Option::<f64>::deserialize(d)?.unwrap_or(f64::INFINITY))
+    }
+}
+
+/// Why a tuning job could not run.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum TuningError {
+    /// The benchmark could not be built from the data.
+    #[error("benchmark: {0}")]
+    Benchmark(#[from] BenchmarkError),
+    /// The estimator configuration is invalid.
+    #[error("estimator: {0}")]
+    Estimator(#[from] crate::estimate::EstimateError),
+    /// A tuning setting is invalid.
+    #[error("invalid setting: {0}")]
+    Config(String),
+    /// The optimiser failed internally (a bug).
+    #[error("internal optimiser error: {0}")]
+    Internal(String),
+}
