@@ -1,19 +1,32 @@
 //! ρ-weight fitting (thesis Table 6, model.md §5).
 //!
 //! J(ρ) = (1/W)·RMS position error of the SDC estimate against the camera benchmark
-//! [+ w_φ·(L/2W)·RMS wrapped heading error], to be minimised over the simplex of the five
-//! SDC weights (the optimiser follows).
+//! [+ w_φ·(L/2W)·RMS wrapped heading error], minimised over the simplex of the five SDC
+//! weights with softmax/log-ratio Nelder–Mead (argmin) from several starts, seeded by a
+//! coarse simplex grid.
 //!
 //! | module | what it holds |
 //! |---|---|
 //! | [`simplex`] | log-ratio / softmax and projection maps, the simplex grid |
 //! | [`benchmark`] | camera → ultrasound-time interpolation, lag estimate, validation |
 //! | [`objective`] | J, one deterministic estimator run per evaluation |
-//! | [`job`] | recordings (the optimiser's job spec follows) |
+//! | [`config`] | optimiser settings, the candidate point |
+//! | [`optimize`] | baselines, grid, Nelder–Mead restarts (argmin), polish, snap |
+//! | [`report`] | progress, termination, the result |
+//! | [`job`] | serde job spec, held-out validation, the report |
+//!
+//! Use from a blocking thread: [`run_job`] (or [`optimize`]) takes a `&AtomicBool` cancel
+//! flag, polled between evaluations and every 100 frames inside one, and a progress
+//! callback `FnMut(&Progress) + Send` called after every evaluation.
 
 pub mod benchmark;
+pub mod config;
 pub mod job;
+mod nm;
 pub mod objective;
+pub mod optimize;
+pub mod report;
+mod search;
 pub mod simplex;
 mod track;
 
@@ -23,8 +36,15 @@ mod tests;
 pub use benchmark::{
     Benchmark, BenchmarkConfig, BenchmarkError, BenchmarkSample, LagEstimate, LagMode,
 };
-pub use job::Recording;
+pub use config::{Candidate, OptimizerConfig, Parametrization};
+pub use job::{
+    BenchmarkSummary, Recording, TuningReport, TuningSpec, Validation, run_job, validate,
+};
 pub use objective::{EvalError, Objective, ObjectiveConfig, Score};
+pub use optimize::optimize;
+pub use report::{
+    Baselines, GridSummary, OptimizeResult, Phase, Progress, RunSummary, Termination,
+};
 
 /// Serde for costs that may be +∞ (a diverged run): JSON `null` ↔ +∞, since JSON has no
 /// infinity.

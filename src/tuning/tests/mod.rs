@@ -2,6 +2,7 @@
 
 mod benchmark;
 mod objective;
+mod optimize;
 mod simplex;
 
 use crate::data::{CameraSample, RunHeader, UltrasoundFrame, UltrasoundRun};
