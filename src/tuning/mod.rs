@@ -11,11 +11,11 @@
 //! | [`benchmark`] | camera → ultrasound-time interpolation, lag estimate, validation |
 //! | [`objective`] | J, one deterministic estimator run per evaluation |
 //! | [`config`] | optimiser settings, the candidate point |
-//! | [`optimize`] | baselines, grid, Nelder–Mead restarts (argmin), polish, snap |
+//! | [`mod@optimize`] | baselines, grid, Nelder–Mead restarts (argmin), polish, snap |
 //! | [`report`] | progress, termination, the result |
 //! | [`job`] | serde job spec, held-out validation, the report |
 //!
-//! Use from a blocking thread: [`run_job`] (or [`optimize`]) takes a `&AtomicBool` cancel
+//! Use from a blocking thread: [`run_job`] (or [`optimize()`]) takes a `&AtomicBool` cancel
 //! flag, polled between evaluations and every 100 frames inside one, and a progress
 //! callback `FnMut(&Progress) + Send` called after every evaluation.
 

@@ -1,4 +1,4 @@
-//! One Nelder–Mead run through argmin (Vec<f64> backend) with a per-run evaluation budget.
+//! One Nelder–Mead run through argmin (`Vec<f64>` backend) with a per-run evaluation budget.
 //!
 //! argmin's `NelderMead::init` unwraps the cost of the initial simplex, so a stop request
 //! (cancel, deadline, budget) during the first n + 1 evaluations returns +∞ instead of an

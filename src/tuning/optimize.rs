@@ -30,7 +30,8 @@ fn better(a: &Option<(Score, Candidate)>, b: &Option<(Score, Candidate)>) -> boo
 
 /// Runs the optimiser on `obj`. Blocking; call it from a worker thread. `cancel` is polled
 /// between evaluations and every 100 frames inside one; `progress` is called after every
-/// evaluation (from the worker threads, serialised by a mutex) and once at the end.
+/// evaluation (from the worker threads, serialised by a mutex that the workers wait on,
+/// so keep it cheap: e.g. a `tokio::sync::watch` send) and once at the end.
 pub fn optimize(
     obj: &Objective,
     cfg: &OptimizerConfig,
