@@ -199,9 +199,9 @@ fn field(line: usize, column: &str, s: &str) -> Result<f64, DataError> {
 }
 
 /// Maps header names to column indices; rejects unknown names and checks required ones.
-fn columns<'a>(
+fn columns(
     header: &str,
-    known: &[&'a str],
+    known: &[&str],
     required: &[&'static str],
 ) -> Result<Vec<Option<usize>>, DataError> {
     let names: Vec<&str> = header.split(',').map(str::trim).collect();

@@ -22,6 +22,8 @@ enum Command {
     Estimate(cli::estimate::EstimateArgs),
     /// Figure-8 tracking with estimator-only feedback (thesis §5.2).
     ClosedLoop(cli::closed_loop::ClosedLoopArgs),
+    /// Fit the SDC weights ρ to a recorded run against a camera benchmark.
+    Optimize(cli::optimize::OptimizeArgs),
 }
 
 fn main() -> std::process::ExitCode {
@@ -30,6 +32,7 @@ fn main() -> std::process::ExitCode {
         Command::Simulate(a) => cli::simulate::run(a),
         Command::Estimate(a) => cli::estimate::run(a),
         Command::ClosedLoop(a) => cli::closed_loop::run(a),
+        Command::Optimize(a) => cli::optimize::run(a),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

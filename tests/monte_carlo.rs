@@ -43,7 +43,7 @@ fn monte_carlo_runs_never_produce_non_finite_estimates() {
                 let seed = rng.next_u64();
                 let mut sim = OpenLoop::circle(params, seed);
                 sim.duration = 12.0;
-                sim.start[2] = rng.uniform(-3.14, 3.14);
+                sim.start[2] = rng.uniform(-std::f64::consts::PI, std::f64::consts::PI);
                 sim.ultrasound.dropout = 0.1;
                 sim.ultrasound.outlier_prob = 0.01;
                 let (run, _) = sim.run();

@@ -89,6 +89,9 @@ impl EstimateArgs {
     }
 }
 
+/// Per-estimator estimates of a comparison: (name, one estimate per frame).
+pub type Series = Vec<(String, Vec<Estimate>)>;
+
 /// One row of the comparison.
 #[derive(Debug, Clone, Serialize)]
 pub struct Row {
@@ -123,11 +126,7 @@ pub struct Comparison {
 }
 
 /// Runs both estimators over `run` and returns their estimates and the comparison.
-pub fn compare(
-    run: &UltrasoundRun,
-    file: &str,
-    skip: f64,
-) -> Result<(Comparison, Vec<(String, Vec<Estimate>)>), String> {
+pub fn compare(run: &UltrasoundRun, file: &str, skip: f64) -> Result<(Comparison, Series), String> {
     compare_with(run, file, skip, &|_| Ok(()))
 }
 
@@ -137,7 +136,7 @@ pub fn compare_with(
     file: &str,
     skip: f64,
     tweak: &dyn Fn(&mut crate::estimate::SdcConfig) -> Result<(), String>,
-) -> Result<(Comparison, Vec<(String, Vec<Estimate>)>), String> {
+) -> Result<(Comparison, Series), String> {
     let (params, mut configs, init) = eval::default_setup(run);
     if let crate::estimate::EstimatorConfig::Sdc(c) = &mut configs[1] {
         tweak(c)?;

@@ -24,7 +24,7 @@ pub fn progress(label: &str, done: usize, total: usize) {
         return;
     }
     let step = (total / 100).max(1);
-    if done % step == 0 || done == total {
+    if done.is_multiple_of(step) || done == total {
         let mut e = err.lock();
         let _ = write!(e, "\r{label}: {:>3}% ({done}/{total})", done * 100 / total);
         if done == total {

@@ -279,6 +279,9 @@ impl EstimatorConfig {
 }
 
 /// Either estimator, without dynamic dispatch.
+// The EKF (~1 KiB) stays inline; the SDC estimator is boxed because its CARE warm start makes
+// it larger still. Both are allocated once per session, never per step.
+#[allow(clippy::large_enum_variant)]
 #[derive(Debug, Clone)]
 pub enum AnyEstimator {
     /// EKF.

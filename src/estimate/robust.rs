@@ -143,6 +143,9 @@ pub enum RobustError {
     },
 }
 
+/// An accepted fix: time and the accepted x / y (m).
+type Fix = (f64, Option<f64>, Option<f64>);
+
 /// A frame as the wrapper stores it.
 #[derive(Debug, Clone, Copy, PartialEq)]
 struct Frame {
@@ -160,7 +163,7 @@ pub struct RobustEstimator {
     live: AnyEstimator,
     base: AnyEstimator,
     window: VecDeque<Frame>,
-    history: VecDeque<(f64, Option<f64>, Option<f64>)>,
+    history: VecDeque<Fix>,
     nis: VecDeque<(f64, u8)>,
     last_accept: Option<f64>,
     stale: [(f64, u32); 2],
@@ -432,7 +435,7 @@ impl RobustEstimator {
 
     /// Least-squares velocity over the accepted-measurement history (0 if too short).
     fn history_velocity(&self) -> (f64, f64) {
-        let fit = |pick: &dyn Fn(&(f64, Option<f64>, Option<f64>)) -> Option<f64>| {
+        let fit = |pick: &dyn Fn(&Fix) -> Option<f64>| {
             let pts: Vec<(f64, f64)> = self
                 .history
                 .iter()

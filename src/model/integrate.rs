@@ -75,6 +75,27 @@ pub fn propagate(p: &Plant, q: &State, u: GeneralizedForce, dt: f64, max_substep
     State::new(x, vx, y, vy, phi, w)
 }
 
+/// One exponential Rosenbrock–Euler step of the full state (Hochbruck–Ostermann):
+/// `q(t+h) ≈ q + h φ1(J h) f(q, u)`, computed with one 7×7 exponential of
+/// `[[J, f], [0, 0]] h`, whose top-left block is Φ = e^{Jh}. Exact for linear dynamics (the
+/// stiff yaw included), second order otherwise, L-stable; the Jacobian `jac` = ∂f/∂q at q.
+/// Returns the new state and Φ.
+pub fn rosenbrock_step(
+    p: &Plant,
+    q: &State,
+    u: GeneralizedForce,
+    jac: &super::StateCov,
+    h: f64,
+) -> (State, super::StateCov) {
+    let fq = super::dynamics::f(p, q, u);
+    let mut m = nalgebra::SMatrix::<f64, 7, 7>::zeros();
+    m.fixed_view_mut::<6, 6>(0, 0).copy_from(&(jac * h));
+    m.fixed_view_mut::<6, 1>(0, 6).copy_from(&(fq * h));
+    let e = m.exp();
+    let dq: State = e.fixed_view::<6, 1>(0, 6).into_owned();
+    (q + dq, e.fixed_view::<6, 6>(0, 0).into_owned())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -152,25 +173,4 @@ mod tests {
         assert!((q[0] - 1.0 - s * phi.cos()).abs() < 1e-9);
         assert!((q[2] - 2.0 - s * phi.sin()).abs() < 1e-9);
     }
-}
-
-/// One exponential Rosenbrock–Euler step of the full state (Hochbruck–Ostermann):
-/// `q(t+h) ≈ q + h φ1(J h) f(q, u)`, computed with one 7×7 exponential of
-/// `[[J, f], [0, 0]] h`, whose top-left block is Φ = e^{Jh}. Exact for linear dynamics (the
-/// stiff yaw included), second order otherwise, L-stable; the Jacobian `jac` = ∂f/∂q at q.
-/// Returns the new state and Φ.
-pub fn rosenbrock_step(
-    p: &Plant,
-    q: &State,
-    u: GeneralizedForce,
-    jac: &super::StateCov,
-    h: f64,
-) -> (State, super::StateCov) {
-    let fq = super::dynamics::f(p, q, u);
-    let mut m = nalgebra::SMatrix::<f64, 7, 7>::zeros();
-    m.fixed_view_mut::<6, 6>(0, 0).copy_from(&(jac * h));
-    m.fixed_view_mut::<6, 1>(0, 6).copy_from(&(fq * h));
-    let e = m.exp();
-    let dq: State = e.fixed_view::<6, 1>(0, 6).into_owned();
-    (q + dq, e.fixed_view::<6, 6>(0, 0).into_owned())
 }

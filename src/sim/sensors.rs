@@ -91,7 +91,7 @@ impl UltrasoundTracker {
             pos: [None; 2],
             vel: [None; 2],
         };
-        for axis in 0..2 {
+        for (axis, &true_pos) in truth.iter().enumerate() {
             // Draw every random number each frame so that options do not shift the stream.
             let noise = self.rng.normal() * m.sigma;
             let drop = self.rng.chance(m.dropout);
@@ -101,11 +101,11 @@ impl UltrasoundTracker {
                 continue;
             }
             let value = if frozen && self.last[axis].is_some() {
-                self.last[axis].unwrap_or(truth[axis])
+                self.last[axis].unwrap_or(true_pos)
             } else if outlier {
-                truth[axis] + noise + sign * m.outlier_sigmas * m.sigma
+                true_pos + noise + sign * m.outlier_sigmas * m.sigma
             } else {
-                truth[axis] + noise
+                true_pos + noise
             };
             out.vel[axis] = self.last[axis].map(|prev| (value - prev) / dt);
             out.pos[axis] = Some(value);
