@@ -31,6 +31,7 @@ pub mod eval;
 pub mod linalg;
 pub mod model;
 pub mod sim;
+pub mod store;
 pub mod tuning;
 pub mod units;
 

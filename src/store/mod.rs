@@ -1,0 +1,243 @@
+//! Durable session store: an embedded SQLite file (rusqlite, SQLite compiled in) holding each
+//! session's configuration and every accepted frame, with its inputs and outputs.
+//!
+//! ## What is stored
+//! * `sessions`: the session id, its configuration as JSON text (opaque here: whatever the
+//!   session layer needs to rebuild its estimator and controller) and the creation time.
+//! * `frames`: per accepted frame, in arrival order `seq = 0, 1, 2, …` (contiguous, checked):
+//!   the inputs exactly as passed to [`crate::estimate::robust::RobustEstimator::step`] — time
+//!   `t`, the generalised force **applied since the previous accepted frame** (the
+//!   [`AppliedInput`] convention, N and N·m), and the measurement `x, y, vx, vy` (each optional,
+//!   as received, before stale filtering) — plus the output [`FrameOutput`]: the estimated
+//!   state, NIS, health and the reply as opaque JSON (commands etc.).
+//!
+//! ## Resume by deterministic replay
+//! The estimators are deterministic, so the configuration and the accepted inputs, replayed in
+//! `seq` order (arrival order: late frames stay where they arrived), rebuild exactly the state
+//! the process had when it died; [`replay::replay`] does it and reports the deviation from the
+//! recorded outputs (zero for the same build). Refused frames are not stored: they changed no
+//! state (only the wrapper's `too_late` counter, which is therefore not restored).
+//!
+//! ## Durability
+//! A write counts as done only when its [`Ack`] resolves `Ok`: the store has then committed it.
+//! One dedicated writer thread owns the write connection and commits everything queued in one
+//! transaction (group commit); each call is atomic (a savepoint per call), so a batch of frames
+//! is all-or-nothing. The database runs in WAL mode with `synchronous=NORMAL` by default: a
+//! commit is in the WAL through `write(2)` before it is acknowledged, so it survives `kill -9`
+//! or a crash of the process (the requirement); the most recent commits can be lost on power
+//! loss or a kernel crash. [`Synchronous::Full`] fsyncs the WAL at each group commit and also
+//! survives power loss. One process per database file (SQLite allows one writer).
+//!
+//! ## Exports
+//! [`Store::export_csv`] writes the `shared/data` ultrasound format (inputs only, see
+//! [`export`] for the time shift of F/τ); [`Store::export_ndjson`] writes everything, losslessly.
+
+mod export;
+mod query;
+pub mod replay;
+mod schema;
+#[cfg(test)]
+mod tests;
+mod types;
+mod writer;
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::Ordering;
+use std::sync::mpsc::{self, SyncSender};
+use std::thread::JoinHandle;
+
+use rusqlite::Connection;
+
+use crate::data::RunHeader;
+
+pub use schema::SCHEMA_VERSION;
+use types::{Counters, check_id, check_json};
+pub use types::{
+    FrameOutput, FrameRecord, SessionRow, StoreError, StoreOptions, StoreStats, Synchronous,
+    unix_ms_now,
+};
+pub use writer::Ack;
+use writer::{Op, Write};
+
+/// The durable store: see the module docs. Share it as `Arc<Store>`; dropping it flushes the
+/// queue and stops the writer.
+pub struct Store {
+    tx: Option<SyncSender<Op>>,
+    thread: Option<JoinHandle<()>>,
+    /// Database file for read connections; `None` in memory (reads go through the writer).
+    path: Option<PathBuf>,
+    busy_timeout_ms: u64,
+    counters: Arc<Counters>,
+}
+
+impl Store {
+    /// Opens (creating and migrating) the database file at `path` with default options.
+    pub fn open(path: impl AsRef<Path>) -> Result<Store, StoreError> {
+        Store::open_with(path, StoreOptions::default())
+    }
+
+    /// Opens the database file at `path`.
+    pub fn open_with(path: impl AsRef<Path>, opts: StoreOptions) -> Result<Store, StoreError> {
+        let path = path.as_ref().to_path_buf();
+        let conn = schema::open_writer(Some(&path), &opts)?;
+        Store::start(conn, Some(path), opts)
+    }
+
+    /// A private in-memory database (tests).
+    pub fn in_memory() -> Result<Store, StoreError> {
+        let opts = StoreOptions::default();
+        let conn = schema::open_writer(None, &opts)?;
+        Store::start(conn, None, opts)
+    }
+
+    fn start(
+        conn: Connection,
+        path: Option<PathBuf>,
+        o: StoreOptions,
+    ) -> Result<Store, StoreError> {
+        let (tx, rx) = mpsc::sync_channel(o.queue_capacity.max(1));
+        let counters = Arc::new(Counters::default());
+        let c = counters.clone();
+        let max = o.max_group_frames.max(1);
+        let thread = std::thread::Builder::new()
+            .name("microswim-store".into())
+            .spawn(move || writer::run(conn, rx, max, &c))
+            .map_err(|e| StoreError::Invalid(format!("cannot start the writer thread: {e}")))?;
+        Ok(Store {
+            tx: Some(tx),
+            thread: Some(thread),
+            path,
+            busy_timeout_ms: o.busy_timeout_ms,
+            counters,
+        })
+    }
+
+    /// Records a new session. Fails with [`StoreError::SessionExists`] for a used id.
+    pub fn create_session(&self, id: &str, config_json: &str, created_at_ms: i64) -> Ack {
+        if let Err(e) = check_id(id).and_then(|()| check_json(config_json)) {
+            return Ack::ready(Err(e));
+        }
+        self.submit(Write::Create {
+            id: id.to_string(),
+            config_json: config_json.to_string(),
+            created_at_ms,
+        })
+    }
+
+    /// Appends accepted frames atomically (all or none). `frames[0].seq` must be the session's
+    /// frame count and the seqs contiguous. Blocks only while the writer queue is full.
+    pub fn append_frames(&self, id: &str, frames: impl Into<Vec<FrameRecord>>) -> Ack {
+        let frames = frames.into();
+        if let Err(e) = check_id(id).and_then(|()| frames.iter().try_for_each(|f| f.validate())) {
+            return Ack::ready(Err(e));
+        }
+        self.submit(Write::Append {
+            id: id.to_string(),
+            frames,
+        })
+    }
+
+    /// Deletes a session and its frames (the id can then be reused).
+    pub fn delete_session(&self, id: &str) -> Ack {
+        self.submit(Write::Delete { id: id.to_string() })
+    }
+
+    /// All sessions, by id.
+    pub fn list_sessions(&self) -> Result<Vec<SessionRow>, StoreError> {
+        self.read(|c| query::sessions(c, None))
+    }
+
+    /// One session, if it exists.
+    pub fn session(&self, id: &str) -> Result<Option<SessionRow>, StoreError> {
+        let id = id.to_string();
+        self.read(move |c| Ok(query::sessions(c, Some(&id))?.pop()))
+    }
+
+    /// A session's frames in `seq` order (the replay order).
+    pub fn frames(&self, id: &str) -> Result<Vec<FrameRecord>, StoreError> {
+        let id = id.to_string();
+        self.read(move |c| query::frames(c, &id))
+    }
+
+    /// The session's record in the `shared/data` ultrasound CSV format (see [`export`]).
+    pub fn export_csv(&self, id: &str, header: &RunHeader) -> Result<String, StoreError> {
+        Ok(export::csv(header.clone(), &self.frames(id)?))
+    }
+
+    /// The session's record as NDJSON: a `session` line, then one `frame` line per frame.
+    pub fn export_ndjson(&self, id: &str) -> Result<String, StoreError> {
+        let id = id.to_string();
+        self.read(move |c| {
+            let s = query::sessions(c, Some(&id))?
+                .pop()
+                .ok_or_else(|| StoreError::UnknownSession(id.clone()))?;
+            export::ndjson(&s, &query::frames(c, &id)?)
+        })
+    }
+
+    /// Writer counters since open.
+    pub fn stats(&self) -> StoreStats {
+        let c = &self.counters;
+        StoreStats {
+            groups: c.groups.load(Ordering::Relaxed),
+            writes: c.writes.load(Ordering::Relaxed),
+            frames: c.frames.load(Ordering::Relaxed),
+            failed: c.failed.load(Ordering::Relaxed),
+        }
+    }
+
+    /// Commits everything queued, checkpoints the WAL and stops the writer.
+    pub fn close(mut self) -> Result<(), StoreError> {
+        self.shutdown()
+    }
+
+    fn shutdown(&mut self) -> Result<(), StoreError> {
+        drop(self.tx.take());
+        match self.thread.take() {
+            Some(t) => t.join().map_err(|_| StoreError::Closed),
+            None => Ok(()),
+        }
+    }
+
+    fn submit(&self, w: Write) -> Ack {
+        let (done, ack) = Ack::pair();
+        match &self.tx {
+            Some(tx) if tx.send(Op::Write(w, done)).is_ok() => ack,
+            _ => Ack::ready(Err(StoreError::Closed)),
+        }
+    }
+
+    /// Runs SQL on the writer's connection (in-memory stores; tests inject failures with it).
+    #[cfg(test)]
+    fn exec_on_writer(&self, sql: &'static str) -> Result<(), StoreError> {
+        assert!(self.path.is_none());
+        self.read(move |c| Ok(c.execute_batch(sql)?))
+    }
+
+    /// Runs `f` on a fresh read-only connection (concurrent with the writer under WAL), or on
+    /// the writer's connection for an in-memory store.
+    fn read<T: Send + 'static>(
+        &self,
+        f: impl FnOnce(&Connection) -> Result<T, StoreError> + Send + 'static,
+    ) -> Result<T, StoreError> {
+        if let Some(path) = &self.path {
+            let conn = schema::open_reader(path, self.busy_timeout_ms)?;
+            return f(&conn);
+        }
+        let (tx, rx) = mpsc::sync_channel(1);
+        let op = Op::Read(Box::new(move |c| {
+            let _ = tx.send(f(c));
+        }));
+        match &self.tx {
+            Some(w) if w.send(op).is_ok() => rx.recv().map_err(|_| StoreError::Closed)?,
+            _ => Err(StoreError::Closed),
+        }
+    }
+}
+
+impl Drop for Store {
+    fn drop(&mut self) {
+        let _ = self.shutdown();
+    }
+}

@@ -1,0 +1,133 @@
+//! SQL for single rows: lookups, inserts, deletes and the row ↔ record mapping.
+
+use rusqlite::{Connection, OptionalExtension, Row, params};
+
+use super::{FrameOutput, FrameRecord, SessionRow, StoreError};
+
+/// Row id and next seq (= frame count, seqs being contiguous from 0) of a session.
+pub(super) fn session_state(conn: &Connection, id: &str) -> Result<Option<(i64, u64)>, StoreError> {
+    let mut st = conn.prepare_cached(
+        "SELECT s.sid, (SELECT max(f.seq) FROM frames f WHERE f.sid = s.sid)
+         FROM sessions s WHERE s.id = ?1",
+    )?;
+    let row = st
+        .query_row([id], |r| {
+            Ok((r.get::<_, i64>(0)?, r.get::<_, Option<u64>>(1)?))
+        })
+        .optional()?;
+    Ok(row.map(|(sid, max)| (sid, max.map_or(0, |m| m + 1))))
+}
+
+pub(super) fn insert_session(
+    conn: &Connection,
+    id: &str,
+    config_json: &str,
+    created_at_ms: i64,
+) -> Result<i64, StoreError> {
+    conn.prepare_cached(
+        "INSERT INTO sessions (id, config_json, created_at_ms) VALUES (?1, ?2, ?3)",
+    )?
+    .execute(params![id, config_json, created_at_ms])?;
+    Ok(conn.last_insert_rowid())
+}
+
+pub(super) fn delete_session(conn: &Connection, sid: i64) -> Result<(), StoreError> {
+    conn.prepare_cached("DELETE FROM frames WHERE sid = ?1")?
+        .execute([sid])?;
+    conn.prepare_cached("DELETE FROM sessions WHERE sid = ?1")?
+        .execute([sid])?;
+    Ok(())
+}
+
+pub(super) fn insert_frame(conn: &Connection, sid: i64, f: &FrameRecord) -> Result<(), StoreError> {
+    let mut st = conn.prepare_cached(
+        "INSERT INTO frames (sid, seq, t, force, torque, x, y, vx, vy, has_output,
+             est_x, est_vx, est_y, est_vy, est_phi, est_omega, nis, health, reply_json)
+         VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10,
+             ?11, ?12, ?13, ?14, ?15, ?16, ?17, ?18, ?19)",
+    )?;
+    let o = f.output.as_ref();
+    let s = |i: usize| o.map(|o| o.state[i]);
+    st.execute(params![
+        sid,
+        f.seq,
+        f.t,
+        f.force,
+        f.torque,
+        f.x,
+        f.y,
+        f.vx,
+        f.vy,
+        o.is_some(),
+        s(0),
+        s(1),
+        s(2),
+        s(3),
+        s(4),
+        s(5),
+        o.map(|o| o.nis),
+        o.map(|o| o.health.as_str()),
+        o.and_then(|o| o.reply_json.as_deref()),
+    ])?;
+    Ok(())
+}
+
+fn frame_row(r: &Row<'_>) -> rusqlite::Result<FrameRecord> {
+    let nan = |i: usize| r.get::<_, Option<f64>>(i).map(|v| v.unwrap_or(f64::NAN));
+    let output = if r.get::<_, bool>(8)? {
+        Some(FrameOutput {
+            state: [nan(9)?, nan(10)?, nan(11)?, nan(12)?, nan(13)?, nan(14)?],
+            nis: nan(15)?,
+            health: r.get::<_, Option<String>>(16)?.unwrap_or_default(),
+            reply_json: r.get(17)?,
+        })
+    } else {
+        None
+    };
+    Ok(FrameRecord {
+        seq: r.get(0)?,
+        t: r.get(1)?,
+        force: r.get(2)?,
+        torque: r.get(3)?,
+        x: r.get(4)?,
+        y: r.get(5)?,
+        vx: r.get(6)?,
+        vy: r.get(7)?,
+        output,
+    })
+}
+
+/// A session's frames in seq order.
+pub(super) fn frames(conn: &Connection, id: &str) -> Result<Vec<FrameRecord>, StoreError> {
+    let sid: i64 = conn
+        .query_row("SELECT sid FROM sessions WHERE id = ?1", [id], |r| r.get(0))
+        .optional()?
+        .ok_or_else(|| StoreError::UnknownSession(id.to_string()))?;
+    let mut st = conn.prepare_cached(
+        "SELECT seq, t, force, torque, x, y, vx, vy, has_output,
+             est_x, est_vx, est_y, est_vy, est_phi, est_omega, nis, health, reply_json
+         FROM frames WHERE sid = ?1 ORDER BY seq",
+    )?;
+    let rows = st.query_map([sid], frame_row)?;
+    Ok(rows.collect::<Result<_, _>>()?)
+}
+
+/// Every session (or the one with `id`), ordered by id.
+pub(super) fn sessions(conn: &Connection, id: Option<&str>) -> Result<Vec<SessionRow>, StoreError> {
+    let mut st = conn.prepare_cached(
+        "SELECT s.id, s.config_json, s.created_at_ms,
+             (SELECT max(f.seq) FROM frames f WHERE f.sid = s.sid),
+             (SELECT f.t FROM frames f WHERE f.sid = s.sid ORDER BY f.seq DESC LIMIT 1)
+         FROM sessions s WHERE ?1 IS NULL OR s.id = ?1 ORDER BY s.id",
+    )?;
+    let rows = st.query_map([id], |r| {
+        Ok(SessionRow {
+            id: r.get(0)?,
+            config_json: r.get(1)?,
+            created_at_ms: r.get(2)?,
+            frames: r.get::<_, Option<u64>>(3)?.map_or(0, |m| m + 1),
+            last_t: r.get(4)?,
+        })
+    })?;
+    Ok(rows.collect::<Result<_, _>>()?)
+}

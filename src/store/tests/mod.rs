@@ -1,0 +1,275 @@
+mod export;
+mod replay;
+
+use super::*;
+
+const CFG: &str =
+    "{\n  \"estimator\": {\"kind\": \"ekf\", \"note\": \"a \\\" b\\\\\"},\n  \"x\": 0.1\n}";
+
+fn rec(seq: u64, t: f64) -> FrameRecord {
+    let k = seq as f64;
+    FrameRecord {
+        seq,
+        t,
+        force: 3.4e-9 + k * 1e-12,
+        torque: 9.4e-13,
+        x: Some(3.6e-3 + k * 1e-6),
+        y: (seq % 3 != 1).then_some(1.7e-3 - k * 1e-6),
+        vx: Some(5e-4),
+        vy: None,
+        output: (seq % 4 != 3).then(|| FrameOutput {
+            state: [1e-3, 2e-4, 1.5e-3, -1e-4, 0.3 + k, 0.5],
+            nis: 1.25,
+            health: "ok".into(),
+            reply_json: (seq % 2 == 0).then(|| format!(r#"{{"seq":{seq},"cmd":[1.5,0]}}"#)),
+        }),
+    }
+}
+
+fn recs(range: std::ops::Range<u64>) -> Vec<FrameRecord> {
+    range.map(|s| rec(s, s as f64 / 30.0)).collect()
+}
+
+fn store_with(id: &str, n: u64) -> Store {
+    let s = Store::in_memory().unwrap();
+    s.create_session(id, CFG, 1_700_000_000_000).wait().unwrap();
+    s.append_frames(id, recs(0..n)).wait().unwrap();
+    s
+}
+
+#[test]
+fn round_trip_and_listing() {
+    let s = store_with("a", 10);
+    assert_eq!(s.frames("a").unwrap(), recs(0..10));
+    let row = s.session("a").unwrap().unwrap();
+    assert_eq!((row.frames, row.last_t), (10, Some(9.0 / 30.0)));
+    assert_eq!(
+        (row.config_json.as_str(), row.created_at_ms),
+        (CFG, 1_700_000_000_000)
+    );
+    s.create_session("b", "{}", 1).wait().unwrap();
+    let ids: Vec<_> = s
+        .list_sessions()
+        .unwrap()
+        .into_iter()
+        .map(|r| (r.id, r.frames))
+        .collect();
+    assert_eq!(ids, [("a".to_string(), 10), ("b".to_string(), 0)]);
+    assert_eq!(s.session("b").unwrap().unwrap().last_t, None);
+    let st = s.stats();
+    assert_eq!((st.writes, st.frames, st.failed), (3, 10, 0));
+}
+
+#[test]
+fn nan_outputs_read_back_as_nan() {
+    let s = store_with("a", 0);
+    let mut f = rec(0, 0.0);
+    f.output.as_mut().unwrap().nis = f64::NAN;
+    s.append_frames("a", [f]).wait().unwrap();
+    assert!(
+        s.frames("a").unwrap()[0]
+            .output
+            .as_ref()
+            .unwrap()
+            .nis
+            .is_nan()
+    );
+}
+
+#[test]
+fn a_batch_is_all_or_nothing() {
+    let s = store_with("a", 3);
+    let mut bad = recs(3..8);
+    bad[3].seq = 9; // a gap inside the batch
+    assert!(matches!(
+        s.append_frames("a", bad).wait(),
+        Err(StoreError::Seq {
+            expected: 6,
+            got: 9,
+            ..
+        })
+    ));
+    let mut nan = recs(3..8);
+    nan[4].x = Some(f64::NAN);
+    assert!(matches!(
+        s.append_frames("a", nan).wait(),
+        Err(StoreError::Invalid(_))
+    ));
+    let mut json = recs(3..5);
+    json[1].output.as_mut().unwrap().reply_json = Some("{oops".into());
+    assert!(matches!(
+        s.append_frames("a", json).wait(),
+        Err(StoreError::Invalid(_))
+    ));
+    assert_eq!(s.frames("a").unwrap(), recs(0..3));
+    s.append_frames("a", recs(3..8)).wait().unwrap();
+    assert_eq!(s.frames("a").unwrap(), recs(0..8));
+}
+
+#[test]
+fn a_batch_failing_in_the_database_is_rolled_back_alone() {
+    let s = store_with("a", 3);
+    s.create_session("b", CFG, 0).wait().unwrap();
+    s.exec_on_writer(
+        "CREATE TEMP TRIGGER boom BEFORE INSERT ON frames WHEN NEW.seq = 5
+         BEGIN SELECT RAISE(ABORT, 'injected'); END",
+    )
+    .unwrap();
+    let before = s.append_frames("b", recs(0..2));
+    let bad = s.append_frames("a", recs(3..8)); // 3 and 4 insert, 5 fails
+    let after = s.append_frames("b", recs(2..4));
+    assert!(matches!(bad.wait(), Err(StoreError::Db(_))));
+    before.wait().unwrap();
+    after.wait().unwrap();
+    assert_eq!(s.frames("a").unwrap(), recs(0..3));
+    assert_eq!(s.frames("b").unwrap(), recs(0..4));
+    s.exec_on_writer("DROP TRIGGER boom").unwrap();
+    s.append_frames("a", recs(3..8)).wait().unwrap();
+    assert_eq!(s.frames("a").unwrap(), recs(0..8));
+}
+
+#[test]
+fn failures_inside_a_group_do_not_spoil_the_others() {
+    let s = store_with("a", 0);
+    // Queued without waiting, so they normally share one group transaction.
+    let acks: Vec<Ack> = (0..50u64)
+        .map(|k| match k % 5 {
+            4 => s.append_frames("nope", recs(0..1)),
+            3 => s.append_frames("a", recs(0..2)), // duplicate seqs
+            _ => s.append_frames("a", recs(k / 5 * 3 + k % 5..k / 5 * 3 + k % 5 + 1)),
+        })
+        .collect();
+    let results: Vec<_> = acks.into_iter().map(Ack::wait).collect();
+    for (k, r) in results.iter().enumerate() {
+        match k % 5 {
+            4 => assert!(matches!(r, Err(StoreError::UnknownSession(_)))),
+            3 => assert!(matches!(r, Err(StoreError::Seq { .. }))),
+            _ => assert!(r.is_ok(), "{k}: {r:?}"),
+        }
+    }
+    assert_eq!(s.frames("a").unwrap(), recs(0..30));
+    assert!(s.stats().groups < 50);
+}
+
+#[test]
+fn order_is_kept_across_threads_and_seqs_are_checked() {
+    let s = std::sync::Arc::new(Store::in_memory().unwrap());
+    let handles: Vec<_> = (0..4)
+        .map(|i| {
+            let s = s.clone();
+            std::thread::spawn(move || {
+                let id = format!("s{i}");
+                s.create_session(&id, CFG, 0).wait().unwrap();
+                let acks: Vec<Ack> = (0..200)
+                    .map(|k| s.append_frames(&id, recs(k..k + 1)))
+                    .collect();
+                acks.into_iter().try_for_each(Ack::wait)
+            })
+        })
+        .collect();
+    for h in handles {
+        h.join().unwrap().unwrap();
+    }
+    for i in 0..4 {
+        assert_eq!(s.frames(&format!("s{i}")).unwrap(), recs(0..200));
+    }
+    let gap = s.append_frames("s0", recs(201..202)).wait();
+    assert!(matches!(
+        gap,
+        Err(StoreError::Seq {
+            expected: 200,
+            got: 201,
+            ..
+        })
+    ));
+    let dup = s.append_frames("s0", recs(199..200)).wait();
+    assert!(matches!(
+        dup,
+        Err(StoreError::Seq {
+            expected: 200,
+            got: 199,
+            ..
+        })
+    ));
+}
+
+#[test]
+fn create_delete_and_errors() {
+    let s = store_with("a", 5);
+    assert!(matches!(
+        s.create_session("a", CFG, 0).wait(),
+        Err(StoreError::SessionExists(_))
+    ));
+    assert!(matches!(
+        s.create_session("c", "{", 0).wait(),
+        Err(StoreError::Invalid(_))
+    ));
+    assert!(matches!(
+        s.create_session("", CFG, 0).wait(),
+        Err(StoreError::Invalid(_))
+    ));
+    assert!(matches!(s.frames("zz"), Err(StoreError::UnknownSession(_))));
+    assert!(matches!(
+        s.delete_session("zz").wait(),
+        Err(StoreError::UnknownSession(_))
+    ));
+    s.delete_session("a").wait().unwrap();
+    assert!(s.session("a").unwrap().is_none());
+    assert!(matches!(
+        s.append_frames("a", recs(5..6)).wait(),
+        Err(StoreError::UnknownSession(_))
+    ));
+    s.create_session("a", "{}", 2).wait().unwrap();
+    s.append_frames("a", recs(0..1)).wait().unwrap();
+    assert_eq!(s.frames("a").unwrap(), recs(0..1));
+}
+
+#[test]
+fn reopening_is_idempotent_and_keeps_data() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("db.sqlite");
+    {
+        let s = Store::open(&path).unwrap();
+        s.create_session("a", CFG, 0).wait().unwrap();
+        s.append_frames("a", recs(0..4)).wait().unwrap();
+        // A read connection sees what was acknowledged.
+        assert_eq!(s.frames("a").unwrap().len(), 4);
+        s.close().unwrap();
+    }
+    for _ in 0..2 {
+        let s = Store::open(&path).unwrap();
+        assert_eq!(s.frames("a").unwrap(), recs(0..4));
+    }
+    let conn = rusqlite::Connection::open(&path).unwrap();
+    let v: i64 = conn
+        .query_row("PRAGMA user_version", [], |r| r.get(0))
+        .unwrap();
+    assert_eq!(v, SCHEMA_VERSION);
+    let mode: String = conn
+        .query_row("PRAGMA journal_mode", [], |r| r.get(0))
+        .unwrap();
+    assert_eq!(mode, "wal");
+    conn.pragma_update(None, "user_version", 99).unwrap();
+    drop(conn);
+    assert!(matches!(
+        Store::open(&path),
+        Err(StoreError::SchemaTooNew { found: 99, .. })
+    ));
+}
+
+#[tokio::test]
+async fn acks_can_be_awaited() {
+    let s = Store::in_memory().unwrap();
+    s.create_session("a", CFG, 0).await.unwrap();
+    let acks: Vec<Ack> = (0..20)
+        .map(|k| s.append_frames("a", recs(k..k + 1)))
+        .collect();
+    for a in acks {
+        a.await.unwrap();
+    }
+    assert!(matches!(
+        s.append_frames("a", recs(0..1)).await,
+        Err(StoreError::Seq { .. })
+    ));
+    assert_eq!(s.session("a").unwrap().unwrap().frames, 20);
+}

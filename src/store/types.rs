@@ -1,0 +1,249 @@
+//! The store's records, options and errors.
+
+use std::sync::Arc;
+use std::sync::atomic::AtomicU64;
+
+use serde::{Deserialize, Serialize};
+
+use crate::estimate::robust::Tracked;
+use crate::estimate::{AppliedInput, Measurement};
+
+/// A store failure.
+#[derive(Debug, thiserror::Error)]
+pub enum StoreError {
+    /// SQLite reported an error.
+    #[error("database: {0}")]
+    Db(#[from] rusqlite::Error),
+    /// The group transaction this write belonged to failed to commit; nothing of it is stored.
+    #[error("commit failed: {0}")]
+    Commit(Arc<rusqlite::Error>),
+    /// No session with this id.
+    #[error("unknown session `{0}`")]
+    UnknownSession(String),
+    /// A session with this id already exists.
+    #[error("session `{0}` already exists")]
+    SessionExists(String),
+    /// The frames do not continue the session's sequence.
+    #[error("session `{id}`: expected seq {expected}, got {got}")]
+    Seq {
+        /// Session id.
+        id: String,
+        /// The next sequence number the store expects.
+        expected: u64,
+        /// The one supplied.
+        got: u64,
+    },
+    /// An argument is invalid (non-finite input, malformed JSON, empty id, …).
+    #[error("invalid: {0}")]
+    Invalid(String),
+    /// The database was written by a newer build.
+    #[error("database schema version {found} is newer than this build's {supported}")]
+    SchemaTooNew {
+        /// Version found in the file.
+        found: i64,
+        /// Newest version this build knows.
+        supported: i64,
+    },
+    /// The writer thread has stopped.
+    #[error("the store writer has stopped")]
+    Closed,
+}
+
+/// `PRAGMA synchronous` of the write connection.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Synchronous {
+    /// Survives a crash of the process (`kill -9`); not power loss. Default.
+    #[default]
+    Normal,
+    /// fsync at every group commit: also survives power loss and kernel crashes.
+    Full,
+}
+
+/// Store settings (embeddable in the service configuration).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct StoreOptions {
+    /// Durability level (default `normal`).
+    pub synchronous: Synchronous,
+    /// Writes queued for the writer before `append_frames` blocks (default 4096).
+    pub queue_capacity: usize,
+    /// Frames at most in one group commit (default 8192).
+    pub max_group_frames: usize,
+    /// How long SQLite waits for a lock, ms (default 5000).
+    pub busy_timeout_ms: u64,
+}
+
+impl Default for StoreOptions {
+    fn default() -> Self {
+        StoreOptions {
+            synchronous: Synchronous::Normal,
+            queue_capacity: 4096,
+            max_group_frames: 8192,
+            busy_timeout_ms: 5000,
+        }
+    }
+}
+
+/// The output of one frame, as the session layer computed it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FrameOutput {
+    /// Estimated [x, ẋ, y, ẏ, φ, φ̇] (m, m/s, rad unwrapped, rad/s). NaN is stored as NULL
+    /// and read back as NaN.
+    pub state: [f64; 6],
+    /// NIS of the frame.
+    pub nis: f64,
+    /// Health after the frame (`ok`, `degraded`, `lost`, `diverged`).
+    pub health: String,
+    /// The reply as JSON text (commands, covariance, …), opaque to the store; must be valid
+    /// JSON (the NDJSON export embeds it).
+    pub reply_json: Option<String>,
+}
+
+impl FrameOutput {
+    /// The output of a robust-estimator step, with an optional reply body.
+    pub fn from_tracked(tracked: &Tracked, reply_json: Option<String>) -> Self {
+        FrameOutput {
+            state: std::array::from_fn(|i| tracked.estimate.state[i]),
+            nis: tracked.estimate.nis,
+            health: tracked.health.as_str().to_string(),
+            reply_json,
+        }
+    }
+}
+
+/// One accepted frame: the inputs of the estimator step and its output.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FrameRecord {
+    /// Position in the session's arrival order, from 0, contiguous.
+    pub seq: u64,
+    /// Frame time, s.
+    pub t: f64,
+    /// Thrust applied since the previous accepted frame, N.
+    pub force: f64,
+    /// Torque applied since the previous accepted frame, N·m.
+    pub torque: f64,
+    /// Measured x, m.
+    pub x: Option<f64>,
+    /// Measured y, m.
+    pub y: Option<f64>,
+    /// Finite-difference ẋ, m/s.
+    pub vx: Option<f64>,
+    /// Finite-difference ẏ, m/s.
+    pub vy: Option<f64>,
+    /// What the session computed for this frame.
+    pub output: Option<FrameOutput>,
+}
+
+impl FrameRecord {
+    /// A record of the step `step(t, u, z)`.
+    pub fn new(
+        seq: u64,
+        t: f64,
+        u: AppliedInput,
+        z: &Measurement,
+        output: Option<FrameOutput>,
+    ) -> Self {
+        FrameRecord {
+            seq,
+            t,
+            force: u.force,
+            torque: u.torque,
+            x: z.x,
+            y: z.y,
+            vx: z.vx,
+            vy: z.vy,
+            output,
+        }
+    }
+
+    /// The applied input, for replay.
+    pub fn input(&self) -> AppliedInput {
+        AppliedInput {
+            force: self.force,
+            torque: self.torque,
+        }
+    }
+
+    /// The measurement, for replay.
+    pub fn measurement(&self) -> Measurement {
+        Measurement {
+            x: self.x,
+            y: self.y,
+            vx: self.vx,
+            vy: self.vy,
+        }
+    }
+
+    pub(super) fn validate(&self) -> Result<(), StoreError> {
+        let inputs = [Some(self.t), Some(self.force), Some(self.torque)];
+        let meas = [self.x, self.y, self.vx, self.vy];
+        if !inputs.iter().chain(&meas).flatten().all(|v| v.is_finite()) {
+            return Err(StoreError::Invalid(format!(
+                "frame {}: inputs must be finite",
+                self.seq
+            )));
+        }
+        if let Some(json) = self.output.as_ref().and_then(|o| o.reply_json.as_deref()) {
+            check_json(json)
+                .map_err(|e| StoreError::Invalid(format!("frame {}: {e}", self.seq)))?;
+        }
+        Ok(())
+    }
+}
+
+/// A stored session.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SessionRow {
+    /// Session id.
+    pub id: String,
+    /// Configuration JSON, as given to [`Store::create_session`].
+    pub config_json: String,
+    /// Creation time, ms since the Unix epoch (as given).
+    pub created_at_ms: i64,
+    /// Frames stored; also the next `seq` to append.
+    pub frames: u64,
+    /// Time of the last frame in arrival order, s.
+    pub last_t: Option<f64>,
+}
+
+/// Counters of the writer since open (for metrics).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize)]
+pub struct StoreStats {
+    /// Group transactions committed.
+    pub groups: u64,
+    /// Write calls acknowledged `Ok`.
+    pub writes: u64,
+    /// Frames acknowledged `Ok`.
+    pub frames: u64,
+    /// Write calls failed.
+    pub failed: u64,
+}
+
+#[derive(Debug, Default)]
+pub(super) struct Counters {
+    pub(super) groups: AtomicU64,
+    pub(super) writes: AtomicU64,
+    pub(super) frames: AtomicU64,
+    pub(super) failed: AtomicU64,
+}
+
+pub(super) fn check_json(text: &str) -> Result<(), StoreError> {
+    serde_json::from_str::<serde::de::IgnoredAny>(text)
+        .map(|_| ())
+        .map_err(|e| StoreError::Invalid(format!("not JSON: {e}")))
+}
+
+/// Milliseconds since the Unix epoch now (for `created_at_ms`).
+pub fn unix_ms_now() -> i64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| i64::try_from(d.as_millis()).unwrap_or(i64::MAX))
+}
+
+pub(super) fn check_id(id: &str) -> Result<(), StoreError> {
+    if id.is_empty() || id.len() > 256 {
+        return Err(StoreError::Invalid("session id must be 1–256 bytes".into()));
+    }
+    Ok(())
+}
