@@ -7,7 +7,7 @@
 //! * `frames`: per accepted frame, in arrival order `seq = 0, 1, 2, …` (contiguous, checked):
 //!   the inputs exactly as passed to [`crate::estimate::robust::RobustEstimator::step`] — time
 //!   `t`, the generalised force **applied since the previous accepted frame** (the
-//!   [`AppliedInput`] convention, N and N·m), and the measurement `x, y, vx, vy` (each optional,
+//!   [`crate::estimate::AppliedInput`] convention, N and N·m), and the measurement `x, y, vx, vy` (each optional,
 //!   as received, before stale filtering) — plus the output [`FrameOutput`]: the estimated
 //!   state, NIS, health and the reply as opaque JSON (commands etc.).
 //!
@@ -29,8 +29,21 @@
 //! survives power loss. One process per database file (SQLite allows one writer).
 //!
 //! ## Exports
-//! [`Store::export_csv`] writes the `shared/data` ultrasound format (inputs only, see
-//! [`export`] for the time shift of F/τ); [`Store::export_ndjson`] writes everything, losslessly.
+//! [`Store::export_csv`] writes the `shared/data` ultrasound format (inputs only; F/τ shifted
+//! to "applied from this frame on"); [`Store::export_ndjson`] writes everything, losslessly.
+//!
+//! ## Use from the session layer
+//! * Startup: [`Store::open_with`]; for each [`Store::list_sessions`] row rebuild the session
+//!   from `config_json`, feed [`Store::frames`] to [`replay::replay`] (expect
+//!   [`replay::ReplaySummary::is_exact`]); the next `seq` is `row.frames`.
+//! * Create: `create_session(id, config, unix_ms_now()).await` before answering.
+//! * Each accepted frame, before replying: `append_frames(id, [FrameRecord::new(seq, t, u, &z,
+//!   Some(FrameOutput::from_tracked(&tracked, Some(reply))))]).await`. On an error the frame is
+//!   not stored: restore the estimator from a clone taken before the step and reply with an
+//!   error. Frames the estimator refused are not appended.
+//! * Delete: `delete_session(id).await`. Reads and exports block: call them from
+//!   `spawn_blocking`. [`Ack::wait`] is for sync code only. `append_frames` blocks only while
+//!   the writer's queue ([`StoreOptions::queue_capacity`]) is full.
 
 mod export;
 mod query;
@@ -160,7 +173,10 @@ impl Store {
         self.read(move |c| query::frames(c, &id))
     }
 
-    /// The session's record in the `shared/data` ultrasound CSV format (see [`export`]).
+    /// The session's record in the `shared/data` ultrasound CSV format: one row per distinct
+    /// time in time order (late frames sorted in; the two axes of one time, arriving as two
+    /// frames, merged), `F, tau` = the input applied from the row until the next (the stored
+    /// input of the next row; the last row repeats its own), no truth columns.
     pub fn export_csv(&self, id: &str, header: &RunHeader) -> Result<String, StoreError> {
         Ok(export::csv(header.clone(), &self.frames(id)?))
     }

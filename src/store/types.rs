@@ -197,7 +197,7 @@ impl FrameRecord {
 pub struct SessionRow {
     /// Session id.
     pub id: String,
-    /// Configuration JSON, as given to [`Store::create_session`].
+    /// Configuration JSON, as given to [`super::Store::create_session`].
     pub config_json: String,
     /// Creation time, ms since the Unix epoch (as given).
     pub created_at_ms: i64,
