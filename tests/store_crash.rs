@@ -13,7 +13,7 @@ use std::process::{Command, Stdio};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use microswim::store::{FrameOutput, FrameRecord, Store};
+use microswim::store::{FrameOutput, FrameRecord, Store, StoreError};
 
 const CHILD_ENV: &str = "MICROSWIM_STORE_CRASH_CHILD";
 const SESSIONS: usize = 4;
@@ -99,7 +99,15 @@ fn verify(path: &std::path::Path, acked: &[Option<u64>]) -> Vec<u64> {
     let mut counts = Vec::new();
     for (s, acked) in acked.iter().enumerate() {
         let id = format!("s{s}");
-        let frames = store.frames(&id).unwrap();
+        let frames = match store.frames(&id) {
+            Ok(f) => f,
+            // Killed before this session's creation was committed: nothing was acknowledged.
+            Err(StoreError::UnknownSession(_)) if acked.is_none() => {
+                counts.push(0);
+                continue;
+            }
+            Err(e) => panic!("{id}: {e}"),
+        };
         let n = frames.len() as u64;
         assert_eq!(store.session(&id).unwrap().unwrap().frames, n);
         if let Some(a) = acked {
