@@ -13,6 +13,7 @@
 //! | [`control`] | core | tracking controller (thesis §5.1 / App. A), reference trajectories |
 //! | [`sim`] | core | stiff-safe plant integration, sensor models, scenarios |
 //! | [`data`] | core | the recorded-run CSV format of `shared/data` (parsing only, no I/O) |
+//! | [`store`] | shell | durable sessions: SQLite file, group-commit writer, CSV/NDJSON export, replay |
 //!
 //! The core has no async, no HTTP, no clock and no I/O: time and inputs are arguments.
 //! Dependencies point inward only; the core never imports the service layers.
