@@ -21,7 +21,9 @@ fn rec(seq: u64, t: f64) -> FrameRecord {
             state: [1e-3, 2e-4, 1.5e-3, -1e-4, 0.3 + k, 0.5],
             nis: 1.25,
             health: "ok".into(),
-            reply_json: seq.is_multiple_of(2).then(|| format!(r#"{{"seq":{seq},"cmd":[1.5,0]}}"#)),
+            reply_json: seq
+                .is_multiple_of(2)
+                .then(|| format!(r#"{{"seq":{seq},"cmd":[1.5,0]}}"#)),
         }),
     }
 }
