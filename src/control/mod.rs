@@ -66,6 +66,53 @@ pub fn unwrap_near(angle: f64, near: f64) -> f64 {
 #[cfg(test)]
 mod tests;
 
+/// The root of `Yv2 v2 + Ffr2 σ(v2) = rhs` (σ = tanh(·/v_eps)), mm/s.
+///
+/// The left side is strictly increasing and odd, so the root lies between 0 and `rhs/Yv2`.
+/// Plain Newton from `rhs/Yv2` diverges once that start is a few `v_eps` out (tanh is flat
+/// there, so the first step overshoots to ≈ ∓Ffr2/Yv2 and then cycles): for the default
+/// preset it returned a sway of ≈ 0.63 mm/s instead of ≈ 1 µm/s as soon as
+/// `|v1 v3| ≳ 0.75 mm·rad/s²`, which injected ≈ 2a·0.63 ≈ 38 mm/s² into the law's drift `f`.
+/// Newton is therefore kept inside the bracket and falls back to bisection.
+pub(crate) fn solve_sway_balance(plant: &crate::model::Plant, rhs: f64) -> f64 {
+    if rhs == 0.0 {
+        return 0.0;
+    }
+    let g = |v: f64| {
+        let (sig, dsig) = crate::model::dynamics::smooth_sign(v, plant.v_eps);
+        (
+            plant.yv2 * v + plant.ffr[1] * sig - rhs,
+            plant.yv2 + plant.ffr[1] * dsig,
+        )
+    };
+    let edge = rhs / plant.yv2;
+    let (mut lo, mut hi) = if edge > 0.0 { (0.0, edge) } else { (edge, 0.0) };
+    // Start from the friction-dominated (linearised tanh) solution, inside the bracket.
+    let mut v = (rhs / (plant.yv2 + plant.ffr[1] / plant.v_eps)).clamp(lo, hi);
+    for _ in 0..200 {
+        let (gv, dg) = g(v);
+        if gv == 0.0 {
+            return v;
+        }
+        if gv > 0.0 {
+            hi = v;
+        } else {
+            lo = v;
+        }
+        let newton = v - gv / dg;
+        let next = if newton > lo && newton < hi {
+            newton
+        } else {
+            0.5 * (lo + hi)
+        };
+        if (next - v).abs() <= 1e-15 * (1.0 + v.abs()) {
+            return next;
+        }
+        v = next;
+    }
+    v
+}
+
 /// Replaces the body sway velocity of `q` by its quasi-static value, the root of
 /// `Yv2 v2 + Ffr2 σ(v2) = −m v1 v3` (the sway row of model.md §1.1 with v̇2 = 0).
 ///
@@ -81,18 +128,7 @@ pub fn quasi_static_sway(
     let (s, c) = q[4].sin_cos();
     let (v1, _) = crate::model::body_velocity(q);
     let rhs = -plant.m * v1 * q[5];
-    // Newton on a monotone scalar function, started from the friction-free solution.
-    let mut v2 = rhs / plant.yv2;
-    for _ in 0..30 {
-        let (sig, dsig) = crate::model::dynamics::smooth_sign(v2, plant.v_eps);
-        let g = plant.yv2 * v2 + plant.ffr[1] * sig - rhs;
-        let dg = plant.yv2 + plant.ffr[1] * dsig;
-        let step = g / dg;
-        v2 -= step;
-        if step.abs() <= 1e-15 * (1.0 + v2.abs()) {
-            break;
-        }
-    }
+    let v2 = solve_sway_balance(plant, rhs);
     let mut out = *q;
     out[1] = c * v1 - s * v2;
     out[3] = s * v1 + c * v2;

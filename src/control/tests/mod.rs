@@ -2,6 +2,7 @@
 
 mod api;
 mod closed_loop;
+mod feedback;
 mod identities;
 mod reference;
 
