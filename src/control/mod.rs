@@ -15,9 +15,12 @@ mod law;
 pub mod reference;
 mod step;
 pub mod tracking;
+pub(crate) mod yaw;
 
 pub use reference::{Circle, Figure8, Hold, PathDerivatives, Reference, ReferenceSignals};
-pub use tracking::{AuxErrors, ControlOutput, TrackingController, TrackingErrors, TrackingGains};
+pub use tracking::{
+    AuxErrors, ControlOutput, TrackingController, TrackingErrors, TrackingGains, YawRealisation,
+};
 
 /// Errors of the control layer.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]

@@ -52,6 +52,8 @@ pub(crate) struct Evaluation {
     pub z_d: V2,
     pub u_d1_dot: f64,
     pub torque: f64,
+    /// `τ̄1`, the yaw acceleration the law asks for, rad/s².
+    pub tau_bar1: f64,
 }
 
 /// Evaluates the law; `phi_prev` (the previous `φ_r`) unwraps `φ_r`.
@@ -84,7 +86,8 @@ pub(crate) fn evaluate(
         sig.phi,
         k_wrap,
     );
-    let torque = yaw_torque(law, &st, &sig, z_d, u_d1_dot);
+    let tau_bar1 = yaw_accel(law, &st, &sig, z_d, u_d1_dot);
+    let torque = yaw_torque(law, st.core.tr.v3, tau_bar1);
     for (name, v) in [("force", st.force), ("torque", torque)] {
         if !v.is_finite() {
             return Err(ControlError::NonFiniteOutput(name));
@@ -96,24 +99,29 @@ pub(crate) fn evaluate(
         z_d,
         u_d1_dot,
         torque,
+        tau_bar1,
     })
 }
 
 /// model.md §6.5 step 6: `η = u_d1 − u1`, `z̃ = z_d − z`,
-/// `τ̄1 = u̇_d1 + v̇_3r + k3 η − w z2 + z̃1` (corrected thesis 6.1.4),
-/// `τ = Nv3 v3 + I0 τ̄1 + Ffr3 σ(v3)` (thesis 5.1.5 plus yaw friction compensation, 5.1.2).
-pub(crate) fn yaw_torque(
+/// `τ̄1 = u̇_d1 + v̇_3r + k3 η − w z2 + z̃1` (corrected thesis 6.1.4).
+pub(crate) fn yaw_accel(
     law: &Law,
     st: &Stage,
     sig: &ReferenceSignals,
     z_d: V2,
     u_d1_dot: f64,
 ) -> f64 {
-    let (g, p, tr) = (&law.gains, &law.plant, &st.core.tr);
+    let (g, tr) = (&law.gains, &st.core.tr);
     let eta = st.core.u_d[0] - (tr.v3 - sig.v3);
     let z_tilde1 = z_d.x - tr.z[0];
-    let tau_bar1 = u_d1_dot + sig.v3_dot + g.k3 * eta - tr.w * tr.z[1] + z_tilde1;
-    p.nv3 * tr.v3 + p.i0 * tau_bar1 + p.ffr[2] * smooth_sign(tr.v3, p.w_eps).0
+    u_d1_dot + sig.v3_dot + g.k3 * eta - tr.w * tr.z[1] + z_tilde1
+}
+
+/// `τ = Nv3 v3 + I0 τ̄1 + Ffr3 σ(v3)` (thesis 5.1.5 plus yaw friction compensation, 5.1.2).
+pub(crate) fn yaw_torque(law: &Law, v3: f64, tau_bar1: f64) -> f64 {
+    let p = &law.plant;
+    p.nv3 * v3 + p.i0 * tau_bar1 + p.ffr[2] * smooth_sign(v3, p.w_eps).0
 }
 
 /// model.md §6.5 step 7: `z_d ← (δ(t+Δt)/δ(t)) Rot(Ω_z Δt) z_d`, renormalised so that

@@ -1,6 +1,7 @@
 //! The tracking controller of model.md §6.5 (thesis §5.1 and Appendix A, corrected).
 //!
-//! One evaluation per frame, output held (ZOH) until the next. With true-state feedback the
+//! One evaluation per frame, output held (ZOH) until the next; the yaw command is realised
+//! for that hold ([`YawRealisation`]). With true-state feedback the
 //! Lyapunov function `V = ½w² + ½‖z̃‖² + ½η²` satisfies `V̇ = −k1 w² − k2‖z̃‖² − k3 η²` as long
 //! as the thrust is not clipped, so all errors end up GUUB in a ball set by ε1
 //! (position error ≲ ε1/λ_r mm).
@@ -10,6 +11,7 @@ use serde::{Deserialize, Serialize};
 
 use super::law::{Law, delta_d};
 use super::step::{advance, evaluate};
+use super::yaw::torque_for_yaw_rate;
 use super::{ControlError, Reference};
 use crate::model::{GeneralizedForce, Plant, State};
 
@@ -67,6 +69,35 @@ impl TrackingGains {
     }
 }
 
+/// How the law's yaw acceleration `τ̄1` (model.md §6.5 step 6) becomes a torque that is
+/// held for one frame.
+///
+/// The law is designed in continuous time: it wants `v̇3 = τ̄1` at every instant, and
+/// thesis 5.1.5 realises that with `τ = Nv3 v3 + I0 τ̄1 (+ Ffr3 σ(v3))`. Under a zero-order
+/// hold that torque does something else whenever the yaw mode is faster than the frame: the
+/// yaw rate relaxes to `τ/Nv3` in `I0/Nv3` (14 ms for the default preset, ≈ 1 ms near zero
+/// rate with friction) and then stays there, so over a 33 ms frame it changes by
+/// `(I0/Nv3)(1 − e^{−Δt Nv3/I0}) τ̄1 ≈ 0.38 Δt τ̄1` instead of `Δt τ̄1` (friction-free; in the
+/// default-preset figure-8 loop the measured ratio was 0.19 by least squares, median 0.24).
+/// The backstepping loop on η then misses most of `u̇_d1 Δt` every frame, `w_aux` does not
+/// converge (it stayed ≈ 0.1–0.5 even with true-state feedback), the `z_d` oscillator spins
+/// up as δ_d shrinks (its rate grows like `w (k1 w + f)/δ²`) and, fed with estimates, the
+/// loop lost tracking after ≈ 20–40 s in 6 of 8 seeds (see [`crate::sim::closed_loop`]).
+/// With [`YawRealisation::ZeroOrderHold`] the ratio is 1.000 and all seeds stay bounded.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum YawRealisation {
+    /// `τ = Nv3 v3 + I0 τ̄1 + Ffr3 σ(v3)`, thesis 5.1.5 as written (exact only in continuous
+    /// time).
+    Continuous,
+    /// The constant torque that, held over the frame `Δt` passed to
+    /// [`TrackingController::command`], takes the yaw rate from `v3` to `v3 + Δt τ̄1` under
+    /// the plant's yaw row (friction included), i.e. the exact-discretisation (emulation)
+    /// counterpart of the continuous inversion. Falls back to `Continuous` when `Δt = 0`.
+    #[default]
+    ZeroOrderHold,
+}
+
 /// Tracking errors for logging.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct TrackingErrors {
@@ -97,6 +128,11 @@ pub struct AuxErrors {
     pub u_d1_dot: f64,
     /// Feed-forward (F_r, τ_r) of the reference (model.md §6.2), nN and nN·mm.
     pub feedforward: GeneralizedForce,
+    /// τ̄1, the yaw acceleration the law asks for (model.md §6.5 step 6), rad/s².
+    pub tau_bar1: f64,
+    /// The continuous-time torque `Nv3 v3 + I0 τ̄1 + Ffr3 σ(v3)` (what
+    /// [`YawRealisation::Continuous`] applies), nN·mm.
+    pub torque_continuous: f64,
 }
 
 /// One control evaluation (internal units).
@@ -120,6 +156,7 @@ pub struct ControlOutput {
 #[derive(Debug, Clone)]
 pub struct TrackingController {
     law: Law,
+    yaw: YawRealisation,
     reference: Reference,
     z_d: V2,
     phi_r_prev: Option<f64>,
@@ -143,6 +180,7 @@ impl TrackingController {
                 gains,
                 sway_friction_in_drift: false,
             },
+            yaw: YawRealisation::default(),
             reference,
             z_d: V2::zeros(),
             phi_r_prev: None,
@@ -157,10 +195,23 @@ impl TrackingController {
     /// `ffr[1] = 0`. On gives a smoother torque in the nominal figure-8 run but adds a gain
     /// `2 Ffr2/(m v_eps)` (≈ 1850 s⁻¹ for the default preset) on v2 inside `f`, which made the
     /// loop fragile to large initial errors and to φ̇ errors in our tests; keep it off unless
-    /// v2 is known very precisely.
+    /// v2 is known very precisely. With [`YawRealisation::ZeroOrderHold`] and the true v2 it
+    /// lost tracking after ≈ 35 s in the figure-8 (f jumps by up to `2 Ffr2/m ≈ 37 mm/s²` when
+    /// v2 breaks away from friction).
     pub fn with_sway_friction_in_drift(mut self, on: bool) -> Self {
         self.law.sway_friction_in_drift = on;
         self
+    }
+
+    /// How `τ̄1` becomes the held torque (default [`YawRealisation::ZeroOrderHold`]).
+    pub fn with_yaw_realisation(mut self, yaw: YawRealisation) -> Self {
+        self.yaw = yaw;
+        self
+    }
+
+    /// The yaw realisation in use.
+    pub fn yaw_realisation(&self) -> YawRealisation {
+        self.yaw
     }
 
     /// Restarts the oscillator (`z_d = [δ_d(0), 0]`, model.md §6.5 init) and the unwrapping.
@@ -243,13 +294,23 @@ impl TrackingController {
             return Err(ControlError::NonFiniteOutput("z_d"));
         }
         let f_cmd = st.force.max(0.0);
+        let torque = match self.yaw {
+            YawRealisation::ZeroOrderHold if dt > 0.0 => {
+                let v3 = st.core.tr.v3;
+                torque_for_yaw_rate(&self.law.plant, v3, v3 + dt * ev.tau_bar1, dt)
+            }
+            _ => ev.torque,
+        };
+        if !torque.is_finite() {
+            return Err(ControlError::NonFiniteOutput("torque"));
+        }
         self.z_d = z_next;
         self.phi_r_prev = Some(sig.phi);
         let c = &st.core;
         let eta = c.u_d[0] - (c.tr.v3 - sig.v3);
         Ok(ControlOutput {
-            force: GeneralizedForce::new(f_cmd, ev.torque),
-            unclipped: GeneralizedForce::new(st.force, ev.torque),
+            force: GeneralizedForce::new(f_cmd, torque),
+            unclipped: GeneralizedForce::new(st.force, torque),
             thrust_clipped: st.force < 0.0,
             errors: TrackingErrors {
                 position: c.tr.p_err[0].hypot(c.tr.p_err[1]),
@@ -265,6 +326,8 @@ impl TrackingController {
                 drift: c.f,
                 u_d1_dot: ev.u_d1_dot,
                 feedforward: sig.feedforward(&self.law.plant),
+                tau_bar1: ev.tau_bar1,
+                torque_continuous: ev.torque,
             }),
         })
     }

@@ -3,7 +3,7 @@
 //! through the input switch (model.md §6.6).
 
 use super::{plant, rk4};
-use crate::control::{Figure8, Reference, TrackingController, TrackingGains};
+use crate::control::{Figure8, Reference, TrackingController, TrackingGains, YawRealisation};
 use crate::model::propulsion::{InputSwitch, SwitchConfig, TorqueSign};
 use crate::model::{Plant, State, SwimmerParams};
 use crate::sim::rng::Rng;
@@ -12,6 +12,7 @@ use crate::sim::rng::Rng;
 struct Setup {
     plant: Plant,
     sway_friction_in_drift: bool,
+    yaw: YawRealisation,
     /// Amplitude limit of the switch, m (None = tube radius).
     max_amplitude: Option<f64>,
     /// Initial offset (x mm, y mm, φ rad) and whether to start at the reference velocity.
@@ -27,6 +28,7 @@ impl Default for Setup {
         Setup {
             plant: plant(),
             sway_friction_in_drift: false,
+            yaw: YawRealisation::default(),
             max_amplitude: None,
             offset: [0.3, -0.3, 0.3],
             start_moving: false,
@@ -56,7 +58,8 @@ fn run(s: Setup) -> Run {
     let r = Reference::Figure8(Figure8::default());
     let mut c = TrackingController::new(p, r, TrackingGains::default())
         .unwrap()
-        .with_sway_friction_in_drift(s.sway_friction_in_drift);
+        .with_sway_friction_in_drift(s.sway_friction_in_drift)
+        .with_yaw_realisation(s.yaw);
     let config = SwitchConfig {
         max_amplitude: s.max_amplitude,
         ..SwitchConfig::default()
@@ -140,10 +143,15 @@ fn figure8_true_state_feedback_tracks_within_spec() {
     );
 }
 
+/// Only with the thesis's continuous yaw realisation: with the ZOH one (which delivers all of
+/// τ̄1 instead of ≈ 20–40 %) the `2 Ffr2/(m v_eps)` gain on the true v2 in `f` makes the loop
+/// lose tracking at ≈ 35 s (f jumps from −0.1 to −14 mm/s² within four frames as v2 breaks
+/// away from friction). Another reason to keep the option off.
 #[test]
 fn figure8_with_sway_friction_in_the_drift_also_tracks() {
     let r = run(Setup {
         sway_friction_in_drift: true,
+        yaw: YawRealisation::Continuous,
         ..Setup::default()
     });
     eprintln!("figure-8, sway friction in f: {r:#?}");
