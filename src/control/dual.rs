@@ -19,6 +19,10 @@ pub(crate) trait Real:
     fn tanh(self) -> Self;
     fn exp(self) -> Self;
     fn atan2(self, x: Self) -> Self;
+    fn sqrt(self) -> Self;
+    fn ln_1p(self) -> Self;
+    /// The value part (for branching on the value only).
+    fn value(self) -> f64;
 }
 
 impl Real for f64 {
@@ -36,6 +40,15 @@ impl Real for f64 {
     }
     fn atan2(self, x: Self) -> Self {
         f64::atan2(self, x)
+    }
+    fn sqrt(self) -> Self {
+        f64::sqrt(self)
+    }
+    fn ln_1p(self) -> Self {
+        f64::ln_1p(self)
+    }
+    fn value(self) -> f64 {
+        self
     }
 }
 
@@ -115,6 +128,16 @@ impl Real for Dual {
         let r2 = x.v * x.v + self.v * self.v;
         Dual::new(self.v.atan2(x.v), (x.v * self.d - self.v * x.d) / r2)
     }
+    fn sqrt(self) -> Self {
+        let r = self.v.sqrt();
+        Dual::new(r, self.d / (2.0 * r))
+    }
+    fn ln_1p(self) -> Self {
+        Dual::new(self.v.ln_1p(), self.d / (1.0 + self.v))
+    }
+    fn value(self) -> f64 {
+        self.v
+    }
 }
 
 #[cfg(test)]
@@ -126,10 +149,15 @@ mod tests {
         let x = Dual::new(0.7, 1.0);
         let y = Dual::new(-0.3, 1.0);
         let h = 1e-6;
-        let fx =
-            |x: f64, y: f64| (x.sin() * y.cos() + (x / y).tanh()) * (x * 0.5).exp() - y.atan2(x);
+        let fx = |x: f64, y: f64| {
+            (x.sin() * y.cos() + (x / y).tanh()) * (x * 0.5).exp() - y.atan2(x)
+                + (x * x + 1.0).sqrt()
+                + (y * y).ln_1p()
+        };
         let fd = (fx(0.7 + h, -0.3 + h) - fx(0.7 - h, -0.3 - h)) / (2.0 * h);
-        let dual = (x.sin() * y.cos() + (x / y).tanh()) * (x * 0.5).exp() - y.atan2(x);
+        let dual = (x.sin() * y.cos() + (x / y).tanh()) * (x * 0.5).exp() - y.atan2(x)
+            + (x * x + 1.0).sqrt()
+            + (y * y).ln_1p();
         assert!((dual.v - fx(0.7, -0.3)).abs() < 1e-15);
         assert!((dual.d - fd).abs() < 1e-8, "{} vs {fd}", dual.d);
     }

@@ -112,6 +112,38 @@ pub(crate) fn delta_d<T: Real>(g: &TrackingGains, t: T) -> (T, T) {
     (e + g.eps1, e * -g.gamma1)
 }
 
+/// Floor on δ_d that keeps the `z_d` oscillator within reach of the sampled loop (see
+/// [`super::OscillatorLimit`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(crate) struct DeltaFloor {
+    /// Ω_max, rad/s.
+    pub omega_max: f64,
+    /// κ, 1/s: how fast δ rises towards the floor.
+    pub rise_rate: f64,
+    /// Smoothing scale of |·| and of the soft plus, in δ units.
+    pub smooth: f64,
+}
+
+impl DeltaFloor {
+    /// `ψ = √(|k1 w + f| (1 + w²) / Ω_max)`: the δ at which `|(k1 w + f)/δ²| (1 + w²)`, the
+    /// dominant part of the oscillator rate `Ω_z`, equals Ω_max.
+    pub fn psi<T: Real>(&self, k1: f64, w: T, f: T) -> T {
+        let a = w * k1 + f;
+        let abs_a = (a * a + self.smooth * self.smooth).sqrt();
+        (abs_a * (w * w + 1.0) * (1.0 / self.omega_max)).sqrt()
+    }
+
+    /// Soft plus `s ln(1 + e^{x/s})`, evaluated without overflow.
+    fn soft_plus<T: Real>(&self, x: T) -> T {
+        let s = self.smooth;
+        if x.value() > 0.0 {
+            x + ((x * (-1.0 / s)).exp()).ln_1p() * s
+        } else {
+            (x * (1.0 / s)).exp().ln_1p() * s
+        }
+    }
+}
+
 /// Steps 2–4 of model.md §6.5 at one point.
 #[derive(Debug, Clone, Copy)]
 pub(crate) struct Core<T> {
@@ -133,6 +165,8 @@ pub(crate) struct Law {
     pub gains: TrackingGains,
     /// Add the smoothed sway friction to the sway drift `a v2` in `f` (model.md §6.7 option).
     pub sway_friction_in_drift: bool,
+    /// Optional floor on δ_d (None: the thesis schedule).
+    pub delta_floor: Option<DeltaFloor>,
 }
 
 impl Law {
@@ -158,19 +192,31 @@ impl Law {
             * 2.0
     }
 
-    /// model.md §6.5 steps 1–4: errors, drift, δ_d, `Ω1`, `u_a`, `[u_d1, u2]`.
+    /// `δ̇_d` as a function of the state: `−γ1 (δ − ε1)` (the thesis schedule
+    /// `δ_d = γ0 e^{−γ1 t} + ε1` solves it), plus `κ sp(ψ(w, f) − δ)` with the floor on.
+    pub fn delta_rate<T: Real>(&self, w: T, f: T, delta: T) -> T {
+        let g = &self.gains;
+        let decay = (delta + (-g.eps1)) * (-g.gamma1);
+        match &self.delta_floor {
+            None => decay,
+            Some(fl) => decay + fl.soft_plus(fl.psi(g.k1, w, f) - delta) * fl.rise_rate,
+        }
+    }
+
+    /// model.md §6.5 steps 1–4: errors, drift, δ_d, `Ω1`, `u_a`, `[u_d1, u2]`. `delta` is
+    /// δ_d at this instant (as a dual it carries δ̇_d); δ̇_d is [`Self::delta_rate`].
     pub fn core<T: Real>(
         &self,
         q: &[T; 6],
         rk: &RefKin<T>,
         z_d: [T; 2],
-        t: T,
+        delta: T,
         k_wrap: f64,
     ) -> Core<T> {
         let g = &self.gains;
         let tr = transform(q, rk, g.lambda_r, k_wrap);
         let f = self.drift(rk, &tr);
-        let (delta, delta_dot) = delta_d(g, t);
+        let delta_dot = self.delta_rate(tr.w, f, delta);
         let kwf = (tr.w * g.k1 + f) / (delta * delta);
         let omega1 = delta_dot / delta + tr.w * kwf + g.k2;
         // u_a = ((k1 w + f)/δ²) J z_d + Ω1 z_d,  J z_d = [−z_d2, z_d1]
@@ -188,8 +234,9 @@ impl Law {
         }
     }
 
-    /// `u̇_d1 = ∇_q U · q̇ + ∇_{z_d} U · ż_d + ∂_t U`, exact by forward-mode duals
-    /// (model.md §6.5). `U` does not depend on `φ̇`, so `q̇[5]` is irrelevant.
+    /// `u̇_d1 = ∇_q U · q̇ + ∇_{z_d} U · ż_d + ∂_δ U · δ̇ + ∂_t U`, exact by forward-mode duals
+    /// (model.md §6.5; δ̈ enters through `δ̇ = delta_rate(w, f, δ)` evaluated on duals). `U`
+    /// does not depend on `φ̇`, so `q̇[5]` is irrelevant.
     #[allow(clippy::too_many_arguments)]
     pub fn u_d1_dot(
         &self,
@@ -198,13 +245,15 @@ impl Law {
         q_dot: &[f64; 6],
         z_d: [f64; 2],
         zd_dot: [f64; 2],
-        t: f64,
+        delta: (f64, f64),
         phi_near: f64,
         k_wrap: f64,
     ) -> f64 {
         let rk = ref_kin_dual(path, self.plant.yv2 / self.plant.m, phi_near);
         let qd: [Dual; 6] = std::array::from_fn(|i| Dual::new(q[i], q_dot[i]));
         let zd = [Dual::new(z_d[0], zd_dot[0]), Dual::new(z_d[1], zd_dot[1])];
-        self.core(&qd, &rk, zd, Dual::new(t, 1.0), k_wrap).u_d[0].d
+        self.core(&qd, &rk, zd, Dual::new(delta.0, delta.1), k_wrap)
+            .u_d[0]
+            .d
     }
 }

@@ -6,6 +6,17 @@
 //! - [`tracking`](mod@tracking): the controller of model.md §6.5 (Dixon's unified transformation,
 //!   `z_d` oscillator, one backstepping step through `η`), with its gains.
 //!
+//! Deviations from the thesis law (each documented where it lives, with the evidence):
+//! - [`YawRealisation::ZeroOrderHold`] (default): τ̄1 is realised for the frame's hold
+//!   instead of through the continuous-time inversion of thesis 5.1.5, which under a 30 Hz
+//!   hold delivers only ≈ 0.2–0.4 of the commanded yaw acceleration. This was the cause of
+//!   the loss of tracking in long runs.
+//! - [`OscillatorLimit`] (opt-in; on in `sim::closed_loop::ClosedLoop::figure8`): δ_d
+//!   becomes a state that rises when the errors would make the `z_d` oscillator outrun the
+//!   frame rate; without it, it is the thesis schedule `γ0 e^{−γ1 t} + ε1`.
+//! - [`quasi_static_sway`] for estimator feedback: the law is fed the sway velocity that
+//!   balances the sway row instead of the poorly observed estimate.
+//!
 //! Symbols renamed from the thesis (model.md §1.4, §6.7): the filtered-error gain μ of
 //! thesis eq. 6.1.2 is `lambda_r`; the auxiliary error ω of eq. 6.1.5 is `w_aux`.
 //! Everything is in internal units (mm, mg, s; nN, nN·mm) and pure: time is an argument.
@@ -19,7 +30,8 @@ pub(crate) mod yaw;
 
 pub use reference::{Circle, Figure8, Hold, PathDerivatives, Reference, ReferenceSignals};
 pub use tracking::{
-    AuxErrors, ControlOutput, TrackingController, TrackingErrors, TrackingGains, YawRealisation,
+    AuxErrors, ControlOutput, OscillatorLimit, TrackingController, TrackingErrors, TrackingGains,
+    YawRealisation,
 };
 
 /// Errors of the control layer.

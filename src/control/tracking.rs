@@ -9,8 +9,9 @@
 use nalgebra::Vector2;
 use serde::{Deserialize, Serialize};
 
+use super::law::DeltaFloor;
 use super::law::{Law, delta_d};
-use super::step::{advance, evaluate};
+use super::step::{advance, delta_after, evaluate};
 use super::yaw::torque_for_yaw_rate;
 use super::{ControlError, Reference};
 use crate::model::{GeneralizedForce, Plant, State};
@@ -98,6 +99,40 @@ pub enum YawRealisation {
     ZeroOrderHold,
 }
 
+/// A floor on δ_d that keeps the `z_d` oscillator slow enough for the sampled loop.
+///
+/// The oscillator turns at `Ω_z = (k1 w + f)(1 + w²)/δ² + w (k2 + δ̇/δ)`, which for large
+/// errors (`|w| ≫ δ`) reaches tens of rad per 30 Hz frame: far beyond what a sampled loop
+/// can follow, and the yaw rate it asks for, `≈ (1 + |w|)|k1 w + f|/δ`, exceeds what the
+/// torque tubes can give. The limit makes δ_d a state,
+/// `δ̇ = −γ1 (δ − ε1) + κ sp(ψ − δ)` with `ψ = √(|k1 w + f| (1 + w²)/Ω_max)` and `sp` a soft
+/// plus: δ rises towards ψ when the errors are large and decays as in the thesis otherwise
+/// (`κ = 0` is exactly `δ_d = γ0 e^{−γ1 t} + ε1`). The law keeps `‖z_d‖ = δ` and uses the
+/// actual δ̇ (and δ̈ in `u̇_d1`), so the Lyapunov identity `V̇ = −k1 w² − k2‖z̃‖² − k3 η²`
+/// still holds; only the ultimate bound is reached later after a large disturbance.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct OscillatorLimit {
+    /// Ω_max, rad/s: the oscillator rate the floor aims to keep.
+    pub omega_max: f64,
+    /// κ, 1/s: how fast δ_d rises towards the floor.
+    pub rise_rate: f64,
+}
+
+impl Default for OscillatorLimit {
+    /// Ω_max = 20 rad/s (0.67 rad per 30 Hz frame; nominal figure-8 tracking at δ = ε1 = 0.2
+    /// runs at |Ω_z| ≈ 10–12 rad/s, so the floor stays below ε1 there and the nominal runs are
+    /// unchanged), κ = 50 s⁻¹ (δ reaches the floor within one or two frames). Chosen on the
+    /// EKF off-reference start matrix of [`crate::sim::closed_loop`]: 47/48 tracked, against
+    /// 46 for (Ω_max, κ) = (10, 30) and (15, 50), 44 for (20, 30) and (20, 100), 43 for
+    /// (15, 30), 42 for (25, 50), and 17 without the limit.
+    fn default() -> Self {
+        OscillatorLimit {
+            omega_max: 20.0,
+            rise_rate: 50.0,
+        }
+    }
+}
+
 /// Tracking errors for logging.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct TrackingErrors {
@@ -157,6 +192,9 @@ pub struct ControlOutput {
 pub struct TrackingController {
     law: Law,
     yaw: YawRealisation,
+    /// δ_d carried between frames when the oscillator limit is on (None before the first
+    /// frame and with the plain schedule, where δ_d is a function of t).
+    delta: Option<f64>,
     reference: Reference,
     z_d: V2,
     phi_r_prev: Option<f64>,
@@ -179,8 +217,10 @@ impl TrackingController {
                 plant,
                 gains,
                 sway_friction_in_drift: false,
+                delta_floor: None,
             },
             yaw: YawRealisation::default(),
+            delta: None,
             reference,
             z_d: V2::zeros(),
             phi_r_prev: None,
@@ -209,6 +249,18 @@ impl TrackingController {
         self
     }
 
+    /// Turns the oscillator limit on (`Some`) or off (`None`, the default: the thesis
+    /// schedule `δ_d = γ0 e^{−γ1 t} + ε1`). Resets the controller.
+    pub fn with_oscillator_limit(mut self, limit: Option<OscillatorLimit>) -> Self {
+        self.law.delta_floor = limit.map(|l| DeltaFloor {
+            omega_max: l.omega_max,
+            rise_rate: l.rise_rate,
+            smooth: 0.01,
+        });
+        self.reset();
+        self
+    }
+
     /// The yaw realisation in use.
     pub fn yaw_realisation(&self) -> YawRealisation {
         self.yaw
@@ -217,6 +269,7 @@ impl TrackingController {
     /// Restarts the oscillator (`z_d = [δ_d(0), 0]`, model.md §6.5 init) and the unwrapping.
     pub fn reset(&mut self) {
         self.z_d = V2::new(delta_d(&self.law.gains, 0.0).0, 0.0);
+        self.delta = None;
         self.phi_r_prev = None;
     }
 
@@ -280,16 +333,35 @@ impl TrackingController {
                 aux: None,
             });
         }
-        let ev = evaluate(
-            &self.law,
-            &self.reference,
-            t,
-            q_hat,
-            self.z_d,
-            self.phi_r_prev,
-        )?;
+        let g = self.law.gains;
+        let eval = |delta: f64| {
+            evaluate(
+                &self.law,
+                &self.reference,
+                t,
+                q_hat,
+                self.z_d,
+                delta,
+                self.phi_r_prev,
+            )
+        };
+        let ev = match (&self.law.delta_floor, self.delta) {
+            (None, _) => eval(delta_d(&g, t).0)?,
+            (Some(_), Some(delta)) => eval(delta)?,
+            (Some(fl), None) => {
+                // First frame: start at the schedule's δ_d(0) or at the floor, if higher.
+                let ev = eval(g.gamma0 + g.eps1)?;
+                let c = &ev.stage.core;
+                let psi = fl.psi(g.k1, c.tr.w, c.f);
+                if psi > c.delta { eval(psi)? } else { ev }
+            }
+        };
         let (st, sig, z_d) = (&ev.stage, &ev.sig, ev.z_d);
-        let z_next = advance(&self.law.gains, st, z_d, t, dt);
+        let delta_next = match self.law.delta_floor {
+            None => delta_d(&g, t + dt).0,
+            Some(_) => delta_after(&self.law, st, st.core.delta, dt),
+        };
+        let z_next = advance(st, z_d, delta_next, dt);
         if !z_next.norm().is_finite() {
             return Err(ControlError::NonFiniteOutput("z_d"));
         }
@@ -305,6 +377,9 @@ impl TrackingController {
             return Err(ControlError::NonFiniteOutput("torque"));
         }
         self.z_d = z_next;
+        if self.law.delta_floor.is_some() {
+            self.delta = Some(delta_next);
+        }
         self.phi_r_prev = Some(sig.phi);
         let c = &st.core;
         let eta = c.u_d[0] - (c.tr.v3 - sig.v3);

@@ -38,18 +38,30 @@
 //! With the continuous yaw realisation and the same gains, 10 of 10 200 s runs lost
 //! tracking (6.7–27 mm RMS).
 //!
-//! Known limits: from starts far off the reference (≳ 0.3 mm and 0.5 rad, at rest) the
-//! oscillator's rate `w (k1 w + f)/δ²` exceeds what a 30 Hz loop can follow (tens of rad per
-//! frame) and the loop can still lose tracking, with true-state feedback too; ε1 < 0.2 is not
-//! robust at 30 Hz with estimator feedback.
+//! - **Large initial errors: the oscillator outran the frame rate.** From starts off the
+//!   reference (0.3–1.5 mm, heading 0.5–3 rad off and unknown to the estimator, swimmer at
+//!   rest), `w_aux` ≈ 5–20 against δ_d ≈ 0.7 made `z_d` turn by several rad per frame
+//!   (`Ω_z ≈ (k1 w + f)(1 + w²)/δ²`) and the yaw demand exceed the tubes. The
+//!   [`OscillatorLimit`] (on in [`ClosedLoop::figure8`]) raises δ_d while that happens and
+//!   decays it as in the thesis otherwise; it never engages in nominal tracking (all numbers
+//!   above are unchanged to 4 digits). 60 s runs over 16 such starts × seeds 1–3, tracking =
+//!   RMS over 30–60 s < 0.23 mm: EKF feedback 17/48 → 47/48; true-state feedback with the
+//!   same gains (control tests' harness, 32 starts, ≤ 0.25 mm) 19/32 → 31/32.
+//!
+//! Known limits: with SDC feedback the same offset starts track only 20/48 (8/48 without the
+//! limit): from a wrong heading prior the SDC estimator's heading does not converge (0.5 rad
+//! off at start grew to 1 rad in 10 s in seed 2); an estimator matter (heading initialisation
+//! or the heading pseudo-measurement of model.md §4). The one EKF failure (1 mm, 3 rad) is
+//! the same: the EKF held a reversed heading for ≈ 9 s. ε1 < 0.2 is not robust at 30 Hz with
+//! estimator feedback (100 s runs diverged at ε1 = 0.1 and 0.05, with the fixes above).
 
 use serde::Serialize;
 
 use super::SIM_SUBSTEP;
 use super::sensors::{UltrasoundModel, UltrasoundTracker};
 use crate::control::{
-    ControlError, ControlOutput, Reference, TrackingController, TrackingGains, YawRealisation,
-    wrap_angle,
+    ControlError, ControlOutput, OscillatorLimit, Reference, TrackingController, TrackingGains,
+    YawRealisation, wrap_angle,
 };
 use crate::estimate::{AppliedInput, Estimator, EstimatorConfig, InitialState, Measurement};
 use crate::model::propulsion::{Allocation, InputSwitch, SwitchConfig, TorqueGate, TubeAmplitudes};
@@ -67,8 +79,9 @@ use crate::units;
 /// 0.10 mm over 100–200 s runs. ε1 stays 0.2: ε1 = 0.1 (or 0.05) still lost tracking in
 /// 100 s runs with EKF feedback, as model.md §6.6 reported, while it was stable with true-state
 /// feedback. Trade-off: λ_r = 2 makes `r = ṗ̃ + λ_r p̃` (hence `w_aux`) twice as large for a
-/// given initial position error, so from starts far off the reference (≳ 0.3 mm with the
-/// swimmer at rest) the §6.6 gains (λ_r = 1) are the more robust choice.
+/// given initial position error; without the [`OscillatorLimit`] that made off-reference
+/// starts fail more often than with λ_r = 1 (true-state scan of 32 starts, tracked = RMS
+/// over 30–60 s ≤ 0.25 mm: 19/32 vs 28/32), with it 31/32 track (λ_r = 1 with it: 27/32).
 pub const FIGURE8_GAINS: TrackingGains = TrackingGains {
     lambda_r: 2.0,
     k1: 1.0,
@@ -109,6 +122,8 @@ pub struct ClosedLoop {
     pub gains: TrackingGains,
     /// How the law's yaw acceleration becomes the held torque.
     pub yaw: YawRealisation,
+    /// Floor on δ_d for large errors (None: the thesis schedule).
+    pub oscillator_limit: Option<OscillatorLimit>,
     /// Input switch settings.
     pub switch: SwitchConfig,
     /// Estimator.
@@ -190,7 +205,7 @@ impl LoopDiag {
     ) -> Self {
         let mut d = LoopDiag {
             heading_error: wrap_angle(truth[4] - phi_r),
-            fed_heading_error: fed[4] - truth[4],
+            fed_heading_error: wrap_angle(fed[4] - truth[4]),
             fed_yaw_rate_error: fed[5] - truth[5],
             commanded: [out.unclipped.force, out.unclipped.torque],
             torque_gate: match alloc.torque_gate {
@@ -272,6 +287,7 @@ impl ClosedLoop {
             reference: Reference::default(),
             gains: FIGURE8_GAINS,
             yaw: YawRealisation::ZeroOrderHold,
+            oscillator_limit: Some(OscillatorLimit::default()),
             switch: SwitchConfig {
                 max_amplitude: Some(FIGURE8_MAX_AMPLITUDE),
                 ..SwitchConfig::default()
@@ -315,7 +331,8 @@ impl ClosedLoop {
         };
         let mut est = self.estimator.build(&self.params, &init)?;
         let mut ctrl = TrackingController::new(plant, self.reference, self.gains)?
-            .with_yaw_realisation(self.yaw);
+            .with_yaw_realisation(self.yaw)
+            .with_oscillator_limit(self.oscillator_limit);
         let mut switch = InputSwitch::new(self.params.tubes, self.switch)
             .map_err(|e| LoopError::Config(e.to_string()))?;
         let mut tracker = UltrasoundTracker::new(self.ultrasound, self.seed);
@@ -528,6 +545,31 @@ mod tests {
             truth.rms_second_half * 1e3
         );
         assert!((est.rms_second_half / truth.rms_second_half - 1.0).abs() < 0.1);
+    }
+
+    /// Off-reference starts with the heading unknown to the estimator (its prior is the
+    /// reference heading): 1.5 rad off, and 0.3 mm + 3 rad off. Without the oscillator limit
+    /// all six of these runs lost tracking (3.6–12 mm RMS over 30–60 s).
+    #[test]
+    fn figure8_recovers_from_off_reference_starts_with_an_unknown_heading() {
+        for offset in [[0.0, 0.0, -1.5], [0.3e-3, -0.3e-3, 3.0]] {
+            let base = ClosedLoop {
+                offset,
+                duration: 30.0,
+                ..ClosedLoop::figure8(SwimmerParams::default_preset(), 0)
+            };
+            let seeds = [1, 2, 3];
+            for (seed, s) in seeds.iter().zip(run_seeds(&base, &seeds)) {
+                eprintln!(
+                    "offset {offset:?} seed {seed}: RMS {:.4} mm, max {:.4} mm, switches {}",
+                    s.rms_second_half * 1e3,
+                    s.max_second_half * 1e3,
+                    s.sign_switches
+                );
+                assert!(s.rms_second_half <= 0.2e-3, "{offset:?} seed {seed}");
+                assert!(s.max_second_half <= 0.3e-3, "{offset:?} seed {seed}");
+            }
+        }
     }
 
     /// 120 s (3601 frames): no loss of tracking, a healthy oscillator, torque sign switching.

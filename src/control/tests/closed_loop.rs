@@ -3,7 +3,9 @@
 //! through the input switch (model.md §6.6).
 
 use super::{plant, rk4};
-use crate::control::{Figure8, Reference, TrackingController, TrackingGains, YawRealisation};
+use crate::control::{
+    Figure8, OscillatorLimit, Reference, TrackingController, TrackingGains, YawRealisation,
+};
 use crate::model::propulsion::{InputSwitch, SwitchConfig, TorqueSign};
 use crate::model::{Plant, State, SwimmerParams};
 use crate::sim::rng::Rng;
@@ -13,6 +15,8 @@ struct Setup {
     plant: Plant,
     sway_friction_in_drift: bool,
     yaw: YawRealisation,
+    gains: TrackingGains,
+    limit: Option<OscillatorLimit>,
     /// Amplitude limit of the switch, m (None = tube radius).
     max_amplitude: Option<f64>,
     /// Initial offset (x mm, y mm, φ rad) and whether to start at the reference velocity.
@@ -29,6 +33,8 @@ impl Default for Setup {
             plant: plant(),
             sway_friction_in_drift: false,
             yaw: YawRealisation::default(),
+            gains: TrackingGains::default(),
+            limit: None,
             max_amplitude: None,
             offset: [0.3, -0.3, 0.3],
             start_moving: false,
@@ -56,10 +62,11 @@ struct Run {
 fn run(s: Setup) -> Run {
     let p = s.plant;
     let r = Reference::Figure8(Figure8::default());
-    let mut c = TrackingController::new(p, r, TrackingGains::default())
+    let mut c = TrackingController::new(p, r, s.gains)
         .unwrap()
         .with_sway_friction_in_drift(s.sway_friction_in_drift)
-        .with_yaw_realisation(s.yaw);
+        .with_yaw_realisation(s.yaw)
+        .with_oscillator_limit(s.limit);
     let config = SwitchConfig {
         max_amplitude: s.max_amplitude,
         ..SwitchConfig::default()
@@ -185,6 +192,95 @@ fn realistic_amplitude_limit_tracks_from_harder_starts() {
             r.rms_second_half <= 0.25,
             "{offset:?}: RMS {}",
             r.rms_second_half
+        );
+    }
+}
+
+fn tight_gains() -> TrackingGains {
+    TrackingGains {
+        lambda_r: 2.0,
+        gamma1: 0.3,
+        ..TrackingGains::default()
+    }
+}
+
+/// With λ_r = 2, γ1 = 0.3 (the closed-loop figure-8 gains) and 6 µm amplitudes, the scan
+/// below tracked (RMS over 30–60 s ≤ 0.25 mm) from 19 of 32 offset starts without the
+/// oscillator limit and from 31 of 32 with it (§6.6 gains: 28 and 27). These three starts
+/// lost tracking without it (RMS 5.6, 11.9 and 8.5 mm).
+#[test]
+fn oscillator_limit_keeps_tight_gains_tracking_from_offset_starts() {
+    for (offset, start_moving) in [
+        ([0.0, 0.0, -1.5], false),
+        ([0.3, -0.3, 0.5], true),
+        ([1.5, -1.5, 0.0], false),
+    ] {
+        let r = run(Setup {
+            gains: tight_gains(),
+            limit: Some(OscillatorLimit::default()),
+            max_amplitude: Some(6e-6),
+            offset,
+            start_moving,
+            t_end: 60.0,
+            ..Setup::default()
+        });
+        eprintln!(
+            "limit, offset {offset:?} moving {start_moving}: RMS {:.3} max {:.3} clipped {}",
+            r.rms_second_half, r.max_second_half, r.clipped_frames
+        );
+        assert_eq!(r.diverged_at, None);
+        assert!(
+            r.rms_second_half <= 0.15,
+            "{offset:?}: RMS {}",
+            r.rms_second_half
+        );
+    }
+}
+
+/// §6.6 gains and λ_r = 2, γ1 = 0.3 (the closed-loop figure-8 gains) from 32 offset starts,
+/// 6 µm amplitude limit, with and without the oscillator limit. Scan; run with
+/// `cargo test --release --lib offset_start_scan -- --ignored --nocapture`.
+#[test]
+#[ignore]
+fn offset_start_scan() {
+    for (gains, limit) in [
+        (TrackingGains::default(), None),
+        (TrackingGains::default(), Some(OscillatorLimit::default())),
+        (tight_gains(), None),
+        (tight_gains(), Some(OscillatorLimit::default())),
+    ] {
+        let mut ok = 0;
+        let mut total = 0;
+        for d in [0.0, 0.3, 1.0, 1.5] {
+            for phi in [0.0, 0.5, -1.5, 3.0] {
+                for start_moving in [false, true] {
+                    let r = run(Setup {
+                        gains,
+                        limit,
+                        max_amplitude: Some(6e-6),
+                        offset: [d, -d, phi],
+                        start_moving,
+                        t_end: 60.0,
+                        ..Setup::default()
+                    });
+                    total += 1;
+                    let good = r.diverged_at.is_none() && r.rms_second_half <= 0.25;
+                    ok += usize::from(good);
+                    if !good {
+                        eprintln!(
+                            "λ_r {} limit {:?} offset {d} {phi} moving {start_moving}: RMS {:.3}",
+                            gains.lambda_r,
+                            limit.is_some(),
+                            r.rms_second_half
+                        );
+                    }
+                }
+            }
+        }
+        eprintln!(
+            "λ_r {} limit {:?}: {ok}/{total} track",
+            gains.lambda_r,
+            limit.is_some()
         );
     }
 }

@@ -18,6 +18,7 @@ fn law(plant: Plant, sway_friction_in_drift: bool) -> Law {
         plant,
         gains: TrackingGains::default(),
         sway_friction_in_drift,
+        delta_floor: None,
     }
 }
 
@@ -101,15 +102,22 @@ fn error_dynamics_match_finite_differences() {
 }
 
 /// V = ½w² + ½‖z_d − z‖² + ½η² at (q, z_d, t).
-fn lyapunov(law: &Law, s: &ReferenceSignals, q: &State, z_d: Vector2<f64>) -> (f64, [f64; 3]) {
-    let c = law.stage(q, s, z_d, s.t, 0.0).core;
+fn lyapunov(
+    law: &Law,
+    s: &ReferenceSignals,
+    q: &State,
+    z_d: Vector2<f64>,
+    delta: f64,
+) -> (f64, [f64; 3]) {
+    let c = law.stage(q, s, z_d, delta, 0.0).core;
     let eta = c.u_d[0] - (q[5] - s.v3);
     let zt = z_d - Vector2::from(c.tr.z);
     let v = 0.5 * (c.tr.w.powi(2) + zt.norm_squared() + eta * eta);
     (v, [c.tr.w, zt.norm(), eta])
 }
 
-/// V̇ by forward-mode duals along (q̇, ż_d, 1).
+/// V̇ by forward-mode duals along (q̇, ż_d, δ̇, 1).
+#[allow(clippy::too_many_arguments)]
 fn lyapunov_dot(
     law: &Law,
     r: &Reference,
@@ -118,47 +126,78 @@ fn lyapunov_dot(
     qd: &State,
     z_d: Vector2<f64>,
     zd_dot: Vector2<f64>,
+    delta: Dual,
 ) -> f64 {
     let rk = ref_kin_dual(&r.path(s.t), s.a, s.phi);
     let qq: [Dual; 6] = std::array::from_fn(|i| Dual::new(q[i], qd[i]));
     let zd = [Dual::new(z_d.x, zd_dot.x), Dual::new(z_d.y, zd_dot.y)];
-    let c = law.core(&qq, &rk, zd, Dual::new(s.t, 1.0), 0.0);
+    let c = law.core(&qq, &rk, zd, delta, 0.0);
     let eta = c.u_d[0] - (qq[5] - rk.v3);
     let zt = [zd[0] - c.tr.z[0], zd[1] - c.tr.z[1]];
     ((c.tr.w * c.tr.w + zt[0] * zt[0] + zt[1] * zt[1] + eta * eta) * 0.5).d
 }
 
-#[test]
-fn lyapunov_derivative_is_negative_definite_in_w_ztilde_eta() {
-    let p = plant();
-    let lw = law(p, true);
+/// Checks `V̇ = −k1 w² − k2‖z̃‖² − k3 η²` along the true closed-loop field at random states,
+/// exactly (duals) and by Richardson-extrapolated central differences (independent of the
+/// dual machinery). `pick(t, rng)` gives the state offset scale and δ_d at t.
+/// Returns how many samples had the δ floor active (ψ > δ).
+fn check_lyapunov_identity(
+    lw: &Law,
+    seed: u64,
+    tol_fd: f64,
+    pick: impl Fn(f64, &mut Rng) -> (f64, f64),
+) -> usize {
+    let p = lw.plant;
     let g = lw.gains;
-    let mut rng = Rng::new(5);
-    let (mut checked, mut worst, mut worst_fd) = (0, 0.0f64, 0.0f64);
+    let mut rng = Rng::new(seed);
+    let (mut checked, mut worst, mut worst_fd, mut floor_active) = (0, 0.0f64, 0.0f64, 0);
     for r in references() {
         for _ in 0..300 {
             let t = rng.uniform(0.0, 60.0);
             let s = r.signals(&p, t).unwrap();
-            let q = near(&s, &mut rng);
+            let (scale, delta) = pick(t, &mut rng);
+            let mut q = near(&s, &mut rng);
+            for i in 0..6 {
+                q[i] += (scale - 1.0) * (q[i] - on_ref(&s)[i]);
+            }
             let th = rng.uniform(-std::f64::consts::PI, std::f64::consts::PI);
-            let z_d = delta_d(&g, t).0 * Vector2::new(th.cos(), th.sin());
-            let ev = evaluate(&lw, &r, t, &q, z_d, None).unwrap();
+            let z_d = delta * Vector2::new(th.cos(), th.sin());
+            let ev = evaluate(lw, &r, t, &q, z_d, delta, None).unwrap();
             if ev.stage.force < 0.0 {
                 continue; // the forward-only clip breaks the cancellation
             }
             let u = GeneralizedForce::new(ev.stage.force, ev.torque);
             let qd = dynamics::f(&p, &q, u);
             let zd_dot = Law::zd_rate(&ev.stage, z_d);
-            // V̇ along the true closed-loop field, exactly (duals) and by Richardson-extrapolated
-            // central differences (independent of the dual machinery).
-            let v_dot = lyapunov_dot(&lw, &r, &s, &q, &qd, z_d, zd_dot);
+            let delta_dot = ev.stage.core.delta_dot;
+            if let Some(fl) = &lw.delta_floor {
+                let c = &ev.stage.core;
+                floor_active += usize::from(fl.psi(g.k1, c.tr.w, c.f) > delta);
+            }
+            let v_dot = lyapunov_dot(
+                lw,
+                &r,
+                &s,
+                &q,
+                &qd,
+                z_d,
+                zd_dot,
+                Dual::new(delta, delta_dot),
+            );
             let v_at = |h: f64| {
                 let sh = r.signals(&p, t + h).unwrap().unwrapped_near(s.phi);
-                lyapunov(&lw, &sh, &(q + h * qd), z_d + h * zd_dot).0
+                lyapunov(
+                    lw,
+                    &sh,
+                    &(q + h * qd),
+                    z_d + h * zd_dot,
+                    delta + h * delta_dot,
+                )
+                .0
             };
             let d = |h: f64| (v_at(h) - v_at(-h)) / (2.0 * h);
             let v_dot_fd = (4.0 * d(2e-6) - d(4e-6)) / 3.0;
-            let (_, [w, zt, eta]) = lyapunov(&lw, &s, &q, z_d);
+            let (_, [w, zt, eta]) = lyapunov(lw, &s, &q, z_d, delta);
             let model = -g.k1 * w * w - g.k2 * zt * zt - g.k3 * eta * eta;
             worst = worst.max((v_dot - model).abs() / (1.0 + model.abs()));
             worst_fd = worst_fd.max((v_dot_fd - model).abs() / (1.0 + model.abs()));
@@ -171,9 +210,43 @@ fn lyapunov_derivative_is_negative_definite_in_w_ztilde_eta() {
     );
     assert!(worst < 1e-10, "worst relative V̇ mismatch {worst:e}");
     assert!(
-        worst_fd < 1e-6,
+        worst_fd < tol_fd,
         "worst relative V̇ mismatch (FD) {worst_fd:e}"
     );
+    floor_active
+}
+
+fn on_ref(s: &ReferenceSignals) -> State {
+    State::new(s.p.x, s.p_dot.x, s.p.y, s.p_dot.y, s.phi, s.v3)
+}
+
+#[test]
+fn lyapunov_derivative_is_negative_definite_in_w_ztilde_eta() {
+    let lw = law(plant(), true);
+    let g = lw.gains;
+    check_lyapunov_identity(&lw, 5, 1e-6, |t, _| (1.0, delta_d(&g, t).0));
+}
+
+/// With the oscillator limit δ_d is a state with `δ̇ = −γ1 (δ − ε1) + κ sp(ψ − δ)`; the
+/// identity must survive (the law uses the actual δ̇, and δ̈ in `u̇_d1`). Larger errors and
+/// δ from ε1 to 3 so that the floor is active in part of the samples. κ = 5 s⁻¹ here (not
+/// the default 50): the identity does not depend on κ, but with δ̇ ≈ 500 s⁻¹ the
+/// finite-difference reference needs steps far below 1e-6 to resolve V along the path (the
+/// dual result still matched to 1e-11).
+#[test]
+fn lyapunov_identity_holds_with_the_oscillator_limit() {
+    let mut lw = law(plant(), true);
+    lw.delta_floor = Some(crate::control::law::DeltaFloor {
+        omega_max: 20.0,
+        rise_rate: 5.0,
+        smooth: 0.01,
+    });
+    let eps1 = lw.gains.eps1;
+    // Errors up to 4× larger make V strongly curved along the path: FD to 1e-5 only.
+    let active = check_lyapunov_identity(&lw, 6, 1e-5, |_, rng| {
+        (rng.uniform(1.0, 4.0), eps1 + rng.uniform(0.0, 3.0))
+    });
+    assert!(active > 50, "floor active at {active} states");
 }
 
 #[test]
@@ -210,7 +283,7 @@ fn dual_u_d1_dot_matches_richardson_differences() {
             let q = near(&s, &mut rng);
             let th = rng.uniform(-std::f64::consts::PI, std::f64::consts::PI);
             let z_d = delta_d(&lw.gains, t).0 * Vector2::new(th.cos(), th.sin());
-            let ev = evaluate(&lw, &r, t, &q, z_d, None).unwrap();
+            let ev = evaluate(&lw, &r, t, &q, z_d, delta_d(&lw.gains, t).0, None).unwrap();
             // The dual kinematics carry the same values as the f64 signals.
             let rk = ref_kin_dual(&r.path(t), s.a, s.phi);
             assert!((rk.phi.v - s.phi).abs() < 1e-12 && (rk.v3.v - s.v3).abs() < 1e-12);
@@ -219,9 +292,15 @@ fn dual_u_d1_dot_matches_richardson_differences() {
             let zd = Law::zd_rate(&ev.stage, z_d);
             let u = |h: f64| {
                 let sh = r.signals(&p, t + h).unwrap().unwrapped_near(s.phi);
-                lw.stage(&(q + h * qd), &sh, z_d + h * zd, t + h, 0.0)
-                    .core
-                    .u_d[0]
+                lw.stage(
+                    &(q + h * qd),
+                    &sh,
+                    z_d + h * zd,
+                    delta_d(&lw.gains, t + h).0,
+                    0.0,
+                )
+                .core
+                .u_d[0]
             };
             let d = |h: f64| (u(h) - u(-h)) / (2.0 * h);
             let rich = (4.0 * d(1e-5) - d(2e-5)) / 3.0;
