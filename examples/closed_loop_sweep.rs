@@ -11,6 +11,7 @@
 //!   --no-limit         no oscillator limit
 //!   --thesis-gains     model.md §6.6 gains (λ_r = 1, γ1 = 0.1) instead of FIGURE8_GAINS
 //!   --max-amplitude UM amplitude limit in µm (0: the tube radius; default 6)
+//!   --lambda X / --gamma1 X / --eps1 X   override one gain (after --thesis-gains)
 //!   --csv PATH         per-frame diagnostics of the last seed
 //! ```
 
@@ -45,6 +46,18 @@ fn main() {
             "--continuous-yaw" => cl.yaw = YawRealisation::Continuous,
             "--no-limit" => cl.oscillator_limit = None,
             "--thesis-gains" => cl.gains = TrackingGains::default(),
+            "--lambda" => {
+                cl.gains.lambda_r = num(i + 1);
+                i += 1;
+            }
+            "--gamma1" => {
+                cl.gains.gamma1 = num(i + 1);
+                i += 1;
+            }
+            "--eps1" => {
+                cl.gains.eps1 = num(i + 1);
+                i += 1;
+            }
             "--max-amplitude" => {
                 let um = num(i + 1);
                 cl.switch.max_amplitude = (um > 0.0).then_some(um * 1e-6);

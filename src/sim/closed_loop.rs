@@ -53,7 +53,11 @@
 //! off at start grew to 1 rad in 10 s in seed 2); an estimator matter (heading initialisation
 //! or the heading pseudo-measurement of model.md §4). The one EKF failure (1 mm, 3 rad) is
 //! the same: the EKF held a reversed heading for ≈ 9 s. ε1 < 0.2 is not robust at 30 Hz with
-//! estimator feedback (100 s runs diverged at ε1 = 0.1 and 0.05, with the fixes above).
+//! estimator feedback: without the limit 100 s runs at ε1 = 0.1 and 0.05 lose tracking (seeds
+//! 1–4, 9.6–20 mm RMS); with it they recover from repeated bursts (`|w_aux|` up to 2–12, max
+//! error 0.35–2.3 mm) and are no more accurate than ε1 = 0.2. The bursts are the same
+//! mechanism: with a small δ_d, estimation noise in `w_aux` is enough to make the oscillator
+//! outrun the frame rate.
 
 use serde::Serialize;
 
