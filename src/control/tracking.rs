@@ -83,7 +83,7 @@ impl TrackingGains {
 /// The backstepping loop on η then misses most of `u̇_d1 Δt` every frame, `w_aux` does not
 /// converge (it stayed ≈ 0.1–0.5 even with true-state feedback), the `z_d` oscillator spins
 /// up as δ_d shrinks (its rate grows like `w (k1 w + f)/δ²`) and, fed with estimates, the
-/// loop lost tracking after ≈ 20–40 s in 6 of 8 seeds (see [`crate::sim::closed_loop`]).
+/// loop lost tracking after ≈ 20–40 s in 8 of 8 seeds (see [`crate::sim::closed_loop`]).
 /// With [`YawRealisation::ZeroOrderHold`] the ratio is 1.000 and all seeds stay bounded.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]

@@ -8,7 +8,7 @@
 //!
 //! ## Why the loop used to lose tracking, and what fixed it
 //! Figure-8, default preset, EKF feedback, §6.6 gains: 14 s runs tracked (0.35 mm RMS over
-//! 7–14 s) but 100 s runs lost tracking after 20–40 s in 6 of 8 seeds (then the estimator
+//! 7–14 s) but 100 s runs lost tracking after 20–40 s in all of seeds 1–8 (then the estimator
 //! failed on the wild inputs), although the EKF's position error stayed ≈ 0.03 mm. The
 //! per-frame signals ([`LoopDiag`]) showed, before every loss: `w_aux` not converging
 //! (0.1–0.5, also with true-state feedback), the `z_d` oscillator spinning up as δ_d shrank,
@@ -27,7 +27,7 @@
 //! - **Amplifier: the quasi-static sway solver diverged** for `|v1 v3| > 0.75` and returned a
 //!   0.63 mm/s sway (fixed, see [`crate::control::quasi_static_sway`]); it fired only once a
 //!   burst was under way (with the ZOH realisation it never triggers), but it turned bursts
-//!   into blow-ups (f ≈ 38 mm/s² in one frame).
+//!   into blow-ups (f ≈ 38 mm/s² in one frame). Fixing it alone saved 3 of the 8 seeds.
 //! - **Accuracy: gains.** With the realisation fixed the error sits at the designed bound
 //!   ≈ δ_d/λ_r, so [`FIGURE8_GAINS`] (λ_r = 2, γ1 = 0.3) bring the 14 s RMS to 0.11–0.12 mm.
 //!
@@ -82,7 +82,8 @@ use crate::units;
 /// brings δ_d(7 s) to 0.26 and λ_r = 2 halves the bound: 0.11–0.12 mm (0.23–0.26 widths), and
 /// 0.10 mm over 100–200 s runs. ε1 stays 0.2: ε1 = 0.1 (or 0.05) still lost tracking in
 /// 100 s runs with EKF feedback, as model.md §6.6 reported, while it was stable with true-state
-/// feedback. Trade-off: λ_r = 2 makes `r = ṗ̃ + λ_r p̃` (hence `w_aux`) twice as large for a
+/// feedback (with the [`OscillatorLimit`] it recovers from repeated bursts instead, and is not
+/// more accurate; see the module docs). Trade-off: λ_r = 2 makes `r = ṗ̃ + λ_r p̃` (hence `w_aux`) twice as large for a
 /// given initial position error; without the [`OscillatorLimit`] that made off-reference
 /// starts fail more often than with λ_r = 1 (true-state scan of 32 starts, tracked = RMS
 /// over 30–60 s ≤ 0.25 mm: 19/32 vs 28/32), with it 31/32 track (λ_r = 1 with it: 27/32).
@@ -98,8 +99,9 @@ pub const FIGURE8_GAINS: TrackingGains = TrackingGains {
 
 /// Amplitude limit of every tube in [`ClosedLoop::figure8`], m.
 ///
-/// 6 µm is ≈ 1.3× the largest amplitude the figure-8 needs (forward tube ≤ 4.5 µm, torque
-/// tubes ≤ 2.1 µm): 6.4 nN of thrust (1.8× the nominal peak) and ±10.9 nN·mm of torque (≈ 8×).
+/// 6 µm is ≈ 1.3× the largest amplitude the figure-8 needs (forward tube ≤ 4.6 µm, torque
+/// tubes ≤ 2.4 µm): 6.4 nN of thrust (1.7× the nominal peak) and ±10.9 nN·mm of torque
+/// (6–8×).
 /// It never binds in nominal tracking, and it keeps transients physical: the default limit,
 /// the tube radius (50 µm), allows (50/6)² ≈ 70× more thrust and the plant is then whipped around
 /// faster than a 30 Hz loop can follow (the true-state tests from offset starts diverge
