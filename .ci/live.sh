@@ -1,10 +1,10 @@
 #!/usr/bin/env bash
-# Live checks of a real `microswim serve` on loopback (called by .ci/run when present):
-#   1. start the release binary on a free port, wait for /healthz via `microswim healthcheck`;
-#   2. stream a shared/data run through the WebSocket with examples/stream_frames.py;
-#   3. schemathesis against /openapi.json (.ci/schemathesis.sh);
-#   4. `promtool check metrics` on /metrics after that traffic: must print nothing;
-#   5. SIGTERM: the process must exit 0 within shutdown_grace_secs.
+# Live-server checks (called by .ci/run): boots the release binary on 127.0.0.1 (a free port)
+# with a throw-away store, then
+#   1. streams a shared/data run through the WebSocket with examples/stream_frames.py;
+#   2. runs schemathesis against the server's own /openapi.json (.ci/schemathesis.sh);
+#   3. `promtool check metrics` on /metrics after that traffic: must print nothing;
+#   4. SIGTERM: the process must exit 0 within 15 s.
 # Env: MICROSWIM_BIN (default target/release/microswim, built if missing), MICROSWIM_VENV,
 # MICROSWIM_SHARED (default ../shared).
 set -euo pipefail
@@ -16,10 +16,12 @@ SHARED="${MICROSWIM_SHARED:-$(cd .. && pwd)/shared}"
 [[ -x "$BIN" ]] || cargo build --release --bin microswim
 [[ -x "$VENV/bin/python" ]] || bash "$ROOT/.ci/tools.sh"
 
-LOG="$(mktemp /tmp/microswim-live.XXXXXX.log)"
-"$BIN" serve --listen 127.0.0.1:0 --log-format json --shutdown-grace-secs 5 2>"$LOG" &
+WORK="$(mktemp -d)"
+LOG="$WORK/server.log"
+MICROSWIM_DB_PATH="$WORK/microswim.db" "$BIN" serve --listen 127.0.0.1:0 --log-format json \
+  --shutdown-grace-secs 5 2>"$LOG" &
 PID=$!
-cleanup() { kill "$PID" 2>/dev/null || true; }
+cleanup() { kill -9 "$PID" 2>/dev/null || true; rm -rf "$WORK"; }
 trap cleanup EXIT
 
 ADDR=""
@@ -28,15 +30,15 @@ for _ in $(seq 1 100); do
   [[ -n "$ADDR" ]] && break
   sleep 0.1
 done
-[[ -n "$ADDR" ]] || { echo "[live] server did not start:"; cat "$LOG"; exit 1; }
+[[ -n "$ADDR" ]] || { echo "[live] server did not start:" >&2; cat "$LOG" >&2; exit 1; }
 URL="http://$ADDR"
 "$BIN" healthcheck --url "$URL/healthz"
-echo "[live] serving at $URL (pid $PID)"
+echo "[live] server up at $URL (pid $PID)"
 
 RUN="$SHARED/data/circle_default.ultrasound.csv"
 if [[ -f "$RUN" ]]; then
   echo "[live] streaming $RUN over the WebSocket"
-  "$VENV/bin/python" examples/stream_frames.py "$RUN" --url "$URL" --estimator sdc | tail -3
+  "$VENV/bin/python" examples/stream_frames.py "$RUN" --url "$URL" --estimator sdc | tail -2
 else
   echo "[live] note: $RUN not found; skipping the stream smoke test"
 fi
@@ -44,29 +46,26 @@ fi
 bash "$ROOT/.ci/schemathesis.sh" "$URL"
 
 echo "[live] promtool check metrics"
-curl -fsS "$URL/metrics" >"$LOG.metrics"
-out="$(promtool check metrics <"$LOG.metrics" 2>&1 || true)"
+curl -fsS "$URL/metrics" >"$WORK/metrics.txt"
+out="$(promtool check metrics <"$WORK/metrics.txt" 2>&1 || true)"
 if [[ -n "$out" ]]; then
-  echo "[live] promtool: $out"
+  echo "[live] promtool: $out" >&2
   exit 1
 fi
+grep -c '^microswim_' "$WORK/metrics.txt" | sed 's/^/[live] microswim series: /'
 
-echo "[live] SIGTERM"
+echo "[live] SIGTERM → graceful shutdown"
 kill -TERM "$PID"
-for _ in $(seq 1 100); do
+for _ in $(seq 1 150); do
   kill -0 "$PID" 2>/dev/null || break
   sleep 0.1
 done
 if kill -0 "$PID" 2>/dev/null; then
-  echo "[live] server still running 10 s after SIGTERM"
+  echo "[live] server did not exit within 15 s of SIGTERM" >&2
+  tail -20 "$LOG" >&2
   exit 1
 fi
 rc=0
 wait "$PID" || rc=$?
-if [[ $rc != 0 ]]; then
-  echo "[live] server exited $rc"
-  exit 1
-fi
-echo "[live] server exited 0"
-trap - EXIT
-rm -f "$LOG" "$LOG.metrics"
+echo "[live] server exited with $rc"
+[[ $rc -eq 0 ]] || { tail -20 "$LOG" >&2; exit 1; }

@@ -13,6 +13,7 @@
 //! | [`control`] | core | tracking controller (thesis §5.1 / App. A), reference trajectories |
 //! | [`sim`] | core | stiff-safe plant integration, sensor models, scenarios |
 //! | [`data`] | core | the recorded-run CSV format of `shared/data` (parsing only, no I/O) |
+//! | [`store`] | shell | durable sessions: SQLite file, group-commit writer, CSV/NDJSON export, replay |
 //! | [`session`] | service | per-swimmer sessions (estimator + controller) and the capped, expiring registry |
 //! | [`api`] | service | REST and WebSocket routes, wire DTOs, RFC 9457 problems, OpenAPI |
 //! | [`metrics`] | service | Prometheus metrics |
@@ -36,6 +37,7 @@ pub mod eval;
 pub mod linalg;
 pub mod model;
 pub mod sim;
+pub mod store;
 pub mod tuning;
 pub mod units;
 

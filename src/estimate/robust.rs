@@ -143,6 +143,9 @@ pub enum RobustError {
     },
 }
 
+/// An accepted fix: time and the accepted x / y (m).
+type Fix = (f64, Option<f64>, Option<f64>);
+
 /// A frame as the wrapper stores it.
 #[derive(Debug, Clone, Copy, PartialEq)]
 struct Frame {
@@ -160,7 +163,7 @@ pub struct RobustEstimator {
     live: AnyEstimator,
     base: AnyEstimator,
     window: VecDeque<Frame>,
-    history: VecDeque<(f64, Option<f64>, Option<f64>)>,
+    history: VecDeque<Fix>,
     nis: VecDeque<(f64, u8)>,
     last_accept: Option<f64>,
     stale: [(f64, u32); 2],
@@ -432,7 +435,7 @@ impl RobustEstimator {
 
     /// Least-squares velocity over the accepted-measurement history (0 if too short).
     fn history_velocity(&self) -> (f64, f64) {
-        let fit = |pick: &dyn Fn(&(f64, Option<f64>, Option<f64>)) -> Option<f64>| {
+        let fit = |pick: &dyn Fn(&Fix) -> Option<f64>| {
             let pts: Vec<(f64, f64)> = self
                 .history
                 .iter()
@@ -632,16 +635,20 @@ mod tests {
         }
     }
 
-    #[test]
-    fn frames_older_than_the_window_are_refused_and_change_nothing() {
-        let s = stream(12, false);
-        let cfg = EstimatorConfig::Ekf(EkfConfig::default());
+    fn ekf_at_start(s: &Stream) -> (EstimatorConfig, InitialState) {
         let init = InitialState {
             x: 3.645e-3,
             y: 1.645e-3,
             phi: s.phi0,
             ..InitialState::default()
         };
+        (EstimatorConfig::Ekf(EkfConfig::default()), init)
+    }
+
+    #[test]
+    fn frames_older_than_the_window_are_refused_and_change_nothing() {
+        let s = stream(12, false);
+        let (cfg, init) = ekf_at_start(&s);
         let mut est =
             RobustEstimator::new(&s.params, &cfg, &init, RobustConfig::default()).unwrap();
         for (t, u, z) in &s.frames[..100] {
@@ -660,13 +667,7 @@ mod tests {
     #[test]
     fn a_diverged_filter_is_reset_from_recent_measurements() {
         let s = stream(13, false);
-        let cfg = EstimatorConfig::Ekf(EkfConfig::default());
-        let init = InitialState {
-            x: 3.645e-3,
-            y: 1.645e-3,
-            phi: s.phi0,
-            ..InitialState::default()
-        };
+        let (cfg, init) = ekf_at_start(&s);
         let robust = RobustConfig {
             diverged_nis: 4.0,
             ..RobustConfig::default()

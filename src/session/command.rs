@@ -9,7 +9,9 @@
 //! amplitudes. The oscillator of the law is advanced by the last frame interval (1/30 s
 //! before the second frame).
 
-use crate::control::{ControlError, Reference, TrackingController, TrackingGains};
+use crate::control::{
+    ControlError, OscillatorLimit, Reference, TrackingController, TrackingGains, YawRealisation,
+};
 use crate::estimate::{AppliedInput, Estimate};
 use crate::model::propulsion::{InputSwitch, SwitchConfig};
 pub use crate::model::propulsion::{
@@ -89,8 +91,31 @@ pub struct ControllerSpec {
     pub reference: Reference,
     /// Gains.
     pub gains: TrackingGains,
+    /// How the law's yaw acceleration becomes the held torque.
+    pub yaw: YawRealisation,
+    /// Floor on δ_d for large errors (None: the thesis schedule).
+    pub oscillator_limit: Option<OscillatorLimit>,
     /// Input switch settings (torque thresholds in nN·mm).
     pub switch: SwitchConfig,
+}
+
+impl ControllerSpec {
+    /// The closed-loop settings validated in `sim::closed_loop` (`ClosedLoop::figure8`): its
+    /// gains, the zero-order-hold yaw realisation, the oscillator limit and the 6 µm
+    /// amplitude limit, tracking `reference`.
+    pub fn validated(reference: Reference) -> Self {
+        use crate::sim::closed_loop::{FIGURE8_GAINS, FIGURE8_MAX_AMPLITUDE};
+        ControllerSpec {
+            reference,
+            gains: FIGURE8_GAINS,
+            yaw: YawRealisation::ZeroOrderHold,
+            oscillator_limit: Some(OscillatorLimit::default()),
+            switch: SwitchConfig {
+                max_amplitude: Some(FIGURE8_MAX_AMPLITUDE),
+                ..SwitchConfig::default()
+            },
+        }
+    }
 }
 
 /// Why a controller could not be built.
@@ -123,7 +148,9 @@ impl ControlLoop {
     pub fn new(params: &SwimmerParams, spec: &ControllerSpec) -> Result<Self, ControlSetupError> {
         let plant = params.to_plant();
         Ok(ControlLoop {
-            controller: TrackingController::new(plant, spec.reference, spec.gains)?,
+            controller: TrackingController::new(plant, spec.reference, spec.gains)?
+                .with_yaw_realisation(spec.yaw)
+                .with_oscillator_limit(spec.oscillator_limit),
             switch: InputSwitch::new(params.tubes, spec.switch)?,
             plant,
             t0: None,
@@ -217,11 +244,7 @@ mod tests {
     #[test]
     fn controller_commands_through_the_switch() {
         let params = SwimmerParams::default_preset();
-        let spec = ControllerSpec {
-            reference: Reference::default(),
-            gains: TrackingGains::default(),
-            switch: SwitchConfig::default(),
-        };
+        let spec = ControllerSpec::validated(Reference::default());
         let mut cl = ControlLoop::new(&params, &spec).unwrap();
         let init = crate::estimate::InitialState::default();
         let est = crate::estimate::EstimatorConfig::default()
@@ -239,7 +262,7 @@ mod tests {
         let bad = ControllerSpec {
             gains: TrackingGains {
                 k1: -1.0,
-                ..TrackingGains::default()
+                ..spec.gains
             },
             ..spec
         };

@@ -3,13 +3,17 @@
 //! The reference is given in metres; the core's controller works in millimetres, so
 //! positions are scaled by 1e3 on the way in and back on the way out. Gains are the
 //! dimensionless/1/s gains of model.md §6.6 as the core takes them. Switch torque thresholds
-//! are in N·m on the wire (nN·mm inside).
+//! are in N·m on the wire (nN·mm inside). Every default is the closed-loop setting validated
+//! in `sim::closed_loop` (`ClosedLoop::figure8`: λ_r = 2, γ1 = 0.3, zero-order-hold yaw
+//! realisation, oscillator limit on, 6 µm amplitude limit).
 
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
 use crate::api::problem::{ApiError, ProblemType};
-use crate::control::{Circle, ControlError, Figure8, Hold, Reference, TrackingGains};
+use crate::control::{
+    Circle, ControlError, Figure8, Hold, OscillatorLimit, Reference, TrackingGains, YawRealisation,
+};
 use crate::estimate::robust::RobustConfig;
 use crate::model::propulsion::SwitchConfig;
 use crate::model::{ModelError, SwimmerParams};
@@ -62,11 +66,11 @@ pub struct ReferenceDto {
     pub point: Option<[f64; 2]>,
 }
 
-/// Controller gains (model.md §6.6; all positive).
+/// Controller gains (model.md §6.6 with λ_r = 2, γ1 = 0.3 as validated; all positive).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, ToSchema)]
 #[serde(default, deny_unknown_fields)]
 pub struct GainsDto {
-    /// λ_r, 1/s (default 1).
+    /// λ_r, 1/s (default 2).
     pub lambda_r: f64,
     /// k1 (default 1).
     pub k1: f64,
@@ -76,7 +80,7 @@ pub struct GainsDto {
     pub k3: f64,
     /// γ0 (default 0.5).
     pub gamma0: f64,
-    /// γ1, 1/s (default 0.1).
+    /// γ1, 1/s (default 0.3).
     pub gamma1: f64,
     /// ε1 (default 0.2; keep ≥ 0.2 at 30 Hz).
     pub eps1: f64,
@@ -84,7 +88,7 @@ pub struct GainsDto {
 
 impl Default for GainsDto {
     fn default() -> Self {
-        let g = TrackingGains::default();
+        let g = crate::sim::closed_loop::FIGURE8_GAINS;
         GainsDto {
             lambda_r: g.lambda_r,
             k1: g.k1,
@@ -97,7 +101,7 @@ impl Default for GainsDto {
     }
 }
 
-/// Input switch settings (SI; absent thresholds take the core defaults exactly).
+/// Input switch settings (SI; absent values take the defaults exactly).
 #[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize, ToSchema)]
 #[serde(default, deny_unknown_fields)]
 pub struct SwitchDto {
@@ -105,20 +109,78 @@ pub struct SwitchDto {
     pub torque_deadband: Option<f64>,
     /// The held torque sign flips only beyond ±this, N·m (default 2e-14).
     pub torque_hysteresis: Option<f64>,
-    /// Largest bubble amplitude of every tube, m; null = each tube's radius (default).
+    /// Largest bubble amplitude of every tube, m (default 6e-6; the tube radius, 5e-5, is
+    /// the physical ceiling).
     pub max_amplitude: Option<f64>,
 }
 
-/// A tracking controller: reference, gains, input switch.
-#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize, ToSchema)]
+/// How the law's yaw acceleration becomes the torque held over a frame.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum YawDto {
+    /// The constant torque that achieves the asked yaw-rate change over the frame (default).
+    #[default]
+    ZeroOrderHold,
+    /// `τ = Nv3 v3 + I0 τ̄1 + Ffr3 σ(v3)` (thesis 5.1.5; exact only in continuous time).
+    Continuous,
+}
+
+/// The floor on δ_d that keeps the oscillator slow enough for a 30 Hz loop.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(default, deny_unknown_fields)]
+pub struct OscillatorLimitDto {
+    /// Ω_max, rad/s (default 20).
+    pub omega_max: f64,
+    /// κ, 1/s (default 50).
+    pub rise_rate: f64,
+}
+
+impl Default for OscillatorLimitDto {
+    fn default() -> Self {
+        let o = OscillatorLimit::default();
+        OscillatorLimitDto {
+            omega_max: o.omega_max,
+            rise_rate: o.rise_rate,
+        }
+    }
+}
+
+/// A tracking controller: reference, gains, yaw realisation, oscillator limit, input switch.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
 #[serde(default, deny_unknown_fields)]
 pub struct ControllerDto {
     /// Reference trajectory (default figure-8).
     pub reference: ReferenceDto,
     /// Gains.
     pub gains: GainsDto,
+    /// Yaw realisation.
+    pub yaw: YawDto,
+    /// Oscillator limit (default on; `false` turns it off: the thesis schedule of δ_d).
+    pub oscillator_limit: OscillatorSetting,
     /// Input switch.
     pub switch: SwitchDto,
+}
+
+impl Default for ControllerDto {
+    fn default() -> Self {
+        ControllerDto {
+            reference: ReferenceDto::default(),
+            gains: GainsDto::default(),
+            yaw: YawDto::default(),
+            oscillator_limit: OscillatorSetting::On(OscillatorLimitDto::default()),
+            switch: SwitchDto::default(),
+        }
+    }
+}
+
+/// `false` (off) or the limit's settings.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(untagged)]
+pub enum OscillatorSetting {
+    /// `false`: no limit.
+    Off(bool),
+    /// The limit.
+    On(OscillatorLimitDto),
 }
 
 fn invalid(detail: impl Into<String>, field: &str) -> ApiError {
@@ -217,8 +279,31 @@ impl ControllerDto {
     /// `controller.<field>`.
     pub fn resolve(&self, params: &SwimmerParams) -> Result<ControllerSpec, ApiError> {
         let g = &self.gains;
+        let oscillator_limit = match self.oscillator_limit {
+            OscillatorSetting::Off(false) => None,
+            OscillatorSetting::Off(true) => Some(OscillatorLimit::default()),
+            OscillatorSetting::On(o) => {
+                for (name, v) in [("omega_max", o.omega_max), ("rise_rate", o.rise_rate)] {
+                    if !(v.is_finite() && v > 0.0) {
+                        return Err(invalid(
+                            "must be positive",
+                            &format!("controller.oscillator_limit.{name}"),
+                        ));
+                    }
+                }
+                Some(OscillatorLimit {
+                    omega_max: o.omega_max,
+                    rise_rate: o.rise_rate,
+                })
+            }
+        };
         let spec = ControllerSpec {
             reference: self.reference.to_core()?,
+            yaw: match self.yaw {
+                YawDto::ZeroOrderHold => YawRealisation::ZeroOrderHold,
+                YawDto::Continuous => YawRealisation::Continuous,
+            },
+            oscillator_limit,
             gains: TrackingGains {
                 lambda_r: g.lambda_r,
                 k1: g.k1,
@@ -229,7 +314,7 @@ impl ControllerDto {
                 eps1: g.eps1,
             },
             switch: {
-                let d = SwitchConfig::default();
+                let d = ControllerSpec::validated(Reference::default()).switch;
                 SwitchConfig {
                     torque_deadband: self
                         .switch
@@ -239,7 +324,7 @@ impl ControllerDto {
                         .switch
                         .torque_hysteresis
                         .map_or(d.torque_hysteresis, |v| v * TORQUE),
-                    max_amplitude: self.switch.max_amplitude,
+                    max_amplitude: self.switch.max_amplitude.or(d.max_amplitude),
                 }
             },
         };
@@ -276,6 +361,17 @@ impl ControllerDto {
                 gamma0: g.gamma0,
                 gamma1: g.gamma1,
                 eps1: g.eps1,
+            },
+            yaw: match spec.yaw {
+                YawRealisation::ZeroOrderHold => YawDto::ZeroOrderHold,
+                YawRealisation::Continuous => YawDto::Continuous,
+            },
+            oscillator_limit: match spec.oscillator_limit {
+                None => OscillatorSetting::Off(false),
+                Some(o) => OscillatorSetting::On(OscillatorLimitDto {
+                    omega_max: o.omega_max,
+                    rise_rate: o.rise_rate,
+                }),
             },
             switch: SwitchDto {
                 torque_deadband: Some(spec.switch.torque_deadband / TORQUE),
@@ -382,8 +478,9 @@ mod tests {
     fn controller_round_trip_and_field_names() {
         let params = SwimmerParams::default_preset();
         let spec = ControllerDto::default().resolve(&params).unwrap();
-        assert_eq!(spec.gains, TrackingGains::default());
-        assert_eq!(spec.switch, SwitchConfig::default());
+        assert_eq!(spec, ControllerSpec::validated(Reference::default()));
+        let off: ControllerDto = serde_json::from_str(r#"{"oscillator_limit": false}"#).unwrap();
+        assert_eq!(off.resolve(&params).unwrap().oscillator_limit, None);
         let dto = ControllerDto::new(&spec);
         assert_eq!(dto.reference.kind, ReferenceKind::Figure8);
         approx::assert_relative_eq!(dto.reference.ax.unwrap(), 2.5e-3);
