@@ -187,9 +187,14 @@ async fn run(args: Args) {
     let ws_base = base.replacen("http://", "ws://", 1);
     let mut sockets = Vec::with_capacity(ids.len());
     for id in &ids {
+        // A small read buffer: tungstenite zero-fills it on every read (128 KiB by default,
+        // which made the generator spend half its time in memset).
+        let config = tokio_tungstenite::tungstenite::protocol::WebSocketConfig::default()
+            .read_buffer_size(8192)
+            .write_buffer_size(0);
         let (ws, _) = tokio_tungstenite::connect_async_with_config(
             format!("{ws_base}/v1/sessions/{id}/stream"),
-            None,
+            Some(config),
             true,
         )
         .await

@@ -23,7 +23,7 @@ use axum::extract::ws::{CloseFrame, Message, Utf8Bytes, WebSocket, WebSocketUpgr
 use axum::extract::{Path, Query, State};
 use axum::response::{IntoResponse, Response};
 use futures_util::{SinkExt, StreamExt};
-use tokio::sync::mpsc;
+use tokio::sync::oneshot;
 use tokio::time::Instant;
 use tracing::Instrument;
 
@@ -119,7 +119,7 @@ async fn run(mut socket: WebSocket, guard: StreamGuard, app: AppState, covarianc
     let session = Arc::clone(guard.session());
     app.metrics.ws_connections.inc();
     tracing::info!(session = %session.id(), "stream opened");
-    let (close_tx, mut close_rx) = mpsc::channel(1);
+    let (mut close_tx, mut close_rx) = oneshot::channel();
     // Shutdown and session deletion are watched by a small task of their own, so that the
     // per-message loop never polls a cancellation token (each poll takes the token's lock).
     let watcher = {
@@ -131,7 +131,7 @@ async fn run(mut socket: WebSocket, guard: StreamGuard, app: AppState, covarianc
                 () = deleted.cancelled() => close_frame(close_code::NORMAL, "session deleted or expired"),
                 () = close_tx.closed() => return,
             };
-            let _ = close_tx.try_send(frame);
+            let _ = close_tx.send(frame);
         })
     };
     let handler = Handler {
@@ -231,6 +231,7 @@ struct Outbox {
     queue: std::collections::VecDeque<Message>,
     depth: usize,
     unflushed: bool,
+    watch_done: bool,
     drops: Drops,
 }
 
@@ -240,6 +241,7 @@ impl Outbox {
             queue: std::collections::VecDeque::new(),
             depth: depth.max(1),
             unflushed: false,
+            watch_done: false,
             drops: Drops::default(),
         }
     }
@@ -324,7 +326,7 @@ impl Outbox {
         &mut self,
         cx: &mut std::task::Context<'_>,
         ws: &mut WebSocket,
-        close_rx: &mut mpsc::Receiver<Option<CloseFrame>>,
+        close_rx: &mut oneshot::Receiver<Option<CloseFrame>>,
         ping: &mut tokio::time::Interval,
         linger: Option<std::pin::Pin<&mut tokio::time::Sleep>>,
     ) -> std::task::Poll<Event> {
@@ -340,8 +342,14 @@ impl Outbox {
                 }
             }
             None => {
-                if let Poll::Ready(Some(frame)) = close_rx.poll_recv(cx) {
-                    return Poll::Ready(Event::CloseRequested(frame));
+                // A oneshot must not be polled after it completed: remember that it did.
+                if !self.watch_done
+                    && let Poll::Ready(r) = std::pin::Pin::new(close_rx).poll(cx)
+                {
+                    self.watch_done = true;
+                    if let Ok(frame) = r {
+                        return Poll::Ready(Event::CloseRequested(frame));
+                    }
                 }
                 if ping.poll_tick(cx).is_ready() {
                     return Poll::Ready(Event::Tick);
