@@ -74,7 +74,14 @@ pub fn frame_problem(e: &FrameError) -> ApiError {
             EstimateError::Numerical(_) | EstimateError::Config(_) => ProblemType::NumericalFailure,
         },
     };
-    ApiError::new(t, format!("{e}; the session is unchanged"), e.field())
+    let detail = match &e.0 {
+        RobustError::TooLate { t, oldest } => format!(
+            "time {t} s is before the previous frame at {oldest} s and outside the rewind \
+             window (robust.rewind_frames); the session is unchanged"
+        ),
+        _ => format!("{e}; the session is unchanged"),
+    };
+    ApiError::new(t, detail, e.field())
 }
 
 /// A refused batch as a problem (fields under `frames[i]`).
