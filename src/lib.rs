@@ -18,6 +18,7 @@
 //! | [`metrics`] | service | Prometheus metrics |
 //! | [`config`] | service | service settings (file, environment, flags) |
 //! | [`app`] | service | router, middleware, graceful shutdown |
+//! | [`store`] | service | durable sessions: SQLite file, group-commit writer, CSV/NDJSON export, replay |
 //!
 //! The core has no async, no HTTP, no clock and no I/O: time and inputs are arguments.
 //! Dependencies point inward only; the core never imports the service layers.
@@ -36,6 +37,7 @@ pub mod eval;
 pub mod linalg;
 pub mod model;
 pub mod sim;
+pub mod store;
 pub mod tuning;
 pub mod units;
 

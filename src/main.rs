@@ -36,6 +36,8 @@ enum Command {
     Estimate(cli::estimate::EstimateArgs),
     /// Figure-8 tracking with estimator-only feedback (thesis §5.2).
     ClosedLoop(cli::closed_loop::ClosedLoopArgs),
+    /// Fit the SDC weights ρ to a recorded run against a camera benchmark.
+    Optimize(cli::optimize::OptimizeArgs),
 }
 
 /// Flags override the environment (`MICROSWIM_<KEY>`), which overrides the config file.
@@ -127,6 +129,7 @@ fn main() -> ExitCode {
         Command::Simulate(a) => cli::simulate::run(a),
         Command::Estimate(a) => cli::estimate::run(a),
         Command::ClosedLoop(a) => cli::closed_loop::run(a),
+        Command::Optimize(a) => cli::optimize::run(a),
     };
     match offline {
         Ok(()) => ExitCode::SUCCESS,
