@@ -29,6 +29,7 @@ use tracing::Level;
 
 use crate::api;
 use crate::config::ServiceConfig;
+use crate::jobs::JobManager;
 use crate::metrics::Metrics;
 use crate::session::Registry;
 
@@ -41,6 +42,8 @@ pub struct Shared {
     pub metrics: Metrics,
     /// Live sessions.
     pub registry: Registry,
+    /// Tuning jobs.
+    pub jobs: Arc<JobManager>,
     /// Cancelled when shutdown begins.
     pub shutdown: CancellationToken,
     /// WebSocket connection tasks.
@@ -66,10 +69,16 @@ impl AppState {
     pub fn new(config: ServiceConfig) -> Result<Self, prometheus::Error> {
         let metrics = Metrics::new()?;
         let registry = Registry::new(config.max_sessions, config.session_ttl(), metrics.clone());
+        let jobs = Arc::new(JobManager::new(
+            config.job_concurrency,
+            config.job_queue_depth,
+            metrics.clone(),
+        ));
         Ok(AppState(Arc::new(Shared {
             config,
             metrics,
             registry,
+            jobs,
             shutdown: CancellationToken::new(),
             tracker: TaskTracker::new(),
             openapi_json: Bytes::from(api::openapi_json()),
@@ -87,6 +96,7 @@ impl AppState {
         if self.ready.swap(false, Ordering::AcqRel) {
             tracing::info!("shutdown requested");
         }
+        self.jobs.close();
         self.shutdown.cancel();
     }
 }

@@ -18,8 +18,8 @@
 //! | `log_format` | auto | `json` or `pretty`; auto = pretty on a terminal, else json |
 //! | `max_batch_frames` | 1024 | frames per batch (REST and WebSocket); the body limit follows from it |
 //! | `db_path` | none | reserved for the durable store of a later issue (accepted, unused) |
-//! | `job_concurrency` | 1 | reserved for tuning jobs (accepted, unused) |
-//! | `job_queue_depth` | 8 | reserved for tuning jobs (accepted, unused) |
+//! | `job_concurrency` | 1 | tuning jobs running at the same time (`/v1/jobs`) |
+//! | `job_queue_depth` | 8 | tuning jobs waiting beyond the running ones (429 past it) |
 
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
@@ -63,9 +63,9 @@ pub struct ServiceConfig {
     pub max_batch_frames: usize,
     /// Reserved: path of the durable store (a later issue).
     pub db_path: Option<PathBuf>,
-    /// Reserved: concurrent tuning jobs (a later issue).
+    /// Tuning jobs running at the same time (at least 1).
     pub job_concurrency: usize,
-    /// Reserved: queued tuning jobs (a later issue).
+    /// Tuning jobs waiting beyond the running ones; a submission past it gets 429.
     pub job_queue_depth: usize,
 }
 
@@ -222,6 +222,7 @@ impl ServiceConfig {
             ("max_ws_message_bytes", self.max_ws_message_bytes, 256),
             ("ws_queue_depth", self.ws_queue_depth, 1),
             ("max_batch_frames", self.max_batch_frames, 1),
+            ("job_concurrency", self.job_concurrency, 1),
         ];
         for (key, v, min) in at_least {
             if v < min {

@@ -15,6 +15,7 @@
 //! | [`data`] | core | the recorded-run CSV format of `shared/data` (parsing only, no I/O) |
 //! | [`session`] | service | per-swimmer sessions (estimator + controller) and the capped, expiring registry |
 //! | [`api`] | service | REST and WebSocket routes, wire DTOs, RFC 9457 problems, OpenAPI |
+//! | [`jobs`] | service | background ρ-fitting jobs: bounded queue, concurrency limit, blocking pool |
 //! | [`metrics`] | service | Prometheus metrics |
 //! | [`config`] | service | service settings (file, environment, flags) |
 //! | [`app`] | service | router, middleware, graceful shutdown |
@@ -46,5 +47,6 @@ pub mod cli;
 pub mod api;
 pub mod app;
 pub mod config;
+pub mod jobs;
 pub mod metrics;
 pub mod session;

@@ -74,9 +74,9 @@ pub struct Metrics {
     pub ws_dropped: IntCounter,
     /// `microswim_estimator_resets_total{reason}`.
     pub resets: IntCounterVec,
-    /// `microswim_jobs_total{state}` (used by the tuning jobs of a later issue).
+    /// `microswim_jobs_total{state}` (the `/v1/jobs` tuning jobs).
     pub jobs: IntCounterVec,
-    /// `microswim_job_duration_seconds` (used by the tuning jobs of a later issue).
+    /// `microswim_job_duration_seconds` (the `/v1/jobs` tuning jobs).
     pub job_duration: Histogram,
 }
 

@@ -290,6 +290,20 @@ pub enum AnyEstimator {
     Sdc(Box<SdcEstimator>),
 }
 
+impl AnyEstimator {
+    /// Replaces the SDC weights (see [`SdcEstimator::set_rho`]); `false` (nothing changed)
+    /// for the EKF, which has none.
+    pub fn set_rho(&mut self, rho: crate::model::sdc::Rho) -> bool {
+        match self {
+            AnyEstimator::Ekf(_) => false,
+            AnyEstimator::Sdc(e) => {
+                e.set_rho(rho);
+                true
+            }
+        }
+    }
+}
+
 impl Estimator for AnyEstimator {
     fn step(
         &mut self,

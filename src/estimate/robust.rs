@@ -216,6 +216,23 @@ impl RobustEstimator {
         })
     }
 
+    /// Replaces the SDC weights of the live estimator, of the rewind base and of the
+    /// configuration used for divergence resets, keeping every state; `false` (nothing
+    /// changed) for the EKF. A later rewind re-runs its window under the new ρ.
+    pub fn set_rho(&mut self, rho: crate::model::sdc::Rho) -> bool {
+        let EstimatorConfig::Sdc(c) = &mut self.est_cfg else {
+            return false;
+        };
+        c.rho = rho;
+        self.live.set_rho(rho) && self.base.set_rho(rho)
+    }
+
+    /// The estimator configuration in force (ρ may differ from creation, see
+    /// [`RobustEstimator::set_rho`]).
+    pub fn config(&self) -> &EstimatorConfig {
+        &self.est_cfg
+    }
+
     /// The wrapped estimator.
     pub fn inner(&self) -> &AnyEstimator {
         &self.live

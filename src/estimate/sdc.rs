@@ -50,6 +50,16 @@ impl SdcEstimator {
         &self.cfg
     }
 
+    /// Replaces the SDC weights ρ, keeping the filter state (mean, covariance, time).
+    ///
+    /// ρ only shapes the gain matrix A(ρ, q̂) and hence P's propagation; the belief is
+    /// untouched, so the next step continues from the current estimate. The CARE warm start
+    /// (a solution for the old A) is dropped, so the next CARE step solves cold.
+    pub fn set_rho(&mut self, rho: sdc::Rho) {
+        self.cfg.rho = rho;
+        self.care_warm = None;
+    }
+
     /// The gain matrix A at q̂ (internal units).
     pub fn gain_matrix(&self, q: &State, u: GeneralizedForce) -> StateCov {
         let p = self.filter.plant();

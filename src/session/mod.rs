@@ -31,9 +31,12 @@ use crate::estimate::{
     SdcMode,
 };
 use crate::metrics::{FrameOutcome, Metrics};
+use crate::model::sdc::Rho;
 use crate::model::{Preset, SwimmerParams};
 
-/// The resolved, validated configuration of a session (immutable after creation).
+/// The resolved, validated configuration of a session as created (immutable; the SDC
+/// weights in force may since have been replaced, see [`Session::set_rho`] and
+/// [`Session::estimator_config`]).
 #[derive(Debug, Clone, PartialEq)]
 pub struct SessionSpec {
     /// Preset the parameters started from.
@@ -347,16 +350,32 @@ impl Session {
         Ok(())
     }
 
+    /// The estimator configuration in force: the creation's, with the SDC weights of the last
+    /// [`Session::set_rho`].
+    pub fn estimator_config(&self) -> EstimatorConfig {
+        self.lock().estimator.config().clone()
+    }
+
+    /// Replaces the SDC weights of a live SDC session, keeping the estimator's state (the next
+    /// frame continues from the current estimate with the new gain matrix); later resets use
+    /// the new ρ too. Returns the configuration now in force, or `None` (nothing changed)
+    /// when the session runs an EKF.
+    pub fn set_rho(&self, rho: Rho) -> Option<EstimatorConfig> {
+        self.touch();
+        let mut st = self.lock();
+        if !matches!(st.estimator.config(), EstimatorConfig::Sdc(_)) {
+            return None;
+        }
+        st.estimator.set_rho(rho);
+        Some(st.estimator.config().clone())
+    }
+
     /// Re-initialises the estimator (and controller) at `initial` (default: the session's).
     pub fn reset(&self, initial: Option<&InitialState>) -> Result<(), EstimateError> {
         self.touch();
         let init = initial.unwrap_or(&self.spec.initial);
-        let estimator = RobustEstimator::new(
-            &self.spec.params,
-            &self.spec.estimator,
-            init,
-            self.spec.robust,
-        )?;
+        let config = self.estimator_config();
+        let estimator = RobustEstimator::new(&self.spec.params, &config, init, self.spec.robust)?;
         let mut st = self.lock();
         st.estimator = estimator;
         if let Some(c) = &mut st.control {

@@ -103,7 +103,7 @@ impl SessionDto {
         SessionDto {
             id: s.id(),
             swimmer: SwimmerParamsDto::new(spec.preset, &spec.params),
-            estimator: spec.estimator.clone().into(),
+            estimator: s.estimator_config().into(),
             initial: spec.initial.into(),
             robust: spec.robust.into(),
             controller: spec.controller.as_ref().map(control::ControllerDto::new),

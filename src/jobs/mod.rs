@@ -1,0 +1,348 @@
+//! Background ρ-fitting jobs: a bounded queue in front of a concurrency limit, each job a
+//! blocking [`tuning::run_job`] on tokio's blocking pool (never on the async workers, so a
+//! running job cannot stall live sessions).
+//!
+//! - Admission: at most `job_concurrency + job_queue_depth` jobs are queued or running; one
+//!   more is refused ([`SubmitError::QueueFull`]) — nothing is created.
+//! - Concurrency: a semaphore with `job_concurrency` permits; a queued job waits for one.
+//! - Progress: the optimiser's callback writes the latest [`Progress`] into the job's status.
+//! - Cancellation: [`JobManager::cancel`] raises the job's flag (polled by the optimiser
+//!   between evaluations and every 100 frames inside one); a queued job is cancelled at once.
+//! - Memory: the datasets are owned by the worker and dropped when it ends; finished records
+//!   (status and report, a few KiB) are kept for [`FINISHED_TTL`] and at most
+//!   [`MAX_FINISHED`] of them, oldest dropped first.
+//! - Metrics: `microswim_jobs_total{state}` and `microswim_job_duration_seconds` per finished
+//!   job.
+
+use std::collections::HashMap;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex, MutexGuard, PoisonError};
+use std::time::{Duration, Instant, SystemTime};
+
+use tokio::sync::Semaphore;
+use uuid::Uuid;
+
+use crate::metrics::Metrics;
+use crate::tuning::{self, Progress, Recording, Termination, TuningReport, TuningSpec};
+
+/// Finished records are forgotten after this long.
+pub const FINISHED_TTL: Duration = Duration::from_secs(3600);
+/// At most this many finished records are kept.
+pub const MAX_FINISHED: usize = 64;
+
+/// A job's state.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum JobState {
+    /// Waiting for a worker.
+    Queued,
+    /// Optimising.
+    Running,
+    /// Finished with a report.
+    Succeeded,
+    /// The optimiser refused the data or settings.
+    Failed,
+    /// Cancelled (before or while running).
+    Cancelled,
+}
+
+impl JobState {
+    /// The wire name.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            JobState::Queued => "queued",
+            JobState::Running => "running",
+            JobState::Succeeded => "succeeded",
+            JobState::Failed => "failed",
+            JobState::Cancelled => "cancelled",
+        }
+    }
+
+    /// Succeeded, failed or cancelled.
+    pub fn is_terminal(self) -> bool {
+        !matches!(self, JobState::Queued | JobState::Running)
+    }
+}
+
+/// What a job reports.
+#[derive(Debug, Clone, PartialEq)]
+pub struct JobStatus {
+    /// State.
+    pub state: JobState,
+    /// The latest progress report (None before the first evaluation).
+    pub progress: Option<Progress>,
+    /// The report (succeeded; also kept when cancelled mid-run: the best point so far).
+    pub result: Option<TuningReport>,
+    /// Why it failed.
+    pub error: Option<String>,
+    /// Cancellation was requested.
+    pub cancel_requested: bool,
+    /// Submission time.
+    pub created_at: SystemTime,
+    /// When a worker picked it up.
+    pub started_at: Option<SystemTime>,
+    /// When it finished.
+    pub finished_at: Option<SystemTime>,
+}
+
+/// One job.
+#[derive(Debug)]
+pub struct Job {
+    id: Uuid,
+    name: String,
+    cancel: AtomicBool,
+    status: Mutex<JobStatus>,
+    finished: Mutex<Option<Instant>>,
+}
+
+impl Job {
+    /// The id.
+    pub fn id(&self) -> Uuid {
+        self.id
+    }
+
+    /// The fit recording's label.
+    pub fn name(&self) -> &str {
+        &self.name
+    }
+
+    /// A copy of the status.
+    pub fn status(&self) -> JobStatus {
+        self.lock().clone()
+    }
+
+    fn lock(&self) -> MutexGuard<'_, JobStatus> {
+        self.status.lock().unwrap_or_else(PoisonError::into_inner)
+    }
+
+    fn finish(&self, state: JobState, f: impl FnOnce(&mut JobStatus)) -> bool {
+        let mut st = self.lock();
+        if st.state.is_terminal() {
+            return false;
+        }
+        st.state = state;
+        st.finished_at = Some(SystemTime::now());
+        f(&mut st);
+        *self.finished.lock().unwrap_or_else(PoisonError::into_inner) = Some(Instant::now());
+        true
+    }
+
+    fn finished_since(&self) -> Option<Instant> {
+        *self.finished.lock().unwrap_or_else(PoisonError::into_inner)
+    }
+}
+
+/// The data and settings of a job (validated by the caller).
+#[derive(Debug, Clone)]
+pub struct JobInput {
+    /// Settings.
+    pub spec: TuningSpec,
+    /// The recording fitted on.
+    pub fit: Recording,
+    /// An optional held-out recording.
+    pub holdout: Option<Recording>,
+}
+
+/// Why a job was not accepted.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum SubmitError {
+    /// Queue and workers are full.
+    #[error("{active} jobs are queued or running (limit {limit}); retry later")]
+    QueueFull {
+        /// Jobs queued or running.
+        active: usize,
+        /// `job_concurrency + job_queue_depth`.
+        limit: usize,
+    },
+    /// The service is shutting down.
+    #[error("the service is shutting down")]
+    ShuttingDown,
+}
+
+/// Holds the jobs; cheap to share behind the app state.
+#[derive(Debug)]
+pub struct JobManager {
+    jobs: Mutex<HashMap<Uuid, Arc<Job>>>,
+    permits: Arc<Semaphore>,
+    concurrency: usize,
+    queue_depth: usize,
+    metrics: Metrics,
+    closed: AtomicBool,
+}
+
+impl JobManager {
+    /// `concurrency` workers (at least 1) behind a queue of `queue_depth`.
+    pub fn new(concurrency: usize, queue_depth: usize, metrics: Metrics) -> Self {
+        let concurrency = concurrency.max(1);
+        JobManager {
+            jobs: Mutex::new(HashMap::new()),
+            permits: Arc::new(Semaphore::new(concurrency)),
+            concurrency,
+            queue_depth,
+            metrics,
+            closed: AtomicBool::new(false),
+        }
+    }
+
+    fn lock(&self) -> MutexGuard<'_, HashMap<Uuid, Arc<Job>>> {
+        self.jobs.lock().unwrap_or_else(PoisonError::into_inner)
+    }
+
+    /// Queued plus running jobs allowed.
+    pub fn limit(&self) -> usize {
+        self.concurrency + self.queue_depth
+    }
+
+    /// Queues a job (call from within the tokio runtime).
+    pub fn submit(self: &Arc<Self>, input: JobInput) -> Result<Arc<Job>, SubmitError> {
+        if self.closed.load(Ordering::Acquire) {
+            return Err(SubmitError::ShuttingDown);
+        }
+        let job = {
+            let mut jobs = self.lock();
+            prune(&mut jobs);
+            let active = jobs
+                .values()
+                .filter(|j| !j.lock().state.is_terminal())
+                .count();
+            if active >= self.limit() {
+                return Err(SubmitError::QueueFull {
+                    active,
+                    limit: self.limit(),
+                });
+            }
+            let job = Arc::new(Job {
+                id: Uuid::new_v4(),
+                name: input.fit.name.clone(),
+                cancel: AtomicBool::new(false),
+                status: Mutex::new(JobStatus {
+                    state: JobState::Queued,
+                    progress: None,
+                    result: None,
+                    error: None,
+                    cancel_requested: false,
+                    created_at: SystemTime::now(),
+                    started_at: None,
+                    finished_at: None,
+                }),
+                finished: Mutex::new(None),
+            });
+            jobs.insert(job.id, Arc::clone(&job));
+            job
+        };
+        let manager = Arc::clone(self);
+        let j = Arc::clone(&job);
+        tokio::spawn(async move { manager.drive(j, input).await });
+        Ok(job)
+    }
+
+    async fn drive(self: Arc<Self>, job: Arc<Job>, input: JobInput) {
+        let Ok(permit) = Arc::clone(&self.permits).acquire_owned().await else {
+            return;
+        };
+        {
+            let mut st = job.lock();
+            if st.state.is_terminal() {
+                return; // cancelled while queued
+            }
+            st.state = JobState::Running;
+            st.started_at = Some(SystemTime::now());
+        }
+        tracing::info!(job = %job.id, fit = %job.name, "job started");
+        let started = Instant::now();
+        let worker = Arc::clone(&job);
+        let outcome = tokio::task::spawn_blocking(move || {
+            let _permit = permit;
+            let JobInput { spec, fit, holdout } = input;
+            let progress = |p: &Progress| worker.lock().progress = Some(*p);
+            tuning::run_job(&spec, &fit, holdout.as_ref(), &worker.cancel, progress)
+        })
+        .await;
+        let secs = started.elapsed().as_secs_f64();
+        let state = match outcome {
+            Ok(Ok(report)) => {
+                let state = if report.fit.termination == Termination::Cancelled {
+                    JobState::Cancelled
+                } else {
+                    JobState::Succeeded
+                };
+                job.finish(state, |st| st.result = Some(report));
+                state
+            }
+            Ok(Err(e)) => {
+                job.finish(JobState::Failed, |st| st.error = Some(e.to_string()));
+                JobState::Failed
+            }
+            Err(e) => {
+                let msg = format!("the job's worker panicked: {e}");
+                job.finish(JobState::Failed, |st| st.error = Some(msg));
+                JobState::Failed
+            }
+        };
+        self.metrics.jobs.with_label_values(&[state.as_str()]).inc();
+        self.metrics.job_duration.observe(secs);
+        tracing::info!(job = %job.id, state = state.as_str(), secs, "job finished");
+    }
+
+    /// The job `id`.
+    pub fn get(&self, id: &Uuid) -> Option<Arc<Job>> {
+        let mut jobs = self.lock();
+        prune(&mut jobs);
+        jobs.get(id).cloned()
+    }
+
+    /// Every job, newest first.
+    pub fn list(&self) -> Vec<Arc<Job>> {
+        let mut jobs = self.lock();
+        prune(&mut jobs);
+        let mut v: Vec<_> = jobs.values().cloned().collect();
+        drop(jobs);
+        v.sort_by_key(|j| std::cmp::Reverse(j.lock().created_at));
+        v
+    }
+
+    /// Requests cancellation: a queued job is cancelled at once, a running one at its next
+    /// check (milliseconds in release builds). Finished jobs are unchanged.
+    pub fn cancel(&self, job: &Job) {
+        job.cancel.store(true, Ordering::Release);
+        let queued = {
+            let mut st = job.lock();
+            if !st.state.is_terminal() {
+                st.cancel_requested = true;
+            }
+            st.state == JobState::Queued
+        };
+        if queued && job.finish(JobState::Cancelled, |_| {}) {
+            self.metrics
+                .jobs
+                .with_label_values(&[JobState::Cancelled.as_str()])
+                .inc();
+            self.metrics.job_duration.observe(0.0);
+        }
+    }
+
+    /// Refuses new jobs and cancels every active one (shutdown).
+    pub fn close(&self) {
+        self.closed.store(true, Ordering::Release);
+        for j in self.lock().values() {
+            self.cancel(j);
+        }
+    }
+}
+
+/// Drops finished records past the TTL, then the oldest beyond [`MAX_FINISHED`].
+fn prune(jobs: &mut HashMap<Uuid, Arc<Job>>) {
+    jobs.retain(|_, j| {
+        j.finished_since()
+            .is_none_or(|t| t.elapsed() < FINISHED_TTL)
+    });
+    let mut finished: Vec<(Instant, Uuid)> = jobs
+        .values()
+        .filter_map(|j| j.finished_since().map(|t| (t, j.id)))
+        .collect();
+    if finished.len() > MAX_FINISHED {
+        finished.sort();
+        for (_, id) in &finished[..finished.len() - MAX_FINISHED] {
+            jobs.remove(id);
+        }
+    }
+}
