@@ -10,9 +10,14 @@
 //! | `POST /v1/sessions/{id}/reset` | re-initialise the estimator |
 //! | `POST /v1/sessions/{id}/measurements` | one frame or an atomic batch |
 //! | `GET /v1/sessions/{id}/stream` | WebSocket stream |
+//! | `POST /v1/sessions/{id}/rho` | apply SDC weights (or a job's fitted ρ), keeping the state |
+//! | `POST /v1/jobs/rho-optimization` | submit a ρ-fitting job (CSV dataset inline) |
+//! | `GET /v1/jobs`, `GET /v1/jobs/{id}` | jobs: state, progress, result |
+//! | `DELETE /v1/jobs/{id}` | cancel a job |
 //! | `GET /healthz`, `/readyz`, `/metrics`, `/openapi.json` | operations |
 
 pub mod dto;
+pub mod jobs;
 pub mod problem;
 pub mod routes;
 pub mod ws;
@@ -38,6 +43,7 @@ WebSocket protocol of `/v1/sessions/{id}/stream` is described by the `WsClientMe
         (name = "sessions", description = "One estimator (and optionally one controller) per swimmer"),
         (name = "measurements", description = "Frames in, estimates and commands out"),
         (name = "stream", description = "The same over a WebSocket, with a rosbridge-style op/seq envelope"),
+        (name = "jobs", description = "Background ρ fitting on a recorded dataset"),
         (name = "operations", description = "Health, readiness, metrics, this document"),
     ),
     components(schemas(
@@ -57,6 +63,10 @@ pub fn api_router() -> OpenApiRouter<AppState> {
         .routes(routes!(routes::reset_session))
         .routes(routes!(routes::post_measurements))
         .routes(routes!(ws::stream))
+        .routes(routes!(jobs::apply_rho))
+        .routes(routes!(jobs::create_rho_job))
+        .routes(routes!(jobs::list_jobs))
+        .routes(routes!(jobs::get_job, jobs::cancel_job))
         .routes(routes!(routes::healthz))
         .routes(routes!(routes::readyz))
         .routes(routes!(routes::metrics))

@@ -78,6 +78,16 @@ pub enum ProblemType {
     SessionLimit,
     /// The service is shutting down (503).
     ShuttingDown,
+    /// A dataset (CSV) is malformed or does not make a benchmark (422).
+    InvalidDataset,
+    /// No such job (404).
+    JobNotFound,
+    /// Jobs queued and running are at their limit (429).
+    JobQueueFull,
+    /// The job has not succeeded, so it has no ρ to apply (409).
+    JobNotSucceeded,
+    /// The session's estimator has no SDC weights (409).
+    EstimatorNotSdc,
 }
 
 impl ProblemType {
@@ -144,6 +154,31 @@ impl ProblemType {
                 "urn:microswim:problem:shutting-down",
                 "Service shutting down",
                 StatusCode::SERVICE_UNAVAILABLE,
+            ),
+            InvalidDataset => (
+                "urn:microswim:problem:invalid-dataset",
+                "Invalid dataset",
+                StatusCode::UNPROCESSABLE_ENTITY,
+            ),
+            JobNotFound => (
+                "urn:microswim:problem:job-not-found",
+                "Job not found",
+                StatusCode::NOT_FOUND,
+            ),
+            JobQueueFull => (
+                "urn:microswim:problem:job-queue-full",
+                "Job queue full",
+                StatusCode::TOO_MANY_REQUESTS,
+            ),
+            JobNotSucceeded => (
+                "urn:microswim:problem:job-not-succeeded",
+                "Job has no result",
+                StatusCode::CONFLICT,
+            ),
+            EstimatorNotSdc => (
+                "urn:microswim:problem:estimator-not-sdc",
+                "Session estimator is not SDC",
+                StatusCode::CONFLICT,
             ),
         }
     }
