@@ -525,6 +525,29 @@ mod tests {
     }
 
     #[test]
+    fn set_rho_keeps_the_state_and_refuses_the_ekf() {
+        let m = Metrics::new().unwrap();
+        let ekf = Session::new(Uuid::new_v4(), spec()).unwrap();
+        assert!(ekf.set_rho(Rho::TABLE6).is_none());
+        let sdc_spec = SessionSpec {
+            estimator: EstimatorConfig::Sdc(Default::default()),
+            ..spec()
+        };
+        let s = Session::new(Uuid::new_v4(), sdc_spec).unwrap();
+        s.step(&frame(0.0), &m).unwrap();
+        s.step(&frame(0.1), &m).unwrap();
+        let before = s.snapshot();
+        let cfg = s.set_rho(Rho::TABLE6).unwrap();
+        assert!(matches!(cfg, EstimatorConfig::Sdc(c) if c.rho == Rho::TABLE6));
+        assert_eq!(s.snapshot(), before);
+        assert_eq!(s.estimator_config(), cfg);
+        let next = s.step(&frame(0.2), &m).unwrap();
+        assert_eq!(next.frame, 3);
+        s.reset(None).unwrap();
+        assert_eq!(s.estimator_config(), cfg, "resets keep the applied rho");
+    }
+
+    #[test]
     fn one_stream_at_a_time() {
         let s = Arc::new(Session::new(Uuid::new_v4(), spec()).unwrap());
         let g = s.attach_stream().unwrap();
