@@ -13,12 +13,13 @@
 //! | [`control`] | core | tracking controller (thesis §5.1 / App. A), reference trajectories |
 //! | [`sim`] | core | stiff-safe plant integration, sensor models, scenarios |
 //! | [`data`] | core | the recorded-run CSV format of `shared/data` (parsing only, no I/O) |
-//! | [`store`] | shell | durable sessions: SQLite file, group-commit writer, CSV/NDJSON export, replay |
 //! | [`session`] | service | per-swimmer sessions (estimator + controller) and the capped, expiring registry |
 //! | [`api`] | service | REST and WebSocket routes, wire DTOs, RFC 9457 problems, OpenAPI |
+//! | [`jobs`] | service | background ρ-fitting jobs: bounded queue, concurrency limit, blocking pool |
 //! | [`metrics`] | service | Prometheus metrics |
 //! | [`config`] | service | service settings (file, environment, flags) |
 //! | [`app`] | service | router, middleware, graceful shutdown |
+//! | [`store`] | service | durable sessions: SQLite file, group-commit writer, CSV/NDJSON export, replay |
 //!
 //! The core has no async, no HTTP, no clock and no I/O: time and inputs are arguments.
 //! Dependencies point inward only; the core never imports the service layers.
@@ -46,5 +47,6 @@ pub mod cli;
 pub mod api;
 pub mod app;
 pub mod config;
+pub mod jobs;
 pub mod metrics;
 pub mod session;
