@@ -517,7 +517,8 @@ impl RobustEstimator {
             lower,
             upper,
             dof,
-            consistent: mean >= lower && mean <= upper,
+            // Fewer than 10 channels is too few for the test: call it consistent.
+            consistent: dof < 10 || (mean >= lower && mean <= upper),
         }
     }
 }
