@@ -31,9 +31,12 @@ use crate::estimate::{
     SdcMode,
 };
 use crate::metrics::{FrameOutcome, Metrics};
+use crate::model::sdc::Rho;
 use crate::model::{Preset, SwimmerParams};
 
-/// The resolved, validated configuration of a session (immutable after creation).
+/// The resolved, validated configuration of a session as created (immutable; the SDC
+/// weights in force may since have been replaced, see [`Session::set_rho`] and
+/// [`Session::estimator_config`]).
 #[derive(Debug, Clone, PartialEq)]
 pub struct SessionSpec {
     /// Preset the parameters started from.
@@ -347,16 +350,32 @@ impl Session {
         Ok(())
     }
 
+    /// The estimator configuration in force: the creation's, with the SDC weights of the last
+    /// [`Session::set_rho`].
+    pub fn estimator_config(&self) -> EstimatorConfig {
+        self.lock().estimator.config().clone()
+    }
+
+    /// Replaces the SDC weights of a live SDC session, keeping the estimator's state (the next
+    /// frame continues from the current estimate with the new gain matrix); later resets use
+    /// the new ρ too. Returns the configuration now in force, or `None` (nothing changed)
+    /// when the session runs an EKF.
+    pub fn set_rho(&self, rho: Rho) -> Option<EstimatorConfig> {
+        self.touch();
+        let mut st = self.lock();
+        if !matches!(st.estimator.config(), EstimatorConfig::Sdc(_)) {
+            return None;
+        }
+        st.estimator.set_rho(rho);
+        Some(st.estimator.config().clone())
+    }
+
     /// Re-initialises the estimator (and controller) at `initial` (default: the session's).
     pub fn reset(&self, initial: Option<&InitialState>) -> Result<(), EstimateError> {
         self.touch();
         let init = initial.unwrap_or(&self.spec.initial);
-        let estimator = RobustEstimator::new(
-            &self.spec.params,
-            &self.spec.estimator,
-            init,
-            self.spec.robust,
-        )?;
+        let config = self.estimator_config();
+        let estimator = RobustEstimator::new(&self.spec.params, &config, init, self.spec.robust)?;
         let mut st = self.lock();
         st.estimator = estimator;
         if let Some(c) = &mut st.control {
@@ -503,6 +522,29 @@ mod tests {
         assert_eq!(out.len(), 2);
         assert_eq!(s.snapshot().frames, 3);
         assert_eq!(s.snapshot().last.as_ref(), Some(&out[1]));
+    }
+
+    #[test]
+    fn set_rho_keeps_the_state_and_refuses_the_ekf() {
+        let m = Metrics::new().unwrap();
+        let ekf = Session::new(Uuid::new_v4(), spec()).unwrap();
+        assert!(ekf.set_rho(Rho::TABLE6).is_none());
+        let sdc_spec = SessionSpec {
+            estimator: EstimatorConfig::Sdc(Default::default()),
+            ..spec()
+        };
+        let s = Session::new(Uuid::new_v4(), sdc_spec).unwrap();
+        s.step(&frame(0.0), &m).unwrap();
+        s.step(&frame(0.1), &m).unwrap();
+        let before = s.snapshot();
+        let cfg = s.set_rho(Rho::TABLE6).unwrap();
+        assert!(matches!(cfg, EstimatorConfig::Sdc(c) if c.rho == Rho::TABLE6));
+        assert_eq!(s.snapshot(), before);
+        assert_eq!(s.estimator_config(), cfg);
+        let next = s.step(&frame(0.2), &m).unwrap();
+        assert_eq!(next.frame, 3);
+        s.reset(None).unwrap();
+        assert_eq!(s.estimator_config(), cfg, "resets keep the applied rho");
     }
 
     #[test]
