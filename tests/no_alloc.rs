@@ -3,7 +3,7 @@
 //! `Estimator::step` of both estimators (and the SDRE mode with its CARE solve).
 
 use std::alloc::{GlobalAlloc, Layout, System};
-use std::sync::atomic::{AtomicUsize, Ordering};
+use std::cell::Cell;
 
 use microswim::data::UltrasoundRun;
 use microswim::estimate::{
@@ -13,11 +13,18 @@ use microswim::eval;
 
 struct Counting;
 
-static ALLOCS: AtomicUsize = AtomicUsize::new(0);
+thread_local! {
+    // Per thread, so that tests running in parallel do not count each other's allocations.
+    static ALLOCS: Cell<usize> = const { Cell::new(0) };
+}
+
+fn allocations() -> usize {
+    ALLOCS.with(Cell::get)
+}
 
 unsafe impl GlobalAlloc for Counting {
     unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        ALLOCS.fetch_add(1, Ordering::Relaxed);
+        let _ = ALLOCS.try_with(|c| c.set(c.get() + 1));
         unsafe { System.alloc(layout) }
     }
     unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
@@ -63,7 +70,7 @@ fn estimator_steps_do_not_allocate() {
                 )
             })
             .collect();
-        let before = ALLOCS.load(Ordering::SeqCst);
+        let before = allocations();
         for (t, force, torque, z) in &frames {
             let e = est.step(*t, u, z).unwrap();
             std::hint::black_box(e);
@@ -72,7 +79,7 @@ fn estimator_steps_do_not_allocate() {
                 torque: *torque,
             };
         }
-        let after = ALLOCS.load(Ordering::SeqCst);
+        let after = allocations();
         assert_eq!(
             after - before,
             0,
@@ -80,6 +87,66 @@ fn estimator_steps_do_not_allocate() {
             cfg.kind(),
             after - before,
             frames.len()
+        );
+    }
+}
+
+#[test]
+fn robust_wrapper_without_rewind_does_not_allocate_per_frame() {
+    use microswim::estimate::robust::{RobustConfig, RobustEstimator};
+    let dir = std::env::var("MICROSWIM_SHARED")
+        .unwrap_or_else(|_| format!("{}/../shared", env!("CARGO_MANIFEST_DIR")));
+    let text =
+        std::fs::read_to_string(format!("{dir}/data/circle_default.ultrasound.csv")).unwrap();
+    let run = UltrasoundRun::parse(&text).unwrap();
+    let (params, configs, init) = eval::default_setup(&run);
+    let robust = RobustConfig {
+        rewind_frames: 0,
+        ..RobustConfig::default()
+    };
+    for cfg in configs {
+        let mut est = RobustEstimator::new(&params, &cfg, &init, robust).unwrap();
+        let frames: Vec<_> = run
+            .frames
+            .iter()
+            .map(|f| {
+                (
+                    f.t,
+                    f.force,
+                    f.torque,
+                    Measurement {
+                        x: f.x,
+                        y: f.y,
+                        vx: None,
+                        vy: None,
+                    },
+                )
+            })
+            .collect();
+        let mut u = AppliedInput::default();
+        // Let the bounded histories fill to capacity first.
+        for (t, force, torque, z) in &frames[..60] {
+            est.step(*t, u, z).unwrap();
+            u = AppliedInput {
+                force: *force,
+                torque: *torque,
+            };
+        }
+        let before = allocations();
+        for (t, force, torque, z) in &frames[60..] {
+            std::hint::black_box(est.step(*t, u, z).unwrap());
+            u = AppliedInput {
+                force: *force,
+                torque: *torque,
+            };
+        }
+        let n = allocations() - before;
+        assert_eq!(
+            n,
+            0,
+            "{:?}: {n} allocations in {} robust steps",
+            cfg.kind(),
+            frames.len() - 60
         );
     }
 }

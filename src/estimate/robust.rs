@@ -5,7 +5,8 @@
 //! The wrapper keeps a `base` copy of the estimator as it was just before the oldest frame of
 //! the window; a late frame inside the window is inserted in time order and the window is
 //! re-run from `base` (the estimate is then flagged `revised`). Frames older than the window
-//! are refused with [`RobustError::TooLate`]. Cost: one extra step per frame (advancing `base`).
+//! are refused with [`RobustError::TooLate`]. Cost with the window on: one extra step per frame
+//! (advancing `base`); with `rewind_frames = 0` nothing extra.
 
 use std::collections::VecDeque;
 
@@ -354,7 +355,8 @@ impl RobustEstimator {
 
     fn push_window(&mut self, f: Frame) {
         if self.cfg.rewind_frames == 0 {
-            self.base = self.live.clone();
+            // No window: `base` is never read (every late frame is refused before it would
+            // be), so do not copy the estimator on the per-frame path.
             return;
         }
         self.window.push_back(f);
