@@ -171,7 +171,8 @@ pub async fn create_session(
 )]
 pub async fn list_sessions(State(app): State<AppState>) -> Json<SessionList> {
     let mut sessions = app.registry.list();
-    sessions.sort_by(|a, b| b.age_secs().total_cmp(&a.age_secs()));
+    // Oldest first, by creation order (creation times tie within a millisecond).
+    sessions.sort_by_key(|s| s.serial());
     Json(SessionList {
         count: sessions.len(),
         max_sessions: app.registry.max(),

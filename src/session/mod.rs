@@ -186,6 +186,9 @@ struct SessionState {
     last: Option<StepOutput>,
 }
 
+/// Source of [`Session::serial`].
+static NEXT_SERIAL: AtomicU64 = AtomicU64::new(0);
+
 /// One swimmer: its configuration, estimator and controller.
 #[derive(Debug)]
 pub struct Session {
@@ -193,6 +196,8 @@ pub struct Session {
     spec: SessionSpec,
     care_mode: bool,
     created_ms: u64,
+    /// Process-wide creation order (ties in `created_ms` are common: many sessions per ms).
+    serial: u64,
     last_seen_ms: AtomicU64,
     streaming: AtomicBool,
     closed: CancellationToken,
@@ -231,6 +236,7 @@ impl Session {
             id,
             care_mode: matches!(&spec.estimator, EstimatorConfig::Sdc(c) if c.mode == SdcMode::Care),
             created_ms: now,
+            serial: NEXT_SERIAL.fetch_add(1, std::sync::atomic::Ordering::Relaxed),
             last_seen_ms: AtomicU64::new(now),
             streaming: AtomicBool::new(false),
             closed: CancellationToken::new(),
@@ -255,6 +261,11 @@ impl Session {
     /// The configuration.
     pub fn spec(&self) -> &SessionSpec {
         &self.spec
+    }
+
+    /// Creation order within this process (strictly increasing).
+    pub fn serial(&self) -> u64 {
+        self.serial
     }
 
     /// Seconds since creation.
