@@ -15,12 +15,14 @@
 //! then one `{"type":"frame","seq":…,"t":…,"force":…,"torque":…,"x":…,"y":…,"vx":…,"vy":…,
 //! "output":{"state":[…],"nis":…,"health":…,"reply":{…}}}` per frame in seq order; absent
 //! values and NaN are `null`; `config` and `reply` are the stored JSON documents verbatim;
-//! numbers are printed exactly (shortest round-trip form).
+//! numbers are printed exactly (shortest round-trip form). Session events appear in place: an
+//! `{"type":"event","at_seq":n,"event":"rho","at_ms":…,"payload":{…}}` line comes after the
+//! frame `n - 1` and before frame `n`.
 
 use serde::Serialize;
 use serde_json::value::RawValue;
 
-use super::{FrameRecord, SessionRow, StoreError};
+use super::{EventRecord, FrameRecord, SessionRow, StoreError};
 use crate::data::{RunHeader, UltrasoundFrame, UltrasoundRun};
 
 /// The CSV text (see the module docs).
@@ -85,6 +87,7 @@ struct SessionLine<'a> {
     created_at_ms: i64,
     frames: u64,
     config: Box<RawValue>,
+    closed_at_ms: Option<i64>,
 }
 
 #[derive(Serialize)]
@@ -135,8 +138,38 @@ fn line(s: &mut String, v: &impl Serialize) -> Result<(), StoreError> {
     Ok(())
 }
 
+#[derive(Serialize)]
+struct EventLine<'a> {
+    #[serde(rename = "type")]
+    kind: &'static str,
+    at_seq: u64,
+    event: &'a str,
+    at_ms: i64,
+    payload: Box<RawValue>,
+}
+
 /// The NDJSON text (see the module docs).
-pub(super) fn ndjson(session: &SessionRow, frames: &[FrameRecord]) -> Result<String, StoreError> {
+pub(super) fn ndjson(
+    session: &SessionRow,
+    frames: &[FrameRecord],
+    events: &[EventRecord],
+) -> Result<String, StoreError> {
+    let mut events = events.iter().peekable();
+    let mut event_lines = |s: &mut String, before: u64| -> Result<(), StoreError> {
+        while let Some(e) = events.next_if(|e| e.at_seq <= before) {
+            line(
+                s,
+                &EventLine {
+                    kind: "event",
+                    at_seq: e.at_seq,
+                    event: &e.kind,
+                    at_ms: e.at_ms,
+                    payload: raw("event payload", &e.payload_json)?,
+                },
+            )?;
+        }
+        Ok(())
+    };
     let mut s = String::with_capacity(256 * (frames.len() + 1));
     line(
         &mut s,
@@ -146,9 +179,11 @@ pub(super) fn ndjson(session: &SessionRow, frames: &[FrameRecord]) -> Result<Str
             created_at_ms: session.created_at_ms,
             frames: frames.len() as u64,
             config: raw("config", &session.config_json)?,
+            closed_at_ms: session.closed_at_ms,
         },
     )?;
     for f in frames {
+        event_lines(&mut s, f.seq)?;
         let output = match &f.output {
             None => None,
             Some(o) => Some(OutputLine {
@@ -177,5 +212,6 @@ pub(super) fn ndjson(session: &SessionRow, frames: &[FrameRecord]) -> Result<Str
             },
         )?;
     }
+    event_lines(&mut s, u64::MAX)?;
     Ok(s)
 }

@@ -41,7 +41,10 @@
 //!   Some(FrameOutput::from_tracked(&tracked, Some(reply))))]).await`. On an error the frame is
 //!   not stored: restore the estimator from a clone taken before the step and reply with an
 //!   error. Frames the estimator refused are not appended.
-//! * Delete: `delete_session(id).await`. Reads and exports block: call them from
+//! * State changes between frames (new ρ, client reset): `append_event(id, EventRecord {
+//!   at_seq: frames so far, .. })`; replay re-applies them after `at_seq` frames.
+//! * Session ends (deleted or expired in the service): `close_session`; the record stays.
+//! * Purge: `delete_session(id).await`. Reads and exports block: call them from
 //!   `spawn_blocking`. [`Ack::wait`] is for sync code only. `append_frames` blocks only while
 //!   the writer's queue ([`StoreOptions::queue_capacity`]) is full.
 
@@ -67,8 +70,8 @@ use crate::data::RunHeader;
 pub use schema::SCHEMA_VERSION;
 use types::{Counters, check_id, check_json};
 pub use types::{
-    FrameOutput, FrameRecord, SessionRow, StoreError, StoreOptions, StoreStats, Synchronous,
-    unix_ms_now,
+    EventRecord, FrameOutput, FrameRecord, SessionRecord, SessionRow, StoreError, StoreOptions,
+    StoreStats, Synchronous, unix_ms_now,
 };
 pub use writer::Ack;
 use writer::{Op, Write};
@@ -151,9 +154,30 @@ impl Store {
         })
     }
 
-    /// Deletes a session and its frames (the id can then be reused).
+    /// Deletes a session, its frames and events (the id can then be reused).
     pub fn delete_session(&self, id: &str) -> Ack {
         self.submit(Write::Delete { id: id.to_string() })
+    }
+
+    /// Records an event of an open session; `event.at_seq` must be its frame count (the
+    /// event happened after every frame stored so far and before the next).
+    pub fn append_event(&self, id: &str, event: EventRecord) -> Ack {
+        if let Err(e) = check_id(id).and_then(|()| check_json(&event.payload_json)) {
+            return Ack::ready(Err(e));
+        }
+        self.submit(Write::Event {
+            id: id.to_string(),
+            event,
+        })
+    }
+
+    /// Closes a session: its record stays (readable, exportable, deletable) but takes no more
+    /// frames or events, and [`Store::list_sessions`] reports `closed_at_ms`. Idempotent.
+    pub fn close_session(&self, id: &str, at_ms: i64) -> Ack {
+        self.submit(Write::Close {
+            id: id.to_string(),
+            at_ms,
+        })
     }
 
     /// All sessions, by id.
@@ -173,6 +197,31 @@ impl Store {
         self.read(move |c| query::frames(c, &id))
     }
 
+    /// A session's events in the order they happened.
+    pub fn events(&self, id: &str) -> Result<Vec<EventRecord>, StoreError> {
+        let id = id.to_string();
+        self.read(move |c| query::events(c, &id))
+    }
+
+    /// A session's whole record (row, frames, events) read in one snapshot.
+    pub fn record(&self, id: &str) -> Result<SessionRecord, StoreError> {
+        let id = id.to_string();
+        self.read(move |c| {
+            let tx = c.unchecked_transaction()?;
+            let row = query::sessions(&tx, Some(&id))?
+                .pop()
+                .ok_or_else(|| StoreError::UnknownSession(id.clone()))?;
+            let frames = query::frames(&tx, &id)?;
+            let events = query::events(&tx, &id)?;
+            tx.finish()?;
+            Ok(SessionRecord {
+                row,
+                frames,
+                events,
+            })
+        })
+    }
+
     /// The session's record in the `shared/data` ultrasound CSV format: one row per distinct
     /// time in time order (late frames sorted in; the two axes of one time, arriving as two
     /// frames, merged), `F, tau` = the input applied from the row until the next (the stored
@@ -188,7 +237,7 @@ impl Store {
             let s = query::sessions(c, Some(&id))?
                 .pop()
                 .ok_or_else(|| StoreError::UnknownSession(id.clone()))?;
-            export::ndjson(&s, &query::frames(c, &id)?)
+            export::ndjson(&s, &query::frames(c, &id)?, &query::events(c, &id)?)
         })
     }
 

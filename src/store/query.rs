@@ -2,20 +2,67 @@
 
 use rusqlite::{Connection, OptionalExtension, Row, params};
 
-use super::{FrameOutput, FrameRecord, SessionRow, StoreError};
+use super::{EventRecord, FrameOutput, FrameRecord, SessionRow, StoreError};
 
-/// Row id and next seq (= frame count, seqs being contiguous from 0) of a session.
-pub(super) fn session_state(conn: &Connection, id: &str) -> Result<Option<(i64, u64)>, StoreError> {
+/// Row id, next seq (= frame count, seqs being contiguous from 0) and closed flag of a session.
+pub(super) fn session_state(
+    conn: &Connection,
+    id: &str,
+) -> Result<Option<(i64, u64, bool)>, StoreError> {
     let mut st = conn.prepare_cached(
-        "SELECT s.sid, (SELECT max(f.seq) FROM frames f WHERE f.sid = s.sid)
+        "SELECT s.sid, (SELECT max(f.seq) FROM frames f WHERE f.sid = s.sid),
+             s.closed_at_ms IS NOT NULL
          FROM sessions s WHERE s.id = ?1",
     )?;
     let row = st
         .query_row([id], |r| {
-            Ok((r.get::<_, i64>(0)?, r.get::<_, Option<u64>>(1)?))
+            Ok((
+                r.get::<_, i64>(0)?,
+                r.get::<_, Option<u64>>(1)?,
+                r.get::<_, bool>(2)?,
+            ))
         })
         .optional()?;
-    Ok(row.map(|(sid, max)| (sid, max.map_or(0, |m| m + 1))))
+    Ok(row.map(|(sid, max, closed)| (sid, max.map_or(0, |m| m + 1), closed)))
+}
+
+pub(super) fn close_session(conn: &Connection, sid: i64, at_ms: i64) -> Result<(), StoreError> {
+    conn.prepare_cached(
+        "UPDATE sessions SET closed_at_ms = ?2 WHERE sid = ?1 AND closed_at_ms IS NULL",
+    )?
+    .execute(params![sid, at_ms])?;
+    Ok(())
+}
+
+pub(super) fn insert_event(conn: &Connection, sid: i64, e: &EventRecord) -> Result<(), StoreError> {
+    conn.prepare_cached(
+        "INSERT INTO events (sid, at_seq, kind, payload_json, at_ms) VALUES (?1, ?2, ?3, ?4, ?5)",
+    )?
+    .execute(params![sid, e.at_seq, e.kind, e.payload_json, e.at_ms])?;
+    Ok(())
+}
+
+/// A session's events in the order they happened.
+pub(super) fn events(conn: &Connection, id: &str) -> Result<Vec<EventRecord>, StoreError> {
+    let sid = sid_of(conn, id)?;
+    let mut st = conn.prepare_cached(
+        "SELECT at_seq, kind, payload_json, at_ms FROM events WHERE sid = ?1 ORDER BY eid",
+    )?;
+    let rows = st.query_map([sid], |r| {
+        Ok(EventRecord {
+            at_seq: r.get(0)?,
+            kind: r.get(1)?,
+            payload_json: r.get(2)?,
+            at_ms: r.get(3)?,
+        })
+    })?;
+    Ok(rows.collect::<Result<_, _>>()?)
+}
+
+fn sid_of(conn: &Connection, id: &str) -> Result<i64, StoreError> {
+    conn.query_row("SELECT sid FROM sessions WHERE id = ?1", [id], |r| r.get(0))
+        .optional()?
+        .ok_or_else(|| StoreError::UnknownSession(id.to_string()))
 }
 
 pub(super) fn insert_session(
@@ -33,6 +80,8 @@ pub(super) fn insert_session(
 
 pub(super) fn delete_session(conn: &Connection, sid: i64) -> Result<(), StoreError> {
     conn.prepare_cached("DELETE FROM frames WHERE sid = ?1")?
+        .execute([sid])?;
+    conn.prepare_cached("DELETE FROM events WHERE sid = ?1")?
         .execute([sid])?;
     conn.prepare_cached("DELETE FROM sessions WHERE sid = ?1")?
         .execute([sid])?;
@@ -99,10 +148,7 @@ fn frame_row(r: &Row<'_>) -> rusqlite::Result<FrameRecord> {
 
 /// A session's frames in seq order.
 pub(super) fn frames(conn: &Connection, id: &str) -> Result<Vec<FrameRecord>, StoreError> {
-    let sid: i64 = conn
-        .query_row("SELECT sid FROM sessions WHERE id = ?1", [id], |r| r.get(0))
-        .optional()?
-        .ok_or_else(|| StoreError::UnknownSession(id.to_string()))?;
+    let sid = sid_of(conn, id)?;
     let mut st = conn.prepare_cached(
         "SELECT seq, t, force, torque, x, y, vx, vy, has_output,
              est_x, est_vx, est_y, est_vy, est_phi, est_omega, nis, health, reply_json
@@ -117,7 +163,9 @@ pub(super) fn sessions(conn: &Connection, id: Option<&str>) -> Result<Vec<Sessio
     let mut st = conn.prepare_cached(
         "SELECT s.id, s.config_json, s.created_at_ms,
              (SELECT max(f.seq) FROM frames f WHERE f.sid = s.sid),
-             (SELECT f.t FROM frames f WHERE f.sid = s.sid ORDER BY f.seq DESC LIMIT 1)
+             (SELECT f.t FROM frames f WHERE f.sid = s.sid ORDER BY f.seq DESC LIMIT 1),
+             s.closed_at_ms,
+             (SELECT count(*) FROM events e WHERE e.sid = s.sid)
          FROM sessions s WHERE ?1 IS NULL OR s.id = ?1 ORDER BY s.id",
     )?;
     let rows = st.query_map([id], |r| {
@@ -127,6 +175,8 @@ pub(super) fn sessions(conn: &Connection, id: Option<&str>) -> Result<Vec<Sessio
             created_at_ms: r.get(2)?,
             frames: r.get::<_, Option<u64>>(3)?.map_or(0, |m| m + 1),
             last_t: r.get(4)?,
+            closed_at_ms: r.get(5)?,
+            events: r.get(6)?,
         })
     })?;
     Ok(rows.collect::<Result<_, _>>()?)

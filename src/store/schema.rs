@@ -41,6 +41,19 @@ const MIGRATIONS: &[&str] = &[
         reply_json TEXT,
         PRIMARY KEY (sid, seq)
     ) STRICT;",
+    // v2: sessions can be closed (deleted or expired from the service, record kept), and
+    // session events that change state between frames (new SDC weights, client resets) are
+    // recorded with the number of frames before them, so a replay re-applies them in place.
+    "ALTER TABLE sessions ADD COLUMN closed_at_ms INTEGER;
+    CREATE TABLE events (
+        eid          INTEGER PRIMARY KEY,
+        sid          INTEGER NOT NULL REFERENCES sessions (sid),
+        at_seq       INTEGER NOT NULL,
+        kind         TEXT    NOT NULL,
+        payload_json TEXT    NOT NULL,
+        at_ms        INTEGER NOT NULL
+    ) STRICT;
+    CREATE INDEX events_by_session ON events (sid, eid);",
 ];
 
 /// The schema version this build writes.

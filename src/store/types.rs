@@ -23,6 +23,9 @@ pub enum StoreError {
     /// A session with this id already exists.
     #[error("session `{0}` already exists")]
     SessionExists(String),
+    /// The session is closed: its record can be read, exported and deleted, not extended.
+    #[error("session `{0}` is closed")]
+    SessionClosed(String),
     /// The frames do not continue the session's sequence.
     #[error("session `{id}`: expected seq {expected}, got {got}")]
     Seq {
@@ -205,6 +208,36 @@ pub struct SessionRow {
     pub frames: u64,
     /// Time of the last frame in arrival order, s.
     pub last_t: Option<f64>,
+    /// When the session was closed (deleted or expired from the service; the record stays),
+    /// ms since the Unix epoch; `None` while it is live.
+    pub closed_at_ms: Option<i64>,
+    /// Events recorded.
+    pub events: u64,
+}
+
+/// A session event between frames: something that changed the session's state outside a
+/// frame step (new SDC weights, a client reset). Replay re-applies it after `at_seq` frames.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EventRecord {
+    /// Frames of the session before the event (the next frame's `seq`).
+    pub at_seq: u64,
+    /// What happened (`rho`, `reset`, …; the session layer's vocabulary).
+    pub kind: String,
+    /// Its arguments as JSON text (must be valid JSON).
+    pub payload_json: String,
+    /// When, ms since the Unix epoch.
+    pub at_ms: i64,
+}
+
+/// A session's whole record, read in one snapshot.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SessionRecord {
+    /// The session.
+    pub row: SessionRow,
+    /// Its frames in seq order.
+    pub frames: Vec<FrameRecord>,
+    /// Its events in order.
+    pub events: Vec<EventRecord>,
 }
 
 /// Counters of the writer since open (for metrics).

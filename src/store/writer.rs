@@ -12,7 +12,7 @@ use std::task::{Context, Poll};
 use rusqlite::{Connection, Transaction, TransactionBehavior};
 use tokio::sync::oneshot;
 
-use super::{Counters, FrameRecord, StoreError, query};
+use super::{Counters, EventRecord, FrameRecord, StoreError, query};
 
 /// Completes one write's acknowledgement.
 pub(super) type Done = oneshot::Sender<Result<(), StoreError>>;
@@ -33,6 +33,14 @@ pub(super) enum Write {
     },
     Delete {
         id: String,
+    },
+    Event {
+        id: String,
+        event: EventRecord,
+    },
+    Close {
+        id: String,
+        at_ms: i64,
     },
 }
 
@@ -204,11 +212,24 @@ fn in_savepoint(
     }
 }
 
-/// Row id and next seq of a live session.
-fn lookup(conn: &Connection, cache: &Cache, id: &str) -> Result<Option<(i64, u64)>, StoreError> {
+/// Row id, next seq and closed flag of a session (the cache holds open sessions only).
+fn lookup(
+    conn: &Connection,
+    cache: &Cache,
+    id: &str,
+) -> Result<Option<(i64, u64, bool)>, StoreError> {
     match cache.get(id) {
-        Some(e) => Ok(Some(*e)),
+        Some(&(sid, next)) => Ok(Some((sid, next, false))),
         None => query::session_state(conn, id),
+    }
+}
+
+/// Row id and next seq of an open session.
+fn open_session(conn: &Connection, cache: &Cache, id: &str) -> Result<(i64, u64), StoreError> {
+    match lookup(conn, cache, id)? {
+        None => Err(StoreError::UnknownSession(id.to_string())),
+        Some((_, _, true)) => Err(StoreError::SessionClosed(id.to_string())),
+        Some((sid, next, false)) => Ok((sid, next)),
     }
 }
 
@@ -231,8 +252,7 @@ fn apply(
             Ok((0, Some((sid, 0))))
         }
         Write::Append { id, frames } => {
-            let (sid, next) =
-                lookup(conn, cache, id)?.ok_or_else(|| StoreError::UnknownSession(id.clone()))?;
+            let (sid, next) = open_session(conn, cache, id)?;
             for (k, f) in (next..).zip(frames) {
                 if f.seq != k {
                     return Err(StoreError::Seq {
@@ -249,9 +269,27 @@ fn apply(
             Ok((n, Some((sid, next + n))))
         }
         Write::Delete { id } => {
-            let (sid, _) =
+            let (sid, _, _) =
                 lookup(conn, cache, id)?.ok_or_else(|| StoreError::UnknownSession(id.clone()))?;
             query::delete_session(conn, sid)?;
+            Ok((0, None))
+        }
+        Write::Event { id, event } => {
+            let (sid, next) = open_session(conn, cache, id)?;
+            if event.at_seq != next {
+                return Err(StoreError::Seq {
+                    id: id.clone(),
+                    expected: next,
+                    got: event.at_seq,
+                });
+            }
+            query::insert_event(conn, sid, event)?;
+            Ok((0, Some((sid, next))))
+        }
+        Write::Close { id, at_ms } => {
+            let (sid, _, _) =
+                lookup(conn, cache, id)?.ok_or_else(|| StoreError::UnknownSession(id.clone()))?;
+            query::close_session(conn, sid, *at_ms)?;
             Ok((0, None))
         }
     }
@@ -260,7 +298,11 @@ fn apply(
 impl Write {
     fn id(&self) -> &str {
         match self {
-            Write::Create { id, .. } | Write::Append { id, .. } | Write::Delete { id } => id,
+            Write::Create { id, .. }
+            | Write::Append { id, .. }
+            | Write::Delete { id }
+            | Write::Event { id, .. }
+            | Write::Close { id, .. } => id,
         }
     }
 }

@@ -275,3 +275,88 @@ async fn acks_can_be_awaited() {
     ));
     assert_eq!(s.session("a").unwrap().unwrap().frames, 20);
 }
+
+fn event(at_seq: u64, kind: &str) -> EventRecord {
+    EventRecord {
+        at_seq,
+        kind: kind.into(),
+        payload_json: format!(r#"{{"at":{at_seq}}}"#),
+        at_ms: 1_700_000_000_000 + at_seq as i64,
+    }
+}
+
+#[test]
+fn events_are_ordered_with_the_frames_and_closed_sessions_take_nothing() {
+    let s = store_with("a", 3);
+    s.append_event("a", event(3, "rho")).wait().unwrap();
+    s.append_event("a", event(3, "reset")).wait().unwrap();
+    // An event must sit at the current frame count: not before, not ahead.
+    for wrong in [2, 4] {
+        let e = s.append_event("a", event(wrong, "rho")).wait().unwrap_err();
+        assert!(
+            matches!(e, StoreError::Seq { expected: 3, got, .. } if got == wrong),
+            "{e}"
+        );
+    }
+    let bad = EventRecord {
+        payload_json: "{not json".into(),
+        ..event(3, "rho")
+    };
+    assert!(matches!(
+        s.append_event("a", bad).wait(),
+        Err(StoreError::Invalid(_))
+    ));
+    s.append_frames("a", recs(3..5)).wait().unwrap();
+    s.append_event("a", event(5, "rho")).wait().unwrap();
+    let record = s.record("a").unwrap();
+    assert_eq!(record.frames, recs(0..5));
+    let kinds: Vec<_> = record
+        .events
+        .iter()
+        .map(|e| (e.at_seq, e.kind.as_str()))
+        .collect();
+    assert_eq!(kinds, [(3, "rho"), (3, "reset"), (5, "rho")]);
+    assert_eq!((record.row.events, record.row.closed_at_ms), (3, None));
+
+    // NDJSON: events in place (after frame at_seq - 1), the trailing one last.
+    let nd = s.export_ndjson("a").unwrap();
+    let types: Vec<String> = nd
+        .lines()
+        .map(|l| {
+            let v: serde_json::Value = serde_json::from_str(l).unwrap();
+            match v["type"].as_str().unwrap() {
+                "frame" => format!("f{}", v["seq"]),
+                "event" => format!("e{}", v["event"].as_str().unwrap()),
+                t => t.to_string(),
+            }
+        })
+        .collect();
+    assert_eq!(
+        types,
+        [
+            "session", "f0", "f1", "f2", "erho", "ereset", "f3", "f4", "erho"
+        ]
+    );
+
+    s.close_session("a", 42).wait().unwrap();
+    s.close_session("a", 43).wait().unwrap(); // idempotent: the first time stays
+    assert_eq!(s.session("a").unwrap().unwrap().closed_at_ms, Some(42));
+    assert!(matches!(
+        s.append_frames("a", recs(5..6)).wait(),
+        Err(StoreError::SessionClosed(_))
+    ));
+    assert!(matches!(
+        s.append_event("a", event(5, "rho")).wait(),
+        Err(StoreError::SessionClosed(_))
+    ));
+    assert_eq!(
+        s.frames("a").unwrap().len(),
+        5,
+        "a closed record stays readable"
+    );
+    s.delete_session("a").wait().unwrap();
+    assert!(matches!(s.events("a"), Err(StoreError::UnknownSession(_))));
+    // The id is free again, with no leftover events.
+    s.create_session("a", "{}", 1).wait().unwrap();
+    assert!(s.events("a").unwrap().is_empty());
+}
