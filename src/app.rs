@@ -33,7 +33,8 @@ use crate::api;
 use crate::config::ServiceConfig;
 use crate::jobs::JobManager;
 use crate::metrics::Metrics;
-use crate::session::Registry;
+use crate::session::{Registry, Session, StoredConfig};
+use crate::store::{Store, StoreOptions};
 
 /// Everything handlers share.
 #[derive(Debug)]
@@ -67,10 +68,25 @@ impl Deref for AppState {
 }
 
 impl AppState {
-    /// Fresh state for `config`.
-    pub fn new(config: ServiceConfig) -> Result<Self, prometheus::Error> {
-        let metrics = Metrics::new()?;
-        let registry = Registry::new(config.max_sessions, config.session_ttl(), metrics.clone());
+    /// State for `config`: opens the store (if any) and rebuilds its open sessions.
+    pub fn new(config: ServiceConfig) -> std::io::Result<Self> {
+        let metrics = Metrics::new().map_err(std::io::Error::other)?;
+        let mut registry =
+            Registry::new(config.max_sessions, config.session_ttl(), metrics.clone());
+        if let Some(path) = config.store_path() {
+            let opts = StoreOptions {
+                synchronous: config.db_synchronous,
+                ..StoreOptions::default()
+            };
+            let store = Store::open_with(path, opts).map_err(|e| {
+                std::io::Error::other(format!("opening the store {}: {e}", path.display()))
+            })?;
+            tracing::info!(path = %path.display(), synchronous = ?config.db_synchronous, "store open");
+            registry = registry.with_store(Arc::new(store));
+            restore_sessions(&registry, &metrics)?;
+        } else {
+            tracing::warn!("running without a store (db_path empty): sessions do not survive a restart");
+        }
         let jobs = Arc::new(JobManager::new(
             config.job_concurrency,
             config.job_queue_depth,
@@ -167,7 +183,7 @@ impl Application {
     /// Binds `config.listen` and builds the state.
     pub async fn build(config: ServiceConfig) -> std::io::Result<Self> {
         let listener = TcpListener::bind(config.listen).await?;
-        let state = AppState::new(config).map_err(std::io::Error::other)?;
+        let state = AppState::new(config)?;
         Ok(Application { listener, state })
     }
 
@@ -202,6 +218,7 @@ impl Application {
             }
         });
         let reaper = spawn_reaper(state.clone());
+        let watchdog = spawn_watchdog(state.clone());
         let token = state.shutdown.clone();
         let grace = state.config.shutdown_grace();
         // Small request/response messages: no Nagle delay (axum leaves it on).
@@ -238,10 +255,89 @@ impl Application {
             );
         }
         reaper.abort();
+        watchdog.abort();
         state.registry.clear();
         tracing::info!("stopped");
         Ok(())
     }
+}
+
+/// Rebuilds every open session of the registry's store (start-up). A session whose record
+/// cannot be rebuilt any more (its configuration no longer valid for this build) is logged and
+/// left in the store untouched, so nothing is lost; it is not served.
+fn restore_sessions(registry: &Registry, metrics: &Metrics) -> std::io::Result<()> {
+    let Some(store) = registry.store().cloned() else {
+        return Ok(());
+    };
+    let rows = store
+        .list_sessions()
+        .map_err(|e| std::io::Error::other(format!("reading the store: {e}")))?;
+    let started = std::time::Instant::now();
+    let (mut restored, mut frames) = (0u64, 0u64);
+    for row in rows.into_iter().filter(|r| r.closed_at_ms.is_none()) {
+        let rebuilt = (|| {
+            let id = uuid::Uuid::parse_str(&row.id)
+                .map_err(|e| format!("session id `{}`: {e}", row.id))?;
+            let body = StoredConfig::parse(&row.config_json).map_err(|e| e.to_string())?;
+            let request: api::dto::CreateSession = if body.trim().is_empty() {
+                Default::default()
+            } else {
+                serde_json::from_str(&body).map_err(|e| format!("stored request: {e}"))?
+            };
+            let spec = request
+                .resolve()
+                .map_err(|e| format!("stored request: {}", e.problem.detail))?;
+            let record = store.record(&row.id).map_err(|e| e.to_string())?;
+            Session::restore(id, spec, &record, Arc::clone(&store)).map_err(|e| e.to_string())
+        })();
+        match rebuilt {
+            Ok((session, report)) => {
+                if !report.is_exact() {
+                    tracing::warn!(session = %row.id, refused = report.refused, max_state_diff = report.max_state_diff,
+                        "restored session differs from its recording (recorded by another build?)");
+                }
+                if !registry.insert_restored(session) {
+                    tracing::error!(session = %row.id, max = registry.max(),
+                        "session cap reached while restoring; raise max_sessions to serve the rest");
+                    break;
+                }
+                restored += 1;
+                frames += report.frames;
+                metrics.sessions_restored.inc();
+            }
+            Err(e) => {
+                tracing::error!(session = %row.id, error = %e, "cannot restore the session; its record is kept")
+            }
+        }
+    }
+    if restored > 0 {
+        tracing::info!(sessions = restored, frames, secs = started.elapsed().as_secs_f64(), "sessions restored from the store");
+    }
+    Ok(())
+}
+
+/// The safety watchdog: every 50 ms, sessions with a controller that received no frame for
+/// their `watchdog_secs` get the all-tubes-off command.
+fn spawn_watchdog(state: AppState) -> tokio::task::JoinHandle<()> {
+    tokio::spawn(async move {
+        let mut tick = tokio::time::interval(Duration::from_millis(50));
+        tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+        loop {
+            tokio::select! {
+                _ = tick.tick() => {
+                    let now = crate::session::now_ms();
+                    for s in state.registry.list() {
+                        if s.check_watchdog(now).is_some() {
+                            state.metrics.watchdog_trips.inc();
+                            tracing::warn!(session = %s.id(), since_last_frame_secs = s.since_last_frame_secs().unwrap_or(0.0),
+                                "watchdog: no frame in time, command set to all tubes off");
+                        }
+                    }
+                }
+                () = state.shutdown.cancelled() => break,
+            }
+        }
+    })
 }
 
 fn spawn_reaper(state: AppState) -> tokio::task::JoinHandle<()> {

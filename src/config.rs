@@ -17,7 +17,8 @@
 //! | `shutdown_grace_secs` | 10 | on SIGTERM: time for requests and sockets to finish |
 //! | `log_format` | auto | `json` or `pretty`; auto = pretty on a terminal, else json |
 //! | `max_batch_frames` | 1024 | frames per batch (REST and WebSocket); the body limit follows from it |
-//! | `db_path` | none | reserved for the durable store of a later issue (accepted, unused) |
+//! | `db_path` | `microswim.db` | the durable store (SQLite file, created if missing): sessions, every accepted frame, events; sessions survive restarts. Empty (`""`) runs without a store: memory only, nothing survives |
+//! | `db_synchronous` | `normal` | `normal`: a committed frame survives `kill -9` and crashes of the process; `full`: also power loss (fsync per group commit) |
 //! | `job_concurrency` | 1 | tuning jobs running at the same time (`/v1/jobs`) |
 //! | `job_queue_depth` | 8 | tuning jobs waiting beyond the running ones (429 past it) |
 
@@ -61,8 +62,10 @@ pub struct ServiceConfig {
     pub log_format: Option<LogFormat>,
     /// Largest batch, frames.
     pub max_batch_frames: usize,
-    /// Reserved: path of the durable store (a later issue).
+    /// Path of the durable store; `None` or empty: no store (memory only).
     pub db_path: Option<PathBuf>,
+    /// Durability of the store's commits.
+    pub db_synchronous: crate::store::Synchronous,
     /// Tuning jobs running at the same time (at least 1).
     pub job_concurrency: usize,
     /// Tuning jobs waiting beyond the running ones; a submission past it gets 429.
@@ -82,7 +85,8 @@ impl Default for ServiceConfig {
             shutdown_grace_secs: 10.0,
             log_format: None,
             max_batch_frames: 1024,
-            db_path: None,
+            db_path: Some(PathBuf::from("microswim.db")),
+            db_synchronous: crate::store::Synchronous::Normal,
             job_concurrency: 1,
             job_queue_depth: 8,
         }
@@ -90,7 +94,7 @@ impl Default for ServiceConfig {
 }
 
 /// Every configuration key, in documentation order.
-pub const KEYS: [&str; 13] = [
+pub const KEYS: [&str; 14] = [
     "listen",
     "max_sessions",
     "session_ttl_secs",
@@ -102,6 +106,7 @@ pub const KEYS: [&str; 13] = [
     "log_format",
     "max_batch_frames",
     "db_path",
+    "db_synchronous",
     "job_concurrency",
     "job_queue_depth",
 ];
@@ -233,6 +238,13 @@ impl ServiceConfig {
             }
         }
         Ok(())
+    }
+
+    /// The store's file, unless the service runs without one (`db_path` unset or empty).
+    pub fn store_path(&self) -> Option<&Path> {
+        self.db_path
+            .as_deref()
+            .filter(|p| !p.as_os_str().is_empty())
     }
 
     /// Session TTL.

@@ -76,9 +76,12 @@ struct ServeArgs {
     /// Largest batch, frames [default: 1024].
     #[arg(long)]
     max_batch_frames: Option<usize>,
-    /// Reserved: durable store path (not used yet).
+    /// Durable store (SQLite file) [default: microswim.db]; "" runs without a store.
     #[arg(long)]
     db_path: Option<PathBuf>,
+    /// Store durability: normal (survives kill -9) or full (also power loss) [default: normal].
+    #[arg(long, value_parser = ["normal", "full"])]
+    db_synchronous: Option<String>,
 }
 
 impl ServeArgs {
@@ -107,6 +110,7 @@ impl ServeArgs {
             "db_path",
             string(self.db_path.as_ref().map(|p| p.display().to_string())),
         );
+        put("db_synchronous", string(self.db_synchronous.clone()));
         t
     }
 }
@@ -150,9 +154,6 @@ fn serve(args: &ServeArgs) -> ExitCode {
         }
     };
     init_logging(&config);
-    if config.db_path.is_some() {
-        tracing::info!("db_path is reserved for the durable store and not used yet");
-    }
     let runtime = match tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .build()

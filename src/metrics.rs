@@ -78,6 +78,14 @@ pub struct Metrics {
     pub jobs: IntCounterVec,
     /// `microswim_job_duration_seconds` (the `/v1/jobs` tuning jobs).
     pub job_duration: Histogram,
+    /// `microswim_watchdog_trips_total`: commands zeroed because frames stopped.
+    pub watchdog_trips: IntCounter,
+    /// `microswim_sessions_restored_total`: sessions rebuilt from the store at start-up.
+    pub sessions_restored: IntCounter,
+    store_commits: IntCounter,
+    store_frames: IntCounter,
+    store_failures: IntCounter,
+    store_seen: std::sync::Arc<std::sync::Mutex<crate::store::StoreStats>>,
 }
 
 /// Reset reasons (label values of `microswim_estimator_resets_total`).
@@ -208,6 +216,27 @@ impl Metrics {
                 "Wall time of finished tuning jobs.",
                 &JOB_BUCKETS,
             )?,
+            watchdog_trips: counter(
+                "microswim_watchdog_trips_total",
+                "Controller commands zeroed by the safety watchdog because no frame arrived in time.",
+            )?,
+            sessions_restored: counter(
+                "microswim_sessions_restored_total",
+                "Sessions rebuilt from the durable store at start-up.",
+            )?,
+            store_commits: counter(
+                "microswim_store_commits_total",
+                "Group transactions committed by the durable store.",
+            )?,
+            store_frames: counter(
+                "microswim_store_frames_total",
+                "Frames committed to the durable store.",
+            )?,
+            store_failures: counter(
+                "microswim_store_write_failures_total",
+                "Store writes that failed (the frames were refused and the session rebuilt from its record).",
+            )?,
+            store_seen: Default::default(),
             registry,
         })
     }
@@ -255,6 +284,21 @@ impl Metrics {
     /// Counts a CARE step that failed outright (the frame was refused).
     pub fn observe_care_failure(&self) {
         self.care_failed.inc();
+    }
+
+    /// Brings the store counters up to the store's own (called before encoding).
+    pub fn sync_store(&self, now: crate::store::StoreStats) {
+        let mut seen = self
+            .store_seen
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner);
+        self.store_commits
+            .inc_by(now.groups.saturating_sub(seen.groups));
+        self.store_frames
+            .inc_by(now.frames.saturating_sub(seen.frames));
+        self.store_failures
+            .inc_by(now.failed.saturating_sub(seen.failed));
+        *seen = now;
     }
 
     /// The text exposition format (version 0.0.4).

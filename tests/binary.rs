@@ -12,6 +12,11 @@ use serde_json::{Value, json};
 
 const BIN: &str = env!("CARGO_BIN_EXE_microswim");
 
+/// A fresh directory that lives until the test process ends.
+fn workdir() -> std::path::PathBuf {
+    tempfile::tempdir().unwrap().keep()
+}
+
 /// Starts `microswim serve` on a free port; returns the child and its address.
 fn serve(extra: &[&str]) -> (std::process::Child, String) {
     let mut child = Command::new(BIN)
@@ -19,6 +24,8 @@ fn serve(extra: &[&str]) -> (std::process::Child, String) {
         .args(extra)
         .env_remove("MICROSWIM_CONFIG")
         .env_remove("MICROSWIM_LISTEN")
+        // The default store (microswim.db in the working directory) in a fresh directory.
+        .current_dir(workdir())
         .stderr(Stdio::piped())
         .spawn()
         .unwrap();

@@ -19,7 +19,7 @@ use uuid::Uuid;
 
 use super::dto::SessionDto;
 use super::problem::{ApiError, ApiJson, Problem, ProblemType, check_json_content_type};
-use super::routes::lookup;
+use super::routes::{frame_problem, lookup};
 use crate::app::AppState;
 use crate::data::DataError;
 use crate::jobs::{Job, JobInput, JobState, SubmitError};
@@ -532,13 +532,17 @@ pub async fn apply_rho(
             ));
         }
     };
-    if session.set_rho(rho).is_none() {
+    let Some((_, pending)) = session.set_rho(rho).map_err(|e| frame_problem(&e))? else {
         return Err(ApiError::new(
             ProblemType::EstimatorNotSdc,
             "the session runs an EKF, which has no SDC weights; create an SDC session",
             "estimator.kind",
         ));
-    }
+    };
+    pending
+        .committed(&session)
+        .await
+        .map_err(|e| frame_problem(&e))?;
     tracing::info!(session = %session.id(), rho = ?rho.weights(), "rho applied");
     Ok(Json(SessionDto::new(&session)))
 }

@@ -88,6 +88,14 @@ pub enum ProblemType {
     JobNotSucceeded,
     /// The session's estimator has no SDC weights (409).
     EstimatorNotSdc,
+    /// The durable store failed or is rebuilding the session; nothing changed, retry (503).
+    StoreUnavailable,
+    /// No such recording in the store (404).
+    RecordingNotFound,
+    /// The recording belongs to a live session; delete the session first (409).
+    RecordingLive,
+    /// The service runs without a store (`db_path` empty), so there are no recordings (409).
+    NoStore,
 }
 
 impl ProblemType {
@@ -178,6 +186,26 @@ impl ProblemType {
             EstimatorNotSdc => (
                 "urn:microswim:problem:estimator-not-sdc",
                 "Session estimator is not SDC",
+                StatusCode::CONFLICT,
+            ),
+            StoreUnavailable => (
+                "urn:microswim:problem:store-unavailable",
+                "Durable store unavailable",
+                StatusCode::SERVICE_UNAVAILABLE,
+            ),
+            RecordingNotFound => (
+                "urn:microswim:problem:recording-not-found",
+                "Recording not found",
+                StatusCode::NOT_FOUND,
+            ),
+            RecordingLive => (
+                "urn:microswim:problem:recording-live",
+                "Recording belongs to a live session",
+                StatusCode::CONFLICT,
+            ),
+            NoStore => (
+                "urn:microswim:problem:no-store",
+                "Service runs without a store",
                 StatusCode::CONFLICT,
             ),
         }

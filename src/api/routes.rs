@@ -21,7 +21,7 @@ use crate::app::AppState;
 use crate::estimate::EstimateError;
 use crate::estimate::robust::RobustError;
 use crate::session::SessionError;
-use crate::session::{BatchError, CreateError, FrameError, Session};
+use crate::session::{BatchError, CreateError, FrameError, ResetError, Session, StoredConfig};
 
 /// `?covariance=true` adds the full covariance to each estimate.
 #[derive(Debug, Clone, Copy, Default, Deserialize, IntoParams)]
@@ -50,6 +50,50 @@ impl<T: DeserializeOwned + Default, S: Send + Sync> FromRequest<S> for OptionalJ
     }
 }
 
+/// Like [`OptionalJson`], keeping the body text too (a session's creation request is stored
+/// verbatim, so a restart rebuilds it exactly as created).
+#[derive(Debug, Clone)]
+pub struct OptionalJsonText<T>(pub T, pub String);
+
+impl<T: DeserializeOwned + Default, S: Send + Sync> FromRequest<S> for OptionalJsonText<T> {
+    type Rejection = ApiError;
+
+    async fn from_request(req: Request, state: &S) -> Result<Self, Self::Rejection> {
+        let headers = req.headers().clone();
+        let bytes = read_body(req, state).await?;
+        if bytes.iter().all(u8::is_ascii_whitespace) {
+            return Ok(OptionalJsonText(T::default(), String::new()));
+        }
+        check_json_content_type(&headers)?;
+        let value = super::problem::parse_json(&bytes)?;
+        // `parse_json` accepted it, so it is UTF-8.
+        Ok(OptionalJsonText(
+            value,
+            String::from_utf8_lossy(&bytes).into_owned(),
+        ))
+    }
+}
+
+/// A failed store operation as a problem (503: nothing changed, retry).
+pub fn store_problem(what: &str, e: &crate::store::StoreError) -> ApiError {
+    ApiError::new(
+        ProblemType::StoreUnavailable,
+        format!("{what}: {e}; nothing changed, retry"),
+        "",
+    )
+    .retry_after(1)
+}
+
+/// A refused reset as a problem.
+pub fn reset_problem(e: &ResetError) -> ApiError {
+    match e {
+        ResetError::Estimate(e) => estimate_config_error(e),
+        ResetError::Unavailable(why) => {
+            ApiError::new(ProblemType::StoreUnavailable, why.clone(), "").retry_after(1)
+        }
+    }
+}
+
 /// The live session `id` (404 problem naming `id` otherwise).
 pub fn lookup(app: &AppState, id: &str) -> Result<Arc<Session>, ApiError> {
     let not_found = || {
@@ -65,7 +109,18 @@ pub fn lookup(app: &AppState, id: &str) -> Result<Arc<Session>, ApiError> {
 
 /// A refused frame as a problem.
 pub fn frame_problem(e: &FrameError) -> ApiError {
-    let t = match &e.0 {
+    let refused = match e {
+        FrameError::Refused(r) => r,
+        FrameError::Unavailable(why) => {
+            return ApiError::new(
+                ProblemType::StoreUnavailable,
+                format!("{why}; the frame was not fused, retry it"),
+                "",
+            )
+            .retry_after(1);
+        }
+    };
+    let t = match refused {
         RobustError::TooLate { .. } => ProblemType::TimeNotIncreasing,
         RobustError::Estimate(e) => match e {
             EstimateError::NonFinite(_) => ProblemType::NonFinite,
@@ -74,7 +129,7 @@ pub fn frame_problem(e: &FrameError) -> ApiError {
             EstimateError::Numerical(_) | EstimateError::Config(_) => ProblemType::NumericalFailure,
         },
     };
-    let detail = match &e.0 {
+    let detail = match refused {
         RobustError::TooLate { t, oldest } => format!(
             "time {t} s is before the previous frame at {oldest} s and outside the rewind \
              window (robust.rewind_frames); the session is unchanged"
@@ -130,12 +185,15 @@ fn shutting_down() -> ApiError {
 )]
 pub async fn create_session(
     State(app): State<AppState>,
-    OptionalJson(req): OptionalJson<CreateSession>,
+    OptionalJsonText(req, body): OptionalJsonText<CreateSession>,
 ) -> Result<Response, ApiError> {
     if app.shutdown.is_cancelled() {
         return Err(shutting_down());
     }
     let spec = req.resolve()?;
+    let stored = StoredConfig::for_request(&body).map_err(|e| {
+        ApiError::new(ProblemType::MalformedJson, e.to_string(), "")
+    })?;
     let session = app.registry.create(spec).map_err(|e| match e {
         CreateError::Full { max } => ApiError::new(
             ProblemType::SessionLimit,
@@ -149,6 +207,15 @@ pub async fn create_session(
         }
     })?;
     let id = session.id();
+    if let Some(store) = session.store() {
+        let created = store
+            .create_session(session.id_text(), &stored, crate::store::unix_ms_now())
+            .await;
+        if let Err(e) = created {
+            app.registry.discard(&id);
+            return Err(store_problem("the session could not be recorded", &e));
+        }
+    }
     let dto = SessionDto::new(&session);
     for w in &dto.warnings {
         tracing::warn!(session = %id, warning = %w, "swimmer parameters are physically inconsistent");
@@ -197,7 +264,8 @@ pub async fn get_session(
     Ok(Json(SessionDto::new(&s)))
 }
 
-/// Delete a session (an attached stream is closed with code 1000).
+/// Delete a session (an attached stream is closed with code 1000). Its recording stays in the
+/// store (`/v1/recordings/{id}`) until deleted there.
 #[utoipa::path(
     delete, path = "/v1/sessions/{id}", tag = "sessions",
     params(("id" = String, Path, description = "Session id (UUID)")),
@@ -211,7 +279,18 @@ pub async fn delete_session(
     Path(id): Path<String>,
 ) -> Result<StatusCode, ApiError> {
     let s = lookup(&app, &id)?;
-    app.registry.remove(&s.id());
+    if let Some((_, Some(ack))) = app.registry.remove(&s.id())
+        && let Err(e) = ack.await
+    {
+        // The session is gone from memory; its record stays open and would be restored
+        // at the next start. Say so rather than pretend.
+        tracing::error!(session = %s.id(), error = %e, "closing the session's record failed");
+        return Err(store_problem(
+            "the session was removed but its record could not be closed (it would be \
+             restored at the next start)",
+            &e,
+        ));
+    }
     tracing::info!(session = %s.id(), "session deleted");
     Ok(StatusCode::NO_CONTENT)
 }
@@ -238,7 +317,10 @@ pub async fn reset_session(
     let s = lookup(&app, &id)?;
     let initial = req.initial.as_ref().map(|i| i.resolve()).transpose()?;
     s.reset(initial.as_ref())
-        .map_err(|e| estimate_config_error(&e))?;
+        .map_err(|e| reset_problem(&e))?
+        .committed(&s)
+        .await
+        .map_err(|e| frame_problem(&e))?;
     app.metrics
         .resets
         .with_label_values(&[crate::metrics::reset_reason::CLIENT])
@@ -276,8 +358,12 @@ pub async fn post_measurements(
     let session = lookup(&app, &id)?;
     match body.into_frames(app.config.max_batch_frames)? {
         Frames::Single(f) => {
-            let out = session
+            let (out, pending) = session
                 .step(&f, &app.metrics)
+                .map_err(|e| frame_problem(&e))?;
+            pending
+                .committed(&session)
+                .await
                 .map_err(|e| frame_problem(&e))?;
             Ok(Json(EstimateReply::new(&out, q.covariance)).into_response())
         }
@@ -285,7 +371,10 @@ pub async fn post_measurements(
             let mut out = Vec::with_capacity(frames.len());
             session
                 .step_batch(&frames, &app.metrics, &mut out)
-                .map_err(|e| batch_problem(&e))?;
+                .map_err(|e| batch_problem(&e))?
+                .committed(&session)
+                .await
+                .map_err(|e| frame_problem(&e))?;
             let results = out
                 .iter()
                 .map(|o| EstimateReply::new(o, q.covariance))
@@ -333,6 +422,9 @@ pub async fn readyz(State(app): State<AppState>) -> Result<Json<Health>, ApiErro
     responses((status = 200, description = "Metrics", body = String, content_type = "text/plain"))
 )]
 pub async fn metrics(State(app): State<AppState>) -> Response {
+    if let Some(store) = app.registry.store() {
+        app.metrics.sync_store(store.stats());
+    }
     (
         [(
             header::CONTENT_TYPE,

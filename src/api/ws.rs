@@ -29,14 +29,14 @@ use tracing::Instrument;
 
 use super::dto::frame::FrameOrBatch;
 use super::dto::ws::{
-    SeqOnly, WsError, WsEstimate, WsEstimates, WsOp, WsRequest, WsResetDone, WsServerMessage,
+    SeqOnly, WsCommand, WsError, WsEstimate, WsEstimates, WsOp, WsRequest, WsResetDone,
+    WsServerMessage,
 };
 use super::dto::{EstimateReply, Frames};
 use super::problem::{ApiError, Problem, ProblemType, parse_json};
-use super::routes::{CovarianceQuery, batch_problem, frame_problem, lookup};
-use crate::api::dto::config::estimate_config_error;
+use super::routes::{CovarianceQuery, batch_problem, frame_problem, lookup, reset_problem};
 use crate::app::AppState;
-use crate::session::{Session, StreamGuard};
+use crate::session::{Pending, Session, StreamGuard};
 
 /// WebSocket close codes used by the stream.
 pub mod close_code {
@@ -148,6 +148,8 @@ async fn run(mut socket: WebSocket, guard: StreamGuard, app: AppState, covarianc
     let linger = tokio::time::sleep(Duration::from_secs(365 * 24 * 3600));
     tokio::pin!(linger);
     let mut closing = false;
+    let command_changed = session.command_changed();
+    tokio::pin!(command_changed);
     loop {
         let event = std::future::poll_fn(|cx| {
             out.poll_event(
@@ -156,6 +158,11 @@ async fn run(mut socket: WebSocket, guard: StreamGuard, app: AppState, covarianc
                 &mut close_rx,
                 &mut ping,
                 closing.then_some(linger.as_mut()),
+                &Committer {
+                    session: &session,
+                    metrics: &app.metrics,
+                },
+                command_changed.as_mut(),
             )
         })
         .await;
@@ -163,8 +170,24 @@ async fn run(mut socket: WebSocket, guard: StreamGuard, app: AppState, covarianc
             Event::Incoming(Message::Text(text)) => {
                 last_rx = Instant::now();
                 if !closing {
-                    let (reply, seq) = handler.handle(text.as_str());
-                    out.push(reply, seq, &app.metrics);
+                    let (reply, seq, pending) = handler.handle(text.as_str());
+                    out.submit(reply, seq, pending, &app.metrics);
+                }
+                None
+            }
+            Event::CommandChanged => {
+                command_changed.set(session.command_changed());
+                if !closing {
+                    let c = session.current_command();
+                    let msg = encode(&WsServerMessage::Command(WsCommand {
+                        command: crate::api::dto::reply::CommandDto::new(&c),
+                        reason: format!(
+                            "no frame for {:.3} s (watchdog_secs): all tubes off until the next frame",
+                            session.since_last_frame_secs().unwrap_or(0.0)
+                        ),
+                        frames: session.snapshot().frames,
+                    }));
+                    out.push(msg, None, &app.metrics);
                 }
                 None
             }
@@ -218,6 +241,7 @@ async fn run(mut socket: WebSocket, guard: StreamGuard, app: AppState, covarianc
 /// What woke the connection loop.
 enum Event {
     Incoming(Message),
+    CommandChanged,
     ReadFailed(axum::Error),
     Ended,
     WriteFailed,
@@ -226,8 +250,20 @@ enum Event {
     LingerOver,
 }
 
+/// Settles answers whose store writes complete.
+struct Committer<'a> {
+    session: &'a Arc<Session>,
+    metrics: &'a crate::metrics::Metrics,
+}
+
 /// Outbound queue of one connection (bounded; drops with notices beyond `depth`).
+///
+/// Answers whose store write is still in flight wait in `awaiting`, in order; each is
+/// released to `queue` when its write commits (or replaced by an error when it fails), so
+/// the client never sees an estimate that is not recorded, and answers keep their order.
+/// While `depth` answers are awaiting, the socket is not read (back-pressure on the client).
 struct Outbox {
+    awaiting: std::collections::VecDeque<(Pending, Message, Option<u64>)>,
     queue: std::collections::VecDeque<Message>,
     depth: usize,
     unflushed: bool,
@@ -238,11 +274,46 @@ struct Outbox {
 impl Outbox {
     fn new(depth: usize) -> Self {
         Outbox {
+            awaiting: std::collections::VecDeque::new(),
             queue: std::collections::VecDeque::new(),
             depth: depth.max(1),
             unflushed: false,
             watch_done: false,
             drops: Drops::default(),
+        }
+    }
+
+    /// Queues an answer, after its store write when it has one in flight.
+    fn submit(
+        &mut self,
+        msg: Message,
+        seq: Option<u64>,
+        pending: Pending,
+        metrics: &crate::metrics::Metrics,
+    ) {
+        if pending.is_none() && self.awaiting.is_empty() {
+            self.push(msg, seq, metrics);
+        } else {
+            self.awaiting.push_back((pending, msg, seq));
+        }
+    }
+
+    /// Releases the answers whose writes completed, in order.
+    fn poll_awaiting(&mut self, cx: &mut std::task::Context<'_>, c: &Committer<'_>) {
+        while let Some((pending, _, _)) = self.awaiting.front_mut() {
+            let std::task::Poll::Ready(result) = pending.poll_committed(cx) else {
+                break;
+            };
+            let Some((_, msg, seq)) = self.awaiting.pop_front() else {
+                break;
+            };
+            match result {
+                Ok(()) => self.push(msg, seq, c.metrics),
+                Err(e) => {
+                    let refused = Pending::failed(c.session, &e);
+                    self.push(error_message(seq, frame_problem(&refused)), seq, c.metrics);
+                }
+            }
         }
     }
 
@@ -264,8 +335,10 @@ impl Outbox {
         }
     }
 
-    /// Replaces everything queued by a close frame.
+    /// Replaces everything queued by a close frame (answers still awaiting their store
+    /// writes are not sent; their frames are recorded nonetheless when the writes commit).
     fn close_now(&mut self, frame: Option<CloseFrame>) {
+        self.awaiting.clear();
         self.queue.clear();
         self.queue.push_back(Message::Close(frame));
     }
@@ -321,7 +394,9 @@ impl Outbox {
     }
 
     /// Makes write progress, then reports the first event: a close request, the linger
-    /// deadline (while closing) or a ping tick (otherwise), an incoming message.
+    /// deadline (while closing) or a ping tick or a watchdog command (otherwise), an incoming
+    /// message (unless `depth` answers are awaiting their store writes).
+    #[allow(clippy::too_many_arguments)]
     fn poll_event(
         &mut self,
         cx: &mut std::task::Context<'_>,
@@ -329,9 +404,14 @@ impl Outbox {
         close_rx: &mut oneshot::Receiver<Option<CloseFrame>>,
         ping: &mut tokio::time::Interval,
         linger: Option<std::pin::Pin<&mut tokio::time::Sleep>>,
+        committer: &Committer<'_>,
+        command_changed: std::pin::Pin<&mut tokio::sync::futures::Notified<'_>>,
     ) -> std::task::Poll<Event> {
         use std::future::Future;
         use std::task::Poll;
+        if !self.awaiting.is_empty() {
+            self.poll_awaiting(cx, committer);
+        }
         if self.poll_write(cx, ws).is_err() {
             return Poll::Ready(Event::WriteFailed);
         }
@@ -354,7 +434,13 @@ impl Outbox {
                 if ping.poll_tick(cx).is_ready() {
                     return Poll::Ready(Event::Tick);
                 }
+                if command_changed.poll(cx).is_ready() {
+                    return Poll::Ready(Event::CommandChanged);
+                }
             }
+        }
+        if self.awaiting.len() >= self.depth {
+            return Poll::Pending;
         }
         match ws.poll_next_unpin(cx) {
             Poll::Ready(Some(Ok(m))) => Poll::Ready(Event::Incoming(m)),
@@ -425,28 +511,30 @@ struct Handler<'a> {
 }
 
 impl Handler<'_> {
-    /// Parses and executes one message; returns the answer and the `seq` it answers.
-    fn handle(&self, text: &str) -> (Message, Option<u64>) {
+    /// Parses and executes one message; returns the answer, the `seq` it answers and the
+    /// store write that must commit before the answer may be sent.
+    fn handle(&self, text: &str) -> (Message, Option<u64>, Pending) {
         let req: WsRequest = match parse_json(text.as_bytes()) {
             Ok(r) => r,
             Err(e) => {
                 let seq = serde_json::from_str::<SeqOnly>(text)
                     .ok()
                     .and_then(|s| s.seq);
-                return (error_message(seq, e), seq);
+                return (error_message(seq, e), seq, Pending::none());
             }
         };
         let seq = req.seq;
-        let answer = self.execute(req).unwrap_or_else(|e| {
-            WsServerMessage::Error(WsError {
+        let (answer, pending) = self.execute(req).unwrap_or_else(|e| {
+            let error = WsServerMessage::Error(WsError {
                 seq,
                 error: *e.problem,
-            })
+            });
+            (error, Pending::none())
         });
-        (encode(&answer), seq)
+        (encode(&answer), seq, pending)
     }
 
-    fn execute(&self, req: WsRequest) -> Result<WsServerMessage, ApiError> {
+    fn execute(&self, req: WsRequest) -> Result<(WsServerMessage, Pending), ApiError> {
         let app = self.app;
         let seq = req.seq;
         let body = FrameOrBatch {
@@ -477,27 +565,30 @@ impl Handler<'_> {
             )),
             WsOp::Frame | WsOp::Frames => match body.into_frames(app.config.max_batch_frames)? {
                 Frames::Single(f) => {
-                    let out = self
+                    let (out, pending) = self
                         .session
                         .step(&f, &app.metrics)
                         .map_err(|e| frame_problem(&e))?;
-                    Ok(WsServerMessage::Estimate(WsEstimate {
+                    let reply = WsServerMessage::Estimate(WsEstimate {
                         seq,
                         reply: EstimateReply::new(&out, self.covariance),
-                    }))
+                    });
+                    Ok((reply, pending))
                 }
                 Frames::Batch(frames) => {
                     let mut out = Vec::with_capacity(frames.len());
-                    self.session
+                    let pending = self
+                        .session
                         .step_batch(&frames, &app.metrics, &mut out)
                         .map_err(|e| batch_problem(&e))?;
-                    Ok(WsServerMessage::Estimates(WsEstimates {
+                    let reply = WsServerMessage::Estimates(WsEstimates {
                         seq,
                         results: out
                             .iter()
                             .map(|o| EstimateReply::new(o, self.covariance))
                             .collect(),
-                    }))
+                    });
+                    Ok((reply, pending))
                 }
             },
             WsOp::Reset => {
@@ -505,17 +596,19 @@ impl Handler<'_> {
                     return Err(unexpected("t", "reset"));
                 }
                 let initial = req.initial.as_ref().map(|i| i.resolve()).transpose()?;
-                self.session
+                let pending = self
+                    .session
                     .reset(initial.as_ref())
-                    .map_err(|e| estimate_config_error(&e))?;
+                    .map_err(|e| reset_problem(&e))?;
                 app.metrics
                     .resets
                     .with_label_values(&[crate::metrics::reset_reason::CLIENT])
                     .inc();
-                Ok(WsServerMessage::Reset(WsResetDone {
+                let reply = WsServerMessage::Reset(WsResetDone {
                     seq,
                     frames: self.session.snapshot().frames,
-                }))
+                });
+                Ok((reply, pending))
             }
         }
     }

@@ -74,6 +74,12 @@ impl Health {
             Health::Diverged => "diverged",
         }
     }
+
+    /// True when the estimate is not trustworthy enough to steer by (`lost`, `diverged`):
+    /// a controller's commands are held at zero then.
+    pub fn holds_commands(self) -> bool {
+        matches!(self, Health::Lost | Health::Diverged)
+    }
 }
 
 /// Why the filter was reset.

@@ -29,6 +29,25 @@ pub enum CommandSource {
     Controller,
     /// The controller refused this frame (see the diagnostics); every tube off.
     ControllerFailed,
+    /// Safety hold: the estimate's health is `lost` or `diverged`; every tube off until it
+    /// recovers.
+    Unhealthy,
+    /// Safety watchdog: no frame arrived within the session's `watchdog_secs`; every tube off
+    /// until the next frame.
+    Watchdog,
+}
+
+impl CommandSource {
+    /// Lower-case name (the wire's).
+    pub fn as_str(self) -> &'static str {
+        match self {
+            CommandSource::None => "none",
+            CommandSource::Controller => "controller",
+            CommandSource::ControllerFailed => "controller_failed",
+            CommandSource::Unhealthy => "unhealthy",
+            CommandSource::Watchdog => "watchdog",
+        }
+    }
 }
 
 /// Tracking errors of a controlled frame (SI).
@@ -65,6 +84,19 @@ pub struct Command {
 }
 
 impl Command {
+    /// This command with every tube off, for `source` (a safety hold): the switch's sign
+    /// and the frequencies stay, the tracking errors are kept for the record.
+    pub fn held(&self, source: CommandSource) -> Self {
+        Command {
+            source,
+            delivered: AppliedInput::default(),
+            torque_gate: TorqueGate::Deadband,
+            amplitudes: TubeAmplitudes::default(),
+            saturated: SaturationFlags::default(),
+            ..*self
+        }
+    }
+
     /// Every tube off.
     pub fn idle(tubes: &TubeSet, sign: TorqueSign) -> Self {
         Command {
@@ -97,7 +129,12 @@ pub struct ControllerSpec {
     pub oscillator_limit: Option<OscillatorLimit>,
     /// Input switch settings (torque thresholds in nN·mm).
     pub switch: SwitchConfig,
+    /// Safety watchdog: with no frame for this long the command goes to all tubes off, s.
+    pub watchdog_secs: f64,
 }
+
+/// Default safety watchdog timeout, s (15 frames at 30 Hz).
+pub const DEFAULT_WATCHDOG_SECS: f64 = 0.5;
 
 impl ControllerSpec {
     /// The closed-loop settings validated in `sim::closed_loop` (`ClosedLoop::figure8`): its
@@ -114,6 +151,7 @@ impl ControllerSpec {
                 max_amplitude: Some(FIGURE8_MAX_AMPLITUDE),
                 ..SwitchConfig::default()
             },
+            watchdog_secs: DEFAULT_WATCHDOG_SECS,
         }
     }
 }

@@ -7,6 +7,7 @@
 //! single step, and batches run on a copy that is committed only when every frame succeeded.
 
 pub mod command;
+pub mod durable;
 pub mod registry;
 
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
@@ -20,6 +21,7 @@ pub use command::{
     Command, CommandSource, ControlLoop, ControlSetupError, ControllerSpec, Tracking,
     TubeAmplitudes,
 };
+pub use durable::{Pending, RestoreError, RestoreReport, SessionEvent, StoredConfig};
 pub use registry::{CreateError, Registry};
 
 use crate::control::ControlError;
@@ -33,6 +35,7 @@ use crate::estimate::{
 use crate::metrics::{FrameOutcome, Metrics};
 use crate::model::sdc::Rho;
 use crate::model::{Preset, SwimmerParams};
+use crate::store::Store;
 
 /// The resolved, validated configuration of a session as created (immutable; the SDC
 /// weights in force may since have been replaced, see [`Session::set_rho`] and
@@ -123,22 +126,30 @@ pub struct StepOutput {
 
 /// Why a frame was refused. Nothing changed.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
-#[error(transparent)]
-pub struct FrameError(#[from] pub RobustError);
+pub enum FrameError {
+    /// The estimator (or its robust wrapper) refused the frame.
+    #[error(transparent)]
+    Refused(#[from] RobustError),
+    /// The frame could not be recorded durably (or the session is being rebuilt from its
+    /// record after such a failure): it was not fused; retry it.
+    #[error("{0}")]
+    Unavailable(String),
+}
 
 impl From<EstimateError> for FrameError {
     fn from(e: EstimateError) -> Self {
-        FrameError(RobustError::Estimate(e))
+        FrameError::Refused(RobustError::Estimate(e))
     }
 }
 
 impl FrameError {
     /// The offending field of the frame (`t`, `x`, `applied.force`, …); empty when the frame
-    /// as a whole was refused (numerical failure).
+    /// as a whole was refused (numerical failure, store unavailable).
     pub fn field(&self) -> &'static str {
-        match &self.0 {
-            RobustError::TooLate { .. } => "t",
-            RobustError::Estimate(e) => match e {
+        match self {
+            FrameError::Unavailable(_) => "",
+            FrameError::Refused(RobustError::TooLate { .. }) => "t",
+            FrameError::Refused(RobustError::Estimate(e)) => match e {
                 EstimateError::NonFinite("force") => "applied.force",
                 EstimateError::NonFinite("torque") => "applied.torque",
                 EstimateError::NonFinite(name) => name,
@@ -146,6 +157,23 @@ impl FrameError {
                 EstimateError::Numerical(_) | EstimateError::Config(_) => "",
             },
         }
+    }
+}
+
+/// Why a reset was refused. Nothing changed.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum ResetError {
+    /// The initial state is invalid.
+    #[error(transparent)]
+    Estimate(#[from] EstimateError),
+    /// The session is being rebuilt from its record; retry.
+    #[error("{0}")]
+    Unavailable(String),
+}
+
+impl From<FrameError> for ResetError {
+    fn from(e: FrameError) -> Self {
+        ResetError::Unavailable(e.to_string())
     }
 }
 
@@ -193,6 +221,8 @@ static NEXT_SERIAL: AtomicU64 = AtomicU64::new(0);
 #[derive(Debug)]
 pub struct Session {
     id: Uuid,
+    /// `id` as text (the store's key), made once.
+    id_text: String,
     spec: SessionSpec,
     care_mode: bool,
     created_ms: u64,
@@ -201,6 +231,16 @@ pub struct Session {
     last_seen_ms: AtomicU64,
     streaming: AtomicBool,
     closed: CancellationToken,
+    /// Where accepted frames are recorded (`None`: memory only).
+    store: Option<Arc<Store>>,
+    /// A write failed: frames are refused until the state is rebuilt from the record.
+    broken: AtomicBool,
+    /// When the last frame was accepted ([`now_ms`]); 0 before the first.
+    last_frame_ms: AtomicU64,
+    /// The watchdog has zeroed the command since the last frame.
+    watchdog_tripped: AtomicBool,
+    /// Woken when the watchdog changes the command (a stream pushes it to its client).
+    command_changed: tokio::sync::Notify,
     state: Mutex<SessionState>,
 }
 
@@ -224,33 +264,36 @@ pub enum SessionError {
 impl Session {
     /// Builds the estimator (and controller) of `spec`.
     pub fn new(id: Uuid, spec: SessionSpec) -> Result<Self, SessionError> {
-        let estimator =
-            RobustEstimator::new(&spec.params, &spec.estimator, &spec.initial, spec.robust)?;
-        let control = spec
-            .controller
-            .as_ref()
-            .map(|c| ControlLoop::new(&spec.params, c))
-            .transpose()?;
+        let state = SessionState::new(&spec)?;
         let now = now_ms();
         Ok(Session {
             id,
+            id_text: id.to_string(),
             care_mode: matches!(&spec.estimator, EstimatorConfig::Sdc(c) if c.mode == SdcMode::Care),
             created_ms: now,
             serial: NEXT_SERIAL.fetch_add(1, std::sync::atomic::Ordering::Relaxed),
             last_seen_ms: AtomicU64::new(now),
             streaming: AtomicBool::new(false),
             closed: CancellationToken::new(),
-            state: Mutex::new(SessionState {
-                estimator,
-                control,
-                last_command: Command::idle(&spec.params.tubes, Default::default()),
-                frames: 0,
-                resets: 0,
-                care_fallbacks: 0,
-                last: None,
-            }),
+            store: None,
+            broken: AtomicBool::new(false),
+            last_frame_ms: AtomicU64::new(0),
+            watchdog_tripped: AtomicBool::new(false),
+            command_changed: tokio::sync::Notify::new(),
+            state: Mutex::new(state),
             spec,
         })
+    }
+
+    /// Records this session's frames and events in `store` (see [`durable`]).
+    pub fn with_store(mut self, store: Arc<Store>) -> Self {
+        self.store = Some(store);
+        self
+    }
+
+    /// The store the session records to, if any.
+    pub fn store(&self) -> Option<&Arc<Store>> {
+        self.store.as_ref()
     }
 
     /// The id.
@@ -319,31 +362,50 @@ impl Session {
         }
     }
 
-    /// Fuses one frame. On error nothing changes.
-    pub fn step(&self, frame: &FrameInput, metrics: &Metrics) -> Result<StepOutput, FrameError> {
+    /// Fuses one frame. On error nothing changes. The step counts as done (may be
+    /// acknowledged to the client) once its [`Pending`] write is committed.
+    pub fn step(
+        &self,
+        frame: &FrameInput,
+        metrics: &Metrics,
+    ) -> Result<(StepOutput, Pending), FrameError> {
         self.touch();
-        let result = self.lock().step(&self.spec, frame, metrics);
+        self.writable()?;
+        let mut st = self.lock();
+        let result = st.step(&self.spec, frame, Some(metrics));
+        let pending = match (&result, &self.store) {
+            (Ok(out), Some(store)) => Pending(Some(store.append_frames(
+                &self.id_text,
+                vec![durable::frame_record(out.frame - 1, frame, out)],
+            ))),
+            _ => Pending::none(),
+        };
+        drop(st);
         match &result {
             Ok(out) => self.observe_step(out, metrics),
             Err(e) => self.observe_refusal(e, metrics),
         }
-        result
+        result.map(|out| (out, pending))
     }
 
-    /// Fuses a batch atomically: every frame or none. Outputs are appended to `out`.
+    /// Fuses a batch atomically: every frame or none. Outputs are appended to `out`; the
+    /// batch counts as done once the returned [`Pending`] write is committed.
     pub fn step_batch(
         &self,
         frames: &[FrameInput],
         metrics: &Metrics,
         out: &mut Vec<StepOutput>,
-    ) -> Result<(), BatchError> {
+    ) -> Result<Pending, BatchError> {
         self.touch();
+        self.writable()
+            .map_err(|error| BatchError { index: 0, error })?;
         let start = out.len();
+        let pending;
         {
             let mut st = self.lock();
             let mut scratch = st.clone();
             for (index, f) in frames.iter().enumerate() {
-                match scratch.step(&self.spec, f, metrics) {
+                match scratch.step(&self.spec, f, Some(metrics)) {
                     Ok(o) => out.push(o),
                     Err(error) => {
                         out.truncate(start);
@@ -353,12 +415,44 @@ impl Session {
                     }
                 }
             }
+            pending = match &self.store {
+                Some(store) => Pending(Some(
+                    store.append_frames(
+                        &self.id_text,
+                        frames
+                            .iter()
+                            .zip(&out[start..])
+                            .map(|(f, o)| durable::frame_record(o.frame - 1, f, o))
+                            .collect::<Vec<_>>(),
+                    ),
+                )),
+                None => Pending::none(),
+            };
             *st = scratch;
         }
         for o in &out[start..] {
             self.observe_step(o, metrics);
         }
+        Ok(pending)
+    }
+
+    fn writable(&self) -> Result<(), FrameError> {
+        if self.is_broken() {
+            return Err(FrameError::Unavailable(
+                "the session is being rebuilt from its record after a store failure".into(),
+            ));
+        }
         Ok(())
+    }
+
+    /// Records `event` at the current frame count (under the session lock).
+    fn record_event(&self, st: &SessionState, event: &SessionEvent) -> Pending {
+        match &self.store {
+            Some(store) => Pending(Some(
+                store.append_event(&self.id_text, event.record(st.frames)),
+            )),
+            None => Pending::none(),
+        }
     }
 
     /// The estimator configuration in force: the creation's, with the SDC weights of the last
@@ -371,44 +465,100 @@ impl Session {
     /// frame continues from the current estimate with the new gain matrix); later resets use
     /// the new ρ too. Returns the configuration now in force, or `None` (nothing changed)
     /// when the session runs an EKF.
-    pub fn set_rho(&self, rho: Rho) -> Option<EstimatorConfig> {
+    pub fn set_rho(&self, rho: Rho) -> Result<Option<(EstimatorConfig, Pending)>, FrameError> {
         self.touch();
+        self.writable()?;
         let mut st = self.lock();
         if !matches!(st.estimator.config(), EstimatorConfig::Sdc(_)) {
-            return None;
+            return Ok(None);
         }
         st.estimator.set_rho(rho);
-        Some(st.estimator.config().clone())
+        let pending = self.record_event(&st, &SessionEvent::Rho { rho });
+        Ok(Some((st.estimator.config().clone(), pending)))
     }
 
     /// Re-initialises the estimator (and controller) at `initial` (default: the session's).
-    pub fn reset(&self, initial: Option<&InitialState>) -> Result<(), EstimateError> {
+    pub fn reset(&self, initial: Option<&InitialState>) -> Result<Pending, ResetError> {
         self.touch();
-        let init = initial.unwrap_or(&self.spec.initial);
-        let config = self.estimator_config();
-        let estimator = RobustEstimator::new(&self.spec.params, &config, init, self.spec.robust)?;
+        self.writable()?;
         let mut st = self.lock();
-        st.estimator = estimator;
-        if let Some(c) = &mut st.control {
-            c.reset();
+        st.apply_reset(&self.spec, initial)
+            .map_err(ResetError::Estimate)?;
+        Ok(self.record_event(
+            &st,
+            &SessionEvent::Reset {
+                initial: initial.copied(),
+            },
+        ))
+    }
+
+    /// The command to apply now: the last issued one, or the watchdog's hold.
+    pub fn current_command(&self) -> Command {
+        self.lock().last_command
+    }
+
+    /// Seconds since the last accepted frame (`None` before the first).
+    pub fn since_last_frame_secs(&self) -> Option<f64> {
+        match self.last_frame_ms.load(Ordering::Acquire) {
+            0 => None,
+            t => Some(now_ms().saturating_sub(t) as f64 / 1e3),
         }
-        st.last_command = match &st.control {
-            Some(c) => c.idle(),
-            None => Command::idle(&self.spec.params.tubes, Default::default()),
-        };
-        st.last = None;
-        st.resets += 1;
-        Ok(())
+    }
+
+    /// True while the watchdog holds the command at zero.
+    pub fn watchdog_tripped(&self) -> bool {
+        self.watchdog_tripped.load(Ordering::Acquire)
+    }
+
+    /// Safety watchdog (run periodically): a session with a controller that received no
+    /// frame for its `watchdog_secs` has its command replaced by all tubes off; returns that
+    /// command the first time (the caller logs and counts it; an attached stream is woken
+    /// to push it). The next accepted frame re-arms the watchdog.
+    pub fn check_watchdog(&self, now: u64) -> Option<Command> {
+        let limit = self.spec.controller.as_ref()?.watchdog_secs;
+        let last = self.last_frame_ms.load(Ordering::Acquire);
+        if last == 0 || self.watchdog_tripped() || (now.saturating_sub(last) as f64) < limit * 1e3
+        {
+            return None;
+        }
+        let mut st = self.lock();
+        // Re-check under the lock: a frame may have arrived meanwhile.
+        if self.last_frame_ms.load(Ordering::Acquire) != last {
+            return None;
+        }
+        st.last_command = st.last_command.held(CommandSource::Watchdog);
+        self.watchdog_tripped.store(true, Ordering::Release);
+        let command = st.last_command;
+        drop(st);
+        self.command_changed.notify_waiters();
+        Some(command)
+    }
+
+    /// Resolves when the watchdog next changes the command.
+    pub fn command_changed(&self) -> tokio::sync::futures::Notified<'_> {
+        self.command_changed.notified()
+    }
+
+    /// The session id as text (the store's key).
+    pub fn id_text(&self) -> &str {
+        &self.id_text
     }
 
     fn observe_refusal(&self, e: &FrameError, metrics: &Metrics) {
         metrics.observe_frame(FrameOutcome::Rejected);
-        if self.care_mode && matches!(e.0, RobustError::Estimate(EstimateError::Numerical(_))) {
+        if self.care_mode
+            && matches!(
+                e,
+                FrameError::Refused(RobustError::Estimate(EstimateError::Numerical(_)))
+            )
+        {
             metrics.observe_care_failure();
         }
     }
 
     fn observe_step(&self, o: &StepOutput, metrics: &Metrics) {
+        self.last_frame_ms.store(now_ms().max(1), Ordering::Release);
+        self.watchdog_tripped.store(false, Ordering::Release);
         metrics.observe_estimate(&o.estimate);
         if let Some(r) = o.reset {
             metrics.observe_reset(r.as_str());
@@ -438,11 +588,52 @@ impl Drop for StreamGuard {
 }
 
 impl SessionState {
+    fn new(spec: &SessionSpec) -> Result<Self, SessionError> {
+        let estimator =
+            RobustEstimator::new(&spec.params, &spec.estimator, &spec.initial, spec.robust)?;
+        let control = spec
+            .controller
+            .as_ref()
+            .map(|c| ControlLoop::new(&spec.params, c))
+            .transpose()?;
+        Ok(SessionState {
+            estimator,
+            control,
+            last_command: Command::idle(&spec.params.tubes, Default::default()),
+            frames: 0,
+            resets: 0,
+            care_fallbacks: 0,
+            last: None,
+        })
+    }
+
+    /// A client reset: a fresh estimator with the configuration in force (ρ included) at
+    /// `initial` (default: the session's), the controller restarted. Nothing changes on error.
+    fn apply_reset(
+        &mut self,
+        spec: &SessionSpec,
+        initial: Option<&InitialState>,
+    ) -> Result<(), EstimateError> {
+        let init = initial.unwrap_or(&spec.initial);
+        let config = self.estimator.config().clone();
+        self.estimator = RobustEstimator::new(&spec.params, &config, init, spec.robust)?;
+        if let Some(c) = &mut self.control {
+            c.reset();
+        }
+        self.last_command = match &self.control {
+            Some(c) => c.idle(),
+            None => Command::idle(&spec.params.tubes, Default::default()),
+        };
+        self.last = None;
+        self.resets += 1;
+        Ok(())
+    }
+
     fn step(
         &mut self,
         spec: &SessionSpec,
         frame: &FrameInput,
-        metrics: &Metrics,
+        metrics: Option<&Metrics>,
     ) -> Result<StepOutput, FrameError> {
         let (applied, applied_source) = match frame.applied {
             Some(AppliedSpec::Force(u)) => (u, AppliedSource::Frame),
@@ -455,15 +646,22 @@ impl SessionState {
         let kind = self.estimator.inner().kind();
         let start = Instant::now();
         let result = self.estimator.step(frame.t, applied, &frame.z);
-        metrics.observe_step(kind, start.elapsed().as_secs_f64());
+        if let Some(m) = metrics {
+            m.observe_step(kind, start.elapsed().as_secs_f64());
+        }
         let tracked = result?;
         let estimate = tracked.estimate;
         // Everything below is infallible (a controller failure yields the idle command and
         // is reported), so a refused frame never leaves a partial update.
-        let (command, controller_error) = match &mut self.control {
+        let (mut command, controller_error) = match &mut self.control {
             None => (Command::idle(&spec.params.tubes, Default::default()), None),
             Some(c) => c.command(&estimate),
         };
+        // Safety hold: no steering on an estimate that is lost or diverged (the controller
+        // still runs, so it continues smoothly when the health recovers).
+        if self.control.is_some() && tracked.health.holds_commands() {
+            command = command.held(CommandSource::Unhealthy);
+        }
         if estimate.gain == crate::estimate::GainMethod::SdcCareFallback {
             self.care_fallbacks += 1;
         }
@@ -487,6 +685,9 @@ impl SessionState {
         Ok(out)
     }
 }
+
+#[cfg(test)]
+mod durable_tests;
 
 #[cfg(test)]
 mod tests {
@@ -515,7 +716,7 @@ mod tests {
     fn refused_frames_and_batches_change_nothing() {
         let m = Metrics::new().unwrap();
         let s = Session::new(Uuid::new_v4(), spec()).unwrap();
-        let first = s.step(&frame(0.0), &m).unwrap();
+        let (first, _) = s.step(&frame(0.0), &m).unwrap();
         assert_eq!(first.frame, 1);
         let before = s.snapshot();
         let e = s.step(&frame(0.0), &m).unwrap_err();
@@ -528,7 +729,8 @@ mod tests {
         assert_eq!(err.index, 2);
         assert!(out.is_empty());
         assert_eq!(s.snapshot(), before);
-        s.step_batch(&[frame(0.1), frame(0.2)], &m, &mut out)
+        let _ = s
+            .step_batch(&[frame(0.1), frame(0.2)], &m, &mut out)
             .unwrap();
         assert_eq!(out.len(), 2);
         assert_eq!(s.snapshot().frames, 3);
@@ -539,22 +741,22 @@ mod tests {
     fn set_rho_keeps_the_state_and_refuses_the_ekf() {
         let m = Metrics::new().unwrap();
         let ekf = Session::new(Uuid::new_v4(), spec()).unwrap();
-        assert!(ekf.set_rho(Rho::TABLE6).is_none());
+        assert!(ekf.set_rho(Rho::TABLE6).unwrap().is_none());
         let sdc_spec = SessionSpec {
             estimator: EstimatorConfig::Sdc(Default::default()),
             ..spec()
         };
         let s = Session::new(Uuid::new_v4(), sdc_spec).unwrap();
-        s.step(&frame(0.0), &m).unwrap();
-        s.step(&frame(0.1), &m).unwrap();
+        let _ = s.step(&frame(0.0), &m).unwrap();
+        let _ = s.step(&frame(0.1), &m).unwrap();
         let before = s.snapshot();
-        let cfg = s.set_rho(Rho::TABLE6).unwrap();
+        let (cfg, _) = s.set_rho(Rho::TABLE6).unwrap().unwrap();
         assert!(matches!(cfg, EstimatorConfig::Sdc(c) if c.rho == Rho::TABLE6));
         assert_eq!(s.snapshot(), before);
         assert_eq!(s.estimator_config(), cfg);
-        let next = s.step(&frame(0.2), &m).unwrap();
+        let (next, _) = s.step(&frame(0.2), &m).unwrap();
         assert_eq!(next.frame, 3);
-        s.reset(None).unwrap();
+        let _ = s.reset(None).unwrap();
         assert_eq!(s.estimator_config(), cfg, "resets keep the applied rho");
     }
 

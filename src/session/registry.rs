@@ -13,6 +13,7 @@ use uuid::Uuid;
 
 use super::{Session, SessionError, SessionSpec, now_ms};
 use crate::metrics::Metrics;
+use crate::store::{Ack, Store, unix_ms_now};
 
 /// Why a session could not be created.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -35,6 +36,7 @@ pub struct Registry {
     max: usize,
     ttl_ms: u64,
     metrics: Metrics,
+    store: Option<Arc<Store>>,
 }
 
 impl Registry {
@@ -47,7 +49,38 @@ impl Registry {
             max,
             ttl_ms: ttl.as_millis().max(1) as u64,
             metrics,
+            store: None,
         }
+    }
+
+    /// New sessions record to `store`; removed and expired ones are closed in it.
+    pub fn with_store(mut self, store: Arc<Store>) -> Self {
+        self.store = Some(store);
+        self
+    }
+
+    /// The store sessions record to.
+    pub fn store(&self) -> Option<&Arc<Store>> {
+        self.store.as_ref()
+    }
+
+    /// Registers a session rebuilt from the store (startup); `false` when the cap is reached.
+    pub fn insert_restored(&self, session: Session) -> bool {
+        let mut map = self
+            .sessions
+            .write()
+            .unwrap_or_else(PoisonError::into_inner);
+        if map.len() >= self.max {
+            return false;
+        }
+        map.insert(session.id(), Arc::new(session));
+        self.metrics.sessions_active.set(map.len() as i64);
+        true
+    }
+
+    /// Forgets a session whose creation could not be recorded (it never existed durably).
+    pub fn discard(&self, id: &Uuid) {
+        self.remove_if(id, |_| true);
     }
 
     /// The cap.
@@ -74,7 +107,11 @@ impl Registry {
             // Cheap early refusal before building an estimator; re-checked under the lock.
             self.reap();
         }
-        let session = Arc::new(Session::new(Uuid::new_v4(), spec)?);
+        let mut session = Session::new(Uuid::new_v4(), spec)?;
+        if let Some(store) = &self.store {
+            session = session.with_store(Arc::clone(store));
+        }
+        let session = Arc::new(session);
         let mut map = self
             .sessions
             .write()
@@ -98,18 +135,30 @@ impl Registry {
             .get(id)
             .cloned()?;
         if self.expired(&s, now_ms()) {
-            self.remove_if(id, |s| self.expired(s, now_ms()));
+            if let Some(s) = self.take_if(id, |s| self.expired(s, now_ms()))
+                && let Some(ack) = self.close_record(&s)
+            {
+                log_failure(ack, *id);
+            }
             return None;
         }
         s.touch();
         Some(s)
     }
 
-    /// Removes `id`; its streams are told to close.
-    pub fn remove(&self, id: &Uuid) -> Option<Arc<Session>> {
+    /// Removes `id`; its streams are told to close, and its record is closed in the store
+    /// (kept for export; the returned write says when that is durable).
+    pub fn remove(&self, id: &Uuid) -> Option<(Arc<Session>, Option<Ack>)> {
         let s = self.get(id)?;
         self.remove_if(id, |_| true);
-        Some(s)
+        let ack = self.close_record(&s);
+        Some((s, ack))
+    }
+
+    fn close_record(&self, s: &Session) -> Option<Ack> {
+        self.store
+            .as_ref()
+            .map(|st| st.close_session(s.id_text(), unix_ms_now()))
     }
 
     /// All live sessions (unordered).
@@ -137,8 +186,11 @@ impl Registry {
             .collect();
         let mut n = 0;
         for id in &expired {
-            if self.remove_if(id, |s| self.expired(s, now)) {
+            if let Some(s) = self.take_if(id, |s| self.expired(s, now)) {
                 tracing::info!(session = %id, "session expired");
+                if let Some(ack) = self.close_record(&s) {
+                    log_failure(ack, *id);
+                }
                 n += 1;
             }
         }
@@ -165,6 +217,10 @@ impl Registry {
     }
 
     fn remove_if(&self, id: &Uuid, pred: impl Fn(&Session) -> bool) -> bool {
+        self.take_if(id, pred).is_some()
+    }
+
+    fn take_if(&self, id: &Uuid, pred: impl Fn(&Session) -> bool) -> Option<Arc<Session>> {
         let mut map = self
             .sessions
             .write()
@@ -175,13 +231,22 @@ impl Registry {
         };
         self.metrics.sessions_active.set(map.len() as i64);
         drop(map);
-        match removed {
-            Some(s) => {
-                s.closed().cancel();
-                true
-            }
-            None => false,
+        if let Some(s) = &removed {
+            s.closed().cancel();
         }
+        removed
+    }
+}
+
+/// Logs a failed close of an expired session's record (in the background when inside a
+/// runtime; the write itself is queued either way).
+fn log_failure(ack: Ack, id: Uuid) {
+    if let Ok(rt) = tokio::runtime::Handle::try_current() {
+        rt.spawn(async move {
+            if let Err(e) = ack.await {
+                tracing::error!(session = %id, error = %e, "closing the expired session's record failed");
+            }
+        });
     }
 }
 

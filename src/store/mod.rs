@@ -275,7 +275,7 @@ impl Store {
 
     /// Runs SQL on the writer's connection (in-memory stores; tests inject failures with it).
     #[cfg(test)]
-    fn exec_on_writer(&self, sql: &'static str) -> Result<(), StoreError> {
+    pub(crate) fn exec_on_writer(&self, sql: &'static str) -> Result<(), StoreError> {
         assert!(self.path.is_none());
         self.read(move |c| Ok(c.execute_batch(sql)?))
     }
@@ -298,6 +298,15 @@ impl Store {
             Some(w) if w.send(op).is_ok() => rx.recv().map_err(|_| StoreError::Closed)?,
             _ => Err(StoreError::Closed),
         }
+    }
+}
+
+impl std::fmt::Debug for Store {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Store")
+            .field("path", &self.path)
+            .field("stats", &self.stats())
+            .finish_non_exhaustive()
     }
 }
 

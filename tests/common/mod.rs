@@ -19,12 +19,22 @@ pub struct TestApp {
     handle: tokio::task::JoinHandle<std::io::Result<()>>,
 }
 
-/// Test defaults: loopback, port 0, short grace.
+/// Test defaults: loopback, port 0, short grace, no store (memory only; the durable tests
+/// use [`config_with_store`]).
 pub fn config() -> ServiceConfig {
     ServiceConfig {
         listen: "127.0.0.1:0".parse().unwrap(),
         shutdown_grace_secs: 3.0,
+        db_path: None,
         ..ServiceConfig::default()
+    }
+}
+
+/// [`config`] with the store at `db`.
+pub fn config_with_store(db: &std::path::Path) -> ServiceConfig {
+    ServiceConfig {
+        db_path: Some(db.to_path_buf()),
+        ..config()
     }
 }
 

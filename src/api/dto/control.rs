@@ -159,6 +159,10 @@ pub struct ControllerDto {
     pub oscillator_limit: OscillatorSetting,
     /// Input switch.
     pub switch: SwitchDto,
+    /// Safety watchdog, s (default 0.5): when no frame arrives for this long the command goes
+    /// to all tubes off (`source: "watchdog"`; pushed to an attached stream as an `op:
+    /// "command"` message) until the next frame.
+    pub watchdog_secs: f64,
 }
 
 impl Default for ControllerDto {
@@ -169,6 +173,7 @@ impl Default for ControllerDto {
             yaw: YawDto::default(),
             oscillator_limit: OscillatorSetting::On(OscillatorLimitDto::default()),
             switch: SwitchDto::default(),
+            watchdog_secs: crate::session::command::DEFAULT_WATCHDOG_SECS,
         }
     }
 }
@@ -297,7 +302,18 @@ impl ControllerDto {
                 })
             }
         };
+        if !(self.watchdog_secs.is_finite() && self.watchdog_secs > 0.0 && self.watchdog_secs <= 3600.0)
+        {
+            return Err(invalid(
+                format!(
+                    "must be a positive number of seconds up to 3600 (got {})",
+                    self.watchdog_secs
+                ),
+                "controller.watchdog_secs",
+            ));
+        }
         let spec = ControllerSpec {
+            watchdog_secs: self.watchdog_secs,
             reference: self.reference.to_core()?,
             yaw: match self.yaw {
                 YawDto::ZeroOrderHold => YawRealisation::ZeroOrderHold,
@@ -378,6 +394,7 @@ impl ControllerDto {
                 torque_hysteresis: Some(spec.switch.torque_hysteresis / TORQUE),
                 max_amplitude: spec.switch.max_amplitude,
             },
+            watchdog_secs: spec.watchdog_secs,
         }
     }
 }

@@ -7,7 +7,7 @@ use super::frame::AmplitudesDto;
 use crate::estimate::robust::{Health, ResetReason};
 use crate::estimate::{ChannelOutcome, GainMethod};
 use crate::session::command::{TorqueGate, TorqueSign};
-use crate::session::{AppliedSource, CommandSource, StepOutput};
+use crate::session::{AppliedSource, Command, CommandSource, StepOutput};
 
 /// Standard deviations of the estimate (SI).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, ToSchema)]
@@ -63,6 +63,12 @@ pub enum CommandSourceDto {
     Controller,
     /// The controller refused this frame (see `diagnostics.controller_error`): all tubes off.
     ControllerFailed,
+    /// Safety hold: the estimate's health is `lost` or `diverged`; all tubes off until it
+    /// recovers.
+    Unhealthy,
+    /// Safety watchdog: no frame within the session's `watchdog_secs`; all tubes off until
+    /// the next frame.
+    Watchdog,
 }
 
 /// Tracking errors of a controlled frame.
@@ -143,6 +149,53 @@ pub struct CommandDto {
     pub saturated: SaturationDto,
     /// Tracking errors (null without a controller).
     pub tracking: Option<TrackingDto>,
+}
+
+impl CommandDto {
+    /// The wire form of a command.
+    pub fn new(c: &Command) -> Self {
+        CommandDto {
+        source: match c.source {
+            CommandSource::None => CommandSourceDto::None,
+            CommandSource::Controller => CommandSourceDto::Controller,
+            CommandSource::ControllerFailed => CommandSourceDto::ControllerFailed,
+            CommandSource::Unhealthy => CommandSourceDto::Unhealthy,
+            CommandSource::Watchdog => CommandSourceDto::Watchdog,
+        },
+        force: c.delivered.force,
+        torque: c.delivered.torque,
+        sign: match c.sign {
+            TorqueSign::Ccw => TorqueSignDto::Ccw,
+            TorqueSign::Cw => TorqueSignDto::Cw,
+        },
+        torque_gate: match c.torque_gate {
+            TorqueGate::Active => TorqueGateDto::Active,
+            TorqueGate::Deadband => TorqueGateDto::Deadband,
+            TorqueGate::Hysteresis => TorqueGateDto::Hysteresis,
+        },
+        amplitudes: AmplitudesDto {
+            fwd: c.amplitudes.fwd,
+            ccw: c.amplitudes.ccw,
+            cw: c.amplitudes.cw,
+        },
+        frequencies: FrequenciesDto {
+            fwd: c.frequencies.fwd,
+            ccw: c.frequencies.ccw,
+            cw: c.frequencies.cw,
+        },
+        saturated: SaturationDto {
+            thrust_clipped_negative: c.saturated.thrust_clipped_negative,
+            fwd: c.saturated.fwd,
+            ccw: c.saturated.ccw,
+            cw: c.saturated.cw,
+        },
+        tracking: c.tracking.map(|t| TrackingDto {
+            position_error: t.position_error,
+            heading_error: t.heading_error,
+            thrust_clipped: t.thrust_clipped,
+        }),
+    }
+    }
 }
 
 /// Outcome of one measurement channel.
@@ -418,45 +471,7 @@ impl EstimateReply {
                 }),
                 heading_observable: e.heading_observable,
             },
-            command: CommandDto {
-                source: match c.source {
-                    CommandSource::None => CommandSourceDto::None,
-                    CommandSource::Controller => CommandSourceDto::Controller,
-                    CommandSource::ControllerFailed => CommandSourceDto::ControllerFailed,
-                },
-                force: c.delivered.force,
-                torque: c.delivered.torque,
-                sign: match c.sign {
-                    TorqueSign::Ccw => TorqueSignDto::Ccw,
-                    TorqueSign::Cw => TorqueSignDto::Cw,
-                },
-                torque_gate: match c.torque_gate {
-                    TorqueGate::Active => TorqueGateDto::Active,
-                    TorqueGate::Deadband => TorqueGateDto::Deadband,
-                    TorqueGate::Hysteresis => TorqueGateDto::Hysteresis,
-                },
-                amplitudes: AmplitudesDto {
-                    fwd: c.amplitudes.fwd,
-                    ccw: c.amplitudes.ccw,
-                    cw: c.amplitudes.cw,
-                },
-                frequencies: FrequenciesDto {
-                    fwd: c.frequencies.fwd,
-                    ccw: c.frequencies.ccw,
-                    cw: c.frequencies.cw,
-                },
-                saturated: SaturationDto {
-                    thrust_clipped_negative: c.saturated.thrust_clipped_negative,
-                    fwd: c.saturated.fwd,
-                    ccw: c.saturated.ccw,
-                    cw: c.saturated.cw,
-                },
-                tracking: c.tracking.map(|t| TrackingDto {
-                    position_error: t.position_error,
-                    heading_error: t.heading_error,
-                    thrust_clipped: t.thrust_clipped,
-                }),
-            },
+            command: CommandDto::new(c),
             diagnostics: DiagnosticsDto {
                 nis: e.nis,
                 nis_dof: e.nis_dof,

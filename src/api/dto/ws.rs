@@ -5,14 +5,15 @@
 //! Server → client: `estimate` (answers `frame` with the same `seq`), `estimates` (answers
 //! `frames`), `reset` (acknowledges), `error` (a problem document; the session is unchanged
 //! and the connection stays open), `dropped` (replies dropped because the client reads too
-//! slowly; sent before the next reply that fits).
+//! slowly; sent before the next reply that fits), `command` (unsolicited: the safety watchdog
+//! zeroed the command because no frame arrived within the controller's `watchdog_secs`).
 
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
 use super::config::InitialDto;
 use super::frame::{AppliedDto, FrameDto};
-use super::reply::EstimateReply;
+use super::reply::{CommandDto, EstimateReply};
 use crate::api::problem::Problem;
 
 /// Client operations.
@@ -169,6 +170,18 @@ pub struct WsResetDone {
     pub frames: u64,
 }
 
+/// `{"op": "command", "command": {...}, "reason": "…"}`: the command changed without a frame
+/// (the safety watchdog); apply it now.
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct WsCommand {
+    /// The command now in force (all tubes off, `source: "watchdog"`).
+    pub command: CommandDto,
+    /// Why it changed.
+    pub reason: String,
+    /// Frames accepted by the session so far.
+    pub frames: u64,
+}
+
 /// Messages the server sends.
 #[derive(Debug, Clone, Serialize, ToSchema)]
 #[serde(tag = "op", rename_all = "lowercase")]
@@ -184,4 +197,6 @@ pub enum WsServerMessage {
     Error(WsError),
     /// Replies dropped for a slow reader.
     Dropped(WsDropped),
+    /// The command changed without a frame (safety watchdog).
+    Command(WsCommand),
 }
