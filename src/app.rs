@@ -85,7 +85,9 @@ impl AppState {
             registry = registry.with_store(Arc::new(store));
             restore_sessions(&registry, &metrics)?;
         } else {
-            tracing::warn!("running without a store (db_path empty): sessions do not survive a restart");
+            tracing::warn!(
+                "running without a store (db_path empty): sessions do not survive a restart"
+            );
         }
         let jobs = Arc::new(JobManager::new(
             config.job_concurrency,
@@ -311,7 +313,12 @@ fn restore_sessions(registry: &Registry, metrics: &Metrics) -> std::io::Result<(
         }
     }
     if restored > 0 {
-        tracing::info!(sessions = restored, frames, secs = started.elapsed().as_secs_f64(), "sessions restored from the store");
+        tracing::info!(
+            sessions = restored,
+            frames,
+            secs = started.elapsed().as_secs_f64(),
+            "sessions restored from the store"
+        );
     }
     Ok(())
 }

@@ -14,11 +14,15 @@
 //! | `POST /v1/jobs/rho-optimization` | submit a ρ-fitting job (CSV dataset inline) |
 //! | `GET /v1/jobs`, `GET /v1/jobs/{id}` | jobs: state, progress, result |
 //! | `DELETE /v1/jobs/{id}` | cancel a job |
+//! | `GET /v1/recordings`, `GET /v1/recordings/{id}` | the store's session records |
+//! | `GET /v1/recordings/{id}/export.csv`, `…/export.ndjson` | export a record |
+//! | `DELETE /v1/recordings/{id}` | delete a closed session's record |
 //! | `GET /healthz`, `/readyz`, `/metrics`, `/openapi.json` | operations |
 
 pub mod dto;
 pub mod jobs;
 pub mod problem;
+pub mod recordings;
 pub mod routes;
 pub mod ws;
 
@@ -44,6 +48,7 @@ WebSocket protocol of `/v1/sessions/{id}/stream` is described by the `WsClientMe
         (name = "measurements", description = "Frames in, estimates and commands out"),
         (name = "stream", description = "The same over a WebSocket, with a rosbridge-style op/seq envelope"),
         (name = "jobs", description = "Background ρ fitting on a recorded dataset"),
+        (name = "recordings", description = "Durable session records: every accepted frame with its estimate and command; exports"),
         (name = "operations", description = "Health, readiness, metrics, this document"),
     ),
     components(schemas(
@@ -67,6 +72,13 @@ pub fn api_router() -> OpenApiRouter<AppState> {
         .routes(routes!(jobs::create_rho_job))
         .routes(routes!(jobs::list_jobs))
         .routes(routes!(jobs::get_job, jobs::cancel_job))
+        .routes(routes!(recordings::list_recordings))
+        .routes(routes!(
+            recordings::get_recording,
+            recordings::delete_recording
+        ))
+        .routes(routes!(recordings::export_csv))
+        .routes(routes!(recordings::export_ndjson))
         .routes(routes!(routes::healthz))
         .routes(routes!(routes::readyz))
         .routes(routes!(routes::metrics))

@@ -191,9 +191,8 @@ pub async fn create_session(
         return Err(shutting_down());
     }
     let spec = req.resolve()?;
-    let stored = StoredConfig::for_request(&body).map_err(|e| {
-        ApiError::new(ProblemType::MalformedJson, e.to_string(), "")
-    })?;
+    let stored = StoredConfig::for_request(&body)
+        .map_err(|e| ApiError::new(ProblemType::MalformedJson, e.to_string(), ""))?;
     let session = app.registry.create(spec).map_err(|e| match e {
         CreateError::Full { max } => ApiError::new(
             ProblemType::SessionLimit,

@@ -20,7 +20,10 @@ use std::time::Duration;
 
 use serde::{Deserialize, Serialize};
 
-use super::{AppliedSource, AppliedSpec, FrameError, FrameInput, Session, SessionError, SessionSpec, SessionState};
+use super::{
+    AppliedSource, AppliedSpec, FrameError, FrameInput, Session, SessionError, SessionSpec,
+    SessionState,
+};
 use crate::estimate::InitialState;
 use crate::model::sdc::Rho;
 use crate::store::{
@@ -223,7 +226,10 @@ fn recorded_source(f: &FrameRecord) -> Option<AppliedSource> {
         applied_source: Option<&'a str>,
     }
     let json = f.output.as_ref()?.reply_json.as_deref()?;
-    match serde_json::from_str::<Source<'_>>(json).ok()?.applied_source? {
+    match serde_json::from_str::<Source<'_>>(json)
+        .ok()?
+        .applied_source?
+    {
         "last_command" => Some(AppliedSource::LastCommand),
         "frame" => Some(AppliedSource::Frame),
         _ => None,
@@ -249,12 +255,13 @@ pub(super) fn rebuild(
                 SessionEvent::Rho { rho } => {
                     st.estimator.set_rho(rho);
                 }
-                SessionEvent::Reset { initial } => st
-                    .apply_reset(spec, initial.as_ref())
-                    .map_err(|err| RestoreError::Event {
-                        at_seq: e.at_seq,
-                        message: err.to_string(),
-                    })?,
+                SessionEvent::Reset { initial } => {
+                    st.apply_reset(spec, initial.as_ref())
+                        .map_err(|err| RestoreError::Event {
+                            at_seq: e.at_seq,
+                            message: err.to_string(),
+                        })?
+                }
             }
             report.events += 1;
         }

@@ -100,7 +100,10 @@ fn a_session_rebuilt_from_its_record_is_the_same_session() {
             let b = restored.step(&frame(k), &m);
             // The restored copy writes to the same record: its seq is now taken.
             let (b, pb) = b.unwrap();
-            assert!(pb.0.unwrap().wait().is_err(), "the store refuses a duplicate seq");
+            assert!(
+                pb.0.unwrap().wait().is_err(),
+                "the store refuses a duplicate seq"
+            );
             assert_eq!(a, b);
             k += 1;
         }
@@ -132,7 +135,11 @@ fn a_failed_write_is_refused_and_the_session_falls_back_to_its_record() {
     let refused = Pending::failed(&s, &err);
     assert!(matches!(refused, FrameError::Unavailable(_)), "{refused:?}");
     assert!(!s.is_broken(), "rebuilt");
-    assert_eq!(s.snapshot(), before, "the unrecorded frame is gone from memory too");
+    assert_eq!(
+        s.snapshot(),
+        before,
+        "the unrecorded frame is gone from memory too"
+    );
     store.exec_on_writer("DROP TRIGGER full;").unwrap();
     let (out, p) = s.step(&frame(10), &m).unwrap();
     commit(p);
@@ -148,16 +155,25 @@ fn the_watchdog_zeroes_the_command_until_the_next_frame() {
         c.watchdog_secs = 0.2;
     }
     let s = Session::new(Uuid::new_v4(), spec).unwrap();
-    assert!(s.check_watchdog(now_ms() + 10_000).is_none(), "not armed before a frame");
+    assert!(
+        s.check_watchdog(now_ms() + 10_000).is_none(),
+        "not armed before a frame"
+    );
     let mut last = None;
     for k in 0..60 {
         last = Some(s.step(&frame(k), &m).unwrap().0);
     }
     let issued = last.unwrap().command;
     assert_eq!(issued.source, CommandSource::Controller);
-    assert!(issued.amplitudes.fwd > 0.0, "the controller drives the swimmer");
+    assert!(
+        issued.amplitudes.fwd > 0.0,
+        "the controller drives the swimmer"
+    );
     let now = now_ms();
-    assert!(s.check_watchdog(now + 100).is_none(), "0.1 s is within the limit");
+    assert!(
+        s.check_watchdog(now + 100).is_none(),
+        "0.1 s is within the limit"
+    );
     let held = s.check_watchdog(now + 300).expect("trips after 0.2 s");
     assert_eq!(held.source, CommandSource::Watchdog);
     assert_eq!(held.amplitudes, TubeAmplitudes::default());
@@ -206,7 +222,12 @@ fn commands_are_held_at_zero_while_the_track_is_lost() {
         let (out, _) = s.step(&f, &m).unwrap();
         if out.health.holds_commands() {
             saw_hold = true;
-            assert_eq!(out.command.source, CommandSource::Unhealthy, "{:?}", out.health);
+            assert_eq!(
+                out.command.source,
+                CommandSource::Unhealthy,
+                "{:?}",
+                out.health
+            );
             assert_eq!(out.command.amplitudes, TubeAmplitudes::default());
         } else {
             assert_ne!(out.command.source, CommandSource::Unhealthy);

@@ -517,8 +517,7 @@ impl Session {
     pub fn check_watchdog(&self, now: u64) -> Option<Command> {
         let limit = self.spec.controller.as_ref()?.watchdog_secs;
         let last = self.last_frame_ms.load(Ordering::Acquire);
-        if last == 0 || self.watchdog_tripped() || (now.saturating_sub(last) as f64) < limit * 1e3
-        {
+        if last == 0 || self.watchdog_tripped() || (now.saturating_sub(last) as f64) < limit * 1e3 {
             return None;
         }
         let mut st = self.lock();

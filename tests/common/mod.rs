@@ -328,3 +328,76 @@ fn resolve<'a>(spec: &'a Value, s: &'a Value) -> &'a Value {
         None => s,
     }
 }
+
+/// A file of `shared/data` (`MICROSWIM_SHARED`, else `../shared` beside the checkout).
+pub fn shared_data(name: &str) -> String {
+    let manifest = env!("CARGO_MANIFEST_DIR");
+    let candidates = [
+        std::env::var("MICROSWIM_SHARED").ok(),
+        Some(format!("{manifest}/../shared")),
+        Some(format!("{manifest}/../../shared")),
+    ];
+    for dir in candidates.into_iter().flatten() {
+        if let Ok(text) = std::fs::read_to_string(format!("{dir}/data/{name}")) {
+            return text;
+        }
+    }
+    panic!("shared/data/{name} not found (set MICROSWIM_SHARED)");
+}
+
+/// The `POST /v1/sessions` body of a recorded run with estimator `cfg` (as `microswim
+/// estimate` sets it up: the header's swimmer, the run's initial state).
+pub fn run_session_body(
+    run: &microswim::data::UltrasoundRun,
+    cfg: &microswim::estimate::EstimatorConfig,
+    init: &microswim::estimate::InitialState,
+) -> Value {
+    let h = &run.header;
+    json!({
+        "swimmer": {"mass": h.m, "inertia": h.i0, "xv1": h.xv1, "yv2": h.yv2,
+            "nv3": h.nv3, "friction": h.friction, "friction_eps": h.friction_eps},
+        "estimator": serde_json::to_value(cfg).unwrap(),
+        "initial": serde_json::to_value(init).unwrap(),
+    })
+}
+
+/// Frame `k` of a recorded run as a WebSocket `frame` message with `seq = k`; the input of
+/// frame k − 1 is what acted over (t_{k−1}, t_k] (zero-order hold), sent as `applied`.
+pub fn run_frame_msg(run: &microswim::data::UltrasoundRun, k: usize) -> Value {
+    let f = &run.frames[k];
+    let u = &run.frames[k.saturating_sub(1)];
+    let mut msg = json!({"op": "frame", "seq": k, "t": f.t,
+        "applied": {"force": u.force, "torque": u.torque}});
+    for (name, v) in [("x", f.x), ("y", f.y), ("vx", f.vx), ("vy", f.vy)] {
+        if let Some(v) = v {
+            msg[name] = json!(v);
+        }
+    }
+    msg
+}
+
+/// Asserts a reply's estimate is bit-identical to the library's.
+pub fn assert_bit_identical(reply: &Value, lib: &microswim::estimate::Estimate, k: usize) {
+    let e = &reply["estimate"];
+    let got = |v: &Value| {
+        v.as_f64()
+            .unwrap_or_else(|| panic!("frame {k}: not a number in {reply}"))
+    };
+    let pairs = [
+        (got(&reply["t"]), lib.t),
+        (got(&e["x"]), lib.state[0]),
+        (got(&e["vx"]), lib.state[1]),
+        (got(&e["y"]), lib.state[2]),
+        (got(&e["vy"]), lib.state[3]),
+        (got(&e["phi_unwrapped"]), lib.state[4]),
+        (got(&e["omega"]), lib.state[5]),
+        (got(&reply["diagnostics"]["nis"]), lib.nis),
+    ];
+    for (i, (a, b)) in pairs.into_iter().enumerate() {
+        assert_eq!(
+            a.to_bits(),
+            b.to_bits(),
+            "frame {k} component {i}: {a} vs {b}"
+        );
+    }
+}

@@ -302,7 +302,9 @@ impl ControllerDto {
                 })
             }
         };
-        if !(self.watchdog_secs.is_finite() && self.watchdog_secs > 0.0 && self.watchdog_secs <= 3600.0)
+        if !(self.watchdog_secs.is_finite()
+            && self.watchdog_secs > 0.0
+            && self.watchdog_secs <= 3600.0)
         {
             return Err(invalid(
                 format!(

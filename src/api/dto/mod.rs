@@ -93,6 +93,13 @@ pub struct SessionDto {
     pub warnings: Vec<String>,
     /// The latest reply (null before the first frame and after a reset).
     pub latest: Option<EstimateReply>,
+    /// The command to apply now: the latest reply's, or all tubes off with `source:
+    /// "watchdog"` once no frame arrived for the controller's `watchdog_secs`.
+    pub command: reply::CommandDto,
+    /// Seconds since the last accepted frame (null before the first).
+    pub since_last_frame_secs: Option<f64>,
+    /// Frames are recorded in the durable store (`/v1/recordings/{id}`).
+    pub recorded: bool,
 }
 
 impl SessionDto {
@@ -121,6 +128,9 @@ impl SessionDto {
             idle_secs: s.idle_secs(),
             warnings: spec.params.consistency_warnings(),
             latest: snap.last.as_ref().map(|o| EstimateReply::new(o, false)),
+            command: reply::CommandDto::new(&s.current_command()),
+            since_last_frame_secs: s.since_last_frame_secs(),
+            recorded: s.store().is_some(),
         }
     }
 }

@@ -155,46 +155,46 @@ impl CommandDto {
     /// The wire form of a command.
     pub fn new(c: &Command) -> Self {
         CommandDto {
-        source: match c.source {
-            CommandSource::None => CommandSourceDto::None,
-            CommandSource::Controller => CommandSourceDto::Controller,
-            CommandSource::ControllerFailed => CommandSourceDto::ControllerFailed,
-            CommandSource::Unhealthy => CommandSourceDto::Unhealthy,
-            CommandSource::Watchdog => CommandSourceDto::Watchdog,
-        },
-        force: c.delivered.force,
-        torque: c.delivered.torque,
-        sign: match c.sign {
-            TorqueSign::Ccw => TorqueSignDto::Ccw,
-            TorqueSign::Cw => TorqueSignDto::Cw,
-        },
-        torque_gate: match c.torque_gate {
-            TorqueGate::Active => TorqueGateDto::Active,
-            TorqueGate::Deadband => TorqueGateDto::Deadband,
-            TorqueGate::Hysteresis => TorqueGateDto::Hysteresis,
-        },
-        amplitudes: AmplitudesDto {
-            fwd: c.amplitudes.fwd,
-            ccw: c.amplitudes.ccw,
-            cw: c.amplitudes.cw,
-        },
-        frequencies: FrequenciesDto {
-            fwd: c.frequencies.fwd,
-            ccw: c.frequencies.ccw,
-            cw: c.frequencies.cw,
-        },
-        saturated: SaturationDto {
-            thrust_clipped_negative: c.saturated.thrust_clipped_negative,
-            fwd: c.saturated.fwd,
-            ccw: c.saturated.ccw,
-            cw: c.saturated.cw,
-        },
-        tracking: c.tracking.map(|t| TrackingDto {
-            position_error: t.position_error,
-            heading_error: t.heading_error,
-            thrust_clipped: t.thrust_clipped,
-        }),
-    }
+            source: match c.source {
+                CommandSource::None => CommandSourceDto::None,
+                CommandSource::Controller => CommandSourceDto::Controller,
+                CommandSource::ControllerFailed => CommandSourceDto::ControllerFailed,
+                CommandSource::Unhealthy => CommandSourceDto::Unhealthy,
+                CommandSource::Watchdog => CommandSourceDto::Watchdog,
+            },
+            force: c.delivered.force,
+            torque: c.delivered.torque,
+            sign: match c.sign {
+                TorqueSign::Ccw => TorqueSignDto::Ccw,
+                TorqueSign::Cw => TorqueSignDto::Cw,
+            },
+            torque_gate: match c.torque_gate {
+                TorqueGate::Active => TorqueGateDto::Active,
+                TorqueGate::Deadband => TorqueGateDto::Deadband,
+                TorqueGate::Hysteresis => TorqueGateDto::Hysteresis,
+            },
+            amplitudes: AmplitudesDto {
+                fwd: c.amplitudes.fwd,
+                ccw: c.amplitudes.ccw,
+                cw: c.amplitudes.cw,
+            },
+            frequencies: FrequenciesDto {
+                fwd: c.frequencies.fwd,
+                ccw: c.frequencies.ccw,
+                cw: c.frequencies.cw,
+            },
+            saturated: SaturationDto {
+                thrust_clipped_negative: c.saturated.thrust_clipped_negative,
+                fwd: c.saturated.fwd,
+                ccw: c.saturated.ccw,
+                cw: c.saturated.cw,
+            },
+            tracking: c.tracking.map(|t| TrackingDto {
+                position_error: t.position_error,
+                heading_error: t.heading_error,
+                thrust_clipped: t.thrust_clipped,
+            }),
+        }
     }
 }
 

@@ -1,0 +1,289 @@
+//! `/v1/recordings`: the durable store's session records — listing, metadata, exports (CSV in
+//! the `shared/data` ultrasound format, NDJSON with everything) and deletion.
+//!
+//! A recording exists for every session created while the service has a store; it is kept
+//! when the session is deleted or expires (it is then *closed*), and removed only by
+//! `DELETE /v1/recordings/{id}`. Reads run on the blocking pool (SQLite is synchronous) on
+//! their own read connection, concurrently with the writer.
+
+use std::sync::Arc;
+
+use axum::Json;
+use axum::extract::{Path, State};
+use axum::http::{HeaderValue, StatusCode, header};
+use axum::response::{IntoResponse, Response};
+use serde::Serialize;
+use utoipa::ToSchema;
+
+use super::problem::{ApiError, Problem, ProblemType};
+use super::routes::store_problem;
+use crate::app::AppState;
+use crate::data::{NoiseHeader, RunHeader};
+use crate::store::{SessionRow, Store, StoreError};
+
+/// One recording.
+#[derive(Debug, Clone, PartialEq, Serialize, ToSchema)]
+pub struct RecordingDto {
+    /// The session id.
+    pub id: String,
+    /// Creation time, ms since the Unix epoch.
+    pub created_at_ms: i64,
+    /// When the session was deleted or expired (null while live), ms since the Unix epoch.
+    pub closed_at_ms: Option<i64>,
+    /// The session is live in this process.
+    pub live: bool,
+    /// Frames recorded.
+    pub frames: u64,
+    /// Events recorded (new ρ, client resets).
+    pub events: u64,
+    /// Time of the last frame in arrival order, s.
+    pub last_t: Option<f64>,
+}
+
+/// All recordings.
+#[derive(Debug, Clone, PartialEq, Serialize, ToSchema)]
+pub struct RecordingList {
+    /// Number of recordings.
+    pub count: usize,
+    /// Recordings by id.
+    pub recordings: Vec<RecordingDto>,
+}
+
+fn dto(app: &AppState, r: SessionRow) -> RecordingDto {
+    let live = uuid::Uuid::parse_str(&r.id)
+        .ok()
+        .and_then(|id| app.registry.get(&id))
+        .is_some();
+    RecordingDto {
+        id: r.id,
+        created_at_ms: r.created_at_ms,
+        closed_at_ms: r.closed_at_ms,
+        live,
+        frames: r.frames,
+        events: r.events,
+        last_t: r.last_t,
+    }
+}
+
+fn store_of(app: &AppState) -> Result<Arc<Store>, ApiError> {
+    app.registry.store().cloned().ok_or_else(|| {
+        ApiError::new(
+            ProblemType::NoStore,
+            "the service runs without a store (db_path is empty): nothing is recorded",
+            "",
+        )
+    })
+}
+
+fn not_found(id: &str) -> ApiError {
+    ApiError::new(
+        ProblemType::RecordingNotFound,
+        format!("no recording `{id}`"),
+        "id",
+    )
+}
+
+fn read_problem(id: &str, e: &StoreError) -> ApiError {
+    match e {
+        StoreError::UnknownSession(_) => not_found(id),
+        e => store_problem("reading the store", e),
+    }
+}
+
+/// Runs a store read on the blocking pool.
+async fn blocking<T: Send + 'static>(
+    f: impl FnOnce() -> Result<T, StoreError> + Send + 'static,
+) -> Result<T, StoreError> {
+    tokio::task::spawn_blocking(f)
+        .await
+        .unwrap_or(Err(StoreError::Closed))
+}
+
+/// List recordings.
+#[utoipa::path(
+    get, path = "/v1/recordings", tag = "recordings",
+    responses(
+        (status = 200, description = "Every recording, by id", body = RecordingList),
+        (status = 409, description = "The service runs without a store", body = Problem, content_type = "application/problem+json"),
+        (status = 503, description = "The store cannot be read", body = Problem, content_type = "application/problem+json"),
+    )
+)]
+pub async fn list_recordings(State(app): State<AppState>) -> Result<Json<RecordingList>, ApiError> {
+    let store = store_of(&app)?;
+    let rows = blocking(move || store.list_sessions())
+        .await
+        .map_err(|e| store_problem("reading the store", &e))?;
+    let recordings: Vec<_> = rows.into_iter().map(|r| dto(&app, r)).collect();
+    Ok(Json(RecordingList {
+        count: recordings.len(),
+        recordings,
+    }))
+}
+
+/// One recording's metadata.
+#[utoipa::path(
+    get, path = "/v1/recordings/{id}", tag = "recordings",
+    params(("id" = String, Path, description = "Session id")),
+    responses(
+        (status = 200, description = "The recording", body = RecordingDto),
+        (status = 404, description = "Unknown recording", body = Problem, content_type = "application/problem+json"),
+        (status = 409, description = "The service runs without a store", body = Problem, content_type = "application/problem+json"),
+        (status = 503, description = "The store cannot be read", body = Problem, content_type = "application/problem+json"),
+    )
+)]
+pub async fn get_recording(
+    State(app): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<Json<RecordingDto>, ApiError> {
+    let store = store_of(&app)?;
+    let key = id.clone();
+    let row = blocking(move || store.session(&key))
+        .await
+        .map_err(|e| read_problem(&id, &e))?
+        .ok_or_else(|| not_found(&id))?;
+    Ok(Json(dto(&app, row)))
+}
+
+/// The recording as CSV in the `shared/data` ultrasound format.
+///
+/// A `# {json header}` line (scenario = the session id, the swimmer's plant, the position noise
+/// σ of the session's estimator), then `t,x,vx,y,vy,x_valid,y_valid,F,tau`: one row per distinct
+/// time in time order (late frames sorted in, the two axes of one time merged), `F, tau` the
+/// input applied from the row to the next. `microswim estimate` reads it back.
+#[utoipa::path(
+    get, path = "/v1/recordings/{id}/export.csv", tag = "recordings",
+    params(("id" = String, Path, description = "Session id")),
+    responses(
+        (status = 200, description = "The CSV", body = String, content_type = "text/csv"),
+        (status = 404, description = "Unknown recording", body = Problem, content_type = "application/problem+json"),
+        (status = 409, description = "The service runs without a store", body = Problem, content_type = "application/problem+json"),
+        (status = 503, description = "The store cannot be read", body = Problem, content_type = "application/problem+json"),
+    )
+)]
+pub async fn export_csv(
+    State(app): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<Response, ApiError> {
+    let store = store_of(&app)?;
+    let key = id.clone();
+    let csv = blocking(move || {
+        let row = store
+            .session(&key)?
+            .ok_or_else(|| StoreError::UnknownSession(key.clone()))?;
+        let header = header_for(&row);
+        store.export_csv(&key, &header)
+    })
+    .await
+    .map_err(|e| read_problem(&id, &e))?;
+    Ok(attachment(
+        csv,
+        "text/csv; charset=utf-8",
+        &id,
+        "ultrasound.csv",
+    ))
+}
+
+/// The recording as NDJSON: a `session` line (with the stored configuration), then the frames
+/// (inputs and outputs) and events in order, losslessly.
+#[utoipa::path(
+    get, path = "/v1/recordings/{id}/export.ndjson", tag = "recordings",
+    params(("id" = String, Path, description = "Session id")),
+    responses(
+        (status = 200, description = "The NDJSON", body = String, content_type = "application/x-ndjson"),
+        (status = 404, description = "Unknown recording", body = Problem, content_type = "application/problem+json"),
+        (status = 409, description = "The service runs without a store", body = Problem, content_type = "application/problem+json"),
+        (status = 503, description = "The store cannot be read", body = Problem, content_type = "application/problem+json"),
+    )
+)]
+pub async fn export_ndjson(
+    State(app): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<Response, ApiError> {
+    let store = store_of(&app)?;
+    let key = id.clone();
+    let text = blocking(move || store.export_ndjson(&key))
+        .await
+        .map_err(|e| read_problem(&id, &e))?;
+    Ok(attachment(text, "application/x-ndjson", &id, "ndjson"))
+}
+
+/// Delete a recording (frames and events). A live session's recording cannot be deleted:
+/// delete the session first.
+#[utoipa::path(
+    delete, path = "/v1/recordings/{id}", tag = "recordings",
+    params(("id" = String, Path, description = "Session id")),
+    responses(
+        (status = 204, description = "Deleted"),
+        (status = 404, description = "Unknown recording", body = Problem, content_type = "application/problem+json"),
+        (status = 409, description = "The session is live, or the service runs without a store", body = Problem, content_type = "application/problem+json"),
+        (status = 503, description = "The store failed", body = Problem, content_type = "application/problem+json"),
+    )
+)]
+pub async fn delete_recording(
+    State(app): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<StatusCode, ApiError> {
+    let store = store_of(&app)?;
+    if let Ok(uuid) = uuid::Uuid::parse_str(&id)
+        && app.registry.get(&uuid).is_some()
+    {
+        return Err(ApiError::new(
+            ProblemType::RecordingLive,
+            "the recording belongs to a live session; DELETE /v1/sessions/{id} first",
+            "id",
+        ));
+    }
+    store
+        .delete_session(&id)
+        .await
+        .map_err(|e| read_problem(&id, &e))?;
+    tracing::info!(recording = %id, "recording deleted");
+    Ok(StatusCode::NO_CONTENT)
+}
+
+/// The CSV header of a recording: its swimmer and noise, from the stored configuration when
+/// it still resolves (else the default swimmer).
+fn header_for(row: &SessionRow) -> RunHeader {
+    let spec = crate::session::StoredConfig::parse(&row.config_json)
+        .ok()
+        .and_then(|body| {
+            let body = if body.trim().is_empty() {
+                "{}".into()
+            } else {
+                body
+            };
+            serde_json::from_str::<super::dto::CreateSession>(&body).ok()
+        })
+        .and_then(|req| req.resolve().ok());
+    let params = spec
+        .as_ref()
+        .map_or_else(crate::model::SwimmerParams::default_preset, |s| s.params);
+    let sigma = spec.as_ref().map(|s| match &s.estimator {
+        crate::estimate::EstimatorConfig::Ekf(c) => c.filter.noise.sigma_pos,
+        crate::estimate::EstimatorConfig::Sdc(c) => c.filter.noise.sigma_pos,
+    });
+    RunHeader {
+        scenario: row.id.clone(),
+        m: params.mass,
+        i0: params.inertia,
+        xv1: params.xv1,
+        yv2: params.yv2,
+        nv3: params.nv3,
+        friction: params.friction,
+        friction_eps: params.friction_eps,
+        noise: NoiseHeader { sigma },
+    }
+}
+
+fn attachment(body: String, content_type: &'static str, id: &str, ext: &str) -> Response {
+    let disposition = HeaderValue::from_str(&format!("attachment; filename=\"{id}.{ext}\""))
+        .unwrap_or_else(|_| HeaderValue::from_static("attachment"));
+    (
+        [
+            (header::CONTENT_TYPE, HeaderValue::from_static(content_type)),
+            (header::CONTENT_DISPOSITION, disposition),
+        ],
+        body,
+    )
+        .into_response()
+}
