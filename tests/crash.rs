@@ -1,0 +1,184 @@
+//! Crash test of the real binary: stream a recorded run over the WebSocket (pipelined, as an
+//! imaging PC does), `kill -9` the server mid-stream, restart it on the same store, and check
+//! that every acknowledged frame is in the exported record and that the session continues
+//! exactly (bit for bit) where its record stops.
+
+mod common;
+
+use std::io::{BufRead, BufReader};
+use std::process::{Child, Command, Stdio};
+use std::time::Duration;
+
+use common::{assert_bit_identical, run_frame_msg, run_session_body, shared_data};
+use futures_util::{SinkExt, StreamExt};
+use microswim::data::UltrasoundRun;
+use microswim::eval;
+use serde_json::Value;
+use tokio_tungstenite::tungstenite::Message;
+
+const BIN: &str = env!("CARGO_BIN_EXE_microswim");
+
+/// `microswim serve` in `dir` (its default store `microswim.db` there) on a free port.
+fn serve(dir: &std::path::Path) -> (Child, String) {
+    let mut child = Command::new(BIN)
+        .args(["serve", "--listen", "127.0.0.1:0", "--log-format", "json"])
+        .env_remove("MICROSWIM_CONFIG")
+        .env_remove("MICROSWIM_LISTEN")
+        .env_remove("MICROSWIM_DB_PATH")
+        .current_dir(dir)
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let stderr = child.stderr.take().unwrap();
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        for line in BufReader::new(stderr).lines().map_while(Result::ok) {
+            if let Ok(v) = serde_json::from_str::<Value>(&line)
+                && v["message"] == "listening"
+            {
+                let _ = tx.send(v["addr"].as_str().unwrap().to_string());
+            }
+        }
+    });
+    let addr = rx
+        .recv_timeout(Duration::from_secs(30))
+        .expect("no `listening` log line");
+    (child, addr)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn every_acknowledged_frame_survives_kill_9() {
+    let run = UltrasoundRun::parse(&shared_data("circle_default.ultrasound.csv")).unwrap();
+    let (_, configs, init) = eval::default_setup(&run);
+    let cfg = &configs[0];
+    let lib = eval::replay_config(&run, cfg, &init).unwrap();
+    let n = run.frames.len();
+    let dir = tempfile::tempdir().unwrap();
+    let http = reqwest::Client::new();
+
+    let (mut child, addr) = serve(dir.path());
+    let res = http
+        .post(format!("http://{addr}/v1/sessions"))
+        .json(&run_session_body(&run, cfg, &init))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(res.status(), 201);
+    let id = res.json::<Value>().await.unwrap()["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    let url = format!("ws://{addr}/v1/sessions/{id}/stream");
+    let (ws, _) = tokio_tungstenite::connect_async(&url).await.unwrap();
+    let (mut tx, mut rx) = ws.split();
+    // The writer sends every frame without waiting for answers; the reader collects the
+    // acknowledgements and the process is killed once a third of them has arrived.
+    let frames: Vec<String> = (0..n).map(|k| run_frame_msg(&run, k).to_string()).collect();
+    let writer = tokio::spawn(async move {
+        for f in frames {
+            if tx.send(Message::text(f)).await.is_err() {
+                break;
+            }
+        }
+    });
+    let mut acked = Vec::new();
+    while acked.len() < n / 3 {
+        match tokio::time::timeout(Duration::from_secs(10), rx.next()).await {
+            Ok(Some(Ok(Message::Text(t)))) => {
+                let r: Value = serde_json::from_str(t.as_str()).unwrap();
+                assert_eq!(r["op"], "estimate", "{r}");
+                let k = r["seq"].as_u64().unwrap() as usize;
+                assert_bit_identical(&r, &lib.estimates[k], k);
+                acked.push(k);
+            }
+            Ok(Some(Ok(_))) => {}
+            other => panic!("stream ended early: {other:?}"),
+        }
+    }
+    child.kill().unwrap(); // SIGKILL
+    child.wait().unwrap();
+    writer.abort();
+    assert_eq!(
+        acked,
+        (0..acked.len()).collect::<Vec<_>>(),
+        "answers in order"
+    );
+
+    // Restart on the same store.
+    let (mut child, addr) = serve(dir.path());
+    let s: Value = http
+        .get(format!("http://{addr}/v1/sessions/{id}"))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    let stored = s["frames"].as_u64().unwrap() as usize;
+    assert!(
+        stored >= acked.len(),
+        "{stored} frames restored, {} acknowledged",
+        acked.len()
+    );
+    assert_bit_identical(&s["latest"], &lib.estimates[stored - 1], stored - 1);
+    let nd = http
+        .get(format!("http://{addr}/v1/recordings/{id}/export.ndjson"))
+        .send()
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
+    let recorded: Vec<Value> = nd
+        .lines()
+        .map(|l| serde_json::from_str::<Value>(l).unwrap())
+        .filter(|v| v["type"] == "frame")
+        .collect();
+    assert_eq!(recorded.len(), stored);
+    for &k in &acked {
+        let f = &recorded[k];
+        assert_eq!(f["seq"], k);
+        assert_eq!(
+            f["t"].as_f64().unwrap().to_bits(),
+            run.frames[k].t.to_bits()
+        );
+        assert_eq!(f["x"].as_f64(), run.frames[k].x, "frame {k}");
+        let est = f["output"]["state"][0].as_f64().unwrap();
+        assert_eq!(
+            est.to_bits(),
+            lib.estimates[k].state[0].to_bits(),
+            "frame {k}"
+        );
+    }
+    eprintln!(
+        "kill -9 after {} acknowledged frames ({stored} committed): all acknowledged frames in the record",
+        acked.len()
+    );
+
+    // Continue from where the record stops: bit-identical to an uninterrupted run.
+    let (mut ws, _) =
+        tokio_tungstenite::connect_async(format!("ws://{addr}/v1/sessions/{id}/stream"))
+            .await
+            .unwrap();
+    for k in stored..n {
+        ws.send(Message::text(run_frame_msg(&run, k).to_string()))
+            .await
+            .unwrap();
+        let r = loop {
+            match tokio::time::timeout(Duration::from_secs(10), ws.next()).await {
+                Ok(Some(Ok(Message::Text(t)))) => {
+                    break serde_json::from_str::<Value>(t.as_str()).unwrap();
+                }
+                Ok(Some(Ok(_))) => continue,
+                other => panic!("no answer to frame {k}: {other:?}"),
+            }
+        };
+        assert_eq!(r["op"], "estimate", "frame {k}: {r}");
+        assert_bit_identical(&r, &lib.estimates[k], k);
+    }
+    eprintln!(
+        "resumed at frame {stored}: frames {stored}..{n} bit-identical to the uninterrupted replay"
+    );
+    child.kill().unwrap();
+    child.wait().unwrap();
+}
