@@ -268,8 +268,13 @@ impl RobustEstimator {
         let late = last_t.is_finite() && t < last_t;
         let frame = Frame { t, u, z };
         let mut reset = None;
+        // A late frame's own step (its NIS and fix feed the windows; the newest estimate is
+        // what the client gets).
+        let mut own = None;
         let estimate = if late {
-            self.insert_late(frame)?
+            let (newest, late_own) = self.insert_late(frame)?;
+            own = Some(late_own);
+            newest
         } else {
             match self.live.step(t, u, &z) {
                 Ok(e) => {
@@ -285,7 +290,7 @@ impl RobustEstimator {
         };
         self.commit_stale(&received, stale);
         let mut estimate = estimate;
-        self.record(&estimate);
+        self.record(own.as_ref().unwrap_or(&estimate));
         let mut nis = self.nis_window();
         if reset.is_none() && nis.dof >= 10 && nis.mean > self.cfg.diverged_nis {
             reset = Some(ResetReason::NisExplosion);
@@ -376,7 +381,9 @@ impl RobustEstimator {
         }
     }
 
-    fn insert_late(&mut self, f: Frame) -> Result<Estimate, RobustError> {
+    /// Inserts a late frame into the rewind window and re-runs it; returns the newest
+    /// estimate and the late frame's own.
+    fn insert_late(&mut self, f: Frame) -> Result<(Estimate, Estimate), RobustError> {
         let Some(oldest) = self.window.front().map(|w| w.t) else {
             self.counters.too_late += 1;
             return Err(RobustError::TooLate {
@@ -397,8 +404,13 @@ impl RobustEstimator {
         window.insert(pos, f);
         let mut tmp = self.base.clone();
         let mut last = None;
-        for w in &window {
-            last = Some(tmp.step(w.t, w.u, &w.z)?);
+        let mut own = None;
+        for (i, w) in window.iter().enumerate() {
+            let e = tmp.step(w.t, w.u, &w.z)?;
+            if i == pos {
+                own = Some(e);
+            }
+            last = Some(e);
         }
         self.live = tmp;
         self.window = window;
@@ -407,7 +419,8 @@ impl RobustEstimator {
             let _ = self.base.step(old.t, old.u, &old.z);
         }
         self.counters.late_accepted += 1;
-        Ok(last.expect("window not empty"))
+        let last = last.expect("window not empty");
+        Ok((last, own.unwrap_or(last)))
     }
 
     /// Re-initialises from the recent accepted measurements and fuses `f` as the first frame.
@@ -489,7 +502,8 @@ impl RobustEstimator {
         let x = acc(0).then(|| e.state[0]);
         let y = acc(1).then(|| e.state[2]);
         if x.is_some() || y.is_some() {
-            self.last_accept = Some(e.t);
+            // A late frame does not move the last acceptance back in time.
+            self.last_accept = Some(self.last_accept.map_or(e.t, |a| a.max(e.t)));
             self.history.push_back((e.t, x, y));
             while self.history.len() > self.cfg.reset_history {
                 self.history.pop_front();
@@ -717,5 +731,44 @@ mod tests {
         }
         assert!(resets >= 1, "no reset happened");
         assert_eq!(est.counters().resets, resets);
+    }
+
+    /// A late frame's own step feeds the NIS window and the fix history (not the newest
+    /// frame a second time), and it does not move the last acceptance back in time.
+    #[test]
+    fn a_late_frame_scores_its_own_innovation() {
+        let s = stream(3, false);
+        let (cfg, init) = ekf_at_start(&s);
+        let rc = RobustConfig {
+            rewind_frames: 10,
+            ..RobustConfig::default()
+        };
+        let mut in_order = RobustEstimator::new(&s.params, &cfg, &init, rc).unwrap();
+        let mut late = RobustEstimator::new(&s.params, &cfg, &init, rc).unwrap();
+        let f = &s.frames;
+        let mut own = None;
+        for (k, (t, u, z)) in f.iter().enumerate().take(40) {
+            let tr = in_order.step(*t, *u, z).unwrap();
+            if k == 38 {
+                own = Some(tr.estimate);
+            }
+        }
+        for (t, u, z) in f.iter().take(38).chain(std::iter::once(&f[39])) {
+            late.step(*t, *u, z).unwrap();
+        }
+        let newest = late.latest();
+        let (t, u, z) = &f[38];
+        let tr = late.step(*t, *u, z).unwrap();
+        assert!(tr.revised);
+        let own = own.unwrap();
+        assert_eq!(late.nis.back().unwrap().0.to_bits(), own.nis.to_bits());
+        assert_ne!(own.nis.to_bits(), newest.nis.to_bits());
+        assert_eq!(
+            late.last_accept,
+            Some(f[39].0),
+            "not moved back to the late frame"
+        );
+        assert_eq!(late.history.back().unwrap().0, own.t);
+        assert_eq!(late.latest().state, in_order.latest().state);
     }
 }
