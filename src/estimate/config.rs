@@ -153,8 +153,40 @@ impl FilterConfig {
 #[serde(default, deny_unknown_fields)]
 pub struct EkfConfig {
     /// Shared filter settings (default `max_substep` 1/30 s: one Rosenbrock step per frame,
-    /// which is as accurate as four on the golden runs).
+    /// which is as accurate as four on the golden runs; also when `filter` is given in part).
+    #[serde(deserialize_with = "ekf_filter")]
     pub filter: FilterConfig,
+}
+
+/// A (possibly partial) `filter` object of an EKF: missing members take the EKF's defaults,
+/// not [`FilterConfig::default`]'s (which differ in `max_substep`).
+fn ekf_filter<'de, D: serde::Deserializer<'de>>(d: D) -> Result<FilterConfig, D::Error> {
+    #[derive(Deserialize)]
+    #[serde(default, deny_unknown_fields)]
+    struct Partial {
+        noise: NoiseConfig,
+        gate: GateConfig,
+        max_gap: f64,
+        max_substep: f64,
+    }
+    impl Default for Partial {
+        fn default() -> Self {
+            let f = EkfConfig::default().filter;
+            Partial {
+                noise: f.noise,
+                gate: f.gate,
+                max_gap: f.max_gap,
+                max_substep: f.max_substep,
+            }
+        }
+    }
+    let p = Partial::deserialize(d)?;
+    Ok(FilterConfig {
+        noise: p.noise,
+        gate: p.gate,
+        max_gap: p.max_gap,
+        max_substep: p.max_substep,
+    })
 }
 
 impl Default for EkfConfig {
@@ -323,5 +355,34 @@ impl InitialState {
             }
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A partial `filter` keeps the estimator's own defaults for what it leaves out.
+    #[test]
+    fn a_partial_filter_keeps_the_estimators_defaults() {
+        let ekf: EkfConfig =
+            serde_json::from_str(r#"{"filter": {"noise": {"sigma_pos": 3e-5}}}"#).unwrap();
+        assert_eq!(ekf.filter.max_substep, 1.0 / 30.0);
+        assert_eq!(ekf.filter.noise.sigma_pos, 3e-5);
+        assert_eq!(
+            ekf.filter.noise.correlation_time,
+            NoiseConfig::default().correlation_time
+        );
+        let empty: EkfConfig = serde_json::from_str("{}").unwrap();
+        assert_eq!(empty, EkfConfig::default());
+        let explicit: EkfConfig =
+            serde_json::from_str(r#"{"filter": {"max_substep": 0.01}}"#).unwrap();
+        assert_eq!(explicit.filter.max_substep, 0.01);
+        assert!(serde_json::from_str::<EkfConfig>(r#"{"filter": {"bogus": 1}}"#).is_err());
+        let sdc: SdcConfig = serde_json::from_str(r#"{"filter": {"max_gap": 5}}"#).unwrap();
+        assert_eq!(sdc.filter.max_substep, 1.0 / 60.0);
+        // Round trip.
+        let back: EkfConfig = serde_json::from_str(&serde_json::to_string(&ekf).unwrap()).unwrap();
+        assert_eq!(back, ekf);
     }
 }

@@ -338,8 +338,14 @@ impl Session {
         record: &SessionRecord,
         store: Arc<Store>,
     ) -> Result<(Self, RestoreReport), RestoreError> {
-        let (state, report) = rebuild(&spec, record)?;
+        let (mut state, report) = rebuild(&spec, record)?;
         let session = Session::new(id, spec)?.with_store(store);
+        // Frames stopped at least for the downtime: a controlled session starts held at all
+        // tubes off (as its watchdog would have it) until its next frame.
+        if session.spec.controller.is_some() && state.frames > 0 {
+            state.last_command = state.last_command.held(super::CommandSource::Watchdog);
+            session.watchdog_tripped.store(true, Ordering::Release);
+        }
         *session.lock() = state;
         Ok((session, report))
     }

@@ -91,13 +91,19 @@ fn a_session_rebuilt_from_its_record_is_the_same_session() {
         assert_eq!(report.frames, 75);
         assert_eq!(restored.snapshot(), live.snapshot());
         assert_eq!(restored.estimator_config(), live.estimator_config());
-        assert_eq!(restored.current_command(), live.current_command());
+        // Restored with a controller: held at all off (frames stopped) until the next frame.
+        let held = restored.current_command();
+        assert_eq!(held, live.current_command().held(CommandSource::Watchdog));
+        assert!(restored.watchdog_tripped());
         // Both continue identically (estimator and controller state).
         let restored = Arc::new(restored);
+        // (with the input stated, as the restored one holds all off until its next frame).
         for _ in 0..20 {
-            let (a, pa) = live.step(&frame(k), &m).unwrap();
+            let mut f = frame(k);
+            f.applied = Some(AppliedSpec::Force(live.current_command().delivered));
+            let (a, pa) = live.step(&f, &m).unwrap();
             commit(pa);
-            let b = restored.step(&frame(k), &m);
+            let b = restored.step(&f, &m);
             // The restored copy writes to the same record: its seq is now taken.
             let (b, pb) = b.unwrap();
             assert!(
