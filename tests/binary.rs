@@ -3,8 +3,7 @@
 
 mod common;
 
-use std::io::{BufRead, BufReader};
-use std::process::{Command, Stdio};
+use std::process::Command;
 use std::time::{Duration, Instant};
 
 use common::{close_code, recv, send};
@@ -17,33 +16,9 @@ fn workdir() -> std::path::PathBuf {
     tempfile::tempdir().unwrap().keep()
 }
 
-/// Starts `microswim serve` on a free port; returns the child and its address.
+/// Starts `microswim serve` on a free port in a fresh directory.
 fn serve(extra: &[&str]) -> (std::process::Child, String) {
-    let mut child = Command::new(BIN)
-        .args(["serve", "--listen", "127.0.0.1:0", "--log-format", "json"])
-        .args(extra)
-        .env_remove("MICROSWIM_CONFIG")
-        .env_remove("MICROSWIM_LISTEN")
-        // The default store (microswim.db in the working directory) in a fresh directory.
-        .current_dir(workdir())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let stderr = child.stderr.take().unwrap();
-    let (tx, rx) = std::sync::mpsc::channel();
-    std::thread::spawn(move || {
-        for line in BufReader::new(stderr).lines().map_while(Result::ok) {
-            if let Ok(v) = serde_json::from_str::<Value>(&line)
-                && v["message"] == "listening"
-            {
-                let _ = tx.send(v["addr"].as_str().unwrap().to_string());
-            }
-        }
-    });
-    let addr = rx
-        .recv_timeout(Duration::from_secs(20))
-        .expect("no `listening` log line");
-    (child, addr)
+    common::serve_binary(BIN, &workdir(), extra)
 }
 
 fn healthcheck(url: &str) -> i32 {

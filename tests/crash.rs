@@ -5,8 +5,7 @@
 
 mod common;
 
-use std::io::{BufRead, BufReader};
-use std::process::{Child, Command, Stdio};
+use std::process::Child;
 use std::time::Duration;
 
 use common::{assert_bit_identical, run_frame_msg, run_session_body, shared_data};
@@ -20,30 +19,7 @@ const BIN: &str = env!("CARGO_BIN_EXE_microswim");
 
 /// `microswim serve` in `dir` (its default store `microswim.db` there) on a free port.
 fn serve(dir: &std::path::Path) -> (Child, String) {
-    let mut child = Command::new(BIN)
-        .args(["serve", "--listen", "127.0.0.1:0", "--log-format", "json"])
-        .env_remove("MICROSWIM_CONFIG")
-        .env_remove("MICROSWIM_LISTEN")
-        .env_remove("MICROSWIM_DB_PATH")
-        .current_dir(dir)
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let stderr = child.stderr.take().unwrap();
-    let (tx, rx) = std::sync::mpsc::channel();
-    std::thread::spawn(move || {
-        for line in BufReader::new(stderr).lines().map_while(Result::ok) {
-            if let Ok(v) = serde_json::from_str::<Value>(&line)
-                && v["message"] == "listening"
-            {
-                let _ = tx.send(v["addr"].as_str().unwrap().to_string());
-            }
-        }
-    });
-    let addr = rx
-        .recv_timeout(Duration::from_secs(30))
-        .expect("no `listening` log line");
-    (child, addr)
+    common::serve_binary(BIN, dir, &[])
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

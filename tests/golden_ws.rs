@@ -9,26 +9,11 @@
 mod common;
 
 use approx::assert_relative_eq;
-use common::{recv, send, spawn};
+use common::{recv, send, shared_data, spawn};
 use microswim::data::UltrasoundRun;
 use microswim::estimate::Estimate;
 use microswim::eval;
 use serde_json::{Value, json};
-
-fn shared_data(name: &str) -> String {
-    let manifest = env!("CARGO_MANIFEST_DIR");
-    let candidates = [
-        std::env::var("MICROSWIM_SHARED").ok(),
-        Some(format!("{manifest}/../shared")),
-        Some(format!("{manifest}/../../shared")),
-    ];
-    for dir in candidates.into_iter().flatten() {
-        if let Ok(text) = std::fs::read_to_string(format!("{dir}/data/{name}")) {
-            return text;
-        }
-    }
-    panic!("shared/data/{name} not found (set MICROSWIM_SHARED)");
-}
 
 /// Asserts agreement to 1e-9 (relative); returns whether the state is bit-identical.
 fn assert_same(reply: &Value, lib: &Estimate, k: usize) -> bool {

@@ -401,3 +401,40 @@ pub fn assert_bit_identical(reply: &Value, lib: &microswim::estimate::Estimate, 
         );
     }
 }
+
+/// Starts the `microswim` binary (`serve` on a free port, JSON logs) in `dir`, whose
+/// `microswim.db` is its default store, with `extra` flags; returns the child and its address
+/// (read from the `listening` log line).
+pub fn serve_binary(
+    bin: &str,
+    dir: &std::path::Path,
+    extra: &[&str],
+) -> (std::process::Child, String) {
+    use std::io::{BufRead, BufReader};
+    use std::process::{Command, Stdio};
+    let mut child = Command::new(bin)
+        .args(["serve", "--listen", "127.0.0.1:0", "--log-format", "json"])
+        .args(extra)
+        .env_remove("MICROSWIM_CONFIG")
+        .env_remove("MICROSWIM_LISTEN")
+        .env_remove("MICROSWIM_DB_PATH")
+        .current_dir(dir)
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let stderr = child.stderr.take().unwrap();
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        for line in BufReader::new(stderr).lines().map_while(Result::ok) {
+            if let Ok(v) = serde_json::from_str::<Value>(&line)
+                && v["message"] == "listening"
+            {
+                let _ = tx.send(v["addr"].as_str().unwrap().to_string());
+            }
+        }
+    });
+    let addr = rx
+        .recv_timeout(Duration::from_secs(30))
+        .expect("no `listening` log line");
+    (child, addr)
+}
