@@ -72,32 +72,63 @@ pub struct Replay {
     pub series: Vec<ReplayedFrame>,
 }
 
-/// Feeds `frames` (in the given order, normally seq order) to `est` and compares each step with
-/// the recorded output. `est` ends in the state after the last frame.
-pub fn replay(est: &mut RobustEstimator, frames: &[FrameRecord], keep_series: bool) -> Replay {
-    let mut s = ReplaySummary {
-        frames: frames.len(),
-        refused: 0,
-        first_refused: None,
-        compared: 0,
-        max_abs_diff: [0.0; 6],
-        rms_position_diff: 0.0,
-        rms_heading_diff: 0.0,
-        health_changes: 0,
-        recorded_mean_nis: None,
-        replayed_mean_nis: None,
-    };
-    let (mut se_pos, mut se_phi) = (0.0, 0.0);
-    let (mut nis_rec, mut n_rec, mut nis_new, mut n_new) = (0.0, 0usize, 0.0, 0usize);
-    let mut last = None;
-    let mut series = Vec::with_capacity(if keep_series { frames.len() } else { 0 });
-    for f in frames {
-        let step = est.step(f.t, f.input(), &f.measurement());
-        let replayed = match step {
+/// Compares replayed steps with their recordings one frame at a time (what [`replay`] does
+/// over a slice; callers that apply recorded events between frames or check for
+/// cancellation step it themselves). `frames` counts the frames fed.
+#[derive(Debug, Clone)]
+pub struct Comparison {
+    s: ReplaySummary,
+    se_pos: f64,
+    se_phi: f64,
+    nis_rec: f64,
+    n_rec: usize,
+    nis_new: f64,
+    n_new: usize,
+    last: Option<Tracked>,
+}
+
+impl Default for Comparison {
+    fn default() -> Self {
+        Comparison::new()
+    }
+}
+
+impl Comparison {
+    /// Nothing compared yet.
+    pub fn new() -> Self {
+        Comparison {
+            s: ReplaySummary {
+                frames: 0,
+                refused: 0,
+                first_refused: None,
+                compared: 0,
+                max_abs_diff: [0.0; 6],
+                rms_position_diff: 0.0,
+                rms_heading_diff: 0.0,
+                health_changes: 0,
+                recorded_mean_nis: None,
+                replayed_mean_nis: None,
+            },
+            se_pos: 0.0,
+            se_phi: 0.0,
+            nis_rec: 0.0,
+            n_rec: 0,
+            nis_new: 0.0,
+            n_new: 0,
+            last: None,
+        }
+    }
+
+    /// Steps `est` with the frame's stored inputs and compares the result with the
+    /// recorded output; returns the step (`None`: refused, counted).
+    pub fn step(&mut self, est: &mut RobustEstimator, f: &FrameRecord) -> Option<Tracked> {
+        let s = &mut self.s;
+        s.frames += 1;
+        let replayed = match est.step(f.t, f.input(), &f.measurement()) {
             Ok(tr) => {
-                last = Some(tr);
-                nis_new += tr.estimate.nis;
-                n_new += 1;
+                self.last = Some(tr);
+                self.nis_new += tr.estimate.nis;
+                self.n_new += 1;
                 Some(tr)
             }
             Err(e) => {
@@ -106,12 +137,12 @@ pub fn replay(est: &mut RobustEstimator, frames: &[FrameRecord], keep_series: bo
                 None
             }
         };
-        let new_state = replayed.map(|tr| std::array::from_fn(|i| tr.estimate.state[i]));
         if let Some(o) = &f.output {
-            nis_rec += o.nis;
-            n_rec += 1;
+            self.nis_rec += o.nis;
+            self.n_rec += 1;
         }
-        if let (Some(o), Some(tr), Some(q)) = (&f.output, replayed, new_state) {
+        if let (Some(o), Some(tr)) = (&f.output, replayed) {
+            let q = &tr.estimate.state;
             let d: [f64; 6] = std::array::from_fn(|i| match i {
                 4 => wrap_angle(q[4] - o.state[4]),
                 _ => q[i] - o.state[i],
@@ -124,33 +155,51 @@ pub fn replay(est: &mut RobustEstimator, frames: &[FrameRecord], keep_series: bo
                     m.max(di.abs())
                 };
             }
-            se_pos += d[0] * d[0] + d[2] * d[2];
-            se_phi += d[4] * d[4];
+            self.se_pos += d[0] * d[0] + d[2] * d[2];
+            self.se_phi += d[4] * d[4];
             s.compared += 1;
             if tr.health.as_str() != o.health {
                 s.health_changes += 1;
             }
         }
+        replayed
+    }
+
+    /// The summary so far and the last successful step.
+    pub fn finish(self) -> (ReplaySummary, Option<Tracked>) {
+        let mut s = self.s;
+        if s.compared > 0 {
+            let n = s.compared as f64;
+            s.rms_position_diff = (self.se_pos / n).sqrt();
+            s.rms_heading_diff = (self.se_phi / n).sqrt();
+        }
+        s.recorded_mean_nis = (self.n_rec > 0).then(|| self.nis_rec / self.n_rec as f64);
+        s.replayed_mean_nis = (self.n_new > 0).then(|| self.nis_new / self.n_new as f64);
+        (s, self.last)
+    }
+}
+
+/// Feeds `frames` (in the given order, normally seq order) to `est` and compares each step with
+/// the recorded output. `est` ends in the state after the last frame.
+pub fn replay(est: &mut RobustEstimator, frames: &[FrameRecord], keep_series: bool) -> Replay {
+    let mut cmp = Comparison::new();
+    let mut series = Vec::with_capacity(if keep_series { frames.len() } else { 0 });
+    for f in frames {
+        let replayed = cmp.step(est, f);
         if keep_series {
             series.push(ReplayedFrame {
                 seq: f.seq,
                 t: f.t,
                 recorded: f.output.as_ref().map(|o| o.state),
-                replayed: new_state,
+                replayed: replayed.map(|tr| std::array::from_fn(|i| tr.estimate.state[i])),
                 recorded_health: f.output.as_ref().map(|o| o.health.clone()),
                 replayed_health: replayed.map(|tr| tr.health.as_str()),
             });
         }
     }
-    if s.compared > 0 {
-        let n = s.compared as f64;
-        s.rms_position_diff = (se_pos / n).sqrt();
-        s.rms_heading_diff = (se_phi / n).sqrt();
-    }
-    s.recorded_mean_nis = (n_rec > 0).then(|| nis_rec / n_rec as f64);
-    s.replayed_mean_nis = (n_new > 0).then(|| nis_new / n_new as f64);
+    let (summary, last) = cmp.finish();
     Replay {
-        summary: s,
+        summary,
         last,
         series,
     }
