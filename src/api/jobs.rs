@@ -1,5 +1,6 @@
 //! The jobs API: `POST /v1/jobs/rho-optimization` (dataset inline as the CSV pair of
-//! `shared/data`), `GET /v1/jobs`, `GET /v1/jobs/{id}`, `DELETE /v1/jobs/{id}` (cancel), and
+//! `shared/data`), `POST /v1/jobs/replay` (a recorded session through another estimator
+//! configuration), `GET /v1/jobs`, `GET /v1/jobs/{id}`, `DELETE /v1/jobs/{id}` (cancel), and
 //! `POST /v1/sessions/{id}/rho` (apply a fitted ρ to a live SDC session).
 //!
 //! The dataset is parsed and validated (CSV, benchmark overlap, frame count, settings) in
@@ -17,13 +18,24 @@ use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 use uuid::Uuid;
 
-use super::dto::SessionDto;
+use super::dto::config::estimate_config_error;
+use super::dto::control::RobustDto;
+use super::dto::{
+    CreateSession, EstimatorDto, EstimatorRequest, InitialDto, RobustCountersDto, SessionDto,
+};
 use super::problem::{ApiError, ApiJson, Problem, ProblemType, check_json_content_type};
-use super::routes::{frame_problem, lookup};
+use super::routes::{frame_problem, lookup, store_problem};
 use crate::app::AppState;
 use crate::data::DataError;
-use crate::jobs::{Job, JobInput, JobState, SubmitError};
+use crate::estimate::EstimatorConfig;
+use crate::estimate::robust::RobustEstimator;
+use crate::jobs::replay::{HealthCounts, SeriesPoint};
+use crate::jobs::{
+    Job, JobInput, JobKind, JobRequest, JobResult, JobState, ReplayInput, ReplayReport, SubmitError,
+};
 use crate::model::sdc::{Rho, RhoError};
+use crate::session::StoredConfig;
+use crate::store::StoreError;
 use crate::tuning::{
     Benchmark, BenchmarkError, Objective, Phase, Recording, TuningError, TuningReport, TuningSpec,
 };
@@ -86,12 +98,13 @@ pub struct JobProgressDto {
 pub struct JobDto {
     /// Job id.
     pub id: Uuid,
-    /// Always `rho-optimization`.
+    /// `rho-optimization` or `replay`.
+    #[schema(example = "replay")]
     pub kind: String,
     /// `queued`, `running`, `succeeded`, `failed` or `cancelled`.
     #[schema(example = "running")]
     pub state: String,
-    /// Label of the fitted recording.
+    /// Label of the fitted recording (replay: the recording's session id).
     pub name: String,
     /// A cancellation was requested (a running job stops at its next check).
     pub cancel_requested: bool,
@@ -103,12 +116,12 @@ pub struct JobDto {
     pub finished_at: Option<f64>,
     /// Latest progress (null before the first evaluation).
     pub progress: Option<JobProgressDto>,
-    /// The fitted ρ (succeeded, or the best so far when cancelled mid-run).
+    /// The fitted ρ (rho-optimization: succeeded, or the best so far when cancelled mid-run).
     pub rho: Option<[f64; 5]>,
-    /// The full report (`TuningReport` of the core: fitted point, score, baselines incl.
-    /// Table 6 and EKF, grid, runs, termination, validation) once finished.
-    #[schema(value_type = Option<Object>)]
-    pub result: Option<TuningReport>,
+    /// The full report once finished: for `rho-optimization` the core's `TuningReport`
+    /// (fitted point, score, baselines incl. Table 6 and EKF, grid, runs, termination,
+    /// validation), for `replay` a `ReplayReportDto`.
+    pub result: Option<JobResultDto>,
     /// Why the job failed.
     pub error: Option<String>,
 }
@@ -124,7 +137,7 @@ impl JobDto {
         let st = job.status();
         JobDto {
             id: job.id(),
-            kind: "rho-optimization".into(),
+            kind: job.kind().as_str().into(),
             state: st.state.as_str().into(),
             name: job.name().into(),
             cancel_requested: st.cancel_requested,
@@ -145,8 +158,15 @@ impl JobDto {
                 .into(),
                 elapsed: p.elapsed,
             }),
-            rho: st.result.as_ref().map(|r| r.fit.best.rho.weights()),
-            result: st.result,
+            rho: st
+                .result
+                .as_ref()
+                .and_then(JobResult::tuning)
+                .map(|r| r.fit.best.rho.weights()),
+            result: st.result.map(|r| match r {
+                JobResult::Rho(r) => JobResultDto::Rho(Box::new(r)),
+                JobResult::Replay(r) => JobResultDto::Replay(Box::new(ReplayReportDto::new(&r))),
+            }),
             error: st.error,
         }
     }
@@ -379,6 +399,11 @@ pub async fn create_rho_job(
     })
     .await
     .map_err(|e| ApiError::plain(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()))??;
+    submit(&app, input)
+}
+
+/// Queues a validated job: 202 with its location, or the queue's problem.
+fn submit(app: &AppState, input: impl Into<JobRequest>) -> Result<Response, ApiError> {
     let job = app.jobs.submit(input).map_err(|e| match e {
         SubmitError::QueueFull { .. } => {
             ApiError::new(ProblemType::JobQueueFull, e.to_string(), "").retry_after(10)
@@ -387,7 +412,7 @@ pub async fn create_rho_job(
             ApiError::new(ProblemType::ShuttingDown, e.to_string(), "").retry_after(1)
         }
     })?;
-    tracing::info!(job = %job.id(), fit = %job.name(), "job queued");
+    tracing::info!(job = %job.id(), kind = job.kind().as_str(), name = %job.name(), "job queued");
     let location = HeaderValue::from_str(&format!("/v1/jobs/{}", job.id()))
         .unwrap_or_else(|_| HeaderValue::from_static("/v1/jobs"));
     Ok((
@@ -510,8 +535,18 @@ pub async fn apply_rho(
         (None, Some(job_id)) => {
             let job = job_lookup(&app, job_id, "job")?;
             let st = job.status();
-            match (&st.result, st.state) {
+            match (st.result.as_ref().and_then(JobResult::tuning), st.state) {
                 (Some(r), JobState::Succeeded) => r.fit.best.rho,
+                _ if job.kind() != JobKind::RhoOptimization => {
+                    return Err(ApiError::new(
+                        ProblemType::JobNotSucceeded,
+                        format!(
+                            "job `{job_id}` is a {} job; only a rho-optimization job's ρ can be applied",
+                            job.kind().as_str()
+                        ),
+                        "job",
+                    ));
+                }
                 _ => {
                     return Err(ApiError::new(
                         ProblemType::JobNotSucceeded,
@@ -545,4 +580,420 @@ pub async fn apply_rho(
         .map_err(|e| frame_problem(&e))?;
     tracing::info!(session = %session.id(), rho = ?rho.weights(), "rho applied");
     Ok(Json(SessionDto::new(&session)))
+}
+
+// === replay jobs ===
+
+/// Largest recording a replay job returns a per-frame series for (≈ 11 min at 30 Hz; a
+/// finished job is kept in memory for an hour).
+pub const MAX_SERIES_FRAMES: u64 = 20_000;
+
+/// A replay job: a recorded session through another estimator configuration, compared with
+/// what the session estimated. Members other than `recording` default to the recording's
+/// own configuration (as created).
+#[derive(Debug, Clone, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct CreateReplayJob {
+    /// Id of the recorded session (live or closed) in the store.
+    pub recording: String,
+    /// Estimator settings, as at session creation (default: the recording's).
+    #[serde(default)]
+    pub estimator: Option<EstimatorRequest>,
+    /// Robust wrapper settings (default: the recording's).
+    #[serde(default)]
+    pub robust: Option<RobustDto>,
+    /// Initial state, also for recorded resets without their own (default: the recording's).
+    #[serde(default)]
+    pub initial: Option<InitialDto>,
+    /// Return a per-frame series (recordings of at most 20000 frames).
+    #[serde(default)]
+    pub series: bool,
+}
+
+/// A position and heading (SI; φ unwrapped as estimated).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, ToSchema)]
+pub struct PoseDto {
+    /// x, m.
+    pub x: f64,
+    /// y, m.
+    pub y: f64,
+    /// φ, rad.
+    pub phi: f64,
+}
+
+impl From<[f64; 3]> for PoseDto {
+    fn from([x, y, phi]: [f64; 3]) -> Self {
+        PoseDto { x, y, phi }
+    }
+}
+
+/// One frame of a replay series.
+#[derive(Debug, Clone, PartialEq, Serialize, ToSchema)]
+pub struct ReplaySeriesPointDto {
+    /// Sequence number in the recording.
+    pub seq: u64,
+    /// Frame time, s.
+    pub t: f64,
+    /// The recorded estimate (null: no stored output).
+    pub recorded: Option<PoseDto>,
+    /// The replayed estimate (null: refused by the replayed estimator).
+    pub replayed: Option<PoseDto>,
+    /// σ of the replayed estimate.
+    pub replayed_std: Option<PoseDto>,
+}
+
+impl From<&SeriesPoint> for ReplaySeriesPointDto {
+    fn from(p: &SeriesPoint) -> Self {
+        ReplaySeriesPointDto {
+            seq: p.seq,
+            t: p.t,
+            recorded: p.recorded.map(Into::into),
+            replayed: p.replayed.map(Into::into),
+            replayed_std: p.replayed_std.map(Into::into),
+        }
+    }
+}
+
+/// Per-component difference of two states, SI (null: not finite).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, ToSchema)]
+pub struct StateDiffDto {
+    /// x, m.
+    pub x: Option<f64>,
+    /// ẋ, m/s.
+    pub vx: Option<f64>,
+    /// y, m.
+    pub y: Option<f64>,
+    /// ẏ, m/s.
+    pub vy: Option<f64>,
+    /// φ (wrapped difference), rad.
+    pub phi: Option<f64>,
+    /// φ̇, rad/s.
+    pub omega: Option<f64>,
+}
+
+fn finite(v: f64) -> Option<f64> {
+    v.is_finite().then_some(v)
+}
+
+/// Recorded vs replayed over the frames both estimated.
+#[derive(Debug, Clone, PartialEq, Serialize, ToSchema)]
+pub struct ReplayComparisonDto {
+    /// Frames with both a recorded and a replayed estimate.
+    pub compared: usize,
+    /// RMS position difference √(Δx² + Δy²), m (null: not finite).
+    pub rms_position_diff: Option<f64>,
+    /// RMS heading difference (wrapped), rad (null: not finite).
+    pub rms_heading_diff: Option<f64>,
+    /// Largest |replayed − recorded| per state component.
+    pub max_abs_diff: StateDiffDto,
+    /// Frames whose health differs.
+    pub health_changes: usize,
+    /// Mean recorded NIS.
+    pub recorded_mean_nis: Option<f64>,
+    /// Mean replayed NIS.
+    pub replayed_mean_nis: Option<f64>,
+    /// Nothing refused and every replayed state equal to its recording bit for bit.
+    pub exact: bool,
+}
+
+/// Frames per health.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, ToSchema)]
+pub struct HealthCountsDto {
+    /// `ok`.
+    pub ok: u64,
+    /// `degraded`.
+    pub degraded: u64,
+    /// `lost`.
+    pub lost: u64,
+    /// `diverged`.
+    pub diverged: u64,
+}
+
+impl From<HealthCounts> for HealthCountsDto {
+    fn from(h: HealthCounts) -> Self {
+        HealthCountsDto {
+            ok: h.ok,
+            degraded: h.degraded,
+            lost: h.lost,
+            diverged: h.diverged,
+        }
+    }
+}
+
+/// Recorded events met during a replay.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, ToSchema)]
+pub struct ReplayEventsDto {
+    /// `rho` events applied (SDC replay without an explicit ρ).
+    pub rho_applied: u64,
+    /// `rho` events skipped (EKF replay, or the job gave its own ρ).
+    pub rho_skipped: u64,
+    /// `reset` events applied (re-initialised at the event's initial state or the job's).
+    pub resets: u64,
+}
+
+/// A refused frame.
+#[derive(Debug, Clone, PartialEq, Serialize, ToSchema)]
+pub struct RefusalDto {
+    /// Sequence number.
+    pub seq: u64,
+    /// Why.
+    pub reason: String,
+}
+
+/// The result of a replay job.
+#[derive(Debug, Clone, PartialEq, Serialize, ToSchema)]
+pub struct ReplayReportDto {
+    /// The recorded session's id.
+    pub recording: String,
+    /// Estimator settings replayed with (as started; recorded ρ events may change ρ).
+    pub estimator: EstimatorDto,
+    /// Frames in the recording.
+    pub frames: usize,
+    /// Frames fed to the replayed estimator (all unless cancelled).
+    pub replayed: usize,
+    /// Frames the replayed estimator refused.
+    pub refused: usize,
+    /// The first refusal.
+    pub first_refused: Option<RefusalDto>,
+    /// Recorded events applied or skipped.
+    pub events: ReplayEventsDto,
+    /// Recorded vs replayed.
+    pub comparison: ReplayComparisonDto,
+    /// Health of the replayed frames.
+    pub replayed_health: HealthCountsDto,
+    /// Health of the recorded frames.
+    pub recorded_health: HealthCountsDto,
+    /// The replayed estimator's wrapper counters.
+    pub robust_counters: RobustCountersDto,
+    /// The replay stopped early on a cancellation.
+    pub cancelled: bool,
+    /// Replay wall time, s.
+    pub elapsed: f64,
+    /// Time reading the record from the store, s.
+    pub read_secs: f64,
+    /// Per-frame series (`series: true`).
+    pub series: Option<Vec<ReplaySeriesPointDto>>,
+}
+
+impl ReplayReportDto {
+    /// The wire form of `r`.
+    pub fn new(r: &ReplayReport) -> Self {
+        let c = &r.comparison;
+        let d = c.max_abs_diff.map(finite);
+        ReplayReportDto {
+            recording: r.recording.clone(),
+            estimator: r.estimator.clone().into(),
+            frames: r.frames,
+            replayed: r.replayed,
+            refused: r.refused,
+            first_refused: r.first_refused.as_ref().map(|(seq, reason)| RefusalDto {
+                seq: *seq,
+                reason: reason.clone(),
+            }),
+            events: ReplayEventsDto {
+                rho_applied: r.events.rho_applied,
+                rho_skipped: r.events.rho_skipped,
+                resets: r.events.resets,
+            },
+            comparison: ReplayComparisonDto {
+                compared: c.compared,
+                rms_position_diff: finite(c.rms_position_diff),
+                rms_heading_diff: finite(c.rms_heading_diff),
+                max_abs_diff: StateDiffDto {
+                    x: d[0],
+                    vx: d[1],
+                    y: d[2],
+                    vy: d[3],
+                    phi: d[4],
+                    omega: d[5],
+                },
+                health_changes: c.health_changes,
+                recorded_mean_nis: c.recorded_mean_nis.and_then(finite),
+                replayed_mean_nis: c.replayed_mean_nis.and_then(finite),
+                exact: c.is_exact(),
+            },
+            replayed_health: r.replayed_health.into(),
+            recorded_health: r.recorded_health.into(),
+            robust_counters: RobustCountersDto {
+                late_accepted: r.robust_counters.late_accepted,
+                too_late: r.robust_counters.too_late,
+                resets: r.robust_counters.resets,
+                stale_readings: r.robust_counters.stale_readings,
+            },
+            cancelled: r.cancelled,
+            elapsed: r.elapsed,
+            read_secs: r.read_secs,
+            series: r
+                .series
+                .as_ref()
+                .map(|s| s.iter().map(Into::into).collect()),
+        }
+    }
+}
+
+/// A finished job's report: the core's `TuningReport` (rho-optimization) or a
+/// [`ReplayReportDto`] (replay).
+///
+/// The schema is written by hand: the tuning report is documented as an object with `fit`
+/// (its shape is the core's), the replay report by reference.
+#[derive(Debug, Clone, Serialize)]
+#[serde(untagged)]
+pub enum JobResultDto {
+    /// rho-optimization.
+    Rho(Box<TuningReport>),
+    /// replay.
+    Replay(Box<ReplayReportDto>),
+}
+
+impl utoipa::PartialSchema for JobResultDto {
+    fn schema() -> utoipa::openapi::RefOr<utoipa::openapi::schema::Schema> {
+        use utoipa::openapi::schema::{ObjectBuilder, OneOfBuilder, Ref, Type};
+        let tuning = ObjectBuilder::new()
+            .schema_type(Type::Object)
+            .required("fitted_on")
+            .required("fit")
+            .description(Some(
+                "rho-optimization: the core's `TuningReport` (fitted_on, benchmark, fit, validation).",
+            ));
+        OneOfBuilder::new()
+            .item(tuning)
+            .item(Ref::from_schema_name("ReplayReportDto"))
+            .description(Some(
+                "The report of a finished job: a `TuningReport` (rho-optimization) or a `ReplayReportDto` (replay).",
+            ))
+            .into()
+    }
+}
+
+impl ToSchema for JobResultDto {
+    fn schemas(
+        schemas: &mut Vec<(
+            String,
+            utoipa::openapi::RefOr<utoipa::openapi::schema::Schema>,
+        )>,
+    ) {
+        schemas.push((
+            "ReplayReportDto".into(),
+            <ReplayReportDto as utoipa::PartialSchema>::schema(),
+        ));
+        <ReplayReportDto as ToSchema>::schemas(schemas);
+    }
+}
+
+fn recording_not_found(id: &str) -> ApiError {
+    ApiError::new(
+        ProblemType::RecordingNotFound,
+        format!("no recording `{id}` in the store; no job was created"),
+        "recording",
+    )
+}
+
+/// Reads the recording's row and resolves its configuration, then the job's (blocking).
+fn validate_replay(
+    store: std::sync::Arc<crate::store::Store>,
+    req: CreateReplayJob,
+) -> Result<ReplayInput, ApiError> {
+    let row = match store.session(&req.recording) {
+        Ok(Some(row)) => row,
+        Ok(None) | Err(StoreError::Invalid(_)) => return Err(recording_not_found(&req.recording)),
+        Err(e) => return Err(store_problem("the recording could not be read", &e)),
+    };
+    let unreadable = |why: String| {
+        ApiError::new(
+            ProblemType::InvalidField,
+            format!(
+                "the recording's stored configuration does not resolve in this build ({why}); no job was created"
+            ),
+            "recording",
+        )
+    };
+    let body = StoredConfig::parse(&row.config_json).map_err(|e| unreadable(e.to_string()))?;
+    let created: CreateSession = if body.trim().is_empty() {
+        CreateSession::default()
+    } else {
+        serde_json::from_str(&body).map_err(|e| unreadable(e.to_string()))?
+    };
+    let spec = created
+        .resolve()
+        .map_err(|e| unreadable(e.problem.detail.clone()))?;
+    let explicit_rho = req.estimator.as_ref().is_some_and(|e| e.rho.is_some());
+    let estimator = match &req.estimator {
+        Some(e) => e.resolve()?,
+        None => spec.estimator.clone(),
+    };
+    let robust = match &req.robust {
+        Some(r) => r.resolve()?,
+        None => spec.robust,
+    };
+    let initial = match &req.initial {
+        Some(i) => i.resolve()?,
+        None => spec.initial,
+    };
+    if req.series && row.frames > MAX_SERIES_FRAMES {
+        return Err(ApiError::new(
+            ProblemType::InvalidField,
+            format!(
+                "the recording has {} frames; a series is returned for at most {MAX_SERIES_FRAMES}; no job was created",
+                row.frames
+            ),
+            "series",
+        ));
+    }
+    // What the worker builds, refused here rather than as a failed job.
+    RobustEstimator::new(&spec.params, &estimator, &initial, robust)
+        .map_err(|e| estimate_config_error(&e))?;
+    let apply_rho_events = matches!(estimator, EstimatorConfig::Sdc(_)) && !explicit_rho;
+    Ok(ReplayInput {
+        store,
+        recording: req.recording,
+        params: spec.params,
+        estimator,
+        initial,
+        robust,
+        apply_rho_events,
+        series: req.series,
+    })
+}
+
+/// Submit a replay job: a recorded session through another estimator configuration.
+///
+/// The recording's frames are fed in arrival order with the input the session applied,
+/// exactly as the session stepped them; recorded resets re-initialise the replayed estimator
+/// (at the reset's initial state, else the job's), recorded ρ changes are applied when the
+/// replay runs SDC without an explicit `estimator.rho`. The result compares the replayed
+/// estimates with the recorded ones (RMS and largest differences, health changes, mean NIS)
+/// and, with `series: true`, gives them frame by frame. Validated before anything is queued
+/// (404 unknown recording, 409 without a store, 422 naming the field); then queued with the
+/// ρ-fitting jobs (same queue, limits, cancellation). Poll `GET /v1/jobs/{id}`.
+#[utoipa::path(
+    post, path = "/v1/jobs/replay", tag = "jobs",
+    request_body(content = CreateReplayJob, description = "The recording and the configuration to replay it with"),
+    responses(
+        (status = 202, description = "Queued", body = JobDto,
+            headers(("location" = String, description = "URL of the job"))),
+        (status = 400, description = "Malformed JSON", body = Problem, content_type = "application/problem+json"),
+        (status = 404, description = "Unknown recording", body = Problem, content_type = "application/problem+json"),
+        (status = 409, description = "The service runs without a store", body = Problem, content_type = "application/problem+json"),
+        (status = 415, description = "Not JSON", body = Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Invalid estimator, robust or initial settings; no job was created", body = Problem, content_type = "application/problem+json"),
+        (status = 429, description = "Job queue full", body = Problem, content_type = "application/problem+json",
+            headers(("retry-after" = u32, description = "Seconds to wait"))),
+        (status = 503, description = "Shutting down, or the store could not be read", body = Problem, content_type = "application/problem+json"),
+    )
+)]
+pub async fn create_replay_job(
+    State(app): State<AppState>,
+    ApiJson(req): ApiJson<CreateReplayJob>,
+) -> Result<Response, ApiError> {
+    let Some(store) = app.registry.store().cloned() else {
+        return Err(ApiError::new(
+            ProblemType::NoStore,
+            "the service runs without a store (db_path empty), so there are no recordings to replay",
+            "recording",
+        ));
+    };
+    let input = tokio::task::spawn_blocking(move || validate_replay(store, req))
+        .await
+        .map_err(|e| ApiError::plain(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()))??;
+    submit(&app, input)
 }

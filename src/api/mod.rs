@@ -65,6 +65,7 @@ pub fn api_router() -> OpenApiRouter<AppState> {
         .routes(routes!(ws::stream))
         .routes(routes!(jobs::apply_rho))
         .routes(routes!(jobs::create_rho_job))
+        .routes(routes!(jobs::create_replay_job))
         .routes(routes!(jobs::list_jobs))
         .routes(routes!(jobs::get_job, jobs::cancel_job))
         .routes(routes!(routes::healthz))

@@ -1,13 +1,17 @@
-//! Background ρ-fitting jobs: a bounded queue in front of a concurrency limit, each job a
-//! blocking [`tuning::run_job`] on tokio's blocking pool (never on the async workers, so a
-//! running job cannot stall live sessions).
+//! Background jobs: a bounded queue in front of a concurrency limit, each job a blocking
+//! computation on tokio's blocking pool (never on the async workers, so a running job cannot
+//! stall live sessions). Two kinds share the queue, the limits and the metrics:
+//! ρ fitting ([`tuning::run_job`] on an inline dataset) and replay of a recorded session
+//! with another estimator configuration ([`replay::run_replay`]).
 //!
 //! - Admission: at most `job_concurrency + job_queue_depth` jobs are queued or running; one
 //!   more is refused ([`SubmitError::QueueFull`]) — nothing is created.
 //! - Concurrency: a semaphore with `job_concurrency` permits; a queued job waits for one.
-//! - Progress: the optimiser's callback writes the latest [`Progress`] into the job's status.
+//! - Progress: the optimiser's callback writes the latest [`Progress`] into the job's status
+//!   (replay jobs report none: they take milliseconds per thousand frames).
 //! - Cancellation: [`JobManager::cancel`] raises the job's flag (polled by the optimiser
-//!   between evaluations and every 100 frames inside one); a queued job is cancelled at once.
+//!   between evaluations and every 100 frames inside one, by a replay every 100 frames); a
+//!   queued job is cancelled at once.
 //! - Memory: the datasets are owned by the worker and dropped when it ends; finished records
 //!   (status and report, a few KiB) are kept for [`FINISHED_TTL`] and at most
 //!   [`MAX_FINISHED`] of them, oldest dropped first.
@@ -24,6 +28,10 @@ use uuid::Uuid;
 
 use crate::metrics::Metrics;
 use crate::tuning::{self, Progress, Recording, Termination, TuningReport, TuningSpec};
+
+pub mod replay;
+
+pub use replay::{ReplayInput, ReplayReport};
 
 /// Finished records are forgotten after this long.
 pub const FINISHED_TTL: Duration = Duration::from_secs(3600);
@@ -63,6 +71,52 @@ impl JobState {
     }
 }
 
+/// What a job does.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum JobKind {
+    /// ρ fitting on an inline dataset.
+    RhoOptimization,
+    /// Replay of a recorded session with another estimator configuration.
+    Replay,
+}
+
+impl JobKind {
+    /// The wire name.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            JobKind::RhoOptimization => "rho-optimization",
+            JobKind::Replay => "replay",
+        }
+    }
+}
+
+/// A finished job's report.
+#[derive(Debug, Clone, PartialEq)]
+pub enum JobResult {
+    /// Of a ρ-fitting job.
+    Rho(TuningReport),
+    /// Of a replay job.
+    Replay(ReplayReport),
+}
+
+impl JobResult {
+    /// The ρ-fitting report, if this is one.
+    pub fn tuning(&self) -> Option<&TuningReport> {
+        match self {
+            JobResult::Rho(r) => Some(r),
+            JobResult::Replay(_) => None,
+        }
+    }
+
+    /// The replay report, if this is one.
+    pub fn replay(&self) -> Option<&ReplayReport> {
+        match self {
+            JobResult::Replay(r) => Some(r),
+            JobResult::Rho(_) => None,
+        }
+    }
+}
+
 /// What a job reports.
 #[derive(Debug, Clone, PartialEq)]
 pub struct JobStatus {
@@ -70,8 +124,9 @@ pub struct JobStatus {
     pub state: JobState,
     /// The latest progress report (None before the first evaluation).
     pub progress: Option<Progress>,
-    /// The report (succeeded; also kept when cancelled mid-run: the best point so far).
-    pub result: Option<TuningReport>,
+    /// The report (succeeded; also kept when cancelled mid-run: the best point so far, or
+    /// the frames replayed so far).
+    pub result: Option<JobResult>,
     /// Why it failed.
     pub error: Option<String>,
     /// Cancellation was requested.
@@ -88,6 +143,7 @@ pub struct JobStatus {
 #[derive(Debug)]
 pub struct Job {
     id: Uuid,
+    kind: JobKind,
     name: String,
     cancel: AtomicBool,
     status: Mutex<JobStatus>,
@@ -100,7 +156,12 @@ impl Job {
         self.id
     }
 
-    /// The fit recording's label.
+    /// What the job does.
+    pub fn kind(&self) -> JobKind {
+        self.kind
+    }
+
+    /// The fit recording's label (replay: the recording's id).
     pub fn name(&self) -> &str {
         &self.name
     }
@@ -131,7 +192,7 @@ impl Job {
     }
 }
 
-/// The data and settings of a job (validated by the caller).
+/// The data and settings of a ρ-fitting job (validated by the caller).
 #[derive(Debug, Clone)]
 pub struct JobInput {
     /// Settings.
@@ -140,6 +201,43 @@ pub struct JobInput {
     pub fit: Recording,
     /// An optional held-out recording.
     pub holdout: Option<Recording>,
+}
+
+/// A job to run (validated by the caller).
+#[derive(Debug, Clone)]
+pub enum JobRequest {
+    /// ρ fitting.
+    Rho(Box<JobInput>),
+    /// Replay of a recording.
+    Replay(Box<ReplayInput>),
+}
+
+impl From<JobInput> for JobRequest {
+    fn from(i: JobInput) -> Self {
+        JobRequest::Rho(Box::new(i))
+    }
+}
+
+impl From<ReplayInput> for JobRequest {
+    fn from(i: ReplayInput) -> Self {
+        JobRequest::Replay(Box::new(i))
+    }
+}
+
+impl JobRequest {
+    fn kind(&self) -> JobKind {
+        match self {
+            JobRequest::Rho(_) => JobKind::RhoOptimization,
+            JobRequest::Replay(_) => JobKind::Replay,
+        }
+    }
+
+    fn name(&self) -> &str {
+        match self {
+            JobRequest::Rho(i) => &i.fit.name,
+            JobRequest::Replay(i) => &i.recording,
+        }
+    }
 }
 
 /// Why a job was not accepted.
@@ -193,7 +291,8 @@ impl JobManager {
     }
 
     /// Queues a job (call from within the tokio runtime).
-    pub fn submit(self: &Arc<Self>, input: JobInput) -> Result<Arc<Job>, SubmitError> {
+    pub fn submit(self: &Arc<Self>, input: impl Into<JobRequest>) -> Result<Arc<Job>, SubmitError> {
+        let input = input.into();
         if self.closed.load(Ordering::Acquire) {
             return Err(SubmitError::ShuttingDown);
         }
@@ -212,7 +311,8 @@ impl JobManager {
             }
             let job = Arc::new(Job {
                 id: Uuid::new_v4(),
-                name: input.fit.name.clone(),
+                kind: input.kind(),
+                name: input.name().to_string(),
                 cancel: AtomicBool::new(false),
                 status: Mutex::new(JobStatus {
                     state: JobState::Queued,
@@ -235,7 +335,7 @@ impl JobManager {
         Ok(job)
     }
 
-    async fn drive(self: Arc<Self>, job: Arc<Job>, input: JobInput) {
+    async fn drive(self: Arc<Self>, job: Arc<Job>, input: JobRequest) {
         let Ok(permit) = Arc::clone(&self.permits).acquire_owned().await else {
             return;
         };
@@ -247,20 +347,35 @@ impl JobManager {
             st.state = JobState::Running;
             st.started_at = Some(SystemTime::now());
         }
-        tracing::info!(job = %job.id, fit = %job.name, "job started");
+        tracing::info!(job = %job.id, kind = job.kind.as_str(), name = %job.name, "job started");
         let started = Instant::now();
         let worker = Arc::clone(&job);
         let outcome = tokio::task::spawn_blocking(move || {
             let _permit = permit;
-            let JobInput { spec, fit, holdout } = input;
-            let progress = |p: &Progress| worker.lock().progress = Some(*p);
-            tuning::run_job(&spec, &fit, holdout.as_ref(), &worker.cancel, progress)
+            match input {
+                JobRequest::Rho(input) => {
+                    let JobInput { spec, fit, holdout } = *input;
+                    let progress = |p: &Progress| worker.lock().progress = Some(*p);
+                    tuning::run_job(&spec, &fit, holdout.as_ref(), &worker.cancel, progress)
+                        .map(|r| {
+                            let cancelled = r.fit.termination == Termination::Cancelled;
+                            (JobResult::Rho(r), cancelled)
+                        })
+                        .map_err(|e| e.to_string())
+                }
+                JobRequest::Replay(input) => replay::run_replay(&input, &worker.cancel)
+                    .map(|r| {
+                        let cancelled = r.cancelled;
+                        (JobResult::Replay(r), cancelled)
+                    })
+                    .map_err(|e| e.to_string()),
+            }
         })
         .await;
         let secs = started.elapsed().as_secs_f64();
         let state = match outcome {
-            Ok(Ok(report)) => {
-                let state = if report.fit.termination == Termination::Cancelled {
+            Ok(Ok((report, cancelled))) => {
+                let state = if cancelled {
                     JobState::Cancelled
                 } else {
                     JobState::Succeeded
@@ -269,7 +384,7 @@ impl JobManager {
                 state
             }
             Ok(Err(e)) => {
-                job.finish(JobState::Failed, |st| st.error = Some(e.to_string()));
+                job.finish(JobState::Failed, |st| st.error = Some(e));
                 JobState::Failed
             }
             Err(e) => {
@@ -280,7 +395,7 @@ impl JobManager {
         };
         self.metrics.jobs.with_label_values(&[state.as_str()]).inc();
         self.metrics.job_duration.observe(secs);
-        tracing::info!(job = %job.id, state = state.as_str(), secs, "job finished");
+        tracing::info!(job = %job.id, kind = job.kind.as_str(), state = state.as_str(), secs, "job finished");
     }
 
     /// The job `id`.

@@ -1,0 +1,272 @@
+//! Replay jobs: a recorded session's frames through another estimator configuration,
+//! compared with what the session estimated live.
+//!
+//! The worker reads the record (row, frames, events) from the store, builds a
+//! [`RobustEstimator`] from the job's configuration (swimmer parameters from the recording),
+//! then feeds the frames in `seq` order with their stored applied input, exactly as
+//! [`crate::store::replay::replay`] does, with the recorded events applied in place:
+//!
+//! * `rho` (new SDC weights): applied only when the replay runs an SDC estimator whose ρ was
+//!   not given explicitly by the job (otherwise the job's ρ is the point of the replay);
+//!   counted as skipped otherwise.
+//! * `reset` (client reset): the estimator is re-initialised at the event's initial state, or
+//!   the job's initial state when the event has none, keeping the configuration in force.
+//!
+//! Cancellation is checked every [`CANCEL_CHECK_FRAMES`] frames; a cancelled replay reports
+//! what it compared so far.
+
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Instant;
+
+use serde::Serialize;
+
+use crate::estimate::robust::{Counters, RobustConfig, RobustEstimator};
+use crate::estimate::{EstimatorConfig, InitialState};
+use crate::model::SwimmerParams;
+use crate::session::SessionEvent;
+use crate::store::replay::{Comparison, ReplaySummary};
+use crate::store::{Store, StoreError};
+
+/// Frames between two cancellation checks.
+pub const CANCEL_CHECK_FRAMES: usize = 100;
+
+/// A replay job's inputs (validated by the caller).
+#[derive(Debug, Clone)]
+pub struct ReplayInput {
+    /// The store holding the recording.
+    pub store: Arc<Store>,
+    /// The recorded session's id.
+    pub recording: String,
+    /// Swimmer parameters (the recording's).
+    pub params: SwimmerParams,
+    /// Estimator configuration to replay with.
+    pub estimator: EstimatorConfig,
+    /// Initial state (start and resets without their own).
+    pub initial: InitialState,
+    /// Robust wrapper settings.
+    pub robust: RobustConfig,
+    /// Apply recorded `rho` events (SDC configuration without an explicit ρ).
+    pub apply_rho_events: bool,
+    /// Keep a per-frame series.
+    pub series: bool,
+}
+
+/// Frames per replayed health.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
+pub struct HealthCounts {
+    /// `ok`.
+    pub ok: u64,
+    /// `degraded`.
+    pub degraded: u64,
+    /// `lost`.
+    pub lost: u64,
+    /// `diverged` (divergence resets).
+    pub diverged: u64,
+}
+
+impl HealthCounts {
+    fn add(&mut self, h: &str) {
+        match h {
+            "ok" => self.ok += 1,
+            "degraded" => self.degraded += 1,
+            "lost" => self.lost += 1,
+            "diverged" => self.diverged += 1,
+            _ => {}
+        }
+    }
+}
+
+/// One frame of the series: the recording next to the replay (SI; φ unwrapped as estimated).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct SeriesPoint {
+    /// Sequence number.
+    pub seq: u64,
+    /// Frame time, s.
+    pub t: f64,
+    /// Recorded [x, y, φ] (None: the frame has no stored output).
+    pub recorded: Option<[f64; 3]>,
+    /// Replayed [x, y, φ] (None: the replayed estimator refused the frame).
+    pub replayed: Option<[f64; 3]>,
+    /// Replayed σ of [x, y, φ].
+    pub replayed_std: Option<[f64; 3]>,
+}
+
+/// Recorded events met during the replay.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
+pub struct EventCounts {
+    /// `rho` events applied.
+    pub rho_applied: u64,
+    /// `rho` events skipped (EKF replay, or the job gave its own ρ).
+    pub rho_skipped: u64,
+    /// `reset` events applied.
+    pub resets: u64,
+}
+
+/// What a replay job reports.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct ReplayReport {
+    /// The recorded session's id.
+    pub recording: String,
+    /// The estimator configuration replayed with (as started; recorded ρ events may have
+    /// changed ρ since).
+    pub estimator: EstimatorConfig,
+    /// Frames in the recording.
+    pub frames: usize,
+    /// Frames fed to the replayed estimator (all of them unless cancelled).
+    pub replayed: usize,
+    /// Frames the replayed estimator refused.
+    pub refused: usize,
+    /// The first refusal: seq and reason.
+    pub first_refused: Option<(u64, String)>,
+    /// Recorded events applied or skipped.
+    pub events: EventCounts,
+    /// Recorded vs replayed.
+    pub comparison: ReplaySummary,
+    /// Health of the replayed frames.
+    pub replayed_health: HealthCounts,
+    /// Health of the recorded frames.
+    pub recorded_health: HealthCounts,
+    /// The replayed estimator's wrapper counters (summed over reset events).
+    pub robust_counters: Counters,
+    /// The replay stopped early on a cancellation.
+    pub cancelled: bool,
+    /// Replay wall time, s (reading the record excluded).
+    pub elapsed: f64,
+    /// Reading the record, s.
+    pub read_secs: f64,
+    /// Per-frame series (when asked for).
+    pub series: Option<Vec<SeriesPoint>>,
+}
+
+/// Why a replay job failed.
+#[derive(Debug, thiserror::Error)]
+pub enum ReplayError {
+    /// The record could not be read.
+    #[error("reading the recording: {0}")]
+    Store(#[from] StoreError),
+    /// The estimator refused the configuration or an event.
+    #[error("{0}")]
+    Estimator(String),
+    /// A recorded event could not be parsed.
+    #[error("recorded event at frame {at_seq}: {message}")]
+    Event {
+        /// Where.
+        at_seq: u64,
+        /// What.
+        message: String,
+    },
+}
+
+fn add_counters(total: &mut Counters, c: Counters) {
+    total.late_accepted += c.late_accepted;
+    total.too_late += c.too_late;
+    total.resets += c.resets;
+    total.stale_readings += c.stale_readings;
+}
+
+/// Runs the replay (blocking: call it on the blocking pool).
+pub fn run_replay(input: &ReplayInput, cancel: &AtomicBool) -> Result<ReplayReport, ReplayError> {
+    let read_start = Instant::now();
+    let record = input.store.record(&input.recording)?;
+    let read_secs = read_start.elapsed().as_secs_f64();
+    let started = Instant::now();
+    let build = |cfg: &EstimatorConfig, init: &InitialState| {
+        RobustEstimator::new(&input.params, cfg, init, input.robust)
+            .map_err(|e| ReplayError::Estimator(e.to_string()))
+    };
+    let mut est = build(&input.estimator, &input.initial)?;
+    let mut counters = Counters::default();
+    let mut events = EventCounts::default();
+    let mut cmp = Comparison::new();
+    let (mut recorded_health, mut replayed_health) =
+        (HealthCounts::default(), HealthCounts::default());
+    let mut series = input
+        .series
+        .then(|| Vec::with_capacity(record.frames.len()));
+    let mut pending = record.events.iter().peekable();
+    let mut cancelled = false;
+    // Applies the events recorded before frame `upto` (all remaining for u64::MAX).
+    let mut apply = |est: &mut RobustEstimator,
+                     counters: &mut Counters,
+                     upto: u64|
+     -> Result<(), ReplayError> {
+        while let Some(e) = pending.next_if(|e| e.at_seq <= upto) {
+            let event: SessionEvent =
+                serde_json::from_str(&e.payload_json).map_err(|err| ReplayError::Event {
+                    at_seq: e.at_seq,
+                    message: err.to_string(),
+                })?;
+            match event {
+                SessionEvent::Rho { rho } => {
+                    if input.apply_rho_events && est.set_rho(rho) {
+                        events.rho_applied += 1;
+                    } else {
+                        events.rho_skipped += 1;
+                    }
+                }
+                SessionEvent::Reset { initial } => {
+                    add_counters(counters, est.counters());
+                    let cfg = est.config().clone();
+                    *est = build(&cfg, initial.as_ref().unwrap_or(&input.initial))?;
+                    events.resets += 1;
+                }
+            }
+        }
+        Ok(())
+    };
+    for (k, f) in record.frames.iter().enumerate() {
+        if k % CANCEL_CHECK_FRAMES == 0 && k > 0 && cancel.load(Ordering::Acquire) {
+            cancelled = true;
+            break;
+        }
+        apply(&mut est, &mut counters, f.seq)?;
+        let step = cmp.step(&mut est, f);
+        if let Some(o) = &f.output {
+            recorded_health.add(&o.health);
+        }
+        if let Some(tr) = &step {
+            replayed_health.add(tr.health.as_str());
+        }
+        if let Some(series) = &mut series {
+            series.push(SeriesPoint {
+                seq: f.seq,
+                t: f.t,
+                recorded: f
+                    .output
+                    .as_ref()
+                    .map(|o| [o.state[0], o.state[2], o.state[4]]),
+                replayed: step.map(|tr| {
+                    let q = &tr.estimate.state;
+                    [q[0], q[2], q[4]]
+                }),
+                replayed_std: step.map(|tr| {
+                    let s = tr.estimate.std();
+                    [s[0], s[2], s[4]]
+                }),
+            });
+        }
+    }
+    if !cancelled {
+        apply(&mut est, &mut counters, u64::MAX)?;
+    }
+    add_counters(&mut counters, est.counters());
+    let (comparison, _) = cmp.finish();
+    Ok(ReplayReport {
+        recording: input.recording.clone(),
+        estimator: input.estimator.clone(),
+        frames: record.frames.len(),
+        replayed: comparison.frames,
+        refused: comparison.refused,
+        first_refused: comparison.first_refused.clone(),
+        events,
+        comparison,
+        replayed_health,
+        recorded_health,
+        robust_counters: counters,
+        cancelled,
+        elapsed: started.elapsed().as_secs_f64(),
+        read_secs,
+        series,
+    })
+}
