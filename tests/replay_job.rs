@@ -429,3 +429,98 @@ async fn bad_replay_requests_are_problems_naming_the_field() {
     assert_eq!(p["errors"][0]["field"], "recording");
     app.stop().await;
 }
+
+/// A ρ-fitting job on a recording (its frames as the run) fits exactly what the same job on
+/// the original CSV fits.
+#[tokio::test]
+async fn rho_job_on_a_recording_equals_the_inline_dataset() {
+    let run = circle();
+    let n = run.frames.len();
+    let ultrasound = shared_data("circle_default.ultrasound.csv");
+    let camera = shared_data("circle_default.camera.csv");
+    let dir = tempfile::tempdir().unwrap();
+    let app = spawn(config_with_store(&dir.path().join("db.sqlite"))).await;
+    let (_, [ekf, _], _) = eval::default_setup(&run);
+    let id = app
+        .create(create_body(&run, serde_json::to_value(&ekf).unwrap()))
+        .await;
+    stream(&app, &id, &run, 0..n).await;
+    let spec = json!({"optimizer": {"max_evaluations": 12}});
+    let mut results = vec![];
+    for body in [
+        json!({"recording": id, "camera_csv": camera, "spec": spec}),
+        json!({"ultrasound_csv": ultrasound, "camera_csv": camera, "spec": spec}),
+    ] {
+        let res = app
+            .client
+            .post(app.url("/v1/jobs/rho-optimization"))
+            .json(&body)
+            .send()
+            .await
+            .unwrap();
+        let status = res.status();
+        let job: Value = res.json().await.unwrap();
+        assert_eq!(status, 202, "{job}");
+        let jid = job["id"].as_str().unwrap().to_string();
+        let done = loop {
+            let j: Value = app
+                .client
+                .get(app.url(&format!("/v1/jobs/{jid}")))
+                .send()
+                .await
+                .unwrap()
+                .json()
+                .await
+                .unwrap();
+            if j["state"] != "queued" && j["state"] != "running" {
+                break j;
+            }
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        };
+        assert_eq!(done["state"], "succeeded", "{done}");
+        assert_eq!(done["kind"], "rho-optimization");
+        results.push(done);
+    }
+    assert_eq!(results[0]["name"], id.as_str());
+    let (a, b) = (&results[0]["result"], &results[1]["result"]);
+    assert_eq!(a["benchmark"], b["benchmark"]);
+    assert_eq!(a["fit"]["best"], b["fit"]["best"]);
+    assert_eq!(results[0]["rho"], results[1]["rho"]);
+
+    // Problems: unknown recording, both datasets, neither.
+    for (body, code, field) in [
+        (
+            json!({"recording": "nope", "camera_csv": camera}),
+            404,
+            "recording",
+        ),
+        (
+            json!({"recording": id, "ultrasound_csv": ultrasound, "camera_csv": camera}),
+            422,
+            "recording",
+        ),
+        (json!({"camera_csv": camera}), 422, "ultrasound_csv"),
+    ] {
+        let res = app
+            .client
+            .post(app.url("/v1/jobs/rho-optimization"))
+            .json(&body)
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(res.status().as_u16(), code);
+        let p: Value = res.json().await.unwrap();
+        assert_eq!(p["errors"][0]["field"], field, "{p}");
+    }
+    app.stop().await;
+    let app = spawn(config()).await;
+    let res = app
+        .client
+        .post(app.url("/v1/jobs/rho-optimization"))
+        .json(&json!({"recording": "x", "camera_csv": camera}))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(res.status(), 409);
+    app.stop().await;
+}

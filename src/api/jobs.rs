@@ -8,6 +8,7 @@
 //! problem naming `ultrasound_csv` / `camera_csv` (with the CSV line) or the `spec` field,
 //! and nothing is created.
 
+use std::sync::Arc;
 use std::time::{SystemTime, UNIX_EPOCH};
 
 use axum::Json;
@@ -27,6 +28,7 @@ use super::problem::{ApiError, ApiJson, Problem, ProblemType, check_json_content
 use super::routes::{frame_problem, lookup, store_problem};
 use crate::app::AppState;
 use crate::data::DataError;
+use crate::data::{NoiseHeader, RunHeader};
 use crate::estimate::EstimatorConfig;
 use crate::estimate::robust::RobustEstimator;
 use crate::jobs::replay::{HealthCounts, SeriesPoint};
@@ -34,8 +36,8 @@ use crate::jobs::{
     Job, JobInput, JobKind, JobRequest, JobResult, JobState, ReplayInput, ReplayReport, SubmitError,
 };
 use crate::model::sdc::{Rho, RhoError};
-use crate::session::StoredConfig;
-use crate::store::StoreError;
+use crate::session::{SessionSpec, StoredConfig};
+use crate::store::{SessionRow, Store, StoreError};
 use crate::tuning::{
     Benchmark, BenchmarkError, Objective, Phase, Recording, TuningError, TuningReport, TuningSpec,
 };
@@ -57,15 +59,22 @@ pub struct DatasetDto {
     pub name: Option<String>,
 }
 
-/// A ρ-fitting job: the dataset inline plus optional settings.
+/// A ρ-fitting job: the dataset (inline, or a recorded session plus its camera benchmark)
+/// and optional settings.
 #[derive(Debug, Clone, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct CreateRhoJob {
-    /// `*.ultrasound.csv` of the recording to fit on (the format of `shared/data`).
-    pub ultrasound_csv: String,
+    /// `*.ultrasound.csv` of the recording to fit on (the format of `shared/data`); exactly
+    /// one of this and `recording`.
+    #[serde(default)]
+    pub ultrasound_csv: Option<String>,
+    /// Id of a recorded session in the store to fit on instead (its frames as the
+    /// ultrasound run, its swimmer parameters and `sigma_pos` as the run's header).
+    #[serde(default)]
+    pub recording: Option<String>,
     /// `*.camera.csv`, the benchmark.
     pub camera_csv: String,
-    /// A label for the report (default `dataset`).
+    /// A label for the report (default `dataset`, or the recording's id).
     #[serde(default)]
     pub name: Option<String>,
     /// Tuning settings (`TuningSpec` of the core: `benchmark`, `objective`, `optimizer`,
@@ -309,15 +318,30 @@ fn recording(
 }
 
 /// Parses and validates everything `run_job` would check up front.
-fn validate(req: CreateRhoJob) -> Result<JobInput, ApiError> {
+fn validate(req: CreateRhoJob, store: Option<Arc<Store>>) -> Result<JobInput, ApiError> {
     let spec = req.spec;
     spec.optimizer
         .validate()
         .map_err(|e| tuning_error("", &e))?;
+    let (ultrasound, default_name) = match (req.ultrasound_csv, &req.recording) {
+        (Some(csv), None) => (csv, "dataset"),
+        (None, Some(id)) => (recorded_run_csv(store, id)?, id.as_str()),
+        (Some(_), Some(_)) | (None, None) => {
+            return Err(ApiError::new(
+                ProblemType::InvalidField,
+                "give exactly one of `ultrasound_csv` and `recording`; no job was created",
+                if req.recording.is_some() {
+                    "recording"
+                } else {
+                    "ultrasound_csv"
+                },
+            ));
+        }
+    };
     let fit = recording(
         "",
-        req.name.as_deref().unwrap_or("dataset"),
-        &req.ultrasound_csv,
+        req.name.as_deref().unwrap_or(default_name),
+        &ultrasound,
         &req.camera_csv,
     )?;
     let full = Benchmark::new(&fit.run, &fit.camera, &spec.benchmark)
@@ -360,7 +384,10 @@ fn validate(req: CreateRhoJob) -> Result<JobInput, ApiError> {
 ///
 /// The body carries the recording inline as the two CSV texts of `shared/data` (plus an
 /// optional held-out recording and `TuningSpec` overrides, e.g.
-/// `{"optimizer": {"max_evaluations": 100}}`). It is validated before anything is queued:
+/// `{"optimizer": {"max_evaluations": 100}}`), or instead of `ultrasound_csv` the id of a
+/// session recorded in the store (`recording`), whose frames are the run (its swimmer
+/// parameters and estimator `sigma_pos` the run's header); `camera_csv` is the benchmark
+/// either way. It is validated before anything is queued:
 /// a malformed dataset (unknown column, non-finite value, too few frames, camera not
 /// covering the ultrasound span) is a 422 naming the field and the CSV line; no job is
 /// created. The job runs on a worker thread; poll `GET /v1/jobs/{id}`.
@@ -371,6 +398,8 @@ fn validate(req: CreateRhoJob) -> Result<JobInput, ApiError> {
         (status = 202, description = "Queued", body = JobDto,
             headers(("location" = String, description = "URL of the job"))),
         (status = 400, description = "Malformed JSON", body = Problem, content_type = "application/problem+json"),
+        (status = 404, description = "Unknown recording", body = Problem, content_type = "application/problem+json"),
+        (status = 409, description = "A recording was named but the service runs without a store", body = Problem, content_type = "application/problem+json"),
         (status = 413, description = "Body too large (limit 4 MiB)", body = Problem, content_type = "application/problem+json"),
         (status = 415, description = "Not JSON", body = Problem, content_type = "application/problem+json"),
         (status = 422, description = "Invalid dataset or settings; no job was created", body = Problem, content_type = "application/problem+json"),
@@ -393,9 +422,10 @@ pub async fn create_rho_job(
                 "body",
             )
         })?;
+    let store = app.registry.store().cloned();
     let input = tokio::task::spawn_blocking(move || {
         let req: CreateRhoJob = super::problem::parse_json(&bytes)?;
-        validate(req)
+        validate(req, store)
     })
     .await
     .map_err(|e| ApiError::plain(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()))??;
@@ -888,14 +918,21 @@ fn recording_not_found(id: &str) -> ApiError {
     )
 }
 
-/// Reads the recording's row and resolves its configuration, then the job's (blocking).
-fn validate_replay(
-    store: std::sync::Arc<crate::store::Store>,
-    req: CreateReplayJob,
-) -> Result<ReplayInput, ApiError> {
-    let row = match store.session(&req.recording) {
+fn no_store(what: &str) -> ApiError {
+    ApiError::new(
+        ProblemType::NoStore,
+        format!(
+            "the service runs without a store (db_path empty), so there are no recordings {what}"
+        ),
+        "recording",
+    )
+}
+
+/// The recording's row and the session configuration it was created with (blocking).
+fn recorded_spec(store: &Store, id: &str) -> Result<(SessionRow, SessionSpec), ApiError> {
+    let row = match store.session(id) {
         Ok(Some(row)) => row,
-        Ok(None) | Err(StoreError::Invalid(_)) => return Err(recording_not_found(&req.recording)),
+        Ok(None) | Err(StoreError::Invalid(_)) => return Err(recording_not_found(id)),
         Err(e) => return Err(store_problem("the recording could not be read", &e)),
     };
     let unreadable = |why: String| {
@@ -916,6 +953,38 @@ fn validate_replay(
     let spec = created
         .resolve()
         .map_err(|e| unreadable(e.problem.detail.clone()))?;
+    Ok((row, spec))
+}
+
+/// A recorded session as the text of a `shared/data` ultrasound CSV (blocking): its frames
+/// (inputs as applied), a header with its swimmer parameters and its estimator's `sigma_pos`.
+fn recorded_run_csv(store: Option<Arc<Store>>, id: &str) -> Result<String, ApiError> {
+    let store = store.ok_or_else(|| no_store("to fit on"))?;
+    let (_, spec) = recorded_spec(&store, id)?;
+    let p = &spec.params;
+    let sigma = match &spec.estimator {
+        EstimatorConfig::Ekf(c) => c.filter.noise.sigma_pos,
+        EstimatorConfig::Sdc(c) => c.filter.noise.sigma_pos,
+    };
+    let header = RunHeader {
+        scenario: format!("recording {id}"),
+        m: p.mass,
+        i0: p.inertia,
+        xv1: p.xv1,
+        yv2: p.yv2,
+        nv3: p.nv3,
+        friction: p.friction,
+        friction_eps: p.friction_eps,
+        noise: NoiseHeader { sigma: Some(sigma) },
+    };
+    store
+        .export_csv(id, &header)
+        .map_err(|e| store_problem("the recording could not be read", &e))
+}
+
+/// Reads the recording's row and resolves its configuration, then the job's (blocking).
+fn validate_replay(store: Arc<Store>, req: CreateReplayJob) -> Result<ReplayInput, ApiError> {
+    let (row, spec) = recorded_spec(&store, &req.recording)?;
     let explicit_rho = req.estimator.as_ref().is_some_and(|e| e.rho.is_some());
     let estimator = match &req.estimator {
         Some(e) => e.resolve()?,
@@ -986,11 +1055,7 @@ pub async fn create_replay_job(
     ApiJson(req): ApiJson<CreateReplayJob>,
 ) -> Result<Response, ApiError> {
     let Some(store) = app.registry.store().cloned() else {
-        return Err(ApiError::new(
-            ProblemType::NoStore,
-            "the service runs without a store (db_path empty), so there are no recordings to replay",
-            "recording",
-        ));
+        return Err(no_store("to replay"));
     };
     let input = tokio::task::spawn_blocking(move || validate_replay(store, req))
         .await
