@@ -150,6 +150,7 @@ async fn replay_of_a_recorded_session_with_its_own_and_another_estimator() {
     assert_eq!(r["recorded_health"], r["replayed_health"]);
     assert!(r["series"].is_null());
     let secs_same = num(&r["elapsed"]);
+    let read_same = num(&r["read_secs"]);
 
     // The same configuration given explicitly: also exact.
     let explicit = run_job(
@@ -198,9 +199,10 @@ async fn replay_of_a_recorded_session_with_its_own_and_another_estimator() {
     let dx = num(&last["replayed"]["x"]) - num(&last["recorded"]["x"]);
     assert!(dx.abs() <= num(&c["max_abs_diff"]["x"]));
     eprintln!(
-        "replay of {n} frames: own config exact in {:.1} ms; SDC vs recorded EKF: RMS position \
+        "replay of {n} frames: record read in {:.1} ms, own config exact in {:.1} ms; SDC vs recorded EKF: RMS position \
          {:.2} µm, RMS heading {:.3}°, max |Δx| {:.2} µm, health changes {}, mean NIS {:.3} \
          (recorded) vs {:.3}, {:.1} ms",
+        read_same * 1e3,
         secs_same * 1e3,
         rms * 1e6,
         rms_phi.to_degrees(),
