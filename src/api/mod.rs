@@ -47,7 +47,7 @@ WebSocket protocol of `/v1/sessions/{id}/stream` is described by the `WsClientMe
         (name = "sessions", description = "One estimator (and optionally one controller) per swimmer"),
         (name = "measurements", description = "Frames in, estimates and commands out"),
         (name = "stream", description = "The same over a WebSocket, with a rosbridge-style op/seq envelope"),
-        (name = "jobs", description = "Background ρ fitting on a recorded dataset"),
+        (name = "jobs", description = "Background jobs: ρ fitting on a dataset or a recording; replay of a recording with another estimator configuration"),
         (name = "recordings", description = "Durable session records: every accepted frame with its estimate and command; exports"),
         (name = "operations", description = "Health, readiness, metrics, this document"),
     ),
