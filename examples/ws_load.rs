@@ -51,9 +51,12 @@ struct Args {
     /// Idle sessions created (and deleted) to measure memory per idle session (0: skip).
     #[arg(long, default_value_t = 2000)]
     idle_sessions: usize,
-    /// Client runtime worker threads.
+    /// Client threads (each a single-threaded runtime owning every N-th connection).
     #[arg(long, default_value_t = 2)]
     threads: usize,
+    /// Run every connection on one multi-threaded runtime with `--threads` workers instead.
+    #[arg(long)]
+    multi_thread: bool,
 }
 
 const RING: usize = 4096;
@@ -62,6 +65,8 @@ const RING: usize = 4096;
 #[derive(Default)]
 struct ConnStats {
     latencies_us: Vec<u32>,
+    /// How late each measured frame left against its 30 Hz schedule (paced mode), µs.
+    send_lag_us: Vec<u32>,
     replies: u64,
     errors: u64,
     dropped: u64,
@@ -185,52 +190,73 @@ async fn run(args: Args) {
     let rss_start = rss(&client, &base).await;
     let ids = create_sessions(&client, &base, args.sessions, &args.estimator).await;
     let ws_base = base.replacen("http://", "ws://", 1);
-    let mut sockets = Vec::with_capacity(ids.len());
-    for id in &ids {
-        // A small read buffer: tungstenite zero-fills it on every read (128 KiB by default,
-        // which made the generator spend half its time in memset).
-        let config = tokio_tungstenite::tungstenite::protocol::WebSocketConfig::default()
-            .read_buffer_size(8192)
-            .write_buffer_size(0);
-        let (ws, _) = tokio_tungstenite::connect_async_with_config(
-            format!("{ws_base}/v1/sessions/{id}/stream"),
-            Some(config),
-            true,
-        )
-        .await
-        .expect("websocket connect");
-        sockets.push(ws);
+    let n = ids.len();
+    let cfg = StreamCfg {
+        n,
+        warm: Duration::from_secs_f64(args.warmup),
+        stop: Duration::from_secs_f64(args.warmup + args.duration),
+        rate: args.rate,
+        flood: args.flood.then_some(args.window.max(1)),
+    };
+    // Each client thread runs its own single-threaded runtime and owns every `threads`-th
+    // connection: no work stealing and no cross-thread wake-ups per frame. `--multi-thread`
+    // runs every connection on one multi-threaded runtime instead (the former generator).
+    let shards = if args.multi_thread {
+        1
+    } else {
+        args.threads.clamp(1, n)
+    };
+    let (ready_tx, mut ready_rx) = tokio::sync::mpsc::unbounded_channel();
+    let mut starts = Vec::with_capacity(shards);
+    let mut threads = Vec::with_capacity(shards);
+    for shard in 0..shards {
+        let urls: Vec<(usize, String)> = ids
+            .iter()
+            .enumerate()
+            .filter(|(i, _)| i % shards == shard)
+            .map(|(i, id)| (i, format!("{ws_base}/v1/sessions/{id}/stream")))
+            .collect();
+        let (start_tx, start_rx) = std::sync::mpsc::channel::<Instant>();
+        starts.push(start_tx);
+        let ready = ready_tx.clone();
+        let workers = args.multi_thread.then_some(args.threads.max(1));
+        threads.push(std::thread::spawn(move || {
+            stream_shard(urls, workers, ready, start_rx, cfg)
+        }));
+    }
+    drop(ready_tx);
+    let mut connected = 0;
+    while let Some(k) = ready_rx.recv().await {
+        connected += k;
     }
     let rss_connected = rss(&client, &base).await;
     println!(
-        "{} sessions streaming; server RSS {:.1} MiB ({:.1} KiB per session with an open stream)",
-        sockets.len(),
+        "{} sessions streaming on {} client thread(s){}; server RSS {:.1} MiB ({:.1} KiB per session with an open stream)",
+        connected,
+        if args.multi_thread {
+            args.threads
+        } else {
+            shards
+        },
+        if args.multi_thread {
+            " (one multi-threaded runtime)"
+        } else {
+            " (one single-threaded runtime each)"
+        },
         rss_connected / 1048576.0,
-        (rss_connected - rss_start) / 1024.0 / sockets.len() as f64
+        (rss_connected - rss_start) / 1024.0 / connected as f64
     );
-
     let t0 = Instant::now();
-    let warm = Duration::from_secs_f64(args.warmup);
-    let stop = warm + Duration::from_secs_f64(args.duration);
-    let n = sockets.len();
-    let mut tasks = Vec::with_capacity(n);
-    for (i, ws) in sockets.into_iter().enumerate() {
-        let phase = Duration::from_secs_f64(i as f64 / n as f64 / args.rate);
-        tasks.push(tokio::spawn(connection(
-            ws,
-            i,
-            t0,
-            warm,
-            stop,
-            phase,
-            args.rate,
-            args.flood.then_some(args.window.max(1)),
-        )));
+    for s in &starts {
+        s.send(t0).unwrap();
     }
     let mut all = ConnStats::default();
-    for t in tasks {
-        let s = t.await.unwrap();
+    for t in threads {
+        let s = tokio::task::spawn_blocking(move || t.join().unwrap())
+            .await
+            .unwrap();
         all.latencies_us.extend(s.latencies_us);
+        all.send_lag_us.extend(s.send_lag_us);
         all.replies += s.replies;
         all.errors += s.errors;
         all.dropped += s.dropped;
@@ -263,6 +289,25 @@ async fn run(args: Args) {
             .checked_sub(1)
             .map_or(f64::NAN, |k| f64::from(all.latencies_us[k]) / 1000.0)
     );
+    if !args.flood {
+        all.send_lag_us.sort_unstable();
+        let lag = |p: f64| {
+            let n = all.send_lag_us.len();
+            if n == 0 {
+                return f64::NAN;
+            }
+            let k = ((p / 100.0) * (n - 1) as f64).round() as usize;
+            f64::from(all.send_lag_us[k]) / 1000.0
+        };
+        // The round trip is timed from the actual send; this is how far sends slipped
+        // behind the camera clock (timer granularity 1 ms, generator scheduling).
+        println!(
+            "send lag behind schedule: p50 {:.2} ms, p99 {:.2} ms, max {:.2} ms",
+            lag(50.0),
+            lag(99.0),
+            lag(100.0)
+        );
+    }
     println!(
         "server RSS: {:.1} MiB at start, {:.1} MiB connected, {:.1} MiB at the end",
         rss_start / 1048576.0,
@@ -270,6 +315,79 @@ async fn run(args: Args) {
         rss_end / 1048576.0
     );
     delete_sessions(&client, &base, &ids).await;
+}
+
+/// What every connection of a run shares.
+#[derive(Debug, Clone, Copy)]
+struct StreamCfg {
+    n: usize,
+    warm: Duration,
+    stop: Duration,
+    rate: f64,
+    flood: Option<usize>,
+}
+
+type Ws =
+    tokio_tungstenite::WebSocketStream<tokio_tungstenite::MaybeTlsStream<tokio::net::TcpStream>>;
+
+/// One client thread: connects its share of the sessions on its own runtime, reports them
+/// connected, waits for the common start time, streams, and returns what it measured.
+fn stream_shard(
+    urls: Vec<(usize, String)>,
+    workers: Option<usize>,
+    ready: tokio::sync::mpsc::UnboundedSender<usize>,
+    start: std::sync::mpsc::Receiver<Instant>,
+    cfg: StreamCfg,
+) -> ConnStats {
+    let rt = match workers {
+        Some(w) => tokio::runtime::Builder::new_multi_thread()
+            .worker_threads(w)
+            .enable_all()
+            .build(),
+        None => tokio::runtime::Builder::new_current_thread()
+            .enable_all()
+            .build(),
+    }
+    .unwrap();
+    let sockets: Vec<(usize, Ws)> = rt.block_on(async {
+        let mut sockets = Vec::with_capacity(urls.len());
+        for (i, url) in urls {
+            // A small read buffer: tungstenite zero-fills it on every read (128 KiB by
+            // default, which made the generator spend half its time in memset).
+            let config = tokio_tungstenite::tungstenite::protocol::WebSocketConfig::default()
+                .read_buffer_size(8192)
+                .write_buffer_size(0);
+            let (ws, _) = tokio_tungstenite::connect_async_with_config(url, Some(config), true)
+                .await
+                .expect("websocket connect");
+            sockets.push((i, ws));
+        }
+        sockets
+    });
+    let _ = ready.send(sockets.len());
+    drop(ready);
+    let Ok(t0) = start.recv() else {
+        return ConnStats::default();
+    };
+    rt.block_on(async move {
+        let tasks: Vec<_> = sockets
+            .into_iter()
+            .map(|(i, ws)| {
+                let phase = Duration::from_secs_f64(i as f64 / cfg.n as f64 / cfg.rate);
+                tokio::spawn(connection(ws, i, t0, phase, cfg))
+            })
+            .collect();
+        let mut all = ConnStats::default();
+        for t in tasks {
+            let s = t.await.unwrap();
+            all.latencies_us.extend(s.latencies_us);
+            all.send_lag_us.extend(s.send_lag_us);
+            all.replies += s.replies;
+            all.errors += s.errors;
+            all.dropped += s.dropped;
+        }
+        all
+    })
 }
 
 /// A frame of a 2 mm circle at 0.25 rad/s with a micrometre jitter.
@@ -298,19 +416,20 @@ fn seq_of(text: &str) -> Option<u64> {
 }
 
 /// One connection in one task: send on the tick (or on each reply in flood mode), read replies.
-#[allow(clippy::too_many_arguments)]
 async fn connection(
-    mut ws: tokio_tungstenite::WebSocketStream<
-        tokio_tungstenite::MaybeTlsStream<tokio::net::TcpStream>,
-    >,
+    mut ws: Ws,
     index: usize,
     t0: Instant,
-    warm: Duration,
-    stop: Duration,
     phase: Duration,
-    rate: f64,
-    flood: Option<usize>,
+    cfg: StreamCfg,
 ) -> ConnStats {
+    let StreamCfg {
+        warm,
+        stop,
+        rate,
+        flood,
+        ..
+    } = cfg;
     let mut sent = vec![Duration::ZERO; RING];
     let dt = 1.0 / rate;
     let mut buf = String::with_capacity(256);
@@ -319,7 +438,11 @@ async fn connection(
         tokio::time::Instant::from_std(t0 + phase),
         Duration::from_secs_f64(dt),
     );
-    tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    // Burst keeps every session on its own fixed schedule (a camera does not slow down when
+    // the host is busy). `Delay` re-phased a late session to "now + period": sessions
+    // delayed together stayed together, the staggered phases collapsed into clusters that
+    // fed their own queueing, and the offered rate fell below `--rate` (28.2k of 30k/s).
+    tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Burst);
     let mut stats = ConnStats::default();
     let end = tokio::time::Instant::from_std(t0 + stop);
     let drain = tokio::time::sleep_until(end + Duration::from_secs(2));
@@ -344,7 +467,12 @@ async fn connection(
     loop {
         let sending = tokio::time::Instant::now() < end;
         tokio::select! {
-            _ = tick.tick(), if sending && flood.is_none() && outstanding < RING / 2 => {
+            due = tick.tick(), if sending && flood.is_none() && outstanding < RING / 2 => {
+                let lag = tokio::time::Instant::now().saturating_duration_since(due);
+                let at = t0.elapsed();
+                if at >= warm && at < stop {
+                    stats.send_lag_us.push(lag.as_micros().min(u32::MAX as u128) as u32);
+                }
                 send_one!();
             }
             () = &mut drain, if !sending => break,
