@@ -295,6 +295,12 @@ pub fn parse_json<T: DeserializeOwned>(bytes: &[u8]) -> Result<T, ApiError> {
             "body",
         ));
     }
+    // Fast path: a plain parse (what `serde_path_to_error` wraps, so it accepts exactly the
+    // same documents). The path-tracking parse, which is slower, runs only to explain a
+    // failure.
+    if let Ok(value) = serde_json::from_slice(bytes) {
+        return Ok(value);
+    }
     let mut de = serde_json::Deserializer::from_slice(bytes);
     let value = serde_path_to_error::deserialize(&mut de).map_err(|e| json_error(bytes, &e))?;
     de.end().map_err(|e| {
