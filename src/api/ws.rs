@@ -25,7 +25,6 @@ use axum::response::{IntoResponse, Response};
 use futures_util::{SinkExt, StreamExt};
 use tokio::sync::oneshot;
 use tokio::time::Instant;
-use tracing::Instrument;
 
 use super::dto::frame::FrameOrBatch;
 use super::dto::ws::{
@@ -108,17 +107,26 @@ pub async fn stream(
         .write_buffer_size(0);
     let tracker = app.tracker.clone();
     // The connection's logs carry the upgrade request's span (method, path, request id).
+    // The span is entered around those logs only, not around every poll of the connection
+    // (`Instrumented` entered and left it per message: about 1 % of the server's CPU under
+    // 1000 streams x 30 Hz).
     let span = tracing::Span::current();
     Ok(ws.on_upgrade(move |socket| {
-        tracker.track_future(run(socket, guard, app, q.covariance).instrument(span))
+        tracker.track_future(run(socket, guard, app, q.covariance, span))
     }))
 }
 
 /// One connection, until either side closes it.
-async fn run(mut socket: WebSocket, guard: StreamGuard, app: AppState, covariance: bool) {
+async fn run(
+    mut socket: WebSocket,
+    guard: StreamGuard,
+    app: AppState,
+    covariance: bool,
+    span: tracing::Span,
+) {
     let session = Arc::clone(guard.session());
     app.metrics.ws_connections.inc();
-    tracing::info!(session = %session.id(), "stream opened");
+    span.in_scope(|| tracing::info!(session = %session.id(), "stream opened"));
     let (mut close_tx, mut close_rx) = oneshot::channel();
     // Shutdown and session deletion are watched by a small task of their own, so that the
     // per-message loop never polls a cancellation token (each poll takes the token's lock).
@@ -212,7 +220,9 @@ async fn run(mut socket: WebSocket, guard: StreamGuard, app: AppState, covarianc
     watcher.abort();
     drop(guard);
     app.metrics.ws_connections.dec();
-    tracing::info!(session = %session.id(), dropped = out.drops.total, "stream closed");
+    span.in_scope(|| {
+        tracing::info!(session = %session.id(), dropped = out.drops.total, "stream closed");
+    });
 }
 
 /// What woke the connection loop.
