@@ -103,7 +103,9 @@ pub async fn stream(
     let ws = ws
         .max_message_size(max)
         .max_frame_size(max)
-        .read_buffer_size(max.clamp(4096, 64 * 1024))
+        // tungstenite zero-fills the free read buffer before every read: 4 KiB (frames are
+        // ~200 B; larger messages take more reads) instead of `max` (8 KiB by default).
+        .read_buffer_size(max.clamp(1024, 4096))
         .write_buffer_size(0);
     let tracker = app.tracker.clone();
     // The connection's logs carry the upgrade request's span (method, path, request id).
