@@ -353,9 +353,10 @@ fn stream_shard(
         let mut sockets = Vec::with_capacity(urls.len());
         for (i, url) in urls {
             // A small read buffer: tungstenite zero-fills it on every read (128 KiB by
-            // default, which made the generator spend half its time in memset).
+            // default, which made the generator spend half its time in memset; 8 KiB still
+            // cost 4 % of it). A reply is about 1.3 KB.
             let config = tokio_tungstenite::tungstenite::protocol::WebSocketConfig::default()
-                .read_buffer_size(8192)
+                .read_buffer_size(4096)
                 .write_buffer_size(0);
             let (ws, _) = tokio_tungstenite::connect_async_with_config(url, Some(config), true)
                 .await
@@ -390,19 +391,28 @@ fn stream_shard(
     })
 }
 
-/// A frame of a 2 mm circle at 0.25 rad/s with a micrometre jitter.
-fn frame_json(buf: &mut String, seq: u64, t: f64) {
-    use std::fmt::Write;
+/// A frame of a 2 mm circle at 0.25 rad/s with a micrometre jitter (numbers written by
+/// serde_json's shortest round-trip formatter, cheaper than `Display` for f64).
+fn frame_json(seq: u64, t: f64) -> String {
     let w = 0.25 * t - std::f64::consts::FRAC_PI_2;
     let jx = (t * 37.0 + seq as f64).sin() * 5e-6;
     let jy = (t * 53.0).cos() * 5e-6;
     let x = 3.645e-3 + 2e-3 * w.cos() + jx;
     let y = 3.645e-3 + 2e-3 * w.sin() + jy;
-    buf.clear();
-    let _ = write!(
-        buf,
-        r#"{{"op":"frame","seq":{seq},"t":{t},"x":{x},"y":{y},"applied":{{"force":3.433e-9,"torque":9.44e-13}}}}"#
-    );
+    let mut buf = Vec::with_capacity(160);
+    let num = |buf: &mut Vec<u8>, v: f64| {
+        serde_json::to_writer(&mut *buf, &v).expect("finite");
+    };
+    buf.extend_from_slice(br#"{"op":"frame","seq":"#);
+    serde_json::to_writer(&mut buf, &seq).expect("integer");
+    buf.extend_from_slice(br#","t":"#);
+    num(&mut buf, t);
+    buf.extend_from_slice(br#","x":"#);
+    num(&mut buf, x);
+    buf.extend_from_slice(br#","y":"#);
+    num(&mut buf, y);
+    buf.extend_from_slice(br#","applied":{"force":3.433e-9,"torque":9.44e-13}}"#);
+    String::from_utf8(buf).expect("JSON is UTF-8")
 }
 
 /// Finds `"seq":N` in a reply without parsing the whole document.
@@ -432,7 +442,6 @@ async fn connection(
     } = cfg;
     let mut sent = vec![Duration::ZERO; RING];
     let dt = 1.0 / rate;
-    let mut buf = String::with_capacity(256);
     let mut seq = 0u64;
     let mut tick = tokio::time::interval_at(
         tokio::time::Instant::from_std(t0 + phase),
@@ -450,9 +459,9 @@ async fn connection(
     let mut outstanding = 0usize;
     macro_rules! send_one {
         () => {{
-            frame_json(&mut buf, seq, seq as f64 * dt + index as f64 * 1e-9);
+            let frame = frame_json(seq, seq as f64 * dt + index as f64 * 1e-9);
             sent[seq as usize % RING] = t0.elapsed();
-            if ws.send(Message::text(buf.clone())).await.is_err() {
+            if ws.send(Message::text(frame)).await.is_err() {
                 break;
             }
             seq += 1;
