@@ -78,7 +78,7 @@ struct ServeArgs {
     max_batch_frames: Option<usize>,
     /// Durable store (SQLite file) [default: microswim.db]; "" runs without a store.
     #[arg(long)]
-    db_path: Option<PathBuf>,
+    db_path: Option<String>,
     /// Store durability: normal (survives kill -9) or full (also power loss) [default: normal].
     #[arg(long, value_parser = ["normal", "full"])]
     db_synchronous: Option<String>,
@@ -108,7 +108,7 @@ impl ServeArgs {
         put("max_batch_frames", int(self.max_batch_frames));
         put(
             "db_path",
-            string(self.db_path.as_ref().map(|p| p.display().to_string())),
+            string(self.db_path.clone()),
         );
         put("db_synchronous", string(self.db_synchronous.clone()));
         t

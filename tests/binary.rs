@@ -112,3 +112,18 @@ fn bad_configuration_exits_2() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("MICROSWIM_MAX_SESSIONS"), "{err}");
 }
+
+/// The default store is `microswim.db` in the working directory; `--db-path ""` runs without one.
+#[tokio::test]
+async fn the_store_is_on_by_default_and_can_be_turned_off() {
+    for (flags, expect_db) in [(&[][..], true), (&["--db-path", ""][..], false)] {
+        let dir = workdir();
+        let (mut child, addr) = common::serve_binary(BIN, &dir, flags);
+        let res = reqwest::get(format!("http://{addr}/v1/recordings")).await.unwrap();
+        let status = res.status().as_u16();
+        child.kill().unwrap();
+        let _ = child.wait();
+        assert_eq!(status, if expect_db { 200 } else { 409 }, "{flags:?}");
+        assert_eq!(dir.join("microswim.db").exists(), expect_db, "{flags:?}");
+    }
+}
