@@ -78,6 +78,10 @@ pub(super) fn open_writer(
             )));
         }
     }
+    // Page cache of the writer: 64 MiB (SQLite's default is 2 MiB). Sessions interleave, so
+    // every commit touches one index leaf per session in it; with 1000 sessions those leaves
+    // alone exceed 2 MiB and were re-read from the OS on every insert.
+    conn.pragma_update(None, "cache_size", -65536)?;
     let sync = match opts.synchronous {
         Synchronous::Normal => "NORMAL",
         Synchronous::Full => "FULL",
