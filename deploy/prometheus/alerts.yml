@@ -169,7 +169,7 @@ groups:
           severity: warning
         annotations:
           summary: "microswim {{ $labels.instance }} uses {{ $value | humanize1024 }}B of memory"
-          description: "Resident memory is above 90% of the 512 MiB container limit for 10 minutes; the pod risks an OOM kill, which loses every in-memory session."
+          description: "Resident memory is above 90% of the 512 MiB container limit for 10 minutes; the pod risks an OOM kill (sessions are rebuilt from the store on restart; requests in flight fail)."
 
       - alert: MicroswimFileDescriptorsNearLimit
         expr: process_open_fds{job="microswim"} / process_max_fds{job="microswim"} > 0.8
@@ -179,3 +179,21 @@ groups:
         annotations:
           summary: "microswim {{ $labels.instance }} uses {{ $value | humanizePercentage }} of its file descriptors"
           description: "Each WebSocket and HTTP connection holds a descriptor; at the limit new connections fail. Raise the nofile ulimit."
+
+  - name: microswim.durability
+    rules:
+      - alert: MicroswimStoreWriteFailures
+        expr: sum by (job, instance) (increase(microswim_store_write_failures_total[5m])) > 0
+        labels:
+          severity: critical
+        annotations:
+          summary: "microswim {{ $labels.instance }}: {{ $value | humanize }} store writes failed in 5 min"
+          description: "The SQLite store refused writes (disk full, I/O error, permissions on /var/lib/microswim): frames are answered 503 and not fused until the store accepts them again. Check the PVC's free space and the logs."
+
+      - alert: MicroswimWatchdogTrips
+        expr: sum by (job, instance) (increase(microswim_watchdog_trips_total[10m])) > 3
+        labels:
+          severity: warning
+        annotations:
+          summary: "microswim {{ $labels.instance }}: the safety watchdog zeroed {{ $value | humanize }} controller commands in 10 min"
+          description: "Controlled sessions stopped receiving frames for longer than their watchdog_secs, so their commands went to all tubes off: the imaging PC or its network stalls."

@@ -195,3 +195,37 @@ tests:
             exp_annotations:
               summary: "microswim a:8080: 15 estimator resets (nonfinite) in 15 min"
               description: "Estimators are being reset repeatedly (reason nonfinite): filters are diverging or inputs are invalid."
+
+  - interval: 1m
+    input_series:
+      - series: 'microswim_store_write_failures_total{job="microswim", instance="a:8080"}'
+        values: '0x10 3 3 3 3 3 3 3 3 3 3'
+      - series: 'microswim_watchdog_trips_total{job="microswim", instance="a:8080"}'
+        values: '0x10 1 2 3 4 5 6 7 8 9 10'
+    alert_rule_test:
+      - eval_time: 9m
+        alertname: MicroswimStoreWriteFailures
+        exp_alerts: []
+      - eval_time: 12m
+        alertname: MicroswimStoreWriteFailures
+        exp_alerts:
+          - exp_labels:
+              severity: critical
+              job: microswim
+              instance: a:8080
+            exp_annotations:
+              summary: "microswim a:8080: 3 store writes failed in 5 min"
+              description: "The SQLite store refused writes (disk full, I/O error, permissions on /var/lib/microswim): frames are answered 503 and not fused until the store accepts them again. Check the PVC's free space and the logs."
+      - eval_time: 12m
+        alertname: MicroswimWatchdogTrips
+        exp_alerts: []
+      - eval_time: 20m
+        alertname: MicroswimWatchdogTrips
+        exp_alerts:
+          - exp_labels:
+              severity: warning
+              job: microswim
+              instance: a:8080
+            exp_annotations:
+              summary: "microswim a:8080: the safety watchdog zeroed 10 controller commands in 10 min"
+              description: "Controlled sessions stopped receiving frames for longer than their watchdog_secs, so their commands went to all tubes off: the imaging PC or its network stalls."

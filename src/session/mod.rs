@@ -560,6 +560,8 @@ impl Session {
         self.watchdog_tripped.store(false, Ordering::Release);
         metrics.observe_estimate(&o.estimate);
         if let Some(r) = o.reset {
+            tracing::warn!(session = %self.id, reason = r.as_str(), frame = o.frame, t = o.estimate.t,
+                "estimator diverged; re-initialised from the recent measurements");
             metrics.observe_reset(r.as_str());
             if self.care_mode && r == ResetReason::Numerical {
                 metrics.observe_care_failure();
