@@ -106,10 +106,7 @@ impl ServeArgs {
         put("shutdown_grace_secs", float(self.shutdown_grace_secs));
         put("log_format", string(self.log_format.clone()));
         put("max_batch_frames", int(self.max_batch_frames));
-        put(
-            "db_path",
-            string(self.db_path.clone()),
-        );
+        put("db_path", string(self.db_path.clone()));
         put("db_synchronous", string(self.db_synchronous.clone()));
         t
     }

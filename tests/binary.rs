@@ -119,7 +119,9 @@ async fn the_store_is_on_by_default_and_can_be_turned_off() {
     for (flags, expect_db) in [(&[][..], true), (&["--db-path", ""][..], false)] {
         let dir = workdir();
         let (mut child, addr) = common::serve_binary(BIN, &dir, flags);
-        let res = reqwest::get(format!("http://{addr}/v1/recordings")).await.unwrap();
+        let res = reqwest::get(format!("http://{addr}/v1/recordings"))
+            .await
+            .unwrap();
         let status = res.status().as_u16();
         child.kill().unwrap();
         let _ = child.wait();
