@@ -277,6 +277,29 @@ run_and_probe() {
   log "   image HEALTHCHECK: $(podman image inspect -f '{{json .Config.Healthcheck}}' "$IMAGE")"
   log "   podman inspect .State.Health: $(podman inspect -f '{{json .State.Health}}' "$CTR")"
 
+  # The durable store on the data volume: a session and one frame survive kill -9.
+  step "durable store: create a session, post a frame, podman kill -s KILL, start, read it back"
+  local api="http://127.0.0.1:$PORT" id frames
+  id="$(curl -s --max-time 5 -XPOST "$api/v1/sessions" -H 'content-type: application/json' -d '{}' \
+    | sed -n 's/.*"id":"\([0-9a-f-]*\)".*/\1/p')"
+  [[ -n $id ]] || die "POST /v1/sessions gave no id"
+  code="$(curl -s -o /dev/null -w '%{http_code}' --max-time 5 -XPOST "$api/v1/sessions/$id/measurements" \
+    -H 'content-type: application/json' -d '{"t": 0.0, "x": 0.003645, "y": 0.001645}')"
+  [[ $code == 200 ]] || die "POST measurements -> $code"
+  podman_quiet kill -s KILL "$CTR" >/dev/null
+  podman wait "$CTR" >/dev/null 2>&1 || true
+  podman_quiet start "$CTR" >/dev/null
+  deadline=$((SECONDS + WAIT_SECS))
+  until [[ "$(curl -s -o /dev/null -w '%{http_code}' --max-time 2 "$api/readyz" || true)" == 200 ]]; do
+    ((SECONDS < deadline)) || die "no /readyz after the restart"
+    sleep 0.5
+  done
+  frames="$(curl -s --max-time 5 "$api/v1/sessions/$id" | sed -n 's/.*"frames":\([0-9]*\).*/\1/p' | head -1)"
+  done_step
+  log "   session $id after kill -9 + start: frames = ${frames:-none}"
+  log "   GET /v1/recordings/$id/export.csv -> $(curl -s --max-time 5 "$api/v1/recordings/$id/export.csv" | wc -l) lines (header, columns, 1 frame)"
+  [[ $frames == 1 ]] || die "the session did not survive kill -9 (frames = ${frames:-none})"
+
   [[ $KEEP == 1 ]] && return 0
 
   step "podman stop (SIGTERM; graceful shutdown expected well under 15 s)"
