@@ -33,7 +33,7 @@ use crate::api;
 use crate::config::ServiceConfig;
 use crate::jobs::JobManager;
 use crate::metrics::Metrics;
-use crate::session::{Registry, Session, StoredConfig};
+use crate::session::{Registry, Session};
 use crate::store::{Store, StoreOptions};
 
 /// Everything handlers share.
@@ -280,15 +280,7 @@ fn restore_sessions(registry: &Registry, metrics: &Metrics) -> std::io::Result<(
         let rebuilt = (|| {
             let id = uuid::Uuid::parse_str(&row.id)
                 .map_err(|e| format!("session id `{}`: {e}", row.id))?;
-            let body = StoredConfig::parse(&row.config_json).map_err(|e| e.to_string())?;
-            let request: api::dto::CreateSession = if body.trim().is_empty() {
-                Default::default()
-            } else {
-                serde_json::from_str(&body).map_err(|e| format!("stored request: {e}"))?
-            };
-            let spec = request
-                .resolve()
-                .map_err(|e| format!("stored request: {}", e.problem.detail))?;
+            let spec = api::dto::CreateSession::resolve_stored(&row.config_json)?;
             let record = store.record(&row.id).map_err(|e| e.to_string())?;
             Session::restore(id, spec, &record, Arc::clone(&store)).map_err(|e| e.to_string())
         })();

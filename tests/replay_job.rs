@@ -7,25 +7,10 @@ mod common;
 
 use std::time::Duration;
 
-use common::{TestApp, config, config_with_store, spawn, validate};
+use common::{TestApp, config, config_with_store, shared_data, spawn, validate};
 use microswim::data::UltrasoundRun;
 use microswim::eval;
 use serde_json::{Value, json};
-
-fn shared_data(name: &str) -> String {
-    let manifest = env!("CARGO_MANIFEST_DIR");
-    let candidates = [
-        std::env::var("MICROSWIM_SHARED").ok(),
-        Some(format!("{manifest}/../shared")),
-        Some(format!("{manifest}/../../shared")),
-    ];
-    for dir in candidates.into_iter().flatten() {
-        if let Ok(text) = std::fs::read_to_string(format!("{dir}/data/{name}")) {
-            return text;
-        }
-    }
-    panic!("shared/data/{name} not found (set MICROSWIM_SHARED)");
-}
 
 fn circle() -> UltrasoundRun {
     UltrasoundRun::parse(&shared_data("circle_default.ultrasound.csv")).unwrap()

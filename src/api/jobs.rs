@@ -28,7 +28,6 @@ use super::problem::{ApiError, ApiJson, Problem, ProblemType, check_json_content
 use super::routes::{frame_problem, lookup, store_problem};
 use crate::app::AppState;
 use crate::data::DataError;
-use crate::data::{NoiseHeader, RunHeader};
 use crate::estimate::EstimatorConfig;
 use crate::estimate::robust::RobustEstimator;
 use crate::jobs::replay::{HealthCounts, SeriesPoint};
@@ -36,7 +35,7 @@ use crate::jobs::{
     Job, JobInput, JobKind, JobRequest, JobResult, JobState, ReplayInput, ReplayReport, SubmitError,
 };
 use crate::model::sdc::{Rho, RhoError};
-use crate::session::{SessionSpec, StoredConfig};
+use crate::session::SessionSpec;
 use crate::store::{SessionRow, Store, StoreError};
 use crate::tuning::{
     Benchmark, BenchmarkError, Objective, Phase, Recording, TuningError, TuningReport, TuningSpec,
@@ -944,15 +943,7 @@ fn recorded_spec(store: &Store, id: &str) -> Result<(SessionRow, SessionSpec), A
             "recording",
         )
     };
-    let body = StoredConfig::parse(&row.config_json).map_err(|e| unreadable(e.to_string()))?;
-    let created: CreateSession = if body.trim().is_empty() {
-        CreateSession::default()
-    } else {
-        serde_json::from_str(&body).map_err(|e| unreadable(e.to_string()))?
-    };
-    let spec = created
-        .resolve()
-        .map_err(|e| unreadable(e.problem.detail.clone()))?;
+    let spec = CreateSession::resolve_stored(&row.config_json).map_err(unreadable)?;
     Ok((row, spec))
 }
 
@@ -961,22 +952,7 @@ fn recorded_spec(store: &Store, id: &str) -> Result<(SessionRow, SessionSpec), A
 fn recorded_run_csv(store: Option<Arc<Store>>, id: &str) -> Result<String, ApiError> {
     let store = store.ok_or_else(|| no_store("to fit on"))?;
     let (_, spec) = recorded_spec(&store, id)?;
-    let p = &spec.params;
-    let sigma = match &spec.estimator {
-        EstimatorConfig::Ekf(c) => c.filter.noise.sigma_pos,
-        EstimatorConfig::Sdc(c) => c.filter.noise.sigma_pos,
-    };
-    let header = RunHeader {
-        scenario: format!("recording {id}"),
-        m: p.mass,
-        i0: p.inertia,
-        xv1: p.xv1,
-        yv2: p.yv2,
-        nv3: p.nv3,
-        friction: p.friction,
-        friction_eps: p.friction_eps,
-        noise: NoiseHeader { sigma: Some(sigma) },
-    };
+    let header = super::recordings::run_header(format!("recording {id}"), Some(&spec));
     store
         .export_csv(id, &header)
         .map_err(|e| store_problem("the recording could not be read", &e))

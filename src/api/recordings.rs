@@ -244,26 +244,20 @@ pub async fn delete_recording(
 /// The CSV header of a recording: its swimmer and noise, from the stored configuration when
 /// it still resolves (else the default swimmer).
 fn header_for(row: &SessionRow) -> RunHeader {
-    let spec = crate::session::StoredConfig::parse(&row.config_json)
-        .ok()
-        .and_then(|body| {
-            let body = if body.trim().is_empty() {
-                "{}".into()
-            } else {
-                body
-            };
-            serde_json::from_str::<super::dto::CreateSession>(&body).ok()
-        })
-        .and_then(|req| req.resolve().ok());
-    let params = spec
-        .as_ref()
-        .map_or_else(crate::model::SwimmerParams::default_preset, |s| s.params);
-    let sigma = spec.as_ref().map(|s| match &s.estimator {
+    let spec = super::dto::CreateSession::resolve_stored(&row.config_json).ok();
+    run_header(row.id.clone(), spec.as_ref())
+}
+
+/// A `shared/data` run header for a recorded session with configuration `spec` (`None`: the
+/// default swimmer, no noise): its plant and its estimator's position noise σ.
+pub fn run_header(scenario: String, spec: Option<&crate::session::SessionSpec>) -> RunHeader {
+    let params = spec.map_or_else(crate::model::SwimmerParams::default_preset, |s| s.params);
+    let sigma = spec.map(|s| match &s.estimator {
         crate::estimate::EstimatorConfig::Ekf(c) => c.filter.noise.sigma_pos,
         crate::estimate::EstimatorConfig::Sdc(c) => c.filter.noise.sigma_pos,
     });
     RunHeader {
-        scenario: row.id.clone(),
+        scenario,
         m: params.mass,
         i0: params.inertia,
         xv1: params.xv1,

@@ -38,6 +38,21 @@ pub struct CreateSession {
 }
 
 impl CreateSession {
+    /// The configuration a recording was created with (its store `config_json`, a
+    /// [`crate::session::StoredConfig`]), resolved again as at creation; `Err` says why it no
+    /// longer resolves in this build.
+    pub fn resolve_stored(config_json: &str) -> Result<SessionSpec, String> {
+        let body = crate::session::StoredConfig::parse(config_json).map_err(|e| e.to_string())?;
+        let request: CreateSession = if body.trim().is_empty() {
+            CreateSession::default()
+        } else {
+            serde_json::from_str(&body).map_err(|e| format!("stored request: {e}"))?
+        };
+        request
+            .resolve()
+            .map_err(|e| format!("stored request: {}", e.problem.detail))
+    }
+
     /// The validated session configuration.
     pub fn resolve(&self) -> Result<SessionSpec, ApiError> {
         let (preset, params) = self.swimmer.resolve()?;
