@@ -255,6 +255,7 @@ mod tests {
     use super::*;
     use crate::estimate::{EstimatorConfig, InitialState};
     use crate::model::{Preset, SwimmerParams};
+    use crate::store::Store;
 
     fn spec() -> SessionSpec {
         SessionSpec {
@@ -297,5 +298,34 @@ mod tests {
         assert_eq!(r.reap(), 1);
         assert!(r.get(&a.id()).is_none());
         assert!(r.get(&b.id()).is_some());
+    }
+
+    /// Removed and expired sessions close their records (kept, readable); the in-memory
+    /// store answers synchronously enough for `wait`.
+    #[test]
+    fn removal_and_expiry_close_the_record() {
+        let m = Metrics::new().unwrap();
+        let store = Arc::new(Store::in_memory().unwrap());
+        let r = Registry::new(8, Duration::from_millis(30), m).with_store(Arc::clone(&store));
+        let a = r.create(spec()).unwrap();
+        let b = r.create(spec()).unwrap();
+        for s in [&a, &b] {
+            store.create_session(s.id_text(), "{}", 0).wait().unwrap();
+        }
+        assert!(
+            a.store().is_some(),
+            "new sessions record to the registry's store"
+        );
+        let (_, ack) = r.remove(&a.id()).unwrap();
+        ack.unwrap().wait().unwrap();
+        std::thread::sleep(Duration::from_millis(60));
+        assert_eq!(r.reap(), 1);
+        // The expiry's close is queued behind nothing else: a read after it sees it.
+        let rows = store.list_sessions().unwrap();
+        assert_eq!(rows.len(), 2, "records stay");
+        assert!(
+            rows.iter().all(|row| row.closed_at_ms.is_some()),
+            "{rows:?}"
+        );
     }
 }
