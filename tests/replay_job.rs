@@ -7,7 +7,10 @@ mod common;
 
 use std::time::Duration;
 
-use common::{TestApp, config, config_with_store, shared_data, spawn, validate};
+use common::{
+    TestApp, config, config_with_store, run_frame_msg, run_session_body, shared_data, spawn,
+    validate,
+};
 use microswim::data::UltrasoundRun;
 use microswim::eval;
 use serde_json::{Value, json};
@@ -18,26 +21,18 @@ fn circle() -> UltrasoundRun {
 
 /// The creation body of a session on `run`'s swimmer with `estimator` (as `microswim estimate`).
 fn create_body(run: &UltrasoundRun, estimator: Value) -> Value {
-    let h = &run.header;
-    let (_, _, init) = eval::default_setup(run);
-    json!({
-        "swimmer": {"mass": h.m, "inertia": h.i0, "xv1": h.xv1, "yv2": h.yv2,
-            "nv3": h.nv3, "friction": h.friction, "friction_eps": h.friction_eps},
-        "estimator": estimator,
-        "initial": serde_json::to_value(init).unwrap(),
-    })
+    let (_, configs, init) = eval::default_setup(run);
+    let mut body = run_session_body(run, &configs[0], &init);
+    body["estimator"] = estimator;
+    body
 }
 
-/// Frame `k` of `run` as a REST frame; the input of frame k−1 is applied over (t_{k−1}, t_k].
+/// Frame `k` of `run` as a REST frame (the WebSocket message without `op` and `seq`).
 fn frame(run: &UltrasoundRun, k: usize) -> Value {
-    let f = &run.frames[k];
-    let u = &run.frames[k.saturating_sub(1)];
-    let mut v = json!({"t": f.t, "applied": {"force": u.force, "torque": u.torque}});
-    for (name, x) in [("x", f.x), ("y", f.y), ("vx", f.vx), ("vy", f.vy)] {
-        if let Some(x) = x {
-            v[name] = json!(x);
-        }
-    }
+    let mut v = run_frame_msg(run, k);
+    let m = v.as_object_mut().unwrap();
+    m.remove("op");
+    m.remove("seq");
     v
 }
 
