@@ -85,6 +85,7 @@ async fn main() -> Result<(), Box<dyn std::error::Error>> {
     }
     let start = Instant::now();
     let end = start + Duration::from_secs_f64(a.seconds);
+    let n = a.sessions;
     let tasks: Vec<_> = (0..a.sessions)
         .map(|s| {
             let store = store.clone();
@@ -92,8 +93,12 @@ async fn main() -> Result<(), Box<dyn std::error::Error>> {
             tokio::spawn(async move {
                 let id = format!("s{s}");
                 let mut lat = Vec::new();
+                // Staggered phases, as cameras started at random moments would be (all
+                // sessions on one phase would measure a 1000-frame burst every period).
                 let mut tick = (rate > 0.0).then(|| {
-                    let mut i = tokio::time::interval(Duration::from_secs_f64(1.0 / rate));
+                    let period = Duration::from_secs_f64(1.0 / rate);
+                    let phase = period.mul_f64(s as f64 / n as f64);
+                    let mut i = tokio::time::interval_at((start + phase).into(), period);
                     i.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Burst);
                     i
                 });
@@ -144,9 +149,11 @@ async fn main() -> Result<(), Box<dyn std::error::Error>> {
     let size = std::fs::metadata(&path)?.len()
         + std::fs::metadata(tmp.path().join("bench.sqlite-wal")).map_or(0, |m| m.len());
     println!(
-        "database + WAL: {:.1} MB ({:.0} bytes/frame)",
+        "database + WAL: {:.1} MB ({:.0} bytes/frame); WAL checkpoints: {} in the background, {} by the writer",
         size as f64 / 1e6,
-        size as f64 / frames.max(1) as f64
+        size as f64 / frames.max(1) as f64,
+        st.background_checkpoints,
+        st.catch_up_checkpoints
     );
     drop(store);
     Ok(())

@@ -14,6 +14,11 @@
 //! measures the server's memory per idle session (`--idle-sessions` created and deleted) from
 //! the server's own `process_resident_memory_bytes`. Loopback only; bounded in time (≤ 300 s)
 //! and in sessions (≤ 4096).
+//!
+//! A thread of its own watches for pauses of the whole machine during the run (see
+//! [`PauseWatch`]); besides the plain percentiles the run prints them for the frames that were
+//! not in flight during a pause, and for those sent well after one (the server between pauses).
+//! `--probe-pauses --duration 20` measures the idle machine's pauses alone.
 
 use std::time::{Duration, Instant};
 
@@ -57,14 +62,23 @@ struct Args {
     /// Run every connection on one multi-threaded runtime with `--threads` workers instead.
     #[arg(long)]
     multi_thread: bool,
+    /// Only watch for machine pauses for `--duration` seconds, with no load and no server
+    /// (the baseline a run's pause count is compared with), then exit.
+    #[arg(long)]
+    probe_pauses: bool,
 }
 
 const RING: usize = 4096;
+
+/// How long after a machine pause a frame counts as "away from pauses", µs.
+const SETTLE_US: u32 = 100_000;
 
 /// What one connection measured.
 #[derive(Default)]
 struct ConnStats {
     latencies_us: Vec<u32>,
+    /// When each measured frame was sent, µs after the start (same order as `latencies_us`).
+    sent_us: Vec<u32>,
     /// How late each measured frame left against its 30 Hz schedule (paced mode), µs.
     send_lag_us: Vec<u32>,
     replies: u64,
@@ -90,6 +104,13 @@ fn main() {
         args.rate > 0.0 && args.rate <= 1000.0,
         "--rate in (0, 1000]"
     );
+    if args.probe_pauses {
+        let watch = PauseWatch::start(Instant::now());
+        std::thread::sleep(Duration::from_secs_f64(args.duration));
+        let p = watch.finish();
+        println!("idle {}", p.summary());
+        return;
+    }
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(args.threads.max(1))
         .enable_all()
@@ -247,6 +268,7 @@ async fn run(args: Args) {
         (rss_connected - rss_start) / 1024.0 / connected as f64
     );
     let t0 = Instant::now();
+    let pause_watch = PauseWatch::start(t0);
     for s in &starts {
         s.send(t0).unwrap();
     }
@@ -255,22 +277,11 @@ async fn run(args: Args) {
         let s = tokio::task::spawn_blocking(move || t.join().unwrap())
             .await
             .unwrap();
-        all.latencies_us.extend(s.latencies_us);
-        all.send_lag_us.extend(s.send_lag_us);
-        all.replies += s.replies;
-        all.errors += s.errors;
-        all.dropped += s.dropped;
+        all.merge(s);
     }
+    let pauses = pause_watch.finish();
     let rss_end = rss(&client, &base).await;
     let measured = all.latencies_us.len();
-    all.latencies_us.sort_unstable();
-    let pct = |p: f64| {
-        if measured == 0 {
-            return f64::NAN;
-        }
-        let k = ((p / 100.0) * (measured - 1) as f64).round() as usize;
-        f64::from(all.latencies_us[k]) / 1000.0
-    };
     println!(
         "throughput: {:.0} measurements/s over {} s ({} replies measured, {} total, {} errors, {} dropped)",
         measured as f64 / args.duration,
@@ -280,14 +291,39 @@ async fn run(args: Args) {
         all.errors,
         all.dropped
     );
+    // Frames whose round trip overlaps a pause of the whole machine (see `PauseWatch`); the
+    // backlog a pause leaves behind stays in (frames sent after it are kept).
+    let mut clean: Vec<u32> = all
+        .latencies_us
+        .iter()
+        .zip(&all.sent_us)
+        .filter(|&(&rtt, &sent)| !pauses.overlaps(sent, sent.saturating_add(rtt)))
+        .map(|(&rtt, _)| rtt)
+        .collect();
+    let excluded = measured - clean.len();
+    // And away from them: sent at least `SETTLE` after the last pause ended (its backlog
+    // drained), answered before the next began. Shows what the server does between pauses.
+    let mut settled: Vec<u32> = all
+        .latencies_us
+        .iter()
+        .zip(&all.sent_us)
+        .filter(|&(&rtt, &sent)| pauses.settled(sent, sent.saturating_add(rtt), SETTLE_US))
+        .map(|(&rtt, _)| rtt)
+        .collect();
+    println!("round trip: {}", Percentiles::of(&mut all.latencies_us));
+    println!("{}", pauses.summary());
     println!(
-        "round trip: p50 {:.2} ms, p90 {:.2} ms, p99 {:.2} ms, max {:.2} ms",
-        pct(50.0),
-        pct(90.0),
-        pct(99.0),
-        measured
-            .checked_sub(1)
-            .map_or(f64::NAN, |k| f64::from(all.latencies_us[k]) / 1000.0)
+        "round trip of frames not in flight during a pause ({} of {} excluded, {:.2} %): {}",
+        excluded,
+        measured,
+        100.0 * excluded as f64 / measured.max(1) as f64,
+        Percentiles::of(&mut clean)
+    );
+    println!(
+        "round trip away from pauses (sent ≥ {} ms after one ended, answered before the next; {:.1} % of frames): {}",
+        SETTLE_US / 1000,
+        100.0 * settled.len() as f64 / measured.max(1) as f64,
+        Percentiles::of(&mut settled)
     );
     if !args.flood {
         all.send_lag_us.sort_unstable();
@@ -315,6 +351,139 @@ async fn run(args: Args) {
         rss_end / 1048576.0
     );
     delete_sessions(&client, &base, &ids).await;
+}
+
+/// p50 / p90 / p99 / max of latencies in µs, printed in ms.
+struct Percentiles([f64; 4]);
+
+impl Percentiles {
+    fn of(v: &mut [u32]) -> Self {
+        v.sort_unstable();
+        let at = |p: f64| match v.len() {
+            0 => f64::NAN,
+            n => f64::from(v[((p / 100.0) * (n - 1) as f64).round() as usize]) / 1000.0,
+        };
+        Percentiles([at(50.0), at(90.0), at(99.0), at(100.0)])
+    }
+}
+
+impl std::fmt::Display for Percentiles {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let [p50, p90, p99, max] = self.0;
+        write!(
+            f,
+            "p50 {p50:.2} ms, p90 {p90:.2} ms, p99 {p99:.2} ms, max {max:.2} ms"
+        )
+    }
+}
+
+/// Watches for pauses of the whole machine: a thread that sleeps 1 ms at a time and records
+/// every sleep that took longer than [`PauseWatch::THRESHOLD`]. On this workplace's VM both
+/// vCPUs stop together several times a second for 5–100 ms with nothing else running (two such
+/// loops pinned to different CPUs see the same gaps at the same instants); a frame in flight
+/// then waits out the pause whatever the server does. Under load a gap can also be this
+/// thread waiting for a CPU; the run prints how many it saw so the two can be told apart
+/// (compare with an idle run of the same length).
+struct PauseWatch {
+    stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
+    thread: std::thread::JoinHandle<Pauses>,
+}
+
+/// Pause intervals in µs since the start, sorted and disjoint; and the watched span.
+struct Pauses {
+    spans: Vec<(u32, u32)>,
+    watched_us: u64,
+}
+
+impl PauseWatch {
+    const THRESHOLD: Duration = Duration::from_millis(3);
+
+    fn start(t0: Instant) -> Self {
+        let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let flag = stop.clone();
+        let us = move |at: Instant| at.duration_since(t0).as_micros().min(u32::MAX as u128) as u32;
+        let thread = std::thread::spawn(move || {
+            let mut spans = Vec::new();
+            while !flag.load(std::sync::atomic::Ordering::Relaxed) {
+                let before = Instant::now();
+                std::thread::sleep(Duration::from_millis(1));
+                let after = Instant::now();
+                if after - before > Self::THRESHOLD {
+                    spans.push((us(before), us(after)));
+                }
+            }
+            Pauses {
+                spans,
+                watched_us: t0.elapsed().as_micros() as u64,
+            }
+        });
+        PauseWatch { stop, thread }
+    }
+
+    fn finish(self) -> Pauses {
+        self.stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        self.thread.join().expect("pause watch thread")
+    }
+}
+
+impl Pauses {
+    /// Whether any pause overlaps the interval `[from, to]` (µs).
+    fn overlaps(&self, from: u32, to: u32) -> bool {
+        let i = self.spans.partition_point(|&(_, end)| end < from);
+        self.spans.get(i).is_some_and(|&(start, _)| start <= to)
+    }
+
+    /// Whether `[from, to]` starts at least `settle` µs after the end of the last pause before
+    /// it (or of the watch's start) and ends before the next pause begins.
+    fn settled(&self, from: u32, to: u32, settle: u32) -> bool {
+        let i = self.spans.partition_point(|&(_, end)| end < from);
+        let after_last = i
+            .checked_sub(1)
+            .map_or(from >= settle, |k| from - self.spans[k].1 >= settle);
+        let before_next = self.spans.get(i).is_none_or(|&(start, _)| start > to);
+        after_last && before_next
+    }
+
+    fn watched_secs(&self) -> f64 {
+        self.watched_us as f64 / 1e6
+    }
+
+    fn summary(&self) -> String {
+        format!(
+            "machine pauses (a 1 ms sleep on an otherwise idle thread took > {} ms): {} in {:.0} s, {:.0} ms in all ({:.1} % of the time), longest {:.1} ms",
+            PauseWatch::THRESHOLD.as_millis(),
+            self.spans.len(),
+            self.watched_secs(),
+            self.total_ms(),
+            100.0 * self.total_ms() / 1000.0 / self.watched_secs().max(1e-9),
+            self.longest_ms()
+        )
+    }
+
+    fn total_ms(&self) -> f64 {
+        self.spans
+            .iter()
+            .map(|&(a, b)| f64::from(b - a) / 1000.0)
+            .sum()
+    }
+
+    fn longest_ms(&self) -> f64 {
+        self.spans
+            .iter()
+            .map(|&(a, b)| f64::from(b - a) / 1000.0)
+            .fold(0.0, f64::max)
+    }
+}
+
+impl ConnStats {
+    fn merge(&mut self, s: ConnStats) {
+        self.latencies_us.extend(s.latencies_us);
+        self.sent_us.extend(s.sent_us);
+        self.send_lag_us.extend(s.send_lag_us);
+        self.replies += s.replies;
+        self.errors += s.errors;
+        self.dropped += s.dropped;
+    }
 }
 
 /// What every connection of a run shares.
@@ -380,12 +549,7 @@ fn stream_shard(
             .collect();
         let mut all = ConnStats::default();
         for t in tasks {
-            let s = t.await.unwrap();
-            all.latencies_us.extend(s.latencies_us);
-            all.send_lag_us.extend(s.send_lag_us);
-            all.replies += s.replies;
-            all.errors += s.errors;
-            all.dropped += s.dropped;
+            all.merge(t.await.unwrap());
         }
         all
     })
@@ -506,6 +670,7 @@ async fn connection(
                         stats
                             .latencies_us
                             .push(now.saturating_sub(at).as_micros().min(u32::MAX as u128) as u32);
+                        stats.sent_us.push(at.as_micros().min(u32::MAX as u128) as u32);
                     }
                 }
                 if !sending && outstanding == 0 {

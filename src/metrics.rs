@@ -85,6 +85,8 @@ pub struct Metrics {
     store_commits: IntCounter,
     store_frames: IntCounter,
     store_failures: IntCounter,
+    store_ckpt_background: IntCounter,
+    store_ckpt_catch_up: IntCounter,
     store_seen: std::sync::Arc<std::sync::Mutex<crate::store::StoreStats>>,
 }
 
@@ -176,6 +178,11 @@ impl Metrics {
         for s in ["succeeded", "failed", "cancelled"] {
             jobs.with_label_values(&[s]);
         }
+        let checkpoints = counter_vec(
+            "microswim_store_checkpoints_total",
+            "WAL checkpoints of the durable store by mode: background (its own thread) or catch_up (the writer, between groups, so the WAL can restart).",
+            &["mode"],
+        )?;
         let process = prometheus::process_collector::ProcessCollector::for_self();
         registry.register(Box::new(process))?;
 
@@ -236,6 +243,8 @@ impl Metrics {
                 "microswim_store_write_failures_total",
                 "Store writes that failed (the frames were refused and the session rebuilt from its record).",
             )?,
+            store_ckpt_background: checkpoints.with_label_values(&["background"]),
+            store_ckpt_catch_up: checkpoints.with_label_values(&["catch_up"]),
             store_seen: Default::default(),
             registry,
         })
@@ -298,6 +307,14 @@ impl Metrics {
             .inc_by(now.frames.saturating_sub(seen.frames));
         self.store_failures
             .inc_by(now.failed.saturating_sub(seen.failed));
+        self.store_ckpt_background.inc_by(
+            now.background_checkpoints
+                .saturating_sub(seen.background_checkpoints),
+        );
+        self.store_ckpt_catch_up.inc_by(
+            now.catch_up_checkpoints
+                .saturating_sub(seen.catch_up_checkpoints),
+        );
         *seen = now;
     }
 

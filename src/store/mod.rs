@@ -48,6 +48,7 @@
 //!   `spawn_blocking`. [`Ack::wait`] is for sync code only. `append_frames` blocks only while
 //!   the writer's queue ([`StoreOptions::queue_capacity`]) is full.
 
+mod checkpoint;
 mod export;
 mod query;
 pub mod replay;
@@ -85,6 +86,8 @@ pub struct Store {
     path: Option<PathBuf>,
     busy_timeout_ms: u64,
     counters: Arc<Counters>,
+    /// WAL length and checkpoint counts (file stores).
+    wal: Option<Arc<checkpoint::WalState>>,
 }
 
 impl Store {
@@ -96,29 +99,33 @@ impl Store {
     /// Opens the database file at `path`.
     pub fn open_with(path: impl AsRef<Path>, opts: StoreOptions) -> Result<Store, StoreError> {
         let path = path.as_ref().to_path_buf();
-        let conn = schema::open_writer(Some(&path), &opts)?;
-        Store::start(conn, Some(path), opts)
+        let mut conn = schema::open_writer(Some(&path), &opts)?;
+        let wal = Arc::new(checkpoint::WalState::new(&opts));
+        let ckpt = checkpoint::Checkpointer::start(&mut conn, &path, &opts, wal.clone())?;
+        Store::start(conn, Some(path), opts, Some((ckpt, wal)))
     }
 
     /// A private in-memory database (tests).
     pub fn in_memory() -> Result<Store, StoreError> {
         let opts = StoreOptions::default();
         let conn = schema::open_writer(None, &opts)?;
-        Store::start(conn, None, opts)
+        Store::start(conn, None, opts, None)
     }
 
     fn start(
         conn: Connection,
         path: Option<PathBuf>,
         o: StoreOptions,
+        wal: Option<(checkpoint::Checkpointer, Arc<checkpoint::WalState>)>,
     ) -> Result<Store, StoreError> {
         let (tx, rx) = mpsc::sync_channel(o.queue_capacity.max(1));
         let counters = Arc::new(Counters::default());
         let c = counters.clone();
         let max = o.max_group_frames.max(1);
+        let wal_state = wal.as_ref().map(|(_, s)| s.clone());
         let thread = std::thread::Builder::new()
             .name("microswim-store".into())
-            .spawn(move || writer::run(conn, rx, max, &c))
+            .spawn(move || writer::run(conn, rx, max, &c, wal))
             .map_err(|e| StoreError::Invalid(format!("cannot start the writer thread: {e}")))?;
         Ok(Store {
             tx: Some(tx),
@@ -126,6 +133,7 @@ impl Store {
             path,
             busy_timeout_ms: o.busy_timeout_ms,
             counters,
+            wal: wal_state,
         })
     }
 
@@ -249,6 +257,14 @@ impl Store {
             writes: c.writes.load(Ordering::Relaxed),
             frames: c.frames.load(Ordering::Relaxed),
             failed: c.failed.load(Ordering::Relaxed),
+            background_checkpoints: self
+                .wal
+                .as_ref()
+                .map_or(0, |w| w.background.load(Ordering::Relaxed)),
+            catch_up_checkpoints: self
+                .wal
+                .as_ref()
+                .map_or(0, |w| w.catch_up.load(Ordering::Relaxed)),
         }
     }
 

@@ -82,14 +82,30 @@ pub(super) fn open_writer(
     // every commit touches one index leaf per session in it; with 1000 sessions those leaves
     // alone exceed 2 MiB and were re-read from the OS on every insert.
     conn.pragma_update(None, "cache_size", -65536)?;
-    let sync = match opts.synchronous {
-        Synchronous::Normal => "NORMAL",
-        Synchronous::Full => "FULL",
-    };
-    conn.pragma_update(None, "synchronous", sync)?;
+    conn.pragma_update(None, "synchronous", synchronous(opts.synchronous))?;
     conn.pragma_update(None, "foreign_keys", true)?;
     migrate(&mut conn)?;
     Ok(conn)
+}
+
+/// The checkpointer's connection: read-write, same `synchronous` as the writer (a checkpoint
+/// syncs by the settings of the connection that runs it), no migrations.
+pub(super) fn open_checkpointer(
+    path: &Path,
+    opts: &StoreOptions,
+) -> Result<Connection, StoreError> {
+    let flags = OpenFlags::SQLITE_OPEN_READ_WRITE | OpenFlags::SQLITE_OPEN_NO_MUTEX;
+    let conn = Connection::open_with_flags(path, flags)?;
+    conn.busy_timeout(Duration::from_millis(opts.busy_timeout_ms))?;
+    conn.pragma_update(None, "synchronous", synchronous(opts.synchronous))?;
+    Ok(conn)
+}
+
+fn synchronous(s: Synchronous) -> &'static str {
+    match s {
+        Synchronous::Normal => "NORMAL",
+        Synchronous::Full => "FULL",
+    }
 }
 
 /// A read-only connection to an existing database file.

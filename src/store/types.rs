@@ -75,6 +75,12 @@ pub struct StoreOptions {
     pub max_group_frames: usize,
     /// How long SQLite waits for a lock, ms (default 5000).
     pub busy_timeout_ms: u64,
+    /// WAL frames not yet in the database from which the background thread checkpoints
+    /// (default 1000, SQLite's own automatic-checkpoint length).
+    pub wal_checkpoint_pages: i64,
+    /// WAL length (frames) at which the writer copies the rest and restarts the WAL from its
+    /// beginning (default 16384: a WAL file of about 64 MiB).
+    pub wal_restart_pages: i64,
 }
 
 impl Default for StoreOptions {
@@ -84,6 +90,8 @@ impl Default for StoreOptions {
             queue_capacity: 4096,
             max_group_frames: 8192,
             busy_timeout_ms: 5000,
+            wal_checkpoint_pages: 1000,
+            wal_restart_pages: 16384,
         }
     }
 }
@@ -251,6 +259,10 @@ pub struct StoreStats {
     pub frames: u64,
     /// Write calls failed.
     pub failed: u64,
+    /// WAL checkpoints run by the background checkpointer.
+    pub background_checkpoints: u64,
+    /// WAL checkpoints the writer ran between groups to let the WAL restart.
+    pub catch_up_checkpoints: u64,
 }
 
 #[derive(Debug, Default)]

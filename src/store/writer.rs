@@ -12,6 +12,7 @@ use std::task::{Context, Poll};
 use rusqlite::{Connection, Transaction, TransactionBehavior};
 use tokio::sync::oneshot;
 
+use super::checkpoint::{self, Checkpointer, WalState};
 use super::{Counters, EventRecord, FrameRecord, StoreError, query};
 
 /// Completes one write's acknowledgement.
@@ -89,7 +90,13 @@ impl Future for Ack {
 type Cache = HashMap<String, (i64, u64)>;
 
 /// The writer loop: returns when every `Store` handle is gone and the queue is drained.
-pub(super) fn run(mut conn: Connection, rx: Receiver<Op>, max_frames: usize, c: &Counters) {
+pub(super) fn run(
+    mut conn: Connection,
+    rx: Receiver<Op>,
+    max_frames: usize,
+    c: &Counters,
+    wal: Option<(Checkpointer, Arc<WalState>)>,
+) {
     let mut cache = Cache::new();
     let mut carry = None;
     let mut group = Vec::new();
@@ -120,6 +127,13 @@ pub(super) fn run(mut conn: Connection, rx: Receiver<Op>, max_frames: usize, c: 
             }
         }
         commit_group(&mut conn, &mut group, &mut cache, c);
+        if let Some((ckpt, state)) = &wal {
+            checkpoint::catch_up(&conn, state);
+            ckpt.nudge();
+        }
+    }
+    if let Some((ckpt, _)) = wal {
+        ckpt.stop();
     }
     let _ = conn.query_row("PRAGMA wal_checkpoint(TRUNCATE)", [], |_| Ok(()));
 }
@@ -189,15 +203,18 @@ fn commit_group(
 
 /// One write in its own savepoint: on its own error the savepoint is rolled back and the
 /// group goes on. The outer error (savepoint management failed) aborts the whole group.
+/// The savepoint statements are prepared once (`Transaction::savepoint` parses its SQL on
+/// every call: 2 % of the writer's time at 30,000 frames/s).
 fn in_savepoint(
     tx: &mut Transaction<'_>,
     w: &Write,
     cache: &mut Cache,
 ) -> Result<Result<u64, StoreError>, rusqlite::Error> {
-    let mut sp = tx.savepoint()?;
-    match apply(&sp, w, cache) {
+    let run = |sql: &str| tx.prepare_cached(sql).and_then(|mut st| st.execute([]));
+    run("SAVEPOINT w")?;
+    match apply(tx, w, cache) {
         Ok((n, update)) => {
-            sp.commit()?;
+            run("RELEASE w")?;
             match update {
                 Some(entry) => cache.insert(w.id().to_string(), entry),
                 None => cache.remove(w.id()),
@@ -205,8 +222,8 @@ fn in_savepoint(
             Ok(Ok(n))
         }
         Err(e) => {
-            sp.rollback()?;
-            sp.commit()?;
+            run("ROLLBACK TO w")?;
+            run("RELEASE w")?;
             Ok(Err(e))
         }
     }

@@ -360,3 +360,43 @@ fn events_are_ordered_with_the_frames_and_closed_sessions_take_nothing() {
     s.create_session("a", "{}", 1).wait().unwrap();
     assert!(s.events("a").unwrap().is_empty());
 }
+
+/// Continuous commits never let a PASSIVE checkpoint rewind the WAL by itself; the writer's
+/// catch-up does (`checkpoint.rs`). Without it this run leaves a WAL of ≈ 200 MB.
+#[test]
+fn the_wal_stays_bounded_under_continuous_writes() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("db.sqlite");
+    let wal = dir.path().join("db.sqlite-wal");
+    let opts = StoreOptions {
+        wal_checkpoint_pages: 64,
+        wal_restart_pages: 512,
+        ..StoreOptions::default()
+    };
+    let (sessions, rounds) = (200u64, 150u64);
+    let s = Store::open_with(&path, opts).unwrap();
+    for k in 0..sessions {
+        s.create_session(&format!("s{k}"), CFG, 0).wait().unwrap();
+    }
+    let mut largest = 0;
+    for r in 0..rounds {
+        // One frame per session per round, as 30 Hz streams interleave.
+        let acks: Vec<Ack> = (0..sessions)
+            .map(|k| s.append_frames(&format!("s{k}"), recs(r..r + 1)))
+            .collect();
+        for a in acks {
+            a.wait().unwrap();
+        }
+        largest = largest.max(std::fs::metadata(&wal).map_or(0, |m| m.len()));
+    }
+    let st = s.stats();
+    assert_eq!(st.frames, sessions * rounds);
+    assert!(st.catch_up_checkpoints >= 1, "{st:?}");
+    // 512 frames of 4 KiB + 24 B, plus what one group and one background run add.
+    assert!(largest < 8 << 20, "WAL grew to {largest} bytes ({st:?})");
+    s.close().unwrap();
+    let s = Store::open(&path).unwrap();
+    for k in [0, sessions / 2, sessions - 1] {
+        assert_eq!(s.frames(&format!("s{k}")).unwrap(), recs(0..rounds));
+    }
+}
