@@ -112,6 +112,10 @@ async fn replay_of_a_recorded_session_with_its_own_and_another_estimator() {
     assert_eq!(same["state"], "succeeded", "{same}");
     assert_eq!(same["name"], id.as_str());
     assert!(same["rho"].is_null());
+    // A finished replay's last progress report: every frame.
+    assert_eq!(same["replay_progress"]["frames_done"], n, "{same}");
+    assert_eq!(same["replay_progress"]["frames_total"], n);
+    assert!(same["progress"].is_null());
     let r = &same["result"];
     assert_eq!(r["recording"], id.as_str());
     assert_eq!(r["frames"], n);
@@ -321,13 +325,19 @@ async fn cancelled_replay_stops_within_100_frames() {
         series: false,
     };
     let cancel = AtomicBool::new(true);
-    let r = tokio::task::spawn_blocking(move || {
-        microswim::jobs::replay::run_replay(&input, &cancel).unwrap()
+    let (r, seen) = tokio::task::spawn_blocking(move || {
+        let mut seen = Vec::new();
+        let r = microswim::jobs::replay::run_replay(&input, &cancel, |p| seen.push(*p)).unwrap();
+        (r, seen)
     })
     .await
     .unwrap();
     assert!(r.cancelled);
     assert_eq!(r.frames, 300);
+    // Reported at the start and at the first check, where the cancellation stopped it.
+    let done: Vec<usize> = seen.iter().map(|p| p.frames_done).collect();
+    assert_eq!(done, [0, 100]);
+    assert!(seen.iter().all(|p| p.frames_total == 300));
     assert_eq!(r.replayed, 100);
     app.stop().await;
 }

@@ -101,6 +101,17 @@ pub struct JobProgressDto {
     pub elapsed: f64,
 }
 
+/// How far a running replay job is.
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct ReplayProgressDto {
+    /// Frames replayed so far.
+    pub frames_done: usize,
+    /// Frames in the recording.
+    pub frames_total: usize,
+    /// Seconds since the replay started (after the record was read).
+    pub elapsed: f64,
+}
+
 /// A job.
 #[derive(Debug, Clone, Serialize, ToSchema)]
 pub struct JobDto {
@@ -122,8 +133,12 @@ pub struct JobDto {
     pub started_at: Option<f64>,
     /// End time, Unix seconds.
     pub finished_at: Option<f64>,
-    /// Latest progress (null before the first evaluation).
+    /// Latest progress of a `rho-optimization` job (null before the first evaluation, and
+    /// for replays).
     pub progress: Option<JobProgressDto>,
+    /// Latest progress of a `replay` job, updated every 100 frames (null before it started,
+    /// and for ρ fits).
+    pub replay_progress: Option<ReplayProgressDto>,
     /// The fitted ρ (rho-optimization: succeeded, or the best so far when cancelled mid-run).
     pub rho: Option<[f64; 5]>,
     /// The full report once finished: for `rho-optimization` the core's `TuningReport`
@@ -164,6 +179,11 @@ impl JobDto {
                     Phase::Done => "done",
                 }
                 .into(),
+                elapsed: p.elapsed,
+            }),
+            replay_progress: st.replay_progress.map(|p| ReplayProgressDto {
+                frames_done: p.frames_done,
+                frames_total: p.frames_total,
                 elapsed: p.elapsed,
             }),
             rho: st

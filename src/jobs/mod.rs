@@ -122,8 +122,10 @@ impl JobResult {
 pub struct JobStatus {
     /// State.
     pub state: JobState,
-    /// The latest progress report (None before the first evaluation).
+    /// The latest progress report of a ρ fit (None before the first evaluation).
     pub progress: Option<Progress>,
+    /// The latest progress report of a replay (None before it started).
+    pub replay_progress: Option<replay::ReplayProgress>,
     /// The report (succeeded; also kept when cancelled mid-run: the best point so far, or
     /// the frames replayed so far).
     pub result: Option<JobResult>,
@@ -317,6 +319,7 @@ impl JobManager {
                 status: Mutex::new(JobStatus {
                     state: JobState::Queued,
                     progress: None,
+                    replay_progress: None,
                     result: None,
                     error: None,
                     cancel_requested: false,
@@ -363,12 +366,16 @@ impl JobManager {
                         })
                         .map_err(|e| e.to_string())
                 }
-                JobRequest::Replay(input) => replay::run_replay(&input, &worker.cancel)
-                    .map(|r| {
-                        let cancelled = r.cancelled;
-                        (JobResult::Replay(r), cancelled)
-                    })
-                    .map_err(|e| e.to_string()),
+                JobRequest::Replay(input) => {
+                    let progress =
+                        |p: &replay::ReplayProgress| worker.lock().replay_progress = Some(*p);
+                    replay::run_replay(&input, &worker.cancel, progress)
+                        .map(|r| {
+                            let cancelled = r.cancelled;
+                            (JobResult::Replay(r), cancelled)
+                        })
+                        .map_err(|e| e.to_string())
+                }
             }
         })
         .await;

@@ -31,6 +31,18 @@ use crate::store::{Store, StoreError};
 /// Frames between two cancellation checks.
 pub const CANCEL_CHECK_FRAMES: usize = 100;
 
+/// How far a replay is: reported when it starts, every [`CANCEL_CHECK_FRAMES`] frames and at
+/// the end.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ReplayProgress {
+    /// Frames replayed so far.
+    pub frames_done: usize,
+    /// Frames in the recording.
+    pub frames_total: usize,
+    /// Seconds since the replay started (after reading the record).
+    pub elapsed: f64,
+}
+
 /// A replay job's inputs (validated by the caller).
 #[derive(Debug, Clone)]
 pub struct ReplayInput {
@@ -166,11 +178,24 @@ fn add_counters(total: &mut Counters, c: Counters) {
 }
 
 /// Runs the replay (blocking: call it on the blocking pool).
-pub fn run_replay(input: &ReplayInput, cancel: &AtomicBool) -> Result<ReplayReport, ReplayError> {
+pub fn run_replay(
+    input: &ReplayInput,
+    cancel: &AtomicBool,
+    mut progress: impl FnMut(&ReplayProgress),
+) -> Result<ReplayReport, ReplayError> {
     let read_start = Instant::now();
     let record = input.store.record(&input.recording)?;
     let read_secs = read_start.elapsed().as_secs_f64();
     let started = Instant::now();
+    let total = record.frames.len();
+    let mut report = |frames_done: usize| {
+        progress(&ReplayProgress {
+            frames_done,
+            frames_total: total,
+            elapsed: started.elapsed().as_secs_f64(),
+        });
+    };
+    report(0);
     let build = |cfg: &EstimatorConfig, init: &InitialState| {
         RobustEstimator::new(&input.params, cfg, init, input.robust)
             .map_err(|e| ReplayError::Estimator(e.to_string()))
@@ -216,9 +241,12 @@ pub fn run_replay(input: &ReplayInput, cancel: &AtomicBool) -> Result<ReplayRepo
         Ok(())
     };
     for (k, f) in record.frames.iter().enumerate() {
-        if k % CANCEL_CHECK_FRAMES == 0 && k > 0 && cancel.load(Ordering::Acquire) {
-            cancelled = true;
-            break;
+        if k % CANCEL_CHECK_FRAMES == 0 && k > 0 {
+            report(k);
+            if cancel.load(Ordering::Acquire) {
+                cancelled = true;
+                break;
+            }
         }
         apply(&mut est, &mut counters, f.seq)?;
         let step = cmp.step(&mut est, f);
@@ -249,6 +277,7 @@ pub fn run_replay(input: &ReplayInput, cancel: &AtomicBool) -> Result<ReplayRepo
     }
     if !cancelled {
         apply(&mut est, &mut counters, u64::MAX)?;
+        report(total);
     }
     add_counters(&mut counters, est.counters());
     let (comparison, _) = cmp.finish();
