@@ -34,7 +34,7 @@ use crate::config::ServiceConfig;
 use crate::jobs::JobManager;
 use crate::metrics::Metrics;
 use crate::session::{Registry, Session};
-use crate::store::{Store, StoreOptions};
+use crate::store::{SessionRow, Store, StoreOptions};
 
 /// Everything handlers share.
 #[derive(Debug)]
@@ -54,6 +54,8 @@ pub struct Shared {
     /// The OpenAPI document served at `/openapi.json`.
     pub openapi_json: Bytes,
     ready: AtomicBool,
+    /// Open sessions of the store are still being rebuilt (start-up, in the background).
+    restoring: AtomicBool,
 }
 
 /// Cheaply clonable handle on [`Shared`].
@@ -68,9 +70,11 @@ impl Deref for AppState {
 }
 
 impl AppState {
-    /// State for `config`: opens the store (if any) and rebuilds its open sessions.
-    pub fn new(config: ServiceConfig) -> std::io::Result<Self> {
+    /// State for `config`: opens the store (if any) and lists its open sessions, which
+    /// [`restore_sessions`] rebuilds (the state reports [`AppState::is_restoring`] until then).
+    fn new(config: ServiceConfig) -> std::io::Result<(Self, Vec<SessionRow>)> {
         let metrics = Metrics::new().map_err(std::io::Error::other)?;
+        let mut pending = Vec::new();
         let mut registry =
             Registry::new(config.max_sessions, config.session_ttl(), metrics.clone());
         if let Some(path) = config.store_path() {
@@ -82,8 +86,13 @@ impl AppState {
                 std::io::Error::other(format!("opening the store {}: {e}", path.display()))
             })?;
             tracing::info!(path = %path.display(), synchronous = ?config.db_synchronous, "store open");
+            pending = store
+                .list_sessions()
+                .map_err(|e| std::io::Error::other(format!("reading the store: {e}")))?
+                .into_iter()
+                .filter(|r| r.closed_at_ms.is_none())
+                .collect();
             registry = registry.with_store(Arc::new(store));
-            restore_sessions(&registry, &metrics)?;
         } else {
             tracing::warn!(
                 "running without a store (db_path empty): sessions do not survive a restart"
@@ -94,7 +103,7 @@ impl AppState {
             config.job_queue_depth,
             metrics.clone(),
         ));
-        Ok(AppState(Arc::new(Shared {
+        let state = AppState(Arc::new(Shared {
             config,
             metrics,
             registry,
@@ -103,7 +112,16 @@ impl AppState {
             tracker: TaskTracker::new(),
             openapi_json: Bytes::from(api::openapi_json()),
             ready: AtomicBool::new(true),
-        })))
+            restoring: AtomicBool::new(!pending.is_empty()),
+        }));
+        Ok((state, pending))
+    }
+
+    /// True while open sessions of the store are being rebuilt after a start: `/readyz` and
+    /// every `/v1` route answer 503 `restoring` (a client would otherwise see its session as
+    /// unknown); `/healthz`, `/metrics` and `/openapi.json` answer.
+    pub fn is_restoring(&self) -> bool {
+        self.restoring.load(Ordering::Acquire)
     }
 
     /// True until shutdown begins.
@@ -129,6 +147,10 @@ pub fn router(state: AppState) -> Router {
     let config = &state.config;
     routes
         .fallback(api::problem::not_found)
+        .layer(axum::middleware::from_fn_with_state(
+            state.clone(),
+            while_restoring,
+        ))
         .layer(DefaultBodyLimit::max(config.max_body_bytes()))
         .layer(TimeoutLayer::with_status_code(
             StatusCode::SERVICE_UNAVAILABLE,
@@ -174,19 +196,47 @@ pub fn router(state: AppState) -> Router {
         .with_state(state)
 }
 
+/// While the store's sessions are being rebuilt, every `/v1` request is answered 503
+/// `restoring` with `Retry-After: 1` (nothing is read or changed).
+async fn while_restoring(
+    axum::extract::State(app): axum::extract::State<AppState>,
+    req: axum::extract::Request,
+    next: axum::middleware::Next,
+) -> axum::response::Response {
+    use axum::response::IntoResponse;
+    if app.is_restoring() && req.uri().path().starts_with("/v1/") {
+        return api::problem::ApiError::new(
+            api::problem::ProblemType::Restoring,
+            "the service is rebuilding its sessions from the store; retry shortly",
+            "",
+        )
+        .retry_after(1)
+        .into_response();
+    }
+    next.run(req).await
+}
+
 /// A bound, not yet running service.
 #[derive(Debug)]
 pub struct Application {
     listener: TcpListener,
     state: AppState,
+    /// Open sessions of the store, rebuilt once serving has begun.
+    pending: Vec<SessionRow>,
 }
 
 impl Application {
-    /// Binds `config.listen` and builds the state.
+    /// Binds `config.listen`, builds the state and lists the store's open sessions (rebuilt
+    /// by [`Application::run_until_stopped`] in the background, after it starts serving, so
+    /// that liveness answers at once however long the records are).
     pub async fn build(config: ServiceConfig) -> std::io::Result<Self> {
         let listener = TcpListener::bind(config.listen).await?;
-        let state = AppState::new(config)?;
-        Ok(Application { listener, state })
+        let (state, pending) = AppState::new(config)?;
+        Ok(Application {
+            listener,
+            state,
+            pending,
+        })
     }
 
     /// The bound address.
@@ -205,13 +255,26 @@ impl Application {
         self,
         signal: impl Future<Output = ()> + Send + 'static,
     ) -> std::io::Result<()> {
-        let Application { listener, state } = self;
+        let Application {
+            listener,
+            state,
+            pending,
+        } = self;
         let addr = listener.local_addr()?;
         tracing::info!(
             addr = %addr,
             max_sessions = state.config.max_sessions,
+            restoring = pending.len(),
             "listening"
         );
+        if !pending.is_empty() {
+            let restorer = state.clone();
+            tokio::task::spawn_blocking(move || {
+                restore_sessions(&restorer, pending);
+                restorer.restoring.store(false, Ordering::Release);
+                tracing::info!("ready: restore finished");
+            });
+        }
         let on_signal = state.clone();
         tokio::spawn(async move {
             tokio::select! {
@@ -267,16 +330,18 @@ impl Application {
 /// Rebuilds every open session of the registry's store (start-up). A session whose record
 /// cannot be rebuilt any more (its configuration no longer valid for this build) is logged and
 /// left in the store untouched, so nothing is lost; it is not served.
-fn restore_sessions(registry: &Registry, metrics: &Metrics) -> std::io::Result<()> {
+fn restore_sessions(state: &AppState, rows: Vec<SessionRow>) {
+    let (registry, metrics) = (&state.registry, &state.metrics);
     let Some(store) = registry.store().cloned() else {
-        return Ok(());
+        return;
     };
-    let rows = store
-        .list_sessions()
-        .map_err(|e| std::io::Error::other(format!("reading the store: {e}")))?;
     let started = std::time::Instant::now();
     let (mut restored, mut frames) = (0u64, 0u64);
-    for row in rows.into_iter().filter(|r| r.closed_at_ms.is_none()) {
+    for row in rows {
+        if state.shutdown.is_cancelled() {
+            tracing::warn!("shutdown during the restore: the remaining sessions stay in the store");
+            break;
+        }
         let rebuilt = (|| {
             let id = uuid::Uuid::parse_str(&row.id)
                 .map_err(|e| format!("session id `{}`: {e}", row.id))?;
@@ -312,7 +377,6 @@ fn restore_sessions(registry: &Registry, metrics: &Metrics) -> std::io::Result<(
             "sessions restored from the store"
         );
     }
-    Ok(())
 }
 
 /// The safety watchdog: every 50 ms, sessions with a controller that received no frame for

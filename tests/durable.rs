@@ -235,3 +235,94 @@ async fn the_watchdog_zeroes_the_command_when_frames_stop() {
     drop(ws);
     app.stop().await;
 }
+
+/// A restart answers liveness before its sessions are rebuilt (a long record must not trip a
+/// startup probe): until the restore is done `/healthz` says `restoring`, `/readyz` and every
+/// `/v1` route answer 503 `restoring` with `Retry-After`, and nothing is changed; then the
+/// sessions are back with their frames.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn liveness_answers_while_the_sessions_are_restored() {
+    use tower::ServiceExt;
+    let dir = tempfile::tempdir().unwrap();
+    let db = dir.path().join("microswim.db");
+    let app = spawn(config_with_store(&db)).await;
+    let mut ids = Vec::new();
+    for _ in 0..3 {
+        let id = app.create(json!({})).await;
+        for k in 0..30 {
+            let (status, _, body) = app.post(&id, common::frame(k as f64 / 30.0)).await;
+            assert_eq!(status, 200, "{body}");
+        }
+        ids.push(id);
+    }
+    app.stop().await;
+
+    // Built (store opened, open sessions listed) but not yet restoring: what it answers.
+    let built = microswim::app::Application::build(config_with_store(&db))
+        .await
+        .unwrap();
+    let state = built.state().clone();
+    assert!(state.is_restoring());
+    let ask = |path: &'static str| {
+        let router = microswim::app::router(state.clone());
+        async move {
+            let req = axum::http::Request::get(path)
+                .body(axum::body::Body::empty())
+                .unwrap();
+            let res = router.oneshot(req).await.unwrap();
+            let status = res.status().as_u16();
+            let headers = res.headers().clone();
+            let body = axum::body::to_bytes(res.into_body(), 1 << 20)
+                .await
+                .unwrap();
+            (status, headers, body)
+        }
+    };
+    let (status, _, body) = ask("/healthz").await;
+    assert_eq!(status, 200);
+    let health: Value = serde_json::from_slice(&body).unwrap();
+    assert_eq!(health["status"], "restoring");
+    assert_eq!(health["sessions"], 0);
+    for path in ["/readyz", "/v1/sessions", "/v1/recordings"] {
+        let (status, headers, body) = ask(path).await;
+        assert_eq!(status, 503, "{path}");
+        assert_eq!(
+            headers["content-type"], "application/problem+json",
+            "{path}"
+        );
+        assert_eq!(headers["retry-after"], "1", "{path}");
+        let p: Value = serde_json::from_slice(&body).unwrap();
+        assert_eq!(p["type"], "urn:microswim:problem:restoring", "{path}: {p}");
+    }
+    assert_eq!(ask("/metrics").await.0, 200);
+    assert_eq!(state.registry.len(), 0);
+
+    // Running: the restore finishes in the background and the sessions are back.
+    let addr = built.local_addr().unwrap();
+    let handle = tokio::spawn(built.run_until_stopped(std::future::pending()));
+    let client = reqwest::Client::new();
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(30);
+    while client
+        .get(format!("http://{addr}/readyz"))
+        .send()
+        .await
+        .map_or(true, |r| r.status() != 200)
+    {
+        assert!(std::time::Instant::now() < deadline, "not ready in 30 s");
+        tokio::time::sleep(std::time::Duration::from_millis(5)).await;
+    }
+    assert!(!state.is_restoring());
+    for id in &ids {
+        let s: Value = client
+            .get(format!("http://{addr}/v1/sessions/{id}"))
+            .send()
+            .await
+            .unwrap()
+            .json()
+            .await
+            .unwrap();
+        assert_eq!(s["frames"], 30, "{s}");
+    }
+    state.begin_shutdown();
+    handle.await.unwrap().unwrap();
+}

@@ -88,7 +88,45 @@ pub fn api_router() -> OpenApiRouter<AppState> {
 
 /// The OpenAPI document generated from the code.
 pub fn openapi() -> utoipa::openapi::OpenApi {
-    api_router().split_for_parts().1
+    let mut doc = api_router().split_for_parts().1;
+    document_restoring(&mut doc);
+    doc
+}
+
+/// Every `/v1` operation can answer 503 `restoring` right after a start (the `while_restoring`
+/// layer in `app.rs`): added where an operation documents no 503 of its own.
+fn document_restoring(doc: &mut utoipa::openapi::OpenApi) {
+    use utoipa::openapi::{ContentBuilder, Ref, ResponseBuilder};
+    let restoring = ResponseBuilder::new()
+        .description(
+            "Restoring: the service is still rebuilding its sessions from the store after a \
+             start (problem `restoring`, `Retry-After: 1`)",
+        )
+        .content(
+            "application/problem+json",
+            ContentBuilder::new()
+                .schema(Some(Ref::from_schema_name("Problem")))
+                .build(),
+        )
+        .build();
+    for (path, item) in doc.paths.paths.iter_mut() {
+        if !path.starts_with("/v1/") {
+            continue;
+        }
+        let ops = [
+            &mut item.get,
+            &mut item.post,
+            &mut item.put,
+            &mut item.patch,
+            &mut item.delete,
+        ];
+        for op in ops.into_iter().flatten() {
+            op.responses
+                .responses
+                .entry("503".to_string())
+                .or_insert_with(|| restoring.clone().into());
+        }
+    }
 }
 
 /// The OpenAPI document as committed in `openapi/openapi.json` (pretty, trailing newline).

@@ -78,6 +78,8 @@ pub enum ProblemType {
     SessionLimit,
     /// The service is shutting down (503).
     ShuttingDown,
+    /// The service is still rebuilding its sessions from the store after a start (503).
+    Restoring,
     /// A dataset (CSV) is malformed or does not make a benchmark (422).
     InvalidDataset,
     /// No such job (404).
@@ -161,6 +163,11 @@ impl ProblemType {
             ShuttingDown => (
                 "urn:microswim:problem:shutting-down",
                 "Service shutting down",
+                StatusCode::SERVICE_UNAVAILABLE,
+            ),
+            Restoring => (
+                "urn:microswim:problem:restoring",
+                "Restoring sessions",
                 StatusCode::SERVICE_UNAVAILABLE,
             ),
             InvalidDataset => (

@@ -390,23 +390,37 @@ pub async fn post_measurements(
 )]
 pub async fn healthz(State(app): State<AppState>) -> Json<Health> {
     Json(Health {
-        status: "ok".into(),
+        status: if app.is_restoring() {
+            "restoring"
+        } else {
+            "ok"
+        }
+        .into(),
         sessions: app.registry.len(),
         max_sessions: app.registry.max(),
     })
 }
 
-/// Readiness: 200 while accepting work, 503 once shutdown began.
+/// Readiness: 200 while accepting work; 503 while the sessions of the store are being rebuilt
+/// after a start, and once shutdown began.
 #[utoipa::path(
     get, path = "/readyz", tag = "operations",
     responses(
         (status = 200, description = "Ready", body = Health),
-        (status = 503, description = "Shutting down", body = Problem, content_type = "application/problem+json"),
+        (status = 503, description = "Restoring sessions, or shutting down", body = Problem, content_type = "application/problem+json"),
     )
 )]
 pub async fn readyz(State(app): State<AppState>) -> Result<Json<Health>, ApiError> {
     if !app.is_ready() {
         return Err(shutting_down());
+    }
+    if app.is_restoring() {
+        return Err(ApiError::new(
+            ProblemType::Restoring,
+            "rebuilding the open sessions from the store",
+            "",
+        )
+        .retry_after(1));
     }
     Ok(Json(Health {
         status: "ready".into(),

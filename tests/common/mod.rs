@@ -44,12 +44,14 @@ pub async fn spawn(cfg: ServiceConfig) -> TestApp {
     let addr = app.local_addr().unwrap();
     let state = app.state().clone();
     let handle = tokio::spawn(app.run_until_stopped(std::future::pending()));
-    TestApp {
+    let t = TestApp {
         addr,
         client: reqwest::Client::new(),
         state,
         handle,
-    }
+    };
+    t.wait_ready().await;
+    t
 }
 
 /// A WebSocket client connection.
@@ -57,6 +59,20 @@ pub type Ws =
     tokio_tungstenite::WebSocketStream<tokio_tungstenite::MaybeTlsStream<tokio::net::TcpStream>>;
 
 impl TestApp {
+    /// Waits until `/readyz` answers 200 (a store's open sessions are rebuilt in the
+    /// background after the start; `/v1` answers 503 `restoring` until then).
+    pub async fn wait_ready(&self) {
+        let deadline = std::time::Instant::now() + Duration::from_secs(60);
+        loop {
+            let r = self.client.get(self.url("/readyz")).send().await;
+            if r.is_ok_and(|r| r.status() == 200) {
+                return;
+            }
+            assert!(std::time::Instant::now() < deadline, "not ready in 60 s");
+            tokio::time::sleep(Duration::from_millis(5)).await;
+        }
+    }
+
     pub fn url(&self, path: &str) -> String {
         format!("http://{}{path}", self.addr)
     }
@@ -404,7 +420,8 @@ pub fn assert_bit_identical(reply: &Value, lib: &microswim::estimate::Estimate, 
 
 /// Starts the `microswim` binary (`serve` on a free port, JSON logs) in `dir`, whose
 /// `microswim.db` is its default store, with `extra` flags; returns the child and its address
-/// (read from the `listening` log line).
+/// (read from the `listening` log line) once it is ready (after the `ready: restore finished`
+/// line when the `listening` line announced sessions to restore).
 pub fn serve_binary(
     bin: &str,
     dir: &std::path::Path,
@@ -425,16 +442,27 @@ pub fn serve_binary(
     let stderr = child.stderr.take().unwrap();
     let (tx, rx) = std::sync::mpsc::channel();
     std::thread::spawn(move || {
+        let mut addr = None;
         for line in BufReader::new(stderr).lines().map_while(Result::ok) {
-            if let Ok(v) = serde_json::from_str::<Value>(&line)
-                && v["message"] == "listening"
+            let Ok(v) = serde_json::from_str::<Value>(&line) else {
+                continue;
+            };
+            if v["message"] == "listening" {
+                let a = v["addr"].as_str().unwrap().to_string();
+                if v["restoring"].as_u64().unwrap_or(0) == 0 {
+                    let _ = tx.send(a);
+                } else {
+                    addr = Some(a);
+                }
+            } else if v["message"] == "ready: restore finished"
+                && let Some(a) = addr.take()
             {
-                let _ = tx.send(v["addr"].as_str().unwrap().to_string());
+                let _ = tx.send(a);
             }
         }
     });
     let addr = rx
-        .recv_timeout(Duration::from_secs(30))
-        .expect("no `listening` log line");
+        .recv_timeout(Duration::from_secs(60))
+        .expect("no `listening` (and `ready: restore finished`) log line");
     (child, addr)
 }

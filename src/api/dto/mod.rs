@@ -220,7 +220,8 @@ pub struct ResetRequest {
 /// Liveness / readiness answer.
 #[derive(Debug, Clone, PartialEq, Serialize, ToSchema)]
 pub struct Health {
-    /// `ok` or `ready`.
+    /// `ok` (`/healthz`), `restoring` (`/healthz` while the store's sessions are being
+    /// rebuilt after a start) or `ready` (`/readyz`).
     pub status: String,
     /// Live sessions.
     pub sessions: usize,
