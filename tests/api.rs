@@ -816,3 +816,31 @@ async fn controller_sessions_issue_commands() {
     assert_eq!(r.2["command"]["source"], "controller");
     app.stop().await;
 }
+
+/// An absurd but finite reading (found by schemathesis: y = f64::MAX) is gated, and its
+/// normalised innovation, beyond the range of f64, is null, not a number the schema forbids.
+#[tokio::test]
+async fn an_absurd_finite_reading_is_gated_and_the_reply_keeps_its_schema() {
+    let app = spawn(common::config()).await;
+    let spec = common::spec();
+    let id = app.create(json!({})).await;
+    let (status, _, ok) = app.post(&id, frame(0.0)).await;
+    assert_eq!(status, 200, "{ok}");
+    let (status, _, r) = app
+        .post(
+            &id,
+            json!({"t": 1.0 / 30.0, "x": -3.9637747451776257e34, "y": 1.7976931348623157e308}),
+        )
+        .await;
+    assert_eq!(status, 200, "{r}");
+    validate(&spec, "MeasurementReply", &r).unwrap();
+    assert_eq!(r["diagnostics"]["gated"], json!(["x", "y"]));
+    assert!(r["diagnostics"]["normalized_innovation"]["y"].is_null());
+    assert!(r["diagnostics"]["normalized_innovation"]["x"].is_f64());
+    for k in ["x", "y", "phi", "vx", "vy", "omega"] {
+        assert!(
+            r["estimate"][k].as_f64().is_some_and(f64::is_finite),
+            "{k}: {r}"
+        );
+    }
+}

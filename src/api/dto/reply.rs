@@ -236,17 +236,18 @@ pub struct ChannelsDto {
     pub vy: ChannelOutcomeDto,
 }
 
-/// Normalised innovation ν/√s per channel (0 when absent).
+/// Normalised innovation ν/√s per channel (0 when absent; null when it exceeds the range of
+/// f64, as for an absurd reading such as y = 1e308 m, which is gated).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, ToSchema)]
 pub struct InnovationDto {
     /// x.
-    pub x: f64,
+    pub x: Option<f64>,
     /// y.
-    pub y: f64,
+    pub y: Option<f64>,
     /// ẋ.
-    pub vx: f64,
+    pub vx: Option<f64>,
     /// ẏ.
-    pub vy: f64,
+    pub vy: Option<f64>,
 }
 
 /// A measurement channel.
@@ -482,11 +483,14 @@ impl EstimateReply {
                     vy: channels[3],
                 },
                 gated,
-                normalized_innovation: InnovationDto {
-                    x: ni[0],
-                    y: ni[1],
-                    vx: ni[2],
-                    vy: ni[3],
+                normalized_innovation: {
+                    let finite = |v: f64| v.is_finite().then_some(v);
+                    InnovationDto {
+                        x: finite(ni[0]),
+                        y: finite(ni[1]),
+                        vx: finite(ni[2]),
+                        vy: finite(ni[3]),
+                    }
                 },
                 gain: e.gain.into(),
                 care: e.care.map(|c| CareDto {
