@@ -297,32 +297,13 @@ async fn liveness_answers_while_the_sessions_are_restored() {
     assert_eq!(ask("/metrics").await.0, 200);
     assert_eq!(state.registry.len(), 0);
 
-    // Running: the restore finishes in the background and the sessions are back.
-    let addr = built.local_addr().unwrap();
-    let handle = tokio::spawn(built.run_until_stopped(std::future::pending()));
-    let client = reqwest::Client::new();
-    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(30);
-    while client
-        .get(format!("http://{addr}/readyz"))
-        .send()
-        .await
-        .map_or(true, |r| r.status() != 200)
-    {
-        assert!(std::time::Instant::now() < deadline, "not ready in 30 s");
-        tokio::time::sleep(std::time::Duration::from_millis(5)).await;
-    }
+    // Running: the restore finishes in the background (`run` waits for /readyz) and the
+    // sessions are back.
+    let app = common::TestApp::run(built).await;
     assert!(!state.is_restoring());
     for id in &ids {
-        let s: Value = client
-            .get(format!("http://{addr}/v1/sessions/{id}"))
-            .send()
-            .await
-            .unwrap()
-            .json()
-            .await
-            .unwrap();
+        let s = app.session(id).await;
         assert_eq!(s["frames"], 30, "{s}");
     }
-    state.begin_shutdown();
-    handle.await.unwrap().unwrap();
+    app.stop().await;
 }

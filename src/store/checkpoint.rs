@@ -3,8 +3,9 @@
 //! SQLite's automatic checkpoint runs inside the commit that pushes the WAL past 1000 pages:
 //! that commit copies every page written since the last checkpoint into the database file and
 //! fsyncs it before the writer can acknowledge anything else. At 1000 sessions × 30 Hz (about
-//! 1.2 WAL pages per frame: the table's tail page and the session's index leaf) that was 36
-//! checkpoints a second and 27 % of the writer thread's CPU, and at lab loads it was the store's
+//! 0.7 WAL pages per frame, mostly sessions' index leaves: `store_bench --rate 30` restarted a
+//! WAL of 16,384 frames 13 times in 301k frames) that was about 21 checkpoints a second and
+//! 27 % of the writer thread's CPU (perf), and at lab loads it was the store's
 //! latency tail (a frame arriving during a checkpoint waits for its fsync).
 //!
 //! Here the writer connection has no automatic checkpoint (its WAL hook only publishes the
@@ -159,14 +160,12 @@ pub(super) fn catch_up(conn: &Connection, state: &WalState) {
         return;
     }
     match conn.wal_checkpoint_v2(None::<&str>, CheckpointMode::PASSIVE) {
-        Ok((log, copied)) => {
+        // With everything copied the next write transaction rewinds the WAL, and the WAL hook
+        // sees the length drop (resetting `copied`); if a reader prevents the rewind, the WAL
+        // goes on growing from here and `copied` stays right.
+        Ok((_, copied)) => {
             state.catch_up.fetch_add(1, Ordering::Relaxed);
             state.copied.store(i64::from(copied), Ordering::Relaxed);
-            if log == copied {
-                // Everything copied: the next write transaction rewinds the WAL.
-                state.pages.store(0, Ordering::Relaxed);
-                state.copied.store(0, Ordering::Relaxed);
-            }
         }
         Err(e) if e.sqlite_error_code() == Some(rusqlite::ErrorCode::DatabaseBusy) => {}
         Err(e) => tracing::warn!(error = %e, "WAL catch-up checkpoint failed"),

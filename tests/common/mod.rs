@@ -38,27 +38,31 @@ pub fn config_with_store(db: &std::path::Path) -> ServiceConfig {
     }
 }
 
-/// Boots the server.
-pub async fn spawn(cfg: ServiceConfig) -> TestApp {
-    let app = Application::build(cfg).await.unwrap();
-    let addr = app.local_addr().unwrap();
-    let state = app.state().clone();
-    let handle = tokio::spawn(app.run_until_stopped(std::future::pending()));
-    let t = TestApp {
-        addr,
-        client: reqwest::Client::new(),
-        state,
-        handle,
-    };
-    t.wait_ready().await;
-    t
-}
-
 /// A WebSocket client connection.
 pub type Ws =
     tokio_tungstenite::WebSocketStream<tokio_tungstenite::MaybeTlsStream<tokio::net::TcpStream>>;
 
+/// Boots the server.
+pub async fn spawn(cfg: ServiceConfig) -> TestApp {
+    TestApp::run(Application::build(cfg).await.unwrap()).await
+}
+
 impl TestApp {
+    /// Runs a built application and waits until it is ready.
+    pub async fn run(app: Application) -> TestApp {
+        let addr = app.local_addr().unwrap();
+        let state = app.state().clone();
+        let handle = tokio::spawn(app.run_until_stopped(std::future::pending()));
+        let t = TestApp {
+            addr,
+            client: reqwest::Client::new(),
+            state,
+            handle,
+        };
+        t.wait_ready().await;
+        t
+    }
+
     /// Waits until `/readyz` answers 200 (a store's open sessions are rebuilt in the
     /// background after the start; `/v1` answers 503 `restoring` until then).
     pub async fn wait_ready(&self) {
