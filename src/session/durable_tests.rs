@@ -129,11 +129,7 @@ fn a_failed_write_is_refused_and_the_session_falls_back_to_its_record() {
         commit(s.step(&frame(k), &m).unwrap().1);
     }
     let before = s.snapshot();
-    store
-        .exec_on_writer(
-            "CREATE TRIGGER full BEFORE INSERT ON frames BEGIN SELECT RAISE(ABORT, 'disk full'); END;",
-        )
-        .unwrap();
+    store.fail_log_writes(true);
     let (_, pending) = s.step(&frame(10), &m).unwrap();
     let err = pending.0.unwrap().wait().unwrap_err();
     // What the API layer does with a failed write: refuse the frame, rebuild from the record
@@ -146,7 +142,7 @@ fn a_failed_write_is_refused_and_the_session_falls_back_to_its_record() {
         before,
         "the unrecorded frame is gone from memory too"
     );
-    store.exec_on_writer("DROP TRIGGER full;").unwrap();
+    store.fail_log_writes(false);
     let (out, p) = s.step(&frame(10), &m).unwrap();
     commit(p);
     assert_eq!(out.frame, 11);

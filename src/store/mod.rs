@@ -20,13 +20,18 @@
 //!
 //! ## Durability
 //! A write counts as done only when its [`Ack`] resolves `Ok`: the store has then committed it.
-//! One dedicated writer thread owns the write connection and commits everything queued in one
-//! transaction (group commit); each call is atomic (a savepoint per call), so a batch of frames
-//! is all-or-nothing. The database runs in WAL mode with `synchronous=NORMAL` by default: a
-//! commit is in the WAL through `write(2)` before it is acknowledged, so it survives `kill -9`
-//! or a crash of the process (the requirement); the most recent commits can be lost on power
-//! loss or a kernel crash. [`Synchronous::Full`] fsyncs the WAL at each group commit and also
-//! survives power loss. One process per database file (SQLite allows one writer).
+//! One dedicated writer thread owns the write connection and commits everything queued
+//! together (group commit); each call is atomic, so a batch of frames is all-or-nothing.
+//! Frames are committed to the frame log (`log.rs`: one `write(2)` per group of append-only
+//! records beside the database) and moved into SQLite later, a session's frames in batches
+//! (`pending.rs`); every read first flushes what it reads, and opening the store puts whatever
+//! a crash left in the log into SQLite. Other writes are one SQLite transaction per group
+//! (a savepoint per call). The database runs in WAL mode with `synchronous=NORMAL` by default:
+//! a commit is in the log or WAL through `write(2)` before it is acknowledged, so it survives
+//! `kill -9` or a crash of the process (the requirement); the most recent commits can be lost
+//! on power loss or a kernel crash. [`Synchronous::Full`] fsyncs the log and the WAL at each
+//! group commit and also survives power loss. One process per database file (SQLite allows
+//! one writer).
 //!
 //! ## Exports
 //! [`Store::export_csv`] writes the `shared/data` ultrasound format (inputs only; F/τ shifted
@@ -50,6 +55,8 @@
 
 mod checkpoint;
 mod export;
+mod log;
+mod pending;
 mod query;
 pub mod replay;
 mod schema;
@@ -60,7 +67,7 @@ mod writer;
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
-use std::sync::atomic::Ordering;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc::{self, SyncSender};
 use std::thread::JoinHandle;
 
@@ -75,7 +82,7 @@ pub use types::{
     StoreStats, Synchronous, unix_ms_now,
 };
 pub use writer::Ack;
-use writer::{Op, Write};
+use writer::{Op, Write, Writer};
 
 /// The durable store: see the module docs. Share it as `Arc<Store>`; dropping it flushes the
 /// queue and stops the writer.
@@ -88,6 +95,11 @@ pub struct Store {
     counters: Arc<Counters>,
     /// WAL length and checkpoint counts (file stores).
     wal: Option<Arc<checkpoint::WalState>>,
+    /// Frames the frame log held at open (put into SQLite then).
+    recovered: u64,
+    /// Makes the in-memory frame log's writes fail (tests).
+    #[cfg_attr(not(test), allow(dead_code))]
+    fail_log: Arc<AtomicBool>,
 }
 
 impl Store {
@@ -100,20 +112,39 @@ impl Store {
     pub fn open_with(path: impl AsRef<Path>, opts: StoreOptions) -> Result<Store, StoreError> {
         let path = path.as_ref().to_path_buf();
         let mut conn = schema::open_writer(Some(&path), &opts)?;
+        let (recovered, next_segment) = log::recover(&mut conn, &path)?;
+        if recovered > 0 {
+            tracing::info!(
+                frames = recovered,
+                "frame log: recovered frames not yet in the database"
+            );
+        }
+        let frame_log = log::FrameLog::open(
+            &path,
+            next_segment,
+            opts.synchronous,
+            opts.log_segment_bytes,
+        )?;
         let wal = Arc::new(checkpoint::WalState::new(&opts));
         let ckpt = checkpoint::Checkpointer::start(&mut conn, &path, &opts, wal.clone())?;
-        Store::start(conn, Some(path), opts, Some((ckpt, wal)))
+        let mut store = Store::start(conn, frame_log, Some(path), opts, Some((ckpt, wal)))?;
+        store.recovered = recovered;
+        Ok(store)
     }
 
     /// A private in-memory database (tests).
     pub fn in_memory() -> Result<Store, StoreError> {
         let opts = StoreOptions::default();
         let conn = schema::open_writer(None, &opts)?;
-        Store::start(conn, None, opts, None)
+        let fail = Arc::new(AtomicBool::new(false));
+        let mut store = Store::start(conn, log::FrameLog::memory(fail.clone()), None, opts, None)?;
+        store.fail_log = fail;
+        Ok(store)
     }
 
     fn start(
         conn: Connection,
+        log: log::FrameLog,
         path: Option<PathBuf>,
         o: StoreOptions,
         wal: Option<(checkpoint::Checkpointer, Arc<checkpoint::WalState>)>,
@@ -121,11 +152,17 @@ impl Store {
         let (tx, rx) = mpsc::sync_channel(o.queue_capacity.max(1));
         let counters = Arc::new(Counters::default());
         let c = counters.clone();
-        let max = o.max_group_frames.max(1);
         let wal_state = wal.as_ref().map(|(_, s)| s.clone());
+        let w = Writer {
+            conn,
+            log,
+            pending: pending::Pending::new(o.flush_frames),
+            max_frames: o.max_group_frames.max(1),
+            wal,
+        };
         let thread = std::thread::Builder::new()
             .name("microswim-store".into())
-            .spawn(move || writer::run(conn, rx, max, &c, wal))
+            .spawn(move || writer::run(w, rx, &c))
             .map_err(|e| StoreError::Invalid(format!("cannot start the writer thread: {e}")))?;
         Ok(Store {
             tx: Some(tx),
@@ -134,6 +171,8 @@ impl Store {
             busy_timeout_ms: o.busy_timeout_ms,
             counters,
             wal: wal_state,
+            recovered: 0,
+            fail_log: Arc::new(AtomicBool::new(false)),
         })
     }
 
@@ -190,31 +229,33 @@ impl Store {
 
     /// All sessions, by id.
     pub fn list_sessions(&self) -> Result<Vec<SessionRow>, StoreError> {
-        self.read(|c| query::sessions(c, None))
+        self.read(None, |c| query::sessions(c, None))
     }
 
     /// One session, if it exists.
     pub fn session(&self, id: &str) -> Result<Option<SessionRow>, StoreError> {
         let id = id.to_string();
-        self.read(move |c| Ok(query::sessions(c, Some(&id))?.pop()))
+        self.read(Some(&id.clone()), move |c| {
+            Ok(query::sessions(c, Some(&id))?.pop())
+        })
     }
 
     /// A session's frames in `seq` order (the replay order).
     pub fn frames(&self, id: &str) -> Result<Vec<FrameRecord>, StoreError> {
         let id = id.to_string();
-        self.read(move |c| query::frames(c, &id))
+        self.read(Some(&id.clone()), move |c| query::frames(c, &id))
     }
 
     /// A session's events in the order they happened.
     pub fn events(&self, id: &str) -> Result<Vec<EventRecord>, StoreError> {
         let id = id.to_string();
-        self.read(move |c| query::events(c, &id))
+        self.read(Some(&id.clone()), move |c| query::events(c, &id))
     }
 
     /// A session's whole record (row, frames, events) read in one snapshot.
     pub fn record(&self, id: &str) -> Result<SessionRecord, StoreError> {
         let id = id.to_string();
-        self.read(move |c| {
+        self.read(Some(&id.clone()), move |c| {
             let tx = c.unchecked_transaction()?;
             let row = query::sessions(&tx, Some(&id))?
                 .pop()
@@ -241,7 +282,7 @@ impl Store {
     /// The session's record as NDJSON: a `session` line, then one `frame` line per frame.
     pub fn export_ndjson(&self, id: &str) -> Result<String, StoreError> {
         let id = id.to_string();
-        self.read(move |c| {
+        self.read(Some(&id.clone()), move |c| {
             let s = query::sessions(c, Some(&id))?
                 .pop()
                 .ok_or_else(|| StoreError::UnknownSession(id.clone()))?;
@@ -265,6 +306,8 @@ impl Store {
                 .wal
                 .as_ref()
                 .map_or(0, |w| w.catch_up.load(Ordering::Relaxed)),
+            flushed_frames: c.flushed.load(Ordering::Relaxed),
+            recovered_frames: self.recovered,
         }
     }
 
@@ -293,22 +336,56 @@ impl Store {
     #[cfg(test)]
     pub(crate) fn exec_on_writer(&self, sql: &'static str) -> Result<(), StoreError> {
         assert!(self.path.is_none());
-        self.read(move |c| Ok(c.execute_batch(sql)?))
+        // Not `read`: this runs even when the flush before it fails (a test's trigger).
+        let (tx, rx) = mpsc::sync_channel(1);
+        let op = Op::Read(Box::new(move |c, _flushed| {
+            let _ = tx.send(c.execute_batch(sql).map_err(StoreError::from));
+        }));
+        self.tx.as_ref().unwrap().send(op).unwrap();
+        rx.recv().map_err(|_| StoreError::Closed)?
     }
 
-    /// Runs `f` on a fresh read-only connection (concurrent with the writer under WAL), or on
-    /// the writer's connection for an in-memory store.
+    /// Stops the writer as a crash would: nothing pending is flushed, the frame log stays.
+    #[cfg(test)]
+    pub(crate) fn crash(mut self) {
+        if let Some(tx) = self.tx.take() {
+            let _ = tx.send(Op::Crash);
+        }
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+
+    /// Makes the in-memory frame log's writes fail (`true`) as a full disk would, or work.
+    #[cfg(test)]
+    pub(crate) fn fail_log_writes(&self, fail: bool) {
+        assert!(self.path.is_none());
+        self.fail_log.store(fail, Ordering::Relaxed);
+    }
+
+    /// Runs `f` on a fresh read-only connection (concurrent with the writer under WAL), after
+    /// the writer has flushed the frames of session `scope` (of every session: `None`) from
+    /// the frame log, so that the read sees every acknowledged frame; or, for an in-memory
+    /// store, on the writer's connection after it flushed everything.
     fn read<T: Send + 'static>(
         &self,
+        scope: Option<&str>,
         f: impl FnOnce(&Connection) -> Result<T, StoreError> + Send + 'static,
     ) -> Result<T, StoreError> {
         if let Some(path) = &self.path {
+            let (tx, rx) = mpsc::sync_channel(1);
+            match &self.tx {
+                Some(w) if w.send(Op::Flush(scope.map(str::to_string), tx)).is_ok() => {
+                    rx.recv().map_err(|_| StoreError::Closed)??;
+                }
+                _ => return Err(StoreError::Closed),
+            }
             let conn = schema::open_reader(path, self.busy_timeout_ms)?;
             return f(&conn);
         }
         let (tx, rx) = mpsc::sync_channel(1);
-        let op = Op::Read(Box::new(move |c| {
-            let _ = tx.send(f(c));
+        let op = Op::Read(Box::new(move |c, flushed| {
+            let _ = tx.send(flushed.and_then(|()| f(c)));
         }));
         match &self.tx {
             Some(w) if w.send(op).is_ok() => rx.recv().map_err(|_| StoreError::Closed)?,

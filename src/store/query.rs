@@ -72,9 +72,12 @@ pub(super) fn insert_session(
     created_at_ms: i64,
 ) -> Result<i64, StoreError> {
     conn.prepare_cached(
-        "INSERT INTO sessions (id, config_json, created_at_ms) VALUES (?1, ?2, ?3)",
+        "INSERT INTO sessions (sid, id, config_json, created_at_ms)
+         SELECT next, ?1, ?2, ?3 FROM sid_counter",
     )?
     .execute(params![id, config_json, created_at_ms])?;
+    conn.prepare_cached("UPDATE sid_counter SET next = next + 1")?
+        .execute([])?;
     Ok(conn.last_insert_rowid())
 }
 

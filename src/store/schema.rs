@@ -54,6 +54,10 @@ const MIGRATIONS: &[&str] = &[
         at_ms        INTEGER NOT NULL
     ) STRICT;
     CREATE INDEX events_by_session ON events (sid, eid);",
+    // v3: session row ids are never reused (the next one is counted here, not max + 1), so a
+    // frame-log record of a deleted session can never be taken for a later session's.
+    "CREATE TABLE sid_counter (next INTEGER NOT NULL) STRICT;
+    INSERT INTO sid_counter SELECT coalesce(max(sid), 0) + 1 FROM sessions;",
 ];
 
 /// The schema version this build writes.

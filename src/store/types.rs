@@ -17,6 +17,9 @@ pub enum StoreError {
     /// The group transaction this write belonged to failed to commit; nothing of it is stored.
     #[error("commit failed: {0}")]
     Commit(Arc<rusqlite::Error>),
+    /// Writing the frame log failed (disk full, I/O error); the frames are not stored.
+    #[error("frame log write failed: {0}")]
+    Log(Arc<std::io::Error>),
     /// No session with this id.
     #[error("unknown session `{0}`")]
     UnknownSession(String),
@@ -81,6 +84,12 @@ pub struct StoreOptions {
     /// WAL length (frames) at which the writer copies the rest and restarts the WAL from its
     /// beginning (default 16384: a WAL file of about 64 MiB).
     pub wal_restart_pages: i64,
+    /// Frames a session collects in the frame log before they are flushed into SQLite
+    /// together (default 32; the frames are durable in the log meanwhile).
+    pub flush_frames: usize,
+    /// Length at which a frame-log segment is retired and a new one started, bytes
+    /// (default 8 MiB, ≈ 27,000 frames; a retired segment is deleted once flushed).
+    pub log_segment_bytes: u64,
 }
 
 impl Default for StoreOptions {
@@ -92,6 +101,8 @@ impl Default for StoreOptions {
             busy_timeout_ms: 5000,
             wal_checkpoint_pages: 1000,
             wal_restart_pages: 16384,
+            flush_frames: 32,
+            log_segment_bytes: 8 << 20,
         }
     }
 }
@@ -263,6 +274,10 @@ pub struct StoreStats {
     pub background_checkpoints: u64,
     /// WAL checkpoints the writer ran between groups to let the WAL restart.
     pub catch_up_checkpoints: u64,
+    /// Frames moved from the frame log into SQLite.
+    pub flushed_frames: u64,
+    /// Frames found in the frame log at open and put into SQLite (left by a crash).
+    pub recovered_frames: u64,
 }
 
 #[derive(Debug, Default)]
@@ -271,6 +286,7 @@ pub(super) struct Counters {
     pub(super) writes: AtomicU64,
     pub(super) frames: AtomicU64,
     pub(super) failed: AtomicU64,
+    pub(super) flushed: AtomicU64,
 }
 
 pub(super) fn check_json(text: &str) -> Result<(), StoreError> {

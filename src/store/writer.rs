@@ -1,25 +1,31 @@
-//! The writer thread: group commit of everything queued, one savepoint per write call, and
-//! the acknowledgement handed back to the caller.
+//! The writer thread: group commit of everything queued and the acknowledgement handed back
+//! to the caller. Frame appends go to the frame log (`log.rs`: one write for the group's
+//! frames), every other write into one SQLite transaction with a savepoint per write call;
+//! between groups the writer flushes logged frames into SQLite (`pending.rs`).
 
 use std::collections::HashMap;
 use std::future::Future;
 use std::pin::Pin;
 use std::sync::Arc;
 use std::sync::atomic::Ordering;
-use std::sync::mpsc::Receiver;
+use std::sync::mpsc::{Receiver, RecvTimeoutError, SyncSender};
 use std::task::{Context, Poll};
+use std::time::Duration;
 
 use rusqlite::{Connection, Transaction, TransactionBehavior};
 use tokio::sync::oneshot;
 
 use super::checkpoint::{self, Checkpointer, WalState};
+use super::log::{self as frame_log, FrameLog};
+use super::pending::Pending;
 use super::{Counters, EventRecord, FrameRecord, StoreError, query};
 
 /// Completes one write's acknowledgement.
 pub(super) type Done = oneshot::Sender<Result<(), StoreError>>;
 
-/// A read run on the writer's connection (in-memory stores only).
-pub(super) type ReadFn = Box<dyn FnOnce(&Connection) + Send>;
+/// A read run on the writer's connection (in-memory stores only), with the outcome of the
+/// flush before it.
+pub(super) type ReadFn = Box<dyn FnOnce(&Connection, Result<(), StoreError>) + Send>;
 
 /// One write call.
 pub(super) enum Write {
@@ -48,8 +54,17 @@ pub(super) enum Write {
 /// What the writer thread receives.
 pub(super) enum Op {
     Write(Write, Done),
+    /// In-memory stores: flush every logged frame, then run the read.
     Read(ReadFn),
+    /// Flush the logged frames of one session (or of all) into SQLite before a read.
+    Flush(Option<String>, SyncSender<Result<(), StoreError>>),
+    /// Stop at once, flushing nothing, as a killed process would (tests of recovery).
+    #[cfg(test)]
+    Crash,
 }
+
+/// With frames pending, how long the queue must stay empty before they are all flushed.
+const IDLE: Duration = Duration::from_millis(200);
 
 /// The acknowledgement of one write: resolves `Ok(())` once the write is committed, or with
 /// the reason it is not stored. `.await` it in async code; [`Ack::wait`] blocks.
@@ -89,53 +104,279 @@ impl Future for Ack {
 /// whenever a group transaction fails.
 type Cache = HashMap<String, (i64, u64)>;
 
+/// What the writer thread owns.
+pub(super) struct Writer {
+    pub(super) conn: Connection,
+    pub(super) log: FrameLog,
+    pub(super) pending: Pending,
+    pub(super) max_frames: usize,
+    pub(super) wal: Option<(Checkpointer, Arc<WalState>)>,
+}
+
 /// The writer loop: returns when every `Store` handle is gone and the queue is drained.
-pub(super) fn run(
-    mut conn: Connection,
-    rx: Receiver<Op>,
-    max_frames: usize,
-    c: &Counters,
-    wal: Option<(Checkpointer, Arc<WalState>)>,
-) {
+pub(super) fn run(mut w: Writer, rx: Receiver<Op>, c: &Counters) {
     let mut cache = Cache::new();
     let mut carry = None;
     let mut group = Vec::new();
+    let mut buf = Vec::new();
     loop {
-        let Some(first) = carry.take().or_else(|| rx.recv().ok()) else {
+        let next = match carry.take() {
+            Some(op) => Some(op),
+            None if w.pending.len() > 0 => match rx.recv_timeout(IDLE) {
+                Ok(op) => Some(op),
+                Err(RecvTimeoutError::Timeout) => {
+                    w.flush_idle(&rx, &mut carry, c);
+                    continue;
+                }
+                Err(RecvTimeoutError::Disconnected) => None,
+            },
+            None => rx.recv().ok(),
+        };
+        let Some(first) = next else {
             break;
         };
-        let (w, done) = match first {
+        let (first, done) = match first {
             Op::Read(f) => {
-                f(&conn);
+                let flushed = w.flush_all(c);
+                f(&w.conn, flushed);
                 continue;
             }
-            Op::Write(w, done) => (w, done),
-        };
-        let mut frames = w.frames();
-        group.push((w, done));
-        while frames < max_frames {
-            match rx.try_recv() {
-                Ok(Op::Write(w, done)) => {
-                    frames += w.frames();
-                    group.push((w, done));
+            Op::Flush(scope, reply) => {
+                let r = match scope {
+                    Some(id) => w.flush_id(&cache, &id, c),
+                    None => w.flush_all(c),
+                };
+                let _ = reply.send(r);
+                continue;
+            }
+            Op::Write(first, done) => (first, done),
+            #[cfg(test)]
+            Op::Crash => {
+                if let Some((ckpt, _)) = w.wal.take() {
+                    ckpt.stop();
                 }
-                Ok(read) => {
-                    carry = Some(read);
+                return;
+            }
+        };
+        let mut frames = first.frames();
+        group.push((first, done));
+        while frames < w.max_frames {
+            match rx.try_recv() {
+                Ok(Op::Write(next, done)) => {
+                    frames += next.frames();
+                    group.push((next, done));
+                }
+                Ok(other) => {
+                    carry = Some(other);
                     break;
                 }
                 Err(_) => break,
             }
         }
-        commit_group(&mut conn, &mut group, &mut cache, c);
-        if let Some((ckpt, state)) = &wal {
-            checkpoint::catch_up(&conn, state);
+        // Runs of appends go to the log, runs of other writes to SQLite, in order.
+        while !group.is_empty() {
+            let appends = matches!(group[0].0, Write::Append { .. });
+            let end = group
+                .iter()
+                .position(|(x, _)| matches!(x, Write::Append { .. }) != appends)
+                .unwrap_or(group.len());
+            let mut run: Vec<_> = group.drain(..end).collect();
+            if appends {
+                w.append_run(&mut run, &mut cache, &mut buf, c);
+            } else {
+                let deleted = commit_group(&mut w.conn, &mut run, &mut cache, &w.pending, c);
+                for sid in deleted {
+                    let empty = w.pending.forget(sid, &w.log);
+                    w.remove_segments(&empty);
+                }
+            }
+        }
+        w.after_group(c);
+    }
+    let _ = w.flush_all(c);
+    if let Some((ckpt, _)) = w.wal.take() {
+        ckpt.stop();
+    }
+    let _ = w
+        .conn
+        .query_row("PRAGMA wal_checkpoint(TRUNCATE)", [], |_| Ok(()));
+    if w.pending.len() == 0 {
+        w.log.remove_active();
+    }
+}
+
+impl Writer {
+    /// Validates a run of appends, writes their frames to the log in one write and
+    /// acknowledges them.
+    fn append_run(
+        &mut self,
+        run: &mut Vec<(Write, Done)>,
+        cache: &mut Cache,
+        buf: &mut Vec<u8>,
+        c: &Counters,
+    ) {
+        buf.clear();
+        let mut accepted = Vec::with_capacity(run.len());
+        for (write, done) in run.drain(..) {
+            let Write::Append { id, frames } = write else {
+                unreachable!("a run of appends")
+            };
+            match check_append(&self.conn, cache, &self.pending, &id, &frames) {
+                Ok((sid, next)) => {
+                    for f in &frames {
+                        frame_log::encode(buf, sid, f);
+                    }
+                    let n = frames.len() as u64;
+                    cache.insert(id, (sid, next + n));
+                    accepted.push((done, sid, frames));
+                }
+                Err(e) => {
+                    c.failed.fetch_add(1, Ordering::Relaxed);
+                    let _ = done.send(Err(e));
+                }
+            }
+        }
+        if accepted.is_empty() {
+            return;
+        }
+        match self.log.append(buf) {
+            Ok(()) => {
+                c.groups.fetch_add(1, Ordering::Relaxed);
+                let segment = self.log.active();
+                for (done, sid, frames) in accepted {
+                    c.writes.fetch_add(1, Ordering::Relaxed);
+                    c.frames.fetch_add(frames.len() as u64, Ordering::Relaxed);
+                    self.pending.push(sid, segment, frames);
+                    let _ = done.send(Ok(()));
+                }
+            }
+            Err(e) => {
+                // The cache counted these frames; it is rebuilt from the database and the
+                // pending frames.
+                cache.clear();
+                tracing::error!(error = %e, writes = accepted.len(), "frame log write failed");
+                let e = Arc::new(e);
+                for (done, _, _) in accepted {
+                    c.failed.fetch_add(1, Ordering::Relaxed);
+                    let _ = done.send(Err(StoreError::Log(e.clone())));
+                }
+            }
+        }
+    }
+
+    /// Between groups: retire a full log segment, run one flush round if one is due, keep the
+    /// WAL short.
+    fn after_group(&mut self, c: &Counters) {
+        if self.log.is_full() {
+            match self.log.rotate() {
+                Ok(retired) => {
+                    if self.pending.holds(retired) {
+                        self.pending.retire_before(self.log.active());
+                    } else {
+                        self.log.remove(retired);
+                    }
+                }
+                Err(e) => tracing::error!(error = %e, "cannot start a new frame-log segment"),
+            }
+        }
+        if self.pending.has_due() {
+            match self.pending.flush_round(&mut self.conn, false, &self.log) {
+                Ok((empty, n)) => {
+                    c.flushed.fetch_add(n as u64, Ordering::Relaxed);
+                    self.remove_segments(&empty);
+                }
+                Err(e) => {
+                    tracing::error!(error = %e, "flush of logged frames failed; they stay in the log")
+                }
+            }
+        }
+        if self.pending.len() == 0 {
+            self.log.clear();
+        }
+        if let Some((ckpt, state)) = &self.wal {
+            checkpoint::catch_up(&self.conn, state);
             ckpt.nudge();
         }
     }
-    if let Some((ckpt, _)) = wal {
-        ckpt.stop();
+
+    /// The queue stayed empty: flush everything, a round at a time, as long as nothing new
+    /// arrives (a new op is left in `carry`).
+    fn flush_idle(&mut self, rx: &Receiver<Op>, carry: &mut Option<Op>, c: &Counters) {
+        while self.pending.len() > 0 {
+            if self.round(true, c).is_err() {
+                return;
+            }
+            if let Ok(op) = rx.try_recv() {
+                *carry = Some(op);
+                return;
+            }
+        }
+        self.after_group(c);
     }
-    let _ = conn.query_row("PRAGMA wal_checkpoint(TRUNCATE)", [], |_| Ok(()));
+
+    /// Flushes every pending frame (reads, shutdown).
+    fn flush_all(&mut self, c: &Counters) -> Result<(), StoreError> {
+        while self.pending.len() > 0 {
+            self.round(true, c)?;
+        }
+        self.log.clear();
+        Ok(())
+    }
+
+    /// Flushes session `id`'s pending frames (before a read of it).
+    fn flush_id(&mut self, cache: &Cache, id: &str, c: &Counters) -> Result<(), StoreError> {
+        let sid = match cache.get(id) {
+            Some(&(sid, _)) => sid,
+            None => match query::session_state(&self.conn, id)? {
+                Some((sid, _, _)) => sid,
+                None => return Ok(()),
+            },
+        };
+        let before = self.pending.len();
+        let empty = self.pending.flush_session(&mut self.conn, sid, &self.log)?;
+        c.flushed
+            .fetch_add((before - self.pending.len()) as u64, Ordering::Relaxed);
+        self.remove_segments(&empty);
+        Ok(())
+    }
+
+    fn round(&mut self, all: bool, c: &Counters) -> Result<(), StoreError> {
+        let (empty, n) = self
+            .pending
+            .flush_round(&mut self.conn, all, &self.log)
+            .inspect_err(|e| tracing::error!(error = %e, "flush of logged frames failed; they stay in the log"))?;
+        c.flushed.fetch_add(n as u64, Ordering::Relaxed);
+        self.remove_segments(&empty);
+        Ok(())
+    }
+
+    fn remove_segments(&self, segments: &[u64]) {
+        for &s in segments {
+            self.log.remove(s);
+        }
+    }
+}
+
+/// Checks an append against the session's state: open, and its frames continue the seq.
+/// Returns the session's row id and next seq.
+fn check_append(
+    conn: &Connection,
+    cache: &Cache,
+    pending: &Pending,
+    id: &str,
+    frames: &[FrameRecord],
+) -> Result<(i64, u64), StoreError> {
+    let (sid, next) = open_session(conn, cache, pending, id)?;
+    for (k, f) in (next..).zip(frames) {
+        if f.seq != k {
+            return Err(StoreError::Seq {
+                id: id.to_string(),
+                expected: k,
+                got: f.seq,
+            });
+        }
+    }
+    Ok((sid, next))
 }
 
 impl Write {
@@ -147,24 +388,29 @@ impl Write {
     }
 }
 
-/// Applies every write of the group inside one transaction, then acknowledges each.
+/// Applies every write of the group inside one transaction, then acknowledges each. Returns
+/// the row ids of the sessions it deleted.
 fn commit_group(
     conn: &mut Connection,
     group: &mut Vec<(Write, Done)>,
     cache: &mut Cache,
+    pending: &Pending,
     c: &Counters,
-) {
+) -> Vec<i64> {
     let mut results = Vec::with_capacity(group.len());
+    let mut deleted = Vec::new();
     let outcome = match conn.transaction_with_behavior(TransactionBehavior::Immediate) {
         Err(e) => Err(e),
         Ok(mut tx) => {
             let mut fatal = None;
             for (w, done) in group.drain(..) {
                 let r = match &fatal {
-                    None => in_savepoint(&mut tx, &w, cache).unwrap_or_else(|e| {
-                        fatal = Some(e);
-                        Ok(0)
-                    }),
+                    None => in_savepoint(&mut tx, &w, cache, pending, &mut deleted).unwrap_or_else(
+                        |e| {
+                            fatal = Some(e);
+                            Ok(0)
+                        },
+                    ),
                     Some(_) => Ok(0),
                 };
                 results.push((done, r));
@@ -177,6 +423,7 @@ fn commit_group(
     };
     if let Err(e) = &outcome {
         cache.clear();
+        deleted.clear();
         tracing::error!(error = %e, writes = group.len() + results.len(), "store group commit failed");
     } else {
         c.groups.fetch_add(1, Ordering::Relaxed);
@@ -199,6 +446,7 @@ fn commit_group(
         }
         let _ = done.send(r);
     }
+    deleted
 }
 
 /// One write in its own savepoint: on its own error the savepoint is rolled back and the
@@ -209,12 +457,15 @@ fn in_savepoint(
     tx: &mut Transaction<'_>,
     w: &Write,
     cache: &mut Cache,
+    pending: &Pending,
+    deleted: &mut Vec<i64>,
 ) -> Result<Result<u64, StoreError>, rusqlite::Error> {
     let run = |sql: &str| tx.prepare_cached(sql).and_then(|mut st| st.execute([]));
     run("SAVEPOINT w")?;
-    match apply(tx, w, cache) {
-        Ok((n, update)) => {
+    match apply(tx, w, cache, pending) {
+        Ok((n, update, gone)) => {
             run("RELEASE w")?;
+            deleted.extend(gone);
             match update {
                 Some(entry) => cache.insert(w.id().to_string(), entry),
                 None => cache.remove(w.id()),
@@ -229,70 +480,67 @@ fn in_savepoint(
     }
 }
 
-/// Row id, next seq and closed flag of a session (the cache holds open sessions only).
+/// Row id, next seq and closed flag of a session (the cache holds open sessions only; on a
+/// miss the next seq counts the frames still pending in the log).
 fn lookup(
     conn: &Connection,
     cache: &Cache,
+    pending: &Pending,
     id: &str,
 ) -> Result<Option<(i64, u64, bool)>, StoreError> {
     match cache.get(id) {
         Some(&(sid, next)) => Ok(Some((sid, next, false))),
-        None => query::session_state(conn, id),
+        None => Ok(query::session_state(conn, id)?
+            .map(|(sid, next, closed)| (sid, pending.next_seq(sid).unwrap_or(next), closed))),
     }
 }
 
 /// Row id and next seq of an open session.
-fn open_session(conn: &Connection, cache: &Cache, id: &str) -> Result<(i64, u64), StoreError> {
-    match lookup(conn, cache, id)? {
+fn open_session(
+    conn: &Connection,
+    cache: &Cache,
+    pending: &Pending,
+    id: &str,
+) -> Result<(i64, u64), StoreError> {
+    match lookup(conn, cache, pending, id)? {
         None => Err(StoreError::UnknownSession(id.to_string())),
         Some((_, _, true)) => Err(StoreError::SessionClosed(id.to_string())),
         Some((sid, next, false)) => Ok((sid, next)),
     }
 }
 
-/// Performs one write; returns the frames written and the new cache entry (`None`: remove).
+/// The result of one write: frames written, the new cache entry (`None`: remove) and the row
+/// id of a session it deleted.
+type Applied = (u64, Option<(i64, u64)>, Option<i64>);
+
+/// Performs one SQLite write (appends go to the log: [`Writer::append_run`]).
 fn apply(
     conn: &Connection,
     w: &Write,
     cache: &Cache,
-) -> Result<(u64, Option<(i64, u64)>), StoreError> {
+    pending: &Pending,
+) -> Result<Applied, StoreError> {
     match w {
         Write::Create {
             id,
             config_json,
             created_at_ms,
         } => {
-            if lookup(conn, cache, id)?.is_some() {
+            if lookup(conn, cache, pending, id)?.is_some() {
                 return Err(StoreError::SessionExists(id.clone()));
             }
             let sid = query::insert_session(conn, id, config_json, *created_at_ms)?;
-            Ok((0, Some((sid, 0))))
+            Ok((0, Some((sid, 0)), None))
         }
-        Write::Append { id, frames } => {
-            let (sid, next) = open_session(conn, cache, id)?;
-            for (k, f) in (next..).zip(frames) {
-                if f.seq != k {
-                    return Err(StoreError::Seq {
-                        id: id.clone(),
-                        expected: k,
-                        got: f.seq,
-                    });
-                }
-            }
-            for f in frames {
-                query::insert_frame(conn, sid, f)?;
-            }
-            let n = frames.len() as u64;
-            Ok((n, Some((sid, next + n))))
-        }
+        Write::Append { .. } => unreachable!("appends are logged, not applied"),
         Write::Delete { id } => {
-            let (sid, _, _) =
-                lookup(conn, cache, id)?.ok_or_else(|| StoreError::UnknownSession(id.clone()))?;
+            let (sid, _, _) = lookup(conn, cache, pending, id)?
+                .ok_or_else(|| StoreError::UnknownSession(id.clone()))?;
             query::delete_session(conn, sid)?;
-            Ok((0, None))
+            Ok((0, None, Some(sid)))
         }
         Write::Event { id, event } => {
-            let (sid, next) = open_session(conn, cache, id)?;
+            let (sid, next) = open_session(conn, cache, pending, id)?;
             if event.at_seq != next {
                 return Err(StoreError::Seq {
                     id: id.clone(),
@@ -301,13 +549,13 @@ fn apply(
                 });
             }
             query::insert_event(conn, sid, event)?;
-            Ok((0, Some((sid, next))))
+            Ok((0, Some((sid, next)), None))
         }
         Write::Close { id, at_ms } => {
-            let (sid, _, _) =
-                lookup(conn, cache, id)?.ok_or_else(|| StoreError::UnknownSession(id.clone()))?;
+            let (sid, _, _) = lookup(conn, cache, pending, id)?
+                .ok_or_else(|| StoreError::UnknownSession(id.clone()))?;
             query::close_session(conn, sid, *at_ms)?;
-            Ok((0, None))
+            Ok((0, None, None))
         }
     }
 }

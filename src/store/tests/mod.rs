@@ -109,25 +109,45 @@ fn a_batch_is_all_or_nothing() {
 }
 
 #[test]
-fn a_batch_failing_in_the_database_is_rolled_back_alone() {
+fn a_failed_log_write_stores_nothing_and_changes_no_seq() {
     let s = store_with("a", 3);
     s.create_session("b", CFG, 0).wait().unwrap();
+    s.fail_log_writes(true);
+    let bad = s.append_frames("a", recs(3..8));
+    let bad_b = s.append_frames("b", recs(0..2));
+    assert!(matches!(bad.wait(), Err(StoreError::Log(_))));
+    assert!(matches!(bad_b.wait(), Err(StoreError::Log(_))));
+    // Not frames: still committed.
+    s.append_event("a", event(3, "rho")).wait().unwrap();
+    s.fail_log_writes(false);
+    assert_eq!(s.frames("a").unwrap(), recs(0..3));
+    assert!(s.frames("b").unwrap().is_empty());
+    s.append_frames("a", recs(3..8)).wait().unwrap();
+    s.append_frames("b", recs(0..2)).wait().unwrap();
+    assert_eq!(s.frames("a").unwrap(), recs(0..8));
+    assert_eq!(s.frames("b").unwrap(), recs(0..2));
+}
+
+/// A flush of logged frames that fails in the database loses nothing: the frames stay pending
+/// (and in the log), the read that needed them reports the error, and the next flush works.
+#[test]
+fn a_flush_failing_in_the_database_keeps_the_frames_pending() {
+    let s = store_with("a", 3);
     s.exec_on_writer(
         "CREATE TEMP TRIGGER boom BEFORE INSERT ON frames WHEN NEW.seq = 5
          BEGIN SELECT RAISE(ABORT, 'injected'); END",
     )
     .unwrap();
-    let before = s.append_frames("b", recs(0..2));
-    let bad = s.append_frames("a", recs(3..8)); // 3 and 4 insert, 5 fails
-    let after = s.append_frames("b", recs(2..4));
-    assert!(matches!(bad.wait(), Err(StoreError::Db(_))));
-    before.wait().unwrap();
-    after.wait().unwrap();
-    assert_eq!(s.frames("a").unwrap(), recs(0..3));
-    assert_eq!(s.frames("b").unwrap(), recs(0..4));
-    s.exec_on_writer("DROP TRIGGER boom").unwrap();
     s.append_frames("a", recs(3..8)).wait().unwrap();
+    assert!(matches!(s.frames("a"), Err(StoreError::Db(_))));
+    assert!(matches!(
+        s.append_frames("a", recs(7..8)).wait(),
+        Err(StoreError::Seq { expected: 8, .. })
+    ));
+    s.exec_on_writer("DROP TRIGGER boom").unwrap();
     assert_eq!(s.frames("a").unwrap(), recs(0..8));
+    s.append_frames("a", recs(8..9)).wait().unwrap();
+    assert_eq!(s.frames("a").unwrap(), recs(0..9));
 }
 
 #[test]
@@ -399,4 +419,114 @@ fn the_wal_stays_bounded_under_continuous_writes() {
     for k in [0, sessions / 2, sessions - 1] {
         assert_eq!(s.frames(&format!("s{k}")).unwrap(), recs(0..rounds));
     }
+}
+
+fn segments(dir: &std::path::Path) -> Vec<String> {
+    let mut v: Vec<String> = std::fs::read_dir(dir)
+        .unwrap()
+        .filter_map(|e| e.ok()?.file_name().into_string().ok())
+        .filter(|n| n.contains("-frames-"))
+        .collect();
+    v.sort();
+    v
+}
+
+/// Frames acknowledged but still only in the frame log when the process dies are in the
+/// database after the next open; a deleted session's logged frames do not come back.
+#[test]
+fn logged_frames_survive_a_crash_and_deleted_ones_stay_deleted() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("db.sqlite");
+    let s = Store::open(&path).unwrap();
+    s.create_session("a", CFG, 0).wait().unwrap();
+    s.create_session("gone", CFG, 0).wait().unwrap();
+    s.append_frames("a", recs(0..40)).wait().unwrap(); // due: flushed after the group
+    s.append_frames("gone", recs(0..5)).wait().unwrap();
+    s.append_frames("a", recs(40..45)).wait().unwrap(); // pending, only in the log
+    s.append_event("a", event(45, "rho")).wait().unwrap();
+    s.delete_session("gone").wait().unwrap();
+    s.crash();
+    assert_eq!(segments(dir.path()), ["db.sqlite-frames-1"]);
+    let s = Store::open(&path).unwrap();
+    assert_eq!(s.stats().recovered_frames, 5, "{:?}", s.stats());
+    assert!(segments(dir.path()).iter().all(|n| n.ends_with("-2")));
+    assert_eq!(s.frames("a").unwrap(), recs(0..45));
+    assert_eq!(s.events("a").unwrap(), [event(45, "rho")]);
+    assert!(s.session("gone").unwrap().is_none());
+    s.create_session("gone", CFG, 0).wait().unwrap();
+    assert!(s.frames("gone").unwrap().is_empty());
+    s.append_frames("a", recs(45..46)).wait().unwrap();
+    s.close().unwrap();
+    assert!(
+        segments(dir.path()).is_empty(),
+        "a clean close leaves no log"
+    );
+    let s = Store::open(&path).unwrap();
+    assert_eq!(s.stats().recovered_frames, 0);
+    assert_eq!(s.frames("a").unwrap(), recs(0..46));
+}
+
+/// Session row ids are never reused, so a logged frame of a deleted session cannot be taken
+/// for a later session's (schema v3).
+#[test]
+fn session_row_ids_are_not_reused() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("db.sqlite");
+    let s = Store::open(&path).unwrap();
+    for id in ["a", "b"] {
+        s.create_session(id, CFG, 0).wait().unwrap();
+    }
+    s.delete_session("b").wait().unwrap();
+    s.create_session("c", CFG, 0).wait().unwrap();
+    s.close().unwrap();
+    let conn = rusqlite::Connection::open(&path).unwrap();
+    let sids: Vec<(String, i64)> = conn
+        .prepare("SELECT id, sid FROM sessions ORDER BY sid")
+        .unwrap()
+        .query_map([], |r| Ok((r.get(0)?, r.get(1)?)))
+        .unwrap()
+        .collect::<Result<_, _>>()
+        .unwrap();
+    assert_eq!(sids, [("a".to_string(), 1), ("c".to_string(), 3)]);
+}
+
+/// Under continuous appends the log moves to new segments and deletes the flushed ones;
+/// what is read back is every frame, in order.
+#[test]
+fn log_segments_rotate_and_are_deleted_once_flushed() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("db.sqlite");
+    let opts = StoreOptions {
+        log_segment_bytes: 16 << 10,
+        ..StoreOptions::default()
+    };
+    let s = Store::open_with(&path, opts).unwrap();
+    let sessions = 20u64;
+    for k in 0..sessions {
+        s.create_session(&format!("s{k}"), CFG, 0).wait().unwrap();
+    }
+    let (mut most, mut newest) = (0, 0u64);
+    for r in 0..100u64 {
+        let acks: Vec<Ack> = (0..sessions)
+            .map(|k| s.append_frames(&format!("s{k}"), recs(r..r + 1)))
+            .collect();
+        for a in acks {
+            a.wait().unwrap();
+        }
+        let now = segments(dir.path());
+        most = most.max(now.len());
+        let number = |n: &String| n.rsplit('-').next().unwrap().parse::<u64>().unwrap();
+        newest = now.iter().map(number).fold(newest, u64::max);
+    }
+    let st = s.stats();
+    // 2000 frames of ≈ 200 bytes in segments of 16 KiB: ≈ 25 segments written, never more
+    // than a few on disk at once.
+    assert!(st.flushed_frames > 1000, "{st:?}");
+    assert!(newest >= 10, "only {newest} segments written");
+    assert!(most <= 4, "{most} segments at once");
+    for k in [0, sessions - 1] {
+        assert_eq!(s.frames(&format!("s{k}")).unwrap(), recs(0..100));
+    }
+    s.close().unwrap();
+    assert!(segments(dir.path()).is_empty());
 }

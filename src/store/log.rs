@@ -1,0 +1,550 @@
+//! The frame log: where an appended frame is durable before it reaches SQLite.
+//!
+//! A frame written straight into SQLite dirtied its session's `(sid, seq)` index leaf in every
+//! group commit (sessions interleave: each frame of a group is another session's leaf), so the
+//! WAL took ≈ 0.7 whole 4-KiB pages per 200-byte frame, two `pwrite` calls each, plus the
+//! checkpoint copies; with the savepoint and VDBE work that was the writer's ≈ 15 µs per frame
+//! at 1000 sessions × 30 Hz. Here a group's frames are one `write(2)` of compact records to an
+//! append-only segment file (and one `fdatasync` with [`Synchronous::Full`]), acknowledged
+//! then; the writer later moves each session's pending frames into SQLite in sorted batches
+//! (`pending.rs`), where a batch of 32 frames of one session dirties its index leaf once.
+//!
+//! ## Files and records
+//! Segments are `<database file>-frames-<n>` (n = 1, 2, …) beside the database. A record is
+//! `len: u32 LE, crc32(payload): u32 LE, payload` with the payload
+//! `sid: i64, seq: u64, t, force, torque: f64, flags: u8, [x, y, vx, vy: f64 if flagged],
+//! [state: 6 × f64, nis: f64, health: u16-length string, [reply: u32-length string]]` (all
+//! little-endian; f64 as raw bits, NaN kept).
+//!
+//! ## Recovery
+//! [`recover`] runs when the store opens, before the writer starts: it reads every segment in
+//! order and inserts each record not already in `frames` (`INSERT OR IGNORE`; the flush that
+//! copied it may have committed before the crash), skipping records of sessions deleted since
+//! (session row ids are never reused: schema v3), in one transaction, then deletes the files.
+//! A record cut short or failing its checksum ends its segment: only the tail of a write that
+//! never completed can look like that, and such a write was never acknowledged (a failed write
+//! is truncated away at once; if even that fails the log moves to a new segment).
+
+use std::fs::{File, OpenOptions};
+use std::io::{Read, Seek, SeekFrom, Write};
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+
+use rusqlite::{Connection, TransactionBehavior, params};
+
+use super::{FrameOutput, FrameRecord, StoreError, Synchronous};
+
+/// Where the log's bytes go.
+enum Sink {
+    /// A segment file being appended to.
+    File {
+        dir: PathBuf,
+        stem: String,
+        file: File,
+    },
+    /// In-memory stores: nothing to recover after a crash, so nothing is kept; `fail` lets
+    /// tests make the next writes fail as a full disk would.
+    Memory { fail: Arc<AtomicBool> },
+}
+
+/// The append side of the frame log (owned by the writer thread).
+pub(super) struct FrameLog {
+    sink: Sink,
+    /// Number of the segment being appended to.
+    active: u64,
+    /// Bytes in it.
+    len: u64,
+    sync: Synchronous,
+    segment_bytes: u64,
+}
+
+impl FrameLog {
+    /// Starts segment `next` beside the database at `db` (after [`recover`]).
+    pub(super) fn open(
+        db: &Path,
+        next: u64,
+        sync: Synchronous,
+        segment_bytes: u64,
+    ) -> Result<FrameLog, StoreError> {
+        let (dir, stem) = dir_and_stem(db)?;
+        let file = create_segment(&dir, &stem, next, sync)?;
+        Ok(FrameLog {
+            sink: Sink::File { dir, stem, file },
+            active: next,
+            len: 0,
+            sync,
+            segment_bytes: segment_bytes.max(4096),
+        })
+    }
+
+    /// A log that keeps nothing (in-memory stores); `fail` set makes writes fail.
+    pub(super) fn memory(fail: Arc<AtomicBool>) -> FrameLog {
+        FrameLog {
+            sink: Sink::Memory { fail },
+            active: 1,
+            len: 0,
+            sync: Synchronous::Normal,
+            segment_bytes: u64::MAX,
+        }
+    }
+
+    /// Number of the segment being appended to.
+    pub(super) fn active(&self) -> u64 {
+        self.active
+    }
+
+    /// Appends `buf` (whole records) and, with `synchronous = full`, syncs it. On an error
+    /// nothing of `buf` remains in the log: the file is cut back to its previous length, or,
+    /// if that fails too, the log goes on in a new segment (recovery stops reading a segment at
+    /// a torn record).
+    pub(super) fn append(&mut self, buf: &[u8]) -> std::io::Result<()> {
+        match &mut self.sink {
+            Sink::Memory { fail } => {
+                if fail.load(Ordering::Relaxed) {
+                    return Err(std::io::Error::other("injected write failure"));
+                }
+                self.len += buf.len() as u64;
+                Ok(())
+            }
+            Sink::File { file, .. } => {
+                let written = file.write_all(buf).and_then(|()| match self.sync {
+                    Synchronous::Full => file.sync_data(),
+                    Synchronous::Normal => Ok(()),
+                });
+                match written {
+                    Ok(()) => {
+                        self.len += buf.len() as u64;
+                        Ok(())
+                    }
+                    Err(e) => {
+                        let len = self.len;
+                        let cut = file
+                            .set_len(len)
+                            .and_then(|()| file.seek(SeekFrom::Start(len)).map(|_| ()));
+                        if cut.is_err() {
+                            // Leave the torn tail behind in a segment of its own.
+                            let _ = self.rotate();
+                        }
+                        Err(e)
+                    }
+                }
+            }
+        }
+    }
+
+    /// Whether the active segment is long enough to retire.
+    pub(super) fn is_full(&self) -> bool {
+        self.len >= self.segment_bytes
+    }
+
+    /// Starts the next segment; the retired one stays until its frames are all in SQLite
+    /// ([`FrameLog::remove`]).
+    pub(super) fn rotate(&mut self) -> Result<u64, StoreError> {
+        let retired = self.active;
+        if let Sink::File { dir, stem, file } = &mut self.sink {
+            *file = create_segment(dir, stem, retired + 1, self.sync)?;
+        }
+        self.active = retired + 1;
+        self.len = 0;
+        Ok(retired)
+    }
+
+    /// Deletes retired segment `n` (every frame of it is in SQLite).
+    pub(super) fn remove(&self, n: u64) {
+        debug_assert!(n < self.active);
+        if let Sink::File { dir, stem, .. } = &self.sink {
+            let path = segment_path(dir, stem, n);
+            if let Err(e) = std::fs::remove_file(&path) {
+                tracing::warn!(error = %e, path = %path.display(), "cannot delete a frame-log segment");
+            }
+        }
+    }
+
+    /// Empties the active segment (every frame of it is in SQLite).
+    pub(super) fn clear(&mut self) {
+        if self.len == 0 {
+            return;
+        }
+        if let Sink::File { file, .. } = &mut self.sink {
+            let cleared = file
+                .set_len(0)
+                .and_then(|()| file.seek(SeekFrom::Start(0)).map(|_| ()));
+            if let Err(e) = cleared {
+                // Harmless (recovery re-inserts nothing new); try again next time.
+                tracing::warn!(error = %e, "cannot clear the frame log");
+                return;
+            }
+        }
+        self.len = 0;
+    }
+
+    /// Deletes the active segment at a clean shutdown (every frame is in SQLite).
+    pub(super) fn remove_active(self) {
+        if let Sink::File { dir, stem, file } = self.sink {
+            drop(file);
+            let _ = std::fs::remove_file(segment_path(&dir, &stem, self.active));
+        }
+    }
+}
+
+fn dir_and_stem(db: &Path) -> Result<(PathBuf, String), StoreError> {
+    let stem = db
+        .file_name()
+        .and_then(|n| n.to_str())
+        .ok_or_else(|| StoreError::Invalid(format!("database path {}", db.display())))?;
+    let dir = match db.parent() {
+        Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
+        _ => PathBuf::from("."),
+    };
+    Ok((dir, format!("{stem}-frames-")))
+}
+
+fn segment_path(dir: &Path, stem: &str, n: u64) -> PathBuf {
+    dir.join(format!("{stem}{n}"))
+}
+
+fn create_segment(dir: &Path, stem: &str, n: u64, sync: Synchronous) -> Result<File, StoreError> {
+    let path = segment_path(dir, stem, n);
+    let io = |e: std::io::Error| StoreError::Invalid(format!("frame log {}: {e}", path.display()));
+    let file = OpenOptions::new()
+        .create(true)
+        .truncate(true)
+        .write(true)
+        .open(&path)
+        .map_err(io)?;
+    if sync == Synchronous::Full {
+        // The new file's directory entry, so that power loss cannot lose the segment.
+        File::open(dir).and_then(|d| d.sync_all()).map_err(io)?;
+    }
+    Ok(file)
+}
+
+/// The existing segments beside `db`, by number.
+fn segments(db: &Path) -> Result<Vec<(u64, PathBuf)>, StoreError> {
+    let (dir, stem) = dir_and_stem(db)?;
+    let entries = std::fs::read_dir(&dir)
+        .map_err(|e| StoreError::Invalid(format!("cannot list {}: {e}", dir.display())))?;
+    let mut found: Vec<(u64, PathBuf)> = entries
+        .filter_map(Result::ok)
+        .filter_map(|e| {
+            let name = e.file_name();
+            let n = name.to_str()?.strip_prefix(&stem)?.parse().ok()?;
+            Some((n, e.path()))
+        })
+        .collect();
+    found.sort_unstable();
+    Ok(found)
+}
+
+/// Puts every logged frame that is not in SQLite yet into it (see the module docs), deletes
+/// the segments and returns (frames inserted, number for the next segment).
+pub(super) fn recover(conn: &mut Connection, db: &Path) -> Result<(u64, u64), StoreError> {
+    let found = segments(db)?;
+    let Some(&(last, _)) = found.last() else {
+        return Ok((0, 1));
+    };
+    let tx = conn.transaction_with_behavior(TransactionBehavior::Immediate)?;
+    let mut inserted = 0;
+    {
+        let mut st = tx.prepare(
+            "INSERT OR IGNORE INTO frames (sid, seq, t, force, torque, x, y, vx, vy, has_output,
+                 est_x, est_vx, est_y, est_vy, est_phi, est_omega, nis, health, reply_json)
+             SELECT ?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10,
+                 ?11, ?12, ?13, ?14, ?15, ?16, ?17, ?18, ?19
+             WHERE EXISTS (SELECT 1 FROM sessions WHERE sid = ?1)",
+        )?;
+        for (n, path) in &found {
+            let mut bytes = Vec::new();
+            File::open(path)
+                .and_then(|mut f| f.read_to_end(&mut bytes))
+                .map_err(|e| StoreError::Invalid(format!("frame log {}: {e}", path.display())))?;
+            let (records, torn) = decode_all(&bytes);
+            if torn > 0 {
+                tracing::warn!(
+                    segment = n,
+                    bytes = torn,
+                    "frame log: ignoring an unfinished write at the end of a segment"
+                );
+            }
+            for (sid, f) in records {
+                let o = f.output.as_ref();
+                let s = |i: usize| o.map(|o| o.state[i]);
+                inserted += st.execute(params![
+                    sid,
+                    f.seq,
+                    f.t,
+                    f.force,
+                    f.torque,
+                    f.x,
+                    f.y,
+                    f.vx,
+                    f.vy,
+                    o.is_some(),
+                    s(0),
+                    s(1),
+                    s(2),
+                    s(3),
+                    s(4),
+                    s(5),
+                    o.map(|o| o.nis),
+                    o.map(|o| o.health.as_str()),
+                    o.and_then(|o| o.reply_json.as_deref()),
+                ])? as u64;
+            }
+        }
+    }
+    tx.commit()?;
+    for (_, path) in &found {
+        std::fs::remove_file(path)
+            .map_err(|e| StoreError::Invalid(format!("cannot delete {}: {e}", path.display())))?;
+    }
+    Ok((inserted, last + 1))
+}
+
+/// Decodes a segment: its whole records, and the length of a torn tail (0 if none).
+fn decode_all(mut bytes: &[u8]) -> (Vec<(i64, FrameRecord)>, usize) {
+    let mut out = Vec::new();
+    while !bytes.is_empty() {
+        let Some(((sid, f), rest)) = decode_one(bytes) else {
+            return (out, bytes.len());
+        };
+        out.push((sid, f));
+        bytes = rest;
+    }
+    (out, 0)
+}
+
+fn decode_one(bytes: &[u8]) -> Option<((i64, FrameRecord), &[u8])> {
+    let len = u32::from_le_bytes(bytes.get(0..4)?.try_into().ok()?) as usize;
+    let crc = u32::from_le_bytes(bytes.get(4..8)?.try_into().ok()?);
+    let payload = bytes.get(8..8usize.checked_add(len)?)?;
+    if crc32(payload) != crc {
+        return None;
+    }
+    let mut r = Reader(payload);
+    let record = r.record()?;
+    r.0.is_empty().then_some((record, &bytes[8 + len..]))
+}
+
+const X: u8 = 1;
+const Y: u8 = 2;
+const VX: u8 = 4;
+const VY: u8 = 8;
+const OUTPUT: u8 = 16;
+const REPLY: u8 = 32;
+
+/// Appends the record of frame `f` of session row `sid` to `buf`.
+pub(super) fn encode(buf: &mut Vec<u8>, sid: i64, f: &FrameRecord) {
+    let start = buf.len();
+    buf.extend_from_slice(&[0; 8]); // length and checksum, filled in below
+    buf.extend_from_slice(&sid.to_le_bytes());
+    buf.extend_from_slice(&f.seq.to_le_bytes());
+    for v in [f.t, f.force, f.torque] {
+        buf.extend_from_slice(&v.to_le_bytes());
+    }
+    let o = f.output.as_ref();
+    let reply = o.and_then(|o| o.reply_json.as_deref());
+    let flags = [
+        (f.x.is_some(), X),
+        (f.y.is_some(), Y),
+        (f.vx.is_some(), VX),
+        (f.vy.is_some(), VY),
+        (o.is_some(), OUTPUT),
+        (reply.is_some(), REPLY),
+    ]
+    .iter()
+    .filter(|(on, _)| *on)
+    .fold(0, |a, (_, bit)| a | bit);
+    buf.push(flags);
+    for v in [f.x, f.y, f.vx, f.vy].into_iter().flatten() {
+        buf.extend_from_slice(&v.to_le_bytes());
+    }
+    if let Some(o) = o {
+        for v in o.state.iter().chain([&o.nis]) {
+            buf.extend_from_slice(&v.to_le_bytes());
+        }
+        // Health is one of a few short words; a longer one is cut (not expected).
+        let health = &o.health.as_bytes()[..o.health.len().min(u16::MAX as usize)];
+        buf.extend_from_slice(&(health.len() as u16).to_le_bytes());
+        buf.extend_from_slice(health);
+        if let Some(reply) = reply {
+            buf.extend_from_slice(&(reply.len() as u32).to_le_bytes());
+            buf.extend_from_slice(reply.as_bytes());
+        }
+    }
+    let payload = start + 8;
+    let len = (buf.len() - payload) as u32;
+    let crc = crc32(&buf[payload..]);
+    buf[start..start + 4].copy_from_slice(&len.to_le_bytes());
+    buf[start + 4..payload].copy_from_slice(&crc.to_le_bytes());
+}
+
+struct Reader<'a>(&'a [u8]);
+
+impl Reader<'_> {
+    fn take(&mut self, n: usize) -> Option<&[u8]> {
+        let (head, rest) = self.0.split_at_checked(n)?;
+        self.0 = rest;
+        Some(head)
+    }
+    fn u64(&mut self) -> Option<u64> {
+        Some(u64::from_le_bytes(self.take(8)?.try_into().ok()?))
+    }
+    fn f64(&mut self) -> Option<f64> {
+        self.u64().map(f64::from_bits)
+    }
+    fn text(&mut self, n: usize) -> Option<String> {
+        String::from_utf8(self.take(n)?.to_vec()).ok()
+    }
+    fn record(&mut self) -> Option<(i64, FrameRecord)> {
+        let sid = self.u64()? as i64;
+        let seq = self.u64()?;
+        let (t, force, torque) = (self.f64()?, self.f64()?, self.f64()?);
+        let flags = self.take(1)?[0];
+        let mut opt = |bit: u8| {
+            (flags & bit != 0)
+                .then(|| self.f64())
+                .map_or(Some(None), |v| v.map(Some))
+        };
+        let (x, y, vx, vy) = (opt(X)?, opt(Y)?, opt(VX)?, opt(VY)?);
+        let output = if flags & OUTPUT != 0 {
+            let mut state = [0.0; 6];
+            for s in &mut state {
+                *s = self.f64()?;
+            }
+            let nis = self.f64()?;
+            let n = u16::from_le_bytes(self.take(2)?.try_into().ok()?) as usize;
+            let health = self.text(n)?;
+            let reply_json = if flags & REPLY != 0 {
+                let n = u32::from_le_bytes(self.take(4)?.try_into().ok()?) as usize;
+                Some(self.text(n)?)
+            } else {
+                None
+            };
+            Some(FrameOutput {
+                state,
+                nis,
+                health,
+                reply_json,
+            })
+        } else {
+            None
+        };
+        let f = FrameRecord {
+            seq,
+            t,
+            force,
+            torque,
+            x,
+            y,
+            vx,
+            vy,
+            output,
+        };
+        Some((sid, f))
+    }
+}
+
+/// CRC-32 (IEEE 802.3, reflected, as zlib's `crc32`), table-driven.
+fn crc32(data: &[u8]) -> u32 {
+    const TABLE: [u32; 256] = {
+        let mut t = [0u32; 256];
+        let mut i = 0;
+        while i < 256 {
+            let mut c = i as u32;
+            let mut k = 0;
+            while k < 8 {
+                c = if c & 1 != 0 {
+                    0xEDB8_8320 ^ (c >> 1)
+                } else {
+                    c >> 1
+                };
+                k += 1;
+            }
+            t[i] = c;
+            i += 1;
+        }
+        t
+    };
+    !data.iter().fold(!0u32, |c, &b| {
+        TABLE[((c ^ u32::from(b)) & 0xFF) as usize] ^ (c >> 8)
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn frame(seq: u64, output: bool, reply: bool) -> FrameRecord {
+        FrameRecord {
+            seq,
+            t: seq as f64 / 30.0,
+            force: 3.4e-9,
+            torque: -9.4e-13,
+            x: Some(1e-3),
+            y: seq.is_multiple_of(2).then_some(2e-3),
+            vx: None,
+            vy: Some(-0.0),
+            output: output.then(|| FrameOutput {
+                state: [1.0, f64::NAN, 3.0, f64::MIN_POSITIVE, -5.0, 6.0],
+                nis: f64::INFINITY,
+                health: "degraded".into(),
+                reply_json: reply.then(|| r#"{"a":"é"}"#.into()),
+            }),
+        }
+    }
+
+    fn same(a: &FrameRecord, b: &FrameRecord) -> bool {
+        // Bitwise, so that NaN and -0.0 count.
+        let bits = |f: &FrameRecord| {
+            let mut v = Vec::new();
+            encode(&mut v, 0, f);
+            v
+        };
+        bits(a) == bits(b)
+    }
+
+    #[test]
+    fn crc32_matches_the_standard_check_value() {
+        assert_eq!(crc32(b"123456789"), 0xCBF4_3926);
+        assert_eq!(crc32(b""), 0);
+    }
+
+    #[test]
+    fn records_round_trip_bit_for_bit() {
+        let frames = [
+            frame(0, true, true),
+            frame(1, true, false),
+            frame(2, false, false),
+        ];
+        let mut buf = Vec::new();
+        for (k, f) in frames.iter().enumerate() {
+            encode(&mut buf, 7 + k as i64, f);
+        }
+        let (back, torn) = decode_all(&buf);
+        assert_eq!(torn, 0);
+        assert_eq!(back.len(), 3);
+        for (k, ((sid, f), orig)) in back.iter().zip(&frames).enumerate() {
+            assert_eq!(*sid, 7 + k as i64);
+            assert!(same(f, orig), "{f:?} != {orig:?}");
+        }
+        assert!(back[0].1.output.as_ref().unwrap().state[1].is_nan());
+    }
+
+    #[test]
+    fn a_torn_or_corrupt_tail_ends_the_segment() {
+        let mut buf = Vec::new();
+        encode(&mut buf, 1, &frame(0, true, true));
+        let whole = buf.len();
+        encode(&mut buf, 1, &frame(1, true, true));
+        for cut in [whole + 3, whole + 8, buf.len() - 1] {
+            let (back, torn) = decode_all(&buf[..cut]);
+            assert_eq!((back.len(), torn), (1, cut - whole), "cut at {cut}");
+        }
+        let mut flipped = buf.clone();
+        *flipped.last_mut().unwrap() ^= 1;
+        let (back, torn) = decode_all(&flipped);
+        assert_eq!((back.len(), torn), (1, buf.len() - whole));
+    }
+}
