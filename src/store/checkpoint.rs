@@ -2,11 +2,12 @@
 //!
 //! SQLite's automatic checkpoint runs inside the commit that pushes the WAL past 1000 pages:
 //! that commit copies every page written since the last checkpoint into the database file and
-//! fsyncs it before the writer can acknowledge anything else. At 1000 sessions × 30 Hz (about
-//! 0.7 WAL pages per frame, mostly sessions' index leaves: `store_bench --rate 30` restarted a
-//! WAL of 16,384 frames 13 times in 301k frames) that was about 21 checkpoints a second and
-//! 27 % of the writer thread's CPU (perf), and at lab loads it was the store's
-//! latency tail (a frame arriving during a checkpoint waits for its fsync).
+//! fsyncs it before the writer can acknowledge anything else. At 1000 sessions × 30 Hz, when
+//! frames were committed into SQLite one group at a time (about 0.7 WAL pages per frame, mostly
+//! sessions' index leaves: `store_bench --rate 30` restarted a WAL of 16,384 frames 13 times in
+//! 301k frames), that was about 21 checkpoints a second and 27 % of the writer thread's CPU
+//! (perf); the frame log (`log.rs`) has since cut the WAL traffic to a few pages per flushed
+//! session, but a checkpoint inside a commit would still hold up the group behind it.
 //!
 //! Here the writer connection has no automatic checkpoint (its WAL hook only publishes the
 //! WAL's length), and a checkpointer thread with its own connection runs PASSIVE checkpoints
