@@ -87,6 +87,9 @@ pub struct Metrics {
     store_failures: IntCounter,
     store_ckpt_background: IntCounter,
     store_ckpt_catch_up: IntCounter,
+    store_flushed: IntCounter,
+    store_flush_failures: IntCounter,
+    store_log_pending: IntGauge,
     store_seen: std::sync::Arc<std::sync::Mutex<crate::store::StoreStats>>,
 }
 
@@ -245,6 +248,18 @@ impl Metrics {
             )?,
             store_ckpt_background: checkpoints.with_label_values(&["background"]),
             store_ckpt_catch_up: checkpoints.with_label_values(&["catch_up"]),
+            store_flushed: counter(
+                "microswim_store_flushed_frames_total",
+                "Frames moved from the store's frame log into its SQLite tables.",
+            )?,
+            store_flush_failures: counter(
+                "microswim_store_flush_failures_total",
+                "Flushes of logged frames into SQLite that failed (the frames stay in the frame log and are retried).",
+            )?,
+            store_log_pending: gauge(
+                "microswim_store_log_pending_frames",
+                "Acknowledged frames held in the store's frame log and not yet in its SQLite tables.",
+            )?,
             store_seen: Default::default(),
             registry,
         })
@@ -315,6 +330,12 @@ impl Metrics {
             now.catch_up_checkpoints
                 .saturating_sub(seen.catch_up_checkpoints),
         );
+        self.store_flushed
+            .inc_by(now.flushed_frames.saturating_sub(seen.flushed_frames));
+        self.store_flush_failures
+            .inc_by(now.flush_failures.saturating_sub(seen.flush_failures));
+        self.store_log_pending
+            .set(i64::try_from(now.pending_frames).unwrap_or(i64::MAX));
         *seen = now;
     }
 

@@ -190,6 +190,15 @@ groups:
           summary: "microswim {{ $labels.instance }}: {{ $value | humanize }} store writes failed in 5 min"
           description: "The SQLite store refused writes (disk full, I/O error, permissions on /var/lib/microswim): frames are answered 503 and not fused until the store accepts them again. Check the PVC's free space and the logs."
 
+      - alert: MicroswimStoreFlushFailing
+        expr: sum by (job, instance) (increase(microswim_store_flush_failures_total[5m])) > 0
+        for: 10m
+        labels:
+          severity: warning
+        annotations:
+          summary: "microswim {{ $labels.instance }}: logged frames have not reached the database for 10 min"
+          description: "The store cannot move frames from its frame log (microswim.db-frames-*) into SQLite (disk full, I/O error). Acknowledged frames are safe in the log, but it grows (microswim_store_log_pending_frames) and reads of recordings fail until a flush succeeds. Check the PVC's free space and the logs."
+
       - alert: MicroswimWatchdogTrips
         expr: sum by (job, instance) (increase(microswim_watchdog_trips_total[10m])) > 3
         labels:

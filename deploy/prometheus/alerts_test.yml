@@ -202,6 +202,8 @@ tests:
         values: '0x10 3 3 3 3 3 3 3 3 3 3'
       - series: 'microswim_watchdog_trips_total{job="microswim", instance="a:8080"}'
         values: '0x10 1 2 3 4 5 6 7 8 9 10'
+      - series: 'microswim_store_flush_failures_total{job="microswim", instance="a:8080"}'
+        values: '0x10 1+1x30'
     alert_rule_test:
       - eval_time: 9m
         alertname: MicroswimStoreWriteFailures
@@ -219,6 +221,19 @@ tests:
       - eval_time: 12m
         alertname: MicroswimWatchdogTrips
         exp_alerts: []
+      - eval_time: 15m
+        alertname: MicroswimStoreFlushFailing
+        exp_alerts: []
+      - eval_time: 25m
+        alertname: MicroswimStoreFlushFailing
+        exp_alerts:
+          - exp_labels:
+              severity: warning
+              job: microswim
+              instance: a:8080
+            exp_annotations:
+              summary: "microswim a:8080: logged frames have not reached the database for 10 min"
+              description: "The store cannot move frames from its frame log (microswim.db-frames-*) into SQLite (disk full, I/O error). Acknowledged frames are safe in the log, but it grows (microswim_store_log_pending_frames) and reads of recordings fail until a flush succeeds. Check the PVC's free space and the logs."
       - eval_time: 20m
         alertname: MicroswimWatchdogTrips
         exp_alerts:

@@ -57,6 +57,10 @@ pub(super) struct FrameLog {
     len: u64,
     sync: Synchronous,
     segment_bytes: u64,
+    /// A failed write could be neither cut back nor left behind in its segment: nothing may
+    /// follow it there (recovery stops at a torn record), so the next append must start a new
+    /// segment first.
+    torn: bool,
 }
 
 impl FrameLog {
@@ -75,6 +79,7 @@ impl FrameLog {
             len: 0,
             sync,
             segment_bytes: segment_bytes.max(4096),
+            torn: false,
         })
     }
 
@@ -86,6 +91,7 @@ impl FrameLog {
             len: 0,
             sync: Synchronous::Normal,
             segment_bytes: u64::MAX,
+            torn: false,
         }
     }
 
@@ -99,6 +105,10 @@ impl FrameLog {
     /// if that fails too, the log goes on in a new segment (recovery stops reading a segment at
     /// a torn record).
     pub(super) fn append(&mut self, buf: &[u8]) -> std::io::Result<()> {
+        if self.torn {
+            self.rotate()
+                .map_err(|e| std::io::Error::other(format!("after a torn write: {e}")))?;
+        }
         match &mut self.sink {
             Sink::Memory { fail } => {
                 if fail.load(Ordering::Relaxed) {
@@ -123,7 +133,9 @@ impl FrameLog {
                             .set_len(len)
                             .and_then(|()| file.seek(SeekFrom::Start(len)).map(|_| ()));
                         if cut.is_err() {
-                            // Leave the torn tail behind in a segment of its own.
+                            // Leave the torn tail behind in a segment of its own; until that
+                            // works no write goes after it.
+                            self.torn = true;
                             let _ = self.rotate();
                         }
                         Err(e)
@@ -147,6 +159,7 @@ impl FrameLog {
         }
         self.active = retired + 1;
         self.len = 0;
+        self.torn = false;
         Ok(retired)
     }
 

@@ -158,6 +158,7 @@ impl Store {
             log,
             pending: pending::Pending::new(o.flush_frames),
             max_frames: o.max_group_frames.max(1),
+            idle: std::time::Duration::from_millis(o.flush_idle_ms.max(1)),
             wal,
         };
         let thread = std::thread::Builder::new()
@@ -308,6 +309,8 @@ impl Store {
                 .map_or(0, |w| w.catch_up.load(Ordering::Relaxed)),
             flushed_frames: c.flushed.load(Ordering::Relaxed),
             recovered_frames: self.recovered,
+            flush_failures: c.flush_failed.load(Ordering::Relaxed),
+            pending_frames: c.pending.load(Ordering::Relaxed),
         }
     }
 

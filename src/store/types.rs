@@ -90,6 +90,9 @@ pub struct StoreOptions {
     /// Length at which a frame-log segment is retired and a new one started, bytes
     /// (default 8 MiB, ≈ 27,000 frames; a retired segment is deleted once flushed).
     pub log_segment_bytes: u64,
+    /// With frames in the log, how long the writer's queue must stay empty before it flushes
+    /// them all, ms (default 200).
+    pub flush_idle_ms: u64,
 }
 
 impl Default for StoreOptions {
@@ -103,6 +106,7 @@ impl Default for StoreOptions {
             wal_restart_pages: 16384,
             flush_frames: 32,
             log_segment_bytes: 8 << 20,
+            flush_idle_ms: 200,
         }
     }
 }
@@ -278,6 +282,10 @@ pub struct StoreStats {
     pub flushed_frames: u64,
     /// Frames found in the frame log at open and put into SQLite (left by a crash).
     pub recovered_frames: u64,
+    /// Flush transactions that failed (their frames stay in the log and are retried).
+    pub flush_failures: u64,
+    /// Acknowledged frames in the frame log not yet in SQLite (after the latest group).
+    pub pending_frames: u64,
 }
 
 #[derive(Debug, Default)]
@@ -287,6 +295,8 @@ pub(super) struct Counters {
     pub(super) frames: AtomicU64,
     pub(super) failed: AtomicU64,
     pub(super) flushed: AtomicU64,
+    pub(super) flush_failed: AtomicU64,
+    pub(super) pending: AtomicU64,
 }
 
 pub(super) fn check_json(text: &str) -> Result<(), StoreError> {

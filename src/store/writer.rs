@@ -63,9 +63,6 @@ pub(super) enum Op {
     Crash,
 }
 
-/// With frames pending, how long the queue must stay empty before they are all flushed.
-const IDLE: Duration = Duration::from_millis(200);
-
 /// The acknowledgement of one write: resolves `Ok(())` once the write is committed, or with
 /// the reason it is not stored. `.await` it in async code; [`Ack::wait`] blocks.
 #[derive(Debug)]
@@ -110,6 +107,8 @@ pub(super) struct Writer {
     pub(super) log: FrameLog,
     pub(super) pending: Pending,
     pub(super) max_frames: usize,
+    /// With frames pending, how long the queue must stay empty before they are all flushed.
+    pub(super) idle: Duration,
     pub(super) wal: Option<(Checkpointer, Arc<WalState>)>,
 }
 
@@ -122,7 +121,7 @@ pub(super) fn run(mut w: Writer, rx: Receiver<Op>, c: &Counters) {
     loop {
         let next = match carry.take() {
             Some(op) => Some(op),
-            None if w.pending.len() > 0 => match rx.recv_timeout(IDLE) {
+            None if w.pending.len() > 0 => match rx.recv_timeout(w.idle) {
                 Ok(op) => Some(op),
                 Err(RecvTimeoutError::Timeout) => {
                     w.flush_idle(&rx, &mut carry, c);
@@ -280,19 +279,13 @@ impl Writer {
             }
         }
         if self.pending.has_due() {
-            match self.pending.flush_round(&mut self.conn, false, &self.log) {
-                Ok((empty, n)) => {
-                    c.flushed.fetch_add(n as u64, Ordering::Relaxed);
-                    self.remove_segments(&empty);
-                }
-                Err(e) => {
-                    tracing::error!(error = %e, "flush of logged frames failed; they stay in the log")
-                }
-            }
+            let _ = self.round(false, c);
         }
         if self.pending.len() == 0 {
             self.log.clear();
         }
+        c.pending
+            .store(self.pending.len() as u64, Ordering::Relaxed);
         if let Some((ckpt, state)) = &self.wal {
             checkpoint::catch_up(&self.conn, state);
             ckpt.nudge();
@@ -317,7 +310,10 @@ impl Writer {
     /// Flushes every pending frame (reads, shutdown).
     fn flush_all(&mut self, c: &Counters) -> Result<(), StoreError> {
         while self.pending.len() > 0 {
-            self.round(true, c)?;
+            let r = self.round(true, c);
+            c.pending
+                .store(self.pending.len() as u64, Ordering::Relaxed);
+            r?;
         }
         self.log.clear();
         Ok(())
@@ -333,7 +329,12 @@ impl Writer {
             },
         };
         let before = self.pending.len();
-        let empty = self.pending.flush_session(&mut self.conn, sid, &self.log)?;
+        let empty = self
+            .pending
+            .flush_session(&mut self.conn, sid, &self.log)
+            .inspect_err(|_| {
+                c.flush_failed.fetch_add(1, Ordering::Relaxed);
+            })?;
         c.flushed
             .fetch_add((before - self.pending.len()) as u64, Ordering::Relaxed);
         self.remove_segments(&empty);
@@ -344,7 +345,10 @@ impl Writer {
         let (empty, n) = self
             .pending
             .flush_round(&mut self.conn, all, &self.log)
-            .inspect_err(|e| tracing::error!(error = %e, "flush of logged frames failed; they stay in the log"))?;
+            .inspect_err(|e| {
+                c.flush_failed.fetch_add(1, Ordering::Relaxed);
+                tracing::error!(error = %e, "flush of logged frames failed; they stay in the log");
+            })?;
         c.flushed.fetch_add(n as u64, Ordering::Relaxed);
         self.remove_segments(&empty);
         Ok(())

@@ -140,6 +140,8 @@ fn a_flush_failing_in_the_database_keeps_the_frames_pending() {
     .unwrap();
     s.append_frames("a", recs(3..8)).wait().unwrap();
     assert!(matches!(s.frames("a"), Err(StoreError::Db(_))));
+    assert!(s.stats().flush_failures >= 1);
+    assert_eq!(s.stats().pending_frames, 5);
     assert!(matches!(
         s.append_frames("a", recs(7..8)).wait(),
         Err(StoreError::Seq { expected: 8, .. })
@@ -437,7 +439,12 @@ fn segments(dir: &std::path::Path) -> Vec<String> {
 fn logged_frames_survive_a_crash_and_deleted_ones_stay_deleted() {
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("db.sqlite");
-    let s = Store::open(&path).unwrap();
+    // No idle flush during the test: the last frames must still be only in the log.
+    let opts = StoreOptions {
+        flush_idle_ms: 600_000,
+        ..StoreOptions::default()
+    };
+    let s = Store::open_with(&path, opts).unwrap();
     s.create_session("a", CFG, 0).wait().unwrap();
     s.create_session("gone", CFG, 0).wait().unwrap();
     s.append_frames("a", recs(0..40)).wait().unwrap(); // due: flushed after the group
@@ -445,6 +452,7 @@ fn logged_frames_survive_a_crash_and_deleted_ones_stay_deleted() {
     s.append_frames("a", recs(40..45)).wait().unwrap(); // pending, only in the log
     s.append_event("a", event(45, "rho")).wait().unwrap();
     s.delete_session("gone").wait().unwrap();
+    assert_eq!(s.stats().flushed_frames, 40, "{:?}", s.stats());
     s.crash();
     assert_eq!(segments(dir.path()), ["db.sqlite-frames-1"]);
     let s = Store::open(&path).unwrap();
