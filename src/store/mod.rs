@@ -159,6 +159,7 @@ impl Store {
             pending: pending::Pending::new(o.flush_frames),
             max_frames: o.max_group_frames.max(1),
             idle: std::time::Duration::from_millis(o.flush_idle_ms.max(1)),
+            retry_at: None,
             wal,
         };
         let thread = std::thread::Builder::new()

@@ -10,7 +10,7 @@ use std::sync::Arc;
 use std::sync::atomic::Ordering;
 use std::sync::mpsc::{Receiver, RecvTimeoutError, SyncSender};
 use std::task::{Context, Poll};
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use rusqlite::{Connection, Transaction, TransactionBehavior};
 use tokio::sync::oneshot;
@@ -109,6 +109,8 @@ pub(super) struct Writer {
     pub(super) max_frames: usize,
     /// With frames pending, how long the queue must stay empty before they are all flushed.
     pub(super) idle: Duration,
+    /// After a failed flush, no background flush before this (reads still try).
+    pub(super) retry_at: Option<Instant>,
     pub(super) wal: Option<(Checkpointer, Arc<WalState>)>,
 }
 
@@ -278,7 +280,7 @@ impl Writer {
                 Err(e) => tracing::error!(error = %e, "cannot start a new frame-log segment"),
             }
         }
-        if self.pending.has_due() {
+        if self.pending.has_due() && self.may_flush() {
             let _ = self.round(false, c);
         }
         if self.pending.len() == 0 {
@@ -295,6 +297,9 @@ impl Writer {
     /// The queue stayed empty: flush everything, a round at a time, as long as nothing new
     /// arrives (a new op is left in `carry`).
     fn flush_idle(&mut self, rx: &Receiver<Op>, carry: &mut Option<Op>, c: &Counters) {
+        if !self.may_flush() {
+            return;
+        }
         while self.pending.len() > 0 {
             if self.round(true, c).is_err() {
                 return;
@@ -341,14 +346,25 @@ impl Writer {
         Ok(())
     }
 
+    /// Whether a background flush may run (not within a second of a failed one: a broken
+    /// database is retried once a second, not after every group).
+    fn may_flush(&self) -> bool {
+        self.retry_at.is_none_or(|t| Instant::now() >= t)
+    }
+
     fn round(&mut self, all: bool, c: &Counters) -> Result<(), StoreError> {
-        let (empty, n) = self
-            .pending
-            .flush_round(&mut self.conn, all, &self.log)
-            .inspect_err(|e| {
+        let (empty, n) = match self.pending.flush_round(&mut self.conn, all, &self.log) {
+            Ok(done) => {
+                self.retry_at = None;
+                done
+            }
+            Err(e) => {
                 c.flush_failed.fetch_add(1, Ordering::Relaxed);
+                self.retry_at = Some(Instant::now() + Duration::from_secs(1));
                 tracing::error!(error = %e, "flush of logged frames failed; they stay in the log");
-            })?;
+                return Err(e);
+            }
+        };
         c.flushed.fetch_add(n as u64, Ordering::Relaxed);
         self.remove_segments(&empty);
         Ok(())
