@@ -538,3 +538,25 @@ fn log_segments_rotate_and_are_deleted_once_flushed() {
     s.close().unwrap();
     assert!(segments(dir.path()).is_empty());
 }
+
+/// `synchronous = full` (fdatasync of the log at every group) keeps the same record through a
+/// crash.
+#[test]
+fn the_full_durability_mode_recovers_the_same_record() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("db.sqlite");
+    let opts = StoreOptions {
+        synchronous: Synchronous::Full,
+        flush_idle_ms: 600_000,
+        ..StoreOptions::default()
+    };
+    let s = Store::open_with(&path, opts).unwrap();
+    s.create_session("a", CFG, 0).wait().unwrap();
+    for k in 0..50 {
+        s.append_frames("a", recs(k..k + 1)).wait().unwrap();
+    }
+    s.crash();
+    let s = Store::open_with(&path, opts).unwrap();
+    assert_eq!(s.stats().recovered_frames, 50 - 32);
+    assert_eq!(s.frames("a").unwrap(), recs(0..50));
+}
