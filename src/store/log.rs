@@ -31,9 +31,9 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 
-use rusqlite::{Connection, TransactionBehavior, params};
+use rusqlite::{Connection, TransactionBehavior};
 
-use super::{FrameOutput, FrameRecord, StoreError, Synchronous};
+use super::{FrameOutput, FrameRecord, StoreError, Synchronous, query};
 
 /// Where the log's bytes go.
 enum Sink {
@@ -259,52 +259,21 @@ pub(super) fn recover(conn: &mut Connection, db: &Path) -> Result<(u64, u64), St
     };
     let tx = conn.transaction_with_behavior(TransactionBehavior::Immediate)?;
     let mut inserted = 0;
-    {
-        let mut st = tx.prepare(
-            "INSERT OR IGNORE INTO frames (sid, seq, t, force, torque, x, y, vx, vy, has_output,
-                 est_x, est_vx, est_y, est_vy, est_phi, est_omega, nis, health, reply_json)
-             SELECT ?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10,
-                 ?11, ?12, ?13, ?14, ?15, ?16, ?17, ?18, ?19
-             WHERE EXISTS (SELECT 1 FROM sessions WHERE sid = ?1)",
-        )?;
-        for (n, path) in &found {
-            let mut bytes = Vec::new();
-            File::open(path)
-                .and_then(|mut f| f.read_to_end(&mut bytes))
-                .map_err(|e| StoreError::Invalid(format!("frame log {}: {e}", path.display())))?;
-            let (records, torn) = decode_all(&bytes);
-            if torn > 0 {
-                tracing::warn!(
-                    segment = n,
-                    bytes = torn,
-                    "frame log: ignoring an unfinished write at the end of a segment"
-                );
-            }
-            for (sid, f) in records {
-                let o = f.output.as_ref();
-                let s = |i: usize| o.map(|o| o.state[i]);
-                inserted += st.execute(params![
-                    sid,
-                    f.seq,
-                    f.t,
-                    f.force,
-                    f.torque,
-                    f.x,
-                    f.y,
-                    f.vx,
-                    f.vy,
-                    o.is_some(),
-                    s(0),
-                    s(1),
-                    s(2),
-                    s(3),
-                    s(4),
-                    s(5),
-                    o.map(|o| o.nis),
-                    o.map(|o| o.health.as_str()),
-                    o.and_then(|o| o.reply_json.as_deref()),
-                ])? as u64;
-            }
+    for (n, path) in &found {
+        let mut bytes = Vec::new();
+        File::open(path)
+            .and_then(|mut f| f.read_to_end(&mut bytes))
+            .map_err(|e| StoreError::Invalid(format!("frame log {}: {e}", path.display())))?;
+        let (records, torn) = decode_all(&bytes);
+        if torn > 0 {
+            tracing::warn!(
+                segment = n,
+                bytes = torn,
+                "frame log: ignoring an unfinished write at the end of a segment"
+            );
+        }
+        for (sid, f) in records {
+            inserted += query::recover_frame(&tx, sid, &f)? as u64;
         }
     }
     tx.commit()?;

@@ -98,6 +98,33 @@ pub(super) fn insert_frame(conn: &Connection, sid: i64, f: &FrameRecord) -> Resu
          VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10,
              ?11, ?12, ?13, ?14, ?15, ?16, ?17, ?18, ?19)",
     )?;
+    execute_frame(&mut st, sid, f)?;
+    Ok(())
+}
+
+/// Recovery of the frame log: inserts the frame unless it is in the table already (a flush
+/// committed it before the crash) or its session has been deleted. Returns rows inserted.
+pub(super) fn recover_frame(
+    conn: &Connection,
+    sid: i64,
+    f: &FrameRecord,
+) -> Result<usize, StoreError> {
+    let mut st = conn.prepare_cached(
+        "INSERT OR IGNORE INTO frames (sid, seq, t, force, torque, x, y, vx, vy, has_output,
+             est_x, est_vx, est_y, est_vy, est_phi, est_omega, nis, health, reply_json)
+         SELECT ?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10,
+             ?11, ?12, ?13, ?14, ?15, ?16, ?17, ?18, ?19
+         WHERE EXISTS (SELECT 1 FROM sessions WHERE sid = ?1)",
+    )?;
+    Ok(execute_frame(&mut st, sid, f)?)
+}
+
+/// Runs a statement whose parameters ?1..?19 are a frame's columns in table order.
+fn execute_frame(
+    st: &mut rusqlite::Statement<'_>,
+    sid: i64,
+    f: &FrameRecord,
+) -> rusqlite::Result<usize> {
     let o = f.output.as_ref();
     let s = |i: usize| o.map(|o| o.state[i]);
     st.execute(params![
@@ -120,8 +147,7 @@ pub(super) fn insert_frame(conn: &Connection, sid: i64, f: &FrameRecord) -> Resu
         o.map(|o| o.nis),
         o.map(|o| o.health.as_str()),
         o.and_then(|o| o.reply_json.as_deref()),
-    ])?;
-    Ok(())
+    ])
 }
 
 fn frame_row(r: &Row<'_>) -> rusqlite::Result<FrameRecord> {

@@ -560,3 +560,36 @@ fn the_full_durability_mode_recovers_the_same_record() {
     assert_eq!(s.stats().recovered_frames, 50 - 32);
     assert_eq!(s.frames("a").unwrap(), recs(0..50));
 }
+
+/// A read sees every frame acknowledged before it began, as a contiguous prefix, while
+/// appends go on (each read flushes the session's logged frames first).
+#[test]
+fn reads_see_every_acknowledged_frame_while_appends_go_on() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("db.sqlite");
+    let s = std::sync::Arc::new(Store::open(&path).unwrap());
+    s.create_session("a", CFG, 0).wait().unwrap();
+    let acked = std::sync::Arc::new(std::sync::atomic::AtomicU64::new(0));
+    let writer = {
+        let (s, acked) = (s.clone(), acked.clone());
+        std::thread::spawn(move || {
+            for k in 0..600 {
+                s.append_frames("a", recs(k..k + 1)).wait().unwrap();
+                acked.store(k + 1, std::sync::atomic::Ordering::SeqCst);
+            }
+        })
+    };
+    let mut reads = 0;
+    loop {
+        let before = acked.load(std::sync::atomic::Ordering::SeqCst);
+        let frames = s.frames("a").unwrap();
+        assert!(frames.len() as u64 >= before, "{} < {before}", frames.len());
+        assert_eq!(frames, recs(0..frames.len() as u64));
+        reads += 1;
+        if before == 600 {
+            break;
+        }
+    }
+    writer.join().unwrap();
+    assert!(reads > 1);
+}
