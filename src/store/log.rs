@@ -487,6 +487,74 @@ mod tests {
         bits(a) == bits(b)
     }
 
+    fn any_f64() -> impl proptest::strategy::Strategy<Value = f64> {
+        proptest::num::f64::ANY
+    }
+
+    fn any_frame() -> impl proptest::strategy::Strategy<Value = FrameRecord> {
+        use proptest::prelude::*;
+        let output = (
+            proptest::array::uniform6(any_f64()),
+            any_f64(),
+            "[a-z]{0,12}",
+            proptest::option::of(".{0,80}"),
+        )
+            .prop_map(|(state, nis, health, reply_json)| FrameOutput {
+                state,
+                nis,
+                health,
+                reply_json,
+            });
+        (
+            any::<u64>(),
+            (any_f64(), any_f64(), any_f64()),
+            proptest::array::uniform4(proptest::option::of(any_f64())),
+            proptest::option::of(output),
+        )
+            .prop_map(
+                |(seq, (t, force, torque), [x, y, vx, vy], output)| FrameRecord {
+                    seq,
+                    t,
+                    force,
+                    torque,
+                    x,
+                    y,
+                    vx,
+                    vy,
+                    output,
+                },
+            )
+    }
+
+    proptest::proptest! {
+        /// Any frames round-trip bit for bit, and any cut of the byte stream decodes to the
+        /// whole records before the cut and nothing else.
+        #[test]
+        fn any_records_round_trip_and_any_cut_keeps_the_whole_ones(
+            frames in proptest::collection::vec((proptest::num::i64::ANY, any_frame()), 1..6),
+            cut in 0.0..1.0f64,
+        ) {
+            let mut buf = Vec::new();
+            let mut ends = Vec::new();
+            for (sid, f) in &frames {
+                encode(&mut buf, *sid, f);
+                ends.push(buf.len());
+            }
+            let (back, torn) = decode_all(&buf);
+            proptest::prop_assert_eq!(torn, 0);
+            proptest::prop_assert_eq!(back.len(), frames.len());
+            for ((sid, f), (osid, orig)) in back.iter().zip(&frames) {
+                proptest::prop_assert_eq!(sid, osid);
+                proptest::prop_assert!(same(f, orig));
+            }
+            let at = (cut * buf.len() as f64) as usize;
+            let whole = ends.iter().filter(|&&e| e <= at).count();
+            let (back, torn) = decode_all(&buf[..at]);
+            proptest::prop_assert_eq!(back.len(), whole);
+            proptest::prop_assert_eq!(torn, at - ends.get(whole.wrapping_sub(1)).copied().unwrap_or(0));
+        }
+    }
+
     #[test]
     fn crc32_matches_the_standard_check_value() {
         assert_eq!(crc32(b"123456789"), 0xCBF4_3926);
