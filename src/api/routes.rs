@@ -126,7 +126,9 @@ pub fn frame_problem(e: &FrameError) -> ApiError {
             EstimateError::NonFinite(_) => ProblemType::NonFinite,
             EstimateError::TimeNotIncreasing { .. } => ProblemType::TimeNotIncreasing,
             EstimateError::GapTooLarge { .. } => ProblemType::GapTooLarge,
-            EstimateError::Numerical(_) | EstimateError::Config(_) => ProblemType::NumericalFailure,
+            EstimateError::Numerical(_)
+            | EstimateError::Config(_)
+            | EstimateError::InvalidField { .. } => ProblemType::NumericalFailure,
         },
     };
     let detail = match refused {

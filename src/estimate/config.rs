@@ -112,9 +112,10 @@ impl FilterConfig {
         ];
         for (name, v) in positive {
             if !(v.is_finite() && v > 0.0) {
-                return Err(EstimateError::Config(format!(
-                    "{name} must be positive and finite (got {v})"
-                )));
+                return Err(EstimateError::field(
+                    name,
+                    format!("must be positive and finite (got {v})"),
+                ));
             }
         }
         let non_negative = [
@@ -127,21 +128,24 @@ impl FilterConfig {
         ];
         for (name, v) in non_negative {
             if !(v.is_finite() && v >= 0.0) {
-                return Err(EstimateError::Config(format!(
-                    "{name} must be non-negative and finite (got {v})"
-                )));
+                return Err(EstimateError::field(
+                    name,
+                    format!("must be non-negative and finite (got {v})"),
+                ));
             }
         }
         if let Some(v) = n.sigma_vel
             && !(v.is_finite() && v > 0.0)
         {
-            return Err(EstimateError::Config(format!(
-                "noise.sigma_vel must be positive (got {v})"
-            )));
+            return Err(EstimateError::field(
+                "noise.sigma_vel",
+                format!("must be positive (got {v})"),
+            ));
         }
         if n.accel_psd + n.thrust_noise == 0.0 || n.yaw_accel_psd + n.torque_noise == 0.0 {
-            return Err(EstimateError::Config(
-                "process noise must not vanish".into(),
+            return Err(EstimateError::field(
+                "noise",
+                "must not vanish: accel_psd + thrust_noise and yaw_accel_psd + torque_noise must be positive",
             ));
         }
         Ok(())
@@ -261,22 +265,22 @@ impl SdcConfig {
     pub fn validate(&self) -> Result<(), EstimateError> {
         self.filter.validate()?;
         if !(self.eps_phi.is_finite() && self.eps_phi > 0.0) {
-            return Err(EstimateError::Config(format!(
-                "eps_phi must be positive (got {})",
-                self.eps_phi
-            )));
+            return Err(EstimateError::field(
+                "eps_phi",
+                format!("must be positive (got {})", self.eps_phi),
+            ));
         }
         if !(self.alpha.is_finite() && (0.0..=50.0).contains(&self.alpha)) {
-            return Err(EstimateError::Config(format!(
-                "alpha must be in [0, 50] 1/s (got {})",
-                self.alpha
-            )));
+            return Err(EstimateError::field(
+                "alpha",
+                format!("must be in [0, 50] 1/s (got {})", self.alpha),
+            ));
         }
         if !matches!(self.riccati_factor, 1 | 2) {
-            return Err(EstimateError::Config(format!(
-                "riccati_factor must be 1 or 2 (got {})",
-                self.riccati_factor
-            )));
+            return Err(EstimateError::field(
+                "riccati_factor",
+                format!("must be 1 or 2 (got {})", self.riccati_factor),
+            ));
         }
         Ok(())
     }
@@ -329,29 +333,28 @@ impl InitialState {
     /// Validates every field.
     pub fn validate(&self) -> Result<(), EstimateError> {
         for (name, v) in [
-            ("x", self.x),
-            ("y", self.y),
-            ("phi", self.phi),
-            ("vx", self.vx),
-            ("vy", self.vy),
-            ("omega", self.omega),
+            ("initial.x", self.x),
+            ("initial.y", self.y),
+            ("initial.phi", self.phi),
+            ("initial.vx", self.vx),
+            ("initial.vy", self.vy),
+            ("initial.omega", self.omega),
         ] {
             if !v.is_finite() {
-                return Err(EstimateError::Config(format!(
-                    "initial.{name} must be finite"
-                )));
+                return Err(EstimateError::field(name, "must be finite"));
             }
         }
         for (name, v) in [
-            ("sigma_pos", self.sigma_pos),
-            ("sigma_vel", self.sigma_vel),
-            ("sigma_phi", self.sigma_phi),
-            ("sigma_omega", self.sigma_omega),
+            ("initial.sigma_pos", self.sigma_pos),
+            ("initial.sigma_vel", self.sigma_vel),
+            ("initial.sigma_phi", self.sigma_phi),
+            ("initial.sigma_omega", self.sigma_omega),
         ] {
             if !(v.is_finite() && v > 0.0) {
-                return Err(EstimateError::Config(format!(
-                    "initial.{name} must be positive (got {v})"
-                )));
+                return Err(EstimateError::field(
+                    name,
+                    format!("must be positive (got {v})"),
+                ));
             }
         }
         Ok(())

@@ -204,6 +204,26 @@ pub enum EstimateError {
     /// Invalid configuration.
     #[error("invalid configuration: {0}")]
     Config(String),
+    /// A configuration field out of its range: `field` is its path in the estimator's
+    /// configuration (`noise.sigma_pos`, `alpha`, `initial.x`, …; `noise` for a rule about
+    /// several noise fields together), `message` what it must be.
+    #[error("invalid configuration: {field} {message}")]
+    InvalidField {
+        /// Path of the field.
+        field: &'static str,
+        /// What is wrong, e.g. `must be positive (got -1)`.
+        message: String,
+    },
+}
+
+impl EstimateError {
+    /// An [`EstimateError::InvalidField`].
+    pub fn field(field: &'static str, message: impl Into<String>) -> Self {
+        EstimateError::InvalidField {
+            field,
+            message: message.into(),
+        }
+    }
 }
 
 /// The estimator kinds.

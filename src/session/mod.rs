@@ -154,7 +154,9 @@ impl FrameError {
                 EstimateError::NonFinite("torque") => "applied.torque",
                 EstimateError::NonFinite(name) => name,
                 EstimateError::TimeNotIncreasing { .. } | EstimateError::GapTooLarge { .. } => "t",
-                EstimateError::Numerical(_) | EstimateError::Config(_) => "",
+                EstimateError::Numerical(_)
+                | EstimateError::Config(_)
+                | EstimateError::InvalidField { .. } => "",
             },
         }
     }

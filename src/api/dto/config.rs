@@ -661,25 +661,15 @@ impl InitialDto {
     }
 }
 
-/// The field a core validation message is about: messages read `<field> must …`.
-fn message_field(msg: &str) -> Option<&str> {
-    let mut words = msg.split_whitespace();
-    let first = words.next()?;
-    (words.next() == Some("must")).then_some(first)
-}
-
 /// A configuration error of the estimator as a problem naming the wire field.
 pub fn estimate_config_error(e: &EstimateError) -> ApiError {
-    let msg = match e {
-        EstimateError::Config(m) => m.as_str(),
-        _ => "",
-    };
-    let field = match message_field(msg) {
-        Some(f) if f.starts_with("initial.") => f.to_string(),
-        Some(f @ ("eps_phi" | "alpha" | "riccati_factor")) => format!("estimator.{f}"),
-        Some(f) => format!("estimator.filter.{f}"),
-        None if msg.starts_with("process noise") => "estimator.filter.noise".to_string(),
-        None => "estimator".to_string(),
+    let field = match e {
+        EstimateError::InvalidField { field, .. } => match *field {
+            f if f.starts_with("initial.") => f.to_string(),
+            f @ ("eps_phi" | "alpha" | "riccati_factor") => format!("estimator.{f}"),
+            f => format!("estimator.filter.{f}"),
+        },
+        _ => "estimator".to_string(),
     };
     ApiError::new(ProblemType::InvalidField, e.to_string(), &field)
 }
@@ -748,6 +738,21 @@ mod tests {
         assert_eq!(
             alpha.resolve().unwrap_err().problem.errors[0].field,
             "estimator.alpha"
+        );
+        let factor: EstimatorRequest =
+            serde_json::from_str(r#"{"kind": "sdc", "riccati_factor": 3}"#).unwrap();
+        assert_eq!(
+            factor.resolve().unwrap_err().problem.errors[0].field,
+            "estimator.riccati_factor"
+        );
+        // A rule over several noise fields names their common parent.
+        let silent: EstimatorRequest = serde_json::from_str(
+            r#"{"filter": {"noise": {"accel_psd": 0, "thrust_noise": 0}}}"#,
+        )
+        .unwrap();
+        assert_eq!(
+            silent.resolve().unwrap_err().problem.errors[0].field,
+            "estimator.filter.noise"
         );
         let init = InitialDto {
             sigma_phi: 0.0,
