@@ -746,10 +746,9 @@ mod tests {
             "estimator.riccati_factor"
         );
         // A rule over several noise fields names their common parent.
-        let silent: EstimatorRequest = serde_json::from_str(
-            r#"{"filter": {"noise": {"accel_psd": 0, "thrust_noise": 0}}}"#,
-        )
-        .unwrap();
+        let silent: EstimatorRequest =
+            serde_json::from_str(r#"{"filter": {"noise": {"accel_psd": 0, "thrust_noise": 0}}}"#)
+                .unwrap();
         assert_eq!(
             silent.resolve().unwrap_err().problem.errors[0].field,
             "estimator.filter.noise"

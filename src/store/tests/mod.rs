@@ -593,3 +593,44 @@ fn reads_see_every_acknowledged_frame_while_appends_go_on() {
     writer.join().unwrap();
     assert!(reads > 1);
 }
+
+/// A crash in the middle of a log write leaves a torn record at the end of the segment: the
+/// store opens, keeps every whole record before it, and takes the next frames where the
+/// record ends.
+#[test]
+fn a_torn_log_tail_is_ignored_and_the_session_continues() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("db.sqlite");
+    let opts = StoreOptions {
+        flush_idle_ms: 600_000,
+        ..StoreOptions::default()
+    };
+    let s = Store::open_with(&path, opts).unwrap();
+    s.create_session("a", CFG, 0).wait().unwrap();
+    for k in 0..10 {
+        s.append_frames("a", recs(k..k + 1)).wait().unwrap();
+    }
+    s.crash();
+    // The last write (frame 9) cut short, as a killed process would leave it.
+    let segment = dir.path().join("db.sqlite-frames-1");
+    let len = std::fs::metadata(&segment).unwrap().len();
+    let file = std::fs::OpenOptions::new()
+        .write(true)
+        .open(&segment)
+        .unwrap();
+    file.set_len(len - 7).unwrap();
+    drop(file);
+    let s = Store::open_with(&path, opts).unwrap();
+    assert_eq!(s.stats().recovered_frames, 9);
+    assert_eq!(s.frames("a").unwrap(), recs(0..9));
+    assert!(matches!(
+        s.append_frames("a", recs(10..11)).wait(),
+        Err(StoreError::Seq { expected: 9, .. })
+    ));
+    s.append_frames("a", recs(9..11)).wait().unwrap();
+    s.close().unwrap();
+    assert_eq!(
+        Store::open(&path).unwrap().frames("a").unwrap(),
+        recs(0..11)
+    );
+}
