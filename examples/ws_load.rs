@@ -134,6 +134,36 @@ async fn rss(client: &reqwest::Client, base: &str) -> f64 {
         .unwrap_or(f64::NAN)
 }
 
+/// The server's CPU time so far (`process_cpu_seconds_total`), s.
+async fn server_cpu(client: &reqwest::Client, base: &str) -> f64 {
+    let text = client
+        .get(format!("{base}/metrics"))
+        .send()
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
+    text.lines()
+        .find_map(|l| l.strip_prefix("process_cpu_seconds_total "))
+        .and_then(|v| v.trim().parse().ok())
+        .unwrap_or(f64::NAN)
+}
+
+/// This process's CPU time so far, s (`/proc/self/stat` utime + stime, in USER_HZ = 100).
+fn own_cpu() -> f64 {
+    std::fs::read_to_string("/proc/self/stat")
+        .ok()
+        .and_then(|s| {
+            // Fields after the parenthesised command name; utime and stime are the 12th and
+            // 13th of them.
+            let rest = s.rsplit_once(')')?.1;
+            let f: Vec<&str> = rest.split_whitespace().collect();
+            Some((f.get(11)?.parse::<f64>().ok()? + f.get(12)?.parse::<f64>().ok()?) / 100.0)
+        })
+        .unwrap_or(f64::NAN)
+}
+
 async fn create_sessions(
     client: &reqwest::Client,
     base: &str,
@@ -267,6 +297,7 @@ async fn run(args: Args) {
         rss_connected / 1048576.0,
         (rss_connected - rss_start) / 1024.0 / connected as f64
     );
+    let (server_cpu0, own_cpu0) = (server_cpu(&client, &base).await, own_cpu());
     let t0 = Instant::now();
     let pause_watch = PauseWatch::start(t0);
     for s in &starts {
@@ -280,6 +311,7 @@ async fn run(args: Args) {
         all.merge(s);
     }
     let pauses = pause_watch.finish();
+    let (server_cpu1, own_cpu1) = (server_cpu(&client, &base).await, own_cpu());
     let rss_end = rss(&client, &base).await;
     let measured = all.latencies_us.len();
     println!(
@@ -344,6 +376,16 @@ async fn run(args: Args) {
             lag(100.0)
         );
     }
+    // Over the whole stream (warm-up and drain included), per reply received.
+    let per = |cpu: f64| 1e6 * cpu / all.replies.max(1) as f64;
+    println!(
+        "CPU while streaming ({} replies): server {:.2} s = {:.1} µs per frame, generator {:.2} s = {:.1} µs per frame",
+        all.replies,
+        server_cpu1 - server_cpu0,
+        per(server_cpu1 - server_cpu0),
+        own_cpu1 - own_cpu0,
+        per(own_cpu1 - own_cpu0)
+    );
     println!(
         "server RSS: {:.1} MiB at start, {:.1} MiB connected, {:.1} MiB at the end",
         rss_start / 1048576.0,
