@@ -236,7 +236,7 @@ impl Metrics {
             )?,
             store_commits: counter(
                 "microswim_store_commits_total",
-                "Group transactions committed by the durable store.",
+                "Group commits of the durable store (frame-log writes and SQLite transactions).",
             )?,
             store_frames: counter(
                 "microswim_store_frames_total",

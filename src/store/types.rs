@@ -266,7 +266,7 @@ pub struct SessionRecord {
 /// Counters of the writer since open (for metrics).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize)]
 pub struct StoreStats {
-    /// Group transactions committed.
+    /// Group commits: frame-log writes and SQLite transactions.
     pub groups: u64,
     /// Write calls acknowledged `Ok`.
     pub writes: u64,
