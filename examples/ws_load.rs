@@ -150,9 +150,26 @@ async fn server_cpu(client: &reqwest::Client, base: &str) -> f64 {
         .unwrap_or(f64::NAN)
 }
 
+/// The one process named `microswim` on this machine (the server under test), if there is
+/// exactly one: its CPU time is then read from `/proc` in 10 ms ticks instead of the whole
+/// seconds of `process_cpu_seconds_total`.
+fn server_pid() -> Option<u32> {
+    let mut found = std::fs::read_dir("/proc").ok()?.filter_map(|e| {
+        let pid: u32 = e.ok()?.file_name().to_str()?.parse().ok()?;
+        let comm = std::fs::read_to_string(format!("/proc/{pid}/comm")).ok()?;
+        (comm.trim() == "microswim").then_some(pid)
+    });
+    let pid = found.next()?;
+    found.next().is_none().then_some(pid)
+}
+
 /// This process's CPU time so far, s (`/proc/self/stat` utime + stime, in USER_HZ = 100).
 fn own_cpu() -> f64 {
-    std::fs::read_to_string("/proc/self/stat")
+    proc_cpu("self")
+}
+
+fn proc_cpu(pid: &str) -> f64 {
+    std::fs::read_to_string(format!("/proc/{pid}/stat"))
         .ok()
         .and_then(|s| {
             // Fields after the parenthesised command name; utime and stime are the 12th and
@@ -297,7 +314,12 @@ async fn run(args: Args) {
         rss_connected / 1048576.0,
         (rss_connected - rss_start) / 1024.0 / connected as f64
     );
-    let (server_cpu0, own_cpu0) = (server_cpu(&client, &base).await, own_cpu());
+    let pid = server_pid();
+    let cpu_of_server = async |client: &reqwest::Client| match pid {
+        Some(p) => proc_cpu(&p.to_string()),
+        None => server_cpu(client, &base).await,
+    };
+    let (server_cpu0, own_cpu0) = (cpu_of_server(&client).await, own_cpu());
     let t0 = Instant::now();
     let pause_watch = PauseWatch::start(t0);
     for s in &starts {
@@ -311,7 +333,7 @@ async fn run(args: Args) {
         all.merge(s);
     }
     let pauses = pause_watch.finish();
-    let (server_cpu1, own_cpu1) = (server_cpu(&client, &base).await, own_cpu());
+    let (server_cpu1, own_cpu1) = (cpu_of_server(&client).await, own_cpu());
     let rss_end = rss(&client, &base).await;
     let measured = all.latencies_us.len();
     println!(
@@ -379,10 +401,14 @@ async fn run(args: Args) {
     // Over the whole stream (warm-up and drain included), per reply received.
     let per = |cpu: f64| 1e6 * cpu / all.replies.max(1) as f64;
     println!(
-        "CPU while streaming ({} replies): server {:.2} s = {:.1} µs per frame, generator {:.2} s = {:.1} µs per frame",
+        "CPU while streaming ({} replies): server {:.2} s = {:.1} µs per frame ({}), generator {:.2} s = {:.1} µs per frame",
         all.replies,
         server_cpu1 - server_cpu0,
         per(server_cpu1 - server_cpu0),
+        match pid {
+            Some(p) => format!("/proc/{p}"),
+            None => "process_cpu_seconds_total, whole seconds".to_string(),
+        },
         own_cpu1 - own_cpu0,
         per(own_cpu1 - own_cpu0)
     );
