@@ -119,7 +119,8 @@ fn main() {
     rt.block_on(run(args));
 }
 
-async fn rss(client: &reqwest::Client, base: &str) -> f64 {
+/// One unlabelled sample of the server's `/metrics` (NaN if absent).
+async fn metric(client: &reqwest::Client, base: &str, name: &str) -> f64 {
     let text = client
         .get(format!("{base}/metrics"))
         .send()
@@ -129,25 +130,13 @@ async fn rss(client: &reqwest::Client, base: &str) -> f64 {
         .await
         .unwrap();
     text.lines()
-        .find_map(|l| l.strip_prefix("process_resident_memory_bytes "))
+        .find_map(|l| l.strip_prefix(name)?.strip_prefix(' '))
         .and_then(|v| v.trim().parse().ok())
         .unwrap_or(f64::NAN)
 }
 
-/// The server's CPU time so far (`process_cpu_seconds_total`), s.
-async fn server_cpu(client: &reqwest::Client, base: &str) -> f64 {
-    let text = client
-        .get(format!("{base}/metrics"))
-        .send()
-        .await
-        .unwrap()
-        .text()
-        .await
-        .unwrap();
-    text.lines()
-        .find_map(|l| l.strip_prefix("process_cpu_seconds_total "))
-        .and_then(|v| v.trim().parse().ok())
-        .unwrap_or(f64::NAN)
+async fn rss(client: &reqwest::Client, base: &str) -> f64 {
+    metric(client, base, "process_resident_memory_bytes").await
 }
 
 /// The one process named `microswim` on this machine (the server under test), if there is
@@ -317,7 +306,7 @@ async fn run(args: Args) {
     let pid = server_pid();
     let cpu_of_server = async |client: &reqwest::Client| match pid {
         Some(p) => proc_cpu(&p.to_string()),
-        None => server_cpu(client, &base).await,
+        None => metric(client, &base, "process_cpu_seconds_total").await,
     };
     let (server_cpu0, own_cpu0) = (cpu_of_server(&client).await, own_cpu());
     let t0 = Instant::now();

@@ -175,7 +175,6 @@ impl Pending {
             }
         }
         self.total -= list.len();
-        empty.dedup();
         empty
     }
 

@@ -716,43 +716,37 @@ mod tests {
 
     #[test]
     fn validation_names_fields() {
-        let bad_rho: EstimatorRequest =
-            serde_json::from_str(r#"{"kind": "sdc", "rho": [0.5, 0.5, 0.5, 0, 0]}"#).unwrap();
-        let e = bad_rho.resolve().unwrap_err();
-        assert_eq!(e.problem.errors[0].field, "estimator.rho");
-        let neg: EstimatorRequest =
-            serde_json::from_str(r#"{"kind": "sdc", "rho": [1.2, -0.2, 0, 0, 0]}"#).unwrap();
-        assert_eq!(
-            neg.resolve().unwrap_err().problem.errors[0].field,
-            "estimator.rho[1]"
-        );
-        let sigma: EstimatorRequest =
-            serde_json::from_str(r#"{"kind": "ekf", "filter": {"noise": {"sigma_pos": -1}}}"#)
-                .unwrap();
-        assert_eq!(
-            sigma.resolve().unwrap_err().problem.errors[0].field,
-            "estimator.filter.noise.sigma_pos"
-        );
-        let alpha: EstimatorRequest =
-            serde_json::from_str(r#"{"kind": "sdc", "alpha": 99}"#).unwrap();
-        assert_eq!(
-            alpha.resolve().unwrap_err().problem.errors[0].field,
-            "estimator.alpha"
-        );
-        let factor: EstimatorRequest =
-            serde_json::from_str(r#"{"kind": "sdc", "riccati_factor": 3}"#).unwrap();
-        assert_eq!(
-            factor.resolve().unwrap_err().problem.errors[0].field,
-            "estimator.riccati_factor"
-        );
-        // A rule over several noise fields names their common parent.
-        let silent: EstimatorRequest =
-            serde_json::from_str(r#"{"filter": {"noise": {"accel_psd": 0, "thrust_noise": 0}}}"#)
-                .unwrap();
-        assert_eq!(
-            silent.resolve().unwrap_err().problem.errors[0].field,
-            "estimator.filter.noise"
-        );
+        // The field the first error of an estimator request names.
+        let field = |json: &str| {
+            let req: EstimatorRequest = serde_json::from_str(json).unwrap();
+            req.resolve().unwrap_err().problem.errors[0].field.clone()
+        };
+        for (json, expected) in [
+            (
+                r#"{"kind": "sdc", "rho": [0.5, 0.5, 0.5, 0, 0]}"#,
+                "estimator.rho",
+            ),
+            (
+                r#"{"kind": "sdc", "rho": [1.2, -0.2, 0, 0, 0]}"#,
+                "estimator.rho[1]",
+            ),
+            (
+                r#"{"kind": "ekf", "filter": {"noise": {"sigma_pos": -1}}}"#,
+                "estimator.filter.noise.sigma_pos",
+            ),
+            (r#"{"kind": "sdc", "alpha": 99}"#, "estimator.alpha"),
+            (
+                r#"{"kind": "sdc", "riccati_factor": 3}"#,
+                "estimator.riccati_factor",
+            ),
+            // A rule over several noise fields names their common parent.
+            (
+                r#"{"filter": {"noise": {"accel_psd": 0, "thrust_noise": 0}}}"#,
+                "estimator.filter.noise",
+            ),
+        ] {
+            assert_eq!(field(json), expected, "{json}");
+        }
         let init = InitialDto {
             sigma_phi: 0.0,
             ..Default::default()

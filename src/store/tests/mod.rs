@@ -423,6 +423,15 @@ fn the_wal_stays_bounded_under_continuous_writes() {
     }
 }
 
+/// Options under which frames stay in the frame log until the test reads or closes (no flush
+/// after an idle queue).
+fn no_idle_flush() -> StoreOptions {
+    StoreOptions {
+        flush_idle_ms: 600_000,
+        ..StoreOptions::default()
+    }
+}
+
 fn segments(dir: &std::path::Path) -> Vec<String> {
     let mut v: Vec<String> = std::fs::read_dir(dir)
         .unwrap()
@@ -439,11 +448,8 @@ fn segments(dir: &std::path::Path) -> Vec<String> {
 fn logged_frames_survive_a_crash_and_deleted_ones_stay_deleted() {
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("db.sqlite");
-    // No idle flush during the test: the last frames must still be only in the log.
-    let opts = StoreOptions {
-        flush_idle_ms: 600_000,
-        ..StoreOptions::default()
-    };
+    // The last frames must still be only in the log.
+    let opts = no_idle_flush();
     let s = Store::open_with(&path, opts).unwrap();
     s.create_session("a", CFG, 0).wait().unwrap();
     s.create_session("gone", CFG, 0).wait().unwrap();
@@ -547,8 +553,7 @@ fn the_full_durability_mode_recovers_the_same_record() {
     let path = dir.path().join("db.sqlite");
     let opts = StoreOptions {
         synchronous: Synchronous::Full,
-        flush_idle_ms: 600_000,
-        ..StoreOptions::default()
+        ..no_idle_flush()
     };
     let s = Store::open_with(&path, opts).unwrap();
     s.create_session("a", CFG, 0).wait().unwrap();
@@ -601,10 +606,7 @@ fn reads_see_every_acknowledged_frame_while_appends_go_on() {
 fn a_torn_log_tail_is_ignored_and_the_session_continues() {
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("db.sqlite");
-    let opts = StoreOptions {
-        flush_idle_ms: 600_000,
-        ..StoreOptions::default()
-    };
+    let opts = no_idle_flush();
     let s = Store::open_with(&path, opts).unwrap();
     s.create_session("a", CFG, 0).wait().unwrap();
     for k in 0..10 {
