@@ -4,9 +4,10 @@
 //! group commit (sessions interleave: each frame of a group is another session's leaf), so the
 //! WAL took ≈ 0.7 whole 4-KiB pages per 200-byte frame, two `pwrite` calls each, plus the
 //! checkpoint copies; with the savepoint and VDBE work that was the writer's ≈ 15 µs per frame
-//! at 1000 sessions × 30 Hz. Here a group's frames are one `write(2)` of compact records to an
-//! append-only segment file (and one `fdatasync` with [`Synchronous::Full`]), acknowledged
-//! then; the writer later moves each session's pending frames into SQLite in sorted batches
+//! at 1000 sessions × 30 Hz. Here frames are compact records appended to a segment file (by
+//! the caller's thread, one `write(2)` per call: `front.rs`; or by the writer, one `write(2)`
+//! and one `fdatasync` per group with [`Synchronous::Full`]), acknowledged then; the writer
+//! later moves each session's pending frames into SQLite in sorted batches
 //! (`pending.rs`), where a batch of 32 frames of one session dirties its index leaf once.
 //!
 //! ## Files and records
@@ -48,7 +49,7 @@ enum Sink {
     Memory { fail: Arc<AtomicBool> },
 }
 
-/// The append side of the frame log (owned by the writer thread).
+/// The append side of the frame log (behind the front's lock: `front.rs`).
 pub(super) struct FrameLog {
     sink: Sink,
     /// Number of the segment being appended to.
@@ -193,10 +194,9 @@ impl FrameLog {
     }
 
     /// Deletes the active segment at a clean shutdown (every frame is in SQLite).
-    pub(super) fn remove_active(self) {
-        if let Sink::File { dir, stem, file } = self.sink {
-            drop(file);
-            let _ = std::fs::remove_file(segment_path(&dir, &stem, self.active));
+    pub(super) fn remove_active(&mut self) {
+        if let Sink::File { dir, stem, .. } = &self.sink {
+            let _ = std::fs::remove_file(segment_path(dir, stem, self.active));
         }
     }
 }

@@ -22,10 +22,13 @@
 //! A write counts as done only when its [`Ack`] resolves `Ok`: the store has then committed it.
 //! One dedicated writer thread owns the write connection and commits everything queued
 //! together (group commit); each call is atomic, so a batch of frames is all-or-nothing.
-//! Frames are committed to the frame log (`log.rs`: one `write(2)` per group of append-only
-//! records beside the database) and moved into SQLite later, a session's frames in batches
-//! (`pending.rs`); every read first flushes what it reads, and opening the store puts whatever
-//! a crash left in the log into SQLite. Other writes are one SQLite transaction per group
+//! Frames are committed to the frame log (`log.rs`: append-only records beside the database)
+//! and moved into SQLite later, a session's frames in batches (`pending.rs`); every read first
+//! flushes what it reads, and opening the store puts whatever a crash left in the log into
+//! SQLite. With `synchronous = normal` an open session's append is written to the log by the
+//! calling thread itself and acknowledged at once (`front.rs`), without a round trip through
+//! the writer thread; with `full` the writer writes each group's frames in one `write(2)` and
+//! one `fdatasync`. Other writes are one SQLite transaction per group
 //! (a savepoint per call). The database runs in WAL mode with `synchronous=NORMAL` by default:
 //! a commit is in the log or WAL through `write(2)` before it is acknowledged, so it survives
 //! `kill -9` or a crash of the process (the requirement); the most recent commits can be lost
@@ -55,6 +58,7 @@
 
 mod checkpoint;
 mod export;
+mod front;
 mod log;
 mod pending;
 mod query;
@@ -88,6 +92,8 @@ use writer::{Op, Write, Writer};
 /// queue and stops the writer.
 pub struct Store {
     tx: Option<SyncSender<Op>>,
+    /// Direct appends to the frame log (`front.rs`).
+    front: front::Shared,
     thread: Option<JoinHandle<()>>,
     /// Database file for read connections; `None` in memory (reads go through the writer).
     path: Option<PathBuf>,
@@ -153,9 +159,13 @@ impl Store {
         let counters = Arc::new(Counters::default());
         let c = counters.clone();
         let wal_state = wal.as_ref().map(|(_, s)| s.clone());
+        let seen = log.active();
+        let front = front::Front::new(log, o.synchronous == Synchronous::Normal);
         let w = Writer {
             conn,
-            log,
+            front: front.clone(),
+            seen,
+            inbox: Vec::new(),
             pending: pending::Pending::new(o.flush_frames),
             max_frames: o.max_group_frames.max(1),
             idle: std::time::Duration::from_millis(o.flush_idle_ms.max(1)),
@@ -168,6 +178,7 @@ impl Store {
             .map_err(|e| StoreError::Invalid(format!("cannot start the writer thread: {e}")))?;
         Ok(Store {
             tx: Some(tx),
+            front,
             thread: Some(thread),
             path,
             busy_timeout_ms: o.busy_timeout_ms,
@@ -191,16 +202,29 @@ impl Store {
     }
 
     /// Appends accepted frames atomically (all or none). `frames[0].seq` must be the session's
-    /// frame count and the seqs contiguous. Blocks only while the writer queue is full.
+    /// frame count and the seqs contiguous. With `synchronous = normal` an open session's
+    /// frames are usually written to the frame log on the calling thread, and the `Ack` is
+    /// ready at once (`front.rs`); otherwise this blocks only while the writer queue is full.
+    /// Calls for one session must not race one another (their order is the store's order).
     pub fn append_frames(&self, id: &str, frames: impl Into<Vec<FrameRecord>>) -> Ack {
         let frames = frames.into();
         if let Err(e) = check_id(id).and_then(|()| frames.iter().try_for_each(|f| f.validate())) {
             return Ack::ready(Err(e));
         }
-        self.submit(Write::Append {
-            id: id.to_string(),
-            frames,
-        })
+        let appended = front::Front::lock(&self.front).append(id, frames, &self.counters);
+        match appended {
+            front::Appended::Done { result, nudge } => {
+                if nudge && let Some(tx) = &self.tx {
+                    // A full queue means the writer is busy and takes the inbox soon anyway.
+                    let _ = tx.try_send(Op::Nudge);
+                }
+                Ack::ready(result)
+            }
+            front::Appended::Queue(frames) => self.send(Write::Append {
+                id: id.to_string(),
+                frames,
+            }),
+        }
     }
 
     /// Deletes a session, its frames and events (the id can then be reused).
@@ -328,7 +352,15 @@ impl Store {
         }
     }
 
+    /// Queues a write to the writer thread (counted as in flight for its session, so that no
+    /// direct append overtakes it).
     fn submit(&self, w: Write) -> Ack {
+        front::Front::lock(&self.front).queued(w.id());
+        self.send(w)
+    }
+
+    /// Queues a write already counted in flight.
+    fn send(&self, w: Write) -> Ack {
         let (done, ack) = Ack::pair();
         match &self.tx {
             Some(tx) if tx.send(Op::Write(w, done)).is_ok() => ack,

@@ -13,7 +13,7 @@ use std::collections::{BTreeMap, HashMap, VecDeque};
 
 use rusqlite::{Connection, TransactionBehavior};
 
-use super::{FrameRecord, StoreError, log::FrameLog, query};
+use super::{FrameRecord, StoreError, query};
 
 /// Frames at most in one flush transaction.
 pub(super) const ROUND_FRAMES: usize = 512;
@@ -71,9 +71,9 @@ impl Pending {
     }
 
     /// Forgets a deleted session's frames; returns retired segments left with none.
-    pub(super) fn forget(&mut self, sid: i64, log: &FrameLog) -> Vec<u64> {
+    pub(super) fn forget(&mut self, sid: i64, active: u64) -> Vec<u64> {
         match self.by_sid.remove(&sid) {
-            Some(list) => self.release(&list, log),
+            Some(list) => self.release(&list, active),
             None => Vec::new(),
         }
     }
@@ -96,7 +96,7 @@ impl Pending {
         &mut self,
         conn: &mut Connection,
         all: bool,
-        log: &FrameLog,
+        active: u64,
     ) -> Result<(Vec<u64>, usize), StoreError> {
         let mut picked = Vec::new();
         let mut frames = 0;
@@ -119,7 +119,7 @@ impl Pending {
                 picked.push(sid);
             }
         }
-        self.flush_sids(conn, &picked, log).map(|e| (e, frames))
+        self.flush_sids(conn, &picked, active).map(|e| (e, frames))
     }
 
     /// Flushes session `sid` (before a read of it).
@@ -127,16 +127,16 @@ impl Pending {
         &mut self,
         conn: &mut Connection,
         sid: i64,
-        log: &FrameLog,
+        active: u64,
     ) -> Result<Vec<u64>, StoreError> {
-        self.flush_sids(conn, &[sid], log)
+        self.flush_sids(conn, &[sid], active)
     }
 
     fn flush_sids(
         &mut self,
         conn: &mut Connection,
         sids: &[i64],
-        log: &FrameLog,
+        active: u64,
     ) -> Result<Vec<u64>, StoreError> {
         if sids.iter().all(|s| !self.by_sid.contains_key(s)) {
             return Ok(Vec::new());
@@ -155,20 +155,20 @@ impl Pending {
         let mut empty = Vec::new();
         for sid in sids {
             if let Some(list) = self.by_sid.remove(sid) {
-                empty.extend(self.release(&list, log));
+                empty.extend(self.release(&list, active));
             }
         }
         Ok(empty)
     }
 
-    fn release(&mut self, list: &[(u64, FrameRecord)], log: &FrameLog) -> Vec<u64> {
+    fn release(&mut self, list: &[(u64, FrameRecord)], active: u64) -> Vec<u64> {
         let mut empty = Vec::new();
         for (segment, _) in list {
             if let Some(n) = self.per_segment.get_mut(segment) {
                 *n -= 1;
                 if *n == 0 {
                     self.per_segment.remove(segment);
-                    if *segment < log.active() {
+                    if *segment < active {
                         empty.push(*segment);
                     }
                 }

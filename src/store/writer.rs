@@ -1,14 +1,15 @@
 //! The writer thread: group commit of everything queued and the acknowledgement handed back
-//! to the caller. Frame appends go to the frame log (`log.rs`: one write for the group's
-//! frames), every other write into one SQLite transaction with a savepoint per write call;
-//! between groups the writer flushes logged frames into SQLite (`pending.rs`).
+//! to the caller. Queued frame appends go to the frame log (`log.rs`: one write for the
+//! group's frames), every other write into one SQLite transaction with a savepoint per write
+//! call. Between groups, and whenever appenders nudge it or its idle timer fires, the writer
+//! takes the frames logged directly (`front.rs`) and flushes logged frames into SQLite
+//! (`pending.rs`).
 
-use std::collections::HashMap;
 use std::future::Future;
 use std::pin::Pin;
-use std::sync::Arc;
 use std::sync::atomic::Ordering;
 use std::sync::mpsc::{Receiver, RecvTimeoutError, SyncSender};
+use std::sync::{Arc, MutexGuard};
 use std::task::{Context, Poll};
 use std::time::{Duration, Instant};
 
@@ -16,7 +17,8 @@ use rusqlite::{Connection, Transaction, TransactionBehavior};
 use tokio::sync::oneshot;
 
 use super::checkpoint::{self, Checkpointer, WalState};
-use super::log::{self as frame_log, FrameLog};
+use super::front::{Cache, Front, Inbox, Shared};
+use super::log as frame_log;
 use super::pending::Pending;
 use super::{Counters, EventRecord, FrameRecord, StoreError, query};
 
@@ -58,6 +60,8 @@ pub(super) enum Op {
     Read(ReadFn),
     /// Flush the logged frames of one session (or of all) into SQLite before a read.
     Flush(Option<String>, SyncSender<Result<(), StoreError>>),
+    /// Frames wait in the front's inbox: take them.
+    Nudge,
     /// Stop at once, flushing nothing, as a killed process would (tests of recovery).
     #[cfg(test)]
     Crash,
@@ -67,44 +71,59 @@ pub(super) enum Op {
 /// the reason it is not stored. `.await` it in async code; [`Ack::wait`] blocks.
 #[derive(Debug)]
 #[must_use = "a write is acknowledged only when its Ack resolves Ok"]
-pub struct Ack(oneshot::Receiver<Result<(), StoreError>>);
+pub struct Ack(AckState);
+
+#[derive(Debug)]
+enum AckState {
+    /// Decided already (a direct append, a refusal): no channel, no allocation.
+    Ready(Option<Result<(), StoreError>>),
+    /// Waiting for the writer thread.
+    Queued(oneshot::Receiver<Result<(), StoreError>>),
+}
 
 impl Ack {
     pub(super) fn pair() -> (Done, Ack) {
         let (tx, rx) = oneshot::channel();
-        (tx, Ack(rx))
+        (tx, Ack(AckState::Queued(rx)))
     }
 
     pub(super) fn ready(result: Result<(), StoreError>) -> Ack {
-        let (tx, ack) = Ack::pair();
-        let _ = tx.send(result);
-        ack
+        Ack(AckState::Ready(Some(result)))
+    }
+
+    /// Whether the outcome is known without the writer thread (a direct append).
+    #[cfg(test)]
+    pub(super) fn is_ready(&self) -> bool {
+        matches!(self.0, AckState::Ready(_))
     }
 
     /// Blocks until the write is committed or failed. Not from inside an async runtime's
     /// worker (that panics, as `tokio`'s `blocking_recv` does): `.await` the `Ack` there.
     pub fn wait(self) -> Result<(), StoreError> {
-        self.0.blocking_recv().unwrap_or(Err(StoreError::Closed))
+        match self.0 {
+            AckState::Ready(r) => r.unwrap_or(Err(StoreError::Closed)),
+            AckState::Queued(rx) => rx.blocking_recv().unwrap_or(Err(StoreError::Closed)),
+        }
     }
 }
 
 impl Future for Ack {
     type Output = Result<(), StoreError>;
     fn poll(mut self: Pin<&mut Self>, cx: &mut Context<'_>) -> Poll<Self::Output> {
-        Pin::new(&mut self.0)
-            .poll(cx)
-            .map(|r| r.unwrap_or(Err(StoreError::Closed)))
+        match &mut self.0 {
+            AckState::Ready(r) => Poll::Ready(r.take().unwrap_or(Err(StoreError::Closed))),
+            AckState::Queued(rx) => Pin::new(rx)
+                .poll(cx)
+                .map(|r| r.unwrap_or(Err(StoreError::Closed))),
+        }
     }
 }
-
-/// Per session id: (row id, next seq). Valid while this thread is the only writer; cleared
-/// whenever a group transaction fails.
-type Cache = HashMap<String, (i64, u64)>;
 
 /// What the writer thread owns.
 pub(super) struct Writer {
     pub(super) conn: Connection,
-    pub(super) log: FrameLog,
+    /// The frame log, the open-session cache and the inbox of directly logged frames.
+    pub(super) front: Shared,
     pub(super) pending: Pending,
     pub(super) max_frames: usize,
     /// With frames pending, how long the queue must stay empty before they are all flushed.
@@ -112,40 +131,57 @@ pub(super) struct Writer {
     /// After a failed flush, no background flush before this (reads still try).
     pub(super) retry_at: Option<Instant>,
     pub(super) wal: Option<(Checkpointer, Arc<WalState>)>,
+    /// The active log segment as of the last look at the front.
+    pub(super) seen: u64,
+    /// The inbox taken from the front (kept for its capacity).
+    pub(super) inbox: Inbox,
 }
 
 /// The writer loop: returns when every `Store` handle is gone and the queue is drained.
 pub(super) fn run(mut w: Writer, rx: Receiver<Op>, c: &Counters) {
-    let mut cache = Cache::new();
+    let front = w.front.clone();
     let mut carry = None;
     let mut group = Vec::new();
     let mut buf = Vec::new();
     loop {
+        // Frames may be logged directly at any time: wake up now and then to take them.
         let next = match carry.take() {
             Some(op) => Some(op),
-            None if w.pending.len() > 0 => match rx.recv_timeout(w.idle) {
+            None => match rx.recv_timeout(w.idle) {
                 Ok(op) => Some(op),
                 Err(RecvTimeoutError::Timeout) => {
+                    drop(w.take(&front));
                     w.flush_idle(&rx, &mut carry, c);
                     continue;
                 }
                 Err(RecvTimeoutError::Disconnected) => None,
             },
-            None => rx.recv().ok(),
         };
         let Some(first) = next else {
             break;
         };
         let (first, done) = match first {
+            Op::Nudge => {
+                drop(w.take(&front));
+                w.after_group(&front, c);
+                continue;
+            }
             Op::Read(f) => {
+                drop(w.take(&front));
                 let flushed = w.flush_all(c);
                 f(&w.conn, flushed);
                 continue;
             }
             Op::Flush(scope, reply) => {
                 let r = match scope {
-                    Some(id) => w.flush_id(&cache, &id, c),
-                    None => w.flush_all(c),
+                    Some(id) => {
+                        let sid = w.take(&front).open.get(&id).map(|e| e.0);
+                        w.flush_id(sid, &id, c)
+                    }
+                    None => {
+                        drop(w.take(&front));
+                        w.flush_all(c)
+                    }
                 };
                 let _ = reply.send(r);
                 continue;
@@ -153,6 +189,7 @@ pub(super) fn run(mut w: Writer, rx: Receiver<Op>, c: &Counters) {
             Op::Write(first, done) => (first, done),
             #[cfg(test)]
             Op::Crash => {
+                Front::lock(&front).stop_direct();
                 if let Some((ckpt, _)) = w.wal.take() {
                     ckpt.stop();
                 }
@@ -167,6 +204,7 @@ pub(super) fn run(mut w: Writer, rx: Receiver<Op>, c: &Counters) {
                     frames += next.frames();
                     group.push((next, done));
                 }
+                Ok(Op::Nudge) => {}
                 Ok(other) => {
                     carry = Some(other);
                     break;
@@ -174,7 +212,9 @@ pub(super) fn run(mut w: Writer, rx: Receiver<Op>, c: &Counters) {
                 Err(_) => break,
             }
         }
-        // Runs of appends go to the log, runs of other writes to SQLite, in order.
+        // Runs of appends go to the log, runs of other writes to SQLite, in order; no direct
+        // append interleaves (the front stays locked).
+        let mut f = w.take(&front);
         while !group.is_empty() {
             let appends = matches!(group[0].0, Write::Append { .. });
             let end = group
@@ -183,17 +223,20 @@ pub(super) fn run(mut w: Writer, rx: Receiver<Op>, c: &Counters) {
                 .unwrap_or(group.len());
             let mut run: Vec<_> = group.drain(..end).collect();
             if appends {
-                w.append_run(&mut run, &mut cache, &mut buf, c);
+                w.append_run(&mut f, &mut run, &mut buf, c);
             } else {
-                let deleted = commit_group(&mut w.conn, &mut run, &mut cache, &w.pending, c);
+                let deleted = commit_group(&mut w.conn, &mut f, &mut run, &w.pending, c);
                 for sid in deleted {
-                    let empty = w.pending.forget(sid, &w.log);
-                    w.remove_segments(&empty);
+                    let empty = w.pending.forget(sid, w.seen);
+                    remove_segments(&f, &empty);
                 }
             }
         }
-        w.after_group(c);
+        drop(f);
+        w.after_group(&front, c);
     }
+    Front::lock(&front).stop_direct();
+    drop(w.take(&front));
     let _ = w.flush_all(c);
     if let Some((ckpt, _)) = w.wal.take() {
         ckpt.stop();
@@ -202,17 +245,38 @@ pub(super) fn run(mut w: Writer, rx: Receiver<Op>, c: &Counters) {
         .conn
         .query_row("PRAGMA wal_checkpoint(TRUNCATE)", [], |_| Ok(()));
     if w.pending.len() == 0 {
-        w.log.remove_active();
+        Front::lock(&front).log.remove_active();
     }
 }
 
 impl Writer {
-    /// Validates a run of appends, writes their frames to the log in one write and
+    /// Locks the front and takes its inbox into the pending set (so that everything logged
+    /// so far is pending), noticing retired segments.
+    fn take<'a>(&mut self, front: &'a Shared) -> MutexGuard<'a, Front> {
+        let mut f = Front::lock(front);
+        f.take_inbox(&mut self.inbox);
+        for (sid, segment, frames) in self.inbox.drain(..) {
+            self.pending.push(sid, segment, frames);
+        }
+        let active = f.log.active();
+        if active != self.seen {
+            for s in self.seen..active {
+                if !self.pending.holds(s) {
+                    f.log.remove(s);
+                }
+            }
+            self.pending.retire_before(active);
+            self.seen = active;
+        }
+        f
+    }
+
+    /// Validates a run of queued appends, writes their frames to the log in one write and
     /// acknowledges them.
     fn append_run(
         &mut self,
+        f: &mut Front,
         run: &mut Vec<(Write, Done)>,
-        cache: &mut Cache,
         buf: &mut Vec<u8>,
         c: &Counters,
     ) {
@@ -222,13 +286,14 @@ impl Writer {
             let Write::Append { id, frames } = write else {
                 unreachable!("a run of appends")
             };
-            match check_append(&self.conn, cache, &self.pending, &id, &frames) {
+            f.done(&id);
+            match check_append(&self.conn, &f.open, &self.pending, &id, &frames) {
                 Ok((sid, next)) => {
-                    for f in &frames {
-                        frame_log::encode(buf, sid, f);
+                    for fr in &frames {
+                        frame_log::encode(buf, sid, fr);
                     }
                     let n = frames.len() as u64;
-                    cache.insert(id, (sid, next + n));
+                    f.open.insert(id, (sid, next + n));
                     accepted.push((done, sid, frames));
                 }
                 Err(e) => {
@@ -240,10 +305,10 @@ impl Writer {
         if accepted.is_empty() {
             return;
         }
-        match self.log.append(buf) {
+        match f.log.append(buf) {
             Ok(()) => {
                 c.groups.fetch_add(1, Ordering::Relaxed);
-                let segment = self.log.active();
+                let segment = f.log.active();
                 for (done, sid, frames) in accepted {
                     c.writes.fetch_add(1, Ordering::Relaxed);
                     c.frames.fetch_add(frames.len() as u64, Ordering::Relaxed);
@@ -254,7 +319,7 @@ impl Writer {
             Err(e) => {
                 // The cache counted these frames; it is rebuilt from the database and the
                 // pending frames.
-                cache.clear();
+                f.open.clear();
                 tracing::error!(error = %e, writes = accepted.len(), "frame log write failed");
                 let e = Arc::new(e);
                 for (done, _, _) in accepted {
@@ -263,28 +328,21 @@ impl Writer {
                 }
             }
         }
+        f.rotate_if_full();
     }
 
-    /// Between groups: retire a full log segment, run one flush round if one is due, keep the
-    /// WAL short.
-    fn after_group(&mut self, c: &Counters) {
-        if self.log.is_full() {
-            match self.log.rotate() {
-                Ok(retired) => {
-                    if self.pending.holds(retired) {
-                        self.pending.retire_before(self.log.active());
-                    } else {
-                        self.log.remove(retired);
-                    }
-                }
-                Err(e) => tracing::error!(error = %e, "cannot start a new frame-log segment"),
-            }
-        }
+    /// Between groups: take the inbox, run one flush round if one is due, keep the WAL short.
+    fn after_group(&mut self, front: &Shared, c: &Counters) {
+        drop(self.take(front));
         if self.pending.has_due() && self.may_flush() {
-            let _ = self.round(false, c);
+            let _ = self.round(front, false, c);
         }
         if self.pending.len() == 0 {
-            self.log.clear();
+            // Under the lock, with the inbox taken: nothing logged is outside SQLite.
+            let mut f = self.take(front);
+            if self.pending.len() == 0 {
+                f.log.clear();
+            }
         }
         c.pending
             .store(self.pending.len() as u64, Ordering::Relaxed);
@@ -297,37 +355,49 @@ impl Writer {
     /// The queue stayed empty: flush everything, a round at a time, as long as nothing new
     /// arrives (a new op is left in `carry`).
     fn flush_idle(&mut self, rx: &Receiver<Op>, carry: &mut Option<Op>, c: &Counters) {
-        if !self.may_flush() {
+        let front = self.front.clone();
+        if self.pending.len() == 0 || !self.may_flush() {
+            c.pending
+                .store(self.pending.len() as u64, Ordering::Relaxed);
             return;
         }
         while self.pending.len() > 0 {
-            if self.round(true, c).is_err() {
+            if self.round(&front, true, c).is_err() {
                 return;
             }
-            if let Ok(op) = rx.try_recv() {
-                *carry = Some(op);
-                return;
+            match rx.try_recv() {
+                Ok(Op::Nudge) => {}
+                Ok(op) => {
+                    *carry = Some(op);
+                    return;
+                }
+                Err(_) => {}
             }
         }
-        self.after_group(c);
+        self.after_group(&front, c);
     }
 
-    /// Flushes every pending frame (reads, shutdown).
+    /// Flushes every pending frame (reads, shutdown; the caller took the inbox).
     fn flush_all(&mut self, c: &Counters) -> Result<(), StoreError> {
+        let front = self.front.clone();
         while self.pending.len() > 0 {
-            let r = self.round(true, c);
+            let r = self.round(&front, true, c);
             c.pending
                 .store(self.pending.len() as u64, Ordering::Relaxed);
             r?;
         }
-        self.log.clear();
+        let mut f = self.take(&front);
+        if self.pending.len() == 0 {
+            f.log.clear();
+        }
         Ok(())
     }
 
-    /// Flushes session `id`'s pending frames (before a read of it).
-    fn flush_id(&mut self, cache: &Cache, id: &str, c: &Counters) -> Result<(), StoreError> {
-        let sid = match cache.get(id) {
-            Some(&(sid, _)) => sid,
+    /// Flushes session `id`'s pending frames (before a read of it; the caller took the
+    /// inbox). `sid`: its row id if the cache knows it.
+    fn flush_id(&mut self, sid: Option<i64>, id: &str, c: &Counters) -> Result<(), StoreError> {
+        let sid = match sid {
+            Some(sid) => sid,
             None => match query::session_state(&self.conn, id)? {
                 Some((sid, _, _)) => sid,
                 None => return Ok(()),
@@ -336,13 +406,13 @@ impl Writer {
         let before = self.pending.len();
         let empty = self
             .pending
-            .flush_session(&mut self.conn, sid, &self.log)
+            .flush_session(&mut self.conn, sid, self.seen)
             .inspect_err(|_| {
                 c.flush_failed.fetch_add(1, Ordering::Relaxed);
             })?;
         c.flushed
             .fetch_add((before - self.pending.len()) as u64, Ordering::Relaxed);
-        self.remove_segments(&empty);
+        remove_segments(&Front::lock(&self.front), &empty);
         Ok(())
     }
 
@@ -352,8 +422,9 @@ impl Writer {
         self.retry_at.is_none_or(|t| Instant::now() >= t)
     }
 
-    fn round(&mut self, all: bool, c: &Counters) -> Result<(), StoreError> {
-        let (empty, n) = match self.pending.flush_round(&mut self.conn, all, &self.log) {
+    /// One flush round (the front is not locked meanwhile: appends go on).
+    fn round(&mut self, front: &Shared, all: bool, c: &Counters) -> Result<(), StoreError> {
+        let (empty, n) = match self.pending.flush_round(&mut self.conn, all, self.seen) {
             Ok(done) => {
                 self.retry_at = None;
                 done
@@ -366,14 +437,15 @@ impl Writer {
             }
         };
         c.flushed.fetch_add(n as u64, Ordering::Relaxed);
-        self.remove_segments(&empty);
+        remove_segments(&Front::lock(front), &empty);
         Ok(())
     }
+}
 
-    fn remove_segments(&self, segments: &[u64]) {
-        for &s in segments {
-            self.log.remove(s);
-        }
+/// Deletes retired log segments left without pending frames.
+fn remove_segments(f: &Front, segments: &[u64]) {
+    for &s in segments {
+        f.log.remove(s);
     }
 }
 
@@ -412,11 +484,15 @@ impl Write {
 /// the row ids of the sessions it deleted.
 fn commit_group(
     conn: &mut Connection,
+    f: &mut Front,
     group: &mut Vec<(Write, Done)>,
-    cache: &mut Cache,
     pending: &Pending,
     c: &Counters,
 ) -> Vec<i64> {
+    for (w, _) in group.iter() {
+        f.done(w.id());
+    }
+    let cache = &mut f.open;
     let mut results = Vec::with_capacity(group.len());
     let mut deleted = Vec::new();
     let outcome = match conn.transaction_with_behavior(TransactionBehavior::Immediate) {
@@ -581,7 +657,7 @@ fn apply(
 }
 
 impl Write {
-    fn id(&self) -> &str {
+    pub(super) fn id(&self) -> &str {
         match self {
             Write::Create { id, .. }
             | Write::Append { id, .. }

@@ -453,10 +453,11 @@ fn logged_frames_survive_a_crash_and_deleted_ones_stay_deleted() {
     let s = Store::open_with(&path, opts).unwrap();
     s.create_session("a", CFG, 0).wait().unwrap();
     s.create_session("gone", CFG, 0).wait().unwrap();
-    s.append_frames("a", recs(0..40)).wait().unwrap(); // due: flushed after the group
+    s.append_frames("a", recs(0..40)).wait().unwrap();
+    // A queued write: the writer takes the logged frames, and flushes these 40 (due).
+    s.append_event("a", event(40, "rho")).wait().unwrap();
     s.append_frames("gone", recs(0..5)).wait().unwrap();
     s.append_frames("a", recs(40..45)).wait().unwrap(); // pending, only in the log
-    s.append_event("a", event(45, "rho")).wait().unwrap();
     s.delete_session("gone").wait().unwrap();
     assert_eq!(s.stats().flushed_frames, 40, "{:?}", s.stats());
     s.crash();
@@ -465,7 +466,7 @@ fn logged_frames_survive_a_crash_and_deleted_ones_stay_deleted() {
     assert_eq!(s.stats().recovered_frames, 5, "{:?}", s.stats());
     assert!(segments(dir.path()).iter().all(|n| n.ends_with("-2")));
     assert_eq!(s.frames("a").unwrap(), recs(0..45));
-    assert_eq!(s.events("a").unwrap(), [event(45, "rho")]);
+    assert_eq!(s.events("a").unwrap(), [event(40, "rho")]);
     assert!(s.session("gone").unwrap().is_none());
     s.create_session("gone", CFG, 0).wait().unwrap();
     assert!(s.frames("gone").unwrap().is_empty());
@@ -532,15 +533,25 @@ fn log_segments_rotate_and_are_deleted_once_flushed() {
         let number = |n: &String| n.rsplit('-').next().unwrap().parse::<u64>().unwrap();
         newest = now.iter().map(number).fold(newest, u64::max);
     }
-    let st = s.stats();
-    // 2000 frames of ≈ 200 bytes in segments of 16 KiB: ≈ 25 segments written, never more
-    // than a few on disk at once.
-    assert!(st.flushed_frames > 1000, "{st:?}");
+    // 2000 frames of ≈ 200 bytes in segments of 16 KiB: ≈ 25 segments written, never more on
+    // disk at once than the frames the writer may fall behind by (appends are queued to it
+    // once `INBOX_CAP` frames wait) fill, plus a few.
     assert!(newest >= 10, "only {newest} segments written");
-    assert!(most <= 4, "{most} segments at once");
+    let behind = (super::front::INBOX_CAP * 220).div_ceil(16 << 10);
+    assert!(most <= behind + 4, "{most} segments at once");
     for k in [0, sessions - 1] {
         assert_eq!(s.frames(&format!("s{k}")).unwrap(), recs(0..100));
     }
+    // Once the writer has caught up (the listing flushes everything), the old segments are
+    // gone.
+    s.list_sessions().unwrap();
+    assert!(
+        segments(dir.path()).len() <= 2,
+        "{:?}",
+        segments(dir.path())
+    );
+    let st = s.stats();
+    assert_eq!((st.flushed_frames, st.pending_frames), (2000, 0), "{st:?}");
     s.close().unwrap();
     assert!(segments(dir.path()).is_empty());
 }
@@ -635,4 +646,94 @@ fn a_torn_log_tail_is_ignored_and_the_session_continues() {
         Store::open(&path).unwrap().frames("a").unwrap(),
         recs(0..11)
     );
+}
+
+/// Direct appends (written on the caller's thread) never overtake a write of the same session
+/// still queued to the writer: events, fired without waiting, land between exactly the frames
+/// they were issued between, and a close refuses every frame after it.
+#[test]
+fn direct_appends_keep_their_order_with_queued_writes() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("db.sqlite");
+    let s = Store::open(&path).unwrap();
+    s.create_session("a", CFG, 0).wait().unwrap();
+    s.create_session("b", CFG, 0).wait().unwrap();
+    let mut acks = Vec::new();
+    let mut events = Vec::new();
+    for k in 0..600u64 {
+        acks.push(s.append_frames("a", recs(k..k + 1)));
+        acks.push(s.append_frames("b", recs(k..k + 1)));
+        if k % 7 == 3 {
+            events.push(event(k + 1, "rho"));
+            acks.push(s.append_event("a", event(k + 1, "rho")));
+        }
+    }
+    for (n, a) in acks.into_iter().enumerate() {
+        a.wait().unwrap_or_else(|e| panic!("write {n}: {e}"));
+    }
+    let close = s.close_session("a", 1);
+    let after = s.append_frames("a", recs(600..601));
+    close.wait().unwrap();
+    assert!(matches!(after.wait(), Err(StoreError::SessionClosed(_))));
+    assert_eq!(s.frames("a").unwrap(), recs(0..600));
+    assert_eq!(s.events("a").unwrap(), events);
+    assert_eq!(s.frames("b").unwrap(), recs(0..600));
+    // A deleted session takes nothing more, directly or not.
+    s.delete_session("b").wait().unwrap();
+    let e = s.append_frames("b", recs(600..601)).wait().unwrap_err();
+    assert!(matches!(e, StoreError::UnknownSession(_)), "{e}");
+    s.close().unwrap();
+    let s = Store::open(&path).unwrap();
+    assert_eq!(s.frames("a").unwrap(), recs(0..600));
+    assert!(s.session("b").unwrap().is_none());
+}
+
+/// A frame whose seq does not continue the session is refused on the direct path as on the
+/// queued one, and changes nothing.
+#[test]
+fn a_direct_append_checks_the_seq() {
+    let s = store_with("a", 3);
+    s.append_frames("a", recs(3..4)).wait().unwrap();
+    for wrong in [recs(3..4), recs(5..6), recs(0..2)] {
+        let e = s.append_frames("a", wrong).wait().unwrap_err();
+        assert!(matches!(e, StoreError::Seq { expected: 4, .. }), "{e}");
+    }
+    s.append_frames("a", recs(4..6)).wait().unwrap();
+    assert_eq!(s.frames("a").unwrap(), recs(0..6));
+}
+
+/// When the writer falls behind, appends are queued to it again (back-pressure): here its
+/// thread is held up, so no more than `INBOX_CAP` frames are logged without it, and every
+/// frame still arrives, in order.
+#[test]
+fn a_writer_that_falls_behind_holds_appends_back() {
+    let s = std::sync::Arc::new(Store::in_memory().unwrap());
+    s.create_session("a", CFG, 0).wait().unwrap();
+    let cap = super::front::INBOX_CAP as u64;
+    // Hold the writer thread inside a read until released.
+    let (hold_tx, hold_rx) = std::sync::mpsc::channel::<()>();
+    let (held_tx, held_rx) = std::sync::mpsc::channel::<()>();
+    let reader = {
+        let s = s.clone();
+        std::thread::spawn(move || {
+            s.read(None, move |_| {
+                held_tx.send(()).unwrap();
+                hold_rx.recv().unwrap();
+                Ok(())
+            })
+            .unwrap()
+        })
+    };
+    held_rx.recv().unwrap();
+    let acks: Vec<Ack> = (0..cap + 50)
+        .map(|k| s.append_frames("a", recs(k..k + 1)))
+        .collect();
+    let queued = acks.iter().filter(|a| !a.is_ready()).count() as u64;
+    assert_eq!(queued, 50, "frames past the cap wait for the writer");
+    hold_tx.send(()).unwrap();
+    reader.join().unwrap();
+    for a in acks {
+        a.wait().unwrap();
+    }
+    assert_eq!(s.frames("a").unwrap(), recs(0..cap + 50));
 }

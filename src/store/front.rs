@@ -1,0 +1,205 @@
+//! The append front: frame appends written to the frame log by the caller's own thread.
+//!
+//! Handing every frame to the writer thread and waiting for its acknowledgement cost two
+//! thread wake-ups per frame (the writer's, then the caller's task woken from outside its
+//! runtime): at 1000 sessions × 30 Hz that hop, not SQLite, was most of what the store added
+//! to a frame. With `synchronous = normal` an append to a session the writer has vouched for
+//! (its row id and next seq are in [`Front::open`]) is instead validated, encoded and written
+//! to the log here, under one short lock, and acknowledged at once; the writer takes the
+//! logged frames from the inbox in bulk (nudged every [`NUDGE_FRAMES`] frames, or on its own
+//! idle timer) and moves them into SQLite as before. Once [`INBOX_CAP`] frames wait for the
+//! writer, appends are queued to it again (back-pressure).
+//!
+//! Order. The store's per-session order is the order of the calls (the session layer makes
+//! them under the session's lock). A write queued to the writer for session `id` bumps
+//! `inflight[id]`, and the writer lowers it once that write is done; while any write of `id`
+//! is queued its appends are queued too, so the two paths never overtake each other. Other
+//! sessions' frames may go first, as they could before.
+//!
+//! The write runs on the caller's thread, in the service a tokio worker: one `write(2)` of
+//! ≈ 200 bytes into the page cache (a few µs, under a lock held for nothing else). Should the
+//! kernel throttle writers on a slow disk, that worker waits too, as every frame waited for
+//! the writer thread before.
+//!
+//! With `synchronous = full` every append is queued: the writer's group commit shares one
+//! `fdatasync` among the group, which a caller cannot do alone.
+
+use std::collections::HashMap;
+use std::sync::atomic::Ordering;
+use std::sync::{Arc, Mutex, MutexGuard, PoisonError};
+
+use super::log::{self as frame_log, FrameLog};
+use super::{Counters, FrameRecord, StoreError};
+
+/// Inbox size (frames) at which an appender wakes the writer.
+pub(super) const NUDGE_FRAMES: usize = 256;
+
+/// Inbox size (frames) beyond which appends are queued to the writer again: when it falls
+/// behind (a slow disk, a long flush), appenders wait for it as they did before, instead of
+/// growing the log and the pending set without bound.
+pub(super) const INBOX_CAP: usize = 1024;
+
+/// Per session id: (row id, next seq) of an open session.
+pub(super) type Cache = HashMap<String, (i64, u64)>;
+
+/// Frames logged by callers and not yet taken by the writer: (row id, log segment, frames).
+pub(super) type Inbox = Vec<(i64, u64, Vec<FrameRecord>)>;
+
+/// What callers and the writer share, behind [`Shared`].
+pub(super) struct Front {
+    /// The frame log (its only owner: the writer appends through it too).
+    pub(super) log: FrameLog,
+    /// Open sessions whose row id and next seq are known. The writer keeps it exact: it
+    /// inserts a session when it creates it or takes an append of it, and removes it on close,
+    /// delete, or any failure that leaves the seq uncertain.
+    pub(super) open: Cache,
+    /// Writes queued to the writer thread and not yet done, per session id.
+    inflight: HashMap<String, u32>,
+    inbox: Inbox,
+    inbox_frames: usize,
+    /// A nudge was sent and the inbox has not been taken since.
+    nudged: bool,
+    /// Appends may be written here (`synchronous = normal`, writer running).
+    direct: bool,
+    /// Encoding buffer.
+    buf: Vec<u8>,
+}
+
+/// The front as shared between the `Store` handle and the writer thread.
+pub(super) type Shared = Arc<Mutex<Front>>;
+
+/// What [`Front::append`] did.
+pub(super) enum Appended {
+    /// Logged (or refused) here; `nudge`: wake the writer.
+    Done {
+        result: Result<(), StoreError>,
+        nudge: bool,
+    },
+    /// Not eligible: queue it to the writer (already counted in `inflight`).
+    Queue(Vec<FrameRecord>),
+}
+
+impl Front {
+    pub(super) fn new(log: FrameLog, direct: bool) -> Shared {
+        Arc::new(Mutex::new(Front {
+            log,
+            open: Cache::new(),
+            inflight: HashMap::new(),
+            inbox: Vec::new(),
+            inbox_frames: 0,
+            nudged: false,
+            direct,
+            buf: Vec::new(),
+        }))
+    }
+
+    /// Locks the front (a panic elsewhere while holding it leaves nothing half-done that
+    /// matters here: every field is updated after the fallible step).
+    pub(super) fn lock(shared: &Shared) -> MutexGuard<'_, Front> {
+        shared.lock().unwrap_or_else(PoisonError::into_inner)
+    }
+
+    /// Appends `frames` of session `id` (validated by the caller) to the log if the session
+    /// is eligible, else counts the write as queued and hands the frames back.
+    pub(super) fn append(&mut self, id: &str, frames: Vec<FrameRecord>, c: &Counters) -> Appended {
+        let eligible =
+            self.direct && self.inbox_frames < INBOX_CAP && !self.inflight.contains_key(id);
+        let Some(&(sid, next)) = self.open.get(id).filter(|_| eligible) else {
+            self.queued(id);
+            return Appended::Queue(frames);
+        };
+        let result = self.write(id, sid, next, &frames);
+        match &result {
+            Ok(()) => {
+                let n = frames.len();
+                if let Some(entry) = self.open.get_mut(id) {
+                    entry.1 = next + n as u64;
+                }
+                c.groups.fetch_add(1, Ordering::Relaxed);
+                c.writes.fetch_add(1, Ordering::Relaxed);
+                c.frames.fetch_add(n as u64, Ordering::Relaxed);
+                self.inbox.push((sid, self.log.active(), frames));
+                self.inbox_frames += n;
+                self.rotate_if_full();
+            }
+            Err(_) => {
+                c.failed.fetch_add(1, Ordering::Relaxed);
+            }
+        }
+        let nudge = !self.nudged && self.inbox_frames >= NUDGE_FRAMES;
+        self.nudged |= nudge;
+        Appended::Done { result, nudge }
+    }
+
+    fn write(
+        &mut self,
+        id: &str,
+        sid: i64,
+        next: u64,
+        frames: &[FrameRecord],
+    ) -> Result<(), StoreError> {
+        for (k, f) in (next..).zip(frames) {
+            if f.seq != k {
+                return Err(StoreError::Seq {
+                    id: id.to_string(),
+                    expected: k,
+                    got: f.seq,
+                });
+            }
+        }
+        self.buf.clear();
+        for f in frames {
+            frame_log::encode(&mut self.buf, sid, f);
+        }
+        self.log.append(&self.buf).map_err(|e| {
+            tracing::error!(error = %e, "frame log write failed");
+            StoreError::Log(Arc::new(e))
+        })
+    }
+
+    /// Retires a full segment (the writer notices the new active segment when it takes the
+    /// inbox: [`Front::take_inbox`]).
+    pub(super) fn rotate_if_full(&mut self) {
+        if self.log.is_full()
+            && let Err(e) = self.log.rotate()
+        {
+            tracing::error!(error = %e, "cannot start a new frame-log segment");
+        }
+    }
+
+    /// Counts a write of session `id` queued to the writer.
+    pub(super) fn queued(&mut self, id: &str) {
+        if !self.direct {
+            return;
+        }
+        match self.inflight.get_mut(id) {
+            Some(n) => *n += 1,
+            None => {
+                self.inflight.insert(id.to_string(), 1);
+            }
+        }
+    }
+
+    /// The writer has done a queued write of session `id`.
+    pub(super) fn done(&mut self, id: &str) {
+        if let Some(n) = self.inflight.get_mut(id) {
+            *n -= 1;
+            if *n == 0 {
+                self.inflight.remove(id);
+            }
+        }
+    }
+
+    /// Moves the logged frames out (the writer's, into its pending set).
+    pub(super) fn take_inbox(&mut self, into: &mut Inbox) {
+        std::mem::swap(&mut self.inbox, into);
+        self.inbox_frames = 0;
+        self.nudged = false;
+    }
+
+    /// No more direct appends (the writer is stopping): queue everything, which then fails
+    /// with [`StoreError::Closed`].
+    pub(super) fn stop_direct(&mut self) {
+        self.direct = false;
+    }
+}
