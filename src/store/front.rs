@@ -29,6 +29,7 @@ use std::sync::atomic::Ordering;
 use std::sync::{Arc, Mutex, MutexGuard, PoisonError};
 
 use super::log::{self as frame_log, FrameLog};
+use super::writer::check_seq;
 use super::{Counters, FrameRecord, StoreError};
 
 /// Inbox size (frames) at which an appender wakes the writer.
@@ -138,15 +139,7 @@ impl Front {
         next: u64,
         frames: &[FrameRecord],
     ) -> Result<(), StoreError> {
-        for (k, f) in (next..).zip(frames) {
-            if f.seq != k {
-                return Err(StoreError::Seq {
-                    id: id.to_string(),
-                    expected: k,
-                    got: f.seq,
-                });
-            }
-        }
+        check_seq(id, next, frames)?;
         self.buf.clear();
         for f in frames {
             frame_log::encode(&mut self.buf, sid, f);

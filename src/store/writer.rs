@@ -459,16 +459,20 @@ fn check_append(
     frames: &[FrameRecord],
 ) -> Result<(i64, u64), StoreError> {
     let (sid, next) = open_session(conn, cache, pending, id)?;
-    for (k, f) in (next..).zip(frames) {
-        if f.seq != k {
-            return Err(StoreError::Seq {
-                id: id.to_string(),
-                expected: k,
-                got: f.seq,
-            });
-        }
-    }
+    check_seq(id, next, frames)?;
     Ok((sid, next))
+}
+
+/// Checks that `frames` continue session `id` at seq `next`, contiguously.
+pub(super) fn check_seq(id: &str, next: u64, frames: &[FrameRecord]) -> Result<(), StoreError> {
+    match (next..).zip(frames).find(|(k, f)| f.seq != *k) {
+        Some((expected, f)) => Err(StoreError::Seq {
+            id: id.to_string(),
+            expected,
+            got: f.seq,
+        }),
+        None => Ok(()),
+    }
 }
 
 impl Write {
