@@ -253,9 +253,15 @@ impl Store {
         })
     }
 
-    /// All sessions, by id.
+    /// All sessions, by id. Read on the writer's connection, with the frames still only in
+    /// the frame log counted in: nothing is flushed for it, so listing does not hold up the
+    /// writer behind a flush of every session.
     pub fn list_sessions(&self) -> Result<Vec<SessionRow>, StoreError> {
-        self.read(None, |c| query::sessions(c, None))
+        let (tx, rx) = mpsc::sync_channel(1);
+        match &self.tx {
+            Some(w) if w.send(Op::List(tx)).is_ok() => rx.recv().map_err(|_| StoreError::Closed)?,
+            _ => Err(StoreError::Closed),
+        }
     }
 
     /// One session, if it exists.

@@ -54,7 +54,12 @@ impl Pending {
 
     /// The next seq of session `sid` if it has pending frames.
     pub(super) fn next_seq(&self, sid: i64) -> Option<u64> {
-        self.by_sid.get(&sid)?.last().map(|(_, f)| f.seq + 1)
+        self.last(sid).map(|f| f.seq + 1)
+    }
+
+    /// The last pending frame of session `sid` (its latest, in seq order).
+    pub(super) fn last(&self, sid: i64) -> Option<&FrameRecord> {
+        self.by_sid.get(&sid)?.last().map(|(_, f)| f)
     }
 
     /// Adds frames just written to log segment `segment`.

@@ -189,8 +189,19 @@ pub(super) fn frames(conn: &Connection, id: &str) -> Result<Vec<FrameRecord>, St
 
 /// Every session (or the one with `id`), ordered by id.
 pub(super) fn sessions(conn: &Connection, id: Option<&str>) -> Result<Vec<SessionRow>, StoreError> {
+    Ok(sessions_by_sid(conn, id)?
+        .into_iter()
+        .map(|(_, row)| row)
+        .collect())
+}
+
+/// [`sessions`] with each session's row id.
+pub(super) fn sessions_by_sid(
+    conn: &Connection,
+    id: Option<&str>,
+) -> Result<Vec<(i64, SessionRow)>, StoreError> {
     let mut st = conn.prepare_cached(
-        "SELECT s.id, s.config_json, s.created_at_ms,
+        "SELECT s.sid, s.id, s.config_json, s.created_at_ms,
              (SELECT max(f.seq) FROM frames f WHERE f.sid = s.sid),
              (SELECT f.t FROM frames f WHERE f.sid = s.sid ORDER BY f.seq DESC LIMIT 1),
              s.closed_at_ms,
@@ -198,15 +209,18 @@ pub(super) fn sessions(conn: &Connection, id: Option<&str>) -> Result<Vec<Sessio
          FROM sessions s WHERE ?1 IS NULL OR s.id = ?1 ORDER BY s.id",
     )?;
     let rows = st.query_map([id], |r| {
-        Ok(SessionRow {
-            id: r.get(0)?,
-            config_json: r.get(1)?,
-            created_at_ms: r.get(2)?,
-            frames: r.get::<_, Option<u64>>(3)?.map_or(0, |m| m + 1),
-            last_t: r.get(4)?,
-            closed_at_ms: r.get(5)?,
-            events: r.get(6)?,
-        })
+        Ok((
+            r.get(0)?,
+            SessionRow {
+                id: r.get(1)?,
+                config_json: r.get(2)?,
+                created_at_ms: r.get(3)?,
+                frames: r.get::<_, Option<u64>>(4)?.map_or(0, |m| m + 1),
+                last_t: r.get(5)?,
+                closed_at_ms: r.get(6)?,
+                events: r.get(7)?,
+            },
+        ))
     })?;
     Ok(rows.collect::<Result<_, _>>()?)
 }

@@ -20,7 +20,7 @@ use super::checkpoint::{self, Checkpointer, WalState};
 use super::front::{Cache, Front, Inbox, Shared};
 use super::log as frame_log;
 use super::pending::Pending;
-use super::{Counters, EventRecord, FrameRecord, StoreError, query};
+use super::{Counters, EventRecord, FrameRecord, SessionRow, StoreError, query};
 
 /// Completes one write's acknowledgement.
 pub(super) type Done = oneshot::Sender<Result<(), StoreError>>;
@@ -62,6 +62,8 @@ pub(super) enum Op {
     Flush(Option<String>, SyncSender<Result<(), StoreError>>),
     /// Frames wait in the front's inbox: take them.
     Nudge,
+    /// List every session, counting the frames still only in the log (nothing is flushed).
+    List(SyncSender<Result<Vec<SessionRow>, StoreError>>),
     /// Stop at once, flushing nothing, as a killed process would (tests of recovery).
     #[cfg(test)]
     Crash,
@@ -164,6 +166,11 @@ pub(super) fn run(mut w: Writer, rx: Receiver<Op>, c: &Counters) {
             Op::Nudge => {
                 drop(w.take(&front));
                 w.after_group(&front, c);
+                continue;
+            }
+            Op::List(reply) => {
+                drop(w.take(&front));
+                let _ = reply.send(w.list());
                 continue;
             }
             Op::Read(f) => {
@@ -269,6 +276,22 @@ impl Writer {
             self.seen = active;
         }
         f
+    }
+
+    /// Every session as stored, with the frames still pending counted in (the pending set is
+    /// exactly what is logged and not in SQLite: the caller took the inbox).
+    fn list(&self) -> Result<Vec<SessionRow>, StoreError> {
+        let rows = query::sessions_by_sid(&self.conn, None)?;
+        Ok(rows
+            .into_iter()
+            .map(|(sid, mut row)| {
+                if let Some(f) = self.pending.last(sid) {
+                    row.frames = f.seq + 1;
+                    row.last_t = Some(f.t);
+                }
+                row
+            })
+            .collect())
     }
 
     /// Validates a run of queued appends, writes their frames to the log in one write and

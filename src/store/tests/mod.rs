@@ -542,9 +542,9 @@ fn log_segments_rotate_and_are_deleted_once_flushed() {
     for k in [0, sessions - 1] {
         assert_eq!(s.frames(&format!("s{k}")).unwrap(), recs(0..100));
     }
-    // Once the writer has caught up (the listing flushes everything), the old segments are
-    // gone.
-    s.list_sessions().unwrap();
+    // Once the writer has caught up (a read of everything flushes it all), the old segments
+    // are gone.
+    s.read(None, |_| Ok(())).unwrap();
     assert!(
         segments(dir.path()).len() <= 2,
         "{:?}",
@@ -736,4 +736,35 @@ fn a_writer_that_falls_behind_holds_appends_back() {
         a.wait().unwrap();
     }
     assert_eq!(s.frames("a").unwrap(), recs(0..cap + 50));
+}
+
+/// Listing counts the frames still only in the frame log, without flushing them.
+#[test]
+fn the_listing_counts_logged_frames_without_flushing_them() {
+    let dir = tempfile::tempdir().unwrap();
+    let s = Store::open_with(dir.path().join("db.sqlite"), no_idle_flush()).unwrap();
+    s.create_session("a", CFG, 0).wait().unwrap();
+    s.create_session("b", CFG, 0).wait().unwrap();
+    s.create_session("c", CFG, 0).wait().unwrap();
+    s.append_frames("a", recs(0..40)).wait().unwrap();
+    s.append_event("a", event(40, "rho")).wait().unwrap(); // takes and flushes the 40
+    s.append_frames("a", recs(40..45)).wait().unwrap();
+    s.append_frames("b", recs(0..3)).wait().unwrap();
+    let rows = s.list_sessions().unwrap();
+    let got: Vec<_> = rows
+        .iter()
+        .map(|r| (r.id.as_str(), r.frames, r.last_t, r.events))
+        .collect();
+    let t = |seq: u64| Some(recs(seq..seq + 1)[0].t);
+    assert_eq!(
+        got,
+        [("a", 45, t(44), 1), ("b", 3, t(2), 0), ("c", 0, None, 0)]
+    );
+    // The writer may still be flushing a's first 40 (due) after the event; the 8 later frames
+    // (below the batch size, no idle flush) only a flushing read would have moved.
+    let st = s.stats();
+    assert!(st.flushed_frames <= 40, "the listing flushed: {st:?}");
+    // The same as a flushed read gives.
+    assert_eq!(s.session("a").unwrap().unwrap().frames, 45);
+    assert_eq!(s.session("b").unwrap().unwrap().last_t, t(2));
 }
