@@ -454,7 +454,8 @@ fn logged_frames_survive_a_crash_and_deleted_ones_stay_deleted() {
     s.create_session("a", CFG, 0).wait().unwrap();
     s.create_session("gone", CFG, 0).wait().unwrap();
     s.append_frames("a", recs(0..40)).wait().unwrap();
-    // A queued write: the writer takes the logged frames, and flushes these 40 (due).
+    // A read flushes these 40 and returns once they are in SQLite.
+    assert_eq!(s.session("a").unwrap().unwrap().frames, 40);
     s.append_event("a", event(40, "rho")).wait().unwrap();
     s.append_frames("gone", recs(0..5)).wait().unwrap();
     s.append_frames("a", recs(40..45)).wait().unwrap(); // pending, only in the log
@@ -747,9 +748,12 @@ fn the_listing_counts_logged_frames_without_flushing_them() {
     s.create_session("b", CFG, 0).wait().unwrap();
     s.create_session("c", CFG, 0).wait().unwrap();
     s.append_frames("a", recs(0..40)).wait().unwrap();
-    s.append_event("a", event(40, "rho")).wait().unwrap(); // takes and flushes the 40
+    // A read flushes the 40 and returns once they are in SQLite.
+    assert_eq!(s.session("a").unwrap().unwrap().frames, 40);
+    s.append_event("a", event(40, "rho")).wait().unwrap();
     s.append_frames("a", recs(40..45)).wait().unwrap();
     s.append_frames("b", recs(0..3)).wait().unwrap();
+    let before = s.stats().flushed_frames;
     let rows = s.list_sessions().unwrap();
     let got: Vec<_> = rows
         .iter()
@@ -760,10 +764,13 @@ fn the_listing_counts_logged_frames_without_flushing_them() {
         got,
         [("a", 45, t(44), 1), ("b", 3, t(2), 0), ("c", 0, None, 0)]
     );
-    // The writer may still be flushing a's first 40 (due) after the event; the 8 later frames
-    // (below the batch size, no idle flush) only a flushing read would have moved.
+    // The 8 later frames (below the batch size, no idle flush) only a flushing read moves.
     let st = s.stats();
-    assert!(st.flushed_frames <= 40, "the listing flushed: {st:?}");
+    assert_eq!(
+        (before, st.flushed_frames),
+        (40, 40),
+        "the listing flushed: {st:?}"
+    );
     // The same as a flushed read gives.
     assert_eq!(s.session("a").unwrap().unwrap().frames, 45);
     assert_eq!(s.session("b").unwrap().unwrap().last_t, t(2));
