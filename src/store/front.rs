@@ -17,9 +17,10 @@
 //! sessions' frames may go first, as they could before.
 //!
 //! The write runs on the caller's thread, in the service a tokio worker: one `write(2)` of
-//! ≈ 200 bytes into the page cache (a few µs, under a lock held for nothing else). Should the
-//! kernel throttle writers on a slow disk, that worker waits too, as every frame waited for
-//! the writer thread before.
+//! ≈ 200 bytes into the page cache (a few µs), under a lock the writer holds only to take the
+//! inbox and while it applies its (rare) queued writes, never during a flush. Should the kernel
+//! throttle writers on a slow disk, that worker waits too, as every frame waited for the
+//! writer thread before.
 //!
 //! With `synchronous = full` every append is queued: the writer's group commit shares one
 //! `fdatasync` among the group, which a caller cannot do alone.
