@@ -51,9 +51,9 @@ pub(super) type Inbox = Vec<(i64, u64, Vec<FrameRecord>)>;
 pub(super) struct Front {
     /// The frame log (its only owner: the writer appends through it too).
     pub(super) log: FrameLog,
-    /// Open sessions whose row id and next seq are known. The writer keeps it exact: it
-    /// inserts a session when it creates it or takes an append of it, and removes it on close,
-    /// delete, or any failure that leaves the seq uncertain.
+    /// Open sessions whose row id and next seq are known: the writer inserts a session when it
+    /// creates it or takes a queued append of it, and removes it on close, delete, or any
+    /// failure that leaves the seq uncertain; a direct append advances its next seq.
     pub(super) open: Cache,
     /// Writes queued to the writer thread and not yet done, per session id.
     inflight: HashMap<String, u32>,
@@ -106,17 +106,16 @@ impl Front {
     pub(super) fn append(&mut self, id: &str, frames: Vec<FrameRecord>, c: &Counters) -> Appended {
         let eligible =
             self.direct && self.inbox_frames < INBOX_CAP && !self.inflight.contains_key(id);
-        let Some(&(sid, next)) = self.open.get(id).filter(|_| eligible) else {
+        let Some(entry) = self.open.get_mut(id).filter(|_| eligible) else {
             self.queued(id);
             return Appended::Queue(frames);
         };
-        let result = self.write(id, sid, next, &frames);
+        let (sid, next) = *entry;
+        let result = write(&mut self.log, &mut self.buf, id, sid, next, &frames);
         match &result {
             Ok(()) => {
                 let n = frames.len();
-                if let Some(entry) = self.open.get_mut(id) {
-                    entry.1 = next + n as u64;
-                }
+                entry.1 = next + n as u64;
                 c.groups.fetch_add(1, Ordering::Relaxed);
                 c.writes.fetch_add(1, Ordering::Relaxed);
                 c.frames.fetch_add(n as u64, Ordering::Relaxed);
@@ -131,24 +130,6 @@ impl Front {
         let nudge = !self.nudged && self.inbox_frames >= NUDGE_FRAMES;
         self.nudged |= nudge;
         Appended::Done { result, nudge }
-    }
-
-    fn write(
-        &mut self,
-        id: &str,
-        sid: i64,
-        next: u64,
-        frames: &[FrameRecord],
-    ) -> Result<(), StoreError> {
-        check_seq(id, next, frames)?;
-        self.buf.clear();
-        for f in frames {
-            frame_log::encode(&mut self.buf, sid, f);
-        }
-        self.log.append(&self.buf).map_err(|e| {
-            tracing::error!(error = %e, "frame log write failed");
-            StoreError::Log(Arc::new(e))
-        })
     }
 
     /// Retires a full segment (the writer notices the new active segment when it takes the
@@ -196,4 +177,24 @@ impl Front {
     pub(super) fn stop_direct(&mut self) {
         self.direct = false;
     }
+}
+
+/// Checks that `frames` continue the session at `next`, and writes them to the log.
+fn write(
+    log: &mut FrameLog,
+    buf: &mut Vec<u8>,
+    id: &str,
+    sid: i64,
+    next: u64,
+    frames: &[FrameRecord],
+) -> Result<(), StoreError> {
+    check_seq(id, next, frames)?;
+    buf.clear();
+    for f in frames {
+        frame_log::encode(buf, sid, f);
+    }
+    log.append(buf).map_err(|e| {
+        tracing::error!(error = %e, "frame log write failed");
+        StoreError::Log(Arc::new(e))
+    })
 }

@@ -152,7 +152,7 @@ pub(super) fn run(mut w: Writer, rx: Receiver<Op>, c: &Counters) {
             None => match rx.recv_timeout(w.idle) {
                 Ok(op) => Some(op),
                 Err(RecvTimeoutError::Timeout) => {
-                    drop(w.take(&front));
+                    w.collect();
                     w.flush_idle(&rx, &mut carry, c);
                     continue;
                 }
@@ -164,17 +164,17 @@ pub(super) fn run(mut w: Writer, rx: Receiver<Op>, c: &Counters) {
         };
         let (first, done) = match first {
             Op::Nudge => {
-                drop(w.take(&front));
-                w.after_group(&front, c);
+                w.collect();
+                w.after_group(c);
                 continue;
             }
             Op::List(reply) => {
-                drop(w.take(&front));
+                w.collect();
                 let _ = reply.send(w.list());
                 continue;
             }
             Op::Read(f) => {
-                drop(w.take(&front));
+                w.collect();
                 let flushed = w.flush_all(c);
                 f(&w.conn, flushed);
                 continue;
@@ -186,7 +186,7 @@ pub(super) fn run(mut w: Writer, rx: Receiver<Op>, c: &Counters) {
                         w.flush_id(sid, &id, c)
                     }
                     None => {
-                        drop(w.take(&front));
+                        w.collect();
                         w.flush_all(c)
                     }
                 };
@@ -240,10 +240,10 @@ pub(super) fn run(mut w: Writer, rx: Receiver<Op>, c: &Counters) {
             }
         }
         drop(f);
-        w.after_group(&front, c);
+        w.after_group(c);
     }
     Front::lock(&front).stop_direct();
-    drop(w.take(&front));
+    w.collect();
     let _ = w.flush_all(c);
     if let Some((ckpt, _)) = w.wal.take() {
         ckpt.stop();
@@ -276,6 +276,12 @@ impl Writer {
             self.seen = active;
         }
         f
+    }
+
+    /// Takes the front's inbox into the pending set, without keeping the lock.
+    fn collect(&mut self) {
+        let front = self.front.clone();
+        drop(self.take(&front));
     }
 
     /// Every session as stored, with the frames still pending counted in (the pending set is
@@ -355,18 +361,12 @@ impl Writer {
     }
 
     /// Between groups: take the inbox, run one flush round if one is due, keep the WAL short.
-    fn after_group(&mut self, front: &Shared, c: &Counters) {
-        drop(self.take(front));
+    fn after_group(&mut self, c: &Counters) {
+        self.collect();
         if self.pending.has_due() && self.may_flush() {
-            let _ = self.round(front, false, c);
+            let _ = self.round(false, c);
         }
-        if self.pending.len() == 0 {
-            // Under the lock, with the inbox taken: nothing logged is outside SQLite.
-            let mut f = self.take(front);
-            if self.pending.len() == 0 {
-                f.log.clear();
-            }
-        }
+        self.clear_log_if_flushed();
         c.pending
             .store(self.pending.len() as u64, Ordering::Relaxed);
         if let Some((ckpt, state)) = &self.wal {
@@ -378,14 +378,13 @@ impl Writer {
     /// The queue stayed empty: flush everything, a round at a time, as long as nothing new
     /// arrives (a new op is left in `carry`).
     fn flush_idle(&mut self, rx: &Receiver<Op>, carry: &mut Option<Op>, c: &Counters) {
-        let front = self.front.clone();
         if self.pending.len() == 0 || !self.may_flush() {
             c.pending
                 .store(self.pending.len() as u64, Ordering::Relaxed);
             return;
         }
         while self.pending.len() > 0 {
-            if self.round(&front, true, c).is_err() {
+            if self.round(true, c).is_err() {
                 return;
             }
             match rx.try_recv() {
@@ -397,23 +396,32 @@ impl Writer {
                 Err(_) => {}
             }
         }
-        self.after_group(&front, c);
+        self.after_group(c);
     }
 
     /// Flushes every pending frame (reads, shutdown; the caller took the inbox).
     fn flush_all(&mut self, c: &Counters) -> Result<(), StoreError> {
-        let front = self.front.clone();
         while self.pending.len() > 0 {
-            let r = self.round(&front, true, c);
+            let r = self.round(true, c);
             c.pending
                 .store(self.pending.len() as u64, Ordering::Relaxed);
             r?;
         }
+        self.clear_log_if_flushed();
+        Ok(())
+    }
+
+    /// Empties the log when every frame in it is in SQLite: checked under the lock with the
+    /// inbox taken, so no frame logged meanwhile is lost with it.
+    fn clear_log_if_flushed(&mut self) {
+        if self.pending.len() > 0 {
+            return;
+        }
+        let front = self.front.clone();
         let mut f = self.take(&front);
         if self.pending.len() == 0 {
             f.log.clear();
         }
-        Ok(())
     }
 
     /// Flushes session `id`'s pending frames (before a read of it; the caller took the
@@ -446,7 +454,7 @@ impl Writer {
     }
 
     /// One flush round (the front is not locked meanwhile: appends go on).
-    fn round(&mut self, front: &Shared, all: bool, c: &Counters) -> Result<(), StoreError> {
+    fn round(&mut self, all: bool, c: &Counters) -> Result<(), StoreError> {
         let (empty, n) = match self.pending.flush_round(&mut self.conn, all, self.seen) {
             Ok(done) => {
                 self.retry_at = None;
@@ -460,7 +468,7 @@ impl Writer {
             }
         };
         c.flushed.fetch_add(n as u64, Ordering::Relaxed);
-        remove_segments(&Front::lock(front), &empty);
+        remove_segments(&Front::lock(&self.front), &empty);
         Ok(())
     }
 }
