@@ -44,8 +44,42 @@ pub(super) const INBOX_CAP: usize = 1024;
 /// Per session id: (row id, next seq) of an open session.
 pub(super) type Cache = HashMap<String, (i64, u64)>;
 
-/// Frames logged by callers and not yet taken by the writer: (row id, log segment, frames).
-pub(super) type Inbox = Vec<(i64, u64, Vec<FrameRecord>)>;
+/// Frames logged by callers and not yet taken by the writer: their records as written to the
+/// log (the writer stores them as they are), one [`Run`] per append call.
+#[derive(Default)]
+pub(super) struct Inbox {
+    /// The records, back to back.
+    pub(super) bytes: Vec<u8>,
+    pub(super) runs: Vec<Run>,
+}
+
+/// One logged append call in an [`Inbox`].
+pub(super) struct Run {
+    /// Session row id.
+    pub(super) sid: i64,
+    /// Log segment written to.
+    pub(super) segment: u64,
+    /// End of its records in [`Inbox::bytes`] (they start where the previous run's end).
+    pub(super) end: usize,
+    pub(super) frames: usize,
+    /// Seq after its last frame.
+    pub(super) next_seq: u64,
+    /// Time of its last frame.
+    pub(super) last_t: f64,
+}
+
+impl Inbox {
+    /// Hands every run to `f` with its records, and empties the inbox (keeping its capacity).
+    pub(super) fn drain(&mut self, mut f: impl FnMut(&Run, &[u8])) {
+        let mut start = 0;
+        for run in &self.runs {
+            f(run, &self.bytes[start..run.end]);
+            start = run.end;
+        }
+        self.runs.clear();
+        self.bytes.clear();
+    }
+}
 
 /// What callers and the writer share, behind [`Shared`].
 pub(super) struct Front {
@@ -63,8 +97,6 @@ pub(super) struct Front {
     nudged: bool,
     /// Appends may be written here (`synchronous = normal`, writer running).
     direct: bool,
-    /// Encoding buffer.
-    buf: Vec<u8>,
 }
 
 /// The front as shared between the `Store` handle and the writer thread.
@@ -87,11 +119,10 @@ impl Front {
             log,
             open: Cache::new(),
             inflight: HashMap::new(),
-            inbox: Vec::new(),
+            inbox: Inbox::default(),
             inbox_frames: 0,
             nudged: false,
             direct,
-            buf: Vec::new(),
         }))
     }
 
@@ -111,19 +142,30 @@ impl Front {
             return Appended::Queue(frames);
         };
         let (sid, next) = *entry;
-        let result = write(&mut self.log, &mut self.buf, id, sid, next, &frames);
-        match &result {
-            Ok(()) => {
+        // Encoded straight into the inbox: the writer stores the very bytes logged.
+        let start = self.inbox.bytes.len();
+        let result = write(&mut self.log, &mut self.inbox.bytes, id, sid, next, &frames);
+        match (&result, frames.last()) {
+            (Ok(()), Some(last)) => {
                 let n = frames.len();
                 entry.1 = next + n as u64;
                 c.groups.fetch_add(1, Ordering::Relaxed);
                 c.writes.fetch_add(1, Ordering::Relaxed);
                 c.frames.fetch_add(n as u64, Ordering::Relaxed);
-                self.inbox.push((sid, self.log.active(), frames));
+                self.inbox.runs.push(Run {
+                    sid,
+                    segment: self.log.active(),
+                    end: self.inbox.bytes.len(),
+                    frames: n,
+                    next_seq: next + n as u64,
+                    last_t: last.t,
+                });
                 self.inbox_frames += n;
                 self.rotate_if_full();
             }
-            Err(_) => {
+            (Ok(()), None) => {}
+            (Err(_), _) => {
+                self.inbox.bytes.truncate(start);
                 c.failed.fetch_add(1, Ordering::Relaxed);
             }
         }
@@ -165,7 +207,7 @@ impl Front {
         }
     }
 
-    /// Moves the logged frames out (the writer's, into its pending set).
+    /// Moves the logged frames out (the writer's, into its pending set; `into` is empty).
     pub(super) fn take_inbox(&mut self, into: &mut Inbox) {
         std::mem::swap(&mut self.inbox, into);
         self.inbox_frames = 0;
@@ -179,7 +221,8 @@ impl Front {
     }
 }
 
-/// Checks that `frames` continue the session at `next`, and writes them to the log.
+/// Checks that `frames` continue the session at `next`, encodes them at the end of `buf` and
+/// writes those bytes to the log (the caller cuts them off again on an error).
 fn write(
     log: &mut FrameLog,
     buf: &mut Vec<u8>,
@@ -189,11 +232,11 @@ fn write(
     frames: &[FrameRecord],
 ) -> Result<(), StoreError> {
     check_seq(id, next, frames)?;
-    buf.clear();
+    let start = buf.len();
     for f in frames {
         frame_log::encode(buf, sid, f);
     }
-    log.append(buf).map_err(|e| {
+    log.append(&buf[start..]).map_err(|e| {
         tracing::error!(error = %e, "frame log write failed");
         StoreError::Log(Arc::new(e))
     })

@@ -7,8 +7,10 @@
 //! at 1000 sessions × 30 Hz. Here frames are compact records appended to a segment file (by
 //! the caller's thread, one `write(2)` per call: `front.rs`; or by the writer, one `write(2)`
 //! and one `fdatasync` per group with [`Synchronous::Full`]), acknowledged then; the writer
-//! later moves each session's pending frames into SQLite in sorted batches
-//! (`pending.rs`), where a batch of 32 frames of one session dirties its index leaf once.
+//! later moves each session's pending frames into SQLite in batches (`pending.rs`): a batch
+//! of a session's frames becomes one row of `frame_chunks` holding their records exactly as
+//! logged (schema v4), where one row per frame cost 19 bound values, a table and an index
+//! insert, and two heap strings freed, per frame.
 //!
 //! ## Files and records
 //! Segments are `<database file>-frames-<n>` (n = 1, 2, …) beside the database. A record is
@@ -19,13 +21,15 @@
 //!
 //! ## Recovery
 //! [`recover`] runs when the store opens, before the writer starts: it reads every segment in
-//! order and inserts each record not already in `frames` (`INSERT OR IGNORE`; the flush that
-//! copied it may have committed before the crash), skipping records of sessions deleted since
-//! (session row ids are never reused: schema v3), in one transaction, then deletes the files.
+//! order and stores each record past its session's last stored seq (the flush that copied it
+//! may have committed before the crash; flushes store a session's frames in seq order, so what
+//! is stored is always a prefix), skipping records of sessions deleted since (session row ids
+//! are never reused: schema v3), in one transaction, then deletes the files.
 //! A record cut short or failing its checksum ends its segment: only the tail of a write that
 //! never completed can look like that, and such a write was never acknowledged (a failed write
 //! is truncated away at once; if even that fails the log moves to a new segment).
 
+use std::collections::{BTreeMap, HashMap};
 use std::fs::{File, OpenOptions};
 use std::io::{Read, Seek, SeekFrom, Write};
 use std::path::{Path, PathBuf};
@@ -259,6 +263,10 @@ pub(super) fn recover(conn: &mut Connection, db: &Path) -> Result<(u64, u64), St
     };
     let tx = conn.transaction_with_behavior(TransactionBehavior::Immediate)?;
     let mut inserted = 0;
+    // Per session row id: the next seq not yet stored (`None`: the session is gone), and the
+    // records to store.
+    let mut stored: HashMap<i64, Option<u64>> = HashMap::new();
+    let mut recovered: BTreeMap<i64, Vec<u8>> = BTreeMap::new();
     for (n, path) in &found {
         let mut bytes = Vec::new();
         File::open(path)
@@ -273,8 +281,31 @@ pub(super) fn recover(conn: &mut Connection, db: &Path) -> Result<(u64, u64), St
             );
         }
         for (sid, f) in records {
-            inserted += query::recover_frame(&tx, sid, &f)? as u64;
+            let Some(next) = stored
+                .entry(sid)
+                .or_insert(query::stored_next_seq(&tx, sid)?)
+            else {
+                continue; // its session was deleted
+            };
+            if f.seq < *next {
+                continue; // flushed before the crash
+            }
+            if f.seq > *next {
+                // Never written so (appends are checked to continue the seq); kept anyway.
+                tracing::warn!(
+                    sid,
+                    expected = *next,
+                    got = f.seq,
+                    "frame log: a gap in a session's seq"
+                );
+            }
+            *next = f.seq + 1;
+            encode(recovered.entry(sid).or_default(), sid, &f);
+            inserted += 1;
         }
+    }
+    for (sid, records) in &recovered {
+        query::insert_chunks(&tx, *sid, records)?;
     }
     tx.commit()?;
     for (_, path) in &found {
@@ -295,6 +326,68 @@ fn decode_all(mut bytes: &[u8]) -> (Vec<(i64, FrameRecord)>, usize) {
         bytes = rest;
     }
     (out, 0)
+}
+
+/// Decodes the records of a stored chunk (`frame_chunks.records`: records of session `sid`
+/// back to back, as [`encode`] wrote them) onto `out`. `None` if any record is cut short,
+/// fails its checksum or names another session: unlike the log's tail, a stored chunk was
+/// written whole, so any of these is damage.
+pub(super) fn decode_chunk(mut bytes: &[u8], sid: i64, out: &mut Vec<FrameRecord>) -> Option<()> {
+    while !bytes.is_empty() {
+        let ((owner, f), rest) = decode_one(bytes)?;
+        if owner != sid {
+            return None;
+        }
+        out.push(f);
+        bytes = rest;
+    }
+    Some(())
+}
+
+/// A run of whole records of one session, as stored in one row of `frame_chunks`.
+pub(super) struct Chunk<'a> {
+    pub(super) records: &'a [u8],
+    pub(super) first_seq: u64,
+    pub(super) last_seq: u64,
+    pub(super) last_t: f64,
+}
+
+/// Cuts `records` (whole records of one session, in seq order, as [`encode`] wrote them) into
+/// chunks of at most `max` records, reading each record's seq and t from its header. `None`
+/// if a record's length runs past the end (never, for bytes [`encode`] wrote).
+pub(super) fn chunks(records: &[u8], max: usize) -> Option<Vec<Chunk<'_>>> {
+    let field = |rec: &[u8], at: usize| -> Option<u64> {
+        Some(u64::from_le_bytes(rec.get(at..at + 8)?.try_into().ok()?))
+    };
+    let mut out = Vec::new();
+    let mut rest = records;
+    while !rest.is_empty() {
+        let (mut len, mut n) = (0, 0);
+        let (mut first_seq, mut last_seq, mut last_t) = (0, 0, 0.0);
+        while n < max.max(1) && len < rest.len() {
+            let rec = &rest[len..];
+            let size = 8 + u32::from_le_bytes(rec.get(0..4)?.try_into().ok()?) as usize;
+            let rec = rec.get(..size)?;
+            // After the length and checksum: sid at 8, seq at 16, t at 24.
+            let seq = field(rec, 16)?;
+            last_t = f64::from_bits(field(rec, 24)?);
+            if n == 0 {
+                first_seq = seq;
+            }
+            last_seq = seq;
+            len += size;
+            n += 1;
+        }
+        let (records, tail) = rest.split_at(len);
+        out.push(Chunk {
+            records,
+            first_seq,
+            last_seq,
+            last_t,
+        });
+        rest = tail;
+    }
+    Some(out)
 }
 
 fn decode_one(bytes: &[u8]) -> Option<((i64, FrameRecord), &[u8])> {
@@ -552,6 +645,39 @@ mod tests {
             let (back, torn) = decode_all(&buf[..at]);
             proptest::prop_assert_eq!(back.len(), whole);
             proptest::prop_assert_eq!(torn, at - ends.get(whole.wrapping_sub(1)).copied().unwrap_or(0));
+        }
+    }
+
+    proptest::proptest! {
+        /// Any records of one session cut into chunks of at most `max`: the chunks are the
+        /// records in order, each says its first and last seq and last t right, and decodes
+        /// back (as that session's only) to exactly its frames.
+        #[test]
+        fn chunks_cover_the_records_and_describe_them(
+            frames in proptest::collection::vec(any_frame(), 1..12),
+            max in 1usize..5,
+        ) {
+            let mut buf = Vec::new();
+            for f in &frames {
+                encode(&mut buf, 9, f);
+            }
+            let chunks = chunks(&buf, max).unwrap();
+            let total: usize = chunks.iter().map(|c| c.records.len()).sum();
+            proptest::prop_assert_eq!(total, buf.len());
+            let mut at = 0;
+            for c in &chunks {
+                let mut back = Vec::new();
+                proptest::prop_assert!(decode_chunk(c.records, 9, &mut back).is_some());
+                proptest::prop_assert!(decode_chunk(c.records, 8, &mut Vec::new()).is_none());
+                proptest::prop_assert!(!back.is_empty() && back.len() <= max);
+                let mine = &frames[at..at + back.len()];
+                proptest::prop_assert!(back.iter().zip(mine).all(|(a, b)| same(a, b)));
+                proptest::prop_assert_eq!(c.first_seq, mine[0].seq);
+                proptest::prop_assert_eq!(c.last_seq, mine[mine.len() - 1].seq);
+                proptest::prop_assert_eq!(c.last_t.to_bits(), mine[mine.len() - 1].t.to_bits());
+                at += back.len();
+            }
+            proptest::prop_assert_eq!(at, frames.len());
         }
     }
 

@@ -165,7 +165,7 @@ impl Store {
             conn,
             front: front.clone(),
             seen,
-            inbox: Vec::new(),
+            inbox: front::Inbox::default(),
             pending: pending::Pending::new(o.flush_frames),
             max_frames: o.max_group_frames.max(1),
             idle: std::time::Duration::from_millis(o.flush_idle_ms.max(1)),

@@ -1,8 +1,8 @@
 //! Frames durable in the frame log (`log.rs`) and not yet in SQLite, by session, and the
 //! flushes that move them there.
 //!
-//! A session's frames are flushed together once it has [`StoreOptions::flush_frames`] of them
-//! (one index-leaf write for the batch instead of one per frame), when the log segment they
+//! A session's frames are flushed together once it has [`StoreOptions::flush_frames`] of them,
+//! as one row of `frame_chunks` holding their records as logged (schema v4), when the log segment they
 //! are in is retired, when the writer is idle, before a read of the session (reads see every
 //! acknowledged frame), and at shutdown. A flush round is one transaction of at most
 //! [`ROUND_FRAMES`] frames, so a group commit queued behind it waits about a millisecond.
@@ -13,21 +13,42 @@ use std::collections::{BTreeMap, HashMap, VecDeque};
 
 use rusqlite::{Connection, TransactionBehavior};
 
-use super::{FrameRecord, StoreError, query};
+use super::{StoreError, query};
 
 /// Frames at most in one flush transaction.
 pub(super) const ROUND_FRAMES: usize = 512;
 
+/// The pending frames of one session.
+struct SessionFrames {
+    /// Their frame-log records, back to back in seq order (stored as they are).
+    records: Vec<u8>,
+    /// (log segment, frames in it), in log order.
+    segments: Vec<(u64, usize)>,
+    frames: usize,
+    next_seq: u64,
+    last_t: f64,
+}
+
 /// The writer's pending frames.
 pub(super) struct Pending {
-    /// Per session row id: its pending frames in seq order, each with its log segment.
-    by_sid: HashMap<i64, Vec<(u64, FrameRecord)>>,
+    /// Per session row id: its pending frames.
+    by_sid: HashMap<i64, SessionFrames>,
     /// Sessions due for a flush (may repeat, or name a session flushed meanwhile).
     due: VecDeque<i64>,
     /// Pending frames per log segment.
     per_segment: BTreeMap<u64, usize>,
     total: usize,
     threshold: usize,
+}
+
+/// Frames of one session just written to the log: their records, as written.
+pub(super) struct Logged<'a> {
+    pub(super) records: &'a [u8],
+    pub(super) frames: usize,
+    /// Seq after the last of them.
+    pub(super) next_seq: u64,
+    /// Time of the last of them.
+    pub(super) last_t: f64,
 }
 
 impl Pending {
@@ -54,21 +75,37 @@ impl Pending {
 
     /// The next seq of session `sid` if it has pending frames.
     pub(super) fn next_seq(&self, sid: i64) -> Option<u64> {
-        self.last(sid).map(|f| f.seq + 1)
+        self.last(sid).map(|(next, _)| next)
     }
 
-    /// The last pending frame of session `sid` (its latest, in seq order).
-    pub(super) fn last(&self, sid: i64) -> Option<&FrameRecord> {
-        self.by_sid.get(&sid)?.last().map(|(_, f)| f)
+    /// (Seq after the last, time of the last) of session `sid`'s pending frames, if any.
+    pub(super) fn last(&self, sid: i64) -> Option<(u64, f64)> {
+        self.by_sid.get(&sid).map(|s| (s.next_seq, s.last_t))
     }
 
-    /// Adds frames just written to log segment `segment`.
-    pub(super) fn push(&mut self, sid: i64, segment: u64, frames: Vec<FrameRecord>) {
-        let n = frames.len();
-        let list = self.by_sid.entry(sid).or_default();
-        let before = list.len();
-        list.extend(frames.into_iter().map(|f| (segment, f)));
-        if before < self.threshold && list.len() >= self.threshold {
+    /// Adds frames of session `sid` just written to log segment `segment`.
+    pub(super) fn push(&mut self, sid: i64, segment: u64, logged: Logged<'_>) {
+        let n = logged.frames;
+        if n == 0 {
+            return;
+        }
+        let s = self.by_sid.entry(sid).or_insert_with(|| SessionFrames {
+            records: Vec::new(),
+            segments: Vec::new(),
+            frames: 0,
+            next_seq: 0,
+            last_t: 0.0,
+        });
+        let before = s.frames;
+        s.records.extend_from_slice(logged.records);
+        match s.segments.last_mut() {
+            Some((seg, k)) if *seg == segment => *k += n,
+            _ => s.segments.push((segment, n)),
+        }
+        s.frames += n;
+        s.next_seq = logged.next_seq;
+        s.last_t = logged.last_t;
+        if before < self.threshold && s.frames >= self.threshold {
             self.due.push_back(sid);
         }
         *self.per_segment.entry(segment).or_default() += n;
@@ -78,7 +115,7 @@ impl Pending {
     /// Forgets a deleted session's frames; returns retired segments left with none.
     pub(super) fn forget(&mut self, sid: i64, active: u64) -> Vec<u64> {
         match self.by_sid.remove(&sid) {
-            Some(list) => self.release(&list, active),
+            Some(s) => self.release(&s, active),
             None => Vec::new(),
         }
     }
@@ -88,7 +125,7 @@ impl Pending {
         let due = self
             .by_sid
             .iter()
-            .filter(|(_, list)| list.first().is_some_and(|(s, _)| *s < active))
+            .filter(|(_, s)| s.segments.first().is_some_and(|(seg, _)| *seg < active))
             .map(|(&sid, _)| sid);
         self.due.extend(due);
     }
@@ -107,8 +144,8 @@ impl Pending {
         let mut frames = 0;
         if !all {
             while let Some(sid) = self.due.pop_front() {
-                if let Some(list) = self.by_sid.get(&sid) {
-                    frames += list.len();
+                if let Some(s) = self.by_sid.get(&sid) {
+                    frames += s.frames;
                     picked.push(sid);
                 }
                 if frames >= ROUND_FRAMES {
@@ -116,11 +153,11 @@ impl Pending {
                 }
             }
         } else {
-            for (&sid, list) in &self.by_sid {
+            for (&sid, s) in &self.by_sid {
                 if frames >= ROUND_FRAMES {
                     break;
                 }
-                frames += list.len();
+                frames += s.frames;
                 picked.push(sid);
             }
         }
@@ -148,38 +185,38 @@ impl Pending {
         }
         let tx = conn.transaction_with_behavior(TransactionBehavior::Immediate)?;
         for sid in sids {
-            for (_, f) in self.by_sid.get(sid).into_iter().flatten() {
-                query::insert_frame(&tx, *sid, f).inspect_err(|e| {
-                    // The frame was validated and its seq checked before it was logged:
-                    // only a database failure gets here. It stays pending.
-                    tracing::error!(error = %e, sid, seq = f.seq, "flushing a logged frame failed");
+            if let Some(s) = self.by_sid.get(sid) {
+                query::insert_chunks(&tx, *sid, &s.records).inspect_err(|e| {
+                    // The frames were validated and their seq checked before they were logged:
+                    // only a database failure gets here. They stay pending.
+                    tracing::error!(error = %e, sid, frames = s.frames, "flushing logged frames failed");
                 })?;
             }
         }
         tx.commit()?;
         let mut empty = Vec::new();
         for sid in sids {
-            if let Some(list) = self.by_sid.remove(sid) {
-                empty.extend(self.release(&list, active));
+            if let Some(s) = self.by_sid.remove(sid) {
+                empty.extend(self.release(&s, active));
             }
         }
         Ok(empty)
     }
 
-    fn release(&mut self, list: &[(u64, FrameRecord)], active: u64) -> Vec<u64> {
+    fn release(&mut self, s: &SessionFrames, active: u64) -> Vec<u64> {
         let mut empty = Vec::new();
-        for (segment, _) in list {
-            if let Some(n) = self.per_segment.get_mut(segment) {
-                *n -= 1;
+        for &(segment, k) in &s.segments {
+            if let Some(n) = self.per_segment.get_mut(&segment) {
+                *n -= k;
                 if *n == 0 {
-                    self.per_segment.remove(segment);
-                    if *segment < active {
-                        empty.push(*segment);
+                    self.per_segment.remove(&segment);
+                    if segment < active {
+                        empty.push(segment);
                     }
                 }
             }
         }
-        self.total -= list.len();
+        self.total -= s.frames;
         empty
     }
 

@@ -1,8 +1,14 @@
 //! SQL for single rows: lookups, inserts, deletes and the row ↔ record mapping.
 
-use rusqlite::{Connection, OptionalExtension, Row, params};
+use rusqlite::{Connection, OptionalExtension, params};
 
-use super::{EventRecord, FrameOutput, FrameRecord, SessionRow, StoreError};
+use super::log as frame_log;
+use super::{EventRecord, FrameRecord, SessionRow, StoreError};
+
+/// Frames at most in one row of `frame_chunks`. Flushes store about
+/// [`StoreOptions::flush_frames`](super::StoreOptions::flush_frames) a row; longer runs
+/// (recovery, the v4 migration, a session whose flushes failed for a while) are cut.
+pub(super) const CHUNK_FRAMES: usize = 1024;
 
 /// Row id, next seq (= frame count, seqs being contiguous from 0) and closed flag of a session.
 pub(super) fn session_state(
@@ -10,7 +16,9 @@ pub(super) fn session_state(
     id: &str,
 ) -> Result<Option<(i64, u64, bool)>, StoreError> {
     let mut st = conn.prepare_cached(
-        "SELECT s.sid, (SELECT max(f.seq) FROM frames f WHERE f.sid = s.sid),
+        "SELECT s.sid,
+             (SELECT c.last_seq FROM frame_chunks c WHERE c.sid = s.sid
+              ORDER BY c.first_seq DESC LIMIT 1),
              s.closed_at_ms IS NOT NULL
          FROM sessions s WHERE s.id = ?1",
     )?;
@@ -82,7 +90,7 @@ pub(super) fn insert_session(
 }
 
 pub(super) fn delete_session(conn: &Connection, sid: i64) -> Result<(), StoreError> {
-    conn.prepare_cached("DELETE FROM frames WHERE sid = ?1")?
+    conn.prepare_cached("DELETE FROM frame_chunks WHERE sid = ?1")?
         .execute([sid])?;
     conn.prepare_cached("DELETE FROM events WHERE sid = ?1")?
         .execute([sid])?;
@@ -91,100 +99,54 @@ pub(super) fn delete_session(conn: &Connection, sid: i64) -> Result<(), StoreErr
     Ok(())
 }
 
-pub(super) fn insert_frame(conn: &Connection, sid: i64, f: &FrameRecord) -> Result<(), StoreError> {
+/// Stores `records` (whole frame-log records of session `sid`, in seq order, continuing what
+/// is stored) as rows of `frame_chunks`, at most [`CHUNK_FRAMES`] frames a row.
+pub(super) fn insert_chunks(conn: &Connection, sid: i64, records: &[u8]) -> Result<(), StoreError> {
+    let chunks = frame_log::chunks(records, CHUNK_FRAMES).ok_or_else(|| {
+        StoreError::Invalid(format!("malformed frame records of session row {sid}"))
+    })?;
     let mut st = conn.prepare_cached(
-        "INSERT INTO frames (sid, seq, t, force, torque, x, y, vx, vy, has_output,
-             est_x, est_vx, est_y, est_vy, est_phi, est_omega, nis, health, reply_json)
-         VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10,
-             ?11, ?12, ?13, ?14, ?15, ?16, ?17, ?18, ?19)",
+        "INSERT INTO frame_chunks (sid, first_seq, last_seq, last_t, records)
+         VALUES (?1, ?2, ?3, ?4, ?5)",
     )?;
-    execute_frame(&mut st, sid, f)?;
+    for c in chunks {
+        st.execute(params![sid, c.first_seq, c.last_seq, c.last_t, c.records])?;
+    }
     Ok(())
 }
 
-/// Recovery of the frame log: inserts the frame unless it is in the table already (a flush
-/// committed it before the crash) or its session has been deleted. Returns rows inserted.
-pub(super) fn recover_frame(
-    conn: &Connection,
-    sid: i64,
-    f: &FrameRecord,
-) -> Result<usize, StoreError> {
+/// The next seq not yet stored of session row `sid` (0 if none is), or `None` if the session
+/// does not exist (deleted).
+pub(super) fn stored_next_seq(conn: &Connection, sid: i64) -> Result<Option<u64>, StoreError> {
     let mut st = conn.prepare_cached(
-        "INSERT OR IGNORE INTO frames (sid, seq, t, force, torque, x, y, vx, vy, has_output,
-             est_x, est_vx, est_y, est_vy, est_phi, est_omega, nis, health, reply_json)
-         SELECT ?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10,
-             ?11, ?12, ?13, ?14, ?15, ?16, ?17, ?18, ?19
-         WHERE EXISTS (SELECT 1 FROM sessions WHERE sid = ?1)",
+        "SELECT (SELECT c.last_seq FROM frame_chunks c WHERE c.sid = s.sid
+                 ORDER BY c.first_seq DESC LIMIT 1)
+         FROM sessions s WHERE s.sid = ?1",
     )?;
-    Ok(execute_frame(&mut st, sid, f)?)
-}
-
-/// Runs a statement whose parameters ?1..?19 are a frame's columns in table order.
-fn execute_frame(
-    st: &mut rusqlite::Statement<'_>,
-    sid: i64,
-    f: &FrameRecord,
-) -> rusqlite::Result<usize> {
-    let o = f.output.as_ref();
-    let s = |i: usize| o.map(|o| o.state[i]);
-    st.execute(params![
-        sid,
-        f.seq,
-        f.t,
-        f.force,
-        f.torque,
-        f.x,
-        f.y,
-        f.vx,
-        f.vy,
-        o.is_some(),
-        s(0),
-        s(1),
-        s(2),
-        s(3),
-        s(4),
-        s(5),
-        o.map(|o| o.nis),
-        o.map(|o| o.health.as_str()),
-        o.and_then(|o| o.reply_json.as_deref()),
-    ])
-}
-
-fn frame_row(r: &Row<'_>) -> rusqlite::Result<FrameRecord> {
-    let nan = |i: usize| r.get::<_, Option<f64>>(i).map(|v| v.unwrap_or(f64::NAN));
-    let output = if r.get::<_, bool>(8)? {
-        Some(FrameOutput {
-            state: [nan(9)?, nan(10)?, nan(11)?, nan(12)?, nan(13)?, nan(14)?],
-            nis: nan(15)?,
-            health: r.get::<_, Option<String>>(16)?.unwrap_or_default(),
-            reply_json: r.get(17)?,
-        })
-    } else {
-        None
-    };
-    Ok(FrameRecord {
-        seq: r.get(0)?,
-        t: r.get(1)?,
-        force: r.get(2)?,
-        torque: r.get(3)?,
-        x: r.get(4)?,
-        y: r.get(5)?,
-        vx: r.get(6)?,
-        vy: r.get(7)?,
-        output,
-    })
+    let last = st
+        .query_row([sid], |r| r.get::<_, Option<u64>>(0))
+        .optional()?;
+    Ok(last.map(|l| l.map_or(0, |l| l + 1)))
 }
 
 /// A session's frames in seq order.
 pub(super) fn frames(conn: &Connection, id: &str) -> Result<Vec<FrameRecord>, StoreError> {
     let sid = sid_of(conn, id)?;
     let mut st = conn.prepare_cached(
-        "SELECT seq, t, force, torque, x, y, vx, vy, has_output,
-             est_x, est_vx, est_y, est_vy, est_phi, est_omega, nis, health, reply_json
-         FROM frames WHERE sid = ?1 ORDER BY seq",
+        "SELECT first_seq, records FROM frame_chunks WHERE sid = ?1 ORDER BY first_seq",
     )?;
-    let rows = st.query_map([sid], frame_row)?;
-    Ok(rows.collect::<Result<_, _>>()?)
+    let mut rows = st.query([sid])?;
+    let mut out = Vec::new();
+    while let Some(r) = rows.next()? {
+        let first: u64 = r.get(0)?;
+        let records = r.get_ref(1)?.as_blob().map_err(rusqlite::Error::from)?;
+        frame_log::decode_chunk(records, sid, &mut out).ok_or_else(|| {
+            StoreError::Invalid(format!(
+                "the stored frames of session `{id}` from seq {first} are damaged"
+            ))
+        })?;
+    }
+    Ok(out)
 }
 
 /// Every session (or the one with `id`), ordered by id.
@@ -202,8 +164,10 @@ pub(super) fn sessions_by_sid(
 ) -> Result<Vec<(i64, SessionRow)>, StoreError> {
     let mut st = conn.prepare_cached(
         "SELECT s.sid, s.id, s.config_json, s.created_at_ms,
-             (SELECT max(f.seq) FROM frames f WHERE f.sid = s.sid),
-             (SELECT f.t FROM frames f WHERE f.sid = s.sid ORDER BY f.seq DESC LIMIT 1),
+             (SELECT c.last_seq FROM frame_chunks c WHERE c.sid = s.sid
+              ORDER BY c.first_seq DESC LIMIT 1),
+             (SELECT c.last_t FROM frame_chunks c WHERE c.sid = s.sid
+              ORDER BY c.first_seq DESC LIMIT 1),
              s.closed_at_ms,
              (SELECT count(*) FROM events e WHERE e.sid = s.sid)
          FROM sessions s WHERE ?1 IS NULL OR s.id = ?1 ORDER BY s.id",

@@ -3,13 +3,14 @@
 use std::path::Path;
 use std::time::Duration;
 
-use rusqlite::{Connection, OpenFlags, TransactionBehavior};
+use rusqlite::{Connection, OpenFlags, Transaction, TransactionBehavior};
 
-use super::{StoreError, StoreOptions, Synchronous};
+use super::log as frame_log;
+use super::{FrameOutput, FrameRecord, StoreError, StoreOptions, Synchronous, query};
 
 /// Migrations in order; migration `i` brings the schema from version `i` to `i + 1`.
 /// Append only: never edit a released migration.
-const MIGRATIONS: &[&str] = &[
+pub(super) const MIGRATIONS: &[&str] = &[
     // v1: sessions and their frames. Frame inputs are the estimator-step arguments (force and
     // torque applied since the previous accepted frame); outputs are nullable as a group
     // (`has_output`); a NaN output value is stored as NULL.
@@ -58,7 +59,81 @@ const MIGRATIONS: &[&str] = &[
     // frame-log record of a deleted session can never be taken for a later session's.
     "CREATE TABLE sid_counter (next INTEGER NOT NULL) STRICT;
     INSERT INTO sid_counter SELECT coalesce(max(sid), 0) + 1 FROM sessions;",
+    // v4: a session's frames are stored in chunks, one row per flush of up to a few dozen
+    // frames: `records` holds their frame-log records (`log.rs`) back to back, in seq order,
+    // each with its checksum; `first_seq`..=`last_seq` and `last_t` describe the chunk. A row
+    // per frame cost the writer 19 bound values and an insert into both the table and its
+    // (sid, seq) index per frame. [`convert_v3_frames`] moves the v3 rows over, then `frames`
+    // is dropped.
+    "CREATE TABLE frame_chunks (
+        sid       INTEGER NOT NULL REFERENCES sessions (sid),
+        first_seq INTEGER NOT NULL,
+        last_seq  INTEGER NOT NULL,
+        last_t    REAL    NOT NULL,
+        records   BLOB    NOT NULL,
+        PRIMARY KEY (sid, first_seq)
+    ) STRICT;",
 ];
+
+/// Work in Rust that belongs to a migration, run after its SQL in the same transaction:
+/// (version the migration brings the schema to, the step).
+const MIGRATION_STEPS: &[(i64, MigrationStep)] = &[(4, convert_v3_frames)];
+
+type MigrationStep = fn(&Transaction<'_>) -> Result<(), StoreError>;
+
+/// v4: re-stores every v3 `frames` row as chunk records, then drops the table.
+fn convert_v3_frames(tx: &Transaction<'_>) -> Result<(), StoreError> {
+    let mut st = tx.prepare(
+        "SELECT sid, seq, t, force, torque, x, y, vx, vy, has_output,
+             est_x, est_vx, est_y, est_vy, est_phi, est_omega, nis, health, reply_json
+         FROM frames ORDER BY sid, seq",
+    )?;
+    let mut rows = st.query([])?;
+    let mut current: Option<i64> = None;
+    let mut records = Vec::new();
+    while let Some(r) = rows.next()? {
+        let sid: i64 = r.get(0)?;
+        if current.is_some_and(|c| c != sid) {
+            query::insert_chunks(tx, current.unwrap_or(sid), &records)?;
+            records.clear();
+        }
+        current = Some(sid);
+        frame_log::encode(&mut records, sid, &v3_frame(r)?);
+    }
+    if let Some(sid) = current {
+        query::insert_chunks(tx, sid, &records)?;
+    }
+    drop(rows);
+    drop(st);
+    tx.execute_batch("DROP TABLE frames")?;
+    Ok(())
+}
+
+/// A v3 `frames` row (columns from `sid`, in table order) as a record; NULL outputs were NaN.
+fn v3_frame(r: &rusqlite::Row<'_>) -> rusqlite::Result<FrameRecord> {
+    let nan = |i: usize| r.get::<_, Option<f64>>(i).map(|v| v.unwrap_or(f64::NAN));
+    let output = if r.get::<_, bool>(9)? {
+        Some(FrameOutput {
+            state: [nan(10)?, nan(11)?, nan(12)?, nan(13)?, nan(14)?, nan(15)?],
+            nis: nan(16)?,
+            health: r.get::<_, Option<String>>(17)?.unwrap_or_default(),
+            reply_json: r.get(18)?,
+        })
+    } else {
+        None
+    };
+    Ok(FrameRecord {
+        seq: r.get(1)?,
+        t: r.get(2)?,
+        force: r.get(3)?,
+        torque: r.get(4)?,
+        x: r.get(5)?,
+        y: r.get(6)?,
+        vx: r.get(7)?,
+        vy: r.get(8)?,
+        output,
+    })
+}
 
 /// The schema version this build writes.
 pub const SCHEMA_VERSION: i64 = MIGRATIONS.len() as i64;
@@ -142,6 +217,9 @@ fn migrate(conn: &mut Connection) -> Result<(), StoreError> {
             return Ok(());
         };
         tx.execute_batch(sql)?;
+        for (_, step) in MIGRATION_STEPS.iter().filter(|(v, _)| *v == version + 1) {
+            step(&tx)?;
+        }
         tx.pragma_update(None, "user_version", version + 1)?;
         tx.commit()?;
     }

@@ -19,7 +19,7 @@ use tokio::sync::oneshot;
 use super::checkpoint::{self, Checkpointer, WalState};
 use super::front::{Cache, Front, Inbox, Shared};
 use super::log as frame_log;
-use super::pending::Pending;
+use super::pending::{Logged, Pending};
 use super::{Counters, EventRecord, FrameRecord, SessionRow, StoreError, query};
 
 /// Completes one write's acknowledgement.
@@ -262,9 +262,16 @@ impl Writer {
     fn take<'a>(&mut self, front: &'a Shared) -> MutexGuard<'a, Front> {
         let mut f = Front::lock(front);
         f.take_inbox(&mut self.inbox);
-        for (sid, segment, frames) in self.inbox.drain(..) {
-            self.pending.push(sid, segment, frames);
-        }
+        let pending = &mut self.pending;
+        self.inbox.drain(|run, records| {
+            let logged = Logged {
+                records,
+                frames: run.frames,
+                next_seq: run.next_seq,
+                last_t: run.last_t,
+            };
+            pending.push(run.sid, run.segment, logged);
+        });
         let active = f.log.active();
         if active != self.seen {
             for s in self.seen..active {
@@ -291,9 +298,9 @@ impl Writer {
         Ok(rows
             .into_iter()
             .map(|(sid, mut row)| {
-                if let Some(f) = self.pending.last(sid) {
-                    row.frames = f.seq + 1;
-                    row.last_t = Some(f.t);
+                if let Some((next, t)) = self.pending.last(sid) {
+                    row.frames = next;
+                    row.last_t = Some(t);
                 }
                 row
             })
@@ -318,12 +325,14 @@ impl Writer {
             f.done(&id);
             match check_append(&self.conn, &f.open, &self.pending, &id, &frames) {
                 Ok((sid, next)) => {
+                    let start = buf.len();
                     for fr in &frames {
                         frame_log::encode(buf, sid, fr);
                     }
                     let n = frames.len() as u64;
                     f.open.insert(id, (sid, next + n));
-                    accepted.push((done, sid, frames));
+                    let last_t = frames.last().map_or(0.0, |fr| fr.t);
+                    accepted.push((done, sid, start..buf.len(), frames.len(), next + n, last_t));
                 }
                 Err(e) => {
                     c.failed.fetch_add(1, Ordering::Relaxed);
@@ -338,10 +347,16 @@ impl Writer {
             Ok(()) => {
                 c.groups.fetch_add(1, Ordering::Relaxed);
                 let segment = f.log.active();
-                for (done, sid, frames) in accepted {
+                for (done, sid, range, frames, next_seq, last_t) in accepted {
                     c.writes.fetch_add(1, Ordering::Relaxed);
-                    c.frames.fetch_add(frames.len() as u64, Ordering::Relaxed);
-                    self.pending.push(sid, segment, frames);
+                    c.frames.fetch_add(frames as u64, Ordering::Relaxed);
+                    let logged = Logged {
+                        records: &buf[range],
+                        frames,
+                        next_seq,
+                        last_t,
+                    };
+                    self.pending.push(sid, segment, logged);
                     let _ = done.send(Ok(()));
                 }
             }
@@ -351,7 +366,7 @@ impl Writer {
                 f.open.clear();
                 tracing::error!(error = %e, writes = accepted.len(), "frame log write failed");
                 let e = Arc::new(e);
-                for (done, _, _) in accepted {
+                for (done, ..) in accepted {
                     c.failed.fetch_add(1, Ordering::Relaxed);
                     let _ = done.send(Err(StoreError::Log(e.clone())));
                 }

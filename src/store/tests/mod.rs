@@ -134,7 +134,8 @@ fn a_failed_log_write_stores_nothing_and_changes_no_seq() {
 fn a_flush_failing_in_the_database_keeps_the_frames_pending() {
     let s = store_with("a", 3);
     s.exec_on_writer(
-        "CREATE TEMP TRIGGER boom BEFORE INSERT ON frames WHEN NEW.seq = 5
+        "CREATE TEMP TRIGGER boom BEFORE INSERT ON frame_chunks
+         WHEN NEW.first_seq <= 5 AND NEW.last_seq >= 5
          BEGIN SELECT RAISE(ABORT, 'injected'); END",
     )
     .unwrap();
@@ -279,6 +280,139 @@ fn reopening_is_idempotent_and_keeps_data() {
         Store::open(&path),
         Err(StoreError::SchemaTooNew { found: 99, .. })
     ));
+}
+
+/// A v3 database (a row per frame) opens as v4 with every frame as it was (NaN and absent
+/// values included), chunked per session at most `CHUNK_FRAMES` a row, the old table gone,
+/// and its sessions continue at the right seq.
+#[test]
+fn a_v3_database_migrates_its_frames_into_chunks() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("v3.sqlite");
+    let mut a = recs(0..2500);
+    a[6].output.as_mut().unwrap().state[2] = f64::NAN;
+    {
+        let conn = rusqlite::Connection::open(&path).unwrap();
+        for sql in &schema::MIGRATIONS[..3] {
+            conn.execute_batch(sql).unwrap();
+        }
+        conn.pragma_update(None, "user_version", 3).unwrap();
+        conn.execute_batch(
+            "INSERT INTO sessions (sid, id, config_json, created_at_ms)
+             VALUES (1, 'a', '{}', 5), (2, 'b', '{}', 6), (3, 'c', '{}', 7);
+             UPDATE sid_counter SET next = 4;",
+        )
+        .unwrap();
+        conn.execute_batch("BEGIN").unwrap();
+        // The v3 build's insert (NaN binds as NULL).
+        let mut st = conn
+            .prepare(
+                "INSERT INTO frames (sid, seq, t, force, torque, x, y, vx, vy, has_output,
+                     est_x, est_vx, est_y, est_vy, est_phi, est_omega, nis, health, reply_json)
+                 VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10,
+                     ?11, ?12, ?13, ?14, ?15, ?16, ?17, ?18, ?19)",
+            )
+            .unwrap();
+        // Inserted out of order: the conversion reads them sorted.
+        for (sid, f) in recs(0..3)
+            .iter()
+            .map(|f| (2, f))
+            .chain(a.iter().map(|f| (1, f)))
+        {
+            let o = f.output.as_ref();
+            let s = |i: usize| o.map(|o| o.state[i]);
+            st.execute(rusqlite::params![
+                sid,
+                f.seq,
+                f.t,
+                f.force,
+                f.torque,
+                f.x,
+                f.y,
+                f.vx,
+                f.vy,
+                o.is_some(),
+                s(0),
+                s(1),
+                s(2),
+                s(3),
+                s(4),
+                s(5),
+                o.map(|o| o.nis),
+                o.map(|o| o.health.as_str()),
+                o.and_then(|o| o.reply_json.as_deref()),
+            ])
+            .unwrap();
+        }
+        drop(st);
+        conn.execute_batch("COMMIT").unwrap();
+    }
+    let s = Store::open(&path).unwrap();
+    // Bit for bit (NaN != NaN for `==`), without printing 2500 frames on a failure.
+    let bits = |frames: &[FrameRecord]| {
+        let mut v = Vec::new();
+        for f in frames {
+            log::encode(&mut v, 1, f);
+        }
+        v
+    };
+    let back = s.frames("a").unwrap();
+    assert!(back[6].output.as_ref().unwrap().state[2].is_nan());
+    assert_eq!(back.len(), a.len());
+    assert!(bits(&back) == bits(&a), "the migrated frames differ");
+    assert_eq!(s.frames("b").unwrap(), recs(0..3));
+    assert!(s.frames("c").unwrap().is_empty());
+    let row = s.session("a").unwrap().unwrap();
+    assert_eq!((row.frames, row.last_t), (2500, Some(2499.0 / 30.0)));
+    assert!(matches!(
+        s.append_frames("a", recs(2499..2500)).wait(),
+        Err(StoreError::Seq { expected: 2500, .. })
+    ));
+    s.append_frames("a", recs(2500..2501)).wait().unwrap();
+    s.append_frames("c", recs(0..1)).wait().unwrap();
+    assert_eq!(s.frames("a").unwrap().len(), 2501);
+    s.close().unwrap();
+    let conn = rusqlite::Connection::open(&path).unwrap();
+    let q = |sql: &str| -> i64 { conn.query_row(sql, [], |r| r.get(0)).unwrap() };
+    assert_eq!(q("PRAGMA user_version"), SCHEMA_VERSION);
+    assert_eq!(
+        q("SELECT count(*) FROM sqlite_schema WHERE name = 'frames'"),
+        0
+    );
+    // 2500 frames: 1024 + 1024 + 452, then the appended one.
+    assert_eq!(q("SELECT count(*) FROM frame_chunks WHERE sid = 1"), 4);
+    assert_eq!(
+        q("SELECT max(last_seq - first_seq + 1) FROM frame_chunks"),
+        query::CHUNK_FRAMES as i64
+    );
+}
+
+/// A stored chunk is checked when read: a damaged one is an error naming the session, never
+/// frames that were not written.
+#[test]
+fn a_damaged_chunk_is_reported_not_read() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("db.sqlite");
+    let s = Store::open(&path).unwrap();
+    s.create_session("a", CFG, 0).wait().unwrap();
+    s.append_frames("a", recs(0..40)).wait().unwrap();
+    s.close().unwrap();
+    let conn = rusqlite::Connection::open(&path).unwrap();
+    // Byte 11 of the first record is in its session row id, under its checksum.
+    conn.execute_batch(
+        "UPDATE frame_chunks
+         SET records = CAST(substr(records, 1, 10) || x'ff' || substr(records, 12) AS BLOB)",
+    )
+    .unwrap();
+    drop(conn);
+    let s = Store::open(&path).unwrap();
+    match s.frames("a") {
+        Err(StoreError::Invalid(m)) => assert!(m.contains("`a`") && m.contains("damaged"), "{m}"),
+        other => panic!(
+            "expected a damaged-chunk error, got {:?}",
+            other.map(|f| f.len())
+        ),
+    }
 }
 
 #[tokio::test]
