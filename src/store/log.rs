@@ -521,30 +521,11 @@ impl Reader<'_> {
     }
 }
 
-/// CRC-32 (IEEE 802.3, reflected, as zlib's `crc32`), table-driven.
+/// CRC-32 (IEEE 802.3, reflected, as zlib's `crc32`). `crc32fast` (SIMD carry-less multiply
+/// where the CPU has it): the byte-at-a-time table took ≈ 0.4 µs of every 280-byte record on the
+/// append path; the table version stays in the tests as the reference.
 fn crc32(data: &[u8]) -> u32 {
-    const TABLE: [u32; 256] = {
-        let mut t = [0u32; 256];
-        let mut i = 0;
-        while i < 256 {
-            let mut c = i as u32;
-            let mut k = 0;
-            while k < 8 {
-                c = if c & 1 != 0 {
-                    0xEDB8_8320 ^ (c >> 1)
-                } else {
-                    c >> 1
-                };
-                k += 1;
-            }
-            t[i] = c;
-            i += 1;
-        }
-        t
-    };
-    !data.iter().fold(!0u32, |c, &b| {
-        TABLE[((c ^ u32::from(b)) & 0xFF) as usize] ^ (c >> 8)
-    })
+    crc32fast::hash(data)
 }
 
 #[cfg(test)]
@@ -681,10 +662,46 @@ mod tests {
         }
     }
 
+    /// The reference CRC-32: the textbook byte-at-a-time table.
+    fn crc32_table(data: &[u8]) -> u32 {
+        const TABLE: [u32; 256] = {
+            let mut t = [0u32; 256];
+            let mut i = 0;
+            while i < 256 {
+                let mut c = i as u32;
+                let mut k = 0;
+                while k < 8 {
+                    c = if c & 1 != 0 {
+                        0xEDB8_8320 ^ (c >> 1)
+                    } else {
+                        c >> 1
+                    };
+                    k += 1;
+                }
+                t[i] = c;
+                i += 1;
+            }
+            t
+        };
+        !data.iter().fold(!0u32, |c, &b| {
+            TABLE[((c ^ u32::from(b)) & 0xFF) as usize] ^ (c >> 8)
+        })
+    }
+
     #[test]
     fn crc32_matches_the_standard_check_value() {
         assert_eq!(crc32(b"123456789"), 0xCBF4_3926);
         assert_eq!(crc32(b""), 0);
+        assert_eq!(crc32_table(b"123456789"), 0xCBF4_3926);
+    }
+
+    proptest::proptest! {
+        /// The fast CRC is the textbook one on any bytes (any length: the SIMD path works in
+        /// 64-byte blocks and finishes byte by byte).
+        #[test]
+        fn crc32_agrees_with_the_table_version(data in proptest::collection::vec(proptest::num::u8::ANY, 0..600)) {
+            proptest::prop_assert_eq!(crc32(&data), crc32_table(&data));
+        }
     }
 
     #[test]

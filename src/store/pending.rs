@@ -39,7 +39,14 @@ pub(super) struct Pending {
     per_segment: BTreeMap<u64, usize>,
     total: usize,
     threshold: usize,
+    /// Emptied entries kept for their capacity: a session's records grow to about
+    /// `threshold` records between flushes, and growing a fresh buffer there by doubling cost
+    /// more than the rest of taking the frames in (and it is done under the front's lock).
+    spare: Vec<SessionFrames>,
 }
+
+/// Emptied [`SessionFrames`] kept at most (each holds about `threshold` records' bytes).
+const SPARE: usize = 256;
 
 /// Frames of one session just written to the log: their records, as written.
 pub(super) struct Logged<'a> {
@@ -59,6 +66,7 @@ impl Pending {
             per_segment: BTreeMap::new(),
             total: 0,
             threshold: threshold.max(1),
+            spare: Vec::new(),
         }
     }
 
@@ -89,12 +97,16 @@ impl Pending {
         if n == 0 {
             return;
         }
-        let s = self.by_sid.entry(sid).or_insert_with(|| SessionFrames {
-            records: Vec::new(),
-            segments: Vec::new(),
-            frames: 0,
-            next_seq: 0,
-            last_t: 0.0,
+        let (spare, threshold) = (&mut self.spare, self.threshold);
+        let s = self.by_sid.entry(sid).or_insert_with(|| {
+            spare.pop().unwrap_or_else(|| SessionFrames {
+                // Room for a flush's worth of records like these, and some.
+                records: Vec::with_capacity(logged.records.len() / n * (threshold + threshold / 4)),
+                segments: Vec::with_capacity(2),
+                frames: 0,
+                next_seq: 0,
+                last_t: 0.0,
+            })
         });
         let before = s.frames;
         s.records.extend_from_slice(logged.records);
@@ -115,7 +127,11 @@ impl Pending {
     /// Forgets a deleted session's frames; returns retired segments left with none.
     pub(super) fn forget(&mut self, sid: i64, active: u64) -> Vec<u64> {
         match self.by_sid.remove(&sid) {
-            Some(s) => self.release(&s, active),
+            Some(s) => {
+                let empty = self.release(&s, active);
+                self.keep(s);
+                empty
+            }
             None => Vec::new(),
         }
     }
@@ -198,6 +214,7 @@ impl Pending {
         for sid in sids {
             if let Some(s) = self.by_sid.remove(sid) {
                 empty.extend(self.release(&s, active));
+                self.keep(s);
             }
         }
         Ok(empty)
@@ -218,6 +235,16 @@ impl Pending {
         }
         self.total -= s.frames;
         empty
+    }
+
+    /// Keeps an emptied entry for reuse (unless enough are kept, or it grew unusually large).
+    fn keep(&mut self, mut s: SessionFrames) {
+        if self.spare.len() < SPARE && s.records.capacity() <= 1 << 20 {
+            s.records.clear();
+            s.segments.clear();
+            s.frames = 0;
+            self.spare.push(s);
+        }
     }
 
     /// Whether log segment `segment` still holds pending frames.
