@@ -110,7 +110,7 @@ pub(super) enum Appended {
         nudge: bool,
     },
     /// Not eligible: queue it to the writer (already counted in `inflight`).
-    Queue(Vec<FrameRecord>),
+    Queue,
 }
 
 impl Front {
@@ -133,18 +133,19 @@ impl Front {
     }
 
     /// Appends `frames` of session `id` (validated by the caller) to the log if the session
-    /// is eligible, else counts the write as queued and hands the frames back.
-    pub(super) fn append(&mut self, id: &str, frames: Vec<FrameRecord>, c: &Counters) -> Appended {
+    /// is eligible, else counts the write as queued for the caller to send. (By reference: the
+    /// caller drops the frames after the lock is released.)
+    pub(super) fn append(&mut self, id: &str, frames: &[FrameRecord], c: &Counters) -> Appended {
         let eligible =
             self.direct && self.inbox_frames < INBOX_CAP && !self.inflight.contains_key(id);
         let Some(entry) = self.open.get_mut(id).filter(|_| eligible) else {
             self.queued(id);
-            return Appended::Queue(frames);
+            return Appended::Queue;
         };
         let (sid, next) = *entry;
         // Encoded straight into the inbox: the writer stores the very bytes logged.
         let start = self.inbox.bytes.len();
-        let result = write(&mut self.log, &mut self.inbox.bytes, id, sid, next, &frames);
+        let result = write(&mut self.log, &mut self.inbox.bytes, id, sid, next, frames);
         match (&result, frames.last()) {
             (Ok(()), Some(last)) => {
                 let n = frames.len();
@@ -233,9 +234,7 @@ fn write(
 ) -> Result<(), StoreError> {
     check_seq(id, next, frames)?;
     let start = buf.len();
-    for f in frames {
-        frame_log::encode(buf, sid, f);
-    }
+    frame_log::encode_batch(buf, sid, frames);
     log.append(&buf[start..]).map_err(|e| {
         tracing::error!(error = %e, "frame log write failed");
         StoreError::Log(Arc::new(e))

@@ -15,7 +15,8 @@
 //! ## Files and records
 //! Segments are `<database file>-frames-<n>` (n = 1, 2, …) beside the database. A record is
 //! `len: u32 LE, crc32(payload): u32 LE, payload` with the payload
-//! `sid: i64, seq: u64, t, force, torque: f64, flags: u8, [x, y, vx, vy: f64 if flagged],
+//! `sid: i64, seq: u64, t, force, torque: f64, flags: u8 (x, y, vx, vy, output, reply, END),
+//! [x, y, vx, vy: f64 if flagged],
 //! [state: 6 × f64, nis: f64, health: u16-length string, [reply: u32-length string]]` (all
 //! little-endian; f64 as raw bits, NaN kept).
 //!
@@ -27,8 +28,13 @@
 //! are never reused: schema v3), in one transaction, then deletes the files.
 //! A record cut short or failing its checksum ends its segment: only the tail of a write that
 //! never completed can look like that, and such a write was never acknowledged (a failed write
-//! is truncated away at once; if even that fails the log moves to a new segment).
+//! is truncated away at once; if even that fails the log moves to a new segment). A `kill -9`
+//! can also stop a `write(2)` of many records between pages, leaving some of an append call's
+//! records whole: each segment opens with a marker record (session row id −1) and the last
+//! record of every append call carries the `END` flag, so recovery keeps a call's frames only
+//! if its last record is there (a batch is all or nothing; `segment_frames`).
 
+use std::collections::hash_map::Entry;
 use std::collections::{BTreeMap, HashMap};
 use std::fs::{File, OpenOptions};
 use std::io::{Read, Seek, SeekFrom, Write};
@@ -60,6 +66,8 @@ pub(super) struct FrameLog {
     active: u64,
     /// Bytes in it.
     len: u64,
+    /// Bytes of its opening marker record (0 in memory).
+    base: u64,
     sync: Synchronous,
     segment_bytes: u64,
     /// A failed write could be neither cut back nor left behind in its segment: nothing may
@@ -78,10 +86,12 @@ impl FrameLog {
     ) -> Result<FrameLog, StoreError> {
         let (dir, stem) = dir_and_stem(db)?;
         let file = create_segment(&dir, &stem, next, sync)?;
+        let base = MARKER_LEN;
         Ok(FrameLog {
             sink: Sink::File { dir, stem, file },
             active: next,
-            len: 0,
+            len: base,
+            base,
             sync,
             segment_bytes: segment_bytes.max(4096),
             torn: false,
@@ -94,6 +104,7 @@ impl FrameLog {
             sink: Sink::Memory { fail },
             active: 1,
             len: 0,
+            base: 0,
             sync: Synchronous::Normal,
             segment_bytes: u64::MAX,
             torn: false,
@@ -163,7 +174,7 @@ impl FrameLog {
             *file = create_segment(dir, stem, retired + 1, self.sync)?;
         }
         self.active = retired + 1;
-        self.len = 0;
+        self.len = self.base;
         self.torn = false;
         Ok(retired)
     }
@@ -179,22 +190,23 @@ impl FrameLog {
         }
     }
 
-    /// Empties the active segment (every frame of it is in SQLite).
+    /// Empties the active segment but for its marker (every frame of it is in SQLite).
     pub(super) fn clear(&mut self) {
-        if self.len == 0 {
+        if self.len == self.base {
             return;
         }
+        let base = self.base;
         if let Sink::File { file, .. } = &mut self.sink {
             let cleared = file
-                .set_len(0)
-                .and_then(|()| file.seek(SeekFrom::Start(0)).map(|_| ()));
+                .set_len(base)
+                .and_then(|()| file.seek(SeekFrom::Start(base)).map(|_| ()));
             if let Err(e) = cleared {
                 // Harmless (recovery re-inserts nothing new); try again next time.
                 tracing::warn!(error = %e, "cannot clear the frame log");
                 return;
             }
         }
-        self.len = 0;
+        self.len = base;
     }
 
     /// Deletes the active segment at a clean shutdown (every frame is in SQLite).
@@ -230,11 +242,42 @@ fn create_segment(dir: &Path, stem: &str, n: u64, sync: Synchronous) -> Result<F
         .write(true)
         .open(&path)
         .map_err(io)?;
+    let marker = marker();
+    debug_assert_eq!(marker.len() as u64, MARKER_LEN);
+    (&file).write_all(&marker).map_err(io)?;
     if sync == Synchronous::Full {
-        // The new file's directory entry, so that power loss cannot lose the segment.
+        // The marker, and the new file's directory entry, so that power loss cannot lose the
+        // segment.
+        file.sync_data().map_err(io)?;
         File::open(dir).and_then(|d| d.sync_all()).map_err(io)?;
     }
     Ok(file)
+}
+
+/// Row id of the marker record that opens every segment: session row ids start at 1.
+const MARKER_SID: i64 = -1;
+
+/// Length of the marker record: header 8, sid, seq, t, force, torque 40, flags 1.
+const MARKER_LEN: u64 = 49;
+
+/// The record that opens a segment whose append calls end with an [`END`] record (format 1;
+/// a segment without it was written before there were such records: each record stands
+/// alone). An older build that reads it finds a record of no session and skips it.
+fn marker() -> Vec<u8> {
+    let format = FrameRecord {
+        seq: 1,
+        t: 0.0,
+        force: 0.0,
+        torque: 0.0,
+        x: None,
+        y: None,
+        vx: None,
+        vy: None,
+        output: None,
+    };
+    let mut v = Vec::new();
+    encode_record(&mut v, MARKER_SID, &format, true);
+    v
 }
 
 /// The existing segments beside `db`, by number.
@@ -272,19 +315,21 @@ pub(super) fn recover(conn: &mut Connection, db: &Path) -> Result<(u64, u64), St
         File::open(path)
             .and_then(|mut f| f.read_to_end(&mut bytes))
             .map_err(|e| StoreError::Invalid(format!("frame log {}: {e}", path.display())))?;
-        let (records, torn) = decode_all(&bytes);
-        if torn > 0 {
+        let (records, unfinished, torn) = segment_frames(&bytes);
+        if torn > 0 || unfinished > 0 {
             tracing::warn!(
                 segment = n,
                 bytes = torn,
+                frames = unfinished,
                 "frame log: ignoring an unfinished write at the end of a segment"
             );
         }
         for (sid, f) in records {
-            let Some(next) = stored
-                .entry(sid)
-                .or_insert(query::stored_next_seq(&tx, sid)?)
-            else {
+            let next = match stored.entry(sid) {
+                Entry::Occupied(e) => e.into_mut(),
+                Entry::Vacant(e) => e.insert(query::stored_next_seq(&tx, sid)?),
+            };
+            let Some(next) = next else {
                 continue; // its session was deleted
             };
             if f.seq < *next {
@@ -315,14 +360,42 @@ pub(super) fn recover(conn: &mut Connection, db: &Path) -> Result<(u64, u64), St
     Ok((inserted, last + 1))
 }
 
+/// The frames a segment holds: those of every append call whose last record is there (a
+/// call's frames are written with one `write(2)`, which a `kill -9` can cut between pages:
+/// its records before the cut are whole, but the call was never acknowledged, and a batch is
+/// all or nothing). Returns them, the frames of an unfinished call left out, and the length
+/// of a torn tail. A segment without the opening marker predates [`END`]: each record counts.
+fn segment_frames(bytes: &[u8]) -> (Vec<(i64, FrameRecord)>, usize, usize) {
+    let (records, torn) = decode_marked(bytes);
+    let calls = records.first().is_some_and(|(sid, ..)| *sid == MARKER_SID);
+    let mut out = Vec::with_capacity(records.len());
+    let mut open = 0;
+    for (sid, f, end) in records.into_iter().skip(usize::from(calls)) {
+        out.push((sid, f));
+        open = if end || !calls { 0 } else { open + 1 };
+    }
+    out.truncate(out.len() - open);
+    (out, open, torn)
+}
+
 /// Decodes a segment: its whole records, and the length of a torn tail (0 if none).
-fn decode_all(mut bytes: &[u8]) -> (Vec<(i64, FrameRecord)>, usize) {
+#[cfg(test)]
+fn decode_all(bytes: &[u8]) -> (Vec<(i64, FrameRecord)>, usize) {
+    let (records, torn) = decode_marked(bytes);
+    (
+        records.into_iter().map(|(sid, f, _)| (sid, f)).collect(),
+        torn,
+    )
+}
+
+/// [`decode_all`] with each record's [`END`] flag.
+fn decode_marked(mut bytes: &[u8]) -> (Vec<Decoded>, usize) {
     let mut out = Vec::new();
     while !bytes.is_empty() {
-        let Some(((sid, f), rest)) = decode_one(bytes) else {
+        let Some((record, rest)) = decode_one(bytes) else {
             return (out, bytes.len());
         };
-        out.push((sid, f));
+        out.push(record);
         bytes = rest;
     }
     (out, 0)
@@ -334,7 +407,7 @@ fn decode_all(mut bytes: &[u8]) -> (Vec<(i64, FrameRecord)>, usize) {
 /// written whole, so any of these is damage.
 pub(super) fn decode_chunk(mut bytes: &[u8], sid: i64, out: &mut Vec<FrameRecord>) -> Option<()> {
     while !bytes.is_empty() {
-        let ((owner, f), rest) = decode_one(bytes)?;
+        let ((owner, f, _), rest) = decode_one(bytes)?;
         if owner != sid {
             return None;
         }
@@ -390,7 +463,10 @@ pub(super) fn chunks(records: &[u8], max: usize) -> Option<Vec<Chunk<'_>>> {
     Some(out)
 }
 
-fn decode_one(bytes: &[u8]) -> Option<((i64, FrameRecord), &[u8])> {
+/// One decoded record: session row id, frame, and whether it ends its append call ([`END`]).
+type Decoded = (i64, FrameRecord, bool);
+
+fn decode_one(bytes: &[u8]) -> Option<(Decoded, &[u8])> {
     let len = u32::from_le_bytes(bytes.get(0..4)?.try_into().ok()?) as usize;
     let crc = u32::from_le_bytes(bytes.get(4..8)?.try_into().ok()?);
     let payload = bytes.get(8..8usize.checked_add(len)?)?;
@@ -408,9 +484,23 @@ const VX: u8 = 4;
 const VY: u8 = 8;
 const OUTPUT: u8 = 16;
 const REPLY: u8 = 32;
+/// The last record of one append call (see [`segment_frames`]).
+const END: u8 = 64;
 
-/// Appends the record of frame `f` of session row `sid` to `buf`.
+/// Appends the record of frame `f` of session row `sid` to `buf` (stored chunks; recovery).
 pub(super) fn encode(buf: &mut Vec<u8>, sid: i64, f: &FrameRecord) {
+    encode_record(buf, sid, f, false);
+}
+
+/// Appends the records of one append call's `frames` to `buf`, the last marked [`END`]: the
+/// log's unit of recovery.
+pub(super) fn encode_batch(buf: &mut Vec<u8>, sid: i64, frames: &[FrameRecord]) {
+    for (i, f) in frames.iter().enumerate() {
+        encode_record(buf, sid, f, i + 1 == frames.len());
+    }
+}
+
+fn encode_record(buf: &mut Vec<u8>, sid: i64, f: &FrameRecord, end: bool) {
     let start = buf.len();
     buf.extend_from_slice(&[0; 8]); // length and checksum, filled in below
     buf.extend_from_slice(&sid.to_le_bytes());
@@ -427,6 +517,7 @@ pub(super) fn encode(buf: &mut Vec<u8>, sid: i64, f: &FrameRecord) {
         (f.vy.is_some(), VY),
         (o.is_some(), OUTPUT),
         (reply.is_some(), REPLY),
+        (end, END),
     ]
     .iter()
     .filter(|(on, _)| *on)
@@ -472,7 +563,7 @@ impl Reader<'_> {
     fn text(&mut self, n: usize) -> Option<String> {
         String::from_utf8(self.take(n)?.to_vec()).ok()
     }
-    fn record(&mut self) -> Option<(i64, FrameRecord)> {
+    fn record(&mut self) -> Option<Decoded> {
         let sid = self.u64()? as i64;
         let seq = self.u64()?;
         let (t, force, torque) = (self.f64()?, self.f64()?, self.f64()?);
@@ -517,7 +608,7 @@ impl Reader<'_> {
             vy,
             output,
         };
-        Some((sid, f))
+        Some((sid, f, flags & END != 0))
     }
 }
 
@@ -686,6 +777,63 @@ mod tests {
         !data.iter().fold(!0u32, |c, &b| {
             TABLE[((c ^ u32::from(b)) & 0xFF) as usize] ^ (c >> 8)
         })
+    }
+
+    #[test]
+    fn the_marker_is_as_long_as_a_segment_expects() {
+        assert_eq!(marker().len() as u64, MARKER_LEN);
+        let (records, torn) = decode_marked(&marker());
+        assert_eq!((records.len(), torn), (1, 0));
+        assert!(records[0].0 == MARKER_SID && records[0].2);
+    }
+
+    proptest::proptest! {
+        /// A segment cut anywhere (a `kill -9` inside a `write(2)`) yields exactly the frames of
+        /// the append calls written whole before the cut: never part of a call.
+        #[test]
+        fn a_cut_segment_keeps_only_whole_append_calls(
+            calls in proptest::collection::vec(proptest::collection::vec(any_frame(), 1..5), 1..6),
+            cut in 0.0..1.0f64,
+        ) {
+            let mut buf = marker();
+            let mut ends = Vec::new();
+            for (k, frames) in calls.iter().enumerate() {
+                encode_batch(&mut buf, k as i64 + 1, frames);
+                ends.push(buf.len());
+            }
+            let at = MARKER_LEN as usize + (cut * (buf.len() - MARKER_LEN as usize) as f64) as usize;
+            let (kept, _, _) = segment_frames(&buf[..at]);
+            let whole = ends.iter().filter(|&&e| e <= at).count();
+            let expected: Vec<(i64, &FrameRecord)> = calls[..whole]
+                .iter()
+                .enumerate()
+                .flat_map(|(k, frames)| frames.iter().map(move |f| (k as i64 + 1, f)))
+                .collect();
+            proptest::prop_assert_eq!(kept.len(), expected.len());
+            for ((sid, f), (esid, ef)) in kept.iter().zip(&expected) {
+                proptest::prop_assert_eq!(sid, esid);
+                proptest::prop_assert!(same(f, ef));
+            }
+            let (all, unfinished, _) = segment_frames(&buf);
+            proptest::prop_assert_eq!((all.len(), unfinished), (calls.iter().map(Vec::len).sum(), 0));
+        }
+    }
+
+    #[test]
+    fn a_segment_without_the_marker_keeps_every_whole_record() {
+        // As the build before END records wrote them: each record alone.
+        let mut buf = Vec::new();
+        for seq in 0..3 {
+            encode(&mut buf, 4, &frame(seq, true, true));
+        }
+        let (kept, unfinished, torn) = segment_frames(&buf[..buf.len() - 5]);
+        assert_eq!((kept.len(), unfinished), (2, 0));
+        assert!(torn > 0);
+        // With the marker, the same unmarked records are one unfinished call.
+        let mut marked = marker();
+        marked.extend_from_slice(&buf);
+        let (kept, unfinished, _) = segment_frames(&marked);
+        assert_eq!((kept.len(), unfinished), (0, 3));
     }
 
     #[test]

@@ -211,7 +211,7 @@ impl Store {
         if let Err(e) = check_id(id).and_then(|()| frames.iter().try_for_each(|f| f.validate())) {
             return Ack::ready(Err(e));
         }
-        let appended = front::Front::lock(&self.front).append(id, frames, &self.counters);
+        let appended = front::Front::lock(&self.front).append(id, &frames, &self.counters);
         match appended {
             front::Appended::Done { result, nudge } => {
                 if nudge && let Some(tx) = &self.tx {
@@ -220,7 +220,7 @@ impl Store {
                 }
                 Ack::ready(result)
             }
-            front::Appended::Queue(frames) => self.send(Write::Append {
+            front::Appended::Queue => self.send(Write::Append {
                 id: id.to_string(),
                 frames,
             }),

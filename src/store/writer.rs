@@ -326,9 +326,7 @@ impl Writer {
             match check_append(&self.conn, &f.open, &self.pending, &id, &frames) {
                 Ok((sid, next)) => {
                     let start = buf.len();
-                    for fr in &frames {
-                        frame_log::encode(buf, sid, fr);
-                    }
+                    frame_log::encode_batch(buf, sid, &frames);
                     let n = frames.len() as u64;
                     f.open.insert(id, (sid, next + n));
                     let last_t = frames.last().map_or(0.0, |fr| fr.t);
