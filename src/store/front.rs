@@ -57,7 +57,7 @@ pub(super) struct Inbox {
 pub(super) struct Run {
     /// Session row id.
     pub(super) sid: i64,
-    /// Log segment written to.
+    /// Log segment written to (set by [`Inbox::written`]).
     pub(super) segment: u64,
     /// End of its records in [`Inbox::bytes`] (they start where the previous run's end).
     pub(super) end: usize,
@@ -69,6 +69,46 @@ pub(super) struct Run {
 }
 
 impl Inbox {
+    /// Encodes one append call of session row `sid` at the end: `frames` continue it at seq
+    /// `next` (checked by the caller). Nothing for no frames.
+    pub(super) fn add(&mut self, sid: i64, next: u64, frames: &[FrameRecord]) {
+        let Some(last) = frames.last() else {
+            return;
+        };
+        frame_log::encode_batch(&mut self.bytes, sid, frames);
+        self.runs.push(Run {
+            sid,
+            segment: 0,
+            end: self.bytes.len(),
+            frames: frames.len(),
+            next_seq: next + frames.len() as u64,
+            last_t: last.t,
+        });
+    }
+
+    /// (Runs, bytes) so far: where [`Inbox::truncate`] goes back to.
+    pub(super) fn mark(&self) -> (usize, usize) {
+        (self.runs.len(), self.bytes.len())
+    }
+
+    /// Drops what was added since `mark` (its write failed).
+    pub(super) fn truncate(&mut self, (runs, bytes): (usize, usize)) {
+        self.runs.truncate(runs);
+        self.bytes.truncate(bytes);
+    }
+
+    /// The bytes added since `mark`.
+    pub(super) fn since(&self, (_, bytes): (usize, usize)) -> &[u8] {
+        &self.bytes[bytes..]
+    }
+
+    /// Records that the runs added since `mark` are in log segment `segment`.
+    pub(super) fn written(&mut self, (runs, _): (usize, usize), segment: u64) {
+        for run in &mut self.runs[runs..] {
+            run.segment = segment;
+        }
+    }
+
     /// Hands every run to `f` with its records, and empties the inbox (keeping its capacity).
     pub(super) fn drain(&mut self, mut f: impl FnMut(&Run, &[u8])) {
         let mut start = 0;
@@ -144,29 +184,27 @@ impl Front {
         };
         let (sid, next) = *entry;
         // Encoded straight into the inbox: the writer stores the very bytes logged.
-        let start = self.inbox.bytes.len();
-        let result = write(&mut self.log, &mut self.inbox.bytes, id, sid, next, frames);
-        match (&result, frames.last()) {
-            (Ok(()), Some(last)) => {
+        let mark = self.inbox.mark();
+        let result = check_seq(id, next, frames).and_then(|()| {
+            self.inbox.add(sid, next, frames);
+            self.log.append(self.inbox.since(mark)).map_err(|e| {
+                tracing::error!(error = %e, "frame log write failed");
+                StoreError::Log(Arc::new(e))
+            })
+        });
+        match &result {
+            Ok(()) => {
                 let n = frames.len();
                 entry.1 = next + n as u64;
                 c.groups.fetch_add(1, Ordering::Relaxed);
                 c.writes.fetch_add(1, Ordering::Relaxed);
                 c.frames.fetch_add(n as u64, Ordering::Relaxed);
-                self.inbox.runs.push(Run {
-                    sid,
-                    segment: self.log.active(),
-                    end: self.inbox.bytes.len(),
-                    frames: n,
-                    next_seq: next + n as u64,
-                    last_t: last.t,
-                });
+                self.inbox.written(mark, self.log.active());
                 self.inbox_frames += n;
                 self.rotate_if_full();
             }
-            (Ok(()), None) => {}
-            (Err(_), _) => {
-                self.inbox.bytes.truncate(start);
+            Err(_) => {
+                self.inbox.truncate(mark);
                 c.failed.fetch_add(1, Ordering::Relaxed);
             }
         }
@@ -220,23 +258,4 @@ impl Front {
     pub(super) fn stop_direct(&mut self) {
         self.direct = false;
     }
-}
-
-/// Checks that `frames` continue the session at `next`, encodes them at the end of `buf` and
-/// writes those bytes to the log (the caller cuts them off again on an error).
-fn write(
-    log: &mut FrameLog,
-    buf: &mut Vec<u8>,
-    id: &str,
-    sid: i64,
-    next: u64,
-    frames: &[FrameRecord],
-) -> Result<(), StoreError> {
-    check_seq(id, next, frames)?;
-    let start = buf.len();
-    frame_log::encode_batch(buf, sid, frames);
-    log.append(&buf[start..]).map_err(|e| {
-        tracing::error!(error = %e, "frame log write failed");
-        StoreError::Log(Arc::new(e))
-    })
 }

@@ -1,10 +1,10 @@
 //! Frames durable in the frame log (`log.rs`) and not yet in SQLite, by session, and the
 //! flushes that move them there.
 //!
-//! A session's frames are flushed together once it has [`StoreOptions::flush_frames`] of them,
-//! as one row of `frame_chunks` holding their records as logged (schema v4), when the log segment they
-//! are in is retired, when the writer is idle, before a read of the session (reads see every
-//! acknowledged frame), and at shutdown. A flush round is one transaction of at most
+//! A session's frames are flushed together, as one row of `frame_chunks` holding their records
+//! as logged (schema v4), once it has [`StoreOptions::flush_frames`] of them, when the log
+//! segment they are in is retired, when the writer is idle, before a read of the session (reads
+//! see every acknowledged frame), and at shutdown. A flush round is one transaction of at most
 //! [`ROUND_FRAMES`] frames, so a group commit queued behind it waits about a millisecond.
 //!
 //! [`StoreOptions::flush_frames`]: super::StoreOptions::flush_frames
@@ -13,6 +13,7 @@ use std::collections::{BTreeMap, HashMap, VecDeque};
 
 use rusqlite::{Connection, TransactionBehavior};
 
+use super::front::Run;
 use super::{StoreError, query};
 
 /// Frames at most in one flush transaction.
@@ -48,16 +49,6 @@ pub(super) struct Pending {
 /// Emptied [`SessionFrames`] kept at most (each holds about `threshold` records' bytes).
 const SPARE: usize = 256;
 
-/// Frames of one session just written to the log: their records, as written.
-pub(super) struct Logged<'a> {
-    pub(super) records: &'a [u8],
-    pub(super) frames: usize,
-    /// Seq after the last of them.
-    pub(super) next_seq: u64,
-    /// Time of the last of them.
-    pub(super) last_t: f64,
-}
-
 impl Pending {
     pub(super) fn new(threshold: usize) -> Self {
         Pending {
@@ -91,9 +82,9 @@ impl Pending {
         self.by_sid.get(&sid).map(|s| (s.next_seq, s.last_t))
     }
 
-    /// Adds frames of session `sid` just written to log segment `segment`.
-    pub(super) fn push(&mut self, sid: i64, segment: u64, logged: Logged<'_>) {
-        let n = logged.frames;
+    /// Adds the frames of one append call just written to the log, with their records.
+    pub(super) fn push(&mut self, run: &Run, records: &[u8]) {
+        let (sid, segment, n) = (run.sid, run.segment, run.frames);
         if n == 0 {
             return;
         }
@@ -101,7 +92,7 @@ impl Pending {
         let s = self.by_sid.entry(sid).or_insert_with(|| {
             spare.pop().unwrap_or_else(|| SessionFrames {
                 // Room for a flush's worth of records like these, and some.
-                records: Vec::with_capacity(logged.records.len() / n * (threshold + threshold / 4)),
+                records: Vec::with_capacity(records.len() / n * (threshold + threshold / 4)),
                 segments: Vec::with_capacity(2),
                 frames: 0,
                 next_seq: 0,
@@ -109,14 +100,14 @@ impl Pending {
             })
         });
         let before = s.frames;
-        s.records.extend_from_slice(logged.records);
+        s.records.extend_from_slice(records);
         match s.segments.last_mut() {
             Some((seg, k)) if *seg == segment => *k += n,
             _ => s.segments.push((segment, n)),
         }
         s.frames += n;
-        s.next_seq = logged.next_seq;
-        s.last_t = logged.last_t;
+        s.next_seq = run.next_seq;
+        s.last_t = run.last_t;
         if before < self.threshold && s.frames >= self.threshold {
             self.due.push_back(sid);
         }

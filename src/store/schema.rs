@@ -93,8 +93,8 @@ fn convert_v3_frames(tx: &Transaction<'_>) -> Result<(), StoreError> {
     let mut records = Vec::new();
     while let Some(r) = rows.next()? {
         let sid: i64 = r.get(0)?;
-        if current.is_some_and(|c| c != sid) {
-            query::insert_chunks(tx, current.unwrap_or(sid), &records)?;
+        if let Some(previous) = current.filter(|&c| c != sid) {
+            query::insert_chunks(tx, previous, &records)?;
             records.clear();
         }
         current = Some(sid);

@@ -18,8 +18,7 @@ use tokio::sync::oneshot;
 
 use super::checkpoint::{self, Checkpointer, WalState};
 use super::front::{Cache, Front, Inbox, Shared};
-use super::log as frame_log;
-use super::pending::{Logged, Pending};
+use super::pending::Pending;
 use super::{Counters, EventRecord, FrameRecord, SessionRow, StoreError, query};
 
 /// Completes one write's acknowledgement.
@@ -144,7 +143,8 @@ pub(super) fn run(mut w: Writer, rx: Receiver<Op>, c: &Counters) {
     let front = w.front.clone();
     let mut carry = None;
     let mut group = Vec::new();
-    let mut buf = Vec::new();
+    // The queued appends of a group, as logged (kept for its capacity).
+    let mut logged = Inbox::default();
     loop {
         // Frames may be logged directly at any time: wake up now and then to take them.
         let next = match carry.take() {
@@ -230,7 +230,7 @@ pub(super) fn run(mut w: Writer, rx: Receiver<Op>, c: &Counters) {
                 .unwrap_or(group.len());
             let mut run: Vec<_> = group.drain(..end).collect();
             if appends {
-                w.append_run(&mut f, &mut run, &mut buf, c);
+                w.append_run(&mut f, &mut run, &mut logged, c);
             } else {
                 let deleted = commit_group(&mut w.conn, &mut f, &mut run, &w.pending, c);
                 for sid in deleted {
@@ -263,15 +263,7 @@ impl Writer {
         let mut f = Front::lock(front);
         f.take_inbox(&mut self.inbox);
         let pending = &mut self.pending;
-        self.inbox.drain(|run, records| {
-            let logged = Logged {
-                records,
-                frames: run.frames,
-                next_seq: run.next_seq,
-                last_t: run.last_t,
-            };
-            pending.push(run.sid, run.segment, logged);
-        });
+        self.inbox.drain(|run, records| pending.push(run, records));
         let active = f.log.active();
         if active != self.seen {
             for s in self.seen..active {
@@ -313,10 +305,9 @@ impl Writer {
         &mut self,
         f: &mut Front,
         run: &mut Vec<(Write, Done)>,
-        buf: &mut Vec<u8>,
+        logged: &mut Inbox,
         c: &Counters,
     ) {
-        buf.clear();
         let mut accepted = Vec::with_capacity(run.len());
         for (write, done) in run.drain(..) {
             let Write::Append { id, frames } = write else {
@@ -325,12 +316,9 @@ impl Writer {
             f.done(&id);
             match check_append(&self.conn, &f.open, &self.pending, &id, &frames) {
                 Ok((sid, next)) => {
-                    let start = buf.len();
-                    frame_log::encode_batch(buf, sid, &frames);
-                    let n = frames.len() as u64;
-                    f.open.insert(id, (sid, next + n));
-                    let last_t = frames.last().map_or(0.0, |fr| fr.t);
-                    accepted.push((done, sid, start..buf.len(), frames.len(), next + n, last_t));
+                    logged.add(sid, next, &frames);
+                    f.open.insert(id, (sid, next + frames.len() as u64));
+                    accepted.push((done, frames.len()));
                 }
                 Err(e) => {
                     c.failed.fetch_add(1, Ordering::Relaxed);
@@ -341,24 +329,21 @@ impl Writer {
         if accepted.is_empty() {
             return;
         }
-        match f.log.append(buf) {
+        let all = (0, 0);
+        match f.log.append(logged.since(all)) {
             Ok(()) => {
                 c.groups.fetch_add(1, Ordering::Relaxed);
-                let segment = f.log.active();
-                for (done, sid, range, frames, next_seq, last_t) in accepted {
+                logged.written(all, f.log.active());
+                let pending = &mut self.pending;
+                logged.drain(|run, records| pending.push(run, records));
+                for (done, frames) in accepted {
                     c.writes.fetch_add(1, Ordering::Relaxed);
                     c.frames.fetch_add(frames as u64, Ordering::Relaxed);
-                    let logged = Logged {
-                        records: &buf[range],
-                        frames,
-                        next_seq,
-                        last_t,
-                    };
-                    self.pending.push(sid, segment, logged);
                     let _ = done.send(Ok(()));
                 }
             }
             Err(e) => {
+                logged.truncate(all);
                 // The cache counted these frames; it is rebuilt from the database and the
                 // pending frames.
                 f.open.clear();
