@@ -179,14 +179,11 @@ impl FrameLog {
         Ok(retired)
     }
 
-    /// Deletes retired segment `n` (every frame of it is in SQLite).
-    pub(super) fn remove(&self, n: u64) {
-        debug_assert!(n < self.active);
-        if let Sink::File { dir, stem, .. } = &self.sink {
-            let path = segment_path(dir, stem, n);
-            if let Err(e) = std::fs::remove_file(&path) {
-                tracing::warn!(error = %e, path = %path.display(), "cannot delete a frame-log segment");
-            }
+    /// Where the segments are, for deleting retired ones without the front's lock.
+    pub(super) fn segments(&self) -> Segments {
+        match &self.sink {
+            Sink::File { dir, stem, .. } => Segments(Some((dir.clone(), stem.clone()))),
+            Sink::Memory { .. } => Segments(None),
         }
     }
 
@@ -213,6 +210,27 @@ impl FrameLog {
     pub(super) fn remove_active(&mut self) {
         if let Sink::File { dir, stem, .. } = &self.sink {
             let _ = std::fs::remove_file(segment_path(dir, stem, self.active));
+        }
+    }
+}
+
+/// The segment files of a [`FrameLog`] (none in memory): the writer deletes retired segments
+/// through this, outside the front's lock (unlinking an 8 MiB file frees its page cache, which
+/// can take a millisecond that appenders would otherwise wait).
+pub(super) struct Segments(Option<(PathBuf, String)>);
+
+impl Segments {
+    /// Deletes retired segments `ns` (every frame of them is in SQLite; appends only go to the
+    /// active segment, which is newer).
+    pub(super) fn remove(&self, ns: &[u64]) {
+        let Some((dir, stem)) = &self.0 else {
+            return;
+        };
+        for &n in ns {
+            let path = segment_path(dir, stem, n);
+            if let Err(e) = std::fs::remove_file(&path) {
+                tracing::warn!(error = %e, path = %path.display(), "cannot delete a frame-log segment");
+            }
         }
     }
 }

@@ -160,11 +160,13 @@ impl Store {
         let c = counters.clone();
         let wal_state = wal.as_ref().map(|(_, s)| s.clone());
         let seen = log.active();
+        let segments = log.segments();
         let front = front::Front::new(log, o.synchronous == Synchronous::Normal);
         let w = Writer {
             conn,
             front: front.clone(),
             seen,
+            segments,
             inbox: front::Inbox::default(),
             pending: pending::Pending::new(o.flush_frames),
             max_frames: o.max_group_frames.max(1),

@@ -18,6 +18,7 @@ use tokio::sync::oneshot;
 
 use super::checkpoint::{self, Checkpointer, WalState};
 use super::front::{Cache, Front, Inbox, Shared};
+use super::log::Segments;
 use super::pending::Pending;
 use super::{Counters, EventRecord, FrameRecord, SessionRow, StoreError, query};
 
@@ -136,6 +137,8 @@ pub(super) struct Writer {
     pub(super) seen: u64,
     /// The inbox taken from the front (kept for its capacity).
     pub(super) inbox: Inbox,
+    /// The log's segment files, deleted once retired and flushed.
+    pub(super) segments: Segments,
 }
 
 /// The writer loop: returns when every `Store` handle is gone and the queue is drained.
@@ -235,7 +238,7 @@ pub(super) fn run(mut w: Writer, rx: Receiver<Op>, c: &Counters) {
                 let deleted = commit_group(&mut w.conn, &mut f, &mut run, &w.pending, c);
                 for sid in deleted {
                     let empty = w.pending.forget(sid, w.seen);
-                    remove_segments(&f, &empty);
+                    w.segments.remove(&empty);
                 }
             }
         }
@@ -258,29 +261,39 @@ pub(super) fn run(mut w: Writer, rx: Receiver<Op>, c: &Counters) {
 
 impl Writer {
     /// Locks the front and takes its inbox into the pending set (so that everything logged
-    /// so far is pending), noticing retired segments.
+    /// so far is pending), noticing retired segments; the caller keeps the lock.
     fn take<'a>(&mut self, front: &'a Shared) -> MutexGuard<'a, Front> {
         let mut f = Front::lock(front);
         f.take_inbox(&mut self.inbox);
-        let pending = &mut self.pending;
-        self.inbox.drain(|run, records| pending.push(run, records));
         let active = f.log.active();
-        if active != self.seen {
-            for s in self.seen..active {
-                if !self.pending.holds(s) {
-                    f.log.remove(s);
-                }
-            }
-            self.pending.retire_before(active);
-            self.seen = active;
-        }
+        self.absorb(active);
         f
     }
 
-    /// Takes the front's inbox into the pending set, without keeping the lock.
+    /// Takes the front's inbox into the pending set, holding the lock only for the swap: the
+    /// records are moved, and retired segments deleted, after it is released.
     fn collect(&mut self) {
-        let front = self.front.clone();
-        drop(self.take(&front));
+        let active = {
+            let mut f = Front::lock(&self.front);
+            f.take_inbox(&mut self.inbox);
+            f.log.active()
+        };
+        self.absorb(active);
+    }
+
+    /// Moves the taken inbox into the pending set; `active`: the front's active segment when
+    /// it was taken (every older one is retired, and deleted here once nothing in it is pending).
+    fn absorb(&mut self, active: u64) {
+        let pending = &mut self.pending;
+        self.inbox.drain(|run, records| pending.push(run, records));
+        if active != self.seen {
+            let free: Vec<u64> = (self.seen..active)
+                .filter(|&s| !self.pending.holds(s))
+                .collect();
+            self.segments.remove(&free);
+            self.pending.retire_before(active);
+            self.seen = active;
+        }
     }
 
     /// Every session as stored, with the frames still pending counted in (the pending set is
@@ -415,11 +428,15 @@ impl Writer {
         if self.pending.len() > 0 {
             return;
         }
-        let front = self.front.clone();
-        let mut f = self.take(&front);
-        if self.pending.len() == 0 {
+        let mut f = Front::lock(&self.front);
+        f.take_inbox(&mut self.inbox);
+        let active = f.log.active();
+        // Nothing pending and nothing logged since the last look: the log holds nothing needed.
+        if self.inbox.runs.is_empty() {
             f.log.clear();
         }
+        drop(f);
+        self.absorb(active);
     }
 
     /// Flushes session `id`'s pending frames (before a read of it; the caller took the
@@ -441,7 +458,7 @@ impl Writer {
             })?;
         c.flushed
             .fetch_add((before - self.pending.len()) as u64, Ordering::Relaxed);
-        remove_segments(&Front::lock(&self.front), &empty);
+        self.segments.remove(&empty);
         Ok(())
     }
 
@@ -466,15 +483,8 @@ impl Writer {
             }
         };
         c.flushed.fetch_add(n as u64, Ordering::Relaxed);
-        remove_segments(&Front::lock(&self.front), &empty);
+        self.segments.remove(&empty);
         Ok(())
-    }
-}
-
-/// Deletes retired log segments left without pending frames.
-fn remove_segments(f: &Front, segments: &[u64]) {
-    for &s in segments {
-        f.log.remove(s);
     }
 }
 
