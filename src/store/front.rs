@@ -59,7 +59,7 @@ pub(super) struct Run {
     pub(super) sid: i64,
     /// Log segment written to (set by [`Inbox::written`]).
     pub(super) segment: u64,
-    /// End of its records in [`Inbox::bytes`] (they start where the previous run's end).
+    /// End of its records in [`Inbox::bytes`] (they start where the previous run ends).
     pub(super) end: usize,
     pub(super) frames: usize,
     /// Seq after its last frame.
@@ -246,11 +246,13 @@ impl Front {
         }
     }
 
-    /// Moves the logged frames out (the writer's, into its pending set; `into` is empty).
-    pub(super) fn take_inbox(&mut self, into: &mut Inbox) {
+    /// Moves the logged frames out (the writer's, into its pending set; `into` is empty) and
+    /// returns the active segment as of now: every older one is retired.
+    pub(super) fn take_inbox(&mut self, into: &mut Inbox) -> u64 {
         std::mem::swap(&mut self.inbox, into);
         self.inbox_frames = 0;
         self.nudged = false;
+        self.log.active()
     }
 
     /// No more direct appends (the writer is stopping): queue everything, which then fails

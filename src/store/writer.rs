@@ -264,8 +264,7 @@ impl Writer {
     /// so far is pending), noticing retired segments; the caller keeps the lock.
     fn take<'a>(&mut self, front: &'a Shared) -> MutexGuard<'a, Front> {
         let mut f = Front::lock(front);
-        f.take_inbox(&mut self.inbox);
-        let active = f.log.active();
+        let active = f.take_inbox(&mut self.inbox);
         self.absorb(active);
         f
     }
@@ -273,11 +272,7 @@ impl Writer {
     /// Takes the front's inbox into the pending set, holding the lock only for the swap: the
     /// records are moved, and retired segments deleted, after it is released.
     fn collect(&mut self) {
-        let active = {
-            let mut f = Front::lock(&self.front);
-            f.take_inbox(&mut self.inbox);
-            f.log.active()
-        };
+        let active = Front::lock(&self.front).take_inbox(&mut self.inbox);
         self.absorb(active);
     }
 
@@ -321,6 +316,7 @@ impl Writer {
         logged: &mut Inbox,
         c: &Counters,
     ) {
+        let all = logged.mark();
         let mut accepted = Vec::with_capacity(run.len());
         for (write, done) in run.drain(..) {
             let Write::Append { id, frames } = write else {
@@ -342,7 +338,6 @@ impl Writer {
         if accepted.is_empty() {
             return;
         }
-        let all = (0, 0);
         match f.log.append(logged.since(all)) {
             Ok(()) => {
                 c.groups.fetch_add(1, Ordering::Relaxed);
@@ -429,8 +424,7 @@ impl Writer {
             return;
         }
         let mut f = Front::lock(&self.front);
-        f.take_inbox(&mut self.inbox);
-        let active = f.log.active();
+        let active = f.take_inbox(&mut self.inbox);
         // Nothing pending and nothing logged since the last look: the log holds nothing needed.
         if self.inbox.runs.is_empty() {
             f.log.clear();
