@@ -6,13 +6,14 @@
 #   3. `promtool check metrics` on /metrics after that traffic: must print nothing;
 #   4. SIGTERM: the process must exit 0 within 15 s.
 # Env: MICROSWIM_BIN (default target/release/microswim, built if missing), MICROSWIM_VENV,
-# MICROSWIM_SHARED (default ../shared).
+# MICROSWIM_SHARED (a directory with the golden CSVs in data/; default: the vendored tests/data).
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$ROOT"
 BIN="${MICROSWIM_BIN:-$ROOT/target/release/microswim}"
 VENV="${MICROSWIM_VENV:-$ROOT/.venv}"
-SHARED="${MICROSWIM_SHARED:-$(cd .. && pwd)/shared}"
+DATA="${MICROSWIM_SHARED:+$MICROSWIM_SHARED/data}"
+DATA="${DATA:-$ROOT/tests/data}"
 [[ -x "$BIN" ]] || cargo build --release --bin microswim
 [[ -x "$VENV/bin/python" ]] || bash "$ROOT/.ci/tools.sh"
 
@@ -35,13 +36,10 @@ URL="http://$ADDR"
 "$BIN" healthcheck --url "$URL/healthz"
 echo "[live] server up at $URL (pid $PID)"
 
-RUN="$SHARED/data/circle_default.ultrasound.csv"
-if [[ -f "$RUN" ]]; then
-  echo "[live] streaming $RUN over the WebSocket"
-  "$VENV/bin/python" examples/stream_frames.py "$RUN" --url "$URL" --estimator sdc | tail -2
-else
-  echo "[live] note: $RUN not found; skipping the stream smoke test"
-fi
+RUN="$DATA/circle_default.ultrasound.csv"
+[[ -f "$RUN" ]] || { echo "[live] $RUN not found (tests/data is vendored; see its README)" >&2; exit 1; }
+echo "[live] streaming $RUN over the WebSocket"
+"$VENV/bin/python" examples/stream_frames.py "$RUN" --url "$URL" --estimator sdc | tail -2
 
 bash "$ROOT/.ci/schemathesis.sh" "$URL"
 

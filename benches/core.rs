@@ -12,12 +12,8 @@ use microswim::estimate::{
 use microswim::eval;
 
 fn load() -> UltrasoundRun {
-    let dir = std::env::var("MICROSWIM_SHARED")
-        .unwrap_or_else(|_| format!("{}/../shared", env!("CARGO_MANIFEST_DIR")));
-    UltrasoundRun::parse(
-        &std::fs::read_to_string(format!("{dir}/data/circle_default.ultrasound.csv")).unwrap(),
-    )
-    .unwrap()
+    let path = microswim::data::golden_dir().join("circle_default.ultrasound.csv");
+    UltrasoundRun::parse(&std::fs::read_to_string(path).unwrap()).unwrap()
 }
 
 fn bench_steps(c: &mut Criterion) {

@@ -11,11 +11,10 @@ use microswim::model::sdc::Rho;
 use microswim::tuning::{BenchmarkConfig, Objective, ObjectiveConfig, Recording};
 
 fn load(name: &str) -> Objective {
-    let dir = std::env::var("MICROSWIM_SHARED")
-        .unwrap_or_else(|_| format!("{}/../shared", env!("CARGO_MANIFEST_DIR")));
+    let dir = microswim::data::golden_dir();
     let read = |f: &str| {
-        std::fs::read_to_string(format!("{dir}/data/{name}.{f}.csv"))
-            .unwrap_or_else(|e| panic!("{dir}/data/{name}.{f}.csv: {e}"))
+        let path = dir.join(format!("{name}.{f}.csv"));
+        std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
     };
     let r = Recording::parse(name, &read("ultrasound"), &read("camera")).unwrap();
     Objective::new(

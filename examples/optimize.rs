@@ -1,5 +1,5 @@
 //! `microswim optimize` as a stand-alone example until `main` wires the subcommand:
-//! `cargo run --release --example optimize -- ../shared/data/circle_default.ultrasound.csv`.
+//! `cargo run --release --example optimize -- tests/data/circle_default.ultrasound.csv`.
 
 use clap::Parser;
 

@@ -1,10 +1,10 @@
 #!/usr/bin/env python3
-"""Stream a recorded ultrasound run (shared/data/*.ultrasound.csv) to microswim over the
+"""Stream a recorded ultrasound run (tests/data/*.ultrasound.csv) to microswim over the
 WebSocket and print the estimates.
 
     pip install websockets            # the only dependency (tested with websockets 17)
     microswim serve &                 # listens on 127.0.0.1:8080
-    python3 examples/stream_frames.py ../shared/data/circle_default.ultrasound.csv
+    python3 examples/stream_frames.py tests/data/circle_default.ultrasound.csv
     python3 examples/stream_frames.py RUN.csv --estimator sdc --url http://127.0.0.1:8080
 
 It creates a session with the file header's plant parameters and ultrasound sigma, sends every
@@ -106,7 +106,7 @@ async def stream(args):
 
 def main():
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("csv", help="a shared/data/*.ultrasound.csv file")
+    p.add_argument("csv", help="an ultrasound run, e.g. tests/data/*.ultrasound.csv")
     p.add_argument("--url", default="http://127.0.0.1:8080", help="service base URL")
     p.add_argument("--estimator", choices=["ekf", "sdc"], default="ekf")
     p.add_argument("--keep", action="store_true", help="do not delete the session at the end")

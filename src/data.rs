@@ -1,4 +1,5 @@
-//! The recorded-run format of `shared/data` (parsing and writing only; no file I/O).
+//! The recorded-run format of `shared/data` (parsing and writing only; no file I/O), and
+//! [`golden_dir`], where the golden runs vendored in `tests/data` are found.
 //!
 //! `NAME.ultrasound.csv`: line 1 is `# ` + a JSON object with the plant parameters (SI: `m`,
 //! `i0`, `xv1`, `yv2`, `nv3`, `friction`, `friction_eps`) and the noise settings; line 2 the
@@ -7,6 +8,8 @@
 //! `NAME.camera.csv`: `t,x,y,phi` at 60 FPS.
 //! Columns are found by name, so their order does not matter; unknown columns are an error
 //! (a typo must not silently drop data).
+
+use std::path::PathBuf;
 
 use serde::{Deserialize, Serialize};
 
@@ -392,9 +395,48 @@ pub fn camera_to_csv(samples: &[CameraSample]) -> String {
     s
 }
 
+/// The directory holding the golden runs (`NAME.ultrasound.csv`, `NAME.camera.csv`) for tests,
+/// benches and examples: `$MICROSWIM_SHARED/data` when the environment variable is set (it
+/// names a directory laid out as the project's `shared/`, with the CSVs in `data/`), else the
+/// copy vendored in the repository, `tests/data` (see `tests/data/README.md`).
+pub fn golden_dir() -> PathBuf {
+    match std::env::var_os("MICROSWIM_SHARED") {
+        Some(dir) => PathBuf::from(dir).join("data"),
+        None => PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/data"),
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The vendored copy itself (not `MICROSWIM_SHARED`): a fresh clone tests on these files.
+    #[test]
+    fn vendored_golden_runs_are_present() {
+        let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/data");
+        for name in ["circle_default", "circle_thesis", "mismatch_public"] {
+            let read = |kind: &str| {
+                let path = dir.join(format!("{name}.{kind}.csv"));
+                std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
+            };
+            let run = UltrasoundRun::parse(&read("ultrasound")).unwrap();
+            assert!(
+                run.frames.len() > 800,
+                "{name}: {} frames",
+                run.frames.len()
+            );
+            assert!(
+                run.frames.iter().all(|f| f.truth.is_some()),
+                "{name}: truth"
+            );
+            let camera = parse_camera(&read("camera")).unwrap();
+            assert!(
+                camera.len() > 1600,
+                "{name}: {} camera samples",
+                camera.len()
+            );
+        }
+    }
 
     const SAMPLE: &str = "# {\"scenario\": \"s\", \"m\": 1.5e-07, \"i0\": 1.39e-14, \"xv1\": 1.3e-06, \"yv2\": 4.6e-06, \"nv3\": 1e-12, \"friction\": [0,0,0], \"friction_eps\": [2e-05, 0.05], \"noise\": {\"sigma\": 5e-05}}\n\
 t,x,vx,y,vy,x_valid,y_valid,F,tau\n\

@@ -6,10 +6,8 @@ use microswim::data::UltrasoundRun;
 use microswim::estimate::Estimate;
 
 fn shared(name: &str) -> String {
-    let dir = std::env::var("MICROSWIM_SHARED")
-        .unwrap_or_else(|_| format!("{}/../shared", env!("CARGO_MANIFEST_DIR")));
-    std::fs::read_to_string(format!("{dir}/data/{name}"))
-        .unwrap_or_else(|e| panic!("{dir}/data/{name}: {e}"))
+    let path = microswim::data::golden_dir().join(name);
+    std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
 }
 
 fn check_invariants(name: &str, kind: &str, est: &[Estimate]) {

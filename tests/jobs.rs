@@ -13,11 +13,10 @@ use common::{TestApp, config, frame, recv, send, spawn, validate};
 use serde_json::{Value, json};
 
 fn pair(name: &str) -> (String, String) {
-    let dir = std::env::var("MICROSWIM_SHARED")
-        .unwrap_or_else(|_| format!("{}/../shared", env!("CARGO_MANIFEST_DIR")));
+    let dir = microswim::data::golden_dir();
     let read = |f: &str| {
-        std::fs::read_to_string(format!("{dir}/data/{name}.{f}.csv"))
-            .unwrap_or_else(|e| panic!("{dir}/data/{name}.{f}.csv: {e}"))
+        let path = dir.join(format!("{name}.{f}.csv"));
+        std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
     };
     (read("ultrasound"), read("camera"))
 }

@@ -37,10 +37,10 @@ static GLOBAL: Counting = Counting;
 
 #[test]
 fn estimator_steps_do_not_allocate() {
-    let dir = std::env::var("MICROSWIM_SHARED")
-        .unwrap_or_else(|_| format!("{}/../shared", env!("CARGO_MANIFEST_DIR")));
-    let text =
-        std::fs::read_to_string(format!("{dir}/data/circle_default.ultrasound.csv")).unwrap();
+    let text = std::fs::read_to_string(
+        microswim::data::golden_dir().join("circle_default.ultrasound.csv"),
+    )
+    .unwrap();
     let run = UltrasoundRun::parse(&text).unwrap();
     let (params, [ekf, sdc], init) = eval::default_setup(&run);
     let EstimatorConfig::Sdc(s) = sdc.clone() else {
@@ -94,10 +94,10 @@ fn estimator_steps_do_not_allocate() {
 #[test]
 fn robust_wrapper_without_rewind_does_not_allocate_per_frame() {
     use microswim::estimate::robust::{RobustConfig, RobustEstimator};
-    let dir = std::env::var("MICROSWIM_SHARED")
-        .unwrap_or_else(|_| format!("{}/../shared", env!("CARGO_MANIFEST_DIR")));
-    let text =
-        std::fs::read_to_string(format!("{dir}/data/circle_default.ultrasound.csv")).unwrap();
+    let text = std::fs::read_to_string(
+        microswim::data::golden_dir().join("circle_default.ultrasound.csv"),
+    )
+    .unwrap();
     let run = UltrasoundRun::parse(&text).unwrap();
     let (params, configs, init) = eval::default_setup(&run);
     let robust = RobustConfig {

@@ -400,10 +400,7 @@ mod tests {
     }
 
     fn shared() -> PathBuf {
-        std::env::var("MICROSWIM_SHARED")
-            .map(PathBuf::from)
-            .unwrap_or_else(|_| Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared"))
-            .join("data")
+        crate::data::golden_dir()
     }
 
     #[test]

@@ -349,20 +349,11 @@ fn resolve<'a>(spec: &'a Value, s: &'a Value) -> &'a Value {
     }
 }
 
-/// A file of `shared/data` (`MICROSWIM_SHARED`, else `../shared` beside the checkout).
+/// A golden run's file, from [`microswim::data::golden_dir`] (`tests/data`, or
+/// `$MICROSWIM_SHARED/data` when that is set).
 pub fn shared_data(name: &str) -> String {
-    let manifest = env!("CARGO_MANIFEST_DIR");
-    let candidates = [
-        std::env::var("MICROSWIM_SHARED").ok(),
-        Some(format!("{manifest}/../shared")),
-        Some(format!("{manifest}/../../shared")),
-    ];
-    for dir in candidates.into_iter().flatten() {
-        if let Ok(text) = std::fs::read_to_string(format!("{dir}/data/{name}")) {
-            return text;
-        }
-    }
-    panic!("shared/data/{name} not found (set MICROSWIM_SHARED)");
+    let path = microswim::data::golden_dir().join(name);
+    std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
 }
 
 /// The `POST /v1/sessions` body of a recorded run with estimator `cfg` (as `microswim

@@ -57,14 +57,13 @@ pub(super) fn synthetic_camera(
         .collect()
 }
 
-/// A golden recording from `shared/data` (env `MICROSWIM_SHARED` overrides the location),
+/// A golden recording from [`crate::data::golden_dir`] (`tests/data`, or `MICROSWIM_SHARED`),
 /// cut to its first `seconds` so that debug-mode tests stay quick.
 pub(super) fn golden(name: &str, seconds: f64) -> Recording {
-    let dir = std::env::var("MICROSWIM_SHARED")
-        .unwrap_or_else(|_| format!("{}/../shared", env!("CARGO_MANIFEST_DIR")));
+    let dir = crate::data::golden_dir();
     let read = |f: String| {
-        std::fs::read_to_string(format!("{dir}/data/{f}"))
-            .unwrap_or_else(|e| panic!("{dir}/data/{f}: {e}"))
+        let path = dir.join(f);
+        std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
     };
     let mut r = Recording::parse(
         name,
