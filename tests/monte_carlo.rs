@@ -1,7 +1,7 @@
 //! Monte Carlo robustness: 240 randomized runs across both presets, both estimators and
 //! random initial heading errors up to 1 rad, through the robust wrapper, with drop-outs and
 //! outliers. Reports non-finite outputs (must be 0) and divergences.
-//! `cargo test --release --test monte_carlo -- --nocapture` prints the table quoted in README.
+//! `cargo test --release --test monte_carlo -- --nocapture` prints the table in docs/science.md.
 
 use microswim::estimate::robust::{RobustConfig, RobustEstimator};
 use microswim::estimate::{

@@ -160,7 +160,7 @@ pub(super) fn open_writer(
     // Page cache of the writer: 64 MiB (SQLite's default is 2 MiB). Flushes go round all
     // sessions, each touching its own index leaf; with 1000 sessions those leaves alone exceed
     // 2 MiB and were re-read from the OS. (A commit that splits a page scans this whole cache
-    // while the database is under 1 GiB, README "Benchmarks": one reason flushes are batched.)
+    // while the database is under 1 GiB, docs/benchmarks.md: one reason flushes are batched.)
     conn.pragma_update(None, "cache_size", -65536)?;
     conn.pragma_update(None, "synchronous", synchronous(opts.synchronous))?;
     conn.pragma_update(None, "foreign_keys", true)?;
