@@ -672,7 +672,11 @@ async fn metrics_after_traffic() {
     let app = spawn(common::config()).await;
     let ekf = app.create(json!({})).await;
     let sdc = app
-        .create(json!({"estimator": {"kind": "sdc", "mode": "care"}}))
+        // φ0 = 0 known (no heading bank): the thesis gain's A1-dominated CARE is undetectable.
+        .create(
+            json!({"estimator": {"kind": "sdc", "mode": "care", "gain": "sdc"},
+            "initial": {"phi": 0.0}}),
+        )
         .await;
     for id in [&ekf, &sdc] {
         for k in 0..5 {
@@ -768,7 +772,7 @@ async fn controller_sessions_issue_commands() {
     let id = app
         .create(
             json!({"controller": {"reference": {"kind": "circle", "radius": 1.5e-3},
-            "switch": {"max_amplitude": 4e-5}}}),
+            "switch": {"max_amplitude": 4e-5}}, "initial": {"phi": 0.0}}),
         )
         .await;
     let s = app.session(&id).await;

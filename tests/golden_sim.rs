@@ -72,7 +72,7 @@ fn one_step_errors(name: &str, substeps: usize) -> (f64, f64) {
         let h = (w[1].t - w[0].t) / substeps as f64;
         for _ in 0..substeps {
             let j = jacobian(&p, &q, u);
-            q = rosenbrock_step(&p, &q, u, &j, h).0;
+            q = rosenbrock_step(&p, &q, u, &j, h).q;
         }
         let e =
             ((q[0] / units::LENGTH - b.x).powi(2) + (q[2] / units::LENGTH - b.y).powi(2)).sqrt();

@@ -243,6 +243,16 @@ async fn recorded_events_are_applied_in_place() {
     let dir = tempfile::tempdir().unwrap();
     let app = spawn(config_with_store(&dir.path().join("db.sqlite"))).await;
     let (_, [_, sdc], _) = eval::default_setup(&run);
+    // ρ shapes the gain only under the thesis's SDC gain.
+    let sdc = match sdc {
+        microswim::estimate::EstimatorConfig::Sdc(c) => {
+            microswim::estimate::EstimatorConfig::Sdc(microswim::estimate::SdcConfig {
+                gain: microswim::estimate::SdcGain::Sdc,
+                ..c
+            })
+        }
+        other => other,
+    };
     let id = app
         .create(create_body(&run, serde_json::to_value(&sdc).unwrap()))
         .await;
@@ -281,7 +291,7 @@ async fn recorded_events_are_applied_in_place() {
     let own = run_job(
         &app,
         json!({"recording": id, "series": true,
-            "estimator": {"kind": "sdc", "rho": [0.2, 0.2, 0.2, 0.2, 0.2]}}),
+            "estimator": {"kind": "sdc", "gain": "sdc", "rho": [0.2, 0.2, 0.2, 0.2, 0.2]}}),
     )
     .await;
     let r = &own["result"];

@@ -7,7 +7,7 @@ use std::path::PathBuf;
 use serde::Serialize;
 
 use crate::data::UltrasoundRun;
-use crate::estimate::Estimate;
+use crate::estimate::{Estimate, Gain};
 use crate::eval::{self, Accuracy};
 
 /// Arguments of `microswim estimate`.
@@ -106,6 +106,10 @@ pub struct Row {
     pub refused: usize,
     /// Channels rejected by the innovation gate.
     pub gated: usize,
+    /// Thrust gain at the end of the run (online calibration; `None` when not calibrated).
+    pub final_thrust_gain: Option<f64>,
+    /// Torque gain at the end of the run.
+    pub final_torque_gain: Option<f64>,
 }
 
 /// The whole comparison.
@@ -117,7 +121,8 @@ pub struct Comparison {
     pub frames: usize,
     /// Seconds skipped before scoring.
     pub skip: f64,
-    /// Rows: raw, ekf, sdc.
+    /// Rows: raw, then each kind in its default configuration (ekf, sdc), then each without
+    /// online calibration (ekf-nocal, sdc-nocal).
     pub rows: Vec<Row>,
     /// Which estimator has the lower position RMSE.
     pub better_position: String,
@@ -149,18 +154,37 @@ pub fn compare_with(
         vs_raw: 1.0,
         refused: 0,
         gated: 0,
+        final_thrust_gain: None,
+        final_torque_gain: None,
     }];
     let mut series = Vec::new();
-    for cfg in &configs {
-        let rep = eval::replay_config(run, cfg, &init).map_err(|e| e.to_string())?;
+    // Each kind in its default configuration (online calibration on), then each without
+    // calibration (`-nocal`): the price of calibrating on a run whose model is exact, and
+    // what it buys on one whose actuator is off.
+    let uncalibrated: Vec<_> = configs
+        .iter()
+        .map(|c| {
+            (
+                format!("{}-nocal", c.kind().as_str()),
+                c.without_calibration(),
+            )
+        })
+        .collect();
+    let runs = configs
+        .iter()
+        .map(|c| (c.kind().as_str().to_string(), c.clone()))
+        .chain(uncalibrated);
+    for (name, cfg) in runs {
+        let rep = eval::replay_config(run, &cfg, &init).map_err(|e| e.to_string())?;
         let acc = eval::accuracy(run, &rep.estimates, skip, &params).ok_or("no frames to score")?;
-        let name = cfg.kind().as_str().to_string();
         rows.push(Row {
             method: name.clone(),
             vs_raw: acc.position_rmse / raw.position_rmse,
             accuracy: acc,
             refused: rep.refused.len(),
             gated: rep.gated,
+            final_thrust_gain: final_gain(&rep.estimates, Gain::Thrust),
+            final_torque_gain: final_gain(&rep.estimates, Gain::Torque),
         });
         series.push((name, rep.estimates));
     }
@@ -187,6 +211,11 @@ pub fn compare_with(
     ))
 }
 
+/// The calibrated gain `g` of the last estimate.
+fn final_gain(est: &[Estimate], g: Gain) -> Option<f64> {
+    est.last()?.calibration?.get(g).map(|e| e.value)
+}
+
 /// Formats the comparison as a table.
 pub fn table(c: &Comparison) -> String {
     let mut s = String::new();
@@ -197,24 +226,31 @@ pub fn table(c: &Comparison) -> String {
     );
     let _ = writeln!(
         s,
-        "{:<8} {:>14} {:>10} {:>9} {:>13} {:>8} {:>6}",
-        "method", "position RMSE", "/ width", "vs raw", "heading RMSE", "refused", "gated"
+        "{:<10} {:>14} {:>10} {:>9} {:>13} {:>8} {:>6}  final gains (thrust, torque)",
+        "method", "position RMSE", "/ width", "vs raw", "heading RMSE", "refused", "gated",
     );
     for r in &c.rows {
         let h = r
             .accuracy
             .heading_rmse
             .map_or("—".to_string(), |h| format!("{:.3}°", h.to_degrees()));
+        let gains = match (r.final_thrust_gain, r.final_torque_gain) {
+            (Some(f), Some(t)) => format!("{f:.4}, {t:.4}"),
+            (Some(f), None) => format!("{f:.4}, —"),
+            (None, Some(t)) => format!("—, {t:.4}"),
+            (None, None) => String::new(),
+        };
         let _ = writeln!(
             s,
-            "{:<8} {:>11.2} µm {:>10.4} {:>8.1}% {:>13} {:>8} {:>6}",
+            "{:<10} {:>11.2} µm {:>10.4} {:>8.1}% {:>13} {:>8} {:>6}  {}",
             r.method,
             r.accuracy.position_rmse * 1e6,
             r.accuracy.position_rmse_widths,
             r.vs_raw * 100.0,
             h,
             r.refused,
-            r.gated
+            r.gated,
+            gains
         );
     }
     let (e, d) = (&c.rows[1], &c.rows[2]);
@@ -233,16 +269,26 @@ pub fn table(c: &Comparison) -> String {
     s
 }
 
-/// One CSV per estimator: `t,x,vx,y,vy,phi,omega` (SI; φ unwrapped).
+/// One CSV per estimator: `t,x,vx,y,vy,phi,omega` (SI; φ unwrapped), then the calibrated
+/// gains `k_thrust,k_torque,k_drag,k_friction` (empty when that gain is not calibrated).
 pub fn estimates_csv(est: &[Estimate]) -> String {
-    let mut s = String::from("t,x,vx,y,vy,phi,omega\n");
+    let mut s = String::from("t,x,vx,y,vy,phi,omega,k_thrust,k_torque,k_drag,k_friction\n");
     for e in est {
         let q = e.state;
-        let _ = writeln!(
+        let _ = write!(
             s,
             "{:.6},{:.12e},{:.12e},{:.12e},{:.12e},{:.12e},{:.12e}",
             e.t, q[0], q[1], q[2], q[3], q[4], q[5]
         );
+        for g in Gain::ALL {
+            match e.calibration.and_then(|c| c.get(g)) {
+                Some(k) => {
+                    let _ = write!(s, ",{:.9}", k.value);
+                }
+                None => s.push(','),
+            }
+        }
+        s.push('\n');
     }
     s
 }

@@ -3,6 +3,8 @@
 use serde::{Deserialize, Serialize};
 
 use super::EstimateError;
+use super::bank::HeadingBankConfig;
+use super::calibration::CalibrationConfig;
 use crate::model::sdc::Rho;
 
 /// Measurement and process noise (SI).
@@ -160,6 +162,19 @@ pub struct EkfConfig {
     /// which is as accurate as four on the golden runs; also when `filter` is given in part).
     #[serde(deserialize_with = "ekf_filter")]
     pub filter: FilterConfig,
+    /// Online calibration (default: thrust and torque gains estimated).
+    pub calibration: CalibrationConfig,
+    /// Heading hypotheses while the heading is unknown.
+    pub heading_bank: HeadingBankConfig,
+}
+
+impl EkfConfig {
+    /// Validates every field.
+    pub fn validate(&self) -> Result<(), EstimateError> {
+        self.filter.validate()?;
+        self.calibration.validate()?;
+        self.heading_bank.validate()
+    }
 }
 
 /// A (possibly partial) `filter` object of an EKF: missing members take the EKF's defaults,
@@ -200,6 +215,8 @@ impl Default for EkfConfig {
                 max_substep: 1.0 / 30.0,
                 ..FilterConfig::default()
             },
+            calibration: CalibrationConfig::default(),
+            heading_bank: HeadingBankConfig::default(),
         }
     }
 }
@@ -216,13 +233,21 @@ pub enum SdcMode {
 }
 
 /// Which matrix provides the SDC estimator's gain (model.md §2.4).
+///
+/// The default is `Hybrid`: the thesis's heading coupling (`Sdc`) routes ρ-weighted damping
+/// terms through C·q_j/q5 into the heading column, which is not the dynamics' sensitivity to
+/// heading (that is the thrust direction, −F sin φ/m), depends on where the lab frame puts
+/// φ = 0 and fades as 1/|q5|; it cannot pull a wrong heading back
+/// (`sdc_thesis_gain_loses_a_wrong_heading_the_hybrid_recovers_it` in the estimator tests, and
+/// model.md §3.6). `Sdc` stays available, faithful to the thesis, for reproduction.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
 #[serde(rename_all = "lowercase")]
 pub enum SdcGain {
     /// Σρ_i A_i(q) with the ε-blend (the thesis's estimator).
-    #[default]
     Sdc,
-    /// A1 velocity block plus the Jacobian heading column (rotation invariant).
+    /// A1 velocity block (sway friction factored in) plus the Jacobian heading column
+    /// (rotation invariant; the default).
+    #[default]
     Hybrid,
 }
 
@@ -244,6 +269,11 @@ pub struct SdcConfig {
     pub gain: SdcGain,
     /// Shared filter settings.
     pub filter: FilterConfig,
+    /// Online calibration (default: thrust and torque gains estimated; in `mode: care` the
+    /// CARE gives the kinematic block and the gains' block is propagated).
+    pub calibration: CalibrationConfig,
+    /// Heading hypotheses while the heading is unknown.
+    pub heading_bank: HeadingBankConfig,
 }
 
 impl Default for SdcConfig {
@@ -254,8 +284,10 @@ impl Default for SdcConfig {
             alpha: 0.0,
             riccati_factor: 1,
             mode: SdcMode::Propagate,
-            gain: SdcGain::Sdc,
+            gain: SdcGain::Hybrid,
             filter: FilterConfig::default(),
+            calibration: CalibrationConfig::default(),
+            heading_bank: HeadingBankConfig::default(),
         }
     }
 }
@@ -282,7 +314,8 @@ impl SdcConfig {
                 format!("must be 1 or 2 (got {})", self.riccati_factor),
             ));
         }
-        Ok(())
+        self.calibration.validate()?;
+        self.heading_bank.validate()
     }
 }
 

@@ -23,7 +23,7 @@ impl Ekf {
         init: &InitialState,
     ) -> Result<Self, EstimateError> {
         Ok(Ekf {
-            filter: Filter::new(params, &cfg.filter, init)?,
+            filter: Filter::new(params, &cfg.filter, &cfg.calibration, init)?,
         })
     }
 
@@ -48,7 +48,14 @@ impl Estimator for Ekf {
             let noise = self.filter.process_noise(input.u);
             let pred = self.filter.predict(input.u, input.dt, Some(&noise));
             let p = pred.phi * post.p * pred.phi.transpose() + pred.qd;
-            (Belief { q: pred.q, p }, GainMethod::EkfJacobian)
+            (
+                Belief {
+                    q: pred.q,
+                    theta: post.theta,
+                    p,
+                },
+                GainMethod::EkfJacobian,
+            )
         };
         let upd = self.filter.update(prior, z, input.dt);
         self.filter.commit(t, input.dt, input.u, upd, gain, None)

@@ -2,6 +2,10 @@
 //! (model.md §3.5): input validation, nonlinear prediction, sequential scalar updates with
 //! a χ² gate and the Joseph form, and a commit that refuses non-finite or indefinite results.
 
+use super::calibration::{
+    AugCov, CalibrationConfig, CalibrationEstimate, LogGains, MAX_LOG_GAIN, N_CAL, effective,
+    sensitivity,
+};
 use super::process::ProcessNoise;
 use super::{
     AppliedInput, CareStats, Channel, ChannelOutcome, Estimate, EstimateError, FilterConfig,
@@ -12,16 +16,39 @@ use crate::model::{
 };
 use crate::units;
 
+/// Largest ν²/s one channel contributes to a step's log-likelihood (5σ).
+const LIKELIHOOD_CAP: f64 = 25.0;
+
 /// Cap on the substeps of one prediction (reached only while friction stops the swimmer).
 const MAX_SUBSTEPS: usize = 64;
 
-/// Prior or posterior mean and covariance (internal units).
+/// Prior or posterior mean and covariance (internal units), augmented with the log-gains of
+/// online calibration ([`super::calibration`]). Gains not calibrated keep θ = 0 and a unit
+/// placeholder variance with no cross-covariance, so they never move and never couple.
 #[derive(Debug, Clone, Copy)]
 pub struct Belief {
-    /// Mean.
+    /// Kinematic mean [x, ẋ, y, ẏ, φ, φ̇].
     pub q: State,
-    /// Covariance.
-    pub p: StateCov,
+    /// Log-gains θ = ln k.
+    pub theta: LogGains,
+    /// Covariance of [q, θ].
+    pub p: AugCov,
+}
+
+impl Belief {
+    /// The kinematic block of the covariance.
+    pub fn kinematic_cov(&self) -> StateCov {
+        self.p.fixed_view::<6, 6>(0, 0).into_owned()
+    }
+}
+
+/// The augmented transition `[[Φ, Γ], [0, I]]` from the kinematic Φ and the sensitivity Γ of
+/// the state at the end of the interval to the log-gains.
+pub fn augmented_transition(phi: &StateCov, gamma: &nalgebra::SMatrix<f64, 6, N_CAL>) -> AugCov {
+    let mut m = AugCov::identity();
+    m.fixed_view_mut::<6, 6>(0, 0).copy_from(phi);
+    m.fixed_view_mut::<6, N_CAL>(0, 6).copy_from(gamma);
+    m
 }
 
 /// Result of the measurement update.
@@ -31,6 +58,7 @@ pub struct Update {
     pub belief: Belief,
     nis: f64,
     dof: u8,
+    log_likelihood: f64,
     channels: [ChannelOutcome; 4],
     innovation: [f64; 4],
     streak: [u32; 4],
@@ -39,12 +67,12 @@ pub struct Update {
 /// Output of [`Filter::predict`] (internal units).
 #[derive(Debug, Clone, Copy)]
 pub struct Prediction {
-    /// Predicted mean.
+    /// Predicted kinematic mean (the log-gains are random walks: their mean does not move).
     pub q: State,
-    /// Jacobian transition matrix over the interval.
-    pub phi: StateCov,
-    /// Discrete process noise (zero when not requested).
-    pub qd: StateCov,
+    /// Augmented Jacobian transition `[[Φ, Γ], [0, I]]` over the interval.
+    pub phi: AugCov,
+    /// Augmented discrete process noise (zero when not requested).
+    pub qd: AugCov,
 }
 
 /// A validated step request.
@@ -61,6 +89,9 @@ pub struct StepInput {
 pub struct Filter {
     plant: Plant,
     cfg: FilterConfig,
+    calibration: CalibrationConfig,
+    /// Which log-gains are estimated (`calibration.active()`).
+    active: [bool; N_CAL],
     belief: Belief,
     t: Option<f64>,
     last_dt: f64,
@@ -75,12 +106,14 @@ impl Filter {
     pub fn new(
         params: &SwimmerParams,
         cfg: &FilterConfig,
+        calibration: &CalibrationConfig,
         init: &InitialState,
     ) -> Result<Self, EstimateError> {
         params
             .validate()
             .map_err(|e| EstimateError::Config(e.to_string()))?;
         cfg.validate()?;
+        calibration.validate()?;
         init.validate()?;
         let q = units::state_from_si(&State::new(
             init.x, init.vx, init.y, init.vy, init.phi, init.omega,
@@ -93,14 +126,24 @@ impl Filter {
             init.sigma_phi,
             init.sigma_omega,
         ];
-        let p = StateCov::from_diagonal(&State::from(sd.map(|s| s * s)));
-        let belief = Belief { q, p };
+        let (theta, cal_var) = calibration.prior();
+        let mut p = AugCov::zeros();
+        for (i, s) in sd.iter().enumerate() {
+            p[(i, i)] = s * s;
+        }
+        for (i, v) in cal_var.iter().enumerate() {
+            p[(6 + i, 6 + i)] = *v;
+        }
+        let active = calibration.active();
+        let belief = Belief { q, theta, p };
         let last = Estimate {
             t: f64::NAN,
             state: units::state_to_si(&q),
-            covariance: units::cov_to_si(&p),
+            covariance: units::cov_to_si(&belief.kinematic_cov()),
+            calibration: CalibrationEstimate::new(&theta, &p, &active),
             nis: 0.0,
             nis_dof: 0,
+            log_likelihood: 0.0,
             channels: [ChannelOutcome::Absent; 4],
             normalized_innovation: [0.0; 4],
             gain: GainMethod::UpdateOnly,
@@ -110,6 +153,8 @@ impl Filter {
         Ok(Filter {
             plant: params.to_plant(),
             cfg: *cfg,
+            calibration: *calibration,
+            active,
             belief,
             t: None,
             last_dt: 1.0 / 30.0,
@@ -127,6 +172,28 @@ impl Filter {
     /// Configuration.
     pub fn config(&self) -> &FilterConfig {
         &self.cfg
+    }
+
+    /// Calibration settings.
+    pub fn calibration(&self) -> &CalibrationConfig {
+        &self.calibration
+    }
+
+    /// Which log-gains are estimated.
+    pub fn active_gains(&self) -> &[bool; N_CAL] {
+        &self.active
+    }
+
+    /// The plant and input under the current log-gains (what the filter predicts with).
+    pub fn effective(&self, u: GeneralizedForce) -> (Plant, GeneralizedForce) {
+        effective(&self.plant, u, &self.belief.theta)
+    }
+
+    /// Random-walk variance of each log-gain over `dt` (0 for gains not calibrated).
+    pub fn calibration_noise(&self, dt: f64) -> [f64; N_CAL] {
+        let c = &self.calibration;
+        [c.thrust, c.torque, c.drag, c.friction]
+            .map(|g| if g.enabled { g.rate * g.rate * dt } else { 0.0 })
     }
 
     /// Current posterior (internal units).
@@ -215,8 +282,10 @@ impl Filter {
         n: usize,
     ) -> (Prediction, bool) {
         let h = dt / n as f64;
+        let (plant, u) = self.effective(u);
         let mut q = self.belief.q;
         let mut phi = StateCov::identity();
+        let mut gamma = nalgebra::SMatrix::<f64, 6, N_CAL>::zeros();
         let mut qd = StateCov::zeros();
         let qc = noise.map(|nz| {
             let mut m = StateCov::from_diagonal(&State::from(nz.diag));
@@ -225,47 +294,62 @@ impl Filter {
         });
         let mut yaw_rate = 0.0;
         let mut reversal = false;
+        let calibrating = self.active.iter().any(|a| *a);
         for k in 0..n {
-            let jac = jacobian(&self.plant, &q, u);
+            let jac = jacobian(&plant, &q, u);
             if k == 0 {
                 yaw_rate = -jac[(5, 5)];
             }
-            let (next, phi_k) = rosenbrock_step(&self.plant, &q, u, &jac, h);
-            reversal |= self.friction_reversal(&q, &next);
-            q = next;
+            let step = rosenbrock_step(&plant, &q, u, &jac, h);
+            let phi_k = step.phi;
+            if calibrating {
+                // Γ ← Φ_k Γ + ∫₀ʰ e^{Js} ds · ∂f/∂θ (the gains are constant over the interval).
+                gamma = phi_k * gamma + step.integral * sensitivity(&plant, &q, u, &self.active);
+            }
+            reversal |= friction_reversal(&plant, &q, &step.q);
+            q = step.q;
             phi = phi_k * phi;
             if let Some(qc) = &qc {
                 qd = phi_k * qd * phi_k.transpose()
                     + (qc + phi_k * qc * phi_k.transpose()) * (0.5 * h);
             }
         }
+        let mut qd_aug = AugCov::zeros();
         if let Some(nz) = noise {
             super::process::add_yaw_noise(&mut qd, yaw_rate, nz.diag[5], dt);
+            qd_aug.fixed_view_mut::<6, 6>(0, 0).copy_from(&qd);
+            for (i, v) in self.calibration_noise(dt).into_iter().enumerate() {
+                qd_aug[(6 + i, 6 + i)] = v;
+            }
         }
-        (Prediction { q, phi, qd }, reversal)
-    }
-
-    /// True when a body velocity with friction crossed zero from outside the smoothing band.
-    fn friction_reversal(&self, a: &State, b: &State) -> bool {
-        let p = &self.plant;
-        let (a1, a2) = crate::model::body_velocity(a);
-        let (b1, b2) = crate::model::body_velocity(b);
-        let crossed = |ffr: f64, eps: f64, va: f64, vb: f64| {
-            ffr > 0.0 && va.abs() > 1.5 * eps && va * vb < 0.0
+        let pred = Prediction {
+            q,
+            phi: augmented_transition(&phi, &gamma),
+            qd: qd_aug,
         };
-        crossed(p.ffr[0], p.v_eps, a1, b1)
-            || crossed(p.ffr[1], p.v_eps, a2, b2)
-            || crossed(p.ffr[2], p.w_eps, a[5], b[5])
+        (pred, reversal)
     }
 
     /// Process noise for the input `u`: actuation uncertainty as white acceleration noise
     /// (model.md §3.5, "Default tuning"), plus floors.
     pub fn process_noise(&self, u: GeneralizedForce) -> ProcessNoise {
         let n = &self.cfg.noise;
-        let p = &self.plant;
+        let (plant, u) = self.effective(u);
+        let p = &plant;
         let l2 = units::LENGTH * units::LENGTH;
-        let qv = (n.thrust_noise * u.force / p.m).powi(2) * n.correlation_time + n.accel_psd * l2;
-        let qw = (n.torque_noise * u.torque / p.i0).powi(2) * n.correlation_time + n.yaw_accel_psd;
+        let cal = &self.calibration;
+        let thrust_noise = if cal.thrust.enabled {
+            cal.residual_noise
+        } else {
+            n.thrust_noise
+        };
+        let torque_noise = if cal.torque.enabled {
+            cal.residual_noise
+        } else {
+            n.torque_noise
+        };
+        let qv = (thrust_noise * u.force / p.m).powi(2) * n.correlation_time + n.accel_psd * l2;
+        let qw = (torque_noise * u.torque / p.i0).powi(2) * n.correlation_time + n.yaw_accel_psd;
         let qp = n.position_psd * l2;
         ProcessNoise {
             diag: [qp, qv, qp, qv, n.heading_psd, qw],
@@ -286,7 +370,11 @@ impl Filter {
 
     /// Sequential scalar updates of `prior` with the frame `z` (SI), gated and in Joseph form.
     pub fn update(&self, prior: Belief, z: &Measurement, dt: f64) -> Update {
-        let Belief { mut q, mut p } = prior;
+        let Belief {
+            mut q,
+            mut theta,
+            mut p,
+        } = prior;
         let dt_v = if dt > 0.0 { dt } else { self.last_dt };
         let values = [z.x, z.y, z.vx, z.vy];
         let gate = &self.cfg.gate;
@@ -294,6 +382,7 @@ impl Filter {
             belief: prior,
             nis: 0.0,
             dof: 0,
+            log_likelihood: 0.0,
             channels: [ChannelOutcome::Absent; 4],
             innovation: [0.0; 4],
             streak: self.streak,
@@ -308,6 +397,10 @@ impl Filter {
             let nu = zv * units::LENGTH - q[j];
             let mut s = p[(j, j)] + r;
             let d2 = nu * nu / s;
+            // Every present channel counts in the likelihood, gated or not (a hypothesis
+            // must not escape its penalty by gating), with ν²/s capped so that one outlier
+            // cannot decide between hypotheses on its own.
+            out.log_likelihood -= 0.5 * (d2.min(LIKELIHOOD_CAP) + (std::f64::consts::TAU * s).ln());
             let mut outcome = ChannelOutcome::Accepted;
             if gate.enabled && d2 > gate.threshold {
                 if out.streak[k] < gate.reacquire_after {
@@ -328,7 +421,8 @@ impl Filter {
             // Joseph form for H = e_jᵀ: P' = (I − K H) P (I − K H)ᵀ + r K Kᵀ.
             let pj = p.column(j).into_owned();
             let kg = pj / s;
-            q += kg * nu;
+            q += kg.fixed_rows::<6>(0) * nu;
+            theta += kg.fixed_rows::<N_CAL>(6) * nu;
             p = p - kg * pj.transpose() - pj * kg.transpose()
                 + kg * kg.transpose() * (p[(j, j)] + r);
             p = (p + p.transpose()) * 0.5;
@@ -337,7 +431,9 @@ impl Filter {
             out.channels[k] = outcome;
             out.innovation[k] = nu / s.sqrt();
         }
-        out.belief = Belief { q, p };
+        // Keep each gain within [1/4, 4] of the model (see MAX_LOG_GAIN).
+        theta.apply(|t| *t = t.clamp(-MAX_LOG_GAIN, MAX_LOG_GAIN));
+        out.belief = Belief { q, theta, p };
         out
     }
 
@@ -351,8 +447,8 @@ impl Filter {
         gain: GainMethod,
         care: Option<CareStats>,
     ) -> Result<Estimate, EstimateError> {
-        let Belief { q, p } = upd.belief;
-        if q.iter().any(|v| !v.is_finite()) {
+        let Belief { q, theta, p } = upd.belief;
+        if q.iter().chain(theta.iter()).any(|v| !v.is_finite()) {
             return Err(EstimateError::Numerical("non-finite state"));
         }
         if p.iter().any(|v| !v.is_finite()) {
@@ -378,20 +474,34 @@ impl Filter {
             self.last_dt = dt;
         }
         self.streak = upd.streak;
+        let kinematic = upd.belief.kinematic_cov();
         self.last = Estimate {
             t,
             state: units::state_to_si(&q),
-            covariance: units::cov_to_si(&p),
+            covariance: units::cov_to_si(&kinematic),
+            calibration: CalibrationEstimate::new(&theta, &p, &self.active),
             nis: upd.nis,
             nis_dof: upd.dof,
+            log_likelihood: upd.log_likelihood,
             channels: upd.channels,
             normalized_innovation: upd.innovation,
             gain,
             care,
-            heading_observable: heading_observable(&q, &p, u),
+            heading_observable: heading_observable(&q, &kinematic, u),
         };
         Ok(self.last)
     }
+}
+
+/// True when a body velocity with friction crossed zero from outside the smoothing band.
+fn friction_reversal(p: &Plant, a: &State, b: &State) -> bool {
+    let (a1, a2) = crate::model::body_velocity(a);
+    let (b1, b2) = crate::model::body_velocity(b);
+    let crossed =
+        |ffr: f64, eps: f64, va: f64, vb: f64| ffr > 0.0 && va.abs() > 1.5 * eps && va * vb < 0.0;
+    crossed(p.ffr[0], p.v_eps, a1, b1)
+        || crossed(p.ffr[1], p.v_eps, a2, b2)
+        || crossed(p.ffr[2], p.w_eps, a[5], b[5])
 }
 
 /// Heading is observable from positions only through the thrust direction and the velocity

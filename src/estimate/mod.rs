@@ -6,6 +6,8 @@
 //! the analytic Jacobian for the EKF — and sequential scalar updates per transducer with a χ²
 //! gate and the Joseph form. The public API is SI; internally everything is mm·mg·s.
 
+pub mod bank;
+pub mod calibration;
 pub mod config;
 pub mod ekf;
 pub mod filter;
@@ -13,6 +15,8 @@ pub mod process;
 pub mod robust;
 pub mod sdc;
 
+pub use bank::{HeadingBank, HeadingBankConfig};
+pub use calibration::{CalibrationConfig, CalibrationEstimate, Gain, GainConfig, GainEstimate};
 pub use config::{
     EkfConfig, FilterConfig, GateConfig, InitialState, NoiseConfig, SdcConfig, SdcGain, SdcMode,
 };
@@ -137,10 +141,15 @@ pub struct Estimate {
     pub state: State,
     /// State covariance in SI units.
     pub covariance: StateCov,
+    /// Online calibration: the current gains and their σ (`None` when nothing is calibrated).
+    pub calibration: Option<CalibrationEstimate>,
     /// Normalised innovation squared, summed over the fused channels.
     pub nis: f64,
     /// Number of fused channels (degrees of freedom of `nis`).
     pub nis_dof: u8,
+    /// ln p(z | prior) of this frame's present channels (gated ones included, ν²/s capped
+    /// at 25): what a bank of hypotheses weighs its members by.
+    pub log_likelihood: f64,
     /// Outcome per channel, indexed like [`Channel::ALL`].
     pub channels: [ChannelOutcome; 4],
     /// Normalised innovation ν/√s per channel (0 when absent).
@@ -283,8 +292,53 @@ impl EstimatorConfig {
         }
     }
 
-    /// Builds the estimator.
+    /// The same configuration with online calibration off.
+    pub fn without_calibration(&self) -> Self {
+        let mut c = self.clone();
+        match &mut c {
+            EstimatorConfig::Ekf(e) => e.calibration = CalibrationConfig::OFF,
+            EstimatorConfig::Sdc(s) => s.calibration = CalibrationConfig::OFF,
+        }
+        c
+    }
+
+    /// The heading bank settings of this configuration.
+    pub fn heading_bank(&self) -> &HeadingBankConfig {
+        match self {
+            EstimatorConfig::Ekf(e) => &e.heading_bank,
+            EstimatorConfig::Sdc(s) => &s.heading_bank,
+        }
+    }
+
+    /// Builds the estimator: a [`HeadingBank`] of this kind when the heading prior is
+    /// uninformative (σ_φ ≥ [`bank::BANK_SIGMA_PHI`]), else a single filter.
     pub fn build(
+        &self,
+        params: &SwimmerParams,
+        init: &InitialState,
+    ) -> Result<AnyEstimator, EstimateError> {
+        let bank = *self.heading_bank();
+        bank.validate()?;
+        if init.sigma_phi >= bank::BANK_SIGMA_PHI {
+            let n = bank.hypotheses;
+            let mut members = Vec::with_capacity(n as usize);
+            for k in 0..n {
+                let member_init = InitialState {
+                    phi: wrap_angle(init.phi + std::f64::consts::TAU * f64::from(k) / f64::from(n)),
+                    sigma_phi: std::f64::consts::PI / f64::from(n),
+                    ..*init
+                };
+                members.push(self.build_single(params, &member_init)?);
+            }
+            return Ok(AnyEstimator::Bank(Box::new(HeadingBank::new(
+                bank, members,
+            ))));
+        }
+        self.build_single(params, init)
+    }
+
+    /// Builds one filter of this kind at the prior `init` (no bank).
+    pub fn build_single(
         &self,
         params: &SwimmerParams,
         init: &InitialState,
@@ -308,6 +362,8 @@ pub enum AnyEstimator {
     Ekf(Ekf),
     /// SDC estimator (boxed: it carries the CARE warm start).
     Sdc(Box<SdcEstimator>),
+    /// A bank of heading hypotheses of one kind, until it collapses to one of them.
+    Bank(Box<HeadingBank>),
 }
 
 impl AnyEstimator {
@@ -320,6 +376,7 @@ impl AnyEstimator {
                 e.set_rho(rho);
                 true
             }
+            AnyEstimator::Bank(b) => b.set_rho(rho),
         }
     }
 }
@@ -334,18 +391,21 @@ impl Estimator for AnyEstimator {
         match self {
             AnyEstimator::Ekf(e) => e.step(t, u, z),
             AnyEstimator::Sdc(e) => e.step(t, u, z),
+            AnyEstimator::Bank(b) => b.step(t, u, z),
         }
     }
     fn latest(&self) -> Estimate {
         match self {
             AnyEstimator::Ekf(e) => e.latest(),
             AnyEstimator::Sdc(e) => e.latest(),
+            AnyEstimator::Bank(b) => b.latest(),
         }
     }
     fn kind(&self) -> EstimatorKind {
         match self {
             AnyEstimator::Ekf(_) => EstimatorKind::Ekf,
             AnyEstimator::Sdc(_) => EstimatorKind::Sdc,
+            AnyEstimator::Bank(b) => b.kind(),
         }
     }
 }

@@ -9,8 +9,9 @@
 //! - everything else uses Simpson's rule with Φ(Δt/2), which is exact for the integrator
 //!   chains (position from velocity noise grows as Δt³/3).
 //!
-//! Φ itself comes from nalgebra's Padé scaling-and-squaring exponential, which handles the
-//! stiff entry (‖AΔt‖ ≈ 3e4 needs about 13 squarings) on the stack.
+//! Φ itself comes from the scaled Taylor exponential of [`crate::model::expm`], which handles
+//! the stiff entry (‖AΔt‖ ≈ 3e4 needs about 16 squarings) on the stack and also yields
+//! ∫₀^Δt e^{As} ds for the calibration sensitivities.
 
 use crate::model::StateCov;
 
@@ -26,14 +27,19 @@ pub struct ProcessNoise {
 pub struct Discretized {
     /// State transition Φ = e^{AΔt}.
     pub phi: StateCov,
+    /// ∫₀^Δt e^{As} ds: maps a constant perturbation of the dynamics (a calibrated gain's
+    /// ∂f/∂θ) to the state at the end of the interval.
+    pub integral: StateCov,
     /// Discrete process-noise covariance.
     pub qd: StateCov,
 }
 
 /// Computes Φ and Q_d for the linearisation `a` over `dt` (dt > 0, finite `a`).
 pub fn discretize(a: &StateCov, noise: &ProcessNoise, dt: f64) -> Discretized {
-    let half = (a * (0.5 * dt)).exp();
+    let (half, psi_half) = crate::model::expm::exp_and_phi1(&(a * (0.5 * dt)));
     let phi = half * half;
+    // dt φ1(A dt) = (dt/2) (I + e^{A dt/2}) φ1(A dt/2).
+    let integral = (StateCov::identity() + half) * psi_half * (0.5 * dt);
     let mut q = StateCov::from_diagonal(&noise.diag.into());
     let q_w = q[(5, 5)];
     q[(5, 5)] = 0.0;
@@ -42,7 +48,7 @@ pub fn discretize(a: &StateCov, noise: &ProcessNoise, dt: f64) -> Discretized {
     let mut qd = qd_simpson;
     // Closed-form yaw block for the φ̇ noise, with a = −A[5,5] (> 0 for a damped yaw).
     add_yaw_noise(&mut qd, -a[(5, 5)], q_w, dt);
-    Discretized { phi, qd }
+    Discretized { phi, integral, qd }
 }
 
 /// Adds the closed-form contribution of yaw-rate noise `q_w` with damping rate `a` (1/s).

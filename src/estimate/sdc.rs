@@ -10,7 +10,8 @@
 //!   (e.g. A1 alone leaves φ undetectable, model.md §2.3) the step falls back to propagation
 //!   and says so ([`GainMethod::SdcCareFallback`]).
 
-use super::filter::{Belief, Filter};
+use super::calibration::{AugCov, sensitivity};
+use super::filter::{Belief, Filter, augmented_transition};
 use super::process::discretize;
 use super::{
     AppliedInput, Estimate, EstimateError, Estimator, EstimatorKind, GainMethod, InitialState,
@@ -39,7 +40,7 @@ impl SdcEstimator {
     ) -> Result<Self, EstimateError> {
         cfg.validate()?;
         Ok(SdcEstimator {
-            filter: Filter::new(params, &cfg.filter, init)?,
+            filter: Filter::new(params, &cfg.filter, &cfg.calibration, init)?,
             cfg: *cfg,
             care_warm: None,
         })
@@ -62,10 +63,10 @@ impl SdcEstimator {
 
     /// The gain matrix A at q̂ (internal units).
     pub fn gain_matrix(&self, q: &State, u: GeneralizedForce) -> StateCov {
-        let p = self.filter.plant();
+        let (p, u) = self.filter.effective(u);
         match self.cfg.gain {
-            SdcGain::Sdc => sdc::sdc_matrix(p, q, &self.cfg.rho, self.cfg.eps_phi),
-            SdcGain::Hybrid => sdc::hybrid_matrix(p, q, &jacobian(p, q, u)),
+            SdcGain::Sdc => sdc::sdc_matrix(&p, q, &self.cfg.rho, self.cfg.eps_phi),
+            SdcGain::Hybrid => sdc::hybrid_matrix(&p, q, &jacobian(&p, q, u)),
         }
     }
 
@@ -101,10 +102,37 @@ impl SdcEstimator {
         Ok((sol.p, stats))
     }
 
-    fn propagated(&self, a: &StateCov, u: GeneralizedForce, dt: f64) -> StateCov {
+    /// P⁻ = e^{2αΔt} Φ_a P Φ_aᵀ + Q_d with the augmented Φ_a = [[Φ, Γ], [0, I]]: Φ = e^{AΔt}
+    /// of the SDC matrix, Γ = ∫₀^Δt e^{As} ds · ∂f/∂θ (the calibration columns are the
+    /// Jacobian's: the gains enter f multiplicatively, which no SDC split of q changes).
+    fn propagated(&self, a: &StateCov, u: GeneralizedForce, dt: f64) -> AugCov {
         let d = discretize(a, &self.filter.process_noise(u), dt);
         let post = self.filter.belief();
-        (d.phi * post.p * d.phi.transpose()) * (2.0 * self.cfg.alpha * dt).exp() + d.qd
+        let (plant, ue) = self.filter.effective(u);
+        let g = sensitivity(&plant, &post.q, ue, self.filter.active_gains());
+        let phi = augmented_transition(&d.phi, &(d.integral * g));
+        let mut qd = AugCov::zeros();
+        qd.fixed_view_mut::<6, 6>(0, 0).copy_from(&d.qd);
+        for (i, v) in self.filter.calibration_noise(dt).into_iter().enumerate() {
+            qd[(6 + i, 6 + i)] = v;
+        }
+        (phi * post.p * phi.transpose()) * (2.0 * self.cfg.alpha * dt).exp() + qd
+    }
+
+    /// The CARE's 6×6 solution as the kinematic block of the augmented prior; the
+    /// calibration block and its cross-covariances are propagated as in `propagated` (the
+    /// CARE knows nothing of the gains). If the combination is not positive definite the
+    /// cross-covariances are dropped for this frame.
+    fn care_augmented(&self, p6: &StateCov, a: &StateCov, u: GeneralizedForce, dt: f64) -> AugCov {
+        let mut p = self.propagated(a, u, dt);
+        p.fixed_view_mut::<6, 6>(0, 0).copy_from(p6);
+        if p.cholesky().is_none() {
+            p.fixed_view_mut::<6, { super::calibration::N_CAL }>(0, 6)
+                .fill(0.0);
+            p.fixed_view_mut::<{ super::calibration::N_CAL }, 6>(6, 0)
+                .fill(0.0);
+        }
+        p
     }
 }
 
@@ -117,6 +145,7 @@ impl Estimator for SdcEstimator {
     ) -> Result<Estimate, EstimateError> {
         let input = self.filter.check(t, u, z)?;
         let mut care = None;
+        let theta = self.filter.belief().theta;
         let (prior, gain) = if input.dt == 0.0 {
             (*self.filter.belief(), GainMethod::UpdateOnly)
         } else {
@@ -128,16 +157,17 @@ impl Estimator for SdcEstimator {
             match self.cfg.mode {
                 SdcMode::Propagate => {
                     let p = self.propagated(&a, input.u, input.dt);
-                    (Belief { q, p }, GainMethod::SdcPropagated)
+                    (Belief { q, theta, p }, GainMethod::SdcPropagated)
                 }
                 SdcMode::Care => match self.care_prior(&a, input.u, input.dt) {
-                    Ok((p, stats)) => {
+                    Ok((p6, stats)) => {
                         care = Some(stats);
-                        (Belief { q, p }, GainMethod::SdcCare)
+                        let p = self.care_augmented(&p6, &a, input.u, input.dt);
+                        (Belief { q, theta, p }, GainMethod::SdcCare)
                     }
                     Err(_) => {
                         let p = self.propagated(&a, input.u, input.dt);
-                        (Belief { q, p }, GainMethod::SdcCareFallback)
+                        (Belief { q, theta, p }, GainMethod::SdcCareFallback)
                     }
                 },
             }
@@ -145,7 +175,7 @@ impl Estimator for SdcEstimator {
         let upd = self.filter.update(prior, z, input.dt);
         let est = self.filter.commit(t, input.dt, input.u, upd, gain, care)?;
         if gain == GainMethod::SdcCare {
-            self.care_warm = Some(prior.p);
+            self.care_warm = Some(prior.kinematic_cov());
         }
         Ok(est)
     }

@@ -217,7 +217,9 @@ fn heading_is_flagged_unobservable_and_stops_being_learned_while_coasting() {
         ],
     };
     let run = sim.run().0;
-    for cfg in configs() {
+    // The 6-state filters: with calibration the gains' correlations with the measured
+    // positions legitimately keep refining φ a little after the stop (−17 % over 4 s here).
+    for cfg in configs().map(|c| c.without_calibration()) {
         let rep = crate::eval::replay(&run, &mut build(&cfg, &run));
         let at = |t: f64| {
             rep.estimates
@@ -258,8 +260,10 @@ fn heading_is_flagged_unobservable_and_stops_being_learned_while_coasting() {
 #[test]
 fn sdre_mode_solves_the_care_each_frame_and_falls_back_when_undetectable() {
     let run = circle(6);
+    // The thesis's gain: its A1 leaves φ undetectable, which is what the fallback is for.
     let mut cfg = SdcConfig {
         mode: SdcMode::Care,
+        gain: SdcGain::Sdc,
         ..SdcConfig::default()
     };
     let rep = crate::eval::replay(&run, &mut build(&EstimatorConfig::Sdc(cfg), &run));

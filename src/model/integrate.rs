@@ -76,24 +76,37 @@ pub fn propagate(p: &Plant, q: &State, u: GeneralizedForce, dt: f64, max_substep
 }
 
 /// One exponential Rosenbrock–Euler step of the full state (Hochbruck–Ostermann):
-/// `q(t+h) ≈ q + h φ1(J h) f(q, u)`, computed with one 7×7 exponential of
-/// `[[J, f], [0, 0]] h`, whose top-left block is Φ = e^{Jh}. Exact for linear dynamics (the
-/// stiff yaw included), second order otherwise, L-stable; the Jacobian `jac` = ∂f/∂q at q.
-/// Returns the new state and Φ.
+/// `q(t+h) ≈ q + h φ1(J h) f(q, u)` with `Φ = e^{Jh}` and `hφ1(Jh) = ∫₀ʰ e^{Js} ds` from one
+/// scaled Taylor evaluation ([`super::expm::exp_and_phi1`]). Exact for linear
+/// dynamics (the stiff yaw included), second order otherwise, L-stable; the Jacobian `jac` =
+/// ∂f/∂q at q. The integral also maps a constant perturbation of f over the step to the state
+/// at its end (the sensitivity to calibrated gains).
 pub fn rosenbrock_step(
     p: &Plant,
     q: &State,
     u: GeneralizedForce,
     jac: &super::StateCov,
     h: f64,
-) -> (State, super::StateCov) {
+) -> RosenbrockStep {
     let fq = super::dynamics::f(p, q, u);
-    let mut m = nalgebra::SMatrix::<f64, 7, 7>::zeros();
-    m.fixed_view_mut::<6, 6>(0, 0).copy_from(&(jac * h));
-    m.fixed_view_mut::<6, 1>(0, 6).copy_from(&(fq * h));
-    let e = m.exp();
-    let dq: State = e.fixed_view::<6, 1>(0, 6).into_owned();
-    (q + dq, e.fixed_view::<6, 6>(0, 0).into_owned())
+    let (phi, psi) = super::expm::exp_and_phi1(&(jac * h));
+    let integral = psi * h;
+    RosenbrockStep {
+        q: q + integral * fq,
+        phi,
+        integral,
+    }
+}
+
+/// Result of [`rosenbrock_step`].
+#[derive(Debug, Clone, Copy)]
+pub struct RosenbrockStep {
+    /// State at the end of the step.
+    pub q: State,
+    /// Φ = e^{Jh}.
+    pub phi: super::StateCov,
+    /// ∫₀ʰ e^{Js} ds = h φ1(Jh).
+    pub integral: super::StateCov,
 }
 
 #[cfg(test)]

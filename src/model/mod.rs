@@ -2,6 +2,7 @@
 //! the input switch. Pure functions of their arguments; internal mm·mg·s units.
 
 pub mod dynamics;
+pub mod expm;
 pub mod integrate;
 pub mod params;
 pub mod propulsion;

@@ -121,18 +121,43 @@ pub fn factorization(p: &Plant, q: &State, i: usize, eps: f64) -> StateCov {
     sdc_matrix(p, q, &Rho(w), eps)
 }
 
-/// Hybrid gain matrix: the A1 velocity block plus the *Jacobian* heading column
-/// (model.md §2.4, "rotation invariance"). Not an SDC identity; used only for the gain.
+/// Hybrid gain matrix: the A1 velocity block with the sway friction factored into it, plus the
+/// *Jacobian* heading column (model.md §2.4, "rotation invariance"). Used only for the gain.
+///
+/// The sway friction is an SDC factorisation of its own: `Ffr2 σ(v2) = (Ffr2 σ(v2)/v2) · v2`
+/// with the bounded secant `σ(v)/v ≤ 1/v_eps`, so the velocity block is
+/// `−R diag(Xv1, Yv2 + Ffr2 σ2/v2) Rᵀ / m`. Sway is unactuated and stays inside the friction's
+/// smoothing band (|v2| ≈ 4 µm/s against v_eps = 20 µm/s), where the secant is the local slope:
+/// without it the gain believes the sway velocity relaxes in m/Yv2 = 33 ms while friction pins
+/// it within about 1 ms, and a calibrating SDC estimator mistakes sway for heading. On the
+/// driven axes (surge at 0.5 mm/s, yaw at 0.25 rad/s, far outside the band) the secant would
+/// overstate the damping by the friction-to-drag ratio (4× in surge, 3× in yaw), so friction
+/// stays in the affine term d(q) there, as in the thesis. Measured on simulated circles with
+/// ±10 % actuator mismatch, the calibrated SDC estimator's position RMSE went from 0.48× raw
+/// (drag-only block) to 0.17× (this block); factoring surge and yaw as well made it 0.55×.
 pub fn hybrid_matrix(p: &Plant, q: &State, jac: &StateCov) -> StateCov {
-    let (c21, c41, c22, c42) = velocity_coefficients(p, q[4]);
+    let (s, c) = q[4].sin_cos();
+    let v2 = -s * q[1] + c * q[3];
+    let d1 = p.xv1;
+    let d2 = p.yv2 + p.ffr[1] * secant(v2, p.v_eps);
     let mut a = skeleton(p);
-    a[(1, 1)] = c21;
-    a[(1, 3)] = c41;
-    a[(3, 1)] = c22;
-    a[(3, 3)] = c42;
+    a[(1, 1)] = -(d1 * c * c + d2 * s * s) / p.m;
+    a[(1, 3)] = -(d1 - d2) * s * c / p.m;
+    a[(3, 1)] = a[(1, 3)];
+    a[(3, 3)] = -(d1 * s * s + d2 * c * c) / p.m;
     a[(1, 4)] = jac[(1, 4)];
     a[(3, 4)] = jac[(3, 4)];
     a
+}
+
+/// σ(v)/v = tanh(v/ε)/v, continuous at 0 (→ 1/ε) and bounded by 1/ε.
+fn secant(v: f64, eps: f64) -> f64 {
+    let x = v / eps;
+    if x.abs() < 1e-6 {
+        (1.0 - x * x / 3.0) / eps
+    } else {
+        x.tanh() / v
+    }
 }
 
 #[cfg(test)]

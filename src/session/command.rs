@@ -226,7 +226,9 @@ impl ControlLoop {
         self.t0 = Some(t0);
         self.last_t = Some(e.t);
         self.dt = dt;
-        let alloc = self.switch.allocate(out.force);
+        // The tubes are asked for what the calibrated plant needs to deliver `out.force`.
+        let wanted = crate::estimate::calibration::command_for(out.force, e.calibration.as_ref());
+        let alloc = self.switch.allocate(wanted);
         let (force, torque) = alloc.delivered.to_si();
         let mut saturated = alloc.saturated;
         saturated.thrust_clipped_negative |= out.thrust_clipped;

@@ -91,6 +91,38 @@ impl InputSchedule {
     }
 }
 
+/// How the simulated tank differs from the model the recording reports (a real tank never
+/// matches it): the plant's thrust is `thrust × F`, its torque `torque × τ`, its translational
+/// drag `drag × (Xv1, Yv2)` and its friction `friction × Ffr`, while the recording's header
+/// and its `F`, `tau` columns keep the nominal values. All 1 = an exact model.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct PlantMismatch {
+    /// Thrust gain.
+    pub thrust: f64,
+    /// Torque gain.
+    pub torque: f64,
+    /// Translational drag scale.
+    pub drag: f64,
+    /// Friction scale.
+    pub friction: f64,
+}
+
+impl PlantMismatch {
+    /// The exact model.
+    pub const NONE: PlantMismatch = PlantMismatch {
+        thrust: 1.0,
+        torque: 1.0,
+        drag: 1.0,
+        friction: 1.0,
+    };
+}
+
+impl Default for PlantMismatch {
+    fn default() -> Self {
+        Self::NONE
+    }
+}
+
 /// Everything an open-loop simulation needs.
 #[derive(Debug, Clone, PartialEq)]
 pub struct OpenLoop {
@@ -108,6 +140,8 @@ pub struct OpenLoop {
     pub camera: CameraModel,
     /// Seed of every random draw.
     pub seed: u64,
+    /// How the plant differs from `params` and the reported inputs.
+    pub mismatch: PlantMismatch,
 }
 
 impl OpenLoop {
@@ -121,12 +155,17 @@ impl OpenLoop {
             ultrasound: UltrasoundModel::default(),
             camera: CameraModel::default(),
             seed,
+            mismatch: PlantMismatch::NONE,
         }
     }
 
     /// Runs the plant and both sensors. Inputs are sampled at ultrasound frames (ZOH).
     pub fn run(&self) -> (UltrasoundRun, Vec<CameraSample>) {
-        let p = self.params.to_plant();
+        let mm = self.mismatch;
+        let mut p = self.params.to_plant();
+        p.xv1 *= mm.drag;
+        p.yv2 *= mm.drag;
+        p.ffr = p.ffr.map(|f| f * mm.friction);
         let dt = 1.0 / self.ultrasound.rate;
         let n = (self.duration * self.ultrasound.rate).round() as usize;
         let cam_per_frame = (self.camera.rate / self.ultrasound.rate).round().max(1.0) as usize;
@@ -168,7 +207,7 @@ impl OpenLoop {
                 camera.push(self.camera_sample(t, &si, &mut cam_rng));
                 break;
             }
-            let u = GeneralizedForce::from_si(force, torque);
+            let u = GeneralizedForce::from_si(force * mm.thrust, torque * mm.torque);
             let h = dt / cam_per_frame as f64;
             for j in 0..cam_per_frame {
                 let sj = units::state_to_si(&q);

@@ -21,6 +21,15 @@ use crate::estimate::{
 use crate::model::SwimmerParams;
 use crate::model::sdc::Rho;
 
+/// The thesis's SDC estimator on `c`'s settings: its own gain, no online calibration.
+fn thesis_estimator(c: SdcConfig) -> SdcConfig {
+    SdcConfig {
+        gain: crate::estimate::SdcGain::Sdc,
+        calibration: crate::estimate::CalibrationConfig::OFF,
+        ..c
+    }
+}
+
 /// Frames between two checks of the cancellation flag inside one run.
 pub const CANCEL_CHECK_FRAMES: usize = 100;
 
@@ -34,6 +43,7 @@ pub struct ObjectiveConfig {
     /// Weight w_φ of the heading term (default 0: positions only).
     pub heading_weight: f64,
     /// Base SDC configuration; the fit overrides ρ (and α / noise scale when fitted).
+    /// Default: the baseline's with the thesis gain (`gain: sdc`) and calibration off.
     pub sdc: Option<SdcConfig>,
     /// EKF configuration of the baseline.
     pub ekf: Option<EkfConfig>,
@@ -131,9 +141,13 @@ impl Objective {
             .validate()
             .map_err(|e| TuningError::Config(e.to_string()))?;
         let (_, [ekf0, sdc0], _) = crate::eval::default_setup(run);
+        // ρ shapes the gain only under the thesis's SDC gain, so a fit without a base
+        // configuration fits the thesis's estimator: `gain: sdc`, no online calibration (the
+        // thesis gain's weak heading column cannot carry the gains' correlations).
         let sdc = match (cfg.sdc, sdc0) {
-            (Some(c), _) | (None, EstimatorConfig::Sdc(c)) => c,
-            (None, _) => SdcConfig::default(),
+            (Some(c), _) => c,
+            (None, EstimatorConfig::Sdc(c)) => thesis_estimator(c),
+            (None, _) => thesis_estimator(SdcConfig::default()),
         };
         let ekf = match (cfg.ekf, ekf0) {
             (Some(c), _) | (None, EstimatorConfig::Ekf(c)) => c,

@@ -9,8 +9,8 @@ use utoipa::ToSchema;
 
 use crate::api::problem::{ApiError, ProblemType, join_path};
 use crate::estimate::{
-    EkfConfig, EstimateError, EstimatorConfig, FilterConfig, GateConfig, InitialState, NoiseConfig,
-    SdcConfig, SdcGain, SdcMode,
+    CalibrationConfig, EkfConfig, EstimateError, EstimatorConfig, FilterConfig, GateConfig,
+    HeadingBankConfig, InitialState, NoiseConfig, SdcConfig, SdcGain, SdcMode,
 };
 use crate::model::sdc::{Rho, RhoError};
 use crate::model::{ModelError, Preset, SwimmerParams};
@@ -181,10 +181,15 @@ pub struct EstimatorRequest {
     pub riccati_factor: Option<u8>,
     /// SDC: covariance mode (default `propagate`).
     pub mode: Option<SdcModeDto>,
-    /// SDC: gain matrix (default `sdc`).
+    /// SDC: gain matrix (default `hybrid`).
     pub gain: Option<SdcGainDto>,
     /// Shared filter settings.
     pub filter: FilterRequest,
+    /// Online calibration of the actuator gains (default: thrust and torque gains estimated).
+    pub calibration: Option<CalibrationConfig>,
+    /// Heading hypotheses run while the heading is unknown (`initial.phi` absent or
+    /// `initial.sigma_phi` ≥ 1 rad).
+    pub heading_bank: Option<HeadingBankConfig>,
 }
 
 impl EstimatorRequest {
@@ -209,11 +214,15 @@ impl EstimatorRequest {
                 }
                 EstimatorDto::Ekf(EkfDto {
                     filter: self.filter.over(EkfConfig::default().filter),
+                    calibration: self.calibration.unwrap_or_default(),
+                    heading_bank: self.heading_bank.unwrap_or_default(),
                 })
             }
             KindDto::Sdc => {
                 let d = SdcDto::default();
                 EstimatorDto::Sdc(SdcDto {
+                    calibration: self.calibration.unwrap_or_default(),
+                    heading_bank: self.heading_bank.unwrap_or_default(),
                     rho: self.rho.unwrap_or(d.rho),
                     eps_phi: self.eps_phi.unwrap_or(d.eps_phi),
                     alpha: self.alpha.unwrap_or(d.alpha),
@@ -301,6 +310,10 @@ impl ToSchema for EstimatorDto {
 pub struct EkfDto {
     /// Shared filter settings.
     pub filter: FilterDto,
+    /// Online calibration.
+    pub calibration: CalibrationConfig,
+    /// Heading hypotheses while the heading is unknown.
+    pub heading_bank: HeadingBankConfig,
 }
 
 /// How the SDC estimator obtains P each frame.
@@ -318,10 +331,10 @@ pub enum SdcModeDto {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, ToSchema)]
 #[serde(rename_all = "lowercase")]
 pub enum SdcGainDto {
-    /// Σρ_i A_i(q) with the ε-blend (default).
-    #[default]
+    /// Σρ_i A_i(q) with the ε-blend (the thesis's gain, which cannot recover a wrong heading).
     Sdc,
-    /// A1 velocity block plus the Jacobian heading column.
+    /// A1 velocity block (sway friction factored in) plus the Jacobian heading column (default).
+    #[default]
     Hybrid,
 }
 
@@ -344,6 +357,10 @@ pub struct SdcDto {
     pub gain: SdcGainDto,
     /// Shared filter settings.
     pub filter: FilterDto,
+    /// Online calibration.
+    pub calibration: CalibrationConfig,
+    /// Heading hypotheses while the heading is unknown.
+    pub heading_bank: HeadingBankConfig,
 }
 
 impl Default for SdcDto {
@@ -455,8 +472,10 @@ pub struct InitialDto {
     pub x: f64,
     /// y, m (default 3.645e-3).
     pub y: f64,
-    /// Heading prior, rad (default 0).
-    pub phi: f64,
+    /// Heading prior, rad. Absent: the heading is unknown (σ_φ = π), and a bank of heading
+    /// hypotheses acquires it (`estimator.heading_bank`).
+    #[serde(default)]
+    pub phi: Option<f64>,
     /// ẋ, m/s (default 0).
     pub vx: f64,
     /// ẏ, m/s (default 0).
@@ -467,15 +486,22 @@ pub struct InitialDto {
     pub sigma_pos: f64,
     /// σ of the velocity prior, m/s (default 1e-3).
     pub sigma_vel: f64,
-    /// σ of the heading prior, rad (default 0.5).
-    pub sigma_phi: f64,
+    /// σ of the heading prior, rad (default 0.5 with `phi`, π without: unknown). From 1 rad
+    /// on, a bank of heading hypotheses acquires the heading.
+    #[serde(default)]
+    pub sigma_phi: Option<f64>,
     /// σ of the yaw-rate prior, rad/s (default 0.5).
     pub sigma_omega: f64,
 }
 
 impl Default for InitialDto {
+    /// The core's defaults, with the heading unknown (no `phi`).
     fn default() -> Self {
-        InitialState::default().into()
+        InitialDto {
+            phi: None,
+            sigma_phi: None,
+            ..InitialState::default().into()
+        }
     }
 }
 
@@ -486,6 +512,8 @@ impl From<EstimatorConfig> for EstimatorDto {
         match c {
             EstimatorConfig::Ekf(c) => EstimatorDto::Ekf(EkfDto {
                 filter: c.filter.into(),
+                calibration: c.calibration,
+                heading_bank: c.heading_bank,
             }),
             EstimatorConfig::Sdc(c) => EstimatorDto::Sdc(c.into()),
         }
@@ -508,6 +536,8 @@ impl From<SdcConfig> for SdcDto {
                 SdcGain::Hybrid => SdcGainDto::Hybrid,
             },
             filter: c.filter.into(),
+            calibration: c.calibration,
+            heading_bank: c.heading_bank,
         }
     }
 }
@@ -555,13 +585,13 @@ impl From<InitialState> for InitialDto {
         InitialDto {
             x: i.x,
             y: i.y,
-            phi: i.phi,
+            phi: Some(i.phi),
             vx: i.vx,
             vy: i.vy,
             omega: i.omega,
             sigma_pos: i.sigma_pos,
             sigma_vel: i.sigma_vel,
-            sigma_phi: i.sigma_phi,
+            sigma_phi: Some(i.sigma_phi),
             sigma_omega: i.sigma_omega,
         }
     }
@@ -575,6 +605,8 @@ impl EstimatorDto {
         let cfg = match self {
             EstimatorDto::Ekf(e) => EstimatorConfig::Ekf(EkfConfig {
                 filter: e.filter.to_core(),
+                calibration: e.calibration,
+                heading_bank: e.heading_bank,
             }),
             EstimatorDto::Sdc(s) => {
                 let rho = Rho::new(s.rho).map_err(|e| {
@@ -602,11 +634,13 @@ impl EstimatorDto {
                         SdcGainDto::Hybrid => SdcGain::Hybrid,
                     },
                     filter: s.filter.to_core(),
+                    calibration: s.calibration,
+                    heading_bank: s.heading_bank,
                 })
             }
         };
         let checked = match &cfg {
-            EstimatorConfig::Ekf(c) => c.filter.validate(),
+            EstimatorConfig::Ekf(c) => c.validate(),
             EstimatorConfig::Sdc(c) => c.validate(),
         };
         checked.map_err(|e| estimate_config_error(&e))?;
@@ -647,13 +681,17 @@ impl InitialDto {
         let i = InitialState {
             x: self.x,
             y: self.y,
-            phi: self.phi,
+            phi: self.phi.unwrap_or(0.0),
             vx: self.vx,
             vy: self.vy,
             omega: self.omega,
             sigma_pos: self.sigma_pos,
             sigma_vel: self.sigma_vel,
-            sigma_phi: self.sigma_phi,
+            sigma_phi: match (self.sigma_phi, self.phi) {
+                (Some(s), _) => s,
+                (None, Some(_)) => InitialState::default().sigma_phi,
+                (None, None) => std::f64::consts::PI,
+            },
             sigma_omega: self.sigma_omega,
         };
         i.validate().map_err(|e| estimate_config_error(&e))?;
@@ -667,6 +705,9 @@ pub fn estimate_config_error(e: &EstimateError) -> ApiError {
         EstimateError::InvalidField { field, .. } => match *field {
             f if f.starts_with("initial.") => f.to_string(),
             f @ ("eps_phi" | "alpha" | "riccati_factor") => format!("estimator.{f}"),
+            f if f.starts_with("calibration") || f.starts_with("heading_bank") => {
+                format!("estimator.{f}")
+            }
             f => format!("estimator.filter.{f}"),
         },
         _ => "estimator".to_string(),
@@ -748,7 +789,7 @@ mod tests {
             assert_eq!(field(json), expected, "{json}");
         }
         let init = InitialDto {
-            sigma_phi: 0.0,
+            sigma_phi: Some(0.0),
             ..Default::default()
         };
         assert_eq!(

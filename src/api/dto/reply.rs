@@ -51,6 +51,10 @@ pub struct EstimateDto {
     pub covariance: Option<[[f64; 6]; 6]>,
     /// False while heading is unobservable (thrust off or the swimmer too slow).
     pub heading_observable: bool,
+    /// Online calibration: each estimated gain (1 = the model) with the σ of its logarithm;
+    /// absent when the session calibrates nothing, a gain absent when it is not estimated.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub calibration: Option<crate::estimate::CalibrationEstimate>,
 }
 
 /// Who produced the command.
@@ -471,6 +475,7 @@ impl EstimateReply {
                     std::array::from_fn(|i| std::array::from_fn(|j| e.covariance[(i, j)]))
                 }),
                 heading_observable: e.heading_observable,
+                calibration: e.calibration,
             },
             command: CommandDto::new(c),
             diagnostics: DiagnosticsDto {
