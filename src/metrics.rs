@@ -55,6 +55,7 @@ pub struct Metrics {
     pub http_duration: HistogramVec,
     step_ekf: Histogram,
     step_sdc: Histogram,
+    step_ukf: Histogram,
     care_ok: IntCounter,
     care_fallback: IntCounter,
     care_failed: IntCounter,
@@ -194,6 +195,7 @@ impl Metrics {
             http_duration,
             step_ekf: step.with_label_values(&["ekf"]),
             step_sdc: step.with_label_values(&["sdc"]),
+            step_ukf: step.with_label_values(&["ukf"]),
             care_ok: care.with_label_values(&["ok"]),
             care_fallback: care.with_label_values(&["fallback"]),
             care_failed: care.with_label_values(&["failed"]),
@@ -270,6 +272,7 @@ impl Metrics {
         match kind {
             EstimatorKind::Ekf => self.step_ekf.observe(seconds),
             EstimatorKind::Sdc => self.step_sdc.observe(seconds),
+            EstimatorKind::Ukf => self.step_ukf.observe(seconds),
         }
     }
 

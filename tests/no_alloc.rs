@@ -7,7 +7,8 @@ use std::cell::Cell;
 
 use microswim::data::UltrasoundRun;
 use microswim::estimate::{
-    AppliedInput, Estimator, EstimatorConfig, Measurement, SdcConfig, SdcMode,
+    AppliedInput, Estimator, EstimatorConfig, InitialState, Measurement, SdcConfig, SdcMode,
+    UkfConfig,
 };
 use microswim::eval;
 
@@ -50,7 +51,13 @@ fn estimator_steps_do_not_allocate() {
         mode: SdcMode::Care,
         ..s
     });
-    for cfg in [ekf, sdc, care] {
+    // The UKF, and a heading bank (σ_φ = π) of EKFs: the bank allocates its members once,
+    // at construction, and nothing per step, before or after it collapses.
+    let ukf = EstimatorConfig::Ukf(UkfConfig {
+        filter: *ekf.filter(),
+        ..UkfConfig::default()
+    });
+    for cfg in [ekf.clone(), sdc, care, ukf] {
         let mut est = cfg.build(&params, &init).unwrap();
         let mut u = AppliedInput::default();
         let frames: Vec<_> = run
@@ -89,6 +96,47 @@ fn estimator_steps_do_not_allocate() {
             frames.len()
         );
     }
+}
+
+#[test]
+fn a_heading_bank_does_not_allocate_per_step() {
+    let text = std::fs::read_to_string(
+        microswim::data::golden_dir().join("mismatch_public.ultrasound.csv"),
+    )
+    .unwrap();
+    let run = UltrasoundRun::parse(&text).unwrap();
+    let (params, [ekf, _], init) = eval::default_setup(&run);
+    let init = InitialState {
+        sigma_phi: std::f64::consts::PI,
+        ..init
+    };
+    let mut est = ekf.build(&params, &init).unwrap();
+    let mut u = AppliedInput::default();
+    let before = allocations();
+    let mut collapsed_at = None;
+    for (k, f) in run.frames.iter().enumerate() {
+        let z = Measurement {
+            x: f.x,
+            y: f.y,
+            vx: None,
+            vy: None,
+        };
+        std::hint::black_box(est.step(f.t, u, &z).unwrap());
+        if let microswim::estimate::AnyEstimator::Bank(b) = &est
+            && b.collapsed()
+            && collapsed_at.is_none()
+        {
+            collapsed_at = Some(k);
+        }
+        u = AppliedInput {
+            force: f.force,
+            torque: f.torque,
+        };
+    }
+    let after = allocations();
+    assert!(collapsed_at.is_some(), "the bank never collapsed");
+    // Collapsing drops the other members (frees, never allocates).
+    assert_eq!(after - before, 0, "{} allocations", after - before);
 }
 
 #[test]

@@ -252,10 +252,7 @@ fn header_for(row: &SessionRow) -> RunHeader {
 /// default swimmer, no noise): its plant and its estimator's position noise σ.
 pub fn run_header(scenario: String, spec: Option<&crate::session::SessionSpec>) -> RunHeader {
     let params = spec.map_or_else(crate::model::SwimmerParams::default_preset, |s| s.params);
-    let sigma = spec.map(|s| match &s.estimator {
-        crate::estimate::EstimatorConfig::Ekf(c) => c.filter.noise.sigma_pos,
-        crate::estimate::EstimatorConfig::Sdc(c) => c.filter.noise.sigma_pos,
-    });
+    let sigma = spec.map(|s| s.estimator.filter().noise.sigma_pos);
     RunHeader {
         scenario,
         m: params.mass,

@@ -18,7 +18,9 @@ pub struct EstimateArgs {
     /// Print the comparison table as JSON.
     #[arg(long)]
     pub json: bool,
-    /// Write `DIR/ekf.csv` and `DIR/sdc.csv` (one row per frame: t,x,vx,y,vy,phi,omega, SI).
+    /// Write `DIR/ekf.csv`, `DIR/sdc.csv`, `DIR/ukf.csv` (each kind in its default
+    /// configuration) and `DIR/<kind>-nocal.csv`: one row per frame, t,x,vx,y,vy,phi,omega
+    /// (SI) and the calibrated gains.
     #[arg(long, value_name = "DIR")]
     pub out: Option<PathBuf>,
     /// Seconds of initial transient left out of the scores.
@@ -121,8 +123,8 @@ pub struct Comparison {
     pub frames: usize,
     /// Seconds skipped before scoring.
     pub skip: f64,
-    /// Rows: raw, then each kind in its default configuration (ekf, sdc), then each without
-    /// online calibration (ekf-nocal, sdc-nocal).
+    /// Rows: raw, then each kind in its default configuration (ekf, sdc, ukf), then each
+    /// without online calibration (ekf-nocal, sdc-nocal, ukf-nocal).
     pub rows: Vec<Row>,
     /// Which estimator has the lower position RMSE.
     pub better_position: String,
@@ -142,10 +144,13 @@ pub fn compare_with(
     skip: f64,
     tweak: &dyn Fn(&mut crate::estimate::SdcConfig) -> Result<(), String>,
 ) -> Result<(Comparison, Series), String> {
-    let (params, mut configs, init) = eval::default_setup(run);
-    if let crate::estimate::EstimatorConfig::Sdc(c) = &mut configs[1] {
+    let (params, [ekf, mut sdc], init) = eval::default_setup(run);
+    if let crate::estimate::EstimatorConfig::Sdc(c) = &mut sdc {
         tweak(c)?;
     }
+    let mut ukf = crate::estimate::UkfConfig::default();
+    ukf.filter.noise.sigma_pos = ekf.filter().noise.sigma_pos;
+    let configs = [ekf, sdc, crate::estimate::EstimatorConfig::Ukf(ukf)];
     let raw = eval::raw_accuracy(run, skip, &params)
         .ok_or("the run has no ground truth (true_x, true_y) to score against")?;
     let mut rows = vec![Row {

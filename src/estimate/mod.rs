@@ -14,6 +14,7 @@ pub mod filter;
 pub mod process;
 pub mod robust;
 pub mod sdc;
+pub mod ukf;
 
 pub use bank::{HeadingBank, HeadingBankConfig};
 pub use calibration::{CalibrationConfig, CalibrationEstimate, Gain, GainConfig, GainEstimate};
@@ -22,6 +23,7 @@ pub use config::{
 };
 pub use ekf::Ekf;
 pub use sdc::SdcEstimator;
+pub use ukf::{SigmaPoints, Ukf, UkfConfig};
 
 use serde::{Deserialize, Serialize};
 
@@ -119,6 +121,8 @@ pub enum GainMethod {
     SdcCare,
     /// The CARE had no verified stabilising solution this frame; P was propagated instead.
     SdcCareFallback,
+    /// P from the unscented transform of the posterior's sigma points (UKF).
+    Unscented,
 }
 
 /// Statistics of a CARE solve (SDRE mode only).
@@ -243,6 +247,8 @@ pub enum EstimatorKind {
     Ekf,
     /// State-dependent coefficient estimator (thesis).
     Sdc,
+    /// Unscented Kalman filter.
+    Ukf,
 }
 
 impl EstimatorKind {
@@ -251,6 +257,7 @@ impl EstimatorKind {
         match self {
             EstimatorKind::Ekf => "ekf",
             EstimatorKind::Sdc => "sdc",
+            EstimatorKind::Ukf => "ukf",
         }
     }
 }
@@ -275,6 +282,8 @@ pub enum EstimatorConfig {
     Ekf(EkfConfig),
     /// SDC estimator.
     Sdc(SdcConfig),
+    /// Unscented Kalman filter.
+    Ukf(UkfConfig),
 }
 
 impl Default for EstimatorConfig {
@@ -289,6 +298,7 @@ impl EstimatorConfig {
         match self {
             EstimatorConfig::Ekf(_) => EstimatorKind::Ekf,
             EstimatorConfig::Sdc(_) => EstimatorKind::Sdc,
+            EstimatorConfig::Ukf(_) => EstimatorKind::Ukf,
         }
     }
 
@@ -298,8 +308,27 @@ impl EstimatorConfig {
         match &mut c {
             EstimatorConfig::Ekf(e) => e.calibration = CalibrationConfig::OFF,
             EstimatorConfig::Sdc(s) => s.calibration = CalibrationConfig::OFF,
+            EstimatorConfig::Ukf(u) => u.calibration = CalibrationConfig::OFF,
         }
         c
+    }
+
+    /// The shared filter settings of this configuration.
+    pub fn filter(&self) -> &FilterConfig {
+        match self {
+            EstimatorConfig::Ekf(e) => &e.filter,
+            EstimatorConfig::Sdc(s) => &s.filter,
+            EstimatorConfig::Ukf(u) => &u.filter,
+        }
+    }
+
+    /// Validates every field of the configuration.
+    pub fn validate(&self) -> Result<(), EstimateError> {
+        match self {
+            EstimatorConfig::Ekf(e) => e.validate(),
+            EstimatorConfig::Sdc(s) => s.validate(),
+            EstimatorConfig::Ukf(u) => u.validate(),
+        }
     }
 
     /// The heading bank settings of this configuration.
@@ -307,6 +336,7 @@ impl EstimatorConfig {
         match self {
             EstimatorConfig::Ekf(e) => &e.heading_bank,
             EstimatorConfig::Sdc(s) => &s.heading_bank,
+            EstimatorConfig::Ukf(u) => &u.heading_bank,
         }
     }
 
@@ -348,6 +378,7 @@ impl EstimatorConfig {
             EstimatorConfig::Sdc(c) => {
                 AnyEstimator::Sdc(Box::new(SdcEstimator::new(params, c, init)?))
             }
+            EstimatorConfig::Ukf(c) => AnyEstimator::Ukf(Box::new(Ukf::new(params, c, init)?)),
         })
     }
 }
@@ -362,6 +393,8 @@ pub enum AnyEstimator {
     Ekf(Ekf),
     /// SDC estimator (boxed: it carries the CARE warm start).
     Sdc(Box<SdcEstimator>),
+    /// Unscented Kalman filter.
+    Ukf(Box<Ukf>),
     /// A bank of heading hypotheses of one kind, until it collapses to one of them.
     Bank(Box<HeadingBank>),
 }
@@ -371,7 +404,7 @@ impl AnyEstimator {
     /// for the EKF, which has none.
     pub fn set_rho(&mut self, rho: crate::model::sdc::Rho) -> bool {
         match self {
-            AnyEstimator::Ekf(_) => false,
+            AnyEstimator::Ekf(_) | AnyEstimator::Ukf(_) => false,
             AnyEstimator::Sdc(e) => {
                 e.set_rho(rho);
                 true
@@ -391,6 +424,7 @@ impl Estimator for AnyEstimator {
         match self {
             AnyEstimator::Ekf(e) => e.step(t, u, z),
             AnyEstimator::Sdc(e) => e.step(t, u, z),
+            AnyEstimator::Ukf(e) => e.step(t, u, z),
             AnyEstimator::Bank(b) => b.step(t, u, z),
         }
     }
@@ -398,6 +432,7 @@ impl Estimator for AnyEstimator {
         match self {
             AnyEstimator::Ekf(e) => e.latest(),
             AnyEstimator::Sdc(e) => e.latest(),
+            AnyEstimator::Ukf(e) => e.latest(),
             AnyEstimator::Bank(b) => b.latest(),
         }
     }
@@ -405,6 +440,7 @@ impl Estimator for AnyEstimator {
         match self {
             AnyEstimator::Ekf(_) => EstimatorKind::Ekf,
             AnyEstimator::Sdc(_) => EstimatorKind::Sdc,
+            AnyEstimator::Ukf(_) => EstimatorKind::Ukf,
             AnyEstimator::Bank(b) => b.kind(),
         }
     }

@@ -446,10 +446,7 @@ impl RobustEstimator {
         } else {
             (0.0, std::f64::consts::PI)
         };
-        let sigma = match &self.est_cfg {
-            EstimatorConfig::Ekf(c) => c.filter.noise.sigma_pos,
-            EstimatorConfig::Sdc(c) => c.filter.noise.sigma_pos,
-        };
+        let sigma = self.est_cfg.filter().noise.sigma_pos;
         let init = InitialState {
             x,
             y,

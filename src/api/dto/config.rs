@@ -10,7 +10,8 @@ use utoipa::ToSchema;
 use crate::api::problem::{ApiError, ProblemType, join_path};
 use crate::estimate::{
     CalibrationConfig, EkfConfig, EstimateError, EstimatorConfig, FilterConfig, GateConfig,
-    HeadingBankConfig, InitialState, NoiseConfig, SdcConfig, SdcGain, SdcMode,
+    HeadingBankConfig, InitialState, NoiseConfig, SdcConfig, SdcGain, SdcMode, SigmaPoints,
+    UkfConfig,
 };
 use crate::model::sdc::{Rho, RhoError};
 use crate::model::{ModelError, Preset, SwimmerParams};
@@ -160,10 +161,13 @@ pub enum KindDto {
     Ekf,
     /// State-dependent coefficient estimator (thesis §4.3).
     Sdc,
+    /// Unscented Kalman filter.
+    Ukf,
 }
 
 /// Estimator settings of a new session: `kind` plus that kind's settings, every member
-/// optional (core defaults). The members marked SDC are refused for `ekf`. The shape is the
+/// optional (core defaults). The members marked SDC (UKF) are refused for the other kinds.
+/// The shape is the
 /// serde shape of the core's `EstimatorConfig`.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, ToSchema)]
 #[serde(default, deny_unknown_fields)]
@@ -190,35 +194,57 @@ pub struct EstimatorRequest {
     /// Heading hypotheses run while the heading is unknown (`initial.phi` absent or
     /// `initial.sigma_phi` ≥ 1 rad).
     pub heading_bank: Option<HeadingBankConfig>,
+    /// UKF: sigma-point scaling (default α = 1e-3, β = 2, κ = 0).
+    pub sigma_points: Option<SigmaPoints>,
 }
 
 impl EstimatorRequest {
+    /// Refuses the members that belong to another kind than `kind`.
+    fn refuse_foreign(&self, kind: &str) -> Result<(), ApiError> {
+        let members = [
+            ("rho", "sdc", self.rho.is_some()),
+            ("eps_phi", "sdc", self.eps_phi.is_some()),
+            ("alpha", "sdc", self.alpha.is_some()),
+            ("riccati_factor", "sdc", self.riccati_factor.is_some()),
+            ("mode", "sdc", self.mode.is_some()),
+            ("gain", "sdc", self.gain.is_some()),
+            ("sigma_points", "ukf", self.sigma_points.is_some()),
+        ];
+        match members
+            .iter()
+            .find(|(_, owner, set)| *set && *owner != kind)
+        {
+            Some((name, owner, _)) => Err(ApiError::new(
+                ProblemType::InvalidField,
+                format!("`{name}` is a setting of the {owner} estimator, not of {kind}"),
+                &format!("estimator.{name}"),
+            )),
+            None => Ok(()),
+        }
+    }
+
     /// The validated core configuration; errors name `estimator.<field>`.
     pub fn resolve(&self) -> Result<EstimatorConfig, ApiError> {
         let dto = match self.kind {
             KindDto::Ekf => {
-                let sdc_only = [
-                    ("rho", self.rho.is_some()),
-                    ("eps_phi", self.eps_phi.is_some()),
-                    ("alpha", self.alpha.is_some()),
-                    ("riccati_factor", self.riccati_factor.is_some()),
-                    ("mode", self.mode.is_some()),
-                    ("gain", self.gain.is_some()),
-                ];
-                if let Some((name, _)) = sdc_only.iter().find(|(_, set)| *set) {
-                    return Err(ApiError::new(
-                        ProblemType::InvalidField,
-                        format!("`{name}` is a setting of the sdc estimator, not of ekf"),
-                        &format!("estimator.{name}"),
-                    ));
-                }
+                self.refuse_foreign("ekf")?;
                 EstimatorDto::Ekf(EkfDto {
                     filter: self.filter.over(EkfConfig::default().filter),
                     calibration: self.calibration.unwrap_or_default(),
                     heading_bank: self.heading_bank.unwrap_or_default(),
                 })
             }
+            KindDto::Ukf => {
+                self.refuse_foreign("ukf")?;
+                EstimatorDto::Ukf(UkfDto {
+                    sigma_points: self.sigma_points.unwrap_or_default(),
+                    filter: self.filter.over(UkfConfig::default().filter),
+                    calibration: self.calibration.unwrap_or_default(),
+                    heading_bank: self.heading_bank.unwrap_or_default(),
+                })
+            }
             KindDto::Sdc => {
+                self.refuse_foreign("sdc")?;
                 let d = SdcDto::default();
                 EstimatorDto::Sdc(SdcDto {
                     calibration: self.calibration.unwrap_or_default(),
@@ -249,6 +275,8 @@ pub enum EstimatorDto {
     Ekf(EkfDto),
     /// State-dependent coefficient estimator (thesis §4.3).
     Sdc(SdcDto),
+    /// Unscented Kalman filter.
+    Ukf(UkfDto),
 }
 
 impl Default for EstimatorDto {
@@ -285,6 +313,11 @@ impl utoipa::PartialSchema for EstimatorDto {
                 "State-dependent coefficient estimator (thesis §4.3).",
                 <SdcDto as utoipa::PartialSchema>::schema(),
             ))
+            .item(variant(
+                "ukf",
+                "Unscented Kalman filter.",
+                <UkfDto as utoipa::PartialSchema>::schema(),
+            ))
             .description(Some(
                 "Estimator settings, tagged by `kind`; every other member is optional (core defaults).",
             ))
@@ -301,6 +334,33 @@ impl ToSchema for EstimatorDto {
     ) {
         <EkfDto as ToSchema>::schemas(schemas);
         <SdcDto as ToSchema>::schemas(schemas);
+        <UkfDto as ToSchema>::schemas(schemas);
+    }
+}
+
+/// UKF settings.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(default, deny_unknown_fields)]
+pub struct UkfDto {
+    /// Sigma-point scaling.
+    pub sigma_points: SigmaPoints,
+    /// Shared filter settings.
+    pub filter: FilterDto,
+    /// Online calibration.
+    pub calibration: CalibrationConfig,
+    /// Heading hypotheses while the heading is unknown.
+    pub heading_bank: HeadingBankConfig,
+}
+
+impl Default for UkfDto {
+    fn default() -> Self {
+        let c = UkfConfig::default();
+        UkfDto {
+            sigma_points: c.sigma_points,
+            filter: c.filter.into(),
+            calibration: c.calibration,
+            heading_bank: c.heading_bank,
+        }
     }
 }
 
@@ -516,6 +576,12 @@ impl From<EstimatorConfig> for EstimatorDto {
                 heading_bank: c.heading_bank,
             }),
             EstimatorConfig::Sdc(c) => EstimatorDto::Sdc(c.into()),
+            EstimatorConfig::Ukf(c) => EstimatorDto::Ukf(UkfDto {
+                sigma_points: c.sigma_points,
+                filter: c.filter.into(),
+                calibration: c.calibration,
+                heading_bank: c.heading_bank,
+            }),
         }
     }
 }
@@ -608,6 +674,12 @@ impl EstimatorDto {
                 calibration: e.calibration,
                 heading_bank: e.heading_bank,
             }),
+            EstimatorDto::Ukf(u) => EstimatorConfig::Ukf(UkfConfig {
+                sigma_points: u.sigma_points,
+                filter: u.filter.to_core(),
+                calibration: u.calibration,
+                heading_bank: u.heading_bank,
+            }),
             EstimatorDto::Sdc(s) => {
                 let rho = Rho::new(s.rho).map_err(|e| {
                     let field = match e {
@@ -639,11 +711,7 @@ impl EstimatorDto {
                 })
             }
         };
-        let checked = match &cfg {
-            EstimatorConfig::Ekf(c) => c.validate(),
-            EstimatorConfig::Sdc(c) => c.validate(),
-        };
-        checked.map_err(|e| estimate_config_error(&e))?;
+        cfg.validate().map_err(|e| estimate_config_error(&e))?;
         Ok(cfg)
     }
 }
@@ -705,7 +773,10 @@ pub fn estimate_config_error(e: &EstimateError) -> ApiError {
         EstimateError::InvalidField { field, .. } => match *field {
             f if f.starts_with("initial.") => f.to_string(),
             f @ ("eps_phi" | "alpha" | "riccati_factor") => format!("estimator.{f}"),
-            f if f.starts_with("calibration") || f.starts_with("heading_bank") => {
+            f if f.starts_with("calibration")
+                || f.starts_with("heading_bank")
+                || f.starts_with("sigma_points") =>
+            {
                 format!("estimator.{f}")
             }
             f => format!("estimator.filter.{f}"),

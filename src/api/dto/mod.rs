@@ -189,6 +189,7 @@ impl SessionSummary {
             kind: match s.spec().estimator.kind() {
                 crate::estimate::EstimatorKind::Ekf => KindDto::Ekf,
                 crate::estimate::EstimatorKind::Sdc => KindDto::Sdc,
+                crate::estimate::EstimatorKind::Ukf => KindDto::Ukf,
             },
             frames: snap.frames,
             last_t: snap.last.as_ref().map(|o| o.estimate.t),

@@ -283,6 +283,8 @@ pub enum GainDto {
     SdcCare,
     /// The CARE had no verified solution; P was propagated instead.
     SdcCareFallback,
+    /// P from the unscented transform (UKF).
+    Unscented,
 }
 
 impl From<GainMethod> for GainDto {
@@ -293,6 +295,7 @@ impl From<GainMethod> for GainDto {
             GainMethod::SdcPropagated => Self::SdcPropagated,
             GainMethod::SdcCare => Self::SdcCare,
             GainMethod::SdcCareFallback => Self::SdcCareFallback,
+            GainMethod::Unscented => Self::Unscented,
         }
     }
 }
