@@ -7,7 +7,8 @@
 use criterion::{Criterion, criterion_group, criterion_main};
 use microswim::data::UltrasoundRun;
 use microswim::estimate::{
-    AppliedInput, Estimator, EstimatorConfig, Measurement, SdcConfig, SdcMode,
+    AppliedInput, CalibrationConfig, EkfConfig, Estimator, EstimatorConfig, HeadingBankConfig,
+    InitialState, Measurement, SdcConfig, SdcGain, SdcMode, UkfConfig,
 };
 use microswim::eval;
 
@@ -22,42 +23,99 @@ fn bench_steps(c: &mut Criterion) {
     let EstimatorConfig::Sdc(sdc_cfg) = sdc.clone() else {
         unreachable!()
     };
+    // The thesis's estimator (its gain, no calibration): what `sdc_step` measured before the
+    // hybrid gain and calibration became the defaults.
+    let thesis = SdcConfig {
+        gain: SdcGain::Sdc,
+        calibration: CalibrationConfig::OFF,
+        ..sdc_cfg
+    };
     let care = EstimatorConfig::Sdc(SdcConfig {
         mode: SdcMode::Care,
-        ..sdc_cfg
+        ..thesis
     });
-    for (name, cfg) in [
-        ("ekf_step", ekf),
-        ("sdc_step", sdc),
-        ("sdc_care_step", care),
-    ] {
-        // Warm the estimator up on the first 300 frames, then cycle through the rest.
+    let ukf = EstimatorConfig::Ukf(UkfConfig {
+        filter: *ekf.filter(),
+        ..UkfConfig::default()
+    });
+    // A bank of 8 EKFs that never collapses (the collapse needs 1 − 1e-9 of the weight,
+    // more than the floor of the 7 others leaves): the cost until a real bank collapses.
+    let bank = match ekf.clone() {
+        EstimatorConfig::Ekf(c) => EstimatorConfig::Ekf(EkfConfig {
+            heading_bank: HeadingBankConfig {
+                hypotheses: 8,
+                collapse_weight: 1.0 - 1e-9,
+            },
+            ..c
+        }),
+        other => other,
+    };
+    let bank_init = InitialState {
+        sigma_phi: std::f64::consts::PI,
+        ..init
+    };
+    // (name, configuration, prior, warm-up frames, frames per cycle).
+    let cases = [
+        ("ekf_step", ekf.clone(), init, 300, usize::MAX),
+        (
+            "ekf_nocal_step",
+            ekf.without_calibration(),
+            init,
+            300,
+            usize::MAX,
+        ),
+        ("sdc_step", sdc.clone(), init, 300, usize::MAX),
+        (
+            "sdc_nocal_step",
+            sdc.without_calibration(),
+            init,
+            300,
+            usize::MAX,
+        ),
+        (
+            "sdc_thesis_step",
+            EstimatorConfig::Sdc(thesis),
+            init,
+            300,
+            usize::MAX,
+        ),
+        ("sdc_care_step", care, init, 300, usize::MAX),
+        ("ukf_step", ukf, init, 300, usize::MAX),
+        // The bank's first second (it may not collapse before 30 frames; given time all
+        // eight hypotheses converge and it collapses even at this weight).
+        ("bank8_ekf_step", bank, bank_init, 0, 29),
+    ];
+    for (name, cfg, init, warm, cycle) in cases {
+        // Warm the estimator up on the first `warm` frames, then cycle through the next
+        // `cycle` (or all the rest) from that state.
         let base = {
             let mut e = cfg.build(&params, &init).unwrap();
-            let _ = eval::replay(
-                &UltrasoundRun {
-                    header: run.header.clone(),
-                    frames: run.frames[..300].to_vec(),
-                },
-                &mut e,
-            );
+            if warm > 0 {
+                let _ = eval::replay(
+                    &UltrasoundRun {
+                        header: run.header.clone(),
+                        frames: run.frames[..warm].to_vec(),
+                    },
+                    &mut e,
+                );
+            }
             e
         };
-        let frames = &run.frames[300..];
+        let frames = &run.frames[warm..(warm.saturating_add(cycle)).min(run.frames.len())];
         let mut est = base.clone();
         let mut k = 0usize;
         c.bench_function(name, |b| {
             b.iter(|| {
                 if k == frames.len() {
-                    // Back to frame 300 (a memcpy once every 600 steps).
+                    // Back to the cycle's start (a copy once per cycle).
                     k = 0;
                     est = base.clone();
                 }
                 let f = &frames[k];
-                let prev = if k == 0 {
-                    &run.frames[299]
-                } else {
-                    &frames[k - 1]
+                let prev = match (k, warm) {
+                    (0, 0) => &frames[0],
+                    (0, w) => &run.frames[w - 1],
+                    _ => &frames[k - 1],
                 };
                 k += 1;
                 let z = Measurement {
@@ -106,5 +164,9 @@ fn bench_parts(c: &mut Criterion) {
     });
     c.bench_function("part_expm6", |b| {
         b.iter(|| (std::hint::black_box(a) * (1.0 / 30.0)).exp())
+    });
+    // What the Rosenbrock step and the calibration sensitivities use instead (e^X and φ1(X)).
+    c.bench_function("part_exp_and_phi1", |b| {
+        b.iter(|| microswim::model::expm::exp_and_phi1(&(std::hint::black_box(a) * (1.0 / 30.0))))
     });
 }

@@ -59,6 +59,7 @@ pub struct Metrics {
     care_ok: IntCounter,
     care_fallback: IntCounter,
     care_failed: IntCounter,
+    noise_widened: IntCounter,
     frames_accepted: IntCounter,
     frames_gated: IntCounter,
     frames_rejected: IntCounter,
@@ -254,6 +255,10 @@ impl Metrics {
                 "microswim_store_flushed_frames_total",
                 "Frames moved from the store's frame log into its SQLite tables.",
             )?,
+            noise_widened: counter(
+                "microswim_adaptive_noise_frames_total",
+                "Frames whose estimate ran with the process noise widened by the innovation-adaptive noise (the model is off).",
+            )?,
             store_flush_failures: counter(
                 "microswim_store_flush_failures_total",
                 "Flushes of logged frames into SQLite that failed (the frames stay in the frame log and are retried).",
@@ -286,6 +291,9 @@ impl Metrics {
         });
         if e.nis_dof > 0 {
             self.nis.observe(e.nis);
+        }
+        if e.noise_scale > 1.0 {
+            self.noise_widened.inc();
         }
         match e.gain {
             GainMethod::SdcCare => self.care_ok.inc(),

@@ -500,3 +500,52 @@ fn monte_carlo_over_plant_mismatch_and_unknown_heading() {
         assert!(median <= 0.35, "median {median}");
     }
 }
+
+/// Innovation-adaptive process noise: on mismatch_public without calibration the innovations
+/// stay large, the noise widens and the gate stops locking the filter out; with the model
+/// exact (and calibrated) it never widens.
+#[test]
+fn adaptive_noise_widens_the_filter_only_when_the_model_is_off() {
+    let run = golden("mismatch_public.ultrasound.csv");
+    let (p, [ekf, _], init) = eval::default_setup(&run);
+    let nocal = ekf.without_calibration();
+    let mut fixed = nocal.clone();
+    if let EstimatorConfig::Ekf(c) = &mut fixed {
+        c.filter.adaptive.enabled = false;
+    }
+    let adaptive = eval::replay_config(&run, &nocal, &init).unwrap();
+    let frozen = eval::replay_config(&run, &fixed, &init).unwrap();
+    let widened = adaptive
+        .estimates
+        .iter()
+        .filter(|e| e.noise_scale > 1.0)
+        .count();
+    let rmse = |r: &eval::Replay| {
+        eval::accuracy(&run, &r.estimates, 1.0, &p)
+            .unwrap()
+            .position_rmse
+    };
+    eprintln!(
+        "no calibration: adaptive {:.1} µm ({} gated, {widened} frames widened), fixed {:.1} µm ({} gated)",
+        rmse(&adaptive) * 1e6,
+        adaptive.gated,
+        rmse(&frozen) * 1e6,
+        frozen.gated
+    );
+    assert!(widened > 0);
+    assert!(
+        adaptive.gated * 4 < frozen.gated,
+        "{} vs {}",
+        adaptive.gated,
+        frozen.gated
+    );
+    assert!(rmse(&adaptive) < 0.8 * rmse(&frozen));
+    assert!(frozen.estimates.iter().all(|e| e.noise_scale == 1.0));
+    let exact = golden("circle_default.ultrasound.csv");
+    let (_, [ekf, sdc], init) = eval::default_setup(&exact);
+    for cfg in [ekf, sdc] {
+        let rep = eval::replay_config(&exact, &cfg, &init).unwrap();
+        let n = rep.estimates.iter().filter(|e| e.noise_scale > 1.0).count();
+        assert_eq!(n, 0, "{:?} widened on an exact-model run", cfg.kind());
+    }
+}

@@ -74,6 +74,66 @@ impl Default for GateConfig {
     }
 }
 
+/// Innovation-adaptive process noise (covariance matching, Mehra 1970; Mohamed & Schwarz
+/// 1999): when the mean normalised innovation stays above `threshold`, the model is wrong
+/// somewhere the states do not cover (friction, drag, a disturbance), and the process noise is
+/// scaled by `(mean / threshold)²`, at most `max_scale`, so the filter widens and keeps
+/// believing the measurements instead of gating them away. The mean is an exponentially
+/// weighted average over `window` seconds of every present channel's ν²/s (gated ones included,
+/// each capped at 25).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
+#[serde(default, deny_unknown_fields)]
+pub struct AdaptiveNoiseConfig {
+    /// Adapt (default true).
+    pub enabled: bool,
+    /// Averaging time of the innovation statistic, s, in (0, 60] (default 2).
+    #[schema(exclusive_minimum = 0.0, maximum = 60.0)]
+    pub window: f64,
+    /// Mean ν²/s per channel above which the noise grows, in [1, 25] (default 2; a consistent
+    /// filter's is 1, and over 2 s its average exceeds 2 by chance about once an hour).
+    #[schema(minimum = 1.0, maximum = 25.0)]
+    pub threshold: f64,
+    /// Largest scale of the process noise, in [1, 10000] (default 100).
+    #[schema(minimum = 1.0, maximum = 10000.0)]
+    pub max_scale: f64,
+}
+
+impl Default for AdaptiveNoiseConfig {
+    fn default() -> Self {
+        AdaptiveNoiseConfig {
+            enabled: true,
+            window: 2.0,
+            threshold: 2.0,
+            max_scale: 100.0,
+        }
+    }
+}
+
+impl AdaptiveNoiseConfig {
+    /// Validates every field; errors name `adaptive.<field>`.
+    pub fn validate(&self) -> Result<(), EstimateError> {
+        let ranges = [
+            ("adaptive.window", self.window, 0.0, 60.0, false),
+            ("adaptive.threshold", self.threshold, 1.0, 25.0, true),
+            ("adaptive.max_scale", self.max_scale, 1.0, 1e4, true),
+        ];
+        for (name, v, lo, hi, closed) in ranges {
+            let above = if closed { v >= lo } else { v > lo };
+            if !(v.is_finite() && above && v <= hi) {
+                return Err(EstimateError::field(
+                    name,
+                    format!(
+                        "must be in {}{lo}, {hi}] (got {})",
+                        if closed { "[" } else { "(" },
+                        super::calibration::short(v)
+                    ),
+                ));
+            }
+        }
+        Ok(())
+    }
+}
+
 /// Settings shared by both estimators.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -88,6 +148,8 @@ pub struct FilterConfig {
     /// 30 FPS frame; the SDC estimator's heading is sensitive to it, 2.0° → 0.34° RMSE on
     /// circle_default going from one to two).
     pub max_substep: f64,
+    /// Innovation-adaptive process noise.
+    pub adaptive: AdaptiveNoiseConfig,
 }
 
 impl Default for FilterConfig {
@@ -97,6 +159,7 @@ impl Default for FilterConfig {
             gate: GateConfig::default(),
             max_gap: 10.0,
             max_substep: 1.0 / 60.0,
+            adaptive: AdaptiveNoiseConfig::default(),
         }
     }
 }
@@ -104,6 +167,7 @@ impl Default for FilterConfig {
 impl FilterConfig {
     /// Validates every field.
     pub fn validate(&self) -> Result<(), EstimateError> {
+        self.adaptive.validate()?;
         let n = &self.noise;
         let positive = [
             ("noise.sigma_pos", n.sigma_pos),
@@ -179,7 +243,7 @@ impl EkfConfig {
 
 /// A (possibly partial) `filter` object of an EKF: missing members take the EKF's defaults,
 /// not [`FilterConfig::default`]'s (which differ in `max_substep`).
-fn ekf_filter<'de, D: serde::Deserializer<'de>>(d: D) -> Result<FilterConfig, D::Error> {
+pub(crate) fn ekf_filter<'de, D: serde::Deserializer<'de>>(d: D) -> Result<FilterConfig, D::Error> {
     #[derive(Deserialize)]
     #[serde(default, deny_unknown_fields)]
     struct Partial {
@@ -187,6 +251,7 @@ fn ekf_filter<'de, D: serde::Deserializer<'de>>(d: D) -> Result<FilterConfig, D:
         gate: GateConfig,
         max_gap: f64,
         max_substep: f64,
+        adaptive: AdaptiveNoiseConfig,
     }
     impl Default for Partial {
         fn default() -> Self {
@@ -196,6 +261,7 @@ fn ekf_filter<'de, D: serde::Deserializer<'de>>(d: D) -> Result<FilterConfig, D:
                 gate: f.gate,
                 max_gap: f.max_gap,
                 max_substep: f.max_substep,
+                adaptive: f.adaptive,
             }
         }
     }
@@ -205,6 +271,7 @@ fn ekf_filter<'de, D: serde::Deserializer<'de>>(d: D) -> Result<FilterConfig, D:
         gate: p.gate,
         max_gap: p.max_gap,
         max_substep: p.max_substep,
+        adaptive: p.adaptive,
     })
 }
 

@@ -59,6 +59,10 @@ pub struct Update {
     nis: f64,
     dof: u8,
     log_likelihood: f64,
+    /// Σ min(ν²/s, 25) over the present channels (gated ones included) and their count: the
+    /// adaptive noise's statistic.
+    capped_nis: f64,
+    present: u8,
     channels: [ChannelOutcome; 4],
     innovation: [f64; 4],
     streak: [u32; 4],
@@ -98,6 +102,10 @@ pub struct Filter {
     /// Channels fused (or gated) at the last accepted time.
     last_channels: [bool; 4],
     streak: [u32; 4],
+    /// Exponentially weighted mean of the per-channel ν²/s (adaptive noise).
+    nis_mean: f64,
+    /// Current scale of the process noise (1 = as configured).
+    noise_scale: f64,
     last: Estimate,
 }
 
@@ -149,6 +157,7 @@ impl Filter {
             gain: GainMethod::UpdateOnly,
             care: None,
             heading_observable: false,
+            noise_scale: 1.0,
         };
         Ok(Filter {
             plant: params.to_plant(),
@@ -160,6 +169,8 @@ impl Filter {
             last_dt: 1.0 / 30.0,
             last_channels: [false; 4],
             streak: [0; 4],
+            nis_mean: 1.0,
+            noise_scale: 1.0,
             last,
         })
     }
@@ -192,8 +203,19 @@ impl Filter {
     /// Random-walk variance of each log-gain over `dt` (0 for gains not calibrated).
     pub fn calibration_noise(&self, dt: f64) -> [f64; N_CAL] {
         let c = &self.calibration;
-        [c.thrust, c.torque, c.drag, c.friction]
-            .map(|g| if g.enabled { g.rate * g.rate * dt } else { 0.0 })
+        let k = self.noise_scale;
+        [c.thrust, c.torque, c.drag, c.friction].map(|g| {
+            if g.enabled {
+                g.rate * g.rate * dt * k
+            } else {
+                0.0
+            }
+        })
+    }
+
+    /// Current scale of the process noise (adaptive noise; 1 = as configured).
+    pub fn noise_scale(&self) -> f64 {
+        self.noise_scale
     }
 
     /// Current posterior (internal units).
@@ -351,8 +373,9 @@ impl Filter {
         let qv = (thrust_noise * u.force / p.m).powi(2) * n.correlation_time + n.accel_psd * l2;
         let qw = (torque_noise * u.torque / p.i0).powi(2) * n.correlation_time + n.yaw_accel_psd;
         let qp = n.position_psd * l2;
+        let k = self.noise_scale;
         ProcessNoise {
-            diag: [qp, qv, qp, qv, n.heading_psd, qw],
+            diag: [qp * k, qv * k, qp * k, qv * k, n.heading_psd * k, qw * k],
         }
     }
 
@@ -383,6 +406,8 @@ impl Filter {
             nis: 0.0,
             dof: 0,
             log_likelihood: 0.0,
+            capped_nis: 0.0,
+            present: 0,
             channels: [ChannelOutcome::Absent; 4],
             innovation: [0.0; 4],
             streak: self.streak,
@@ -401,6 +426,8 @@ impl Filter {
             // must not escape its penalty by gating), with ν²/s capped so that one outlier
             // cannot decide between hypotheses on its own.
             out.log_likelihood -= 0.5 * (d2.min(LIKELIHOOD_CAP) + (std::f64::consts::TAU * s).ln());
+            out.capped_nis += d2.min(LIKELIHOOD_CAP);
+            out.present += 1;
             let mut outcome = ChannelOutcome::Accepted;
             if gate.enabled && d2 > gate.threshold {
                 if out.streak[k] < gate.reacquire_after {
@@ -474,6 +501,21 @@ impl Filter {
             self.last_dt = dt;
         }
         self.streak = upd.streak;
+        let adaptive = &self.cfg.adaptive;
+        if adaptive.enabled && upd.present > 0 {
+            // Covariance matching: the innovations' mean over `window` seconds against its
+            // expectation 1; above `threshold`, scale Q by (mean / threshold)².
+            let step = if dt > 0.0 { dt } else { self.last_dt };
+            let beta = -(-step / adaptive.window).exp_m1();
+            let frame = upd.capped_nis / f64::from(upd.present);
+            self.nis_mean += beta * (frame - self.nis_mean);
+            let ratio = self.nis_mean / adaptive.threshold;
+            self.noise_scale = if ratio > 1.0 {
+                (ratio * ratio).min(adaptive.max_scale)
+            } else {
+                1.0
+            };
+        }
         let kinematic = upd.belief.kinematic_cov();
         self.last = Estimate {
             t,
@@ -488,6 +530,7 @@ impl Filter {
             gain,
             care,
             heading_observable: heading_observable(&q, &kinematic, u),
+            noise_scale: self.noise_scale,
         };
         Ok(self.last)
     }

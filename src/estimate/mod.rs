@@ -19,7 +19,8 @@ pub mod ukf;
 pub use bank::{HeadingBank, HeadingBankConfig};
 pub use calibration::{CalibrationConfig, CalibrationEstimate, Gain, GainConfig, GainEstimate};
 pub use config::{
-    EkfConfig, FilterConfig, GateConfig, InitialState, NoiseConfig, SdcConfig, SdcGain, SdcMode,
+    AdaptiveNoiseConfig, EkfConfig, FilterConfig, GateConfig, InitialState, NoiseConfig, SdcConfig,
+    SdcGain, SdcMode,
 };
 pub use ekf::Ekf;
 pub use sdc::SdcEstimator;
@@ -164,6 +165,9 @@ pub struct Estimate {
     pub care: Option<CareStats>,
     /// False while heading is unobservable (thrust off or the swimmer too slow, model.md §4).
     pub heading_observable: bool,
+    /// Scale of the process noise the next prediction uses (adaptive noise; 1 = as
+    /// configured, above 1 while the innovations say the model is off).
+    pub noise_scale: f64,
 }
 
 impl Estimate {

@@ -56,7 +56,8 @@ impl Default for RobustConfig {
 pub enum Health {
     /// Innovations consistent with the noise model.
     Ok,
-    /// Inconsistent NIS window, gated or stale channels.
+    /// Inconsistent NIS window, gated or stale channels, or the adaptive noise widening the
+    /// filter (the model is off).
     Degraded,
     /// No accepted measurement for longer than `lost_after`.
     Lost,
@@ -306,6 +307,7 @@ impl RobustEstimator {
         } else if self.last_accept.is_none_or(|a| t - a > self.cfg.lost_after) {
             Health::Lost
         } else if !nis.consistent
+            || estimate.noise_scale > 1.0
             || stale.iter().any(|s| *s)
             || estimate
                 .channels

@@ -66,7 +66,9 @@ impl Default for SigmaPoints {
 pub struct UkfConfig {
     /// Sigma-point scaling.
     pub sigma_points: SigmaPoints,
-    /// Shared filter settings (default `max_substep` 1/30 s, as the EKF's).
+    /// Shared filter settings (default `max_substep` 1/30 s, as the EKF's; also when
+    /// `filter` is given in part).
+    #[serde(deserialize_with = "super::config::ekf_filter")]
     pub filter: FilterConfig,
     /// Online calibration (default: thrust and torque gains estimated).
     pub calibration: CalibrationConfig,

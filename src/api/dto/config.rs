@@ -9,9 +9,9 @@ use utoipa::ToSchema;
 
 use crate::api::problem::{ApiError, ProblemType, join_path};
 use crate::estimate::{
-    CalibrationConfig, EkfConfig, EstimateError, EstimatorConfig, FilterConfig, GateConfig,
-    HeadingBankConfig, InitialState, NoiseConfig, SdcConfig, SdcGain, SdcMode, SigmaPoints,
-    UkfConfig,
+    AdaptiveNoiseConfig, CalibrationConfig, EkfConfig, EstimateError, EstimatorConfig,
+    FilterConfig, GateConfig, HeadingBankConfig, InitialState, NoiseConfig, SdcConfig, SdcGain,
+    SdcMode, SigmaPoints, UkfConfig,
 };
 use crate::model::sdc::{Rho, RhoError};
 use crate::model::{ModelError, Preset, SwimmerParams};
@@ -439,8 +439,11 @@ pub struct FilterDto {
     pub gate: GateDto,
     /// Largest accepted gap between frames, s (default 10).
     pub max_gap: f64,
-    /// Largest substep of the nonlinear prediction, s (default 1/600).
+    /// Largest substep of the nonlinear prediction, s (default 1/30 for ekf and ukf, 1/60 for
+    /// sdc).
     pub max_substep: f64,
+    /// Innovation-adaptive process noise.
+    pub adaptive: AdaptiveNoiseConfig,
 }
 
 impl Default for FilterDto {
@@ -459,8 +462,11 @@ pub struct FilterRequest {
     pub gate: GateDto,
     /// Largest accepted gap between frames, s (default 10).
     pub max_gap: Option<f64>,
-    /// Largest substep of the nonlinear prediction, s (default 1/30 for ekf, 1/60 for sdc).
+    /// Largest substep of the nonlinear prediction, s (default 1/30 for ekf and ukf, 1/60 for
+    /// sdc).
     pub max_substep: Option<f64>,
+    /// Innovation-adaptive process noise.
+    pub adaptive: AdaptiveNoiseConfig,
 }
 
 impl FilterRequest {
@@ -470,6 +476,7 @@ impl FilterRequest {
             gate: self.gate.clone(),
             max_gap: self.max_gap.unwrap_or(base.max_gap),
             max_substep: self.max_substep.unwrap_or(base.max_substep),
+            adaptive: self.adaptive,
         }
     }
 }
@@ -615,6 +622,7 @@ impl From<FilterConfig> for FilterDto {
             gate: c.gate.into(),
             max_gap: c.max_gap,
             max_substep: c.max_substep,
+            adaptive: c.adaptive,
         }
     }
 }
@@ -739,6 +747,7 @@ impl FilterDto {
             },
             max_gap: self.max_gap,
             max_substep: self.max_substep,
+            adaptive: self.adaptive,
         }
     }
 }
@@ -773,6 +782,7 @@ pub fn estimate_config_error(e: &EstimateError) -> ApiError {
         EstimateError::InvalidField { field, .. } => match *field {
             f if f.starts_with("initial.") => f.to_string(),
             f @ ("eps_phi" | "alpha" | "riccati_factor") => format!("estimator.{f}"),
+            f if f.starts_with("adaptive") => format!("estimator.filter.{f}"),
             f if f.starts_with("calibration")
                 || f.starts_with("heading_bank")
                 || f.starts_with("sigma_points") =>

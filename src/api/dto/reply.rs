@@ -401,6 +401,9 @@ pub struct DiagnosticsDto {
     pub care_fallback: bool,
     /// CARE fallbacks of the session so far.
     pub care_fallbacks: u64,
+    /// Scale of the process noise (innovation-adaptive; 1 = as configured, above 1 while the
+    /// innovations say the model is off: health is then `degraded`).
+    pub noise_scale: f64,
     /// Input used for the prediction.
     pub applied: AppliedOutDto,
     /// Session health.
@@ -508,6 +511,7 @@ impl EstimateReply {
                 }),
                 care_fallback: e.gain == GainMethod::SdcCareFallback,
                 care_fallbacks: o.care_fallbacks,
+                noise_scale: e.noise_scale,
                 applied: AppliedOutDto {
                     force: o.applied.force,
                     torque: o.applied.torque,
