@@ -167,3 +167,69 @@ async fn closed_loop_through_the_stream_equals_the_simulator() {
     );
     app.stop().await;
 }
+
+/// Issue 14's service acceptance: a session created with no `initial.phi` (and one 3 rad off
+/// with `sigma_phi` = π) on mismatch_public, streamed over the WebSocket, has its heading
+/// within 5° of the truth from 5 s on, for every kind (the UKF within 6°: see
+/// docs/science.md), and every reply's calibration and std are finite.
+#[tokio::test]
+async fn an_unknown_heading_is_acquired_over_the_stream() {
+    let run = UltrasoundRun::parse(&shared_data("mismatch_public.ultrasound.csv")).unwrap();
+    let h = &run.header;
+    let f0 = &run.frames[0];
+    let truth0 = f0.truth.unwrap();
+    let app = spawn(common::config()).await;
+    for kind in ["ekf", "sdc", "ukf"] {
+        for initial in [
+            json!({"x": f0.x, "y": f0.y, "sigma_pos": 5e-5}),
+            json!({"x": f0.x, "y": f0.y, "sigma_pos": 5e-5,
+                "phi": truth0.phi + 3.0, "sigma_phi": std::f64::consts::PI}),
+        ] {
+            let id = app
+                .create(json!({
+                    "swimmer": {"mass": h.m, "inertia": h.i0, "xv1": h.xv1, "yv2": h.yv2,
+                        "nv3": h.nv3, "friction": h.friction, "friction_eps": h.friction_eps},
+                    "estimator": {"kind": kind,
+                        "filter": {"noise": {"sigma_pos": h.noise.sigma.unwrap()}}},
+                    "initial": initial,
+                }))
+                .await;
+            let mut ws = app.ws(&id).await;
+            let mut worst_after_5s: f64 = 0.0;
+            let mut first_std_phi = None;
+            for (k, f) in run.frames.iter().enumerate() {
+                let u = &run.frames[k.saturating_sub(1)];
+                let mut msg = json!({"op": "frame", "seq": k, "t": f.t,
+                    "applied": {"force": u.force, "torque": u.torque}});
+                for (name, v) in [("x", f.x), ("y", f.y)] {
+                    if let Some(v) = v {
+                        msg[name] = json!(v);
+                    }
+                }
+                send(&mut ws, msg).await;
+                let r = recv(&mut ws).await;
+                assert_eq!(r["op"], "estimate", "{kind} frame {k}: {r}");
+                let e = &r["estimate"];
+                let phi = e["phi"].as_f64().unwrap();
+                let std_phi = e["std"]["phi"].as_f64().unwrap();
+                assert!(std_phi.is_finite());
+                first_std_phi.get_or_insert(std_phi);
+                let kf = e["calibration"]["thrust"]["value"].as_f64().unwrap();
+                assert!(kf.is_finite() && kf > 0.0);
+                let err = microswim::estimate::wrap_angle(phi - f.truth.unwrap().phi).abs();
+                if f.t >= 5.0 {
+                    worst_after_5s = worst_after_5s.max(err);
+                }
+            }
+            // While the heading is unknown the reply says so: σ_φ starts near a radian or more.
+            assert!(first_std_phi.unwrap() > 1.0, "{kind}: σφ {first_std_phi:?}");
+            let bound: f64 = if kind == "ukf" { 6.0 } else { 5.0 };
+            eprintln!(
+                "{kind} initial {initial}: worst heading error after 5 s {:.2}°",
+                worst_after_5s.to_degrees()
+            );
+            assert!(worst_after_5s < bound.to_radians(), "{kind} {initial}");
+        }
+    }
+    app.stop().await;
+}

@@ -549,3 +549,70 @@ fn adaptive_noise_widens_the_filter_only_when_the_model_is_off() {
         assert_eq!(n, 0, "{:?} widened on an exact-model run", cfg.kind());
     }
 }
+
+/// Adaptive ρ against fixed weights, on the thesis's SDC estimator (its gain, no calibration,
+/// as the ρ fit uses it): position and heading RMSE per run, printed; the adaptive weights
+/// stay on the simplex with the floor and the run stays finite and below raw.
+#[test]
+fn adaptive_rho_against_fixed_weights() {
+    use microswim::estimate::AdaptiveRhoConfig;
+    use microswim::model::sdc::Rho;
+    for name in [
+        "circle_default.ultrasound.csv",
+        "circle_thesis.ultrasound.csv",
+        "mismatch_public.ultrasound.csv",
+    ] {
+        let run = golden(name);
+        let (p, [_, sdc], init) = eval::default_setup(&run);
+        let EstimatorConfig::Sdc(base) = sdc else {
+            unreachable!()
+        };
+        let thesis = SdcConfig {
+            gain: SdcGain::Sdc,
+            calibration: CalibrationConfig::OFF,
+            ..base
+        };
+        let raw = eval::raw_accuracy(&run, 1.0, &p).unwrap().position_rmse;
+        let mut line = format!("{name}: raw {:.1} µm", raw * 1e6);
+        for (label, cfg) in [
+            ("uniform", thesis),
+            (
+                "table6",
+                SdcConfig {
+                    rho: Rho::TABLE6,
+                    ..thesis
+                },
+            ),
+            (
+                "adaptive",
+                SdcConfig {
+                    adaptive_rho: AdaptiveRhoConfig {
+                        enabled: true,
+                        ..AdaptiveRhoConfig::default()
+                    },
+                    ..thesis
+                },
+            ),
+        ] {
+            let mut est = microswim::estimate::SdcEstimator::new(&p, &cfg, &init).unwrap();
+            let rep = eval::replay(&run, &mut est);
+            assert!(rep.refused.is_empty(), "{name} {label}");
+            let acc = eval::accuracy(&run, &rep.estimates, 1.0, &p).unwrap();
+            line += &format!(
+                ", {label} {:.1} µm / {:.2}°",
+                acc.position_rmse * 1e6,
+                acc.heading_rmse.unwrap().to_degrees()
+            );
+            if label == "adaptive" {
+                let w = est.current_rho().weights();
+                line += &format!(" (final ρ {:?})", w.map(|v| (v * 1000.0).round() / 1000.0));
+                assert!((w.iter().sum::<f64>() - 1.0).abs() < 1e-12);
+                assert!(w.iter().all(|v| *v >= 0.0099 * 0.98));
+                if !name.starts_with("mismatch") {
+                    assert!(acc.position_rmse < raw, "{name}: adaptive worse than raw");
+                }
+            }
+        }
+        eprintln!("{line}");
+    }
+}

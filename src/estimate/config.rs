@@ -318,6 +318,37 @@ pub enum SdcGain {
     Hybrid,
 }
 
+/// Adaptive ρ (the thesis's future work), done as a multiple-model estimator (Blom &
+/// Bar-Shalom's IMM): the weights of the five factorisations are model probabilities, mixed
+/// each frame through a transition that keeps each model with probability `stay` (else jumps
+/// to any, uniformly), then multiplied by the likelihood of the frame's positions under each
+/// factorisation's own prior covariance, with a `floor`. The frame's gain uses the mixed
+/// weights from before the frame (causal). Only meaningful with `gain: sdc` (the hybrid gain
+/// ignores ρ).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
+#[serde(default, deny_unknown_fields)]
+pub struct AdaptiveRhoConfig {
+    /// Adapt ρ (default false: ρ as configured).
+    pub enabled: bool,
+    /// Probability of keeping the same factorisation from one frame to the next, in [0.5, 1]
+    /// (default 0.98).
+    #[schema(minimum = 0.5, maximum = 1.0)]
+    pub stay: f64,
+    /// Smallest weight of any factorisation, in [0, 0.2) (default 0.01).
+    #[schema(minimum = 0.0, exclusive_maximum = 0.2)]
+    pub floor: f64,
+}
+
+impl Default for AdaptiveRhoConfig {
+    fn default() -> Self {
+        AdaptiveRhoConfig {
+            enabled: false,
+            stay: 0.98,
+            floor: 0.01,
+        }
+    }
+}
+
 /// SDC estimator configuration.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -341,6 +372,8 @@ pub struct SdcConfig {
     pub calibration: CalibrationConfig,
     /// Heading hypotheses while the heading is unknown.
     pub heading_bank: HeadingBankConfig,
+    /// Adaptive ρ (with `gain: sdc`).
+    pub adaptive_rho: AdaptiveRhoConfig,
 }
 
 impl Default for SdcConfig {
@@ -355,6 +388,7 @@ impl Default for SdcConfig {
             filter: FilterConfig::default(),
             calibration: CalibrationConfig::default(),
             heading_bank: HeadingBankConfig::default(),
+            adaptive_rho: AdaptiveRhoConfig::default(),
         }
     }
 }
@@ -382,7 +416,33 @@ impl SdcConfig {
             ));
         }
         self.calibration.validate()?;
-        self.heading_bank.validate()
+        self.heading_bank.validate()?;
+        let a = &self.adaptive_rho;
+        if !(a.stay.is_finite() && (0.5..=1.0).contains(&a.stay)) {
+            return Err(EstimateError::field(
+                "adaptive_rho.stay",
+                format!(
+                    "must be in [0.5, 1] (got {})",
+                    super::calibration::short(a.stay)
+                ),
+            ));
+        }
+        if !(a.floor.is_finite() && (0.0..0.2).contains(&a.floor)) {
+            return Err(EstimateError::field(
+                "adaptive_rho.floor",
+                format!(
+                    "must be in [0, 0.2) (got {})",
+                    super::calibration::short(a.floor)
+                ),
+            ));
+        }
+        if a.enabled && (self.gain != SdcGain::Sdc || self.mode != SdcMode::Propagate) {
+            return Err(EstimateError::field(
+                "adaptive_rho.enabled",
+                "needs gain sdc and mode propagate (the hybrid gain ignores ρ; the CARE mode has no per-factorisation prior)",
+            ));
+        }
+        Ok(())
     }
 }
 

@@ -2,7 +2,7 @@
 //! ∂f/∂q: Φ = e^{JΔt} from the same exponential Rosenbrock step that predicts the mean
 //! ([`super::filter::Filter::predict`]).
 
-use super::filter::{Belief, Filter};
+use super::filter::{Belief, Filter, Prior};
 use super::{
     AppliedInput, EkfConfig, Estimate, EstimateError, Estimator, EstimatorKind, GainMethod,
     InitialState, Measurement,
@@ -40,25 +40,19 @@ impl Estimator for Ekf {
         u: AppliedInput,
         z: &Measurement,
     ) -> Result<Estimate, EstimateError> {
-        let input = self.filter.check(t, u, z)?;
-        let (prior, gain) = if input.dt == 0.0 {
-            (*self.filter.belief(), GainMethod::UpdateOnly)
-        } else {
-            let post = self.filter.belief();
-            let noise = self.filter.process_noise(input.u);
-            let pred = self.filter.predict(input.u, input.dt, Some(&noise));
+        let (est, _) = self.filter.step_with(t, u, z, |f, input| {
+            let post = f.belief();
+            let noise = f.process_noise(input.u);
+            let pred = f.predict(input.u, input.dt, Some(&noise));
             let p = pred.phi * post.p * pred.phi.transpose() + pred.qd;
-            (
-                Belief {
-                    q: pred.q,
-                    theta: post.theta,
-                    p,
-                },
-                GainMethod::EkfJacobian,
-            )
-        };
-        let upd = self.filter.update(prior, z, input.dt);
-        self.filter.commit(t, input.dt, input.u, upd, gain, None)
+            let belief = Belief {
+                q: pred.q,
+                theta: post.theta,
+                p,
+            };
+            Ok(Prior::new(belief, GainMethod::EkfJacobian))
+        })?;
+        Ok(est)
     }
 
     fn latest(&self) -> Estimate {

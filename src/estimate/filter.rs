@@ -79,6 +79,28 @@ pub struct Prediction {
     pub qd: AugCov,
 }
 
+/// What a kind's prediction hands to [`Filter::step_with`].
+#[derive(Debug, Clone, Copy)]
+pub struct Prior {
+    /// The predicted belief.
+    pub belief: Belief,
+    /// Where its covariance (and so the gain) came from.
+    pub gain: GainMethod,
+    /// CARE statistics when a CARE was solved.
+    pub care: Option<CareStats>,
+}
+
+impl Prior {
+    /// A prior without CARE statistics.
+    pub fn new(belief: Belief, gain: GainMethod) -> Self {
+        Prior {
+            belief,
+            gain,
+            care: None,
+        }
+    }
+}
+
 /// A validated step request.
 #[derive(Debug, Clone, Copy)]
 pub struct StepInput {
@@ -462,6 +484,32 @@ impl Filter {
         theta.apply(|t| *t = t.clamp(-MAX_LOG_GAIN, MAX_LOG_GAIN));
         out.belief = Belief { q, theta, p };
         out
+    }
+
+    /// One step of any estimator kind: validate the frame, predict with `predict` (not
+    /// called for a second transducer's reading at the previous time), fuse the frame, and
+    /// commit. `predict` returns the prior, where its gain came from and any CARE statistics.
+    /// Returns the estimate and the prior it was updated from. On error nothing changes.
+    pub fn step_with(
+        &mut self,
+        t: f64,
+        u: AppliedInput,
+        z: &Measurement,
+        predict: impl FnOnce(&Filter, &StepInput) -> Result<Prior, EstimateError>,
+    ) -> Result<(Estimate, Prior), EstimateError> {
+        let input = self.check(t, u, z)?;
+        let prior = if input.dt == 0.0 {
+            Prior {
+                belief: self.belief,
+                gain: GainMethod::UpdateOnly,
+                care: None,
+            }
+        } else {
+            predict(self, &input)?
+        };
+        let upd = self.update(prior.belief, z, input.dt);
+        let est = self.commit(t, input.dt, input.u, upd, prior.gain, prior.care)?;
+        Ok((est, prior))
     }
 
     /// Accepts the posterior of a step if it is finite and positive definite.

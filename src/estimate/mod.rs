@@ -19,8 +19,8 @@ pub mod ukf;
 pub use bank::{HeadingBank, HeadingBankConfig};
 pub use calibration::{CalibrationConfig, CalibrationEstimate, Gain, GainConfig, GainEstimate};
 pub use config::{
-    AdaptiveNoiseConfig, EkfConfig, FilterConfig, GateConfig, InitialState, NoiseConfig, SdcConfig,
-    SdcGain, SdcMode,
+    AdaptiveNoiseConfig, AdaptiveRhoConfig, EkfConfig, FilterConfig, GateConfig, InitialState,
+    NoiseConfig, SdcConfig, SdcGain, SdcMode,
 };
 pub use ekf::Ekf;
 pub use sdc::SdcEstimator;

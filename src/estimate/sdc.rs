@@ -11,7 +11,7 @@
 //!   and says so ([`GainMethod::SdcCareFallback`]).
 
 use super::calibration::{AugCov, sensitivity};
-use super::filter::{Belief, Filter, augmented_transition};
+use super::filter::{Belief, Filter, Prior, StepInput, augmented_transition};
 use super::process::discretize;
 use super::{
     AppliedInput, Estimate, EstimateError, Estimator, EstimatorKind, GainMethod, InitialState,
@@ -29,6 +29,8 @@ pub struct SdcEstimator {
     cfg: SdcConfig,
     /// Last verified CARE solution (warm start), internal units.
     care_warm: Option<StateCov>,
+    /// Adaptive ρ: the factorisations' posterior weights after the last frame.
+    rho_weights: [f64; 5],
 }
 
 impl SdcEstimator {
@@ -43,7 +45,19 @@ impl SdcEstimator {
             filter: Filter::new(params, &cfg.filter, &cfg.calibration, init)?,
             cfg: *cfg,
             care_warm: None,
+            rho_weights: cfg.rho.weights(),
         })
+    }
+
+    /// The ρ the next frame's gain uses: the configured ρ, or with adaptive ρ the posterior
+    /// weights mixed through the IMM transition (keep with `stay`, else jump uniformly).
+    pub fn current_rho(&self) -> sdc::Rho {
+        let a = &self.cfg.adaptive_rho;
+        if !a.enabled {
+            return self.cfg.rho;
+        }
+        let mixed = self.rho_weights.map(|w| a.stay * w + (1.0 - a.stay) / 5.0);
+        sdc::Rho::normalised(mixed).unwrap_or(sdc::Rho::UNIFORM)
     }
 
     /// The configuration.
@@ -58,11 +72,34 @@ impl SdcEstimator {
     /// (a solution for the old A) is dropped, so the next CARE step solves cold.
     pub fn set_rho(&mut self, rho: sdc::Rho) {
         self.cfg.rho = rho;
+        self.rho_weights = rho.weights();
         self.care_warm = None;
     }
 
     /// The gain matrix A at q̂ (internal units).
     pub fn gain_matrix(&self, q: &State, u: GeneralizedForce) -> StateCov {
+        self.view().gain_matrix(q, u)
+    }
+
+    fn view(&self) -> SdcPrior<'_> {
+        SdcPrior {
+            filter: &self.filter,
+            cfg: &self.cfg,
+            care_warm: self.care_warm.as_ref(),
+        }
+    }
+}
+
+/// The SDC estimator's prediction, over the shared filter and its own settings.
+struct SdcPrior<'a> {
+    filter: &'a Filter,
+    cfg: &'a SdcConfig,
+    care_warm: Option<&'a StateCov>,
+}
+
+impl SdcPrior<'_> {
+    /// The gain matrix A at q̂ (internal units).
+    fn gain_matrix(&self, q: &State, u: GeneralizedForce) -> StateCov {
         let (p, u) = self.filter.effective(u);
         match self.cfg.gain {
             SdcGain::Sdc => sdc::sdc_matrix(&p, q, &self.cfg.rho, self.cfg.eps_phi),
@@ -91,7 +128,7 @@ impl SdcEstimator {
             &c,
             &s_inv,
             &qc,
-            self.care_warm.as_ref(),
+            self.care_warm,
             &CareOptions::default(),
         )?;
         let stats = CareStats {
@@ -134,6 +171,70 @@ impl SdcEstimator {
         }
         p
     }
+
+    /// ln p(z | factorisation i alone) for the five vertices ρ = e_i: the frame's position
+    /// channels under the prior covariance each A_i would propagate (the mean is f's, the
+    /// same for all). Channels absent in the frame do not count; with none, all are 0.
+    fn vertex_log_likelihoods(&self, input: &StepInput, z: &Measurement) -> [f64; 5] {
+        let post = self.filter.belief();
+        let q = self.filter.predict(input.u, input.dt, None).q;
+        let (p, _) = self.filter.effective(input.u);
+        let r = self.filter.measurement_variance(Channel::X, input.dt);
+        std::array::from_fn(|i| {
+            let a = sdc::sdc_matrix(&p, &post.q, &sdc::Rho::vertex(i), self.cfg.eps_phi);
+            if a.iter().any(|v| !v.is_finite()) {
+                return f64::NEG_INFINITY;
+            }
+            let pp = self.propagated(&a, input.u, input.dt);
+            let mut ll = 0.0;
+            let mut pk = pp;
+            let mut qk = q;
+            // Sequential scalar factors of the joint density (exact for the joint Gaussian).
+            for (value, j) in [(z.x, 0usize), (z.y, 2usize)] {
+                let Some(v) = value else { continue };
+                let s = pk[(j, j)] + r;
+                let nu = v * crate::units::LENGTH - qk[j];
+                ll -= 0.5 * ((nu * nu / s).min(25.0) + (std::f64::consts::TAU * s).ln());
+                let col = pk.column(j).into_owned();
+                let k = col / s;
+                qk += k.fixed_rows::<6>(0) * nu;
+                pk -= k * col.transpose();
+            }
+            ll
+        })
+    }
+
+    /// The prior of one step (see the module docs for the two modes).
+    fn prior(&self, input: &StepInput) -> Result<Prior, EstimateError> {
+        let post = self.filter.belief();
+        let a = self.gain_matrix(&post.q, input.u);
+        if a.iter().any(|v| !v.is_finite()) {
+            return Err(EstimateError::Numerical("non-finite SDC matrix"));
+        }
+        let q = self.filter.predict(input.u, input.dt, None).q;
+        let belief = |p| Belief {
+            q,
+            theta: post.theta,
+            p,
+        };
+        Ok(match self.cfg.mode {
+            SdcMode::Propagate => Prior::new(
+                belief(self.propagated(&a, input.u, input.dt)),
+                GainMethod::SdcPropagated,
+            ),
+            SdcMode::Care => match self.care_prior(&a, input.u, input.dt) {
+                Ok((p6, stats)) => Prior {
+                    belief: belief(self.care_augmented(&p6, &a, input.u, input.dt)),
+                    gain: GainMethod::SdcCare,
+                    care: Some(stats),
+                },
+                Err(_) => Prior::new(
+                    belief(self.propagated(&a, input.u, input.dt)),
+                    GainMethod::SdcCareFallback,
+                ),
+            },
+        })
+    }
 }
 
 impl Estimator for SdcEstimator {
@@ -143,39 +244,35 @@ impl Estimator for SdcEstimator {
         u: AppliedInput,
         z: &Measurement,
     ) -> Result<Estimate, EstimateError> {
-        let input = self.filter.check(t, u, z)?;
-        let mut care = None;
-        let theta = self.filter.belief().theta;
-        let (prior, gain) = if input.dt == 0.0 {
-            (*self.filter.belief(), GainMethod::UpdateOnly)
-        } else {
-            let a = self.gain_matrix(&self.filter.belief().q, input.u);
-            if a.iter().any(|v| !v.is_finite()) {
-                return Err(EstimateError::Numerical("non-finite SDC matrix"));
+        let rho = self.current_rho();
+        let cfg = SdcConfig { rho, ..self.cfg };
+        let adaptive = self.cfg.adaptive_rho.enabled;
+        let warm = self.care_warm.as_ref();
+        // With adaptive ρ: ln p(positions | factorisation i's own prior) for each vertex.
+        let mut vertex_ll = None;
+        let (est, prior) = self.filter.step_with(t, u, z, |filter, input| {
+            let view = SdcPrior {
+                filter,
+                cfg: &cfg,
+                care_warm: warm,
+            };
+            if adaptive {
+                vertex_ll = Some(view.vertex_log_likelihoods(input, z));
             }
-            let q = self.filter.predict(input.u, input.dt, None).q;
-            match self.cfg.mode {
-                SdcMode::Propagate => {
-                    let p = self.propagated(&a, input.u, input.dt);
-                    (Belief { q, theta, p }, GainMethod::SdcPropagated)
-                }
-                SdcMode::Care => match self.care_prior(&a, input.u, input.dt) {
-                    Ok((p6, stats)) => {
-                        care = Some(stats);
-                        let p = self.care_augmented(&p6, &a, input.u, input.dt);
-                        (Belief { q, theta, p }, GainMethod::SdcCare)
-                    }
-                    Err(_) => {
-                        let p = self.propagated(&a, input.u, input.dt);
-                        (Belief { q, theta, p }, GainMethod::SdcCareFallback)
-                    }
-                },
+            view.prior(input)
+        })?;
+        if prior.gain == GainMethod::SdcCare {
+            self.care_warm = Some(prior.belief.kinematic_cov());
+        }
+        if let Some(ll) = vertex_ll {
+            let max = ll.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+            let floor = self.cfg.adaptive_rho.floor;
+            let mixed = rho.weights();
+            let post: [f64; 5] = std::array::from_fn(|i| mixed[i] * (ll[i] - max).exp());
+            if let Some(r) = sdc::Rho::normalised(post) {
+                let floored = r.weights().map(|w| w.max(floor));
+                self.rho_weights = sdc::Rho::normalised(floored).map_or(mixed, |r| r.weights());
             }
-        };
-        let upd = self.filter.update(prior, z, input.dt);
-        let est = self.filter.commit(t, input.dt, input.u, upd, gain, care)?;
-        if gain == GainMethod::SdcCare {
-            self.care_warm = Some(prior.kinematic_cov());
         }
         Ok(est)
     }

@@ -24,7 +24,7 @@ use nalgebra::SVector;
 use serde::{Deserialize, Serialize};
 
 use super::calibration::{AugCov, CalibrationConfig, N_AUG, effective};
-use super::filter::{Belief, Filter};
+use super::filter::{Belief, Filter, Prior};
 use super::{
     AppliedInput, Estimate, EstimateError, Estimator, EstimatorKind, FilterConfig, GainMethod,
     HeadingBankConfig, InitialState, Measurement,
@@ -157,76 +157,80 @@ impl Ukf {
     pub fn filter(&self) -> &Filter {
         &self.filter
     }
+}
 
-    /// Sigma-point prediction of the augmented belief over `dt` (see the module docs).
-    fn predict(&self, u: GeneralizedForce, dt: f64) -> Result<Belief, EstimateError> {
-        let post = self.filter.belief();
-        let chol = post
-            .p
-            .cholesky()
-            .ok_or(EstimateError::Numerical("covariance not positive definite"))?;
-        let l = chol.l();
-        let n = self.n as f64;
-        let SigmaPoints { alpha, beta, kappa } = self.cfg.sigma_points;
-        let lambda = alpha * alpha * (n + kappa) - n;
-        let c = (n + lambda).sqrt();
-        let wm0 = lambda / (n + lambda);
-        let wc0 = wm0 + 1.0 - alpha * alpha + beta;
-        let wi = 0.5 / (n + lambda);
-        let mut mean0 = SVector::<f64, N_AUG>::zeros();
-        mean0.fixed_rows_mut::<6>(0).copy_from(&post.q);
-        mean0
-            .fixed_rows_mut::<{ super::calibration::N_CAL }>(6)
-            .copy_from(&post.theta);
-        let count = 2 * self.n + 1;
-        let mut pts = [mean0; MAX_POINTS];
-        for (k, &d) in self.dims[..self.n].iter().enumerate() {
-            let col = l.column(d) * c;
-            pts[1 + k] += col;
-            pts[1 + self.n + k] -= col;
-        }
-        let steps = (dt / self.filter.config().max_substep - 1e-9)
-            .ceil()
-            .max(1.0) as usize;
-        let h = dt / steps as f64;
-        let plant = self.filter.plant();
-        for _ in 0..steps {
-            for pt in pts.iter_mut().take(count) {
-                let theta = pt
-                    .fixed_rows::<{ super::calibration::N_CAL }>(6)
-                    .into_owned();
-                let (pi, ui) = effective(plant, u, &theta);
-                let q: State = pt.fixed_rows::<6>(0).into_owned();
-                let step = rosenbrock_step(&pi, &q, ui, &jacobian(&pi, &q, ui), h);
-                pt.fixed_rows_mut::<6>(0).copy_from(&step.q);
-            }
-        }
-        let mut mean = pts[0] * wm0;
-        for pt in &pts[1..count] {
-            mean += pt * wi;
-        }
-        let mut p = AugCov::zeros();
-        for (k, pt) in pts[..count].iter().enumerate() {
-            let d = pt - mean;
-            p += d * d.transpose() * if k == 0 { wc0 } else { wi };
-        }
-        // Gains not sampled keep their placeholder variance (they never couple).
-        for i in 6..N_AUG {
-            if !self.dims[..self.n].contains(&i) {
-                p[(i, i)] = post.p[(i, i)];
-            }
-        }
-        let noise = self.filter.process_noise(u);
-        p += self.filter.predict(u, dt, Some(&noise)).qd;
-        let p = (p + p.transpose()) * 0.5;
-        Ok(Belief {
-            q: mean.fixed_rows::<6>(0).into_owned(),
-            theta: mean
-                .fixed_rows::<{ super::calibration::N_CAL }>(6)
-                .into_owned(),
-            p,
-        })
+/// Sigma-point prediction of the augmented belief over `dt` (see the module docs).
+fn sigma_point_prior(
+    filter: &Filter,
+    points: &SigmaPoints,
+    dims: &[usize],
+    u: GeneralizedForce,
+    dt: f64,
+) -> Result<Belief, EstimateError> {
+    let post = filter.belief();
+    let chol = post
+        .p
+        .cholesky()
+        .ok_or(EstimateError::Numerical("covariance not positive definite"))?;
+    let l = chol.l();
+    let n = dims.len() as f64;
+    let SigmaPoints { alpha, beta, kappa } = *points;
+    let lambda = alpha * alpha * (n + kappa) - n;
+    let c = (n + lambda).sqrt();
+    let wm0 = lambda / (n + lambda);
+    let wc0 = wm0 + 1.0 - alpha * alpha + beta;
+    let wi = 0.5 / (n + lambda);
+    let mut mean0 = SVector::<f64, N_AUG>::zeros();
+    mean0.fixed_rows_mut::<6>(0).copy_from(&post.q);
+    mean0
+        .fixed_rows_mut::<{ super::calibration::N_CAL }>(6)
+        .copy_from(&post.theta);
+    let count = 2 * dims.len() + 1;
+    let mut pts = [mean0; MAX_POINTS];
+    for (k, &d) in dims.iter().enumerate() {
+        let col = l.column(d) * c;
+        pts[1 + k] += col;
+        pts[1 + dims.len() + k] -= col;
     }
+    let steps = (dt / filter.config().max_substep - 1e-9).ceil().max(1.0) as usize;
+    let h = dt / steps as f64;
+    let plant = filter.plant();
+    for _ in 0..steps {
+        for pt in pts.iter_mut().take(count) {
+            let theta = pt
+                .fixed_rows::<{ super::calibration::N_CAL }>(6)
+                .into_owned();
+            let (pi, ui) = effective(plant, u, &theta);
+            let q: State = pt.fixed_rows::<6>(0).into_owned();
+            let step = rosenbrock_step(&pi, &q, ui, &jacobian(&pi, &q, ui), h);
+            pt.fixed_rows_mut::<6>(0).copy_from(&step.q);
+        }
+    }
+    let mut mean = pts[0] * wm0;
+    for pt in &pts[1..count] {
+        mean += pt * wi;
+    }
+    let mut p = AugCov::zeros();
+    for (k, pt) in pts[..count].iter().enumerate() {
+        let d = pt - mean;
+        p += d * d.transpose() * if k == 0 { wc0 } else { wi };
+    }
+    // Gains not sampled keep their placeholder variance (they never couple).
+    for i in 6..N_AUG {
+        if !dims.contains(&i) {
+            p[(i, i)] = post.p[(i, i)];
+        }
+    }
+    let noise = filter.process_noise(u);
+    p += filter.predict(u, dt, Some(&noise)).qd;
+    let p = (p + p.transpose()) * 0.5;
+    Ok(Belief {
+        q: mean.fixed_rows::<6>(0).into_owned(),
+        theta: mean
+            .fixed_rows::<{ super::calibration::N_CAL }>(6)
+            .into_owned(),
+        p,
+    })
 }
 
 impl Estimator for Ukf {
@@ -236,14 +240,12 @@ impl Estimator for Ukf {
         u: AppliedInput,
         z: &Measurement,
     ) -> Result<Estimate, EstimateError> {
-        let input = self.filter.check(t, u, z)?;
-        let (prior, gain) = if input.dt == 0.0 {
-            (*self.filter.belief(), GainMethod::UpdateOnly)
-        } else {
-            (self.predict(input.u, input.dt)?, GainMethod::Unscented)
-        };
-        let upd = self.filter.update(prior, z, input.dt);
-        self.filter.commit(t, input.dt, input.u, upd, gain, None)
+        let (points, dims) = (&self.cfg.sigma_points, &self.dims[..self.n]);
+        let (est, _) = self.filter.step_with(t, u, z, |f, input| {
+            let belief = sigma_point_prior(f, points, dims, input.u, input.dt)?;
+            Ok(Prior::new(belief, GainMethod::Unscented))
+        })?;
+        Ok(est)
     }
 
     fn latest(&self) -> Estimate {

@@ -91,6 +91,9 @@ impl JobKind {
 }
 
 /// A finished job's report.
+// Built once per job and kept in the job table, never on a per-frame path: the size
+// difference (the replay report carries an estimator configuration) costs nothing.
+#[allow(clippy::large_enum_variant)]
 #[derive(Debug, Clone, PartialEq)]
 pub enum JobResult {
     /// Of a ρ-fitting job.

@@ -52,6 +52,20 @@ impl Rho {
     pub fn weights(&self) -> [f64; 5] {
         self.0
     }
+
+    /// The vertex ρ = e_i (factorisation A_{i+1} alone).
+    pub fn vertex(i: usize) -> Rho {
+        let mut w = [0.0; 5];
+        w[i] = 1.0;
+        Rho(w)
+    }
+
+    /// ρ from non-negative weights that need not sum to one (an adaptive estimator's
+    /// posterior); `None` if they are not finite, negative, or all zero.
+    pub fn normalised(w: [f64; 5]) -> Option<Rho> {
+        let sum: f64 = w.iter().sum();
+        (w.iter().all(|v| v.is_finite() && *v >= 0.0) && sum > 0.0).then(|| Rho(w.map(|v| v / sum)))
+    }
 }
 
 impl Default for Rho {

@@ -9,9 +9,9 @@ use utoipa::ToSchema;
 
 use crate::api::problem::{ApiError, ProblemType, join_path};
 use crate::estimate::{
-    AdaptiveNoiseConfig, CalibrationConfig, EkfConfig, EstimateError, EstimatorConfig,
-    FilterConfig, GateConfig, HeadingBankConfig, InitialState, NoiseConfig, SdcConfig, SdcGain,
-    SdcMode, SigmaPoints, UkfConfig,
+    AdaptiveNoiseConfig, AdaptiveRhoConfig, CalibrationConfig, EkfConfig, EstimateError,
+    EstimatorConfig, FilterConfig, GateConfig, HeadingBankConfig, InitialState, NoiseConfig,
+    SdcConfig, SdcGain, SdcMode, SigmaPoints, UkfConfig,
 };
 use crate::model::sdc::{Rho, RhoError};
 use crate::model::{ModelError, Preset, SwimmerParams};
@@ -194,8 +194,10 @@ pub struct EstimatorRequest {
     /// Heading hypotheses run while the heading is unknown (`initial.phi` absent or
     /// `initial.sigma_phi` ≥ 1 rad).
     pub heading_bank: Option<HeadingBankConfig>,
-    /// UKF: sigma-point scaling (default α = 1e-3, β = 2, κ = 0).
+    /// UKF: sigma-point scaling (default α = 1, β = 2, κ = 0).
     pub sigma_points: Option<SigmaPoints>,
+    /// SDC: adaptive ρ over the five factorisations (needs `gain: sdc`; default off).
+    pub adaptive_rho: Option<AdaptiveRhoConfig>,
 }
 
 impl EstimatorRequest {
@@ -208,6 +210,7 @@ impl EstimatorRequest {
             ("riccati_factor", "sdc", self.riccati_factor.is_some()),
             ("mode", "sdc", self.mode.is_some()),
             ("gain", "sdc", self.gain.is_some()),
+            ("adaptive_rho", "sdc", self.adaptive_rho.is_some()),
             ("sigma_points", "ukf", self.sigma_points.is_some()),
         ];
         match members
@@ -255,6 +258,7 @@ impl EstimatorRequest {
                     riccati_factor: self.riccati_factor.unwrap_or(d.riccati_factor),
                     mode: self.mode.unwrap_or(d.mode),
                     gain: self.gain.unwrap_or(d.gain),
+                    adaptive_rho: self.adaptive_rho.unwrap_or(d.adaptive_rho),
                     filter: self.filter.over(SdcConfig::default().filter),
                 })
             }
@@ -415,6 +419,8 @@ pub struct SdcDto {
     pub mode: SdcModeDto,
     /// Gain matrix.
     pub gain: SdcGainDto,
+    /// Adaptive ρ (with `gain: sdc`).
+    pub adaptive_rho: AdaptiveRhoConfig,
     /// Shared filter settings.
     pub filter: FilterDto,
     /// Online calibration.
@@ -608,6 +614,7 @@ impl From<SdcConfig> for SdcDto {
                 SdcGain::Sdc => SdcGainDto::Sdc,
                 SdcGain::Hybrid => SdcGainDto::Hybrid,
             },
+            adaptive_rho: c.adaptive_rho,
             filter: c.filter.into(),
             calibration: c.calibration,
             heading_bank: c.heading_bank,
@@ -713,6 +720,7 @@ impl EstimatorDto {
                         SdcGainDto::Sdc => SdcGain::Sdc,
                         SdcGainDto::Hybrid => SdcGain::Hybrid,
                     },
+                    adaptive_rho: s.adaptive_rho,
                     filter: s.filter.to_core(),
                     calibration: s.calibration,
                     heading_bank: s.heading_bank,
@@ -785,7 +793,8 @@ pub fn estimate_config_error(e: &EstimateError) -> ApiError {
             f if f.starts_with("adaptive") => format!("estimator.filter.{f}"),
             f if f.starts_with("calibration")
                 || f.starts_with("heading_bank")
-                || f.starts_with("sigma_points") =>
+                || f.starts_with("sigma_points")
+                || f.starts_with("adaptive_rho") =>
             {
                 format!("estimator.{f}")
             }

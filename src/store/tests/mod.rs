@@ -898,11 +898,15 @@ fn the_listing_counts_logged_frames_without_flushing_them() {
         got,
         [("a", 45, t(44), 1), ("b", 3, t(2), 0), ("c", 0, None, 0)]
     );
-    // The 8 later frames (below the batch size, no idle flush) only a flushing read moves.
+    // The later frames (below the batch size, no idle flush) only a flushing read moves. b's 3
+    // stay out of SQLite whatever the timing. a's 5 may already be in SQLite: when the writer is
+    // slow (a loaded machine: CI runs this beside a compiling crate), they arrive while a's
+    // event still counts as queued and take the writer's path behind it, which stores them.
     let st = s.stats();
-    assert_eq!(
-        (before, st.flushed_frames),
-        (40, 40),
+    assert_eq!(before, 40, "{st:?}");
+    // 43 or 48 would mean the listing moved b's.
+    assert!(
+        st.flushed_frames == 40 || st.flushed_frames == 45,
         "the listing flushed: {st:?}"
     );
     // The same as a flushed read gives.
