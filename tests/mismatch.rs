@@ -6,8 +6,8 @@ use microswim::cli::estimate::compare;
 use microswim::data::UltrasoundRun;
 use microswim::estimate::calibration::{N_CAL, effective, sensitivity};
 use microswim::estimate::{
-    AppliedInput, CalibrationConfig, EkfConfig, EstimatorConfig, InitialState, Measurement,
-    SdcConfig, SdcGain, UkfConfig, wrap_angle,
+    CalibrationConfig, EkfConfig, EstimatorConfig, InitialState, SdcConfig, SdcGain, UkfConfig,
+    wrap_angle,
 };
 use microswim::eval;
 use microswim::model::{
@@ -386,8 +386,6 @@ fn the_session_api_refuses_calibration_and_bank_settings_out_of_range() {
         assert_eq!(err.status, 422, "{json}");
         assert_eq!(err.problem.errors[0].field, field, "{json}");
     }
-    let _ = AppliedInput::default();
-    let _ = Measurement::default();
 }
 
 /// Issue 14's Monte Carlo: 300 runs of 20 s per kind, the plant's thrust and torque gains drawn

@@ -124,19 +124,6 @@ impl HeadingBank {
         self.members.len() == 1
     }
 
-    /// Normalised weights of the live members.
-    pub fn weights(&self, out: &mut [f64]) {
-        let total: f64 = self.log_w.iter().map(|l| l.exp()).sum();
-        for (o, l) in out.iter_mut().zip(&self.log_w) {
-            *o = l.exp() / total;
-        }
-    }
-
-    /// The live members.
-    pub fn members(&self) -> &[AnyEstimator] {
-        &self.members
-    }
-
     /// Replaces the SDC weights of every member (`false` for an EKF bank).
     pub fn set_rho(&mut self, rho: crate::model::sdc::Rho) -> bool {
         let mut any = false;

@@ -197,11 +197,6 @@ impl CalibrationConfig {
         Gain::ALL.map(|g| self.gain(g).enabled)
     }
 
-    /// True when any gain is estimated.
-    pub fn any(&self) -> bool {
-        self.active().iter().any(|a| *a)
-    }
-
     /// Validates every field; errors name `calibration.<gain>.<field>`.
     pub fn validate(&self) -> Result<(), EstimateError> {
         if !(self.residual_noise.is_finite() && (0.0..=1.0).contains(&self.residual_noise)) {

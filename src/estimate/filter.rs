@@ -3,7 +3,7 @@
 //! a χ² gate and the Joseph form, and a commit that refuses non-finite or indefinite results.
 
 use super::calibration::{
-    AugCov, CalibrationConfig, CalibrationEstimate, LogGains, MAX_LOG_GAIN, N_CAL, effective,
+    AugCov, CalibrationConfig, CalibrationEstimate, Gain, LogGains, MAX_LOG_GAIN, N_CAL, effective,
     sensitivity,
 };
 use super::process::ProcessNoise;
@@ -207,11 +207,6 @@ impl Filter {
         &self.cfg
     }
 
-    /// Calibration settings.
-    pub fn calibration(&self) -> &CalibrationConfig {
-        &self.calibration
-    }
-
     /// Which log-gains are estimated.
     pub fn active_gains(&self) -> &[bool; N_CAL] {
         &self.active
@@ -224,20 +219,10 @@ impl Filter {
 
     /// Random-walk variance of each log-gain over `dt` (0 for gains not calibrated).
     pub fn calibration_noise(&self, dt: f64) -> [f64; N_CAL] {
-        let c = &self.calibration;
-        let k = self.noise_scale;
-        [c.thrust, c.torque, c.drag, c.friction].map(|g| {
-            if g.enabled {
-                g.rate * g.rate * dt * k
-            } else {
-                0.0
-            }
+        Gain::ALL.map(|g| match self.calibration.gain(g) {
+            c if c.enabled => c.rate * c.rate * dt * self.noise_scale,
+            _ => 0.0,
         })
-    }
-
-    /// Current scale of the process noise (adaptive noise; 1 = as configured).
-    pub fn noise_scale(&self) -> f64 {
-        self.noise_scale
     }
 
     /// Current posterior (internal units).

@@ -173,11 +173,10 @@ impl SdcPrior<'_> {
     }
 
     /// ln p(z | factorisation i alone) for the five vertices ρ = e_i: the frame's position
-    /// channels under the prior covariance each A_i would propagate (the mean is f's, the
-    /// same for all). Channels absent in the frame do not count; with none, all are 0.
-    fn vertex_log_likelihoods(&self, input: &StepInput, z: &Measurement) -> [f64; 5] {
+    /// channels under the prior covariance each A_i would propagate around the predicted
+    /// mean `q` (f's, the same for all). Channels absent in the frame do not count; with none, all are 0.
+    fn vertex_log_likelihoods(&self, input: &StepInput, q: &State, z: &Measurement) -> [f64; 5] {
         let post = self.filter.belief();
-        let q = self.filter.predict(input.u, input.dt, None).q;
         let (p, _) = self.filter.effective(input.u);
         let r = self.filter.measurement_variance(Channel::X, input.dt);
         std::array::from_fn(|i| {
@@ -188,7 +187,7 @@ impl SdcPrior<'_> {
             let pp = self.propagated(&a, input.u, input.dt);
             let mut ll = 0.0;
             let mut pk = pp;
-            let mut qk = q;
+            let mut qk = *q;
             // Sequential scalar factors of the joint density (exact for the joint Gaussian).
             for (value, j) in [(z.x, 0usize), (z.y, 2usize)] {
                 let Some(v) = value else { continue };
@@ -256,10 +255,12 @@ impl Estimator for SdcEstimator {
                 cfg: &cfg,
                 care_warm: warm,
             };
+            let prior = view.prior(input)?;
             if adaptive {
-                vertex_ll = Some(view.vertex_log_likelihoods(input, z));
+                let q = prior.belief.q;
+                vertex_ll = Some(view.vertex_log_likelihoods(input, &q, z));
             }
-            view.prior(input)
+            Ok(prior)
         })?;
         if prior.gain == GainMethod::SdcCare {
             self.care_warm = Some(prior.belief.kinematic_cov());
