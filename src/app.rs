@@ -30,6 +30,7 @@ use tower_http::trace::{DefaultOnResponse, TraceLayer};
 use tracing::Level;
 
 use crate::api;
+use crate::auth::{Access, AuthMode, Gate, GateLimits, KeyRecord, KeySet, Role, TenantId};
 use crate::config::ServiceConfig;
 use crate::jobs::JobManager;
 use crate::metrics::Metrics;
@@ -53,6 +54,8 @@ pub struct Shared {
     pub tracker: TaskTracker,
     /// The OpenAPI document served at `/openapi.json`.
     pub openapi_json: Bytes,
+    /// Authentication, roles and rates.
+    pub gate: Gate,
     ready: AtomicBool,
     /// Open sessions of the store are still being rebuilt (start-up, in the background).
     restoring: AtomicBool,
@@ -98,6 +101,7 @@ impl AppState {
                 "running without a store (db_path empty): sessions do not survive a restart"
             );
         }
+        let gate = build_gate(&config, registry.store().map(|s| &**s))?;
         let jobs = Arc::new(JobManager::new(
             config.job_concurrency,
             config.job_queue_depth,
@@ -111,6 +115,7 @@ impl AppState {
             shutdown: CancellationToken::new(),
             tracker: TaskTracker::new(),
             openapi_json: Bytes::from(api::openapi_json()),
+            gate,
             ready: AtomicBool::new(true),
             restoring: AtomicBool::new(!pending.is_empty()),
         }));
@@ -139,6 +144,43 @@ impl AppState {
     }
 }
 
+/// The access gate for `config`: the store's keys plus the bootstrap key, and the mode
+/// resolved against the listen address (a refusal to start is an error).
+fn build_gate(config: &ServiceConfig, store: Option<&Store>) -> std::io::Result<Gate> {
+    let stored = match store {
+        Some(s) => s
+            .keys()
+            .map_err(|e| std::io::Error::other(format!("reading the API keys: {e}")))?,
+        None => Vec::new(),
+    };
+    let keys = KeySet::new(stored);
+    let bootstrap = config.bootstrap_key.as_ref().map(|t| {
+        KeyRecord::new(t, TenantId::default_tenant(), Role::Admin, "bootstrap".into(), 0)
+    });
+    let usable = keys.active() + usize::from(bootstrap.is_some());
+    let access = Access::resolve(config.auth, config.listen, usable).map_err(std::io::Error::other)?;
+    match access {
+        Access::Open if config.auth == AuthMode::Off => tracing::warn!(
+            listen = %config.listen,
+            "authentication off (auth = off): anyone who reaches the port can read and change every session"
+        ),
+        Access::Open => tracing::warn!(
+            listen = %config.listen,
+            "authentication off: loopback address and no API keys; create one with `microswim keys create --tenant NAME --role admin` and restart to require keys"
+        ),
+        Access::Keys => tracing::info!(keys = usable, "authentication required (Authorization: Bearer <API key>)"),
+    }
+    Ok(Gate::new(
+        access,
+        keys,
+        bootstrap,
+        GateLimits {
+            tenant_requests_per_sec: config.tenant_requests_per_sec,
+            auth_failures_per_min: config.auth_failures_per_min,
+        },
+    ))
+}
+
 /// The router with every layer (outermost first: request id, trace, request-id propagation,
 /// problem rewriting, metrics, panic catching, timeout, body limit).
 pub fn router(state: AppState) -> Router {
@@ -150,6 +192,10 @@ pub fn router(state: AppState) -> Router {
         .layer(axum::middleware::from_fn_with_state(
             state.clone(),
             while_restoring,
+        ))
+        .layer(axum::middleware::from_fn_with_state(
+            state.clone(),
+            api::auth::gate,
         ))
         .layer(DefaultBodyLimit::max(config.max_body_bytes()))
         .layer(TimeoutLayer::with_status_code(
@@ -220,6 +266,8 @@ async fn while_restoring(
 #[derive(Debug)]
 pub struct Application {
     listener: TcpListener,
+    /// `metrics_listen`: `/metrics` only, open.
+    metrics_listener: Option<TcpListener>,
     state: AppState,
     /// Open sessions of the store, rebuilt once serving has begun.
     pending: Vec<SessionRow>,
@@ -231,9 +279,14 @@ impl Application {
     /// that liveness answers at once however long the records are).
     pub async fn build(config: ServiceConfig) -> std::io::Result<Self> {
         let listener = TcpListener::bind(config.listen).await?;
+        let metrics_listener = match config.metrics_listen {
+            Some(addr) => Some(TcpListener::bind(addr).await?),
+            None => None,
+        };
         let (state, pending) = AppState::new(config)?;
         Ok(Application {
             listener,
+            metrics_listener,
             state,
             pending,
         })
@@ -242,6 +295,11 @@ impl Application {
     /// The bound address.
     pub fn local_addr(&self) -> std::io::Result<SocketAddr> {
         self.listener.local_addr()
+    }
+
+    /// The bound `metrics_listen` address, if any.
+    pub fn metrics_addr(&self) -> Option<SocketAddr> {
+        self.metrics_listener.as_ref().and_then(|l| l.local_addr().ok())
     }
 
     /// The shared state (for tests and embedding).
@@ -257,9 +315,26 @@ impl Application {
     ) -> std::io::Result<()> {
         let Application {
             listener,
+            metrics_listener,
             state,
             pending,
         } = self;
+        if let Some(ml) = metrics_listener {
+            let addr = ml.local_addr()?;
+            tracing::info!(addr = %addr, "metrics listening (GET /metrics, open)");
+            let metrics_only = Router::new()
+                .route("/metrics", axum::routing::get(api::routes::metrics))
+                .with_state(state.clone());
+            let stop = state.shutdown.clone();
+            tokio::spawn(async move {
+                let served = axum::serve(ml, metrics_only)
+                    .with_graceful_shutdown(stop.cancelled_owned())
+                    .await;
+                if let Err(e) = served {
+                    tracing::error!(error = %e, "the metrics listener failed");
+                }
+            });
+        }
         let addr = listener.local_addr()?;
         tracing::info!(
             addr = %addr,
@@ -283,6 +358,7 @@ impl Application {
             }
         });
         let reaper = spawn_reaper(state.clone());
+        let key_reloader = spawn_key_reloader(state.clone());
         let watchdog = spawn_watchdog(state.clone());
         let token = state.shutdown.clone();
         let grace = state.config.shutdown_grace();
@@ -292,8 +368,11 @@ impl Application {
                 tracing::debug!(error = %e, "TCP_NODELAY not set");
             }
         });
-        let serve = axum::serve(listener, router(state.clone()))
-            .with_graceful_shutdown(token.clone().cancelled_owned());
+        let serve = axum::serve(
+            listener,
+            router(state.clone()).into_make_service_with_connect_info::<SocketAddr>(),
+        )
+        .with_graceful_shutdown(token.clone().cancelled_owned());
         let started = tokio::sync::OnceCell::<tokio::time::Instant>::new();
         let drained = async {
             token.cancelled().await;
@@ -320,6 +399,7 @@ impl Application {
             );
         }
         reaper.abort();
+        key_reloader.abort();
         watchdog.abort();
         state.registry.clear();
         tracing::info!("stopped");
@@ -400,8 +480,10 @@ fn restore_one(state: &AppState, store: &Arc<Store>, row: &SessionRow) -> Restor
         let id =
             uuid::Uuid::parse_str(&row.id).map_err(|e| format!("session id `{}`: {e}", row.id))?;
         let spec = api::dto::CreateSession::resolve_stored(&row.config_json)?;
+        let tenant = crate::session::StoredConfig::tenant_of(&row.config_json)
+            .ok_or_else(|| format!("session `{}`: unreadable owner", row.id))?;
         let record = store.record(&row.id).map_err(|e| e.to_string())?;
-        Session::restore(id, spec, &record, Arc::clone(store)).map_err(|e| e.to_string())
+        Session::restore(id, tenant, spec, &record, Arc::clone(store)).map_err(|e| e.to_string())
     })();
     match rebuilt {
         Ok((session, report)) => {
@@ -447,6 +529,40 @@ fn spawn_watchdog(state: AppState) -> tokio::task::JoinHandle<()> {
         }
     })
 }
+
+/// Every [`KEY_RELOAD`], re-reads the store's keys, so that keys created or revoked with the
+/// `microswim keys` command (another process) take effect without a restart.
+fn spawn_key_reloader(state: AppState) -> tokio::task::JoinHandle<()> {
+    tokio::spawn(async move {
+        if state.gate.access() != Access::Keys {
+            return;
+        }
+        let Some(store) = state.registry.store().cloned() else {
+            return;
+        };
+        let mut tick = tokio::time::interval(KEY_RELOAD);
+        tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+        loop {
+            tokio::select! {
+                _ = tick.tick() => {
+                    let store = store.clone();
+                    let epoch = state.gate.epoch();
+                    match tokio::task::spawn_blocking(move || store.keys()).await {
+                        Ok(Ok(keys)) => {
+                            state.gate.set_keys(KeySet::new(keys), epoch);
+                        }
+                        Ok(Err(e)) => tracing::warn!(error = %e, "reloading the API keys failed; the previous set stays in force"),
+                        Err(_) => {}
+                    }
+                }
+                () = state.shutdown.cancelled() => break,
+            }
+        }
+    })
+}
+
+/// How often the store's keys are re-read.
+pub const KEY_RELOAD: Duration = Duration::from_secs(2);
 
 fn spawn_reaper(state: AppState) -> tokio::task::JoinHandle<()> {
     let every =

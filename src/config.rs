@@ -21,12 +21,21 @@
 //! | `db_synchronous` | `normal` | `normal`: a committed frame survives `kill -9` and crashes of the process; `full`: also power loss (fsync per group commit) |
 //! | `job_concurrency` | 1 | tuning jobs running at the same time (`/v1/jobs`) |
 //! | `job_queue_depth` | 8 | tuning jobs waiting beyond the running ones (429 past it) |
+//! | `auth` | `auto` | `required`: every `/v1` request needs `Authorization: Bearer <API key>`; `off`: open (every caller an admin of tenant `default`); `auto`: `required`, except open (and said so in the log) on a loopback address with no keys; with no keys on another address the service refuses to start |
+//! | `bootstrap_key_file` | unset | a file holding one admin token (`msk_…`, e.g. a mounted Secret), accepted besides the store's keys; the environment variable `MICROSWIM_BOOTSTRAP_KEY` may hold the token itself |
+//! | `metrics_listen` | unset | a second address serving only `GET /metrics`, open (for Prometheus inside the cluster); unset: `/metrics` on `listen`, admin-only when authentication is on |
+//! | `tenant_max_sessions` | 1024 | live sessions per tenant (429 past it) |
+//! | `tenant_max_jobs` | 4 | queued and running jobs per tenant (429 past it) |
+//! | `tenant_requests_per_sec` | 2000 | REST requests per tenant and second, bursts of twice that (429 with `Retry-After` past it; WebSocket messages are not counted) |
+//! | `auth_failures_per_min` | 30 | failed authentications per client address and minute before it is answered 429 |
 
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 use serde::{Deserialize, Serialize};
+
+pub use crate::auth::AuthMode;
 
 /// Log line format.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -70,6 +79,24 @@ pub struct ServiceConfig {
     pub job_concurrency: usize,
     /// Tuning jobs waiting beyond the running ones; a submission past it gets 429.
     pub job_queue_depth: usize,
+    /// Authentication.
+    pub auth: AuthMode,
+    /// File holding a bootstrap admin token.
+    pub bootstrap_key_file: Option<PathBuf>,
+    /// Separate open address for `/metrics`.
+    pub metrics_listen: Option<SocketAddr>,
+    /// Live sessions per tenant.
+    pub tenant_max_sessions: usize,
+    /// Queued and running jobs per tenant.
+    pub tenant_max_jobs: usize,
+    /// REST requests per tenant and second (bursts of twice that).
+    pub tenant_requests_per_sec: f64,
+    /// Failed authentications per client address and minute.
+    pub auth_failures_per_min: f64,
+    /// The bootstrap admin token, from `MICROSWIM_BOOTSTRAP_KEY` or `bootstrap_key_file`
+    /// (never from a flag or the file itself, never serialised; its `Debug` hides the secret).
+    #[serde(skip)]
+    pub bootstrap_key: Option<crate::auth::ApiToken>,
 }
 
 impl Default for ServiceConfig {
@@ -89,12 +116,20 @@ impl Default for ServiceConfig {
             db_synchronous: crate::store::Synchronous::Normal,
             job_concurrency: 1,
             job_queue_depth: 8,
+            auth: AuthMode::Auto,
+            bootstrap_key_file: None,
+            metrics_listen: None,
+            tenant_max_sessions: 1024,
+            tenant_max_jobs: 4,
+            tenant_requests_per_sec: 2000.0,
+            auth_failures_per_min: 30.0,
+            bootstrap_key: None,
         }
     }
 }
 
 /// Every configuration key, in documentation order.
-pub const KEYS: [&str; 14] = [
+pub const KEYS: [&str; 21] = [
     "listen",
     "max_sessions",
     "session_ttl_secs",
@@ -109,6 +144,13 @@ pub const KEYS: [&str; 14] = [
     "db_synchronous",
     "job_concurrency",
     "job_queue_depth",
+    "auth",
+    "bootstrap_key_file",
+    "metrics_listen",
+    "tenant_max_sessions",
+    "tenant_max_jobs",
+    "tenant_requests_per_sec",
+    "auth_failures_per_min",
 ];
 
 /// Prefix of the environment variables.
@@ -194,11 +236,12 @@ impl ServiceConfig {
                 message,
             })?;
         }
-        let cfg = Self::from_table(&table).map_err(|message| ConfigError::Invalid {
+        let mut cfg = Self::from_table(&table).map_err(|message| ConfigError::Invalid {
             key: "config",
             message,
         })?;
         cfg.validate()?;
+        cfg.bootstrap_key = bootstrap_key(env, cfg.bootstrap_key_file.as_deref())?;
         Ok(cfg)
     }
 
@@ -222,12 +265,25 @@ impl ServiceConfig {
                 });
             }
         }
+        for (key, v) in [
+            ("tenant_requests_per_sec", self.tenant_requests_per_sec),
+            ("auth_failures_per_min", self.auth_failures_per_min),
+        ] {
+            if !(v.is_finite() && v > 0.0 && v <= 1e9) {
+                return Err(ConfigError::Invalid {
+                    key,
+                    message: format!("must be a positive rate (got {v})"),
+                });
+            }
+        }
         let at_least = [
             ("max_sessions", self.max_sessions, 1),
             ("max_ws_message_bytes", self.max_ws_message_bytes, 256),
             ("ws_queue_depth", self.ws_queue_depth, 1),
             ("max_batch_frames", self.max_batch_frames, 1),
             ("job_concurrency", self.job_concurrency, 1),
+            ("tenant_max_sessions", self.tenant_max_sessions, 1),
+            ("tenant_max_jobs", self.tenant_max_jobs, 1),
         ];
         for (key, v, min) in at_least {
             if v < min {
@@ -283,6 +339,36 @@ impl ServiceConfig {
             LogFormat::Json
         })
     }
+}
+
+/// The bootstrap admin token: `MICROSWIM_BOOTSTRAP_KEY`, else the first line of `file`.
+/// Errors never quote the value.
+fn bootstrap_key(
+    env: &dyn Fn(&str) -> Option<String>,
+    file: Option<&Path>,
+) -> Result<Option<crate::auth::ApiToken>, ConfigError> {
+    let var = format!("{ENV_PREFIX}BOOTSTRAP_KEY");
+    if let Some(text) = env(&var).filter(|t| !t.trim().is_empty()) {
+        return crate::auth::ApiToken::parse(&text)
+            .map(Some)
+            .map_err(|e| ConfigError::Env {
+                var,
+                message: e.to_string(),
+            });
+    }
+    let Some(path) = file else {
+        return Ok(None);
+    };
+    let text = std::fs::read_to_string(path).map_err(|e| ConfigError::File {
+        path: path.to_path_buf(),
+        message: format!("bootstrap_key_file: {e}"),
+    })?;
+    crate::auth::ApiToken::parse(&text)
+        .map(Some)
+        .map_err(|e| ConfigError::File {
+            path: path.to_path_buf(),
+            message: format!("bootstrap_key_file: {e}"),
+        })
 }
 
 /// An environment value as TOML (number, bool, array…) or else as a string.

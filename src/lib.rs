@@ -45,6 +45,7 @@ pub mod units;
 pub mod cli;
 
 pub mod api;
+pub mod auth;
 pub mod app;
 pub mod config;
 pub mod jobs;

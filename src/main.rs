@@ -38,6 +38,8 @@ enum Command {
     ClosedLoop(cli::closed_loop::ClosedLoopArgs),
     /// Fit the SDC weights ρ to a recorded run against a camera benchmark.
     Optimize(cli::optimize::OptimizeArgs),
+    /// API keys: create (prints the token once), list, revoke.
+    Keys(cli::keys::KeysArgs),
 }
 
 /// Flags override the environment (`MICROSWIM_<KEY>`), which overrides the config file.
@@ -82,6 +84,28 @@ struct ServeArgs {
     /// Store durability: normal (survives kill -9) or full (also power loss) [default: normal].
     #[arg(long, value_parser = ["normal", "full"])]
     db_synchronous: Option<String>,
+    /// Authentication: required, off, or auto (required, but open on loopback with no keys)
+    /// [default: auto].
+    #[arg(long, value_parser = ["auto", "required", "off"])]
+    auth: Option<String>,
+    /// A file holding the bootstrap admin token (else MICROSWIM_BOOTSTRAP_KEY).
+    #[arg(long)]
+    bootstrap_key_file: Option<PathBuf>,
+    /// A second address serving only GET /metrics, open (for Prometheus).
+    #[arg(long)]
+    metrics_listen: Option<SocketAddr>,
+    /// Live sessions per tenant [default: 1024].
+    #[arg(long)]
+    tenant_max_sessions: Option<usize>,
+    /// Queued and running jobs per tenant [default: 4].
+    #[arg(long)]
+    tenant_max_jobs: Option<usize>,
+    /// REST requests per tenant and second [default: 2000].
+    #[arg(long)]
+    tenant_requests_per_sec: Option<f64>,
+    /// Failed authentications per client address and minute [default: 30].
+    #[arg(long)]
+    auth_failures_per_min: Option<f64>,
 }
 
 impl ServeArgs {
@@ -108,6 +132,16 @@ impl ServeArgs {
         put("max_batch_frames", int(self.max_batch_frames));
         put("db_path", string(self.db_path.clone()));
         put("db_synchronous", string(self.db_synchronous.clone()));
+        put("auth", string(self.auth.clone()));
+        put(
+            "bootstrap_key_file",
+            string(self.bootstrap_key_file.as_ref().map(|p| p.display().to_string())),
+        );
+        put("metrics_listen", string(self.metrics_listen.map(|a| a.to_string())));
+        put("tenant_max_sessions", int(self.tenant_max_sessions));
+        put("tenant_max_jobs", int(self.tenant_max_jobs));
+        put("tenant_requests_per_sec", float(self.tenant_requests_per_sec));
+        put("auth_failures_per_min", float(self.auth_failures_per_min));
         t
     }
 }
@@ -131,6 +165,7 @@ fn main() -> ExitCode {
         Command::Estimate(a) => cli::estimate::run(a),
         Command::ClosedLoop(a) => cli::closed_loop::run(a),
         Command::Optimize(a) => cli::optimize::run(a),
+        Command::Keys(a) => cli::keys::run(a),
     };
     match offline {
         Ok(()) => ExitCode::SUCCESS,

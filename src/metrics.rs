@@ -84,6 +84,15 @@ pub struct Metrics {
     pub watchdog_trips: IntCounter,
     /// `microswim_sessions_restored_total`: sessions rebuilt from the store at start-up.
     pub sessions_restored: IntCounter,
+    /// `microswim_auth_refusals_total{reason}`: requests refused by the access gate
+    /// (`unauthenticated`, `forbidden`, `auth_failures`, `rate_limited`).
+    pub auth_refusals: IntCounterVec,
+    /// `microswim_tenant_quota_refusals_total{what}`: creations refused by a tenant quota
+    /// (`sessions`, `jobs`).
+    pub quota_refusals: IntCounterVec,
+    /// `microswim_implausible_total{what}`: values refused or gated as physically implausible
+    /// (`frame` refused, `position` gated outside the workspace, `initial` refused).
+    pub implausible: IntCounterVec,
     store_commits: IntCounter,
     store_frames: IntCounter,
     store_failures: IntCounter,
@@ -236,6 +245,21 @@ impl Metrics {
             sessions_restored: counter(
                 "microswim_sessions_restored_total",
                 "Sessions rebuilt from the durable store at start-up.",
+            )?,
+            auth_refusals: counter_vec(
+                "microswim_auth_refusals_total",
+                "Requests refused by authentication, role or rate (reason: unauthenticated, forbidden, auth_failures, rate_limited).",
+                &["reason"],
+            )?,
+            quota_refusals: counter_vec(
+                "microswim_tenant_quota_refusals_total",
+                "Creations refused because the tenant holds its maximum (what: sessions, jobs).",
+                &["what"],
+            )?,
+            implausible: counter_vec(
+                "microswim_implausible_total",
+                "Physically implausible values (what: frame = refused frame, position = reading outside the workspace, gated; initial = refused initial state).",
+                &["what"],
             )?,
             store_commits: counter(
                 "microswim_store_commits_total",

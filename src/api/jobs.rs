@@ -26,7 +26,9 @@ use super::dto::{
 };
 use super::problem::{ApiError, ApiJson, Problem, ProblemType, check_json_content_type};
 use super::routes::{frame_problem, lookup, store_problem};
+use super::auth::Caller;
 use crate::app::AppState;
+use crate::auth::Principal;
 use crate::data::DataError;
 use crate::estimate::EstimatorConfig;
 use crate::estimate::robust::RobustEstimator;
@@ -337,14 +339,18 @@ fn recording(
 }
 
 /// Parses and validates everything `run_job` would check up front.
-fn validate(req: CreateRhoJob, store: Option<Arc<Store>>) -> Result<JobInput, ApiError> {
+fn validate(
+    req: CreateRhoJob,
+    store: Option<Arc<Store>>,
+    caller: &Principal,
+) -> Result<JobInput, ApiError> {
     let spec = req.spec;
     spec.optimizer
         .validate()
         .map_err(|e| tuning_error("", &e))?;
     let (ultrasound, default_name) = match (req.ultrasound_csv, &req.recording) {
         (Some(csv), None) => (csv, "dataset"),
-        (None, Some(id)) => (recorded_run_csv(store, id)?, id.as_str()),
+        (None, Some(id)) => (recorded_run_csv(store, caller, id)?, id.as_str()),
         (Some(_), Some(_)) | (None, None) => {
             return Err(ApiError::new(
                 ProblemType::InvalidField,
@@ -429,6 +435,7 @@ fn validate(req: CreateRhoJob, store: Option<Arc<Store>>) -> Result<JobInput, Ap
 )]
 pub async fn create_rho_job(
     State(app): State<AppState>,
+    Caller(caller): Caller,
     req: Request,
 ) -> Result<Response, ApiError> {
     check_json_content_type(req.headers())?;
@@ -442,18 +449,30 @@ pub async fn create_rho_job(
             )
         })?;
     let store = app.registry.store().cloned();
+    let who = caller.clone();
     let input = tokio::task::spawn_blocking(move || {
         let req: CreateRhoJob = super::problem::parse_json(&bytes)?;
-        validate(req, store)
+        validate(req, store, &who)
     })
     .await
     .map_err(|e| ApiError::plain(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()))??;
-    submit(&app, input)
+    submit(&app, &caller, input)
 }
 
 /// Queues a validated job: 202 with its location, or the queue's problem.
-fn submit(app: &AppState, input: impl Into<JobRequest>) -> Result<Response, ApiError> {
-    let job = app.jobs.submit(input).map_err(|e| match e {
+fn submit(
+    app: &AppState,
+    caller: &Principal,
+    input: impl Into<JobRequest>,
+) -> Result<Response, ApiError> {
+    let job = app
+        .jobs
+        .submit(input, &caller.tenant, app.config.tenant_max_jobs)
+        .map_err(|e| match e {
+        SubmitError::TenantFull { .. } => {
+            app.metrics.quota_refusals.with_label_values(&["jobs"]).inc();
+            ApiError::new(ProblemType::TenantQuota, e.to_string(), "").retry_after(10)
+        }
         SubmitError::QueueFull { .. } => {
             ApiError::new(ProblemType::JobQueueFull, e.to_string(), "").retry_after(10)
         }
@@ -477,11 +496,12 @@ fn submit(app: &AppState, input: impl Into<JobRequest>) -> Result<Response, ApiE
     get, path = "/v1/jobs", tag = "jobs",
     responses((status = 200, description = "Jobs, newest first, without results", body = JobList))
 )]
-pub async fn list_jobs(State(app): State<AppState>) -> Json<JobList> {
+pub async fn list_jobs(State(app): State<AppState>, Caller(caller): Caller) -> Json<JobList> {
     let jobs: Vec<JobDto> = app
         .jobs
         .list()
         .iter()
+        .filter(|j| caller.sees(j.tenant()))
         .map(|j| JobDto {
             result: None,
             ..JobDto::new(j)
@@ -493,7 +513,12 @@ pub async fn list_jobs(State(app): State<AppState>) -> Json<JobList> {
     })
 }
 
-fn job_lookup(app: &AppState, id: &str, field: &str) -> Result<std::sync::Arc<Job>, ApiError> {
+fn job_lookup(
+    app: &AppState,
+    caller: &Principal,
+    id: &str,
+    field: &str,
+) -> Result<std::sync::Arc<Job>, ApiError> {
     let not_found = || {
         ApiError::new(
             ProblemType::JobNotFound,
@@ -502,7 +527,10 @@ fn job_lookup(app: &AppState, id: &str, field: &str) -> Result<std::sync::Arc<Jo
         )
     };
     let uuid = Uuid::parse_str(id).map_err(|_| not_found())?;
-    app.jobs.get(&uuid).ok_or_else(not_found)
+    app.jobs
+        .get(&uuid)
+        .filter(|j| caller.sees(j.tenant()))
+        .ok_or_else(not_found)
 }
 
 /// Get a job: state, progress, result.
@@ -516,9 +544,10 @@ fn job_lookup(app: &AppState, id: &str, field: &str) -> Result<std::sync::Arc<Jo
 )]
 pub async fn get_job(
     State(app): State<AppState>,
+    Caller(caller): Caller,
     Path(id): Path<String>,
 ) -> Result<Json<JobDto>, ApiError> {
-    let job = job_lookup(&app, &id, "id")?;
+    let job = job_lookup(&app, &caller, &id, "id")?;
     Ok(Json(JobDto::new(&job)))
 }
 
@@ -537,9 +566,10 @@ pub async fn get_job(
 )]
 pub async fn cancel_job(
     State(app): State<AppState>,
+    Caller(caller): Caller,
     Path(id): Path<String>,
 ) -> Result<(StatusCode, Json<JobDto>), ApiError> {
-    let job = job_lookup(&app, &id, "id")?;
+    let job = job_lookup(&app, &caller, &id, "id")?;
     app.jobs.cancel(&job);
     tracing::info!(job = %job.id(), "job cancellation requested");
     Ok((StatusCode::ACCEPTED, Json(JobDto::new(&job))))
@@ -565,10 +595,11 @@ pub async fn cancel_job(
 )]
 pub async fn apply_rho(
     State(app): State<AppState>,
+    Caller(caller): Caller,
     Path(id): Path<String>,
     ApiJson(req): ApiJson<ApplyRho>,
 ) -> Result<Json<SessionDto>, ApiError> {
-    let session = lookup(&app, &id)?;
+    let session = lookup(&app, &caller, &id)?;
     let rho = match (req.rho, req.job.as_deref()) {
         (Some(w), None) => Rho::new(w).map_err(|e| {
             let field = match e {
@@ -582,7 +613,7 @@ pub async fn apply_rho(
             )
         })?,
         (None, Some(job_id)) => {
-            let job = job_lookup(&app, job_id, "job")?;
+            let job = job_lookup(&app, &caller, job_id, "job")?;
             let st = job.status();
             match (st.result.as_ref().and_then(JobResult::tuning), st.state) {
                 (Some(r), JobState::Succeeded) => r.fit.best.rho,
@@ -947,10 +978,16 @@ fn no_store(what: &str) -> ApiError {
     )
 }
 
-/// The recording's row and the session configuration it was created with (blocking).
-fn recorded_spec(store: &Store, id: &str) -> Result<(SessionRow, SessionSpec), ApiError> {
+/// The recording's row and the session configuration it was created with (blocking); another
+/// tenant's recording is answered like an unknown one.
+fn recorded_spec(
+    store: &Store,
+    caller: &Principal,
+    id: &str,
+) -> Result<(SessionRow, SessionSpec), ApiError> {
     let row = match store.session(id) {
-        Ok(Some(row)) => row,
+        Ok(Some(row)) if super::recordings::visible(caller, &row) => row,
+        Ok(Some(_)) => return Err(recording_not_found(id)),
         Ok(None) | Err(StoreError::Invalid(_)) => return Err(recording_not_found(id)),
         Err(e) => return Err(store_problem("the recording could not be read", &e)),
     };
@@ -969,9 +1006,13 @@ fn recorded_spec(store: &Store, id: &str) -> Result<(SessionRow, SessionSpec), A
 
 /// A recorded session as the text of a `shared/data` ultrasound CSV (blocking): its frames
 /// (inputs as applied), a header with its swimmer parameters and its estimator's `sigma_pos`.
-fn recorded_run_csv(store: Option<Arc<Store>>, id: &str) -> Result<String, ApiError> {
+fn recorded_run_csv(
+    store: Option<Arc<Store>>,
+    caller: &Principal,
+    id: &str,
+) -> Result<String, ApiError> {
     let store = store.ok_or_else(|| no_store("to fit on"))?;
-    let (_, spec) = recorded_spec(&store, id)?;
+    let (_, spec) = recorded_spec(&store, caller, id)?;
     let header = super::recordings::run_header(format!("recording {id}"), Some(&spec));
     store
         .export_csv(id, &header)
@@ -979,8 +1020,12 @@ fn recorded_run_csv(store: Option<Arc<Store>>, id: &str) -> Result<String, ApiEr
 }
 
 /// Reads the recording's row and resolves its configuration, then the job's (blocking).
-fn validate_replay(store: Arc<Store>, req: CreateReplayJob) -> Result<ReplayInput, ApiError> {
-    let (row, spec) = recorded_spec(&store, &req.recording)?;
+fn validate_replay(
+    store: Arc<Store>,
+    caller: &Principal,
+    req: CreateReplayJob,
+) -> Result<ReplayInput, ApiError> {
+    let (row, spec) = recorded_spec(&store, caller, &req.recording)?;
     let explicit_rho = req.estimator.as_ref().is_some_and(|e| e.rho.is_some());
     let estimator = match &req.estimator {
         Some(e) => e.resolve()?,
@@ -1048,13 +1093,15 @@ fn validate_replay(store: Arc<Store>, req: CreateReplayJob) -> Result<ReplayInpu
 )]
 pub async fn create_replay_job(
     State(app): State<AppState>,
+    Caller(caller): Caller,
     ApiJson(req): ApiJson<CreateReplayJob>,
 ) -> Result<Response, ApiError> {
     let Some(store) = app.registry.store().cloned() else {
         return Err(no_store("to replay"));
     };
-    let input = tokio::task::spawn_blocking(move || validate_replay(store, req))
+    let who = caller.clone();
+    let input = tokio::task::spawn_blocking(move || validate_replay(store, &who, req))
         .await
         .map_err(|e| ApiError::plain(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()))??;
-    submit(&app, input)
+    submit(&app, &caller, input)
 }

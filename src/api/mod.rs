@@ -19,6 +19,7 @@
 //! | `DELETE /v1/recordings/{id}` | delete a closed session's record |
 //! | `GET /healthz`, `/readyz`, `/metrics`, `/openapi.json` | operations |
 
+pub mod auth;
 pub mod dto;
 pub mod jobs;
 pub mod problem;
@@ -50,7 +51,10 @@ WebSocket protocol of `/v1/sessions/{id}/stream` is described by the `WsClientMe
         (name = "jobs", description = "Background jobs: ρ fitting on a dataset or a recording; replay of a recording with another estimator configuration"),
         (name = "recordings", description = "Durable session records: every accepted frame with its estimate and command; exports"),
         (name = "operations", description = "Health, readiness, metrics, this document"),
+        (name = "keys", description = "API keys (admin only): create, list, revoke"),
     ),
+    modifiers(&BearerAuth),
+    security(("bearer" = [])),
     components(schemas(
         dto::ws::WsClientMessage,
         dto::ws::WsServerMessage,
@@ -60,6 +64,30 @@ WebSocket protocol of `/v1/sessions/{id}/stream` is described by the `WsClientMe
 )]
 struct ApiDoc;
 
+/// The `bearer` security scheme: `Authorization: Bearer msk_<id>_<secret>`.
+struct BearerAuth;
+
+impl utoipa::Modify for BearerAuth {
+    fn modify(&self, openapi: &mut utoipa::openapi::OpenApi) {
+        use utoipa::openapi::security::{HttpAuthScheme, HttpBuilder, SecurityScheme};
+        let components = openapi.components.get_or_insert_with(Default::default);
+        components.add_security_scheme(
+            "bearer",
+            SecurityScheme::Http(
+                HttpBuilder::new()
+                    .scheme(HttpAuthScheme::Bearer)
+                    .bearer_format("msk_<16 hex>_<64 hex>")
+                    .description(Some(
+                        "An API key (`microswim keys create`). Not needed while the service runs \
+                         open (`auth = off`, or a loopback address with no keys). /healthz, /readyz \
+                         and /openapi.json never need one.",
+                    ))
+                    .build(),
+            ),
+        );
+    }
+}
+
 /// Every route with its documentation (state still to be supplied).
 pub fn api_router() -> OpenApiRouter<AppState> {
     OpenApiRouter::with_openapi(ApiDoc::openapi())
@@ -68,6 +96,9 @@ pub fn api_router() -> OpenApiRouter<AppState> {
         .routes(routes!(routes::reset_session))
         .routes(routes!(routes::post_measurements))
         .routes(routes!(ws::stream))
+        .routes(routes!(auth::stream_ticket))
+        .routes(routes!(auth::list_keys, auth::create_key))
+        .routes(routes!(auth::revoke_key))
         .routes(routes!(jobs::apply_rho))
         .routes(routes!(jobs::create_rho_job))
         .routes(routes!(jobs::create_replay_job))
@@ -90,7 +121,54 @@ pub fn api_router() -> OpenApiRouter<AppState> {
 pub fn openapi() -> utoipa::openapi::OpenApi {
     let mut doc = api_router().split_for_parts().1;
     document_restoring(&mut doc);
+    document_access(&mut doc);
     doc
+}
+
+/// The access gate (`api/auth.rs`) answers every `/v1` operation and `/metrics` with 401 (no
+/// valid key), 403 (role) and 429 (rates) before the handler runs: added where an operation
+/// documents none of its own. `/healthz`, `/readyz` and `/openapi.json` need no key.
+fn document_access(doc: &mut utoipa::openapi::OpenApi) {
+    use utoipa::openapi::security::SecurityRequirement;
+    use utoipa::openapi::{ContentBuilder, Ref, ResponseBuilder};
+    let problem = |description: &str| {
+        ResponseBuilder::new()
+            .description(description)
+            .content(
+                "application/problem+json",
+                ContentBuilder::new()
+                    .schema(Some(Ref::from_schema_name("Problem")))
+                    .build(),
+            )
+            .build()
+    };
+    let answers = [
+        ("401", problem("No valid API key (`WWW-Authenticate: Bearer`); nothing changed")),
+        ("403", problem("The key's role may not do this (a viewer writing; not an admin for keys and metrics); nothing changed")),
+        ("429", problem("The tenant is over its request rate or quota, or this address failed to authenticate too often (`Retry-After`); nothing changed")),
+    ];
+    for (path, item) in doc.paths.paths.iter_mut() {
+        let gated = path.starts_with("/v1/") || path == "/metrics";
+        let ops = [
+            &mut item.get,
+            &mut item.post,
+            &mut item.put,
+            &mut item.patch,
+            &mut item.delete,
+        ];
+        for op in ops.into_iter().flatten() {
+            if !gated {
+                op.security = Some(vec![SecurityRequirement::default()]);
+                continue;
+            }
+            for (code, response) in &answers {
+                op.responses
+                    .responses
+                    .entry((*code).to_string())
+                    .or_insert_with(|| response.clone().into());
+            }
+        }
+    }
 }
 
 /// Every `/v1` operation can answer 503 `restoring` right after a start (the `while_restoring`

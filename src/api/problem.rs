@@ -98,6 +98,19 @@ pub enum ProblemType {
     RecordingLive,
     /// The service runs without a store (`db_path` empty), so there are no recordings (409).
     NoStore,
+    /// No valid API key (401).
+    Unauthorized,
+    /// The key's role may not do this (403).
+    Forbidden,
+    /// Too many requests from this tenant, or failed authentications from this address (429).
+    RateLimited,
+    /// The tenant holds its maximum of sessions or jobs (429).
+    TenantQuota,
+    /// No such API key (404).
+    KeyNotFound,
+    /// A value no swimmer in this tank can have (force beyond what the tubes produce, a
+    /// position far outside the field of view, …) (422).
+    Implausible,
 }
 
 impl ProblemType {
@@ -215,6 +228,36 @@ impl ProblemType {
                 "Service runs without a store",
                 StatusCode::CONFLICT,
             ),
+            Unauthorized => (
+                "urn:microswim:problem:unauthorized",
+                "Not authenticated",
+                StatusCode::UNAUTHORIZED,
+            ),
+            Forbidden => (
+                "urn:microswim:problem:forbidden",
+                "Not allowed for this key",
+                StatusCode::FORBIDDEN,
+            ),
+            RateLimited => (
+                "urn:microswim:problem:rate-limited",
+                "Too many requests",
+                StatusCode::TOO_MANY_REQUESTS,
+            ),
+            TenantQuota => (
+                "urn:microswim:problem:tenant-quota",
+                "Tenant quota reached",
+                StatusCode::TOO_MANY_REQUESTS,
+            ),
+            KeyNotFound => (
+                "urn:microswim:problem:key-not-found",
+                "API key not found",
+                StatusCode::NOT_FOUND,
+            ),
+            Implausible => (
+                "urn:microswim:problem:implausible-value",
+                "Physically implausible value",
+                StatusCode::UNPROCESSABLE_ENTITY,
+            ),
         }
     }
 }
@@ -291,6 +334,26 @@ impl ApiError {
     pub fn retry_after(mut self, secs: u32) -> Self {
         self.retry_after = Some(secs);
         self
+    }
+}
+
+impl From<crate::model::limits::Implausible> for ApiError {
+    fn from(e: crate::model::limits::Implausible) -> Self {
+        ApiError::new(
+            ProblemType::Implausible,
+            format!("{e}; nothing changed"),
+            e.field,
+        )
+    }
+}
+
+impl From<crate::model::limits::LimitsError> for ApiError {
+    fn from(e: crate::model::limits::LimitsError) -> Self {
+        ApiError::new(
+            ProblemType::InvalidField,
+            e.to_string(),
+            &format!("limits.{}", e.field),
+        )
     }
 }
 

@@ -17,7 +17,10 @@ use utoipa::ToSchema;
 
 use super::problem::{ApiError, Problem, ProblemType};
 use super::routes::store_problem;
+use super::auth::Caller;
 use crate::app::AppState;
+use crate::auth::{Principal, Role};
+use crate::session::StoredConfig;
 use crate::data::{NoiseHeader, RunHeader};
 use crate::store::{SessionRow, Store, StoreError};
 
@@ -65,6 +68,20 @@ fn dto(app: &AppState, r: SessionRow) -> RecordingDto {
     }
 }
 
+/// True when `caller` may see the recording `row` (its tenant's, or an admin).
+pub fn visible(caller: &Principal, row: &SessionRow) -> bool {
+    caller.role == Role::Admin
+        || StoredConfig::tenant_of(&row.config_json).is_some_and(|t| caller.sees(&t))
+}
+
+/// The row of recording `id` if `caller` may see it (blocking).
+fn visible_row(store: &Store, caller: &Principal, id: &str) -> Result<SessionRow, StoreError> {
+    store
+        .session(id)?
+        .filter(|row| visible(caller, row))
+        .ok_or_else(|| StoreError::UnknownSession(id.to_string()))
+}
+
 fn store_of(app: &AppState) -> Result<Arc<Store>, ApiError> {
     app.registry.store().cloned().ok_or_else(|| {
         ApiError::new(
@@ -108,12 +125,19 @@ async fn blocking<T: Send + 'static>(
         (status = 503, description = "The store cannot be read", body = Problem, content_type = "application/problem+json"),
     )
 )]
-pub async fn list_recordings(State(app): State<AppState>) -> Result<Json<RecordingList>, ApiError> {
+pub async fn list_recordings(
+    State(app): State<AppState>,
+    Caller(caller): Caller,
+) -> Result<Json<RecordingList>, ApiError> {
     let store = store_of(&app)?;
     let rows = blocking(move || store.list_sessions())
         .await
         .map_err(|e| store_problem("reading the store", &e))?;
-    let recordings: Vec<_> = rows.into_iter().map(|r| dto(&app, r)).collect();
+    let recordings: Vec<_> = rows
+        .into_iter()
+        .filter(|r| visible(&caller, r))
+        .map(|r| dto(&app, r))
+        .collect();
     Ok(Json(RecordingList {
         count: recordings.len(),
         recordings,
@@ -133,14 +157,14 @@ pub async fn list_recordings(State(app): State<AppState>) -> Result<Json<Recordi
 )]
 pub async fn get_recording(
     State(app): State<AppState>,
+    Caller(caller): Caller,
     Path(id): Path<String>,
 ) -> Result<Json<RecordingDto>, ApiError> {
     let store = store_of(&app)?;
     let key = id.clone();
-    let row = blocking(move || store.session(&key))
+    let row = blocking(move || visible_row(&store, &caller, &key))
         .await
-        .map_err(|e| read_problem(&id, &e))?
-        .ok_or_else(|| not_found(&id))?;
+        .map_err(|e| read_problem(&id, &e))?;
     Ok(Json(dto(&app, row)))
 }
 
@@ -162,14 +186,13 @@ pub async fn get_recording(
 )]
 pub async fn export_csv(
     State(app): State<AppState>,
+    Caller(caller): Caller,
     Path(id): Path<String>,
 ) -> Result<Response, ApiError> {
     let store = store_of(&app)?;
     let key = id.clone();
     let csv = blocking(move || {
-        let row = store
-            .session(&key)?
-            .ok_or_else(|| StoreError::UnknownSession(key.clone()))?;
+        let row = visible_row(&store, &caller, &key)?;
         let header = header_for(&row);
         store.export_csv(&key, &header)
     })
@@ -197,11 +220,15 @@ pub async fn export_csv(
 )]
 pub async fn export_ndjson(
     State(app): State<AppState>,
+    Caller(caller): Caller,
     Path(id): Path<String>,
 ) -> Result<Response, ApiError> {
     let store = store_of(&app)?;
     let key = id.clone();
-    let text = blocking(move || store.export_ndjson(&key))
+    let text = blocking(move || {
+        visible_row(&store, &caller, &key)?;
+        store.export_ndjson(&key)
+    })
         .await
         .map_err(|e| read_problem(&id, &e))?;
     Ok(attachment(text, "application/x-ndjson", &id, "ndjson"))
@@ -221,9 +248,14 @@ pub async fn export_ndjson(
 )]
 pub async fn delete_recording(
     State(app): State<AppState>,
+    Caller(caller): Caller,
     Path(id): Path<String>,
 ) -> Result<StatusCode, ApiError> {
     let store = store_of(&app)?;
+    let (reader, key) = (store.clone(), id.clone());
+    blocking(move || visible_row(&reader, &caller, &key))
+        .await
+        .map_err(|e| read_problem(&id, &e))?;
     if let Ok(uuid) = uuid::Uuid::parse_str(&id)
         && app.registry.get(&uuid).is_some()
     {

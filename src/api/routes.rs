@@ -17,7 +17,9 @@ use super::dto::{
     SessionDto, SessionList, SessionSummary,
 };
 use super::problem::{ApiError, ApiJson, Problem, ProblemType, check_json_content_type, read_body};
+use super::auth::Caller;
 use crate::app::AppState;
+use crate::auth::Principal;
 use crate::estimate::EstimateError;
 use crate::estimate::robust::RobustError;
 use crate::session::SessionError;
@@ -88,14 +90,16 @@ pub fn store_problem(what: &str, e: &crate::store::StoreError) -> ApiError {
 pub fn reset_problem(e: &ResetError) -> ApiError {
     match e {
         ResetError::Estimate(e) => estimate_config_error(e),
+        ResetError::Implausible(e) => ApiError::from(*e),
         ResetError::Unavailable(why) => {
             ApiError::new(ProblemType::StoreUnavailable, why.clone(), "").retry_after(1)
         }
     }
 }
 
-/// The live session `id` (404 problem naming `id` otherwise).
-pub fn lookup(app: &AppState, id: &str) -> Result<Arc<Session>, ApiError> {
+/// The live session `id` if `caller` may see it (404 problem naming `id` otherwise: another
+/// tenant's session is answered like an unknown one).
+pub fn lookup(app: &AppState, caller: &Principal, id: &str) -> Result<Arc<Session>, ApiError> {
     let not_found = || {
         ApiError::new(
             ProblemType::SessionNotFound,
@@ -104,13 +108,17 @@ pub fn lookup(app: &AppState, id: &str) -> Result<Arc<Session>, ApiError> {
         )
     };
     let uuid = Uuid::parse_str(id).map_err(|_| not_found())?;
-    app.registry.get(&uuid).ok_or_else(not_found)
+    app.registry
+        .get(&uuid)
+        .filter(|s| caller.sees(s.tenant()))
+        .ok_or_else(not_found)
 }
 
 /// A refused frame as a problem.
 pub fn frame_problem(e: &FrameError) -> ApiError {
     let refused = match e {
         FrameError::Refused(r) => r,
+        FrameError::Implausible(e) => return ApiError::from(*e),
         FrameError::Unavailable(why) => {
             return ApiError::new(
                 ProblemType::StoreUnavailable,
@@ -187,15 +195,28 @@ fn shutting_down() -> ApiError {
 )]
 pub async fn create_session(
     State(app): State<AppState>,
+    Caller(caller): Caller,
     OptionalJsonText(req, body): OptionalJsonText<CreateSession>,
 ) -> Result<Response, ApiError> {
     if app.shutdown.is_cancelled() {
         return Err(shutting_down());
     }
     let spec = req.resolve()?;
-    let stored = StoredConfig::for_request(&body)
+    let stored = StoredConfig::for_request(&body, &caller.tenant)
         .map_err(|e| ApiError::new(ProblemType::MalformedJson, e.to_string(), ""))?;
-    let session = app.registry.create(spec).map_err(|e| match e {
+    let session = app
+        .registry
+        .create(spec, &caller.tenant, app.config.tenant_max_sessions)
+        .map_err(|e| match e {
+        CreateError::TenantFull { tenant, max } => {
+            app.metrics.quota_refusals.with_label_values(&["sessions"]).inc();
+            ApiError::new(
+                ProblemType::TenantQuota,
+                format!("tenant `{tenant}` holds its maximum of {max} sessions; delete one or retry later"),
+                "",
+            )
+            .retry_after(30)
+        }
         CreateError::Full { max } => ApiError::new(
             ProblemType::SessionLimit,
             format!("the service holds its maximum of {max} sessions; delete one or retry later"),
@@ -205,6 +226,11 @@ pub async fn create_session(
         CreateError::Build(SessionError::Estimate(e)) => estimate_config_error(&e),
         CreateError::Build(SessionError::Control(e)) => {
             ApiError::new(ProblemType::InvalidField, e.to_string(), "controller")
+        }
+        CreateError::Build(SessionError::Limits(e)) => ApiError::from(e),
+        CreateError::Build(SessionError::Implausible(e)) => {
+            app.metrics.implausible.with_label_values(&["initial"]).inc();
+            ApiError::from(e)
         }
     })?;
     let id = session.id();
@@ -237,8 +263,12 @@ pub async fn create_session(
     get, path = "/v1/sessions", tag = "sessions",
     responses((status = 200, description = "All live sessions, oldest first", body = SessionList))
 )]
-pub async fn list_sessions(State(app): State<AppState>) -> Json<SessionList> {
+pub async fn list_sessions(
+    State(app): State<AppState>,
+    Caller(caller): Caller,
+) -> Json<SessionList> {
     let mut sessions = app.registry.list();
+    sessions.retain(|s| caller.sees(s.tenant()));
     // Oldest first, by creation order (creation times tie within a millisecond).
     sessions.sort_by_key(|s| s.serial());
     Json(SessionList {
@@ -259,9 +289,10 @@ pub async fn list_sessions(State(app): State<AppState>) -> Json<SessionList> {
 )]
 pub async fn get_session(
     State(app): State<AppState>,
+    Caller(caller): Caller,
     Path(id): Path<String>,
 ) -> Result<Json<SessionDto>, ApiError> {
-    let s = lookup(&app, &id)?;
+    let s = lookup(&app, &caller, &id)?;
     Ok(Json(SessionDto::new(&s)))
 }
 
@@ -277,9 +308,10 @@ pub async fn get_session(
 )]
 pub async fn delete_session(
     State(app): State<AppState>,
+    Caller(caller): Caller,
     Path(id): Path<String>,
 ) -> Result<StatusCode, ApiError> {
-    let s = lookup(&app, &id)?;
+    let s = lookup(&app, &caller, &id)?;
     if let Some((_, Some(ack))) = app.registry.remove(&s.id())
         && let Err(e) = ack.await
     {
@@ -312,10 +344,11 @@ pub async fn delete_session(
 )]
 pub async fn reset_session(
     State(app): State<AppState>,
+    Caller(caller): Caller,
     Path(id): Path<String>,
     OptionalJson(req): OptionalJson<ResetRequest>,
 ) -> Result<Json<SessionDto>, ApiError> {
-    let s = lookup(&app, &id)?;
+    let s = lookup(&app, &caller, &id)?;
     let initial = req.initial.as_ref().map(|i| i.resolve()).transpose()?;
     s.reset(initial.as_ref())
         .map_err(|e| reset_problem(&e))?
@@ -352,11 +385,12 @@ pub async fn reset_session(
 )]
 pub async fn post_measurements(
     State(app): State<AppState>,
+    Caller(caller): Caller,
     Path(id): Path<String>,
     Query(q): Query<CovarianceQuery>,
     ApiJson(body): ApiJson<FrameOrBatch>,
 ) -> Result<Response, ApiError> {
-    let session = lookup(&app, &id)?;
+    let session = lookup(&app, &caller, &id)?;
     match body.into_frames(app.config.max_batch_frames)? {
         Frames::Single(f) => {
             let (out, pending) = session

@@ -34,6 +34,7 @@ use super::dto::ws::{
 use super::dto::{EstimateReply, Frames};
 use super::problem::{ApiError, Problem, ProblemType, parse_json};
 use super::routes::{CovarianceQuery, batch_problem, frame_problem, lookup, reset_problem};
+use super::auth::{Caller, TicketQuery};
 use crate::app::AppState;
 use crate::session::{Pending, Session, StreamGuard};
 
@@ -62,7 +63,7 @@ const CLOSE_LINGER: Duration = Duration::from_secs(2);
 /// "diagnostics": …}`. One stream per session at a time.
 #[utoipa::path(
     get, path = "/v1/sessions/{id}/stream", tag = "stream",
-    params(("id" = String, Path, description = "Session id (UUID)"), CovarianceQuery),
+    params(("id" = String, Path, description = "Session id (UUID)"), CovarianceQuery, TicketQuery),
     responses(
         (status = 101, description = "Switching Protocols: the WebSocket stream begins"),
         (status = 400, description = "Not a valid WebSocket upgrade request", body = Problem, content_type = "application/problem+json"),
@@ -75,11 +76,12 @@ const CLOSE_LINGER: Duration = Duration::from_secs(2);
 )]
 pub async fn stream(
     State(app): State<AppState>,
+    Caller(caller): Caller,
     Path(id): Path<String>,
     Query(q): Query<CovarianceQuery>,
     ws: Result<WebSocketUpgrade, WebSocketUpgradeRejection>,
 ) -> Result<Response, ApiError> {
-    let session = lookup(&app, &id)?;
+    let session = lookup(&app, &caller, &id)?;
     if app.shutdown.is_cancelled() {
         return Err(ApiError::new(
             ProblemType::ShuttingDown,

@@ -1,8 +1,9 @@
 //! The command-line front ends of the core: `simulate`, `estimate`, `closed-loop`,
-//! `optimize`. Thin: they read files, call the core and print tables.
+//! `optimize`, and `keys` (API keys in the store). Thin: they read files, call the core and print tables.
 
 pub mod closed_loop;
 pub mod estimate;
+pub mod keys;
 pub mod optimize;
 pub mod simulate;
 

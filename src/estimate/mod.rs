@@ -208,7 +208,7 @@ pub enum EstimateError {
         last: f64,
     },
     /// The gap to the previous frame exceeds the configured maximum.
-    #[error("gap of {dt} s since the previous frame exceeds the maximum of {max} s")]
+    #[error("gap of {} s since the previous frame exceeds the maximum of {} s", crate::model::limits::Sig(*dt), crate::model::limits::Sig(*max))]
     GapTooLarge {
         /// The gap.
         dt: f64,

@@ -26,6 +26,7 @@ use std::time::{Duration, Instant, SystemTime};
 use tokio::sync::Semaphore;
 use uuid::Uuid;
 
+use crate::auth::TenantId;
 use crate::metrics::Metrics;
 use crate::tuning::{self, Progress, Recording, Termination, TuningReport, TuningSpec};
 
@@ -148,6 +149,7 @@ pub struct JobStatus {
 #[derive(Debug)]
 pub struct Job {
     id: Uuid,
+    tenant: TenantId,
     kind: JobKind,
     name: String,
     cancel: AtomicBool,
@@ -159,6 +161,11 @@ impl Job {
     /// The id.
     pub fn id(&self) -> Uuid {
         self.id
+    }
+
+    /// The owner.
+    pub fn tenant(&self) -> &TenantId {
+        &self.tenant
     }
 
     /// What the job does.
@@ -256,6 +263,14 @@ pub enum SubmitError {
         /// `job_concurrency + job_queue_depth`.
         limit: usize,
     },
+    /// The tenant's jobs are at its quota.
+    #[error("tenant `{tenant}` has {limit} jobs queued or running (its maximum); retry later")]
+    TenantFull {
+        /// The tenant.
+        tenant: TenantId,
+        /// Its cap.
+        limit: usize,
+    },
     /// The service is shutting down.
     #[error("the service is shutting down")]
     ShuttingDown,
@@ -295,8 +310,14 @@ impl JobManager {
         self.concurrency + self.queue_depth
     }
 
-    /// Queues a job (call from within the tokio runtime).
-    pub fn submit(self: &Arc<Self>, input: impl Into<JobRequest>) -> Result<Arc<Job>, SubmitError> {
+    /// Queues a job of `tenant`, which may have at most `tenant_limit` queued or running
+    /// (call from within the tokio runtime).
+    pub fn submit(
+        self: &Arc<Self>,
+        input: impl Into<JobRequest>,
+        tenant: &TenantId,
+        tenant_limit: usize,
+    ) -> Result<Arc<Job>, SubmitError> {
         let input = input.into();
         if self.closed.load(Ordering::Acquire) {
             return Err(SubmitError::ShuttingDown);
@@ -314,8 +335,19 @@ impl JobManager {
                     limit: self.limit(),
                 });
             }
+            let own = jobs
+                .values()
+                .filter(|j| &j.tenant == tenant && !j.lock().state.is_terminal())
+                .count();
+            if own >= tenant_limit {
+                return Err(SubmitError::TenantFull {
+                    tenant: tenant.clone(),
+                    limit: tenant_limit,
+                });
+            }
             let job = Arc::new(Job {
                 id: Uuid::new_v4(),
+                tenant: tenant.clone(),
                 kind: input.kind(),
                 name: input.name().to_string(),
                 cancel: AtomicBool::new(false),

@@ -24,6 +24,7 @@ use super::{
     AppliedSource, AppliedSpec, FrameError, FrameInput, Session, SessionError, SessionSpec,
     SessionState,
 };
+use crate::auth::TenantId;
 use crate::estimate::InitialState;
 use crate::model::sdc::Rho;
 use crate::store::{
@@ -41,6 +42,9 @@ pub struct StoredConfig {
     pub format: u32,
     /// The `POST /v1/sessions` body (`{}` when empty).
     pub create: Box<serde_json::value::RawValue>,
+    /// The tenant the session belongs to (records written before tenants: `default`).
+    #[serde(default)]
+    pub tenant: TenantId,
 }
 
 /// A state change between frames, as recorded.
@@ -307,16 +311,28 @@ pub(super) fn rebuild(
 
 impl StoredConfig {
     /// The stored configuration for a creation request body (`{}` when empty).
-    pub fn for_request(body: &str) -> Result<String, serde_json::Error> {
+    pub fn for_request(body: &str, tenant: &TenantId) -> Result<String, serde_json::Error> {
         let body = if body.trim().is_empty() { "{}" } else { body };
         serde_json::to_string(&StoredConfig {
             format: CONFIG_FORMAT,
             create: serde_json::value::RawValue::from_string(body.to_string())?,
+            tenant: tenant.clone(),
         })
     }
 
+    /// The tenant of a stored configuration (`None` when it cannot be read: then nobody but
+    /// an admin sees the record).
+    pub fn tenant_of(config_json: &str) -> Option<TenantId> {
+        #[derive(Deserialize)]
+        struct Owner {
+            #[serde(default)]
+            tenant: TenantId,
+        }
+        serde_json::from_str::<Owner>(config_json).ok().map(|o| o.tenant)
+    }
+
     /// Parses a stored configuration; the creation body as text.
-    pub fn parse(config_json: &str) -> Result<String, RestoreError> {
+    pub fn parse(config_json: &str) -> Result<(String, TenantId), RestoreError> {
         let c: StoredConfig =
             serde_json::from_str(config_json).map_err(|e| RestoreError::Config(e.to_string()))?;
         if c.format != CONFIG_FORMAT {
@@ -325,7 +341,7 @@ impl StoredConfig {
                 c.format
             )));
         }
-        Ok(c.create.get().to_string())
+        Ok((c.create.get().to_string(), c.tenant))
     }
 }
 
@@ -334,12 +350,13 @@ impl Session {
     /// state after the last recorded frame.
     pub fn restore(
         id: uuid::Uuid,
+        tenant: TenantId,
         spec: SessionSpec,
         record: &SessionRecord,
         store: Arc<Store>,
     ) -> Result<(Self, RestoreReport), RestoreError> {
         let (mut state, report) = rebuild(&spec, record)?;
-        let session = Session::new(id, spec)?.with_store(store);
+        let session = Session::new(id, spec)?.with_store(store).with_tenant(tenant);
         // Frames stopped at least for the downtime: a controlled session starts held at all
         // tubes off (as its watchdog would have it) until its next frame.
         if session.spec.controller.is_some() && state.frames > 0 {

@@ -16,6 +16,7 @@ fn controlled_spec(kind: EstimatorConfig) -> SessionSpec {
         estimator: kind,
         initial: InitialState::default(),
         robust: default_robust(),
+        limits: Default::default(),
         controller: Some(ControllerSpec::validated(Reference::default())),
     }
 }
@@ -86,7 +87,7 @@ fn a_session_rebuilt_from_its_record_is_the_same_session() {
         assert_eq!(record.frames.len(), 75);
         assert_eq!(record.events.len(), if kind_is_sdc(&spec) { 2 } else { 1 });
         let (restored, report) =
-            Session::restore(live.id(), spec.clone(), &record, Arc::clone(&store)).unwrap();
+            Session::restore(live.id(), crate::auth::TenantId::default_tenant(), spec.clone(), &record, Arc::clone(&store)).unwrap();
         assert!(report.is_exact(), "{report:?}");
         assert_eq!(report.frames, 75);
         assert_eq!(restored.snapshot(), live.snapshot());

@@ -34,7 +34,9 @@ use crate::estimate::{
 };
 use crate::metrics::{FrameOutcome, Metrics};
 use crate::model::sdc::Rho;
+use crate::model::limits::{Gated, Implausible, Limits, LimitsError, PhysicalLimits};
 use crate::model::{Preset, SwimmerParams};
+use crate::auth::TenantId;
 use crate::store::Store;
 
 /// The resolved, validated configuration of a session as created (immutable; the SDC
@@ -54,6 +56,8 @@ pub struct SessionSpec {
     pub robust: RobustConfig,
     /// Controller settings.
     pub controller: Option<ControllerSpec>,
+    /// Physical bounds of inputs and readings (maxima derived from the tubes when unset).
+    pub limits: PhysicalLimits,
 }
 
 /// The robust wrapper settings a session uses by default: the core's, but with the rewind
@@ -122,6 +126,8 @@ pub struct StepOutput {
     pub care_fallbacks: u64,
     /// Why the controller refused this frame (the estimate stands; the command is idle).
     pub controller_error: Option<ControlError>,
+    /// Readings dropped as physically implausible (outside the workspace, too fast).
+    pub gated: Gated,
 }
 
 /// Why a frame was refused. Nothing changed.
@@ -130,6 +136,9 @@ pub enum FrameError {
     /// The estimator (or its robust wrapper) refused the frame.
     #[error(transparent)]
     Refused(#[from] RobustError),
+    /// An applied input no tube can produce.
+    #[error(transparent)]
+    Implausible(#[from] Implausible),
     /// The frame could not be recorded durably (or the session is being rebuilt from its
     /// record after such a failure): it was not fused; retry it.
     #[error("{0}")]
@@ -148,6 +157,7 @@ impl FrameError {
     pub fn field(&self) -> &'static str {
         match self {
             FrameError::Unavailable(_) => "",
+            FrameError::Implausible(e) => e.field,
             FrameError::Refused(RobustError::TooLate { .. }) => "t",
             FrameError::Refused(RobustError::Estimate(e)) => match e {
                 EstimateError::NonFinite("force") => "applied.force",
@@ -168,6 +178,9 @@ pub enum ResetError {
     /// The initial state is invalid.
     #[error(transparent)]
     Estimate(#[from] EstimateError),
+    /// The initial state is outside the session's physical bounds.
+    #[error(transparent)]
+    Implausible(#[from] Implausible),
     /// The session is being rebuilt from its record; retry.
     #[error("{0}")]
     Unavailable(String),
@@ -207,6 +220,8 @@ pub struct Snapshot {
 /// The mutable part of a session.
 #[derive(Debug, Clone)]
 struct SessionState {
+    /// The physical bounds in force (resolved from `spec.limits` once).
+    limits: Limits,
     estimator: RobustEstimator,
     control: Option<ControlLoop>,
     last_command: Command,
@@ -235,6 +250,8 @@ pub struct Session {
     closed: CancellationToken,
     /// Where accepted frames are recorded (`None`: memory only).
     store: Option<Arc<Store>>,
+    /// The owner.
+    tenant: TenantId,
     /// A write failed: frames are refused until the state is rebuilt from the record.
     broken: AtomicBool,
     /// When the last frame was accepted ([`now_ms`]); 0 before the first.
@@ -261,6 +278,12 @@ pub enum SessionError {
     /// The controller or input switch refused theirs.
     #[error(transparent)]
     Control(#[from] ControlSetupError),
+    /// The limits are unusable.
+    #[error(transparent)]
+    Limits(#[from] LimitsError),
+    /// The initial state is outside the physical bounds.
+    #[error(transparent)]
+    Implausible(#[from] Implausible),
 }
 
 impl Session {
@@ -278,6 +301,7 @@ impl Session {
             streaming: AtomicBool::new(false),
             closed: CancellationToken::new(),
             store: None,
+            tenant: TenantId::default_tenant(),
             broken: AtomicBool::new(false),
             last_frame_ms: AtomicU64::new(0),
             watchdog_tripped: AtomicBool::new(false),
@@ -291,6 +315,17 @@ impl Session {
     pub fn with_store(mut self, store: Arc<Store>) -> Self {
         self.store = Some(store);
         self
+    }
+
+    /// Makes `tenant` the owner.
+    pub fn with_tenant(mut self, tenant: TenantId) -> Self {
+        self.tenant = tenant;
+        self
+    }
+
+    /// The owner.
+    pub fn tenant(&self) -> &TenantId {
+        &self.tenant
     }
 
     /// The store the session records to, if any.
@@ -484,6 +519,9 @@ impl Session {
         self.touch();
         self.writable()?;
         let mut st = self.lock();
+        if let Some(i) = initial {
+            check_initial(&st.limits, i)?;
+        }
         st.apply_reset(&self.spec, initial)
             .map_err(ResetError::Estimate)?;
         Ok(self.record_event(
@@ -547,6 +585,9 @@ impl Session {
 
     fn observe_refusal(&self, e: &FrameError, metrics: &Metrics) {
         metrics.observe_frame(FrameOutcome::Rejected);
+        if matches!(e, FrameError::Implausible(_)) {
+            metrics.implausible.with_label_values(&["frame"]).inc();
+        }
         if self.care_mode
             && matches!(
                 e,
@@ -561,6 +602,9 @@ impl Session {
         self.last_frame_ms.store(now_ms().max(1), Ordering::Release);
         self.watchdog_tripped.store(false, Ordering::Release);
         metrics.observe_estimate(&o.estimate);
+        if o.gated.any() {
+            metrics.implausible.with_label_values(&["position"]).inc();
+        }
         if let Some(r) = o.reset {
             tracing::warn!(session = %self.id, reason = r.as_str(), frame = o.frame, t = o.estimate.t,
                 "estimator diverged; re-initialised from the recent measurements");
@@ -570,6 +614,11 @@ impl Session {
             }
         }
     }
+}
+
+/// Checks an initial state against the physical bounds.
+fn check_initial(limits: &Limits, i: &InitialState) -> Result<(), Implausible> {
+    limits.check_initial(i.x, i.y, i.vx, i.vy, i.omega)
 }
 
 /// Holds a session's stream slot.
@@ -592,6 +641,9 @@ impl Drop for StreamGuard {
 
 impl SessionState {
     fn new(spec: &SessionSpec) -> Result<Self, SessionError> {
+        let switch_max = spec.controller.as_ref().and_then(|c| c.switch.max_amplitude);
+        let limits = spec.limits.resolve(&spec.params.tubes, switch_max)?;
+        check_initial(&limits, &spec.initial)?;
         let estimator =
             RobustEstimator::new(&spec.params, &spec.estimator, &spec.initial, spec.robust)?;
         let control = spec
@@ -600,6 +652,7 @@ impl SessionState {
             .map(|c| ControlLoop::new(&spec.params, c))
             .transpose()?;
         Ok(SessionState {
+            limits,
             estimator,
             control,
             last_command: Command::idle(&spec.params.tubes, Default::default()),
@@ -639,16 +692,41 @@ impl SessionState {
         metrics: Option<&Metrics>,
     ) -> Result<StepOutput, FrameError> {
         let (applied, applied_source) = match frame.applied {
-            Some(AppliedSpec::Force(u)) => (u, AppliedSource::Frame),
-            Some(AppliedSpec::Amplitudes(a)) => (
-                command::delivered(&spec.params.tubes, &a),
-                AppliedSource::Frame,
-            ),
+            Some(AppliedSpec::Force(u)) => {
+                self.limits.check_force(u.force, u.torque)?;
+                (u, AppliedSource::Frame)
+            }
+            Some(AppliedSpec::Amplitudes(a)) => {
+                self.limits.check_amplitudes([a.fwd, a.ccw, a.cw])?;
+                (
+                    command::delivered(&spec.params.tubes, &a),
+                    AppliedSource::Frame,
+                )
+            }
             None => (self.last_command.delivered, AppliedSource::LastCommand),
         };
+        // Readings outside the workspace are dropped (gated), not fused; the record keeps
+        // them as received, and a replay drops them again.
+        let mut z = frame.z;
+        let gated = self.limits.gate(z.x, z.y, z.vx, z.vy);
+        if gated.x {
+            (z.x, z.vx) = (None, None);
+        }
+        if gated.y {
+            (z.y, z.vy) = (None, None);
+        }
+        if gated.velocity {
+            let fast = |v: Option<f64>| v.filter(|v| self.limits.gate(None, None, Some(*v), None).velocity);
+            if fast(z.vx).is_some() {
+                z.vx = None;
+            }
+            if fast(z.vy).is_some() {
+                z.vy = None;
+            }
+        }
         let kind = self.estimator.inner().kind();
         let start = Instant::now();
-        let result = self.estimator.step(frame.t, applied, &frame.z);
+        let result = self.estimator.step(frame.t, applied, &z);
         if let Some(m) = metrics {
             m.observe_step(kind, start.elapsed().as_secs_f64());
         }
@@ -683,6 +761,7 @@ impl SessionState {
             command,
             care_fallbacks: self.care_fallbacks,
             controller_error,
+            gated,
         };
         self.last = Some(out.clone());
         Ok(out)
@@ -703,6 +782,7 @@ mod tests {
             estimator: EstimatorConfig::default(),
             initial: InitialState::default(),
             robust: default_robust(),
+            limits: Default::default(),
             controller: None,
         }
     }

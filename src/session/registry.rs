@@ -12,6 +12,7 @@ use std::time::Duration;
 use uuid::Uuid;
 
 use super::{Session, SessionError, SessionSpec, now_ms};
+use crate::auth::TenantId;
 use crate::metrics::Metrics;
 use crate::store::{Ack, Store, unix_ms_now};
 
@@ -22,6 +23,14 @@ pub enum CreateError {
     #[error("the service holds its maximum of {max} sessions")]
     Full {
         /// The cap.
+        max: usize,
+    },
+    /// The tenant holds its maximum of sessions.
+    #[error("tenant `{tenant}` holds its maximum of {max} sessions")]
+    TenantFull {
+        /// The tenant.
+        tenant: TenantId,
+        /// Its cap.
         max: usize,
     },
     /// The estimator or controller refused the configuration.
@@ -101,13 +110,18 @@ impl Registry {
         self.len() == 0
     }
 
-    /// Builds and registers a session.
-    pub fn create(&self, spec: SessionSpec) -> Result<Arc<Session>, CreateError> {
+    /// Builds and registers a session of `tenant`, which may hold at most `tenant_max`.
+    pub fn create(
+        &self,
+        spec: SessionSpec,
+        tenant: &TenantId,
+        tenant_max: usize,
+    ) -> Result<Arc<Session>, CreateError> {
         if self.len() >= self.max {
             // Cheap early refusal before building an estimator; re-checked under the lock.
             self.reap();
         }
-        let mut session = Session::new(Uuid::new_v4(), spec)?;
+        let mut session = Session::new(Uuid::new_v4(), spec)?.with_tenant(tenant.clone());
         if let Some(store) = &self.store {
             session = session.with_store(Arc::clone(store));
         }
@@ -120,6 +134,19 @@ impl Registry {
             drop(map);
             self.metrics.sessions_rejected.inc();
             return Err(CreateError::Full { max: self.max });
+        }
+        let now = now_ms();
+        let held = map
+            .values()
+            .filter(|s| s.tenant() == tenant && !self.expired(s, now))
+            .count();
+        if held >= tenant_max {
+            drop(map);
+            self.metrics.sessions_rejected.inc();
+            return Err(CreateError::TenantFull {
+                tenant: tenant.clone(),
+                max: tenant_max,
+            });
         }
         map.insert(session.id(), Arc::clone(&session));
         self.metrics.sessions_active.set(map.len() as i64);
@@ -264,6 +291,7 @@ mod tests {
             estimator: EstimatorConfig::default(),
             initial: InitialState::default(),
             robust: super::super::default_robust(),
+            limits: Default::default(),
             controller: None,
         }
     }
@@ -272,10 +300,10 @@ mod tests {
     fn cap_and_removal() {
         let m = Metrics::new().unwrap();
         let r = Registry::new(2, Duration::from_secs(60), m.clone());
-        let a = r.create(spec()).unwrap();
-        r.create(spec()).unwrap();
+        let a = r.create(spec(), &TenantId::default_tenant(), usize::MAX).unwrap();
+        r.create(spec(), &TenantId::default_tenant(), usize::MAX).unwrap();
         assert!(matches!(
-            r.create(spec()),
+            r.create(spec(), &TenantId::default_tenant(), usize::MAX),
             Err(CreateError::Full { max: 2 })
         ));
         assert_eq!(m.sessions_rejected.get(), 1);
@@ -283,7 +311,7 @@ mod tests {
         assert!(r.remove(&a.id()).is_some());
         assert!(a.closed().is_cancelled());
         assert!(r.get(&a.id()).is_none());
-        r.create(spec()).unwrap();
+        r.create(spec(), &TenantId::default_tenant(), usize::MAX).unwrap();
         assert_eq!(r.len(), 2);
     }
 
@@ -291,8 +319,8 @@ mod tests {
     fn idle_sessions_expire_unless_streaming() {
         let m = Metrics::new().unwrap();
         let r = Registry::new(8, Duration::from_millis(30), m);
-        let a = r.create(spec()).unwrap();
-        let b = r.create(spec()).unwrap();
+        let a = r.create(spec(), &TenantId::default_tenant(), usize::MAX).unwrap();
+        let b = r.create(spec(), &TenantId::default_tenant(), usize::MAX).unwrap();
         let _g = b.attach_stream().unwrap();
         std::thread::sleep(Duration::from_millis(60));
         assert_eq!(r.reap(), 1);
@@ -307,8 +335,8 @@ mod tests {
         let m = Metrics::new().unwrap();
         let store = Arc::new(Store::in_memory().unwrap());
         let r = Registry::new(8, Duration::from_millis(30), m).with_store(Arc::clone(&store));
-        let a = r.create(spec()).unwrap();
-        let b = r.create(spec()).unwrap();
+        let a = r.create(spec(), &TenantId::default_tenant(), usize::MAX).unwrap();
+        let b = r.create(spec(), &TenantId::default_tenant(), usize::MAX).unwrap();
         for s in [&a, &b] {
             store.create_session(s.id_text(), "{}", 0).wait().unwrap();
         }

@@ -59,6 +59,7 @@
 mod checkpoint;
 mod export;
 mod front;
+mod keys;
 mod log;
 mod pending;
 mod query;
@@ -85,6 +86,7 @@ pub use types::{
     EventRecord, FrameOutput, FrameRecord, SessionRecord, SessionRow, StoreError, StoreOptions,
     StoreStats, Synchronous, unix_ms_now,
 };
+pub use keys::KeyFile;
 pub use writer::Ack;
 use writer::{Op, Write, Writer};
 

@@ -73,6 +73,16 @@ pub(super) const MIGRATIONS: &[&str] = &[
         records   BLOB    NOT NULL,
         PRIMARY KEY (sid, first_seq)
     ) STRICT;",
+    // v5: API keys (`crate::auth`): only the SHA-256 of each secret is kept.
+    "CREATE TABLE api_keys (
+        id            TEXT    PRIMARY KEY,
+        tenant        TEXT    NOT NULL,
+        role          TEXT    NOT NULL CHECK (role IN ('admin', 'operator', 'viewer')),
+        secret_sha256 BLOB    NOT NULL CHECK (length(secret_sha256) = 32),
+        label         TEXT    NOT NULL DEFAULT '',
+        created_at_ms INTEGER NOT NULL,
+        revoked_at_ms INTEGER
+    ) STRICT;",
 ];
 
 /// Work in Rust that belongs to a migration, run after its SQL in the same transaction:
@@ -186,6 +196,15 @@ fn synchronous(s: Synchronous) -> &'static str {
         Synchronous::Normal => "NORMAL",
         Synchronous::Full => "FULL",
     }
+}
+
+/// A read-write connection for the `api_keys` table (rare, single statements; no
+/// migrations: the writer's connection made the schema).
+pub(super) fn open_keys(path: &Path, busy_timeout_ms: u64) -> Result<Connection, StoreError> {
+    let flags = OpenFlags::SQLITE_OPEN_READ_WRITE | OpenFlags::SQLITE_OPEN_NO_MUTEX;
+    let conn = Connection::open_with_flags(path, flags)?;
+    conn.busy_timeout(Duration::from_millis(busy_timeout_ms))?;
+    Ok(conn)
 }
 
 /// A read-only connection to an existing database file.

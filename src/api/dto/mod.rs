@@ -18,6 +18,7 @@ pub use frame::{FrameDto, FrameOrBatch, Frames, MeasurementRequest};
 pub use reply::{BatchReply, EstimateReply};
 
 use crate::api::problem::ApiError;
+use crate::model::limits::PhysicalLimits;
 use crate::session::{Session, SessionSpec};
 
 /// Body of `POST /v1/sessions`; every member is optional.
@@ -35,6 +36,10 @@ pub struct CreateSession {
     /// Tracking controller (reference trajectory, gains, input switch); null/absent: none,
     /// every command is "all tubes off".
     pub controller: Option<control::ControllerDto>,
+    /// Physical bounds: the workspace (initial state inside it, readings outside it gated),
+    /// largest speed and yaw rate, largest applied force, torque and amplitude (derived from
+    /// the tubes when absent). Values beyond them are refused with 422 `implausible-value`.
+    pub limits: PhysicalLimits,
 }
 
 impl CreateSession {
@@ -42,7 +47,8 @@ impl CreateSession {
     /// [`crate::session::StoredConfig`]), resolved again as at creation; `Err` says why it no
     /// longer resolves in this build.
     pub fn resolve_stored(config_json: &str) -> Result<SessionSpec, String> {
-        let body = crate::session::StoredConfig::parse(config_json).map_err(|e| e.to_string())?;
+        let (body, _tenant) =
+            crate::session::StoredConfig::parse(config_json).map_err(|e| e.to_string())?;
         let request: CreateSession = if body.trim().is_empty() {
             CreateSession::default()
         } else {
@@ -71,6 +77,7 @@ impl CreateSession {
             initial,
             robust,
             controller,
+            limits: self.limits,
         })
     }
 }

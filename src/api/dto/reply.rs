@@ -380,6 +380,18 @@ pub struct StaleDto {
     pub y: bool,
 }
 
+/// Readings dropped as physically implausible (`limits`): not fused, the frame's time and
+/// input still counted.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, ToSchema)]
+pub struct ImplausibleDto {
+    /// x (and ẋ) outside the workspace.
+    pub x: bool,
+    /// y (and ẏ) outside the workspace.
+    pub y: bool,
+    /// A velocity reading beyond `limits.max_speed`.
+    pub velocity: bool,
+}
+
 /// Filter diagnostics of one frame.
 #[derive(Debug, Clone, PartialEq, Serialize, ToSchema)]
 pub struct DiagnosticsDto {
@@ -416,6 +428,8 @@ pub struct DiagnosticsDto {
     pub nis_window: NisWindowDto,
     /// Readings ignored as a frozen tracker.
     pub stale: StaleDto,
+    /// Readings dropped as physically implausible.
+    pub implausible: ImplausibleDto,
     /// Why the controller refused this frame (the estimate stands; all tubes off).
     pub controller_error: Option<String>,
 }
@@ -541,6 +555,11 @@ impl EstimateReply {
                 stale: StaleDto {
                     x: o.stale[0],
                     y: o.stale[1],
+                },
+                implausible: ImplausibleDto {
+                    x: o.gated.x,
+                    y: o.gated.y,
+                    velocity: o.gated.velocity,
                 },
                 controller_error: o.controller_error.as_ref().map(ToString::to_string),
             },
