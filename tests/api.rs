@@ -838,9 +838,14 @@ async fn an_absurd_finite_reading_is_gated_and_the_reply_keeps_its_schema() {
         .await;
     assert_eq!(status, 200, "{r}");
     validate(&spec, "MeasurementReply", &r).unwrap();
-    assert_eq!(r["diagnostics"]["gated"], json!(["x", "y"]));
+    // Far outside the workspace (`limits`): dropped before the χ² gate, neither fused.
+    assert_eq!(
+        r["diagnostics"]["implausible"],
+        json!({"x": true, "y": true, "velocity": false})
+    );
+    assert_eq!(r["diagnostics"]["gated"], json!([]));
     assert!(r["diagnostics"]["normalized_innovation"]["y"].is_null());
-    assert!(r["diagnostics"]["normalized_innovation"]["x"].is_f64());
+    assert!(r["diagnostics"]["normalized_innovation"]["x"].is_null());
     for k in ["x", "y", "phi", "vx", "vy", "omega"] {
         assert!(
             r["estimate"][k].as_f64().is_some_and(f64::is_finite),
