@@ -9,7 +9,7 @@
 //! and one `fdatasync` per group with [`Synchronous::Full`]), acknowledged then; the writer
 //! later moves each session's pending frames into SQLite in batches (`pending.rs`): a batch
 //! of a session's frames becomes one row of `frame_chunks` holding their records exactly as
-//! logged (schema v4), where one row per frame cost 19 bound values, a table and an index
+//! logged, where one row per frame cost 19 bound values, a table and an index
 //! insert, and two heap strings freed, per frame.
 //!
 //! ## Files and records
@@ -25,7 +25,7 @@
 //! order and stores each record past its session's last stored seq (the flush that copied it
 //! may have committed before the crash; flushes store a session's frames in seq order, so what
 //! is stored is always a prefix), skipping records of sessions deleted since (session row ids
-//! are never reused: schema v3), in one transaction, then deletes the files.
+//! are never reused: `sid_counter`), in one transaction, then deletes the files.
 //! A record cut short or failing its checksum ends its segment: only the tail of a write that
 //! never completed can look like that, and such a write was never acknowledged (a failed write
 //! is truncated away at once; if even that fails the log moves to a new segment). A `kill -9`

@@ -2,14 +2,21 @@
 //! session's configuration and every accepted frame, with its inputs and outputs.
 //!
 //! ## What is stored
+//! The schema is one SQL text, `SCHEMA` in `schema.rs` (version [`SCHEMA_VERSION`]; a file with
+//! another `user_version` is refused):
 //! * `sessions`: the session id, its configuration as JSON text (opaque here: whatever the
-//!   session layer needs to rebuild its estimator and controller) and the creation time.
-//! * `frames`: per accepted frame, in arrival order `seq = 0, 1, 2, …` (contiguous, checked):
-//!   the inputs exactly as passed to [`crate::estimate::robust::RobustEstimator::step`] — time
-//!   `t`, the generalised force **applied since the previous accepted frame** (the
-//!   [`crate::estimate::AppliedInput`] convention, N and N·m), and the measurement `x, y, vx, vy` (each optional,
-//!   as received, before stale filtering) — plus the output [`FrameOutput`]: the estimated
-//!   state, NIS, health and the reply as opaque JSON (commands etc.).
+//!   session layer needs to rebuild its estimator and controller), the creation time and, once
+//!   closed, the closing time; `sid_counter` hands out row ids, never reused.
+//! * `frame_chunks`: per session, its accepted frames in arrival order `seq = 0, 1, 2, …`
+//!   (contiguous, checked), a few dozen frames a row, each frame as its checksummed frame-log
+//!   record (`log.rs`): the inputs exactly as passed to
+//!   [`crate::estimate::robust::RobustEstimator::step`] — time `t`, the generalised force
+//!   **applied since the previous accepted frame** (the [`crate::estimate::AppliedInput`]
+//!   convention, N and N·m), and the measurement `x, y, vx, vy` (each optional, as received,
+//!   before stale filtering) — plus the output [`FrameOutput`]: the estimated state, NIS,
+//!   health and the reply as opaque JSON (commands etc.).
+//! * `events`: state changes between frames (new ρ, client resets) with the frame count they
+//!   happened at.
 //!
 //! ## Resume by deterministic replay
 //! The estimators are deterministic, so the configuration and the accepted inputs, replayed in
@@ -109,7 +116,7 @@ pub struct Store {
 }
 
 impl Store {
-    /// Opens (creating and migrating) the database file at `path` with default options.
+    /// Opens (creating if new) the database file at `path` with default options.
     pub fn open(path: impl AsRef<Path>) -> Result<Store, StoreError> {
         Store::open_with(path, StoreOptions::default())
     }

@@ -2,7 +2,7 @@
 //! flushes that move them there.
 //!
 //! A session's frames are flushed together, as one row of `frame_chunks` holding their records
-//! as logged (schema v4), once it has [`StoreOptions::flush_frames`] of them, when the log
+//! as logged, once it has [`StoreOptions::flush_frames`] of them, when the log
 //! segment they are in is retired, when the writer is idle, before a read of the session (reads
 //! see every acknowledged frame), and at shutdown. A flush round is one transaction of at most
 //! [`ROUND_FRAMES`] frames, so a group commit queued behind it waits about a millisecond.

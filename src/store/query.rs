@@ -7,7 +7,7 @@ use super::{EventRecord, FrameRecord, SessionRow, StoreError};
 
 /// Frames at most in one row of `frame_chunks`. Flushes store about
 /// [`StoreOptions::flush_frames`](super::StoreOptions::flush_frames) a row; longer runs
-/// (recovery, the v4 migration, a session whose flushes failed for a while) are cut.
+/// (recovery, a session whose flushes failed for a while) are cut.
 pub(super) const CHUNK_FRAMES: usize = 1024;
 
 /// Row id, next seq (= frame count, seqs being contiguous from 0) and closed flag of a session.

@@ -1,145 +1,66 @@
-//! Schema, migrations (`PRAGMA user_version`) and connection settings.
+//! The schema (one version: [`SCHEMA_VERSION`]) and connection settings.
 
 use std::path::Path;
 use std::time::Duration;
 
-use rusqlite::{Connection, OpenFlags, Transaction, TransactionBehavior};
+use rusqlite::{Connection, OpenFlags, TransactionBehavior};
 
-use super::log as frame_log;
-use super::{FrameOutput, FrameRecord, StoreError, StoreOptions, Synchronous, query};
+use super::{StoreError, StoreOptions, Synchronous};
 
-/// Migrations in order; migration `i` brings the schema from version `i` to `i + 1`.
-/// Append only: never edit a released migration.
-pub(super) const MIGRATIONS: &[&str] = &[
-    // v1: sessions and their frames. Frame inputs are the estimator-step arguments (force and
-    // torque applied since the previous accepted frame); outputs are nullable as a group
-    // (`has_output`); a NaN output value is stored as NULL.
-    "CREATE TABLE sessions (
-        sid           INTEGER PRIMARY KEY,
-        id            TEXT    NOT NULL UNIQUE,
-        config_json   TEXT    NOT NULL,
-        created_at_ms INTEGER NOT NULL
-    ) STRICT;
-    CREATE TABLE frames (
-        sid        INTEGER NOT NULL REFERENCES sessions (sid),
-        seq        INTEGER NOT NULL,
-        t          REAL    NOT NULL,
-        force      REAL    NOT NULL,
-        torque     REAL    NOT NULL,
-        x          REAL,
-        y          REAL,
-        vx         REAL,
-        vy         REAL,
-        has_output INTEGER NOT NULL,
-        est_x      REAL,
-        est_vx     REAL,
-        est_y      REAL,
-        est_vy     REAL,
-        est_phi    REAL,
-        est_omega  REAL,
-        nis        REAL,
-        health     TEXT,
-        reply_json TEXT,
-        PRIMARY KEY (sid, seq)
-    ) STRICT;",
-    // v2: sessions can be closed (deleted or expired from the service, record kept), and
-    // session events that change state between frames (new SDC weights, client resets) are
-    // recorded with the number of frames before them, so a replay re-applies them in place.
-    "ALTER TABLE sessions ADD COLUMN closed_at_ms INTEGER;
-    CREATE TABLE events (
-        eid          INTEGER PRIMARY KEY,
-        sid          INTEGER NOT NULL REFERENCES sessions (sid),
-        at_seq       INTEGER NOT NULL,
-        kind         TEXT    NOT NULL,
-        payload_json TEXT    NOT NULL,
-        at_ms        INTEGER NOT NULL
-    ) STRICT;
-    CREATE INDEX events_by_session ON events (sid, eid);",
-    // v3: session row ids are never reused (the next one is counted here, not max + 1), so a
-    // frame-log record of a deleted session can never be taken for a later session's.
-    "CREATE TABLE sid_counter (next INTEGER NOT NULL) STRICT;
-    INSERT INTO sid_counter SELECT coalesce(max(sid), 0) + 1 FROM sessions;",
-    // v4: a session's frames are stored in chunks, one row per flush of up to a few dozen
-    // frames: `records` holds their frame-log records (`log.rs`) back to back, in seq order,
-    // each with its checksum; `first_seq`..=`last_seq` and `last_t` describe the chunk. A row
-    // per frame cost the writer 19 bound values and an insert into both the table and its
-    // (sid, seq) index per frame. [`convert_v3_frames`] moves the v3 rows over, then `frames`
-    // is dropped.
-    "CREATE TABLE frame_chunks (
-        sid       INTEGER NOT NULL REFERENCES sessions (sid),
-        first_seq INTEGER NOT NULL,
-        last_seq  INTEGER NOT NULL,
-        last_t    REAL    NOT NULL,
-        records   BLOB    NOT NULL,
-        PRIMARY KEY (sid, first_seq)
-    ) STRICT;",
-];
+/// The schema this build writes and reads, as `PRAGMA user_version`. A file with any other
+/// version is refused ([`StoreError::UnknownSchema`]); there are no migrations (nothing was
+/// released before this schema).
+pub const SCHEMA_VERSION: i64 = 1;
 
-/// Work in Rust that belongs to a migration, run after its SQL in the same transaction:
-/// (version the migration brings the schema to, the step).
-const MIGRATION_STEPS: &[(i64, MigrationStep)] = &[(4, convert_v3_frames)];
+/// The whole schema, created in a fresh file. One `CREATE` per table; a new table or column
+/// goes here (and, once a release has shipped, with a migration and a new version).
+///
+/// * `sessions`: a session's id, its configuration JSON (opaque to the store), when it was
+///   created and when it was closed (deleted or expired from the service; the record stays).
+///   `sid` is the row id the other tables and the frame log refer to.
+/// * `sid_counter`: the next session row id. Row ids are never reused (not `max + 1`), so a
+///   frame-log record of a deleted session can never be taken for a later session's.
+/// * `events`: state changes between frames (new SDC weights, client resets), with the number
+///   of frames before them (`at_seq`), so a replay re-applies them in place.
+/// * `frame_chunks`: a session's frames, one row per flush of up to a few dozen frames:
+///   `records` holds their frame-log records (`log.rs`) back to back in seq order, each with
+///   its checksum; `first_seq`..=`last_seq` and `last_t` describe the chunk.
+pub(super) const SCHEMA: &str = "
+CREATE TABLE sessions (
+    sid           INTEGER PRIMARY KEY,
+    id            TEXT    NOT NULL UNIQUE,
+    config_json   TEXT    NOT NULL,
+    created_at_ms INTEGER NOT NULL,
+    closed_at_ms  INTEGER
+) STRICT;
 
-type MigrationStep = fn(&Transaction<'_>) -> Result<(), StoreError>;
+CREATE TABLE sid_counter (
+    next INTEGER NOT NULL
+) STRICT;
+INSERT INTO sid_counter (next) VALUES (1);
 
-/// v4: re-stores every v3 `frames` row as chunk records, then drops the table.
-fn convert_v3_frames(tx: &Transaction<'_>) -> Result<(), StoreError> {
-    let mut st = tx.prepare(
-        "SELECT sid, seq, t, force, torque, x, y, vx, vy, has_output,
-             est_x, est_vx, est_y, est_vy, est_phi, est_omega, nis, health, reply_json
-         FROM frames ORDER BY sid, seq",
-    )?;
-    let mut rows = st.query([])?;
-    let mut current: Option<i64> = None;
-    let mut records = Vec::new();
-    while let Some(r) = rows.next()? {
-        let sid: i64 = r.get(0)?;
-        if let Some(previous) = current.filter(|&c| c != sid) {
-            query::insert_chunks(tx, previous, &records)?;
-            records.clear();
-        }
-        current = Some(sid);
-        frame_log::encode(&mut records, sid, &v3_frame(r)?);
-    }
-    if let Some(sid) = current {
-        query::insert_chunks(tx, sid, &records)?;
-    }
-    drop(rows);
-    drop(st);
-    tx.execute_batch("DROP TABLE frames")?;
-    Ok(())
-}
+CREATE TABLE events (
+    eid          INTEGER PRIMARY KEY,
+    sid          INTEGER NOT NULL REFERENCES sessions (sid),
+    at_seq       INTEGER NOT NULL,
+    kind         TEXT    NOT NULL,
+    payload_json TEXT    NOT NULL,
+    at_ms        INTEGER NOT NULL
+) STRICT;
+CREATE INDEX events_by_session ON events (sid, eid);
 
-/// A v3 `frames` row (columns from `sid`, in table order) as a record; NULL outputs were NaN.
-fn v3_frame(r: &rusqlite::Row<'_>) -> rusqlite::Result<FrameRecord> {
-    let nan = |i: usize| r.get::<_, Option<f64>>(i).map(|v| v.unwrap_or(f64::NAN));
-    let output = if r.get::<_, bool>(9)? {
-        Some(FrameOutput {
-            state: [nan(10)?, nan(11)?, nan(12)?, nan(13)?, nan(14)?, nan(15)?],
-            nis: nan(16)?,
-            health: r.get::<_, Option<String>>(17)?.unwrap_or_default(),
-            reply_json: r.get(18)?,
-        })
-    } else {
-        None
-    };
-    Ok(FrameRecord {
-        seq: r.get(1)?,
-        t: r.get(2)?,
-        force: r.get(3)?,
-        torque: r.get(4)?,
-        x: r.get(5)?,
-        y: r.get(6)?,
-        vx: r.get(7)?,
-        vy: r.get(8)?,
-        output,
-    })
-}
-
-/// The schema version this build writes.
-pub const SCHEMA_VERSION: i64 = MIGRATIONS.len() as i64;
+CREATE TABLE frame_chunks (
+    sid       INTEGER NOT NULL REFERENCES sessions (sid),
+    first_seq INTEGER NOT NULL,
+    last_seq  INTEGER NOT NULL,
+    last_t    REAL    NOT NULL,
+    records   BLOB    NOT NULL,
+    PRIMARY KEY (sid, first_seq)
+) STRICT;
+";
 
 /// Opens the write connection (file, or private memory when `path` is `None`), sets WAL,
-/// `synchronous`, `busy_timeout`, foreign keys, and migrates.
+/// `synchronous`, `busy_timeout`, foreign keys, and creates or checks the schema.
 pub(super) fn open_writer(
     path: Option<&Path>,
     opts: &StoreOptions,
@@ -164,12 +85,12 @@ pub(super) fn open_writer(
     conn.pragma_update(None, "cache_size", -65536)?;
     conn.pragma_update(None, "synchronous", synchronous(opts.synchronous))?;
     conn.pragma_update(None, "foreign_keys", true)?;
-    migrate(&mut conn)?;
+    create_or_check(&mut conn)?;
     Ok(conn)
 }
 
 /// The checkpointer's connection: read-write, same `synchronous` as the writer (a checkpoint
-/// syncs by the settings of the connection that runs it), no migrations.
+/// syncs by the settings of the connection that runs it); the writer made the schema.
 pub(super) fn open_checkpointer(
     path: &Path,
     opts: &StoreOptions,
@@ -196,31 +117,23 @@ pub(super) fn open_reader(path: &Path, busy_timeout_ms: u64) -> Result<Connectio
     Ok(conn)
 }
 
-/// Applies the missing migrations, each in its own immediate transaction (so two processes
-/// opening a fresh file cannot both apply one). Idempotent.
-fn migrate(conn: &mut Connection) -> Result<(), StoreError> {
-    loop {
-        let tx = conn.transaction_with_behavior(TransactionBehavior::Immediate)?;
-        let version: i64 = tx.query_row("PRAGMA user_version", [], |r| r.get(0))?;
-        if version > SCHEMA_VERSION {
-            return Err(StoreError::SchemaTooNew {
-                found: version,
-                supported: SCHEMA_VERSION,
-            });
+/// Creates the schema in a fresh file, or checks that the file has this build's. In an
+/// immediate transaction, so that two processes opening a fresh file cannot both create it.
+fn create_or_check(conn: &mut Connection) -> Result<(), StoreError> {
+    let tx = conn.transaction_with_behavior(TransactionBehavior::Immediate)?;
+    let version: i64 = tx.query_row("PRAGMA user_version", [], |r| r.get(0))?;
+    let objects: i64 = tx.query_row("SELECT count(*) FROM sqlite_schema", [], |r| r.get(0))?;
+    match (version, objects) {
+        (SCHEMA_VERSION, _) => Ok(()),
+        (0, 0) => {
+            tx.execute_batch(SCHEMA)?;
+            tx.pragma_update(None, "user_version", SCHEMA_VERSION)?;
+            Ok(tx.commit()?)
         }
-        let Ok(next) = usize::try_from(version) else {
-            return Err(StoreError::Invalid(format!(
-                "user_version {version} is negative"
-            )));
-        };
-        let Some(sql) = MIGRATIONS.get(next) else {
-            return Ok(());
-        };
-        tx.execute_batch(sql)?;
-        for (_, step) in MIGRATION_STEPS.iter().filter(|(v, _)| *v == version + 1) {
-            step(&tx)?;
-        }
-        tx.pragma_update(None, "user_version", version + 1)?;
-        tx.commit()?;
+        // Version 0 with tables: some other SQLite file, not a store.
+        (found, _) => Err(StoreError::UnknownSchema {
+            found,
+            supported: SCHEMA_VERSION,
+        }),
     }
 }

@@ -42,12 +42,15 @@ pub enum StoreError {
     /// An argument is invalid (non-finite input, malformed JSON, empty id, …).
     #[error("invalid: {0}")]
     Invalid(String),
-    /// The database was written by a newer build.
-    #[error("database schema version {found} is newer than this build's {supported}")]
-    SchemaTooNew {
-        /// Version found in the file.
+    /// The file's schema is not this build's (`PRAGMA user_version` another number, or 0 with
+    /// tables in it: not a store); it is left untouched.
+    #[error(
+        "database schema version {found} is not this build's {supported} (written by another build, or not a microswim store)"
+    )]
+    UnknownSchema {
+        /// `user_version` found in the file.
         found: i64,
-        /// Newest version this build knows.
+        /// The only version this build reads and writes.
         supported: i64,
     },
     /// The writer thread has stopped.

@@ -274,117 +274,60 @@ fn reopening_is_idempotent_and_keeps_data() {
         .query_row("PRAGMA journal_mode", [], |r| r.get(0))
         .unwrap();
     assert_eq!(mode, "wal");
-    conn.pragma_update(None, "user_version", 99).unwrap();
     drop(conn);
-    assert!(matches!(
-        Store::open(&path),
-        Err(StoreError::SchemaTooNew { found: 99, .. })
-    ));
 }
 
-/// A v3 database (a row per frame) opens as v4 with every frame as it was (NaN and absent
-/// values included), chunked per session at most `CHUNK_FRAMES` a row, the old table gone,
-/// and its sessions continue at the right seq.
+/// A fresh file gets the whole schema at [`SCHEMA_VERSION`]; a file with any other
+/// `user_version` (a newer build's, a pre-release build's, or another program's SQLite file)
+/// is refused with the version found and left as it was.
 #[test]
-fn a_v3_database_migrates_its_frames_into_chunks() {
+fn a_fresh_file_gets_the_schema_and_other_versions_are_refused() {
     let dir = tempfile::tempdir().unwrap();
-    let path = dir.path().join("v3.sqlite");
-    let mut a = recs(0..2500);
-    a[6].output.as_mut().unwrap().state[2] = f64::NAN;
-    {
-        let conn = rusqlite::Connection::open(&path).unwrap();
-        for sql in &schema::MIGRATIONS[..3] {
-            conn.execute_batch(sql).unwrap();
-        }
-        conn.pragma_update(None, "user_version", 3).unwrap();
-        conn.execute_batch(
-            "INSERT INTO sessions (sid, id, config_json, created_at_ms)
-             VALUES (1, 'a', '{}', 5), (2, 'b', '{}', 6), (3, 'c', '{}', 7);
-             UPDATE sid_counter SET next = 4;",
-        )
-        .unwrap();
-        conn.execute_batch("BEGIN").unwrap();
-        // The v3 build's insert (NaN binds as NULL).
-        let mut st = conn
-            .prepare(
-                "INSERT INTO frames (sid, seq, t, force, torque, x, y, vx, vy, has_output,
-                     est_x, est_vx, est_y, est_vy, est_phi, est_omega, nis, health, reply_json)
-                 VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10,
-                     ?11, ?12, ?13, ?14, ?15, ?16, ?17, ?18, ?19)",
-            )
-            .unwrap();
-        // Inserted out of order: the conversion reads them sorted.
-        for (sid, f) in recs(0..3)
-            .iter()
-            .map(|f| (2, f))
-            .chain(a.iter().map(|f| (1, f)))
-        {
-            let o = f.output.as_ref();
-            let s = |i: usize| o.map(|o| o.state[i]);
-            st.execute(rusqlite::params![
-                sid,
-                f.seq,
-                f.t,
-                f.force,
-                f.torque,
-                f.x,
-                f.y,
-                f.vx,
-                f.vy,
-                o.is_some(),
-                s(0),
-                s(1),
-                s(2),
-                s(3),
-                s(4),
-                s(5),
-                o.map(|o| o.nis),
-                o.map(|o| o.health.as_str()),
-                o.and_then(|o| o.reply_json.as_deref()),
-            ])
-            .unwrap();
-        }
-        drop(st);
-        conn.execute_batch("COMMIT").unwrap();
-    }
-    let s = Store::open(&path).unwrap();
-    // Bit for bit (NaN != NaN for `==`), without printing 2500 frames on a failure.
-    let bits = |frames: &[FrameRecord]| {
-        let mut v = Vec::new();
-        for f in frames {
-            log::encode(&mut v, 1, f);
-        }
-        v
-    };
-    let back = s.frames("a").unwrap();
-    assert!(back[6].output.as_ref().unwrap().state[2].is_nan());
-    assert_eq!(back.len(), a.len());
-    assert!(bits(&back) == bits(&a), "the migrated frames differ");
-    assert_eq!(s.frames("b").unwrap(), recs(0..3));
-    assert!(s.frames("c").unwrap().is_empty());
-    let row = s.session("a").unwrap().unwrap();
-    assert_eq!((row.frames, row.last_t), (2500, Some(2499.0 / 30.0)));
-    assert!(matches!(
-        s.append_frames("a", recs(2499..2500)).wait(),
-        Err(StoreError::Seq { expected: 2500, .. })
-    ));
-    s.append_frames("a", recs(2500..2501)).wait().unwrap();
-    s.append_frames("c", recs(0..1)).wait().unwrap();
-    assert_eq!(s.frames("a").unwrap().len(), 2501);
-    s.close().unwrap();
+    let path = dir.path().join("db.sqlite");
+    Store::open(&path).unwrap().close().unwrap();
     let conn = rusqlite::Connection::open(&path).unwrap();
     let q = |sql: &str| -> i64 { conn.query_row(sql, [], |r| r.get(0)).unwrap() };
     assert_eq!(q("PRAGMA user_version"), SCHEMA_VERSION);
+    let tables: Vec<String> = conn
+        .prepare("SELECT name FROM sqlite_schema WHERE type = 'table' ORDER BY name")
+        .unwrap()
+        .query_map([], |r| r.get(0))
+        .unwrap()
+        .collect::<Result<_, _>>()
+        .unwrap();
     assert_eq!(
-        q("SELECT count(*) FROM sqlite_schema WHERE name = 'frames'"),
-        0
+        tables,
+        ["events", "frame_chunks", "sessions", "sid_counter"]
     );
-    // 2500 frames: 1024 + 1024 + 452, then the appended one.
-    assert_eq!(q("SELECT count(*) FROM frame_chunks WHERE sid = 1"), 4);
-    assert_eq!(
-        q("SELECT max(last_seq - first_seq + 1) FROM frame_chunks"),
-        query::CHUNK_FRAMES as i64
-    );
+    assert_eq!(q("SELECT next FROM sid_counter"), 1);
+    for found in [SCHEMA_VERSION + 1, 4, 99, -1] {
+        conn.pragma_update(None, "user_version", found).unwrap();
+        match Store::open(&path) {
+            Err(e @ StoreError::UnknownSchema { .. }) => {
+                assert!(
+                    matches!(e, StoreError::UnknownSchema { found: f, supported: SCHEMA_VERSION } if f == found)
+                );
+                assert!(e.to_string().contains(&format!("version {found} ")), "{e}");
+            }
+            other => panic!("version {found} opened: {other:?}"),
+        }
+        assert_eq!(
+            q("PRAGMA user_version"),
+            found,
+            "the refused file was changed"
+        );
+    }
+    drop(conn);
+    // Another program's database: tables, user_version 0.
+    let other = dir.path().join("other.sqlite");
+    rusqlite::Connection::open(&other)
+        .unwrap()
+        .execute_batch("CREATE TABLE t (x INTEGER)")
+        .unwrap();
+    assert!(matches!(
+        Store::open(&other),
+        Err(StoreError::UnknownSchema { found: 0, .. })
+    ));
 }
 
 /// A stored chunk is checked when read: a damaged one is an error naming the session, never
@@ -617,7 +560,7 @@ fn logged_frames_survive_a_crash_and_deleted_ones_stay_deleted() {
 }
 
 /// Session row ids are never reused, so a logged frame of a deleted session cannot be taken
-/// for a later session's (schema v3).
+/// for a later session's (`sid_counter`).
 #[test]
 fn session_row_ids_are_not_reused() {
     let dir = tempfile::tempdir().unwrap();
