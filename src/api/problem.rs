@@ -281,6 +281,44 @@ impl ApiError {
         self
     }
 
+    /// Prefixes every field path with `prefix`, and the detail too: for a problem whose detail
+    /// starts with the field's name (`mass must be positive` becomes `swimmer.mass must be
+    /// positive` about `swimmer.mass`).
+    pub fn under_qualified(self, prefix: &str) -> Self {
+        self.under(prefix)
+            .map_detail(|detail| join_path(prefix, detail))
+    }
+
+    /// Says what failed or was being done: `what: <detail>` (`reading the store: …`, `camera
+    /// CSV: …`).
+    pub fn context(self, what: &str) -> Self {
+        self.map_detail(|detail| format!("{what}: {detail}"))
+    }
+
+    /// A problem that names no field gets one entry for the value as a whole (field `""`), so
+    /// that [`Self::under`] names the prefix (`controller.reference`, `frames[2]`).
+    pub fn with_root_field(mut self) -> Self {
+        if self.problem.errors.is_empty() {
+            self.problem.errors.push(FieldError {
+                field: String::new(),
+                message: self.problem.detail.clone(),
+            });
+        }
+        self
+    }
+
+    /// Rewrites the detail and the field messages that repeat it.
+    fn map_detail(mut self, f: impl Fn(&str) -> String) -> Self {
+        let detail = f(&self.problem.detail);
+        for e in &mut self.problem.errors {
+            if e.message == self.problem.detail {
+                e.message.clone_from(&detail);
+            }
+        }
+        self.problem.detail = detail;
+        self
+    }
+
     /// Sets the failing batch index.
     pub fn at_index(mut self, index: usize) -> Self {
         self.problem.index = Some(index);
