@@ -19,22 +19,21 @@ use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 use uuid::Uuid;
 
-use super::dto::config::estimate_config_error;
 use super::dto::control::RobustDto;
 use super::dto::{
     CreateSession, EstimatorDto, EstimatorRequest, InitialDto, RobustCountersDto, SessionDto,
 };
-use super::problem::{ApiError, ApiJson, Problem, ProblemType, check_json_content_type};
-use super::routes::{frame_problem, lookup, store_problem};
+use super::problem::{ApiError, ApiJson, Problem, ProblemType, check_json_content_type, join_path};
+use super::routes::lookup;
 use crate::app::AppState;
 use crate::data::DataError;
 use crate::estimate::EstimatorConfig;
 use crate::estimate::robust::RobustEstimator;
 use crate::jobs::replay::{HealthCounts, SeriesPoint};
 use crate::jobs::{
-    Job, JobInput, JobKind, JobRequest, JobResult, JobState, ReplayInput, ReplayReport, SubmitError,
+    Job, JobInput, JobKind, JobRequest, JobResult, JobState, ReplayInput, ReplayReport,
 };
-use crate::model::sdc::{Rho, RhoError};
+use crate::model::sdc::Rho;
 use crate::session::SessionSpec;
 use crate::store::{SessionRow, Store, StoreError};
 use crate::tuning::{
@@ -221,114 +220,22 @@ pub struct ApplyRho {
     pub job: Option<String>,
 }
 
-fn data_error(field: &str, e: &DataError) -> ApiError {
-    let what = if field.starts_with("holdout") {
-        "held-out "
-    } else {
-        ""
-    };
-    ApiError::new(
-        ProblemType::InvalidDataset,
-        format!("{what}{}: {e}; no job was created", csv_name(field)),
-        field,
-    )
-}
-
-fn csv_name(field: &str) -> &'static str {
-    if field.ends_with("camera_csv") {
-        "camera CSV"
-    } else {
-        "ultrasound CSV"
-    }
-}
-
-fn benchmark_error(prefix: &str, e: &BenchmarkError) -> ApiError {
-    let field = match e {
-        BenchmarkError::NonFinite { source_name, .. }
-        | BenchmarkError::TimeNotIncreasing { source_name, .. } => {
-            if *source_name == "camera" {
-                "camera_csv"
-            } else {
-                "ultrasound_csv"
-            }
-        }
-        // A run shorter than the benchmark's transient has an empty scored span.
-        BenchmarkError::InsufficientOverlap {
-            scored_start,
-            scored_end,
-            ..
-        } if scored_end <= scored_start => {
-            let field = super::problem::join_path(prefix, "ultrasound_csv");
-            return ApiError::new(
-                ProblemType::InvalidDataset,
-                format!(
-                    "the run ends at {scored_end:.3} s, before the scored span starts \
-                     ({scored_start:.3} s, after spec.benchmark.transient): too few frames; \
-                     no job was created"
-                ),
-                &field,
-            );
-        }
-        BenchmarkError::InsufficientOverlap { .. } => "camera_csv",
-        BenchmarkError::TooFewFrames { .. } => "ultrasound_csv",
-        BenchmarkError::Config(_) => {
-            return ApiError::new(
-                ProblemType::InvalidField,
-                format!("{e}; no job was created"),
-                "spec.benchmark",
-            );
-        }
-    };
-    let field = super::problem::join_path(prefix, field);
-    ApiError::new(
-        ProblemType::InvalidDataset,
-        format!("{e}; no job was created"),
-        &field,
-    )
-}
-
-fn tuning_error(prefix: &str, e: &TuningError) -> ApiError {
-    match e {
-        TuningError::Benchmark(b) => benchmark_error(prefix, b),
-        TuningError::Estimator(_) => ApiError::new(
-            ProblemType::InvalidField,
-            format!("{e}; no job was created"),
-            "spec",
-        ),
-        TuningError::Config(m) => {
-            // Messages start with the setting's name (`max_evaluations must be ≥ 10`).
-            let name = m
-                .split_whitespace()
-                .next()
-                .filter(|w| !w.is_empty() && w.chars().all(|c| c.is_ascii_lowercase() || c == '_'))
-                .unwrap_or("");
-            let field = if m.contains("heading_weight") {
-                "spec.objective.heading_weight".to_string()
-            } else {
-                super::problem::join_path("spec.optimizer", name)
-            };
-            ApiError::new(
-                ProblemType::InvalidField,
-                format!("{e}; no job was created"),
-                &field,
-            )
-        }
-        TuningError::Internal(_) => {
-            ApiError::plain(StatusCode::INTERNAL_SERVER_ERROR, e.to_string())
-        }
-    }
-}
-
 fn recording(
     prefix: &str,
     name: &str,
     ultrasound: &str,
     camera: &str,
 ) -> Result<Recording, ApiError> {
-    let us = super::problem::join_path(prefix, "ultrasound_csv");
-    let cam = super::problem::join_path(prefix, "camera_csv");
-    let run = crate::data::UltrasoundRun::parse(ultrasound).map_err(|e| data_error(&us, &e))?;
-    let camera = crate::data::parse_camera(camera).map_err(|e| data_error(&cam, &e))?;
+    let held_out = if prefix.is_empty() { "" } else { "held-out " };
+    let csv = |e: DataError, name: &str, field: &str| {
+        ApiError::from(e)
+            .context(&format!("{held_out}{name}"))
+            .under(&join_path(prefix, field))
+    };
+    let run = crate::data::UltrasoundRun::parse(ultrasound)
+        .map_err(|e| csv(e, "ultrasound CSV", "ultrasound_csv"))?;
+    let camera =
+        crate::data::parse_camera(camera).map_err(|e| csv(e, "camera CSV", "camera_csv"))?;
     Ok(Recording {
         name: name.to_string(),
         run,
@@ -339,9 +246,7 @@ fn recording(
 /// Parses and validates everything `run_job` would check up front.
 fn validate(req: CreateRhoJob, store: Option<Arc<Store>>) -> Result<JobInput, ApiError> {
     let spec = req.spec;
-    spec.optimizer
-        .validate()
-        .map_err(|e| tuning_error("", &e))?;
+    spec.optimizer.validate()?;
     let (ultrasound, default_name) = match (req.ultrasound_csv, &req.recording) {
         (Some(csv), None) => (csv, "dataset"),
         (None, Some(id)) => (recorded_run_csv(store, id)?, id.as_str()),
@@ -363,25 +268,24 @@ fn validate(req: CreateRhoJob, store: Option<Arc<Store>>) -> Result<JobInput, Ap
         &ultrasound,
         &req.camera_csv,
     )?;
-    let full = Benchmark::new(&fit.run, &fit.camera, &spec.benchmark)
-        .map_err(|e| benchmark_error("", &e))?;
+    let full = Benchmark::new(&fit.run, &fit.camera, &spec.benchmark)?;
     let fit_bench = match spec.holdout_fraction {
         None => full,
         Some(f) => {
             full.split(f, spec.benchmark.min_frames)
                 .map_err(|e| match e {
-                    BenchmarkError::Config(m) => ApiError::new(
+                    // Said as the setting's own rule, without "invalid benchmark setting".
+                    BenchmarkError::Config(s) => ApiError::new(
                         ProblemType::InvalidField,
-                        format!("{m}; no job was created"),
-                        "spec.holdout_fraction",
+                        format!("{s}; no job was created"),
+                        &join_path("spec", s.field),
                     ),
-                    e => benchmark_error("", &e),
+                    e => e.into(),
                 })?
                 .0
         }
     };
-    Objective::with_benchmark(&fit.run, fit_bench, &spec.objective)
-        .map_err(|e| tuning_error("", &e))?;
+    Objective::with_benchmark(&fit.run, fit_bench, &spec.objective)?;
     let holdout = match &req.holdout {
         None => None,
         Some(h) => {
@@ -391,8 +295,15 @@ fn validate(req: CreateRhoJob, store: Option<Arc<Store>>) -> Result<JobInput, Ap
                 &h.ultrasound_csv,
                 &h.camera_csv,
             )?;
-            Objective::new(&r.run, &r.camera, &spec.benchmark, &spec.objective)
-                .map_err(|e| tuning_error("holdout", &e))?;
+            Objective::new(&r.run, &r.camera, &spec.benchmark, &spec.objective).map_err(|e| {
+                match e {
+                    // The held-out recording's own faults; the settings are the fit's.
+                    TuningError::Benchmark(b) if !matches!(b, BenchmarkError::Config(_)) => {
+                        ApiError::from(b).under("holdout")
+                    }
+                    e => e.into(),
+                }
+            })?;
             Some(r)
         }
     };
@@ -453,14 +364,7 @@ pub async fn create_rho_job(
 
 /// Queues a validated job: 202 with its location, or the queue's problem.
 fn submit(app: &AppState, input: impl Into<JobRequest>) -> Result<Response, ApiError> {
-    let job = app.jobs.submit(input).map_err(|e| match e {
-        SubmitError::QueueFull { .. } => {
-            ApiError::new(ProblemType::JobQueueFull, e.to_string(), "").retry_after(10)
-        }
-        SubmitError::ShuttingDown => {
-            ApiError::new(ProblemType::ShuttingDown, e.to_string(), "").retry_after(1)
-        }
-    })?;
+    let job = app.jobs.submit(input)?;
     tracing::info!(job = %job.id(), kind = job.kind().as_str(), name = %job.name(), "job queued");
     let location = HeaderValue::from_str(&format!("/v1/jobs/{}", job.id()))
         .unwrap_or_else(|_| HeaderValue::from_static("/v1/jobs"));
@@ -570,17 +474,7 @@ pub async fn apply_rho(
 ) -> Result<Json<SessionDto>, ApiError> {
     let session = lookup(&app, &id)?;
     let rho = match (req.rho, req.job.as_deref()) {
-        (Some(w), None) => Rho::new(w).map_err(|e| {
-            let field = match e {
-                RhoError::BadWeight(i, _) => format!("rho[{i}]"),
-                RhoError::NotNormalized(_) => "rho".to_string(),
-            };
-            ApiError::new(
-                ProblemType::InvalidField,
-                format!("{e} (rho must lie on the probability simplex)"),
-                &field,
-            )
-        })?,
+        (Some(w), None) => Rho::new(w)?,
         (None, Some(job_id)) => {
             let job = job_lookup(&app, job_id, "job")?;
             let st = job.status();
@@ -616,17 +510,14 @@ pub async fn apply_rho(
             ));
         }
     };
-    let Some((_, pending)) = session.set_rho(rho).map_err(|e| frame_problem(&e))? else {
+    let Some((_, pending)) = session.set_rho(rho)? else {
         return Err(ApiError::new(
             ProblemType::EstimatorNotSdc,
             "the session runs an EKF, which has no SDC weights; create an SDC session",
             "estimator.kind",
         ));
     };
-    pending
-        .committed(&session)
-        .await
-        .map_err(|e| frame_problem(&e))?;
+    pending.committed(&session).await?;
     tracing::info!(session = %session.id(), rho = ?rho.weights(), "rho applied");
     Ok(Json(SessionDto::new(&session)))
 }
@@ -929,6 +820,9 @@ impl ToSchema for JobResultDto {
     }
 }
 
+/// What a failed store read of a job's recording was doing.
+const RECORDING_UNREADABLE: &str = "the recording could not be read";
+
 fn recording_not_found(id: &str) -> ApiError {
     ApiError::new(
         ProblemType::RecordingNotFound,
@@ -952,7 +846,7 @@ fn recorded_spec(store: &Store, id: &str) -> Result<(SessionRow, SessionSpec), A
     let row = match store.session(id) {
         Ok(Some(row)) => row,
         Ok(None) | Err(StoreError::Invalid(_)) => return Err(recording_not_found(id)),
-        Err(e) => return Err(store_problem("the recording could not be read", &e)),
+        Err(e) => return Err(ApiError::from(e).context(RECORDING_UNREADABLE)),
     };
     let unreadable = |why: String| {
         ApiError::new(
@@ -975,7 +869,7 @@ fn recorded_run_csv(store: Option<Arc<Store>>, id: &str) -> Result<String, ApiEr
     let header = super::recordings::run_header(format!("recording {id}"), Some(&spec));
     store
         .export_csv(id, &header)
-        .map_err(|e| store_problem("the recording could not be read", &e))
+        .map_err(|e| ApiError::from(e).context(RECORDING_UNREADABLE))
 }
 
 /// Reads the recording's row and resolves its configuration, then the job's (blocking).
@@ -1005,8 +899,7 @@ fn validate_replay(store: Arc<Store>, req: CreateReplayJob) -> Result<ReplayInpu
         ));
     }
     // What the worker builds, refused here rather than as a failed job.
-    RobustEstimator::new(&spec.params, &estimator, &initial, robust)
-        .map_err(|e| estimate_config_error(&e))?;
+    RobustEstimator::new(&spec.params, &estimator, &initial, robust)?;
     let apply_rho_events = matches!(estimator, EstimatorConfig::Sdc(_)) && !explicit_rho;
     Ok(ReplayInput {
         store,

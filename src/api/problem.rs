@@ -4,7 +4,10 @@
 //! problems that name the offending field (`frames[2].x`, `estimator.rho[1]`). Responses that
 //! other layers produce (404 for unknown routes, 405, body limits, timeouts, panics, WebSocket
 //! upgrade refusals) are rewritten by [`problem_responses`] so that no error escapes in
-//! another format.
+//! another format. Core errors become problems in one place, the `From` impls of
+//! `problem/from.rs`.
+
+mod from;
 
 use std::borrow::Cow;
 

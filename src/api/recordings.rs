@@ -16,7 +16,6 @@ use serde::Serialize;
 use utoipa::ToSchema;
 
 use super::problem::{ApiError, Problem, ProblemType};
-use super::routes::store_problem;
 use crate::app::AppState;
 use crate::data::{NoiseHeader, RunHeader};
 use crate::store::{SessionRow, Store, StoreError};
@@ -83,20 +82,27 @@ fn not_found(id: &str) -> ApiError {
     )
 }
 
-fn read_problem(id: &str, e: &StoreError) -> ApiError {
-    match e {
-        StoreError::UnknownSession(_) => not_found(id),
-        e => store_problem("reading the store", e),
-    }
-}
+/// What a failed store operation of this API was doing.
+const READING: &str = "reading the store";
 
 /// Runs a store read on the blocking pool.
 async fn blocking<T: Send + 'static>(
     f: impl FnOnce() -> Result<T, StoreError> + Send + 'static,
-) -> Result<T, StoreError> {
+) -> Result<T, ApiError> {
     tokio::task::spawn_blocking(f)
         .await
         .unwrap_or(Err(StoreError::Closed))
+        .map_err(|e| ApiError::from(e).context(READING))
+}
+
+/// A store answer with an unknown session as `None` (exports and deletion report it as an
+/// error, a lookup as `None`).
+fn found<T>(r: Result<T, StoreError>) -> Result<Option<T>, StoreError> {
+    match r {
+        Ok(v) => Ok(Some(v)),
+        Err(StoreError::UnknownSession(_)) => Ok(None),
+        Err(e) => Err(e),
+    }
 }
 
 /// List recordings.
@@ -110,9 +116,7 @@ async fn blocking<T: Send + 'static>(
 )]
 pub async fn list_recordings(State(app): State<AppState>) -> Result<Json<RecordingList>, ApiError> {
     let store = store_of(&app)?;
-    let rows = blocking(move || store.list_sessions())
-        .await
-        .map_err(|e| store_problem("reading the store", &e))?;
+    let rows = blocking(move || store.list_sessions()).await?;
     let recordings: Vec<_> = rows.into_iter().map(|r| dto(&app, r)).collect();
     Ok(Json(RecordingList {
         count: recordings.len(),
@@ -138,8 +142,7 @@ pub async fn get_recording(
     let store = store_of(&app)?;
     let key = id.clone();
     let row = blocking(move || store.session(&key))
-        .await
-        .map_err(|e| read_problem(&id, &e))?
+        .await?
         .ok_or_else(|| not_found(&id))?;
     Ok(Json(dto(&app, row)))
 }
@@ -167,14 +170,13 @@ pub async fn export_csv(
     let store = store_of(&app)?;
     let key = id.clone();
     let csv = blocking(move || {
-        let row = store
-            .session(&key)?
-            .ok_or_else(|| StoreError::UnknownSession(key.clone()))?;
-        let header = header_for(&row);
-        store.export_csv(&key, &header)
+        let Some(row) = store.session(&key)? else {
+            return Ok(None);
+        };
+        found(store.export_csv(&key, &header_for(&row)))
     })
-    .await
-    .map_err(|e| read_problem(&id, &e))?;
+    .await?
+    .ok_or_else(|| not_found(&id))?;
     Ok(attachment(
         csv,
         "text/csv; charset=utf-8",
@@ -201,9 +203,9 @@ pub async fn export_ndjson(
 ) -> Result<Response, ApiError> {
     let store = store_of(&app)?;
     let key = id.clone();
-    let text = blocking(move || store.export_ndjson(&key))
-        .await
-        .map_err(|e| read_problem(&id, &e))?;
+    let text = blocking(move || found(store.export_ndjson(&key)))
+        .await?
+        .ok_or_else(|| not_found(&id))?;
     Ok(attachment(text, "application/x-ndjson", &id, "ndjson"))
 }
 
@@ -233,10 +235,9 @@ pub async fn delete_recording(
             "id",
         ));
     }
-    store
-        .delete_session(&id)
-        .await
-        .map_err(|e| read_problem(&id, &e))?;
+    found(store.delete_session(&id).await)
+        .map_err(|e| ApiError::from(e).context(READING))?
+        .ok_or_else(|| not_found(&id))?;
     tracing::info!(recording = %id, "recording deleted");
     Ok(StatusCode::NO_CONTENT)
 }

@@ -11,17 +11,13 @@ use serde::de::DeserializeOwned;
 use utoipa::IntoParams;
 use uuid::Uuid;
 
-use super::dto::config::estimate_config_error;
 use super::dto::{
     BatchReply, CreateSession, EstimateReply, FrameOrBatch, Frames, Health, ResetRequest,
     SessionDto, SessionList, SessionSummary,
 };
 use super::problem::{ApiError, ApiJson, Problem, ProblemType, check_json_content_type, read_body};
 use crate::app::AppState;
-use crate::estimate::EstimateError;
-use crate::estimate::robust::RobustError;
-use crate::session::SessionError;
-use crate::session::{BatchError, CreateError, FrameError, ResetError, Session, StoredConfig};
+use crate::session::{Session, StoredConfig};
 
 /// `?covariance=true` adds the full covariance to each estimate.
 #[derive(Debug, Clone, Copy, Default, Deserialize, IntoParams)]
@@ -74,26 +70,6 @@ impl<T: DeserializeOwned + Default, S: Send + Sync> FromRequest<S> for OptionalJ
     }
 }
 
-/// A failed store operation as a problem (503: nothing changed, retry).
-pub fn store_problem(what: &str, e: &crate::store::StoreError) -> ApiError {
-    ApiError::new(
-        ProblemType::StoreUnavailable,
-        format!("{what}: {e}; nothing changed, retry"),
-        "",
-    )
-    .retry_after(1)
-}
-
-/// A refused reset as a problem.
-pub fn reset_problem(e: &ResetError) -> ApiError {
-    match e {
-        ResetError::Estimate(e) => estimate_config_error(e),
-        ResetError::Unavailable(why) => {
-            ApiError::new(ProblemType::StoreUnavailable, why.clone(), "").retry_after(1)
-        }
-    }
-}
-
 /// The live session `id` (404 problem naming `id` otherwise).
 pub fn lookup(app: &AppState, id: &str) -> Result<Arc<Session>, ApiError> {
     let not_found = || {
@@ -105,56 +81,6 @@ pub fn lookup(app: &AppState, id: &str) -> Result<Arc<Session>, ApiError> {
     };
     let uuid = Uuid::parse_str(id).map_err(|_| not_found())?;
     app.registry.get(&uuid).ok_or_else(not_found)
-}
-
-/// A refused frame as a problem.
-pub fn frame_problem(e: &FrameError) -> ApiError {
-    let refused = match e {
-        FrameError::Refused(r) => r,
-        FrameError::Unavailable(why) => {
-            return ApiError::new(
-                ProblemType::StoreUnavailable,
-                format!("{why}; the frame was not fused, retry it"),
-                "",
-            )
-            .retry_after(1);
-        }
-    };
-    let t = match refused {
-        RobustError::TooLate { .. } => ProblemType::TimeNotIncreasing,
-        RobustError::Estimate(e) => match e {
-            EstimateError::NonFinite(_) => ProblemType::NonFinite,
-            EstimateError::TimeNotIncreasing { .. } => ProblemType::TimeNotIncreasing,
-            EstimateError::GapTooLarge { .. } => ProblemType::GapTooLarge,
-            EstimateError::Numerical(_)
-            | EstimateError::Config(_)
-            | EstimateError::InvalidField { .. } => ProblemType::NumericalFailure,
-        },
-    };
-    let detail = match refused {
-        RobustError::TooLate { t, oldest } => format!(
-            "time {t} s is before the previous frame at {oldest} s and outside the rewind \
-             window (robust.rewind_frames); the session is unchanged"
-        ),
-        _ => format!("{e}; the session is unchanged"),
-    };
-    ApiError::new(t, detail, e.field())
-}
-
-/// A refused batch as a problem (fields under `frames[i]`).
-pub fn batch_problem(e: &BatchError) -> ApiError {
-    let mut p = frame_problem(&e.error);
-    if p.problem.errors.is_empty() {
-        p.problem.errors.push(super::problem::FieldError {
-            field: String::new(),
-            message: p.problem.detail.clone(),
-        });
-    }
-    p.problem.detail = format!(
-        "frame {}: {}; the batch was refused as a whole",
-        e.index, p.problem.detail
-    );
-    p.under(&format!("frames[{}]", e.index)).at_index(e.index)
 }
 
 fn shutting_down() -> ApiError {
@@ -195,18 +121,7 @@ pub async fn create_session(
     let spec = req.resolve()?;
     let stored = StoredConfig::for_request(&body)
         .map_err(|e| ApiError::new(ProblemType::MalformedJson, e.to_string(), ""))?;
-    let session = app.registry.create(spec).map_err(|e| match e {
-        CreateError::Full { max } => ApiError::new(
-            ProblemType::SessionLimit,
-            format!("the service holds its maximum of {max} sessions; delete one or retry later"),
-            "",
-        )
-        .retry_after(5),
-        CreateError::Build(SessionError::Estimate(e)) => estimate_config_error(&e),
-        CreateError::Build(SessionError::Control(e)) => {
-            ApiError::new(ProblemType::InvalidField, e.to_string(), "controller")
-        }
-    })?;
+    let session = app.registry.create(spec)?;
     let id = session.id();
     if let Some(store) = session.store() {
         let created = store
@@ -214,7 +129,7 @@ pub async fn create_session(
             .await;
         if let Err(e) = created {
             app.registry.discard(&id);
-            return Err(store_problem("the session could not be recorded", &e));
+            return Err(ApiError::from(e).context("the session could not be recorded"));
         }
     }
     let dto = SessionDto::new(&session);
@@ -286,10 +201,9 @@ pub async fn delete_session(
         // The session is gone from memory; its record stays open and would be restored
         // at the next start. Say so rather than pretend.
         tracing::error!(session = %s.id(), error = %e, "closing the session's record failed");
-        return Err(store_problem(
+        return Err(ApiError::from(e).context(
             "the session was removed but its record could not be closed (it would be \
              restored at the next start)",
-            &e,
         ));
     }
     tracing::info!(session = %s.id(), "session deleted");
@@ -317,11 +231,7 @@ pub async fn reset_session(
 ) -> Result<Json<SessionDto>, ApiError> {
     let s = lookup(&app, &id)?;
     let initial = req.initial.as_ref().map(|i| i.resolve()).transpose()?;
-    s.reset(initial.as_ref())
-        .map_err(|e| reset_problem(&e))?
-        .committed(&s)
-        .await
-        .map_err(|e| frame_problem(&e))?;
+    s.reset(initial.as_ref())?.committed(&s).await?;
     app.metrics
         .resets
         .with_label_values(&[crate::metrics::reset_reason::CLIENT])
@@ -359,23 +269,16 @@ pub async fn post_measurements(
     let session = lookup(&app, &id)?;
     match body.into_frames(app.config.max_batch_frames)? {
         Frames::Single(f) => {
-            let (out, pending) = session
-                .step(&f, &app.metrics)
-                .map_err(|e| frame_problem(&e))?;
-            pending
-                .committed(&session)
-                .await
-                .map_err(|e| frame_problem(&e))?;
+            let (out, pending) = session.step(&f, &app.metrics)?;
+            pending.committed(&session).await?;
             Ok(Json(EstimateReply::new(&out, q.covariance)).into_response())
         }
         Frames::Batch(frames) => {
             let mut out = Vec::with_capacity(frames.len());
             session
-                .step_batch(&frames, &app.metrics, &mut out)
-                .map_err(|e| batch_problem(&e))?
+                .step_batch(&frames, &app.metrics, &mut out)?
                 .committed(&session)
-                .await
-                .map_err(|e| frame_problem(&e))?;
+                .await?;
             let results = out
                 .iter()
                 .map(|o| EstimateReply::new(o, q.covariance))

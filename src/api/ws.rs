@@ -33,7 +33,7 @@ use super::dto::ws::{
 };
 use super::dto::{EstimateReply, Frames};
 use super::problem::{ApiError, Problem, ProblemType, parse_json};
-use super::routes::{CovarianceQuery, batch_problem, frame_problem, lookup, reset_problem};
+use super::routes::{CovarianceQuery, lookup};
 use crate::app::AppState;
 use crate::session::{Pending, Session, StreamGuard};
 
@@ -323,7 +323,7 @@ impl Outbox {
                 Ok(()) => self.push(msg, seq, c.metrics),
                 Err(e) => {
                     let refused = Pending::failed(c.session, &e);
-                    self.push(error_message(seq, frame_problem(&refused)), seq, c.metrics);
+                    self.push(error_message(seq, refused.into()), seq, c.metrics);
                 }
             }
         }
@@ -577,10 +577,7 @@ impl Handler<'_> {
             )),
             WsOp::Frame | WsOp::Frames => match body.into_frames(app.config.max_batch_frames)? {
                 Frames::Single(f) => {
-                    let (out, pending) = self
-                        .session
-                        .step(&f, &app.metrics)
-                        .map_err(|e| frame_problem(&e))?;
+                    let (out, pending) = self.session.step(&f, &app.metrics)?;
                     let reply = WsServerMessage::Estimate(WsEstimate {
                         seq,
                         reply: EstimateReply::new(&out, self.covariance),
@@ -589,10 +586,7 @@ impl Handler<'_> {
                 }
                 Frames::Batch(frames) => {
                     let mut out = Vec::with_capacity(frames.len());
-                    let pending = self
-                        .session
-                        .step_batch(&frames, &app.metrics, &mut out)
-                        .map_err(|e| batch_problem(&e))?;
+                    let pending = self.session.step_batch(&frames, &app.metrics, &mut out)?;
                     let reply = WsServerMessage::Estimates(WsEstimates {
                         seq,
                         results: out
@@ -608,10 +602,7 @@ impl Handler<'_> {
                     return Err(unexpected("t", "reset"));
                 }
                 let initial = req.initial.as_ref().map(|i| i.resolve()).transpose()?;
-                let pending = self
-                    .session
-                    .reset(initial.as_ref())
-                    .map_err(|e| reset_problem(&e))?;
+                let pending = self.session.reset(initial.as_ref())?;
                 app.metrics
                     .resets
                     .with_label_values(&[crate::metrics::reset_reason::CLIENT])

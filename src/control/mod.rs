@@ -61,6 +61,23 @@ pub enum ControlError {
     /// The control law produced a non-finite value (e.g. overflow far from the reference).
     #[error("control law produced a non-finite {0}")]
     NonFiniteOutput(&'static str),
+    /// A value that must be finite and non-negative was not.
+    #[error("{0} (finite, >= 0) must be finite")]
+    NegativeOrNonFinite(&'static str),
+}
+
+impl ControlError {
+    /// The offending input or parameter (`k1`, `radius`, `center.x`, `plant.m`, `dt`); `None`
+    /// when the reference or the law as a whole failed.
+    pub fn field(&self) -> Option<&'static str> {
+        match self {
+            ControlError::NonFinite(n)
+            | ControlError::NotPositive(n, _)
+            | ControlError::Zero(n)
+            | ControlError::NegativeOrNonFinite(n) => Some(n),
+            ControlError::InfeasibleReference { .. } | ControlError::NonFiniteOutput(_) => None,
+        }
+    }
 }
 
 /// Wraps an angle to (−π, π].

@@ -315,7 +315,7 @@ impl TrackingController {
             return Err(ControlError::NonFinite("t"));
         }
         if !(dt.is_finite() && dt >= 0.0) {
-            return Err(ControlError::NonFinite("dt (finite, >= 0)"));
+            return Err(ControlError::NegativeOrNonFinite("dt"));
         }
         if q_hat.iter().any(|v| !v.is_finite()) {
             return Err(ControlError::NonFinite("q_hat"));
@@ -418,7 +418,8 @@ fn positive(name: &'static str, v: f64) -> Result<(), ControlError> {
     }
 }
 
-fn validate_plant(p: &Plant) -> Result<(), ControlError> {
+/// Checks that the plant's parameters are in the controller's range (errors name `plant.<field>`).
+pub(crate) fn validate_plant(p: &Plant) -> Result<(), ControlError> {
     for (name, v) in [
         ("plant.m", p.m),
         ("plant.i0", p.i0),
@@ -431,7 +432,7 @@ fn validate_plant(p: &Plant) -> Result<(), ControlError> {
         positive(name, v)?;
     }
     if p.ffr.iter().any(|v| !(v.is_finite() && *v >= 0.0)) {
-        return Err(ControlError::NonFinite("plant.ffr (finite, >= 0)"));
+        return Err(ControlError::NegativeOrNonFinite("plant.ffr"));
     }
     Ok(())
 }

@@ -29,3 +29,14 @@ pub enum ModelError {
     #[error("{0} must not be negative (got {1})")]
     Negative(&'static str, f64),
 }
+
+impl ModelError {
+    /// The offending parameter (`mass`, `friction[1]`, `tubes.lever_arm`, …).
+    pub fn field(&self) -> &'static str {
+        match self {
+            ModelError::NonFinite(n)
+            | ModelError::NotPositive(n, _)
+            | ModelError::Negative(n, _) => n,
+        }
+    }
+}

@@ -28,6 +28,16 @@ pub enum RhoError {
     NotNormalized(f64),
 }
 
+impl RhoError {
+    /// The offending member: `rho[i]` for one weight, `rho` for their sum.
+    pub fn field(&self) -> String {
+        match self {
+            RhoError::BadWeight(i, _) => format!("rho[{i}]"),
+            RhoError::NotNormalized(_) => "rho".to_string(),
+        }
+    }
+}
+
 impl Rho {
     /// Uniform weights (0.2 each): every factorisation contributes, heading is observable.
     pub const UNIFORM: Rho = Rho([0.2; 5]);

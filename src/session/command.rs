@@ -159,7 +159,11 @@ impl ControllerSpec {
 /// Why a controller could not be built.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum ControlSetupError {
-    /// The controller refused gains, reference or plant.
+    /// The swimmer's plant is outside the controller's range (derived from parameters that
+    /// passed their own checks, e.g. an overflow of the unit conversion).
+    #[error(transparent)]
+    Plant(ControlError),
+    /// The controller refused gains or reference.
     #[error(transparent)]
     Control(#[from] ControlError),
     /// The input switch refused its settings.
@@ -185,6 +189,7 @@ impl ControlLoop {
     /// Builds (and so validates) the loop for `params`.
     pub fn new(params: &SwimmerParams, spec: &ControllerSpec) -> Result<Self, ControlSetupError> {
         let plant = params.to_plant();
+        crate::control::tracking::validate_plant(&plant).map_err(ControlSetupError::Plant)?;
         Ok(ControlLoop {
             controller: TrackingController::new(plant, spec.reference, spec.gains)?
                 .with_yaw_realisation(spec.yaw)

@@ -11,6 +11,7 @@
 
 use serde::{Deserialize, Serialize};
 
+use super::SettingError;
 use super::track::{Track, estimate_lag};
 use crate::data::{CameraSample, UltrasoundFrame, UltrasoundRun};
 
@@ -107,7 +108,7 @@ pub enum BenchmarkError {
     },
     /// A setting is out of range.
     #[error("invalid benchmark setting: {0}")]
-    Config(String),
+    Config(SettingError),
 }
 
 /// The lag estimate: least-squares alignment of the ultrasound positions with the camera
@@ -208,9 +209,10 @@ impl Benchmark {
             && finite_pos(cfg.max_lag)
             && (0.0..=1.0).contains(&cfg.min_overlap);
         if !ok {
-            return Err(BenchmarkError::Config(
-                "transient and max_lag must be finite and ≥ 0, min_overlap in [0, 1]".into(),
-            ));
+            return Err(BenchmarkError::Config(SettingError::new(
+                "benchmark",
+                "transient and max_lag must be finite and ≥ 0, min_overlap in [0, 1]",
+            )));
         }
         check_inputs(run, camera)?;
         let track = Track::new(camera);
@@ -224,7 +226,10 @@ impl Benchmark {
             LagMode::Off => 0.0,
             LagMode::Fixed { lag } if lag.is_finite() => lag,
             LagMode::Fixed { .. } => {
-                return Err(BenchmarkError::Config("fixed lag must be finite".into()));
+                return Err(BenchmarkError::Config(SettingError::new(
+                    "benchmark",
+                    "fixed lag must be finite",
+                )));
             }
             LagMode::Estimate => lag_estimate.map_or(0.0, |l| l.lag),
         };
@@ -295,8 +300,9 @@ impl Benchmark {
         min_frames: usize,
     ) -> Result<(Benchmark, Benchmark), BenchmarkError> {
         if !(fraction > 0.0 && fraction < 1.0) {
-            return Err(BenchmarkError::Config(format!(
-                "split fraction must be in (0, 1) (got {fraction})"
+            return Err(BenchmarkError::Config(SettingError::new(
+                "holdout_fraction",
+                format!("split fraction must be in (0, 1) (got {fraction})"),
             )));
         }
         let (a, b) = (self.samples[0].t, self.samples[self.samples.len() - 1].t);

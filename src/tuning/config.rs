@@ -2,7 +2,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use super::TuningError;
+use super::{SettingError, TuningError};
 use crate::estimate::{EstimatorConfig, SdcConfig};
 use crate::model::sdc::Rho;
 
@@ -78,35 +78,47 @@ impl Default for OptimizerConfig {
 impl OptimizerConfig {
     /// Validates every field.
     pub fn validate(&self) -> Result<(), TuningError> {
-        let bad = |m: String| Err(TuningError::Config(m));
+        let bad = |field, m: String| Err(TuningError::Config(SettingError::new(field, m)));
         if self.max_evaluations < 10 {
-            return bad(format!(
-                "max_evaluations must be ≥ 10 (got {})",
-                self.max_evaluations
-            ));
+            return bad(
+                "optimizer.max_evaluations",
+                format!(
+                    "max_evaluations must be ≥ 10 (got {})",
+                    self.max_evaluations
+                ),
+            );
         }
         if !(self.max_wall_time.is_finite() && self.max_wall_time > 0.0) {
-            return bad(format!(
-                "max_wall_time must be positive (got {})",
-                self.max_wall_time
-            ));
+            return bad(
+                "optimizer.max_wall_time",
+                format!(
+                    "max_wall_time must be positive (got {})",
+                    self.max_wall_time
+                ),
+            );
         }
-        for (name, v) in [
-            ("initial_step", self.initial_step),
-            ("tolerance", self.tolerance),
+        for (field, name, v) in [
+            ("optimizer.initial_step", "initial_step", self.initial_step),
+            ("optimizer.tolerance", "tolerance", self.tolerance),
         ] {
             if !(v.is_finite() && v > 0.0) {
-                return bad(format!("{name} must be positive (got {v})"));
+                return bad(field, format!("{name} must be positive (got {v})"));
             }
         }
         if !(0.0..0.2).contains(&self.snap_threshold) {
-            return bad(format!(
-                "snap_threshold must be in [0, 0.2) (got {})",
-                self.snap_threshold
-            ));
+            return bad(
+                "optimizer.snap_threshold",
+                format!(
+                    "snap_threshold must be in [0, 0.2) (got {})",
+                    self.snap_threshold
+                ),
+            );
         }
         if self.threads == 0 || self.threads > 64 {
-            return bad(format!("threads must be in 1..=64 (got {})", self.threads));
+            return bad(
+                "optimizer.threads",
+                format!("threads must be in 1..=64 (got {})", self.threads),
+            );
         }
         Ok(())
     }

@@ -6,13 +6,13 @@ use std::sync::atomic::AtomicBool;
 
 use serde::{Deserialize, Serialize};
 
-use super::TuningError;
 use super::benchmark::{Benchmark, BenchmarkConfig, LagEstimate};
 use super::config::{Candidate, OptimizerConfig};
 use super::objective::{Objective, ObjectiveConfig, Score};
 use super::optimize::optimize;
 use super::report::{Baselines, OptimizeResult, Progress};
 use super::search::{Ctx, par_map};
+use super::{SettingError, TuningError};
 use crate::data::{CameraSample, DataError, UltrasoundRun, parse_camera};
 use crate::estimate::EstimatorConfig;
 use crate::model::sdc::Rho;
@@ -114,7 +114,7 @@ fn scores(
 ) -> Result<Vec<Score>, TuningError> {
     par_map(cfgs, threads, |c| obj.evaluate(c, None))
         .into_iter()
-        .map(|r| r.map_err(|e| TuningError::Config(e.to_string())))
+        .map(|r| r.map_err(|e| TuningError::Config(SettingError::new("", e.to_string()))))
         .collect()
 }
 

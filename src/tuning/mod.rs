@@ -66,6 +66,28 @@ pub(crate) mod finite_or_null {
     }
 }
 
+/// A setting out of range, or a run the settings cannot be used on.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("{message}")]
+pub struct SettingError {
+    /// Path of the setting in the [`TuningSpec`] (`optimizer.max_evaluations`,
+    /// `objective.heading_weight`, `benchmark`, `holdout_fraction`); empty when no one
+    /// setting is at fault.
+    pub field: &'static str,
+    /// What is wrong (`max_evaluations must be ≥ 10 (got 5)`).
+    pub message: String,
+}
+
+impl SettingError {
+    /// A [`SettingError`] about `field`.
+    pub fn new(field: &'static str, message: impl Into<String>) -> Self {
+        SettingError {
+            field,
+            message: message.into(),
+        }
+    }
+}
+
 /// Why a tuning job could not run.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum TuningError {
@@ -77,7 +99,7 @@ pub enum TuningError {
     Estimator(#[from] crate::estimate::EstimateError),
     /// A tuning setting is invalid.
     #[error("invalid setting: {0}")]
-    Config(String),
+    Config(SettingError),
     /// The optimiser failed internally (a bug).
     #[error("internal optimiser error: {0}")]
     Internal(String),

@@ -11,8 +11,8 @@ use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 
 use serde::{Deserialize, Serialize};
 
-use super::TuningError;
 use super::benchmark::{Benchmark, BenchmarkConfig};
+use super::{SettingError, TuningError};
 use crate::data::{CameraSample, UltrasoundRun};
 use crate::estimate::{
     AppliedInput, EkfConfig, EstimateError, Estimator, EstimatorConfig, InitialState, Measurement,
@@ -126,20 +126,24 @@ impl Objective {
         cfg: &ObjectiveConfig,
     ) -> Result<Self, TuningError> {
         if !(cfg.heading_weight.is_finite() && cfg.heading_weight >= 0.0) {
-            return Err(TuningError::Config(format!(
-                "heading_weight must be finite and ≥ 0 (got {})",
-                cfg.heading_weight
+            return Err(TuningError::Config(SettingError::new(
+                "objective.heading_weight",
+                format!(
+                    "heading_weight must be finite and ≥ 0 (got {})",
+                    cfg.heading_weight
+                ),
             )));
         }
         if bench.samples.iter().any(|s| s.frame >= run.frames.len()) {
-            return Err(TuningError::Config(
-                "benchmark does not belong to this run".into(),
-            ));
+            return Err(TuningError::Config(SettingError::new(
+                "",
+                "benchmark does not belong to this run",
+            )));
         }
         let params = run.header.params();
         params
             .validate()
-            .map_err(|e| TuningError::Config(e.to_string()))?;
+            .map_err(|e| TuningError::Config(SettingError::new("", e.to_string())))?;
         let (_, [ekf0, sdc0], _) = crate::eval::default_setup(run);
         // ρ shapes the gain only under the thesis's SDC gain, so a fit without a base
         // configuration fits the thesis's estimator: `gain: sdc`, no online calibration (the

@@ -7,14 +7,14 @@
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
-use crate::api::problem::{ApiError, ProblemType, join_path};
+use crate::api::problem::{ApiError, ProblemType};
 use crate::estimate::{
-    AdaptiveNoiseConfig, AdaptiveRhoConfig, CalibrationConfig, EkfConfig, EstimateError,
-    EstimatorConfig, FilterConfig, GateConfig, HeadingBankConfig, InitialState, NoiseConfig,
-    SdcConfig, SdcGain, SdcMode, SigmaPoints, UkfConfig,
+    AdaptiveNoiseConfig, AdaptiveRhoConfig, CalibrationConfig, EkfConfig, EstimatorConfig,
+    FilterConfig, GateConfig, HeadingBankConfig, InitialState, NoiseConfig, SdcConfig, SdcGain,
+    SdcMode, SigmaPoints, UkfConfig,
 };
-use crate::model::sdc::{Rho, RhoError};
-use crate::model::{ModelError, Preset, SwimmerParams};
+use crate::model::sdc::Rho;
+use crate::model::{Preset, SwimmerParams};
 
 /// Named parameter set.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, ToSchema)]
@@ -135,21 +135,10 @@ impl SwimmerRequest {
         if let Some(f) = self.friction_eps {
             p.friction_eps = f;
         }
-        p.validate().map_err(|e| model_error(&e, "swimmer"))?;
+        p.validate()
+            .map_err(|e| ApiError::from(e).under_qualified("swimmer"))?;
         Ok((preset, p))
     }
-}
-
-/// A `ModelError` as a problem about `prefix.<field>`.
-pub fn model_error(e: &ModelError, prefix: &str) -> ApiError {
-    let name = match e {
-        ModelError::NonFinite(n) | ModelError::NotPositive(n, _) | ModelError::Negative(n, _) => n,
-    };
-    ApiError::new(
-        ProblemType::InvalidField,
-        format!("{prefix}.{e}"),
-        &join_path(prefix, name),
-    )
 }
 
 /// Estimator kinds.
@@ -696,17 +685,7 @@ impl EstimatorDto {
                 heading_bank: u.heading_bank,
             }),
             EstimatorDto::Sdc(s) => {
-                let rho = Rho::new(s.rho).map_err(|e| {
-                    let field = match e {
-                        RhoError::BadWeight(i, _) => format!("estimator.rho[{i}]"),
-                        RhoError::NotNormalized(_) => "estimator.rho".to_string(),
-                    };
-                    ApiError::new(
-                        ProblemType::InvalidField,
-                        format!("{e} (rho must lie on the probability simplex)"),
-                        &field,
-                    )
-                })?;
+                let rho = Rho::new(s.rho).map_err(|e| ApiError::from(e).under("estimator"))?;
                 EstimatorConfig::Sdc(SdcConfig {
                     rho,
                     eps_phi: s.eps_phi,
@@ -727,7 +706,7 @@ impl EstimatorDto {
                 })
             }
         };
-        cfg.validate().map_err(|e| estimate_config_error(&e))?;
+        cfg.validate()?;
         Ok(cfg)
     }
 }
@@ -779,30 +758,9 @@ impl InitialDto {
             },
             sigma_omega: self.sigma_omega,
         };
-        i.validate().map_err(|e| estimate_config_error(&e))?;
+        i.validate()?;
         Ok(i)
     }
-}
-
-/// A configuration error of the estimator as a problem naming the wire field.
-pub fn estimate_config_error(e: &EstimateError) -> ApiError {
-    let field = match e {
-        EstimateError::InvalidField { field, .. } => match *field {
-            f if f.starts_with("initial.") => f.to_string(),
-            f @ ("eps_phi" | "alpha" | "riccati_factor") => format!("estimator.{f}"),
-            f if f.starts_with("adaptive") => format!("estimator.filter.{f}"),
-            f if f.starts_with("calibration")
-                || f.starts_with("heading_bank")
-                || f.starts_with("sigma_points")
-                || f.starts_with("adaptive_rho") =>
-            {
-                format!("estimator.{f}")
-            }
-            f => format!("estimator.filter.{f}"),
-        },
-        _ => "estimator".to_string(),
-    };
-    ApiError::new(ProblemType::InvalidField, e.to_string(), &field)
 }
 
 #[cfg(test)]

@@ -12,12 +12,12 @@ use utoipa::ToSchema;
 
 use crate::api::problem::{ApiError, ProblemType};
 use crate::control::{
-    Circle, ControlError, Figure8, Hold, OscillatorLimit, Reference, TrackingGains, YawRealisation,
+    Circle, Figure8, Hold, OscillatorLimit, Reference, TrackingGains, YawRealisation,
 };
 use crate::estimate::robust::RobustConfig;
+use crate::model::SwimmerParams;
 use crate::model::propulsion::SwitchConfig;
-use crate::model::{ModelError, SwimmerParams};
-use crate::session::command::{ControlLoop, ControlSetupError, ControllerSpec};
+use crate::session::command::{ControlLoop, ControllerSpec};
 use crate::units::{LENGTH, TORQUE};
 
 /// Reference trajectory kinds.
@@ -348,21 +348,8 @@ impl ControllerDto {
         };
         spec.gains
             .validate()
-            .map_err(|e| control_error(&e, "gains"))?;
-        ControlLoop::new(params, &spec).map_err(|e| match e {
-            ControlSetupError::Control(e) => control_error(&e, "reference"),
-            ControlSetupError::Switch(e) => {
-                let name = match &e {
-                    ModelError::NonFinite(n)
-                    | ModelError::NotPositive(n, _)
-                    | ModelError::Negative(n, _) => *n,
-                };
-                invalid(
-                    format!("controller.switch.{e}"),
-                    &format!("controller.switch.{name}"),
-                )
-            }
-        })?;
+            .map_err(|e| ApiError::from(e).under("controller.gains"))?;
+        ControlLoop::new(params, &spec)?;
         Ok(spec)
     }
 
@@ -399,25 +386,6 @@ impl ControllerDto {
             watchdog_secs: spec.watchdog_secs,
         }
     }
-}
-
-/// A controller error as a problem about `controller.<part>.<name>`.
-fn control_error(e: &ControlError, part: &str) -> ApiError {
-    let name = match e {
-        ControlError::NonFinite(n) | ControlError::NotPositive(n, _) | ControlError::Zero(n) => {
-            n.split(' ').next().unwrap_or(n)
-        }
-        ControlError::InfeasibleReference { .. } | ControlError::NonFiniteOutput(_) => "",
-    };
-    let name = name.strip_prefix("center.").map_or(name, |_| "center");
-    let field = if name.is_empty() {
-        format!("controller.{part}")
-    } else if name.starts_with("plant.") {
-        "swimmer".to_string()
-    } else {
-        format!("controller.{part}.{name}")
-    };
-    invalid(e.to_string(), &field)
 }
 
 /// Robust wrapper settings.

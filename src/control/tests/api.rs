@@ -52,7 +52,7 @@ fn non_finite_inputs_are_typed_errors_and_leave_the_state_alone() {
     ));
     assert!(matches!(
         c.command(0.1, &q, -1.0),
-        Err(ControlError::NonFinite(_))
+        Err(ControlError::NegativeOrNonFinite("dt"))
     ));
     assert_eq!(c.z_d(), z_d);
 }
