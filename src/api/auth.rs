@@ -230,15 +230,6 @@ fn store_of(app: &AppState) -> Result<&std::sync::Arc<crate::store::Store>, ApiE
     })
 }
 
-fn key_store_problem(e: &crate::store::StoreError) -> ApiError {
-    ApiError::new(
-        ProblemType::StoreUnavailable,
-        format!("the key store failed: {e}; nothing changed, retry"),
-        "",
-    )
-    .retry_after(1)
-}
-
 /// List API keys (admin).
 #[utoipa::path(
     get, path = "/v1/keys", tag = "keys",
@@ -254,7 +245,7 @@ pub async fn list_keys(State(app): State<AppState>) -> Result<Json<KeyList>, Api
     let keys = tokio::task::spawn_blocking(move || store.keys())
         .await
         .map_err(|e| ApiError::plain(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()))?
-        .map_err(|e| key_store_problem(&e))?;
+        .map_err(|e| ApiError::from(e).context("the key store"))?;
     Ok(Json(KeyList {
         keys: keys.iter().map(KeyDto::from).collect(),
     }))
@@ -307,7 +298,7 @@ pub async fn create_key(
     tokio::task::spawn_blocking(move || store.insert_key(&stored))
         .await
         .map_err(|e| ApiError::plain(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()))?
-        .map_err(|e| key_store_problem(&e))?;
+        .map_err(|e| ApiError::from(e).context("the key store"))?;
     app.gate.put_key(record.clone());
     tracing::info!(key = %record.id, tenant = %record.tenant, role = %record.role, "API key created");
     Ok((
@@ -344,7 +335,7 @@ pub async fn revoke_key(
     })
     .await
     .map_err(|e| ApiError::plain(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()))?
-    .map_err(|e| key_store_problem(&e))?
+    .map_err(|e| ApiError::from(e).context("the key store"))?
     .ok_or_else(not_found)?;
     app.gate.put_key(revoked.clone());
     tracing::info!(key = %revoked.id, "API key revoked");

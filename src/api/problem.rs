@@ -4,7 +4,10 @@
 //! problems that name the offending field (`frames[2].x`, `estimator.rho[1]`). Responses that
 //! other layers produce (404 for unknown routes, 405, body limits, timeouts, panics, WebSocket
 //! upgrade refusals) are rewritten by [`problem_responses`] so that no error escapes in
-//! another format.
+//! another format. Core errors become problems in one place, the `From` impls of
+//! `problem/from.rs`.
+
+mod from;
 
 use std::borrow::Cow;
 
@@ -324,6 +327,44 @@ impl ApiError {
         self
     }
 
+    /// Prefixes every field path with `prefix`, and the detail too: for a problem whose detail
+    /// starts with the field's name (`mass must be positive` becomes `swimmer.mass must be
+    /// positive` about `swimmer.mass`).
+    pub fn under_qualified(self, prefix: &str) -> Self {
+        self.under(prefix)
+            .map_detail(|detail| join_path(prefix, detail))
+    }
+
+    /// Says what failed or was being done: `what: <detail>` (`reading the store: …`, `camera
+    /// CSV: …`).
+    pub fn context(self, what: &str) -> Self {
+        self.map_detail(|detail| format!("{what}: {detail}"))
+    }
+
+    /// A problem that names no field gets one entry for the value as a whole (field `""`), so
+    /// that [`Self::under`] names the prefix (`controller.reference`, `frames[2]`).
+    pub fn with_root_field(mut self) -> Self {
+        if self.problem.errors.is_empty() {
+            self.problem.errors.push(FieldError {
+                field: String::new(),
+                message: self.problem.detail.clone(),
+            });
+        }
+        self
+    }
+
+    /// Rewrites the detail and the field messages that repeat it.
+    fn map_detail(mut self, f: impl Fn(&str) -> String) -> Self {
+        let detail = f(&self.problem.detail);
+        for e in &mut self.problem.errors {
+            if e.message == self.problem.detail {
+                e.message.clone_from(&detail);
+            }
+        }
+        self.problem.detail = detail;
+        self
+    }
+
     /// Sets the failing batch index.
     pub fn at_index(mut self, index: usize) -> Self {
         self.problem.index = Some(index);
@@ -334,26 +375,6 @@ impl ApiError {
     pub fn retry_after(mut self, secs: u32) -> Self {
         self.retry_after = Some(secs);
         self
-    }
-}
-
-impl From<crate::model::limits::Implausible> for ApiError {
-    fn from(e: crate::model::limits::Implausible) -> Self {
-        ApiError::new(
-            ProblemType::Implausible,
-            format!("{e}; nothing changed"),
-            e.field,
-        )
-    }
-}
-
-impl From<crate::model::limits::LimitsError> for ApiError {
-    fn from(e: crate::model::limits::LimitsError) -> Self {
-        ApiError::new(
-            ProblemType::InvalidField,
-            e.to_string(),
-            &format!("limits.{}", e.field),
-        )
     }
 }
 

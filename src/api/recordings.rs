@@ -16,7 +16,6 @@ use serde::Serialize;
 use utoipa::ToSchema;
 
 use super::problem::{ApiError, Problem, ProblemType};
-use super::routes::store_problem;
 use super::auth::Caller;
 use crate::app::AppState;
 use crate::auth::{Principal, Role};
@@ -74,12 +73,13 @@ pub fn visible(caller: &Principal, row: &SessionRow) -> bool {
         || StoredConfig::tenant_of(&row.config_json).is_some_and(|t| caller.sees(&t))
 }
 
-/// The row of recording `id` if `caller` may see it (blocking).
-fn visible_row(store: &Store, caller: &Principal, id: &str) -> Result<SessionRow, StoreError> {
-    store
-        .session(id)?
-        .filter(|row| visible(caller, row))
-        .ok_or_else(|| StoreError::UnknownSession(id.to_string()))
+/// The row of recording `id` if it exists and `caller` may see it (blocking).
+fn visible_row(
+    store: &Store,
+    caller: &Principal,
+    id: &str,
+) -> Result<Option<SessionRow>, StoreError> {
+    Ok(store.session(id)?.filter(|row| visible(caller, row)))
 }
 
 fn store_of(app: &AppState) -> Result<Arc<Store>, ApiError> {
@@ -100,20 +100,27 @@ fn not_found(id: &str) -> ApiError {
     )
 }
 
-fn read_problem(id: &str, e: &StoreError) -> ApiError {
-    match e {
-        StoreError::UnknownSession(_) => not_found(id),
-        e => store_problem("reading the store", e),
-    }
-}
+/// What a failed store operation of this API was doing.
+const READING: &str = "reading the store";
 
 /// Runs a store read on the blocking pool.
 async fn blocking<T: Send + 'static>(
     f: impl FnOnce() -> Result<T, StoreError> + Send + 'static,
-) -> Result<T, StoreError> {
+) -> Result<T, ApiError> {
     tokio::task::spawn_blocking(f)
         .await
         .unwrap_or(Err(StoreError::Closed))
+        .map_err(|e| ApiError::from(e).context(READING))
+}
+
+/// A store answer with an unknown session as `None` (exports and deletion report it as an
+/// error, a lookup as `None`).
+fn found<T>(r: Result<T, StoreError>) -> Result<Option<T>, StoreError> {
+    match r {
+        Ok(v) => Ok(Some(v)),
+        Err(StoreError::UnknownSession(_)) => Ok(None),
+        Err(e) => Err(e),
+    }
 }
 
 /// List recordings.
@@ -130,9 +137,7 @@ pub async fn list_recordings(
     Caller(caller): Caller,
 ) -> Result<Json<RecordingList>, ApiError> {
     let store = store_of(&app)?;
-    let rows = blocking(move || store.list_sessions())
-        .await
-        .map_err(|e| store_problem("reading the store", &e))?;
+    let rows = blocking(move || store.list_sessions()).await?;
     let recordings: Vec<_> = rows
         .into_iter()
         .filter(|r| visible(&caller, r))
@@ -163,8 +168,8 @@ pub async fn get_recording(
     let store = store_of(&app)?;
     let key = id.clone();
     let row = blocking(move || visible_row(&store, &caller, &key))
-        .await
-        .map_err(|e| read_problem(&id, &e))?;
+        .await?
+        .ok_or_else(|| not_found(&id))?;
     Ok(Json(dto(&app, row)))
 }
 
@@ -192,12 +197,13 @@ pub async fn export_csv(
     let store = store_of(&app)?;
     let key = id.clone();
     let csv = blocking(move || {
-        let row = visible_row(&store, &caller, &key)?;
-        let header = header_for(&row);
-        store.export_csv(&key, &header)
+        let Some(row) = visible_row(&store, &caller, &key)? else {
+            return Ok(None);
+        };
+        found(store.export_csv(&key, &header_for(&row)))
     })
-    .await
-    .map_err(|e| read_problem(&id, &e))?;
+    .await?
+    .ok_or_else(|| not_found(&id))?;
     Ok(attachment(
         csv,
         "text/csv; charset=utf-8",
@@ -226,11 +232,13 @@ pub async fn export_ndjson(
     let store = store_of(&app)?;
     let key = id.clone();
     let text = blocking(move || {
-        visible_row(&store, &caller, &key)?;
-        store.export_ndjson(&key)
+        if visible_row(&store, &caller, &key)?.is_none() {
+            return Ok(None);
+        }
+        found(store.export_ndjson(&key))
     })
-        .await
-        .map_err(|e| read_problem(&id, &e))?;
+    .await?
+    .ok_or_else(|| not_found(&id))?;
     Ok(attachment(text, "application/x-ndjson", &id, "ndjson"))
 }
 
@@ -254,8 +262,8 @@ pub async fn delete_recording(
     let store = store_of(&app)?;
     let (reader, key) = (store.clone(), id.clone());
     blocking(move || visible_row(&reader, &caller, &key))
-        .await
-        .map_err(|e| read_problem(&id, &e))?;
+        .await?
+        .ok_or_else(|| not_found(&id))?;
     if let Ok(uuid) = uuid::Uuid::parse_str(&id)
         && app.registry.get(&uuid).is_some()
     {
@@ -265,10 +273,9 @@ pub async fn delete_recording(
             "id",
         ));
     }
-    store
-        .delete_session(&id)
-        .await
-        .map_err(|e| read_problem(&id, &e))?;
+    found(store.delete_session(&id).await)
+        .map_err(|e| ApiError::from(e).context(READING))?
+        .ok_or_else(|| not_found(&id))?;
     tracing::info!(recording = %id, "recording deleted");
     Ok(StatusCode::NO_CONTENT)
 }

@@ -11,7 +11,6 @@ use serde::de::DeserializeOwned;
 use utoipa::IntoParams;
 use uuid::Uuid;
 
-use super::dto::config::estimate_config_error;
 use super::dto::{
     BatchReply, CreateSession, EstimateReply, FrameOrBatch, Frames, Health, ResetRequest,
     SessionDto, SessionList, SessionSummary,
@@ -20,10 +19,7 @@ use super::problem::{ApiError, ApiJson, Problem, ProblemType, check_json_content
 use super::auth::Caller;
 use crate::app::AppState;
 use crate::auth::Principal;
-use crate::estimate::EstimateError;
-use crate::estimate::robust::RobustError;
-use crate::session::SessionError;
-use crate::session::{BatchError, CreateError, FrameError, ResetError, Session, StoredConfig};
+use crate::session::{CreateError, Session, SessionError, StoredConfig};
 
 /// `?covariance=true` adds the full covariance to each estimate.
 #[derive(Debug, Clone, Copy, Default, Deserialize, IntoParams)]
@@ -76,27 +72,6 @@ impl<T: DeserializeOwned + Default, S: Send + Sync> FromRequest<S> for OptionalJ
     }
 }
 
-/// A failed store operation as a problem (503: nothing changed, retry).
-pub fn store_problem(what: &str, e: &crate::store::StoreError) -> ApiError {
-    ApiError::new(
-        ProblemType::StoreUnavailable,
-        format!("{what}: {e}; nothing changed, retry"),
-        "",
-    )
-    .retry_after(1)
-}
-
-/// A refused reset as a problem.
-pub fn reset_problem(e: &ResetError) -> ApiError {
-    match e {
-        ResetError::Estimate(e) => estimate_config_error(e),
-        ResetError::Implausible(e) => ApiError::from(*e),
-        ResetError::Unavailable(why) => {
-            ApiError::new(ProblemType::StoreUnavailable, why.clone(), "").retry_after(1)
-        }
-    }
-}
-
 /// The live session `id` if `caller` may see it (404 problem naming `id` otherwise: another
 /// tenant's session is answered like an unknown one).
 pub fn lookup(app: &AppState, caller: &Principal, id: &str) -> Result<Arc<Session>, ApiError> {
@@ -112,57 +87,6 @@ pub fn lookup(app: &AppState, caller: &Principal, id: &str) -> Result<Arc<Sessio
         .get(&uuid)
         .filter(|s| caller.sees(s.tenant()))
         .ok_or_else(not_found)
-}
-
-/// A refused frame as a problem.
-pub fn frame_problem(e: &FrameError) -> ApiError {
-    let refused = match e {
-        FrameError::Refused(r) => r,
-        FrameError::Implausible(e) => return ApiError::from(*e),
-        FrameError::Unavailable(why) => {
-            return ApiError::new(
-                ProblemType::StoreUnavailable,
-                format!("{why}; the frame was not fused, retry it"),
-                "",
-            )
-            .retry_after(1);
-        }
-    };
-    let t = match refused {
-        RobustError::TooLate { .. } => ProblemType::TimeNotIncreasing,
-        RobustError::Estimate(e) => match e {
-            EstimateError::NonFinite(_) => ProblemType::NonFinite,
-            EstimateError::TimeNotIncreasing { .. } => ProblemType::TimeNotIncreasing,
-            EstimateError::GapTooLarge { .. } => ProblemType::GapTooLarge,
-            EstimateError::Numerical(_)
-            | EstimateError::Config(_)
-            | EstimateError::InvalidField { .. } => ProblemType::NumericalFailure,
-        },
-    };
-    let detail = match refused {
-        RobustError::TooLate { t, oldest } => format!(
-            "time {t} s is before the previous frame at {oldest} s and outside the rewind \
-             window (robust.rewind_frames); the session is unchanged"
-        ),
-        _ => format!("{e}; the session is unchanged"),
-    };
-    ApiError::new(t, detail, e.field())
-}
-
-/// A refused batch as a problem (fields under `frames[i]`).
-pub fn batch_problem(e: &BatchError) -> ApiError {
-    let mut p = frame_problem(&e.error);
-    if p.problem.errors.is_empty() {
-        p.problem.errors.push(super::problem::FieldError {
-            field: String::new(),
-            message: p.problem.detail.clone(),
-        });
-    }
-    p.problem.detail = format!(
-        "frame {}: {}; the batch was refused as a whole",
-        e.index, p.problem.detail
-    );
-    p.under(&format!("frames[{}]", e.index)).at_index(e.index)
 }
 
 fn shutting_down() -> ApiError {
@@ -207,32 +131,15 @@ pub async fn create_session(
     let session = app
         .registry
         .create(spec, &caller.tenant, app.config.tenant_max_sessions)
-        .map_err(|e| match e {
-        CreateError::TenantFull { tenant, max } => {
-            app.metrics.quota_refusals.with_label_values(&["sessions"]).inc();
-            ApiError::new(
-                ProblemType::TenantQuota,
-                format!("tenant `{tenant}` holds its maximum of {max} sessions; delete one or retry later"),
-                "",
-            )
-            .retry_after(30)
-        }
-        CreateError::Full { max } => ApiError::new(
-            ProblemType::SessionLimit,
-            format!("the service holds its maximum of {max} sessions; delete one or retry later"),
-            "",
-        )
-        .retry_after(5),
-        CreateError::Build(SessionError::Estimate(e)) => estimate_config_error(&e),
-        CreateError::Build(SessionError::Control(e)) => {
-            ApiError::new(ProblemType::InvalidField, e.to_string(), "controller")
-        }
-        CreateError::Build(SessionError::Limits(e)) => ApiError::from(e),
-        CreateError::Build(SessionError::Implausible(e)) => {
-            app.metrics.implausible.with_label_values(&["initial"]).inc();
-            ApiError::from(e)
-        }
-    })?;
+        .inspect_err(|e| match e {
+            CreateError::TenantFull { .. } => {
+                app.metrics.quota_refusals.with_label_values(&["sessions"]).inc();
+            }
+            CreateError::Build(SessionError::Implausible(_)) => {
+                app.metrics.implausible.with_label_values(&["initial"]).inc();
+            }
+            _ => {}
+        })?;
     let id = session.id();
     if let Some(store) = session.store() {
         let created = store
@@ -240,7 +147,7 @@ pub async fn create_session(
             .await;
         if let Err(e) = created {
             app.registry.discard(&id);
-            return Err(store_problem("the session could not be recorded", &e));
+            return Err(ApiError::from(e).context("the session could not be recorded"));
         }
     }
     let dto = SessionDto::new(&session);
@@ -318,10 +225,9 @@ pub async fn delete_session(
         // The session is gone from memory; its record stays open and would be restored
         // at the next start. Say so rather than pretend.
         tracing::error!(session = %s.id(), error = %e, "closing the session's record failed");
-        return Err(store_problem(
+        return Err(ApiError::from(e).context(
             "the session was removed but its record could not be closed (it would be \
              restored at the next start)",
-            &e,
         ));
     }
     tracing::info!(session = %s.id(), "session deleted");
@@ -350,11 +256,7 @@ pub async fn reset_session(
 ) -> Result<Json<SessionDto>, ApiError> {
     let s = lookup(&app, &caller, &id)?;
     let initial = req.initial.as_ref().map(|i| i.resolve()).transpose()?;
-    s.reset(initial.as_ref())
-        .map_err(|e| reset_problem(&e))?
-        .committed(&s)
-        .await
-        .map_err(|e| frame_problem(&e))?;
+    s.reset(initial.as_ref())?.committed(&s).await?;
     app.metrics
         .resets
         .with_label_values(&[crate::metrics::reset_reason::CLIENT])
@@ -393,23 +295,16 @@ pub async fn post_measurements(
     let session = lookup(&app, &caller, &id)?;
     match body.into_frames(app.config.max_batch_frames)? {
         Frames::Single(f) => {
-            let (out, pending) = session
-                .step(&f, &app.metrics)
-                .map_err(|e| frame_problem(&e))?;
-            pending
-                .committed(&session)
-                .await
-                .map_err(|e| frame_problem(&e))?;
+            let (out, pending) = session.step(&f, &app.metrics)?;
+            pending.committed(&session).await?;
             Ok(Json(EstimateReply::new(&out, q.covariance)).into_response())
         }
         Frames::Batch(frames) => {
             let mut out = Vec::with_capacity(frames.len());
             session
-                .step_batch(&frames, &app.metrics, &mut out)
-                .map_err(|e| batch_problem(&e))?
+                .step_batch(&frames, &app.metrics, &mut out)?
                 .committed(&session)
-                .await
-                .map_err(|e| frame_problem(&e))?;
+                .await?;
             let results = out
                 .iter()
                 .map(|o| EstimateReply::new(o, q.covariance))
