@@ -19,16 +19,23 @@ DATA="${DATA:-$ROOT/tests/data}"
 
 WORK="$(mktemp -d)"
 LOG="$WORK/server.log"
-MICROSWIM_DB_PATH="$WORK/microswim.db" "$BIN" serve --listen 127.0.0.1:0 --log-format json \
-  --shutdown-grace-secs 5 2>"$LOG" &
+# Keys required, as in a deployment: a throw-away bootstrap admin key, sent by every client
+# below; /metrics also on its own open address.
+MICROSWIM_API_KEY="$("$BIN" keys token)"
+export MICROSWIM_API_KEY
+MICROSWIM_BOOTSTRAP_KEY="$MICROSWIM_API_KEY" MICROSWIM_DB_PATH="$WORK/microswim.db" \
+  "$BIN" serve --listen 127.0.0.1:0 --metrics-listen 127.0.0.1:0 --auth required \
+  --log-format json --shutdown-grace-secs 5 2>"$LOG" &
 PID=$!
 cleanup() { kill -9 "$PID" 2>/dev/null || true; rm -rf "$WORK"; }
 trap cleanup EXIT
 
-ADDR=""
+ADDR="" METRICS_ADDR=""
+addr_of() { grep "\"message\":\"$1\"" "$LOG" | grep -o '"addr":"127\.0\.0\.1:[0-9]*"' | head -1 | cut -d'"' -f4 || true; }
 for _ in $(seq 1 100); do
-  ADDR="$(grep -o '"addr":"127\.0\.0\.1:[0-9]*"' "$LOG" | head -1 | cut -d'"' -f4 || true)"
-  [[ -n "$ADDR" ]] && break
+  ADDR="$(addr_of listening)"
+  METRICS_ADDR="$(addr_of "metrics listening (GET /metrics, open)")"
+  [[ -n "$ADDR" && -n "$METRICS_ADDR" ]] && break
   sleep 0.1
 done
 [[ -n "$ADDR" ]] || { echo "[live] server did not start:" >&2; cat "$LOG" >&2; exit 1; }
@@ -43,8 +50,16 @@ echo "[live] streaming $RUN over the WebSocket"
 
 bash "$ROOT/.ci/schemathesis.sh" "$URL"
 
-echo "[live] promtool check metrics"
-curl -fsS "$URL/metrics" >"$WORK/metrics.txt"
+echo "[live] authentication: no key 401, the key 200; /metrics admin-only on the main port"
+code() { curl -s -o /dev/null -w '%{http_code}' "$@"; }
+[[ "$(code "$URL/v1/sessions")" == 401 ]] || { echo "[live] /v1/sessions answered without a key" >&2; exit 1; }
+[[ "$(code -H "Authorization: Bearer $MICROSWIM_API_KEY" "$URL/v1/sessions")" == 200 ]] || { echo "[live] the key was refused" >&2; exit 1; }
+[[ "$(code "$URL/metrics")" == 401 ]] || { echo "[live] /metrics answered without a key" >&2; exit 1; }
+grep -q "$MICROSWIM_API_KEY" "$LOG" && { echo "[live] the key appears in the log" >&2; exit 1; }
+
+echo "[live] promtool check metrics (the open metrics_listen address $METRICS_ADDR)"
+curl -fsS "http://$METRICS_ADDR/metrics" >"$WORK/metrics.txt"
+grep -q "${MICROSWIM_API_KEY#msk_}" "$WORK/metrics.txt" && { echo "[live] the key appears in the metrics" >&2; exit 1; }
 out="$(promtool check metrics <"$WORK/metrics.txt" 2>&1 || true)"
 if [[ -n "$out" ]]; then
   echo "[live] promtool: $out" >&2

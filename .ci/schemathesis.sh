@@ -5,7 +5,8 @@
 #
 # Env knobs: SCHEMATHESIS_MAX_EXAMPLES (default 30 per operation), SCHEMATHESIS_SEED (default 1,
 # reproducible), SCHEMATHESIS_TIMEOUT (whole-run wall clock limit, default 300 s),
-# SCHEMATHESIS_REPORT_DIR (default /tmp/microswim-schemathesis), MICROSWIM_VENV.
+# SCHEMATHESIS_REPORT_DIR (default /tmp/microswim-schemathesis), MICROSWIM_VENV,
+# MICROSWIM_API_KEY (sent as `Authorization: Bearer …` with every request when set).
 # Reports: junit.xml and events.ndjson in the report dir (overwritten each run); schemathesis' own state
 # (.hypothesis/, .schemathesis/) is kept there too, not in the repository.
 #
@@ -39,17 +40,24 @@ TIMEOUT="${SCHEMATHESIS_TIMEOUT:-300}"
 REPORT_DIR="${SCHEMATHESIS_REPORT_DIR:-/tmp/microswim-schemathesis}"
 CHECKS=not_a_server_error,status_code_conformance,content_type_conformance,response_schema_conformance,unsupported_method
 
+AUTH=()
+if [[ -n "${MICROSWIM_API_KEY:-}" ]]; then
+  AUTH=(--header "Authorization: Bearer $MICROSWIM_API_KEY")
+fi
+
 [[ -x "$VENV/bin/schemathesis" ]] || bash "$ROOT/.ci/tools.sh"
 mkdir -p "$REPORT_DIR"
 cd "$REPORT_DIR"
 
 echo "[schemathesis] target $URL/openapi.json, max $MAX_EXAMPLES examples/operation, seed $SEED, limit ${TIMEOUT}s"
 echo "[schemathesis] checks: $CHECKS"
+echo "[schemathesis] authentication: ${MICROSWIM_API_KEY:+API key (header)}${MICROSWIM_API_KEY:-none}" | sed 's/msk_[0-9a-f_]*/…/' 
 echo "[schemathesis] reports: $REPORT_DIR"
 t0=$SECONDS
 rc=0
 timeout --kill-after=10 "$TIMEOUT" "$VENV/bin/schemathesis" run "$URL/openapi.json" \
   --url "$URL" \
+  "${AUTH[@]}" \
   --checks "$CHECKS" \
   --max-examples "$MAX_EXAMPLES" \
   --seed "$SEED" \

@@ -245,8 +245,13 @@ run_and_probe() {
   RUN_STARTED=1
 
   step "podman run -d -p 127.0.0.1:$PORT:8080 (read-only rootfs, data volume at /var/lib/microswim)"
+  # The container listens on 0.0.0.0: with no key it would refuse to start (auth = auto), so
+  # it gets a throw-away bootstrap key (random hex in the token format).
+  local boot
+  boot="msk_$(od -An -N8 -tx1 /dev/urandom | tr -d ' \n')_$(od -An -N32 -tx1 /dev/urandom | tr -d ' \n')"
   podman_quiet run -d --name "$CTR" \
     -p "127.0.0.1:$PORT:8080" \
+    -e MICROSWIM_BOOTSTRAP_KEY="$boot" \
     --read-only --tmpfs /tmp \
     -v "$VOL:/var/lib/microswim" \
     "$IMAGE" >/dev/null

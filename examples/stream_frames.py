@@ -16,6 +16,7 @@ RMS. The session is deleted at the end (--keep keeps it).
 """
 
 import argparse
+import os
 import asyncio
 import json
 import math
@@ -36,10 +37,16 @@ def read_run(path):
     return header, rows
 
 
+# An API key for a service that requires one (never printed).
+KEY = os.environ.get("MICROSWIM_API_KEY")
+
+
 def rest(base, method, path, body=None):
     data = None if body is None else json.dumps(body).encode()
     req = urllib.request.Request(base + path, data=data, method=method)
     req.add_header("content-type", "application/json")
+    if KEY:
+        req.add_header("authorization", f"Bearer {KEY}")
     try:
         with urllib.request.urlopen(req, timeout=10) as res:
             text = res.read()
@@ -69,7 +76,8 @@ async def stream(args):
     se_pos = se_phi = 0.0
     scored = 0
     try:
-        async with connect(ws_url, max_size=2**20) as ws:
+        headers = {"Authorization": f"Bearer {KEY}"} if KEY else None
+        async with connect(ws_url, max_size=2**20, additional_headers=headers) as ws:
             prev = first
             next_print = rows[0]["t"]
             for k, row in enumerate(rows):

@@ -155,10 +155,17 @@ fn build_gate(config: &ServiceConfig, store: Option<&Store>) -> std::io::Result<
     };
     let keys = KeySet::new(stored);
     let bootstrap = config.bootstrap_key.as_ref().map(|t| {
-        KeyRecord::new(t, TenantId::default_tenant(), Role::Admin, "bootstrap".into(), 0)
+        KeyRecord::new(
+            t,
+            TenantId::default_tenant(),
+            Role::Admin,
+            "bootstrap".into(),
+            0,
+        )
     });
     let usable = keys.active() + usize::from(bootstrap.is_some());
-    let access = Access::resolve(config.auth, config.listen, usable).map_err(std::io::Error::other)?;
+    let access =
+        Access::resolve(config.auth, config.listen, usable).map_err(std::io::Error::other)?;
     match access {
         Access::Open if config.auth == AuthMode::Off => tracing::warn!(
             listen = %config.listen,
@@ -168,7 +175,10 @@ fn build_gate(config: &ServiceConfig, store: Option<&Store>) -> std::io::Result<
             listen = %config.listen,
             "authentication off: loopback address and no API keys; create one with `microswim keys create --tenant NAME --role admin` and restart to require keys"
         ),
-        Access::Keys => tracing::info!(keys = usable, "authentication required (Authorization: Bearer <API key>)"),
+        Access::Keys => tracing::info!(
+            keys = usable,
+            "authentication required (Authorization: Bearer <API key>)"
+        ),
     }
     Ok(Gate::new(
         access,
@@ -299,7 +309,9 @@ impl Application {
 
     /// The bound `metrics_listen` address, if any.
     pub fn metrics_addr(&self) -> Option<SocketAddr> {
-        self.metrics_listener.as_ref().and_then(|l| l.local_addr().ok())
+        self.metrics_listener
+            .as_ref()
+            .and_then(|l| l.local_addr().ok())
     }
 
     /// The shared state (for tests and embedding).

@@ -45,8 +45,8 @@ pub mod units;
 pub mod cli;
 
 pub mod api;
-pub mod auth;
 pub mod app;
+pub mod auth;
 pub mod config;
 pub mod jobs;
 pub mod metrics;

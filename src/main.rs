@@ -135,12 +135,22 @@ impl ServeArgs {
         put("auth", string(self.auth.clone()));
         put(
             "bootstrap_key_file",
-            string(self.bootstrap_key_file.as_ref().map(|p| p.display().to_string())),
+            string(
+                self.bootstrap_key_file
+                    .as_ref()
+                    .map(|p| p.display().to_string()),
+            ),
         );
-        put("metrics_listen", string(self.metrics_listen.map(|a| a.to_string())));
+        put(
+            "metrics_listen",
+            string(self.metrics_listen.map(|a| a.to_string())),
+        );
         put("tenant_max_sessions", int(self.tenant_max_sessions));
         put("tenant_max_jobs", int(self.tenant_max_jobs));
-        put("tenant_requests_per_sec", float(self.tenant_requests_per_sec));
+        put(
+            "tenant_requests_per_sec",
+            float(self.tenant_requests_per_sec),
+        );
         put("auth_failures_per_min", float(self.auth_failures_per_min));
         t
     }

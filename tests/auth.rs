@@ -14,7 +14,10 @@ use serde_json::{Value, json};
 use tokio_tungstenite::tungstenite::client::IntoClientRequest;
 
 /// A server requiring keys, with a bootstrap admin key and the store in `dir`.
-async fn secured(dir: &std::path::Path, tune: impl FnOnce(&mut ServiceConfig)) -> (TestApp, String) {
+async fn secured(
+    dir: &std::path::Path,
+    tune: impl FnOnce(&mut ServiceConfig),
+) -> (TestApp, String) {
     let admin = ApiToken::generate().unwrap();
     let mut cfg = ServiceConfig {
         auth: AuthMode::Required,
@@ -47,7 +50,11 @@ async fn call(
     let status = res.status().as_u16();
     let headers = res.headers().clone();
     let text = res.text().await.unwrap();
-    (status, headers, serde_json::from_str(&text).unwrap_or(Value::String(text)))
+    (
+        status,
+        headers,
+        serde_json::from_str(&text).unwrap_or(Value::String(text)),
+    )
 }
 
 async fn new_key(app: &TestApp, admin: &str, tenant: &str, role: &str) -> (String, String) {
@@ -67,7 +74,14 @@ async fn new_key(app: &TestApp, admin: &str, tenant: &str, role: &str) -> (Strin
 
 /// What a tenant holds, as its admin sees it (volatile fields left out).
 async fn snapshot(app: &TestApp, admin: &str, session: &str) -> Value {
-    let (_, _, s) = call(app, "GET", &format!("/v1/sessions/{session}"), Some(admin), None).await;
+    let (_, _, s) = call(
+        app,
+        "GET",
+        &format!("/v1/sessions/{session}"),
+        Some(admin),
+        None,
+    )
+    .await;
     let (_, _, sessions) = call(app, "GET", "/v1/sessions", Some(admin), None).await;
     let (_, _, jobs) = call(app, "GET", "/v1/jobs", Some(admin), None).await;
     let (_, _, recs) = call(app, "GET", "/v1/recordings", Some(admin), None).await;
@@ -77,7 +91,15 @@ async fn snapshot(app: &TestApp, admin: &str, session: &str) -> Value {
             .as_array()
             .unwrap()
             .iter()
-            .map(|x| json!([x["id"], x["state"], x["frames"], x["closed_at_ms"], x["revoked_at_ms"]]))
+            .map(|x| {
+                json!([
+                    x["id"],
+                    x["state"],
+                    x["frames"],
+                    x["closed_at_ms"],
+                    x["revoked_at_ms"]
+                ])
+            })
             .collect();
         out.sort_by_key(|x| x.to_string());
         out
@@ -117,19 +139,47 @@ async fn every_route_refuses_the_wrong_caller_and_changes_nothing() {
     let (_, op_b) = new_key(&app, admin, "lab-b", "operator").await;
     let (viewer_id, viewer_a) = new_key(&app, admin, "lab-a", "viewer").await;
     let (revoked_id, revoked) = new_key(&app, admin, "lab-a", "operator").await;
-    let (s, _, _) = call(&app, "DELETE", &format!("/v1/keys/{revoked_id}"), Some(admin), None).await;
+    let (s, _, _) = call(
+        &app,
+        "DELETE",
+        &format!("/v1/keys/{revoked_id}"),
+        Some(admin),
+        None,
+    )
+    .await;
     assert_eq!(s, 200);
 
     // Tenant a's resources: a session with frames (so a recording), a finished replay job.
-    let (s, _, created) = call(&app, "POST", "/v1/sessions", Some(&op_a), Some(&json!({"estimator": {"kind": "sdc"}}))).await;
+    let (s, _, created) = call(
+        &app,
+        "POST",
+        "/v1/sessions",
+        Some(&op_a),
+        Some(&json!({"estimator": {"kind": "sdc"}})),
+    )
+    .await;
     assert_eq!(s, 201, "{created}");
     let sid = created["id"].as_str().unwrap().to_string();
     for i in 1..=5 {
         let frame = json!({"t": i as f64 / 30.0, "x": 3.6e-3, "y": 1.7e-3});
-        let (s, _, b) = call(&app, "POST", &format!("/v1/sessions/{sid}/measurements"), Some(&op_a), Some(&frame)).await;
+        let (s, _, b) = call(
+            &app,
+            "POST",
+            &format!("/v1/sessions/{sid}/measurements"),
+            Some(&op_a),
+            Some(&frame),
+        )
+        .await;
         assert_eq!(s, 200, "{b}");
     }
-    let (s, _, job) = call(&app, "POST", "/v1/jobs/replay", Some(&op_a), Some(&json!({"recording": sid}))).await;
+    let (s, _, job) = call(
+        &app,
+        "POST",
+        "/v1/jobs/replay",
+        Some(&op_a),
+        Some(&json!({"recording": sid})),
+    )
+    .await;
     assert_eq!(s, 202, "{job}");
     let jid = job["id"].as_str().unwrap().to_string();
     let deadline = std::time::Instant::now() + Duration::from_secs(60);
@@ -142,7 +192,14 @@ async fn every_route_refuses_the_wrong_caller_and_changes_nothing() {
         tokio::time::sleep(Duration::from_millis(20)).await;
     }
     // The operator of tenant a sees its own; b sees none of it.
-    let (s, _, _) = call(&app, "GET", &format!("/v1/sessions/{sid}"), Some(&op_a), None).await;
+    let (s, _, _) = call(
+        &app,
+        "GET",
+        &format!("/v1/sessions/{sid}"),
+        Some(&op_a),
+        None,
+    )
+    .await;
     assert_eq!(s, 200);
 
     let before = snapshot(&app, admin, &sid).await;
@@ -173,7 +230,11 @@ async fn every_route_refuses_the_wrong_caller_and_changes_nothing() {
     let mut failures = Vec::new();
     for (method, path) in operations() {
         let url = fill(&path);
-        let body = if method == "POST" { body_for(&path) } else { None };
+        let body = if method == "POST" {
+            body_for(&path)
+        } else {
+            None
+        };
         let writes = method != "GET" || path.ends_with("/stream");
         let resource = path.contains("{id}");
         let admin_only = path.starts_with("/v1/keys") || path == "/metrics";
@@ -232,12 +293,16 @@ async fn every_route_refuses_the_wrong_caller_and_changes_nothing() {
             if Some(status) == expected {
                 refused += 1;
             } else {
-                failures.push(format!("{case}: {method} {path} -> {status}, expected {expected:?}"));
+                failures.push(format!(
+                    "{case}: {method} {path} -> {status}, expected {expected:?}"
+                ));
             }
         }
     }
     let after = snapshot(&app, admin, &sid).await;
-    println!("cross-tenant, wrong-role, missing and revoked keys: {attempts} attempts, {refused} refused");
+    println!(
+        "cross-tenant, wrong-role, missing and revoked keys: {attempts} attempts, {refused} refused"
+    );
     assert!(failures.is_empty(), "{failures:#?}");
     assert_eq!(refused, attempts);
     assert!(attempts >= 60, "{attempts}");
@@ -260,7 +325,11 @@ async fn quotas_rates_and_tickets() {
         assert_eq!(s, 201);
     }
     let (s, h, b) = call(&app, "POST", "/v1/sessions", Some(&op), Some(&json!({}))).await;
-    assert_eq!((s, b["type"].as_str()), (429, Some("urn:microswim:problem:tenant-quota")), "{b}");
+    assert_eq!(
+        (s, b["type"].as_str()),
+        (429, Some("urn:microswim:problem:tenant-quota")),
+        "{b}"
+    );
     assert!(h.get("retry-after").is_some());
     // Another tenant is not affected by lab-q's quota.
     let (s, _, _) = call(&app, "POST", "/v1/sessions", Some(&admin), Some(&json!({}))).await;
@@ -269,13 +338,31 @@ async fn quotas_rates_and_tickets() {
     // A ticket opens the stream once, without a header; a viewer gets none.
     let (_, _, list) = call(&app, "GET", "/v1/sessions", Some(&op), None).await;
     let sid = list["sessions"][0]["id"].as_str().unwrap().to_string();
-    let (s, _, _) = call(&app, "POST", &format!("/v1/sessions/{sid}/stream-ticket"), Some(&viewer), None).await;
+    let (s, _, _) = call(
+        &app,
+        "POST",
+        &format!("/v1/sessions/{sid}/stream-ticket"),
+        Some(&viewer),
+        None,
+    )
+    .await;
     assert_eq!(s, 403);
-    let (s, _, t) = call(&app, "POST", &format!("/v1/sessions/{sid}/stream-ticket"), Some(&op), None).await;
+    let (s, _, t) = call(
+        &app,
+        "POST",
+        &format!("/v1/sessions/{sid}/stream-ticket"),
+        Some(&op),
+        None,
+    )
+    .await;
     assert_eq!(s, 201, "{t}");
     let url = app.ws_url(t["url"].as_str().unwrap());
     let (mut ws, _) = tokio_tungstenite::connect_async(&url).await.unwrap();
-    common::send(&mut ws, json!({"op": "frame", "seq": 1, "t": 0.1, "x": 3.6e-3, "y": 1.7e-3})).await;
+    common::send(
+        &mut ws,
+        json!({"op": "frame", "seq": 1, "t": 0.1, "x": 3.6e-3, "y": 1.7e-3}),
+    )
+    .await;
     assert_eq!(common::recv(&mut ws).await["op"], "estimate");
     drop(ws);
     tokio::time::sleep(Duration::from_millis(100)).await;
@@ -288,7 +375,11 @@ async fn quotas_rates_and_tickets() {
     // even with a good key.
     let mut statuses = Vec::new();
     for _ in 0..6 {
-        statuses.push(call(&app, "GET", "/v1/sessions", Some("msk_nope"), None).await.0);
+        statuses.push(
+            call(&app, "GET", "/v1/sessions", Some("msk_nope"), None)
+                .await
+                .0,
+        );
     }
     assert_eq!(statuses, [401, 401, 401, 401, 401, 429]);
     let (s, h, _) = call(&app, "GET", "/v1/sessions", Some(&op), None).await;
@@ -305,7 +396,11 @@ async fn tenant_request_rate_answers_429_with_retry_after() {
     let (app, admin) = secured(dir.path(), |c| c.tenant_requests_per_sec = 5.0).await;
     let mut statuses = Vec::new();
     for _ in 0..12 {
-        statuses.push(call(&app, "GET", "/v1/sessions", Some(&admin), None).await.0);
+        statuses.push(
+            call(&app, "GET", "/v1/sessions", Some(&admin), None)
+                .await
+                .0,
+        );
     }
     // A burst of twice the rate, then 429.
     assert!(statuses[..10].iter().all(|s| *s == 200), "{statuses:?}");
@@ -338,7 +433,10 @@ async fn keys_made_by_the_command_line_work_and_revocation_takes_effect() {
                 if s == want {
                     return;
                 }
-                assert!(std::time::Instant::now() < deadline, "still {s}, want {want}");
+                assert!(
+                    std::time::Instant::now() < deadline,
+                    "still {s}, want {want}"
+                );
                 tokio::time::sleep(Duration::from_millis(100)).await;
             }
         }
@@ -349,7 +447,10 @@ async fn keys_made_by_the_command_line_work_and_revocation_takes_effect() {
     // The admin lists it as revoked, without any secret.
     let (_, _, keys) = call(&app, "GET", "/v1/keys", Some(&admin), None).await;
     let text = keys.to_string();
-    assert!(text.contains(token.id().as_str()) && !text.contains(&key[21..]), "{text}");
+    assert!(
+        text.contains(token.id().as_str()) && !text.contains(&key[21..]),
+        "{text}"
+    );
     app.stop().await;
 }
 
@@ -367,7 +468,10 @@ async fn start_up_policy() {
         listen: "0.0.0.0:0".parse().unwrap(),
         ..base.clone()
     };
-    let e = Application::build(exposed.clone()).await.unwrap_err().to_string();
+    let e = Application::build(exposed.clone())
+        .await
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("--auth off") && e.contains("keys create"), "{e}");
     // Unless auth is off explicitly.
     let off = ServiceConfig {

@@ -28,7 +28,7 @@ spec:
         app.kubernetes.io/component: server
       annotations:
         prometheus.io/scrape: "true"
-        prometheus.io/port: "8080"
+        prometheus.io/port: "9090"
         prometheus.io/path: /metrics
     spec:
       # SIGTERM -> readiness 503, WebSockets closed with 1001, up to shutdown_grace_secs (10 s) for
@@ -55,6 +55,10 @@ spec:
             - name: http
               containerPort: 8080
               protocol: TCP
+            # GET /metrics only, open: for Prometheus inside the cluster (not in the Service).
+            - name: metrics
+              containerPort: 9090
+              protocol: TCP
           env:
             - name: MICROSWIM_CONFIG
               value: /etc/microswim/config.toml
@@ -64,6 +68,14 @@ spec:
               value: /var/lib/microswim/microswim.db
             - name: MICROSWIM_LOG_FORMAT
               value: json
+            - name: MICROSWIM_METRICS_LISTEN
+              value: 0.0.0.0:9090
+            # auth = auto: keys required on 0.0.0.0; the bootstrap admin key from the Secret.
+            - name: MICROSWIM_BOOTSTRAP_KEY
+              valueFrom:
+                secretKeyRef:
+                  name: microswim-bootstrap
+                  key: bootstrap-key
             # The root filesystem is read-only; SQLite's temporary files go to the /tmp emptyDir.
             - name: SQLITE_TMPDIR
               value: /tmp

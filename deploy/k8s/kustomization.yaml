@@ -9,6 +9,8 @@ resources:
   - pvc.yaml
   - deployment.yaml
   - service.yaml
+  - secret.yaml
+  - ingress.yaml
 images:
   - name: microswim
     newTag: 0.1.0

@@ -1,6 +1,6 @@
 # Prometheus scrape config for microswim on Kubernetes. Discovers pods in namespace "microswim"
 # that carry the annotations set in deploy/k8s/deployment.yaml:
-#   prometheus.io/scrape: "true", prometheus.io/port: "8080", prometheus.io/path: /metrics
+#   prometheus.io/scrape: "true", prometheus.io/port: "9090" (metrics_listen), prometheus.io/path: /metrics
 # Needs RBAC for Prometheus to list/watch pods in that namespace.
 #
 #   promtool check config deploy/prometheus/prometheus-kubernetes.yml

@@ -26,6 +26,8 @@ scrape_configs:
     metrics_path: /metrics
     scheme: http
     static_configs:
-      - targets: ["127.0.0.1:8080"]
+      # The metrics_listen address (GET /metrics, open); /metrics on the main port needs an
+      # admin key while authentication is on.
+      - targets: ["127.0.0.1:9090"]
         labels:
           env: local

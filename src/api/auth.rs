@@ -113,18 +113,17 @@ pub async fn gate(
                 Refusal::TooManyFailures(_) => "auth_failures",
                 Refusal::RateLimited(_) => "rate_limited",
             };
-            app.metrics
-                .auth_refusals
-                .with_label_values(&[reason])
-                .inc();
+            app.metrics.auth_refusals.with_label_values(&[reason]).inc();
             let mut res = ApiError::from(refusal).into_response();
             if let Refusal::Unauthenticated(e) = refusal {
                 let challenge = match e {
                     AuthError::Missing => r#"Bearer realm="microswim""#,
                     AuthError::Invalid => r#"Bearer realm="microswim", error="invalid_token""#,
                 };
-                res.headers_mut()
-                    .insert(header::WWW_AUTHENTICATE, HeaderValue::from_static(challenge));
+                res.headers_mut().insert(
+                    header::WWW_AUTHENTICATE,
+                    HeaderValue::from_static(challenge),
+                );
             }
             res
         }
@@ -267,12 +266,9 @@ pub async fn create_key(
     State(app): State<AppState>,
     ApiJson(req): ApiJson<CreateKey>,
 ) -> Result<Response, ApiError> {
-    let tenant: TenantId = req
-        .tenant
-        .parse()
-        .map_err(|e: crate::auth::ParseError| {
-            ApiError::new(ProblemType::InvalidField, e.to_string(), "tenant")
-        })?;
+    let tenant: TenantId = req.tenant.parse().map_err(|e: crate::auth::ParseError| {
+        ApiError::new(ProblemType::InvalidField, e.to_string(), "tenant")
+    })?;
     if req.label.chars().count() > 200 {
         return Err(ApiError::new(
             ProblemType::InvalidField,
@@ -330,13 +326,12 @@ pub async fn revoke_key(
     let not_found = || ApiError::new(ProblemType::KeyNotFound, "no such key", "id");
     let id: KeyId = id.parse().map_err(|_| not_found())?;
     let store = store_of(&app)?.clone();
-    let revoked = tokio::task::spawn_blocking(move || {
-        store.revoke_key(&id, crate::store::unix_ms_now())
-    })
-    .await
-    .map_err(|e| ApiError::plain(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()))?
-    .map_err(|e| ApiError::from(e).context("the key store"))?
-    .ok_or_else(not_found)?;
+    let revoked =
+        tokio::task::spawn_blocking(move || store.revoke_key(&id, crate::store::unix_ms_now()))
+            .await
+            .map_err(|e| ApiError::plain(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()))?
+            .map_err(|e| ApiError::from(e).context("the key store"))?
+            .ok_or_else(not_found)?;
     app.gate.put_key(revoked.clone());
     tracing::info!(key = %revoked.id, "API key revoked");
     Ok(Json(KeyDto::from(&revoked)))

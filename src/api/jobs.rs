@@ -19,11 +19,11 @@ use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 use uuid::Uuid;
 
+use super::auth::Caller;
 use super::dto::control::RobustDto;
 use super::dto::{
     CreateSession, EstimatorDto, EstimatorRequest, InitialDto, RobustCountersDto, SessionDto,
 };
-use super::auth::Caller;
 use super::problem::{ApiError, ApiJson, Problem, ProblemType, check_json_content_type, join_path};
 use super::routes::lookup;
 use crate::app::AppState;
@@ -381,7 +381,10 @@ fn submit(
         .submit(input, &caller.tenant, app.config.tenant_max_jobs)
         .inspect_err(|e| {
             if matches!(e, crate::jobs::SubmitError::TenantFull { .. }) {
-                app.metrics.quota_refusals.with_label_values(&["jobs"]).inc();
+                app.metrics
+                    .quota_refusals
+                    .with_label_values(&["jobs"])
+                    .inc();
             }
         })?;
     tracing::info!(job = %job.id(), kind = job.kind().as_str(), name = %job.name(), "job queued");

@@ -143,9 +143,22 @@ fn document_access(doc: &mut utoipa::openapi::OpenApi) {
             .build()
     };
     let answers = [
-        ("401", problem("No valid API key (`WWW-Authenticate: Bearer`); nothing changed")),
-        ("403", problem("The key's role may not do this (a viewer writing; not an admin for keys and metrics); nothing changed")),
-        ("429", problem("The tenant is over its request rate or quota, or this address failed to authenticate too often (`Retry-After`); nothing changed")),
+        (
+            "401",
+            problem("No valid API key (`WWW-Authenticate: Bearer`); nothing changed"),
+        ),
+        (
+            "403",
+            problem(
+                "The key's role may not do this (a viewer writing; not an admin for keys and metrics); nothing changed",
+            ),
+        ),
+        (
+            "429",
+            problem(
+                "The tenant is over its request rate or quota, or this address failed to authenticate too often (`Retry-After`); nothing changed",
+            ),
+        ),
     ];
     for (path, item) in doc.paths.paths.iter_mut() {
         let gated = path.starts_with("/v1/") || path == "/metrics";

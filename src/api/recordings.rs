@@ -15,12 +15,12 @@ use axum::response::{IntoResponse, Response};
 use serde::Serialize;
 use utoipa::ToSchema;
 
-use super::problem::{ApiError, Problem, ProblemType};
 use super::auth::Caller;
+use super::problem::{ApiError, Problem, ProblemType};
 use crate::app::AppState;
 use crate::auth::{Principal, Role};
-use crate::session::StoredConfig;
 use crate::data::{NoiseHeader, RunHeader};
+use crate::session::StoredConfig;
 use crate::store::{SessionRow, Store, StoreError};
 
 /// One recording.

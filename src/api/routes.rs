@@ -11,12 +11,12 @@ use serde::de::DeserializeOwned;
 use utoipa::IntoParams;
 use uuid::Uuid;
 
+use super::auth::Caller;
 use super::dto::{
     BatchReply, CreateSession, EstimateReply, FrameOrBatch, Frames, Health, ResetRequest,
     SessionDto, SessionList, SessionSummary,
 };
 use super::problem::{ApiError, ApiJson, Problem, ProblemType, check_json_content_type, read_body};
-use super::auth::Caller;
 use crate::app::AppState;
 use crate::auth::Principal;
 use crate::session::{CreateError, Session, SessionError, StoredConfig};
@@ -133,10 +133,16 @@ pub async fn create_session(
         .create(spec, &caller.tenant, app.config.tenant_max_sessions)
         .inspect_err(|e| match e {
             CreateError::TenantFull { .. } => {
-                app.metrics.quota_refusals.with_label_values(&["sessions"]).inc();
+                app.metrics
+                    .quota_refusals
+                    .with_label_values(&["sessions"])
+                    .inc();
             }
             CreateError::Build(SessionError::Implausible(_)) => {
-                app.metrics.implausible.with_label_values(&["initial"]).inc();
+                app.metrics
+                    .implausible
+                    .with_label_values(&["initial"])
+                    .inc();
             }
             _ => {}
         })?;

@@ -26,6 +26,7 @@ use futures_util::{SinkExt, StreamExt};
 use tokio::sync::oneshot;
 use tokio::time::Instant;
 
+use super::auth::{Caller, TicketQuery};
 use super::dto::frame::FrameOrBatch;
 use super::dto::ws::{
     SeqOnly, WsCommand, WsError, WsEstimate, WsEstimates, WsOp, WsRequest, WsResetDone,
@@ -33,7 +34,6 @@ use super::dto::ws::{
 };
 use super::dto::{EstimateReply, Frames};
 use super::problem::{ApiError, Problem, ProblemType, parse_json};
-use super::auth::{Caller, TicketQuery};
 use super::routes::{CovarianceQuery, lookup};
 use crate::app::AppState;
 use crate::session::{Pending, Session, StreamGuard};

@@ -218,7 +218,8 @@ impl Gate {
 /// The role rules: key management and `/metrics` are an admin's; a viewer only reads (a
 /// stream upgrade sends frames: it writes).
 fn authorize(p: &Principal, a: &Attempt<'_>) -> Result<(), Refusal> {
-    let admin_only = a.path == "/metrics" || a.path == "/v1/keys" || a.path.starts_with("/v1/keys/");
+    let admin_only =
+        a.path == "/metrics" || a.path == "/v1/keys" || a.path.starts_with("/v1/keys/");
     if admin_only && p.role != Role::Admin {
         return Err(Refusal::Forbidden("this needs an admin key"));
     }
@@ -271,7 +272,10 @@ mod tests {
         assert_eq!(Access::resolve(AuthMode::Auto, lo, 0), Ok(Access::Open));
         assert_eq!(Access::resolve(AuthMode::Auto, lo, 1), Ok(Access::Keys));
         assert_eq!(Access::resolve(AuthMode::Auto, any, 1), Ok(Access::Keys));
-        assert_eq!(Access::resolve(AuthMode::Auto, any, 0), Err(AccessError::NoKeys(any)));
+        assert_eq!(
+            Access::resolve(AuthMode::Auto, any, 0),
+            Err(AccessError::NoKeys(any))
+        );
         assert_eq!(Access::resolve(AuthMode::Off, any, 0), Ok(Access::Open));
         assert_eq!(Access::resolve(AuthMode::Required, lo, 0), Ok(Access::Keys));
     }
@@ -287,16 +291,24 @@ mod tests {
             KeyRecord::new(t, tenant.parse().unwrap(), role, String::new(), 0)
         };
         let g = gate(
-            vec![rec(&op, "a", Role::Operator), rec(&viewer, "b", Role::Viewer)],
+            vec![
+                rec(&op, "a", Role::Operator),
+                rec(&viewer, "b", Role::Viewer),
+            ],
             Some(rec(&boot, "default", Role::Admin)),
         );
         let now = Instant::now();
         let bearer = |t: &ApiToken| format!("Bearer {}", t.reveal());
         let (op_h, viewer_h, boot_h) = (bearer(&op), bearer(&viewer), bearer(&boot));
-        let p = g.check(&attempt(Some(&op_h), true, "/v1/sessions"), now).unwrap();
+        let p = g
+            .check(&attempt(Some(&op_h), true, "/v1/sessions"), now)
+            .unwrap();
         assert_eq!(p.tenant.as_str(), "a");
         // Rate: 1/s with a burst of 2.
-        assert!(g.check(&attempt(Some(&op_h), false, "/v1/sessions"), now).is_ok());
+        assert!(
+            g.check(&attempt(Some(&op_h), false, "/v1/sessions"), now)
+                .is_ok()
+        );
         assert!(matches!(
             g.check(&attempt(Some(&op_h), false, "/v1/sessions"), now),
             Err(Refusal::RateLimited(RetryAfter(1)))
@@ -305,13 +317,18 @@ mod tests {
             g.check(&attempt(Some(&viewer_h), true, "/v1/sessions"), now),
             Err(Refusal::Forbidden("a viewer key only reads"))
         );
-        assert!(g.check(&attempt(Some(&viewer_h), false, "/v1/sessions"), now).is_ok());
+        assert!(
+            g.check(&attempt(Some(&viewer_h), false, "/v1/sessions"), now)
+                .is_ok()
+        );
         assert!(matches!(
             g.check(&attempt(Some(&viewer_h), false, "/v1/keys"), now),
             Err(Refusal::Forbidden(_))
         ));
         assert_eq!(
-            g.check(&attempt(Some(&boot_h), false, "/metrics"), now).unwrap().role,
+            g.check(&attempt(Some(&boot_h), false, "/metrics"), now)
+                .unwrap()
+                .role,
             Role::Admin
         );
         // Failures: 3 per minute per address, then 429 even for a good key.
@@ -332,7 +349,10 @@ mod tests {
         // Another address is not affected.
         let mut other = attempt(None, false, "/v1/sessions");
         other.client = None;
-        assert_eq!(g.check(&other, now), Err(Refusal::Unauthenticated(AuthError::Missing)));
+        assert_eq!(
+            g.check(&other, now),
+            Err(Refusal::Unauthenticated(AuthError::Missing))
+        );
     }
 
     #[test]

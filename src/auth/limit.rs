@@ -67,14 +67,15 @@ impl<K: Eq + Hash + Clone> RateLimiter<K> {
         let b = map.get(key)?;
         let tokens = (b.tokens + now.saturating_duration_since(b.at).as_secs_f64() * self.rate)
             .min(self.burst);
-        (tokens < 1.0).then(|| {
-            RetryAfter(((1.0 - tokens) / self.rate).ceil().clamp(1.0, 86_400.0) as u32)
-        })
+        (tokens < 1.0)
+            .then(|| RetryAfter(((1.0 - tokens) / self.rate).ceil().clamp(1.0, 86_400.0) as u32))
     }
 
     fn evict(&self, map: &mut HashMap<K, Bucket>, now: Instant) {
         let (rate, burst) = (self.rate, self.burst);
-        map.retain(|_, b| b.tokens + now.saturating_duration_since(b.at).as_secs_f64() * rate < burst);
+        map.retain(|_, b| {
+            b.tokens + now.saturating_duration_since(b.at).as_secs_f64() * rate < burst
+        });
         if map.len() >= self.max_keys {
             map.clear();
         }

@@ -39,7 +39,9 @@ pub const SECRET_HEX: usize = 64;
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 pub enum ParseError {
     /// Tenant names are 1–63 characters of `a-z 0-9 _ -`, starting with a letter or digit.
-    #[error("tenant `{0}`: use 1-63 characters of a-z, 0-9, `_` and `-`, starting with a letter or digit")]
+    #[error(
+        "tenant `{0}`: use 1-63 characters of a-z, 0-9, `_` and `-`, starting with a letter or digit"
+    )]
     Tenant(String),
     /// Not one of `admin`, `operator`, `viewer`.
     #[error("role `{0}`: use admin, operator or viewer")]
@@ -79,7 +81,9 @@ impl FromStr for TenantId {
     type Err = ParseError;
     fn from_str(s: &str) -> Result<Self, ParseError> {
         let ok = (1..=63).contains(&s.len())
-            && s.bytes().next().is_some_and(|b| b.is_ascii_lowercase() || b.is_ascii_digit())
+            && s.bytes()
+                .next()
+                .is_some_and(|b| b.is_ascii_lowercase() || b.is_ascii_digit())
             && s.bytes()
                 .all(|b| b.is_ascii_lowercase() || b.is_ascii_digit() || b == b'_' || b == b'-');
         if ok {
@@ -241,7 +245,10 @@ impl ApiToken {
     /// Parses `msk_<id>_<secret>` (surrounding whitespace ignored: secret files end in a
     /// newline).
     pub fn parse(text: &str) -> Result<Self, ParseError> {
-        let rest = text.trim().strip_prefix(TOKEN_PREFIX).ok_or(ParseError::Token)?;
+        let rest = text
+            .trim()
+            .strip_prefix(TOKEN_PREFIX)
+            .ok_or(ParseError::Token)?;
         let (id, secret) = rest.split_once('_').ok_or(ParseError::Token)?;
         if !is_lower_hex(id, KEY_ID_HEX) || !is_lower_hex(secret, SECRET_HEX) {
             return Err(ParseError::Token);
@@ -368,7 +375,10 @@ impl KeySet {
 
     /// Number of keys that are not revoked.
     pub fn active(&self) -> usize {
-        self.by_id.values().filter(|r| r.revoked_at_ms.is_none()).count()
+        self.by_id
+            .values()
+            .filter(|r| r.revoked_at_ms.is_none())
+            .count()
     }
 
     /// The principal of the bearer token `text`.

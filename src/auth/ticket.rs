@@ -38,7 +38,12 @@ impl TicketBook {
 
     /// A ticket for `principal` to open `session`'s stream, or `None` when too many are
     /// outstanding (or the random source failed).
-    pub fn issue(&self, principal: &Principal, session: &str, now: Instant) -> Option<StreamTicket> {
+    pub fn issue(
+        &self,
+        principal: &Principal,
+        session: &str,
+        now: Instant,
+    ) -> Option<StreamTicket> {
         let ticket = super::random_hex(16).ok()?;
         let mut map = self.map.lock().unwrap_or_else(PoisonError::into_inner);
         if map.len() >= Self::MAX {
@@ -88,8 +93,16 @@ mod tests {
         assert_eq!(book.redeem(&t.ticket, "s1", t0), None, "spent");
         let t = book.issue(&p, "s1", t0).unwrap();
         assert_eq!(book.redeem(&t.ticket, "s2", t0), None, "other session");
-        assert_eq!(book.redeem(&t.ticket, "s1", t0), None, "spent by the wrong try");
+        assert_eq!(
+            book.redeem(&t.ticket, "s1", t0),
+            None,
+            "spent by the wrong try"
+        );
         let t = book.issue(&p, "s1", t0).unwrap();
-        assert_eq!(book.redeem(&t.ticket, "s1", t0 + TicketBook::TTL), None, "expired");
+        assert_eq!(
+            book.redeem(&t.ticket, "s1", t0 + TicketBook::TTL),
+            None,
+            "expired"
+        );
     }
 }

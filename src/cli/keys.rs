@@ -13,7 +13,12 @@ use crate::store::{KeyFile, unix_ms_now};
 #[derive(Debug, Args)]
 pub struct KeysArgs {
     /// The store (SQLite file) holding the keys; the service's `db_path`.
-    #[arg(long, env = "MICROSWIM_DB_PATH", default_value = "microswim.db", global = true)]
+    #[arg(
+        long,
+        env = "MICROSWIM_DB_PATH",
+        default_value = "microswim.db",
+        global = true
+    )]
     pub db_path: PathBuf,
     #[command(subcommand)]
     command: KeysCommand,
@@ -63,22 +68,38 @@ pub fn run(args: &KeysArgs) -> Result<(), String> {
             let token = fresh()?;
             let record = KeyRecord::new(&token, tenant, role, label.clone(), unix_ms_now());
             store.insert_key(&record).map_err(|e| e.to_string())?;
-            println!("created key {} (tenant {}, role {})", record.id, record.tenant, record.role);
+            println!(
+                "created key {} (tenant {}, role {})",
+                record.id, record.tenant, record.role
+            );
             println!("{}", token.reveal());
             Ok(())
         }
         KeysCommand::List => {
             let keys = store.keys().map_err(|e| e.to_string())?;
-            println!("{:<16}  {:<20}  {:<8}  {:<8}  label", "id", "tenant", "role", "state");
+            println!(
+                "{:<16}  {:<20}  {:<8}  {:<8}  label",
+                "id", "tenant", "role", "state"
+            );
             for k in &keys {
-                let state = if k.revoked_at_ms.is_some() { "revoked" } else { "active" };
-                println!("{:<16}  {:<20}  {:<8}  {:<8}  {}", k.id, k.tenant, k.role, state, k.label);
+                let state = if k.revoked_at_ms.is_some() {
+                    "revoked"
+                } else {
+                    "active"
+                };
+                println!(
+                    "{:<16}  {:<20}  {:<8}  {:<8}  {}",
+                    k.id, k.tenant, k.role, state, k.label
+                );
             }
             Ok(())
         }
         KeysCommand::Revoke { id } => {
             let id: KeyId = id.parse().map_err(|e| format!("{e}"))?;
-            match store.revoke_key(&id, unix_ms_now()).map_err(|e| e.to_string())? {
+            match store
+                .revoke_key(&id, unix_ms_now())
+                .map_err(|e| e.to_string())?
+            {
                 Some(_) => {
                     println!("revoked key {id}");
                     Ok(())

@@ -147,8 +147,8 @@ impl PhysicalLimits {
         }
         let derived_force = DERIVED_MARGIN * thrust(&tubes.fwd, amplitude[0]);
         let couple = |t: &super::params::Tube, a| t.count as f64 * t.lever_arm * thrust(t, a);
-        let derived_torque = DERIVED_MARGIN
-            * couple(&tubes.ccw, amplitude[1]).max(couple(&tubes.cw, amplitude[2]));
+        let derived_torque =
+            DERIVED_MARGIN * couple(&tubes.ccw, amplitude[1]).max(couple(&tubes.cw, amplitude[2]));
         Ok(Limits {
             x: self.x_range,
             y: self.y_range,
@@ -210,13 +210,7 @@ impl Limits {
     }
 
     /// The readings of a frame that are implausible (to be dropped, not fused).
-    pub fn gate(
-        &self,
-        x: Option<f64>,
-        y: Option<f64>,
-        vx: Option<f64>,
-        vy: Option<f64>,
-    ) -> Gated {
+    pub fn gate(&self, x: Option<f64>, y: Option<f64>, vx: Option<f64>, vy: Option<f64>) -> Gated {
         let out = |v: Option<f64>, r: [f64; 2]| v.is_some_and(|v| !(r[0] <= v && v <= r[1]));
         let fast = |v: Option<f64>| v.is_some_and(|v| !(v.abs() <= self.speed));
         Gated {
@@ -300,8 +294,14 @@ mod tests {
         assert!(l.max_torque() > 0.0);
         // The 1e-3 N is far beyond: 10^5 × a tube, say.
         assert!(l.check_force(1e-3, 0.0).is_err());
-        assert!(l.check_force(0.5 * l.max_force(), -0.5 * l.max_torque()).is_ok());
-        assert_eq!(l.check_force(0.0, 2.0 * l.max_torque()).unwrap_err().field, "applied.torque");
+        assert!(
+            l.check_force(0.5 * l.max_force(), -0.5 * l.max_torque())
+                .is_ok()
+        );
+        assert_eq!(
+            l.check_force(0.0, 2.0 * l.max_torque()).unwrap_err().field,
+            "applied.torque"
+        );
     }
 
     #[test]
@@ -310,13 +310,29 @@ mod tests {
         assert!(l.check_initial(3.6e-3, 1.7e-3, 0.0, 0.0, 0.0).is_ok());
         let e = l.check_initial(1e308, 0.0, 0.0, 0.0, 0.0).unwrap_err();
         assert_eq!(e.field, "initial.x");
-        assert_eq!(e.to_string(), "initial.x = 1.000e308 is outside the physical bound [-0.002, 0.00929]");
-        assert_eq!(l.check_initial(0.0, 0.0, 0.0, 0.0, 51.0).unwrap_err().field, "initial.omega");
+        assert_eq!(
+            e.to_string(),
+            "initial.x = 1.000e308 is outside the physical bound [-0.002, 0.00929]"
+        );
+        assert_eq!(
+            l.check_initial(0.0, 0.0, 0.0, 0.0, 51.0).unwrap_err().field,
+            "initial.omega"
+        );
         let g = l.gate(Some(0.5), Some(3e-3), None, Some(1.0));
-        assert_eq!(g, Gated { x: true, y: false, velocity: true });
+        assert_eq!(
+            g,
+            Gated {
+                x: true,
+                y: false,
+                velocity: true
+            }
+        );
         assert!(!l.gate(Some(3e-3), None, Some(1e-4), None).any());
         assert!(l.check_amplitudes([50e-6, 0.0, 50e-6]).is_ok());
-        assert_eq!(l.check_amplitudes([0.0, 60e-6, 0.0]).unwrap_err().field, "applied.amplitudes.ccw");
+        assert_eq!(
+            l.check_amplitudes([0.0, 60e-6, 0.0]).unwrap_err().field,
+            "applied.amplitudes.ccw"
+        );
     }
 
     #[test]

@@ -328,7 +328,9 @@ impl StoredConfig {
             #[serde(default)]
             tenant: TenantId,
         }
-        serde_json::from_str::<Owner>(config_json).ok().map(|o| o.tenant)
+        serde_json::from_str::<Owner>(config_json)
+            .ok()
+            .map(|o| o.tenant)
     }
 
     /// Parses a stored configuration; the creation body as text.
@@ -356,7 +358,9 @@ impl Session {
         store: Arc<Store>,
     ) -> Result<(Self, RestoreReport), RestoreError> {
         let (mut state, report) = rebuild(&spec, record)?;
-        let session = Session::new(id, spec)?.with_store(store).with_tenant(tenant);
+        let session = Session::new(id, spec)?
+            .with_store(store)
+            .with_tenant(tenant);
         // Frames stopped at least for the downtime: a controlled session starts held at all
         // tubes off (as its watchdog would have it) until its next frame.
         if session.spec.controller.is_some() && state.frames > 0 {

@@ -86,8 +86,14 @@ fn a_session_rebuilt_from_its_record_is_the_same_session() {
         let record = store.record(live.id_text()).unwrap();
         assert_eq!(record.frames.len(), 75);
         assert_eq!(record.events.len(), if kind_is_sdc(&spec) { 2 } else { 1 });
-        let (restored, report) =
-            Session::restore(live.id(), crate::auth::TenantId::default_tenant(), spec.clone(), &record, Arc::clone(&store)).unwrap();
+        let (restored, report) = Session::restore(
+            live.id(),
+            crate::auth::TenantId::default_tenant(),
+            spec.clone(),
+            &record,
+            Arc::clone(&store),
+        )
+        .unwrap();
         assert!(report.is_exact(), "{report:?}");
         assert_eq!(report.frames, 75);
         assert_eq!(restored.snapshot(), live.snapshot());

@@ -24,6 +24,7 @@ pub use command::{
 pub use durable::{Pending, RestoreError, RestoreReport, SessionEvent, StoredConfig};
 pub use registry::{CreateError, Registry};
 
+use crate::auth::TenantId;
 use crate::control::ControlError;
 use crate::estimate::robust::{
     Counters, Health, NisWindow, ResetReason, RobustConfig, RobustError, RobustEstimator,
@@ -33,10 +34,9 @@ use crate::estimate::{
     SdcMode,
 };
 use crate::metrics::{FrameOutcome, Metrics};
-use crate::model::sdc::Rho;
 use crate::model::limits::{Gated, Implausible, Limits, LimitsError, PhysicalLimits};
+use crate::model::sdc::Rho;
 use crate::model::{Preset, SwimmerParams};
-use crate::auth::TenantId;
 use crate::store::Store;
 
 /// The resolved, validated configuration of a session as created (immutable; the SDC
@@ -641,7 +641,10 @@ impl Drop for StreamGuard {
 
 impl SessionState {
     fn new(spec: &SessionSpec) -> Result<Self, SessionError> {
-        let switch_max = spec.controller.as_ref().and_then(|c| c.switch.max_amplitude);
+        let switch_max = spec
+            .controller
+            .as_ref()
+            .and_then(|c| c.switch.max_amplitude);
         let limits = spec.limits.resolve(&spec.params.tubes, switch_max)?;
         check_initial(&limits, &spec.initial)?;
         let estimator =
@@ -716,7 +719,9 @@ impl SessionState {
             (z.y, z.vy) = (None, None);
         }
         if gated.velocity {
-            let fast = |v: Option<f64>| v.filter(|v| self.limits.gate(None, None, Some(*v), None).velocity);
+            let fast = |v: Option<f64>| {
+                v.filter(|v| self.limits.gate(None, None, Some(*v), None).velocity)
+            };
             if fast(z.vx).is_some() {
                 z.vx = None;
             }

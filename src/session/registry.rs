@@ -300,8 +300,11 @@ mod tests {
     fn cap_and_removal() {
         let m = Metrics::new().unwrap();
         let r = Registry::new(2, Duration::from_secs(60), m.clone());
-        let a = r.create(spec(), &TenantId::default_tenant(), usize::MAX).unwrap();
-        r.create(spec(), &TenantId::default_tenant(), usize::MAX).unwrap();
+        let a = r
+            .create(spec(), &TenantId::default_tenant(), usize::MAX)
+            .unwrap();
+        r.create(spec(), &TenantId::default_tenant(), usize::MAX)
+            .unwrap();
         assert!(matches!(
             r.create(spec(), &TenantId::default_tenant(), usize::MAX),
             Err(CreateError::Full { max: 2 })
@@ -311,7 +314,8 @@ mod tests {
         assert!(r.remove(&a.id()).is_some());
         assert!(a.closed().is_cancelled());
         assert!(r.get(&a.id()).is_none());
-        r.create(spec(), &TenantId::default_tenant(), usize::MAX).unwrap();
+        r.create(spec(), &TenantId::default_tenant(), usize::MAX)
+            .unwrap();
         assert_eq!(r.len(), 2);
     }
 
@@ -319,8 +323,12 @@ mod tests {
     fn idle_sessions_expire_unless_streaming() {
         let m = Metrics::new().unwrap();
         let r = Registry::new(8, Duration::from_millis(30), m);
-        let a = r.create(spec(), &TenantId::default_tenant(), usize::MAX).unwrap();
-        let b = r.create(spec(), &TenantId::default_tenant(), usize::MAX).unwrap();
+        let a = r
+            .create(spec(), &TenantId::default_tenant(), usize::MAX)
+            .unwrap();
+        let b = r
+            .create(spec(), &TenantId::default_tenant(), usize::MAX)
+            .unwrap();
         let _g = b.attach_stream().unwrap();
         std::thread::sleep(Duration::from_millis(60));
         assert_eq!(r.reap(), 1);
@@ -335,8 +343,12 @@ mod tests {
         let m = Metrics::new().unwrap();
         let store = Arc::new(Store::in_memory().unwrap());
         let r = Registry::new(8, Duration::from_millis(30), m).with_store(Arc::clone(&store));
-        let a = r.create(spec(), &TenantId::default_tenant(), usize::MAX).unwrap();
-        let b = r.create(spec(), &TenantId::default_tenant(), usize::MAX).unwrap();
+        let a = r
+            .create(spec(), &TenantId::default_tenant(), usize::MAX)
+            .unwrap();
+        let b = r
+            .create(spec(), &TenantId::default_tenant(), usize::MAX)
+            .unwrap();
         for s in [&a, &b] {
             store.create_session(s.id_text(), "{}", 0).wait().unwrap();
         }

@@ -149,9 +149,12 @@ fn list(c: &Connection) -> Result<Vec<KeyRecord>, StoreError> {
 #[cfg(test)]
 pub(super) fn get(c: &Connection, id: &str) -> Result<Option<String>, StoreError> {
     use rusqlite::OptionalExtension;
-    Ok(c
-        .query_row("SELECT tenant FROM api_keys WHERE id = ?1", [id], |r| r.get(0))
-        .optional()?)
+    Ok(
+        c.query_row("SELECT tenant FROM api_keys WHERE id = ?1", [id], |r| {
+            r.get(0)
+        })
+        .optional()?,
+    )
 }
 
 #[cfg(test)]
@@ -161,7 +164,13 @@ mod tests {
 
     fn check(store: &Store) {
         let token = ApiToken::generate().unwrap();
-        let rec = KeyRecord::new(&token, "lab-a".parse().unwrap(), Role::Viewer, "bench".into(), 5);
+        let rec = KeyRecord::new(
+            &token,
+            "lab-a".parse().unwrap(),
+            Role::Viewer,
+            "bench".into(),
+            5,
+        );
         store.insert_key(&rec).unwrap();
         assert!(store.insert_key(&rec).is_err(), "ids are unique");
         let keys = store.keys().unwrap();
@@ -169,8 +178,19 @@ mod tests {
         assert!(KeySet::new(keys).authenticate(&token.reveal()).is_ok());
         let revoked = store.revoke_key(token.id(), 9).unwrap().unwrap();
         assert_eq!(revoked.revoked_at_ms, Some(9));
-        assert_eq!(store.revoke_key(token.id(), 11).unwrap().unwrap().revoked_at_ms, Some(9));
-        assert!(KeySet::new(store.keys().unwrap()).authenticate(&token.reveal()).is_err());
+        assert_eq!(
+            store
+                .revoke_key(token.id(), 11)
+                .unwrap()
+                .unwrap()
+                .revoked_at_ms,
+            Some(9)
+        );
+        assert!(
+            KeySet::new(store.keys().unwrap())
+                .authenticate(&token.reveal())
+                .is_err()
+        );
         let other = ApiToken::generate().unwrap();
         assert_eq!(store.revoke_key(other.id(), 1).unwrap(), None);
     }
@@ -195,10 +215,24 @@ mod tests {
         // The command's view of the same file, while the store is open.
         let file = KeyFile::open(&path).unwrap();
         let token = ApiToken::generate().unwrap();
-        let rec = KeyRecord::new(&token, "lab-b".parse().unwrap(), Role::Admin, String::new(), 1);
+        let rec = KeyRecord::new(
+            &token,
+            "lab-b".parse().unwrap(),
+            Role::Admin,
+            String::new(),
+            1,
+        );
         file.insert_key(&rec).unwrap();
-        assert_eq!(store.keys().unwrap().len(), 2, "the open store sees the command's key");
+        assert_eq!(
+            store.keys().unwrap().len(),
+            2,
+            "the open store sees the command's key"
+        );
         assert!(file.revoke_key(token.id(), 2).unwrap().is_some());
-        assert!(KeySet::new(store.keys().unwrap()).authenticate(&token.reveal()).is_err());
+        assert!(
+            KeySet::new(store.keys().unwrap())
+                .authenticate(&token.reveal())
+                .is_err()
+        );
     }
 }

@@ -87,13 +87,13 @@ use rusqlite::Connection;
 
 use crate::data::RunHeader;
 
+pub use keys::KeyFile;
 pub use schema::SCHEMA_VERSION;
 use types::{Counters, check_id, check_json};
 pub use types::{
     EventRecord, FrameOutput, FrameRecord, SessionRecord, SessionRow, StoreError, StoreOptions,
     StoreStats, Synchronous, unix_ms_now,
 };
-pub use keys::KeyFile;
 pub use writer::Ack;
 use writer::{Op, Write, Writer};
 

@@ -297,7 +297,13 @@ fn a_fresh_file_gets_the_schema_and_other_versions_are_refused() {
         .unwrap();
     assert_eq!(
         tables,
-        ["api_keys", "events", "frame_chunks", "sessions", "sid_counter"]
+        [
+            "api_keys",
+            "events",
+            "frame_chunks",
+            "sessions",
+            "sid_counter"
+        ]
     );
     assert_eq!(q("SELECT next FROM sid_counter"), 1);
     for found in [SCHEMA_VERSION + 1, 4, 99, -1] {
