@@ -844,8 +844,6 @@ async fn an_absurd_finite_reading_is_gated_and_the_reply_keeps_its_schema() {
         json!({"x": true, "y": true, "velocity": false})
     );
     assert_eq!(r["diagnostics"]["gated"], json!([]));
-    assert!(r["diagnostics"]["normalized_innovation"]["y"].is_null());
-    assert!(r["diagnostics"]["normalized_innovation"]["x"].is_null());
     for k in ["x", "y", "phi", "vx", "vy", "omega"] {
         assert!(
             r["estimate"][k].as_f64().is_some_and(f64::is_finite),

@@ -212,7 +212,7 @@ impl Limits {
     /// The readings of a frame that are implausible (to be dropped, not fused).
     pub fn gate(&self, x: Option<f64>, y: Option<f64>, vx: Option<f64>, vy: Option<f64>) -> Gated {
         let out = |v: Option<f64>, r: [f64; 2]| v.is_some_and(|v| !(r[0] <= v && v <= r[1]));
-        let fast = |v: Option<f64>| v.is_some_and(|v| !(v.abs() <= self.speed));
+        let fast = |v: Option<f64>| v.is_some_and(|v| v.is_nan() || v.abs() > self.speed);
         Gated {
             x: out(x, self.x),
             y: out(y, self.y),
