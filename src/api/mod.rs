@@ -160,26 +160,16 @@ fn document_access(doc: &mut utoipa::openapi::OpenApi) {
             ),
         ),
     ];
-    for (path, item) in doc.paths.paths.iter_mut() {
-        let gated = path.starts_with("/v1/") || path == "/metrics";
-        let ops = [
-            &mut item.get,
-            &mut item.post,
-            &mut item.put,
-            &mut item.patch,
-            &mut item.delete,
-        ];
-        for op in ops.into_iter().flatten() {
-            if !gated {
-                op.security = Some(vec![SecurityRequirement::default()]);
-                continue;
-            }
-            for (code, response) in &answers {
-                op.responses
-                    .responses
-                    .entry((*code).to_string())
-                    .or_insert_with(|| response.clone().into());
-            }
+    for (path, op) in operations_mut(doc) {
+        if !(path.starts_with("/v1/") || path == "/metrics") {
+            op.security = Some(vec![SecurityRequirement::default()]);
+            continue;
+        }
+        for (code, response) in &answers {
+            op.responses
+                .responses
+                .entry((*code).to_string())
+                .or_insert_with(|| response.clone().into());
         }
     }
 }
@@ -200,24 +190,32 @@ fn document_restoring(doc: &mut utoipa::openapi::OpenApi) {
                 .build(),
         )
         .build();
-    for (path, item) in doc.paths.paths.iter_mut() {
-        if !path.starts_with("/v1/") {
-            continue;
-        }
-        let ops = [
-            &mut item.get,
-            &mut item.post,
-            &mut item.put,
-            &mut item.patch,
-            &mut item.delete,
-        ];
-        for op in ops.into_iter().flatten() {
+    for (path, op) in operations_mut(doc) {
+        if path.starts_with("/v1/") {
             op.responses
                 .responses
                 .entry("503".to_string())
                 .or_insert_with(|| restoring.clone().into());
         }
     }
+}
+
+/// Every operation of `doc` with its path.
+fn operations_mut(
+    doc: &mut utoipa::openapi::OpenApi,
+) -> impl Iterator<Item = (&str, &mut utoipa::openapi::path::Operation)> {
+    doc.paths.paths.iter_mut().flat_map(|(path, item)| {
+        [
+            &mut item.get,
+            &mut item.post,
+            &mut item.put,
+            &mut item.patch,
+            &mut item.delete,
+        ]
+        .into_iter()
+        .flatten()
+        .map(move |op| (path.as_str(), op))
+    })
 }
 
 /// The OpenAPI document as committed in `openapi/openapi.json` (pretty, trailing newline).

@@ -296,13 +296,17 @@ mod tests {
         }
     }
 
+    /// A session of the default tenant, no tenant cap.
+    fn create(r: &Registry) -> Arc<Session> {
+        r.create(spec(), &TenantId::default_tenant(), usize::MAX)
+            .unwrap()
+    }
+
     #[test]
     fn cap_and_removal() {
         let m = Metrics::new().unwrap();
         let r = Registry::new(2, Duration::from_secs(60), m.clone());
-        let a = r
-            .create(spec(), &TenantId::default_tenant(), usize::MAX)
-            .unwrap();
+        let a = create(&r);
         r.create(spec(), &TenantId::default_tenant(), usize::MAX)
             .unwrap();
         assert!(matches!(
@@ -323,12 +327,8 @@ mod tests {
     fn idle_sessions_expire_unless_streaming() {
         let m = Metrics::new().unwrap();
         let r = Registry::new(8, Duration::from_millis(30), m);
-        let a = r
-            .create(spec(), &TenantId::default_tenant(), usize::MAX)
-            .unwrap();
-        let b = r
-            .create(spec(), &TenantId::default_tenant(), usize::MAX)
-            .unwrap();
+        let a = create(&r);
+        let b = create(&r);
         let _g = b.attach_stream().unwrap();
         std::thread::sleep(Duration::from_millis(60));
         assert_eq!(r.reap(), 1);
@@ -343,12 +343,8 @@ mod tests {
         let m = Metrics::new().unwrap();
         let store = Arc::new(Store::in_memory().unwrap());
         let r = Registry::new(8, Duration::from_millis(30), m).with_store(Arc::clone(&store));
-        let a = r
-            .create(spec(), &TenantId::default_tenant(), usize::MAX)
-            .unwrap();
-        let b = r
-            .create(spec(), &TenantId::default_tenant(), usize::MAX)
-            .unwrap();
+        let a = create(&r);
+        let b = create(&r);
         for s in [&a, &b] {
             store.create_session(s.id_text(), "{}", 0).wait().unwrap();
         }
