@@ -130,10 +130,17 @@ async fn generated_frames_batches_and_stream_messages() {
     let mut r = Rng(0x9e37_79b9_7f4a_7c15);
     let (mut accepted, mut refused) = (0u64, 0u64);
     let t_of = |s: &microswim::session::Snapshot| s.last.as_ref().map_or(0.0, |o| o.estimate.t);
+    // What a refusal must leave as it was: everything but the count of refused late frames
+    // (a diagnostic counter, the one documented exception).
+    let state = || {
+        let mut s = session.snapshot();
+        s.robust.too_late = 0;
+        s
+    };
 
     const REST: usize = 80_000;
     for i in 0..REST {
-        let before = session.snapshot();
+        let before = state();
         let t_next = t_of(&before) + 1.0 / 30.0;
         let text = if r.chance(0.3) {
             let n = 1 + r.below(4);
@@ -185,11 +192,7 @@ async fn generated_frames_batches_and_stream_messages() {
                 v["detail"].as_str().is_some_and(|d| d.len() < 600),
                 "#{i} {v}"
             );
-            assert_eq!(
-                session.snapshot(),
-                before,
-                "#{i} {input} changed the session"
-            );
+            assert_eq!(state(), before, "#{i} {input} changed the session");
         }
     }
     println!("REST: {REST} generated frames and batches, {accepted} accepted, {refused} refused");
@@ -203,7 +206,7 @@ async fn generated_frames_batches_and_stream_messages() {
     let (mut ws_ok, mut ws_err) = (0u64, 0u64);
     const WS: usize = 40_000;
     for i in 0..WS {
-        let before = session.snapshot();
+        let before = state();
         let t_next = t_of(&before) + 1.0 / 30.0;
         let f = frame(&mut r, t_next);
         let inner = f.trim_start_matches('{').trim_end_matches('}');
@@ -233,11 +236,7 @@ async fn generated_frames_batches_and_stream_messages() {
             Some("error") => {
                 ws_err += 1;
                 assert!(reply["error"]["type"].is_string(), "#{i} {reply}");
-                assert_eq!(
-                    session.snapshot(),
-                    before,
-                    "#{i} {text} changed the session"
-                );
+                assert_eq!(state(), before, "#{i} {text} changed the session");
             }
             other => panic!("#{i} {text} -> {other:?} {reply}"),
         }
