@@ -119,7 +119,13 @@ fn finite_estimate(v: &Value) -> bool {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn generated_frames_batches_and_stream_messages() {
-    let app = spawn(common::config()).await;
+    // The decoders under test, not the tenant's request rate (2000/s by default: the
+    // in-process loop runs faster than that).
+    let app = spawn(microswim::config::ServiceConfig {
+        tenant_requests_per_sec: 1e9,
+        ..common::config()
+    })
+    .await;
     let id = app.create(json!({"estimator": {"kind": "sdc"}})).await;
     let session = app
         .state
