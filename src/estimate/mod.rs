@@ -200,7 +200,7 @@ pub enum EstimateError {
     NonFinite(&'static str),
     /// The timestamp does not increase (a repeated time is allowed only for a channel not yet
     /// fused at that time).
-    #[error("time {t} s is not after the previous frame at {last} s")]
+    #[error("time {} s is not after the previous frame at {} s", crate::model::limits::Num(*t), crate::model::limits::Num(*last))]
     TimeNotIncreasing {
         /// The offending time.
         t: f64,

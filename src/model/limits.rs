@@ -260,6 +260,22 @@ impl std::fmt::Display for Sig {
     }
 }
 
+/// A number printed exactly (shortest round-trip form), in exponent form when very large or
+/// small: `12.433333333333334`, `1e300` (not three hundred digits), `2.5e-7`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Num(pub f64);
+
+impl std::fmt::Display for Num {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let a = self.0.abs();
+        if a == 0.0 || !a.is_finite() || (1e-4..1e9).contains(&a) {
+            write!(f, "{}", self.0)
+        } else {
+            write!(f, "{:e}", self.0)
+        }
+    }
+}
+
 struct Bound([f64; 2]);
 
 impl std::fmt::Display for Bound {
@@ -358,5 +374,8 @@ mod tests {
         assert_eq!(Sig(123.456).to_string(), "123.5");
         assert_eq!(Sig(1e-9).to_string(), "1.000e-9");
         assert_eq!(Sig(0.0).to_string(), "0");
+        assert_eq!(Num(12.433333333333334).to_string(), "12.433333333333334");
+        assert_eq!(Num(1e300).to_string(), "1e300");
+        assert_eq!(Num(-2.5e-7).to_string(), "-2.5e-7");
     }
 }

@@ -7,6 +7,7 @@
 //! detail starts with the field's name too, `.context("reading the store")` for what the
 //! service was doing.
 
+use crate::model::limits::Num;
 use axum::http::StatusCode;
 
 use super::{ApiError, ProblemType, join_path};
@@ -129,8 +130,10 @@ impl From<FrameError> for ApiError {
         };
         let detail = match refused {
             RobustError::TooLate { t, oldest } => format!(
-                "time {t} s is before the previous frame at {oldest} s and outside the rewind \
-                 window (robust.rewind_frames); the session is unchanged"
+                "time {} s is before the previous frame at {} s and outside the rewind \
+                 window (robust.rewind_frames); the session is unchanged",
+                Num(*t),
+                Num(*oldest)
             ),
             _ => format!("{e}; the session is unchanged"),
         };
