@@ -331,6 +331,9 @@ async fn cancelled_replay_stops_within_100_frames() {
         estimator: Default::default(),
         initial: eval::initial_from_run(&run, 0.1),
         robust: microswim::session::default_robust(),
+        limits: microswim::estimate::limits::PhysicalLimits::default()
+            .resolve(&run.header.params().tubes, None)
+            .unwrap(),
         apply_rho_events: false,
         series: false,
     };
@@ -524,5 +527,42 @@ async fn rho_job_on_a_recording_equals_the_inline_dataset() {
         .await
         .unwrap();
     assert_eq!(res.status(), 409);
+    app.stop().await;
+}
+
+/// Readings outside the session's workspace are dropped live; the replay drops the same ones
+/// (one rule, `Limits::admit`), so replaying with the recording's own configuration stays
+/// exact, and the restart rebuild too.
+#[tokio::test]
+async fn implausible_readings_are_dropped_alike_live_and_in_replay() {
+    let run = circle();
+    let dir = tempfile::tempdir().unwrap();
+    let app = spawn(config_with_store(&dir.path().join("db.sqlite"))).await;
+    let id = app.create(create_body(&run, json!({"kind": "ekf"}))).await;
+    stream(&app, &id, &run, 0..100).await;
+    // A glitch far outside the field of view on x, and an absurd velocity on y.
+    let mut glitch = frame(&run, 100);
+    glitch["x"] = json!(0.5);
+    glitch["vy"] = json!(3.0);
+    let (status, _, r) = app.post(&id, glitch).await;
+    assert_eq!(status, 200, "{r}");
+    assert_eq!(
+        r["diagnostics"]["implausible"],
+        json!({"x": true, "y": false, "velocity": true})
+    );
+    stream(&app, &id, &run, 101..200).await;
+    let job = run_job(&app, json!({"recording": id})).await;
+    assert_eq!(job["state"], "succeeded", "{job}");
+    assert_eq!(job["result"]["comparison"]["exact"], true, "{job}");
+    // An implausible applied force is refused, naming the field, and changes nothing.
+    let before = app.session(&id).await["frames"].clone();
+    let mut f = frame(&run, 200);
+    f["applied"] = json!({"force": 1e-3, "torque": 0.0});
+    let (status, _, p) = app.post(&id, f).await;
+    assert_eq!(status, 422, "{p}");
+    assert_eq!(p["type"], "urn:microswim:problem:implausible-value");
+    assert_eq!(p["errors"][0]["field"], "applied.force");
+    assert!(p["detail"].as_str().unwrap().len() < 200, "{p}");
+    assert_eq!(app.session(&id).await["frames"], before);
     app.stop().await;
 }

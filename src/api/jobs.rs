@@ -949,9 +949,11 @@ fn validate_replay(
     // What the worker builds, refused here rather than as a failed job.
     RobustEstimator::new(&spec.params, &estimator, &initial, robust)?;
     let apply_rho_events = matches!(estimator, EstimatorConfig::Sdc(_)) && !explicit_rho;
+    let limits = spec.resolved_limits()?;
     Ok(ReplayInput {
         store,
         recording: req.recording,
+        limits,
         params: spec.params,
         estimator,
         initial,

@@ -11,6 +11,7 @@ pub mod calibration;
 pub mod config;
 pub mod ekf;
 pub mod filter;
+pub mod limits;
 pub mod process;
 pub mod robust;
 pub mod sdc;
@@ -200,7 +201,7 @@ pub enum EstimateError {
     NonFinite(&'static str),
     /// The timestamp does not increase (a repeated time is allowed only for a channel not yet
     /// fused at that time).
-    #[error("time {} s is not after the previous frame at {} s", crate::model::limits::Num(*t), crate::model::limits::Num(*last))]
+    #[error("time {} s is not after the previous frame at {} s", crate::estimate::limits::Num(*t), crate::estimate::limits::Num(*last))]
     TimeNotIncreasing {
         /// The offending time.
         t: f64,
@@ -208,7 +209,7 @@ pub enum EstimateError {
         last: f64,
     },
     /// The gap to the previous frame exceeds the configured maximum.
-    #[error("gap of {} s since the previous frame exceeds the maximum of {} s", crate::model::limits::Sig(*dt), crate::model::limits::Sig(*max))]
+    #[error("gap of {} s since the previous frame exceeds the maximum of {} s", crate::estimate::limits::Sig(*dt), crate::estimate::limits::Sig(*max))]
     GapTooLarge {
         /// The gap.
         dt: f64,

@@ -142,7 +142,7 @@ pub enum RobustError {
     #[error(transparent)]
     Estimate(#[from] EstimateError),
     /// Older than the rewind window.
-    #[error("frame at {} s is older than the rewind window (oldest {} s)", crate::model::limits::Num(*t), crate::model::limits::Num(*oldest))]
+    #[error("frame at {} s is older than the rewind window (oldest {} s)", crate::estimate::limits::Num(*t), crate::estimate::limits::Num(*oldest))]
     TooLate {
         /// The frame time.
         t: f64,

@@ -21,6 +21,7 @@ use std::time::Instant;
 
 use serde::Serialize;
 
+use crate::estimate::limits::Limits;
 use crate::estimate::robust::{Counters, RobustConfig, RobustEstimator};
 use crate::estimate::{EstimatorConfig, InitialState};
 use crate::model::SwimmerParams;
@@ -58,6 +59,8 @@ pub struct ReplayInput {
     pub initial: InitialState,
     /// Robust wrapper settings.
     pub robust: RobustConfig,
+    /// The recording's physical limits (readings outside them are dropped, as live).
+    pub limits: Limits,
     /// Apply recorded `rho` events (SDC configuration without an explicit ρ).
     pub apply_rho_events: bool,
     /// Keep a per-frame series.
@@ -249,7 +252,9 @@ pub fn run_replay(
             }
         }
         apply(&mut est, &mut counters, f.seq)?;
-        let step = cmp.step(&mut est, f);
+        // The readings the live session fused: the same physical limits drop the same ones.
+        let (z, _) = input.limits.admit(f.measurement());
+        let step = cmp.step(&mut est, f, &z);
         if let Some(o) = &f.output {
             recorded_health.add(&o.health);
         }

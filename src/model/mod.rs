@@ -4,7 +4,6 @@
 pub mod dynamics;
 pub mod expm;
 pub mod integrate;
-pub mod limits;
 pub mod params;
 pub mod propulsion;
 pub mod sdc;

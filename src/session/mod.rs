@@ -26,6 +26,7 @@ pub use registry::{CreateError, Registry};
 
 use crate::auth::TenantId;
 use crate::control::ControlError;
+use crate::estimate::limits::{Gated, Implausible, Limits, LimitsError, PhysicalLimits};
 use crate::estimate::robust::{
     Counters, Health, NisWindow, ResetReason, RobustConfig, RobustError, RobustEstimator,
 };
@@ -34,7 +35,6 @@ use crate::estimate::{
     SdcMode,
 };
 use crate::metrics::{FrameOutcome, Metrics};
-use crate::model::limits::{Gated, Implausible, Limits, LimitsError, PhysicalLimits};
 use crate::model::sdc::Rho;
 use crate::model::{Preset, SwimmerParams};
 use crate::store::Store;
@@ -58,6 +58,18 @@ pub struct SessionSpec {
     pub controller: Option<ControllerSpec>,
     /// Physical bounds of inputs and readings (maxima derived from the tubes when unset).
     pub limits: PhysicalLimits,
+}
+
+impl SessionSpec {
+    /// The physical bounds in force: `limits` with the maxima derived from the tubes and the
+    /// input switch's amplitude limit.
+    pub fn resolved_limits(&self) -> Result<Limits, LimitsError> {
+        let switch_max = self
+            .controller
+            .as_ref()
+            .and_then(|c| c.switch.max_amplitude);
+        self.limits.resolve(&self.params.tubes, switch_max)
+    }
 }
 
 /// The robust wrapper settings a session uses by default: the core's, but with the rewind
@@ -641,11 +653,7 @@ impl Drop for StreamGuard {
 
 impl SessionState {
     fn new(spec: &SessionSpec) -> Result<Self, SessionError> {
-        let switch_max = spec
-            .controller
-            .as_ref()
-            .and_then(|c| c.switch.max_amplitude);
-        let limits = spec.limits.resolve(&spec.params.tubes, switch_max)?;
+        let limits = spec.resolved_limits()?;
         check_initial(&limits, &spec.initial)?;
         let estimator =
             RobustEstimator::new(&spec.params, &spec.estimator, &spec.initial, spec.robust)?;
@@ -710,25 +718,7 @@ impl SessionState {
         };
         // Readings outside the workspace are dropped (gated), not fused; the record keeps
         // them as received, and a replay drops them again.
-        let mut z = frame.z;
-        let gated = self.limits.gate(z.x, z.y, z.vx, z.vy);
-        if gated.x {
-            (z.x, z.vx) = (None, None);
-        }
-        if gated.y {
-            (z.y, z.vy) = (None, None);
-        }
-        if gated.velocity {
-            let fast = |v: Option<f64>| {
-                v.filter(|v| self.limits.gate(None, None, Some(*v), None).velocity)
-            };
-            if fast(z.vx).is_some() {
-                z.vx = None;
-            }
-            if fast(z.vy).is_some() {
-                z.vy = None;
-            }
-        }
+        let (z, gated) = self.limits.admit(frame.z);
         let kind = self.estimator.inner().kind();
         let start = Instant::now();
         let result = self.estimator.step(frame.t, applied, &z);

@@ -121,10 +121,17 @@ impl Comparison {
 
     /// Steps `est` with the frame's stored inputs and compares the result with the
     /// recorded output; returns the step (`None`: refused, counted).
-    pub fn step(&mut self, est: &mut RobustEstimator, f: &FrameRecord) -> Option<Tracked> {
+    /// Steps `est` on `f` with the readings `z` (the record's, or what a session's physical
+    /// limits admit of them).
+    pub fn step(
+        &mut self,
+        est: &mut RobustEstimator,
+        f: &FrameRecord,
+        z: &crate::estimate::Measurement,
+    ) -> Option<Tracked> {
         let s = &mut self.s;
         s.frames += 1;
-        let replayed = match est.step(f.t, f.input(), &f.measurement()) {
+        let replayed = match est.step(f.t, f.input(), z) {
             Ok(tr) => {
                 self.last = Some(tr);
                 self.nis_new += tr.estimate.nis;
@@ -185,7 +192,7 @@ pub fn replay(est: &mut RobustEstimator, frames: &[FrameRecord], keep_series: bo
     let mut cmp = Comparison::new();
     let mut series = Vec::with_capacity(if keep_series { frames.len() } else { 0 });
     for f in frames {
-        let replayed = cmp.step(est, f);
+        let replayed = cmp.step(est, f, &f.measurement());
         if keep_series {
             series.push(ReplayedFrame {
                 seq: f.seq,

@@ -18,7 +18,7 @@ pub use frame::{FrameDto, FrameOrBatch, Frames, MeasurementRequest};
 pub use reply::{BatchReply, EstimateReply};
 
 use crate::api::problem::ApiError;
-use crate::model::limits::PhysicalLimits;
+use crate::estimate::limits::PhysicalLimits;
 use crate::session::{Session, SessionSpec};
 
 /// Body of `POST /v1/sessions`; every member is optional.

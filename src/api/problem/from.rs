@@ -7,7 +7,7 @@
 //! detail starts with the field's name too, `.context("reading the store")` for what the
 //! service was doing.
 
-use crate::model::limits::Num;
+use crate::estimate::limits::Num;
 use axum::http::StatusCode;
 
 use super::{ApiError, ProblemType, join_path};
@@ -204,8 +204,8 @@ impl From<CreateError> for ApiError {
 }
 
 /// A value outside the session's physical bounds (422 naming the field).
-impl From<crate::model::limits::Implausible> for ApiError {
-    fn from(e: crate::model::limits::Implausible) -> Self {
+impl From<crate::estimate::limits::Implausible> for ApiError {
+    fn from(e: crate::estimate::limits::Implausible) -> Self {
         ApiError::new(
             ProblemType::Implausible,
             format!("{e}; nothing changed"),
@@ -215,8 +215,8 @@ impl From<crate::model::limits::Implausible> for ApiError {
 }
 
 /// Unusable `limits` of a session request.
-impl From<crate::model::limits::LimitsError> for ApiError {
-    fn from(e: crate::model::limits::LimitsError) -> Self {
+impl From<crate::estimate::limits::LimitsError> for ApiError {
+    fn from(e: crate::estimate::limits::LimitsError) -> Self {
         ApiError::new(
             ProblemType::InvalidField,
             e.to_string(),

@@ -15,15 +15,19 @@
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
-use super::params::TubeSet;
-use super::propulsion::thrust;
+use super::Measurement;
+use crate::model::params::TubeSet;
+use crate::model::propulsion::thrust;
 
 /// Side of the ultrasound field of view, m (origin at its corner).
 pub const FIELD_OF_VIEW: f64 = 7.29e-3;
 /// Margin around the field of view in the default workspace, m.
 pub const WORKSPACE_MARGIN: f64 = 2e-3;
-/// Factor on the derived force and torque maxima.
-pub const DERIVED_MARGIN: f64 = 2.0;
+/// Factor on the derived force and torque maxima. Calibration can be off by a factor of a few,
+/// and the thesis preset's golden run applies torques up to 3.9× the couple its tubes make at
+/// their amplitude limit (its inputs are the thesis's, not the tube model's); 10× keeps those
+/// and still refuses the 10⁵× of a unit slip (1e-3 N for 1e-8 N).
+pub const DERIVED_MARGIN: f64 = 10.0;
 
 /// Bounds of a session (SI). Unset maxima derive from the swimmer's tubes.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, ToSchema)]
@@ -37,12 +41,12 @@ pub struct PhysicalLimits {
     pub max_speed: f64,
     /// Largest yaw rate, rad/s (default 50).
     pub max_rate: f64,
-    /// Largest applied force, N (default: 2 × the forward tube's thrust at its amplitude
-    /// limit).
+    /// Largest applied force, N (default: [`DERIVED_MARGIN`] × the forward tube's thrust at
+    /// its amplitude limit).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub max_force: Option<f64>,
-    /// Largest applied |torque|, N·m (default: 2 × the larger torque set's couple at its
-    /// amplitude limit).
+    /// Largest applied |torque|, N·m (default: [`DERIVED_MARGIN`] × the larger torque set's
+    /// couple at its amplitude limit).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub max_torque: Option<f64>,
     /// Largest applied amplitude, m (default: the input switch's limit, else each tube's
@@ -146,7 +150,8 @@ impl PhysicalLimits {
             positive("max_amplitude", a)?;
         }
         let derived_force = DERIVED_MARGIN * thrust(&tubes.fwd, amplitude[0]);
-        let couple = |t: &super::params::Tube, a| t.count as f64 * t.lever_arm * thrust(t, a);
+        let couple =
+            |t: &crate::model::params::Tube, a| t.count as f64 * t.lever_arm * thrust(t, a);
         let derived_torque =
             DERIVED_MARGIN * couple(&tubes.ccw, amplitude[1]).max(couple(&tubes.cw, amplitude[2]));
         Ok(Limits {
@@ -207,6 +212,26 @@ impl Limits {
             within(FIELDS[i], a[i], [0.0, self.amplitude[i] * (1.0 + 1e-9)])?;
         }
         Ok(())
+    }
+
+    /// The readings of `z` the estimator may fuse, and which were dropped as implausible
+    /// (live steps and every replay go through this one rule).
+    pub fn admit(&self, mut z: Measurement) -> (Measurement, Gated) {
+        let gated = self.gate(z.x, z.y, z.vx, z.vy);
+        if gated.x {
+            (z.x, z.vx) = (None, None);
+        }
+        if gated.y {
+            (z.y, z.vy) = (None, None);
+        }
+        let fast = |v: Option<f64>| v.is_some_and(|v| v.is_nan() || v.abs() > self.speed);
+        if fast(z.vx) {
+            z.vx = None;
+        }
+        if fast(z.vy) {
+            z.vy = None;
+        }
+        (z, gated)
     }
 
     /// The readings of a frame that are implausible (to be dropped, not fused).
@@ -301,15 +326,16 @@ mod tests {
         let l = limits();
         // The forward tube at its radius, times the margin.
         let f = thrust(&tubes.fwd, tubes.fwd.diameter / 2.0);
-        assert!((l.max_force() - 2.0 * f).abs() <= 1e-12 * f);
+        assert!((l.max_force() - DERIVED_MARGIN * f).abs() <= 1e-12 * f);
         // A smaller switch limit lowers them by the square of the amplitude ratio.
         let half = PhysicalLimits::default()
             .resolve(&tubes, Some(tubes.fwd.diameter / 4.0))
             .unwrap();
         assert!((half.max_force() - l.max_force() / 4.0).abs() <= 1e-9 * l.max_force());
         assert!(l.max_torque() > 0.0);
-        // The 1e-3 N is far beyond: 10^5 × a tube, say.
+        // A unit slip (1e-3 N) is far beyond.
         assert!(l.check_force(1e-3, 0.0).is_err());
+        assert!(l.max_force() < 1e-5, "{}", l.max_force());
         assert!(
             l.check_force(0.5 * l.max_force(), -0.5 * l.max_torque())
                 .is_ok()
@@ -349,6 +375,38 @@ mod tests {
             l.check_amplitudes([0.0, 60e-6, 0.0]).unwrap_err().field,
             "applied.amplitudes.ccw"
         );
+    }
+
+    /// Every golden run (an independent simulator's) is plausible under the default limits of
+    /// its own parameters: inputs within the maxima, readings inside the workspace.
+    #[test]
+    fn golden_runs_fit_the_default_limits() {
+        let dir = crate::data::golden_dir();
+        let mut runs = 0;
+        for entry in std::fs::read_dir(&dir).unwrap() {
+            let path = entry.unwrap().path();
+            if !path.to_string_lossy().ends_with(".ultrasound.csv") {
+                continue;
+            }
+            let text = std::fs::read_to_string(&path).unwrap();
+            let run = crate::data::UltrasoundRun::parse(&text).unwrap();
+            let l = PhysicalLimits::default()
+                .resolve(&run.header.params().tubes, None)
+                .unwrap();
+            for r in &run.frames {
+                l.check_force(r.force, r.torque)
+                    .unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+                let z = Measurement {
+                    x: r.x,
+                    y: r.y,
+                    vx: r.vx,
+                    vy: r.vy,
+                };
+                assert!(!l.admit(z).1.any(), "{}: t = {}", path.display(), r.t);
+            }
+            runs += 1;
+        }
+        assert!(runs >= 3, "{runs} runs in {}", dir.display());
     }
 
     #[test]
