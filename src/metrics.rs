@@ -72,6 +72,10 @@ pub struct Metrics {
     pub sessions_rejected: IntCounter,
     /// `microswim_ws_connections_active`.
     pub ws_connections: IntGauge,
+    /// `microswim_watchers_active`: open read-only observers (`…/watch`).
+    pub watchers: IntGauge,
+    /// `microswim_watch_missed_total`: messages observers lost by falling behind.
+    pub watch_missed: IntCounter,
     /// `microswim_ws_messages_dropped_total`.
     pub ws_dropped: IntCounter,
     /// `microswim_estimator_resets_total{reason}`.
@@ -227,6 +231,14 @@ impl Metrics {
                 "Session creations refused because the session cap was reached.",
             )?,
             ws_connections: gauge("microswim_ws_connections_active", "Open WebSocket streams.")?,
+            watchers: gauge(
+                "microswim_watchers_active",
+                "Open read-only observers of sessions (/v1/sessions/{id}/watch).",
+            )?,
+            watch_missed: counter(
+                "microswim_watch_missed_total",
+                "Messages observers lost by falling behind (the oldest are dropped; the producer never waits).",
+            )?,
             ws_dropped: counter(
                 "microswim_ws_messages_dropped_total",
                 "Outbound WebSocket messages dropped because a client read too slowly.",

@@ -235,7 +235,9 @@ async fn every_route_refuses_the_wrong_caller_and_changes_nothing() {
         } else {
             None
         };
-        let writes = method != "GET" || path.ends_with("/stream");
+        // What the gate counts as a write (microswim::auth::writes): watching and getting a
+        // ticket only read.
+        let writes = microswim::auth::writes(method == "GET", path.ends_with("/stream"), &path);
         let resource = path.contains("{id}");
         let admin_only = path.starts_with("/v1/keys") || path == "/metrics";
         if open.contains(&path.as_str()) {
@@ -335,18 +337,31 @@ async fn quotas_rates_and_tickets() {
     let (s, _, _) = call(&app, "POST", "/v1/sessions", Some(&admin), Some(&json!({}))).await;
     assert_eq!(s, 201);
 
-    // A ticket opens the stream once, without a header; a viewer gets none.
+    // A ticket opens the stream once, without a header; a viewer's ticket opens only the
+    // read-only watch.
     let (_, _, list) = call(&app, "GET", "/v1/sessions", Some(&op), None).await;
     let sid = list["sessions"][0]["id"].as_str().unwrap().to_string();
-    let (s, _, _) = call(
-        &app,
-        "POST",
-        &format!("/v1/sessions/{sid}/stream-ticket"),
-        Some(&viewer),
-        None,
-    )
-    .await;
-    assert_eq!(s, 403);
+    let ticket_path = format!("/v1/sessions/{sid}/stream-ticket");
+    let (s, _, vt) = call(&app, "POST", &ticket_path, Some(&viewer), None).await;
+    assert_eq!(s, 201, "{vt}");
+    let url = app.ws_url(&format!(
+        "/v1/sessions/{sid}/stream?ticket={}",
+        vt["ticket"].as_str().unwrap()
+    ));
+    match tokio_tungstenite::connect_async(&url).await {
+        Err(tokio_tungstenite::tungstenite::Error::Http(r)) => assert_eq!(r.status(), 403),
+        other => panic!(
+            "a viewer's ticket opened the stream: {:?}",
+            other.map(|_| ())
+        ),
+    }
+    let (_, _, vt) = call(&app, "POST", &ticket_path, Some(&viewer), None).await;
+    let url = app.ws_url(&format!(
+        "/v1/sessions/{sid}/watch?ticket={}",
+        vt["ticket"].as_str().unwrap()
+    ));
+    let (watcher, _) = tokio_tungstenite::connect_async(&url).await.unwrap();
+    drop(watcher);
     let (s, _, t) = call(
         &app,
         "POST",

@@ -82,8 +82,11 @@ pub async fn gate(
     if !(path.starts_with("/v1/") || path == "/metrics") {
         return next.run(req).await;
     }
-    let upgrade = req.headers().contains_key(header::UPGRADE);
-    let writes = !matches!(*req.method(), Method::GET | Method::HEAD) || upgrade;
+    let writes = crate::auth::writes(
+        matches!(*req.method(), Method::GET | Method::HEAD),
+        req.headers().contains_key(header::UPGRADE),
+        path,
+    );
     let ticket = req
         .uri()
         .query()

@@ -25,6 +25,7 @@ pub mod jobs;
 pub mod problem;
 pub mod recordings;
 pub mod routes;
+pub mod watch;
 pub mod ws;
 
 use utoipa::OpenApi;
@@ -58,6 +59,7 @@ WebSocket protocol of `/v1/sessions/{id}/stream` is described by the `WsClientMe
     components(schemas(
         dto::ws::WsClientMessage,
         dto::ws::WsServerMessage,
+        watch::WatchMessage,
         dto::EstimateReply,
         dto::BatchReply,
     ))
@@ -96,6 +98,7 @@ pub fn api_router() -> OpenApiRouter<AppState> {
         .routes(routes!(routes::reset_session))
         .routes(routes!(routes::post_measurements))
         .routes(routes!(ws::stream))
+        .routes(routes!(watch::watch))
         .routes(routes!(auth::stream_ticket))
         .routes(routes!(auth::list_keys, auth::create_key))
         .routes(routes!(auth::revoke_key))

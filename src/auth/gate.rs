@@ -229,11 +229,22 @@ fn authorize(p: &Principal, a: &Attempt<'_>) -> Result<(), Refusal> {
     Ok(())
 }
 
-/// `/v1/sessions/{id}/stream` → `id`.
+/// `/v1/sessions/{id}/stream` or `…/watch` → `id` (the upgrades a ticket may open).
 pub fn stream_session(path: &str) -> Option<&str> {
-    path.strip_prefix("/v1/sessions/")?
-        .strip_suffix("/stream")
+    let rest = path.strip_prefix("/v1/sessions/")?;
+    rest.strip_suffix("/stream")
+        .or_else(|| rest.strip_suffix("/watch"))
         .filter(|id| !id.is_empty() && !id.contains('/'))
+}
+
+/// True when the request changes state: any method but GET and HEAD, and the stream upgrade
+/// (it sends frames). Watching (`…/watch`) and getting a ticket (`…/stream-ticket`: the
+/// ticket carries the caller's role, and a viewer's cannot open the stream) only read.
+pub fn writes(method_is_read: bool, upgrade: bool, path: &str) -> bool {
+    if path.ends_with("/watch") || path.ends_with("/stream-ticket") {
+        return false;
+    }
+    !method_is_read || upgrade
 }
 
 #[cfg(test)]

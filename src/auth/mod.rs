@@ -24,7 +24,7 @@ use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 use subtle::ConstantTimeEq;
 
-pub use gate::{Access, AccessError, Attempt, AuthMode, Gate, GateLimits, Refusal};
+pub use gate::{Access, AccessError, Attempt, AuthMode, Gate, GateLimits, Refusal, writes};
 pub use limit::{RateLimiter, RetryAfter};
 pub use ticket::{StreamTicket, TicketBook};
 

@@ -243,6 +243,18 @@ struct SessionState {
     last: Option<StepOutput>,
 }
 
+/// Steps an observer ring holds (about 8.5 s at 30 Hz) before the slowest loses the oldest.
+pub const WATCH_QUEUE: usize = 256;
+
+/// What observers of a session receive.
+#[derive(Debug, Clone)]
+pub enum Observed {
+    /// An accepted step (as fused: a step whose durable write then fails is rebuilt).
+    Step(Arc<StepOutput>),
+    /// The watchdog set this command (no frame in time).
+    Command(Command),
+}
+
 /// Source of [`Session::serial`].
 static NEXT_SERIAL: AtomicU64 = AtomicU64::new(0);
 
@@ -272,6 +284,9 @@ pub struct Session {
     watchdog_tripped: AtomicBool,
     /// Woken when the watchdog changes the command (a stream pushes it to its client).
     command_changed: tokio::sync::Notify,
+    /// Read-only observers (`…/watch`): every accepted step and watchdog command, through a
+    /// bounded ring ([`WATCH_QUEUE`]); a slow observer loses the oldest, never the producer.
+    observers: tokio::sync::broadcast::Sender<Observed>,
     state: Mutex<SessionState>,
 }
 
@@ -318,6 +333,7 @@ impl Session {
             last_frame_ms: AtomicU64::new(0),
             watchdog_tripped: AtomicBool::new(false),
             command_changed: tokio::sync::Notify::new(),
+            observers: tokio::sync::broadcast::channel(WATCH_QUEUE).0,
             state: Mutex::new(state),
             spec,
         })
@@ -582,7 +598,20 @@ impl Session {
         let command = st.last_command;
         drop(st);
         self.command_changed.notify_waiters();
+        self.publish(|| Observed::Command(command));
         Some(command)
+    }
+
+    /// A new observer of this session's steps and commands (see [`Observed`]).
+    pub fn watch(&self) -> tokio::sync::broadcast::Receiver<Observed> {
+        self.observers.subscribe()
+    }
+
+    /// Sends to the observers, if any (nothing is built or copied without one).
+    fn publish(&self, make: impl FnOnce() -> Observed) {
+        if self.observers.receiver_count() > 0 {
+            let _ = self.observers.send(make());
+        }
     }
 
     /// Resolves when the watchdog next changes the command.
@@ -611,6 +640,7 @@ impl Session {
     }
 
     fn observe_step(&self, o: &StepOutput, metrics: &Metrics) {
+        self.publish(|| Observed::Step(Arc::new(o.clone())));
         self.last_frame_ms.store(now_ms().max(1), Ordering::Release);
         self.watchdog_tripped.store(false, Ordering::Release);
         metrics.observe_estimate(&o.estimate);
