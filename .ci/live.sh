@@ -2,7 +2,8 @@
 # Live-server checks (called by .ci/run): boots the release binary on 127.0.0.1 (a free port)
 # with a throw-away store, then
 #   1. streams a shared/data run through the WebSocket with examples/stream_frames.py;
-#   2. runs schemathesis against the server's own /openapi.json (.ci/schemathesis.sh);
+#   2. runs schemathesis against the server's own /openapi.json (.ci/schemathesis.sh), then the
+#      dashboard in headless Chromium (.ci/browser.sh; screenshots in target/browser);
 #   3. `promtool check metrics` on /metrics after that traffic: must print nothing;
 #   4. SIGTERM: the process must exit 0 within 15 s.
 # Env: MICROSWIM_BIN (default target/release/microswim, built if missing), MICROSWIM_VENV,
@@ -49,6 +50,9 @@ echo "[live] streaming $RUN over the WebSocket"
 "$VENV/bin/python" examples/stream_frames.py "$RUN" --url "$URL" --estimator sdc | tail -2
 
 bash "$ROOT/.ci/schemathesis.sh" "$URL"
+
+echo "[live] the dashboard in headless Chromium (playwright-core)"
+bash "$ROOT/.ci/browser.sh" "$URL" "$RUN"
 
 echo "[live] authentication: no key 401, the key 200; /metrics admin-only on the main port"
 code() { curl -s -o /dev/null -w '%{http_code}' "$@"; }

@@ -114,6 +114,7 @@ pub fn api_router() -> OpenApiRouter<AppState> {
         ))
         .routes(routes!(recordings::export_csv))
         .routes(routes!(recordings::export_ndjson))
+        .routes(routes!(routes::dashboard))
         .routes(routes!(routes::healthz))
         .routes(routes!(routes::readyz))
         .routes(routes!(routes::metrics))

@@ -400,3 +400,24 @@ pub async fn openapi_json(State(app): State<AppState>) -> Response {
     )
         .into_response()
 }
+
+/// The dashboard page (embedded in the binary; everything it shows comes from this API).
+const DASHBOARD_HTML: &str = include_str!("dashboard/index.html");
+
+/// The lab's dashboard: sessions, a live session (trajectory with the 2σ ellipse, heading
+/// ± 2σ, NIS with gate decisions, velocities, amplitudes per tube), recordings with exports
+/// and replays, jobs. Open; it asks for an API key when the service requires one.
+#[utoipa::path(
+    get, path = "/", tag = "operations",
+    responses((status = 200, description = "The dashboard (HTML)", body = String, content_type = "text/html"))
+)]
+pub async fn dashboard() -> Response {
+    (
+        [
+            (header::CONTENT_TYPE, HeaderValue::from_static("text/html; charset=utf-8")),
+            (header::CACHE_CONTROL, HeaderValue::from_static("no-cache")),
+        ],
+        DASHBOARD_HTML,
+    )
+        .into_response()
+}

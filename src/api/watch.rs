@@ -27,6 +27,23 @@ use super::ws::close_code;
 use crate::app::AppState;
 use crate::session::{Observed, Session};
 
+/// A frame's readings as received.
+#[derive(Debug, Clone, Copy, Serialize, ToSchema)]
+pub struct MeasurementDto {
+    /// x, m.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub x: Option<f64>,
+    /// y, m.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub y: Option<f64>,
+    /// ẋ, m/s.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub vx: Option<f64>,
+    /// ẏ, m/s.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub vy: Option<f64>,
+}
+
 /// What an observer receives.
 #[derive(Debug, Clone, Serialize, ToSchema)]
 #[serde(tag = "op", rename_all = "lowercase")]
@@ -35,6 +52,8 @@ pub enum WatchMessage {
     Estimate {
         /// Frames accepted by the session so far, this one included.
         frame: u64,
+        /// The frame's readings as received (m, m/s; absent when not in the frame).
+        measurement: MeasurementDto,
         /// The reply the producer got.
         #[serde(flatten)]
         reply: Box<EstimateReply>,
@@ -127,8 +146,14 @@ async fn observe(
         let out = tokio::select! {
             r = rx.recv() => match r {
                 Ok(Observed::Step(o)) => text(&WatchMessage::Estimate {
-                    frame: o.frame,
-                    reply: Box::new(EstimateReply::new(&o, covariance)),
+                    frame: o.out.frame,
+                    measurement: MeasurementDto {
+                        x: o.z.x,
+                        y: o.z.y,
+                        vx: o.z.vx,
+                        vy: o.z.vy,
+                    },
+                    reply: Box::new(EstimateReply::new(&o.out, covariance)),
                 }),
                 Ok(Observed::Command(c)) => text(&WatchMessage::Command {
                     command: CommandDto::new(&c),

@@ -246,11 +246,20 @@ struct SessionState {
 /// Steps an observer ring holds (about 8.5 s at 30 Hz) before the slowest loses the oldest.
 pub const WATCH_QUEUE: usize = 256;
 
+/// One accepted step as observers see it: the readings as received and what they produced.
+#[derive(Debug, Clone)]
+pub struct ObservedStep {
+    /// The frame's readings, as received (before any was gated).
+    pub z: Measurement,
+    /// The step's output.
+    pub out: StepOutput,
+}
+
 /// What observers of a session receive.
 #[derive(Debug, Clone)]
 pub enum Observed {
     /// An accepted step (as fused: a step whose durable write then fails is rebuilt).
-    Step(Arc<StepOutput>),
+    Step(Arc<ObservedStep>),
     /// The watchdog set this command (no frame in time).
     Command(Command),
 }
@@ -447,7 +456,7 @@ impl Session {
         };
         drop(st);
         match &result {
-            Ok(out) => self.observe_step(out, metrics),
+            Ok(out) => self.observe_step(frame, out, metrics),
             Err(e) => self.observe_refusal(e, metrics),
         }
         result.map(|out| (out, pending))
@@ -495,8 +504,8 @@ impl Session {
             };
             *st = scratch;
         }
-        for o in &out[start..] {
-            self.observe_step(o, metrics);
+        for (f, o) in frames.iter().zip(&out[start..]) {
+            self.observe_step(f, o, metrics);
         }
         Ok(pending)
     }
@@ -639,8 +648,13 @@ impl Session {
         }
     }
 
-    fn observe_step(&self, o: &StepOutput, metrics: &Metrics) {
-        self.publish(|| Observed::Step(Arc::new(o.clone())));
+    fn observe_step(&self, f: &FrameInput, o: &StepOutput, metrics: &Metrics) {
+        self.publish(|| {
+            Observed::Step(Arc::new(ObservedStep {
+                z: f.z,
+                out: o.clone(),
+            }))
+        });
         self.last_frame_ms.store(now_ms().max(1), Ordering::Release);
         self.watchdog_tripped.store(false, Ordering::Release);
         metrics.observe_estimate(&o.estimate);

@@ -1,0 +1,111 @@
+// The dashboard in a real browser (headless Chromium driven by playwright-core), against a
+// live server: node tests/browser/dashboard.mjs URL RUN_CSV
+// Env: MICROSWIM_API_KEY (when the server requires keys), SCREENSHOT_DIR (default
+// target/browser). Exits non-zero with a message on the first failed check.
+import { chromium } from "playwright-core";
+import fs from "node:fs";
+
+const [URL, RUN] = process.argv.slice(2);
+const KEY = process.env.MICROSWIM_API_KEY || "";
+const OUT = process.env.SCREENSHOT_DIR || "target/browser";
+fs.mkdirSync(OUT, { recursive: true });
+const fail = (msg) => { console.error("[browser] FAIL: " + msg); process.exit(1); };
+const check = (ok, msg) => { if (!ok) fail(msg); console.log("[browser] ok: " + msg); };
+const sleep = (ms) => new Promise((r) => setTimeout(r, ms));
+
+async function api(method, path, body) {
+  const headers = KEY ? { authorization: "Bearer " + KEY } : {};
+  if (body !== undefined) headers["content-type"] = "application/json";
+  const res = await fetch(URL + path, { method, headers, body: body === undefined ? undefined : JSON.stringify(body) });
+  const text = await res.text();
+  if (!res.ok) fail(`${method} ${path}: ${res.status} ${text}`);
+  return text ? JSON.parse(text) : null;
+}
+
+// The run: `# {header}` then a CSV with t, x, y, ... F, tau.
+const lines = fs.readFileSync(RUN, "utf8").split("\n").filter((l) => l && !l.startsWith("#"));
+const cols = lines[0].split(",");
+const col = (row, name) => { const i = cols.indexOf(name); const v = row[i]; return i < 0 || v === "" ? undefined : Number(v); };
+const rows = lines.slice(1).map((l) => l.split(","));
+const frame = (r) => {
+  const f = { t: col(r, "t") };
+  for (const k of ["x", "y"]) if (col(r, k) !== undefined) f[k] = col(r, k);
+  if (col(r, "F") !== undefined) f.applied = { force: col(r, "F"), torque: col(r, "tau") };
+  return f;
+};
+const first = frame(rows[0]);
+const created = await api("POST", "/v1/sessions", { initial: { x: first.x, y: first.y } });
+const id = created.id;
+
+const browser = await chromium.launch({
+  executablePath: process.env.CHROMIUM || "/usr/bin/chromium",
+  args: ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+         "--disable-background-networking", "--disable-component-update", "--disable-sync"],
+});
+const page = await browser.newPage({ viewport: { width: 1500, height: 1100 } });
+page.on("pageerror", (e) => fail("page error: " + e.message));
+const t0 = Date.now();
+await page.goto(URL + "/?session=" + id);
+const paint = await page.evaluate(() => {
+  const p = performance.getEntriesByName("first-contentful-paint")[0] || performance.getEntriesByType("paint")[0];
+  return p ? p.startTime : null;
+});
+console.log(`[browser] first paint ${paint === null ? "?" : paint.toFixed(0)} ms after navigation (load took ${Date.now() - t0} ms)`);
+if (KEY) {
+  await page.waitForSelector("#key", { state: "visible", timeout: 5000 });
+  check(true, "the dashboard asks for an API key");
+  await page.fill("#key", KEY);
+  await page.click("#usekey");
+  await page.click(`tr[data-id="${id}"]`, { timeout: 5000 });
+}
+await page.waitForSelector(`tr[data-id="${id}"]`, { timeout: 5000 });
+check(true, "the session is listed");
+await sleep(300);
+const canvases = ["traj", "phi"];
+const before = await page.evaluate((ids) => ids.map((c) => document.getElementById(c).toDataURL()), canvases);
+
+// Stream 5 s of the run at 30 Hz while the page watches; the renderer's busy time over it.
+const cdp = await page.context().newCDPSession(page);
+await cdp.send("Performance.enable");
+const busy = async () => (await cdp.send("Performance.getMetrics")).metrics.find((m) => m.name === "TaskDuration").value;
+const b0 = await busy(), w0 = Date.now();
+const N = 150;
+for (let k = 0; k < N; k++) {
+  const started = Date.now();
+  await api("POST", `/v1/sessions/${id}/measurements`, frame(rows[k]));
+  await sleep(Math.max(0, 1000 / 30 - (Date.now() - started)));
+}
+const cpu = (await busy() - b0) / ((Date.now() - w0) / 1000);
+console.log(`[browser] a live session at 30 Hz cost the page ${(100 * cpu).toFixed(1)} % of one core (renderer task time / wall time)`);
+await page.waitForFunction((n) => document.getElementById("v-frame").textContent === String(n), N, { timeout: 10000 });
+check(true, `the live view reached frame ${N}`);
+const after = await page.evaluate((ids) => ids.map((c) => document.getElementById(c).toDataURL()), canvases);
+canvases.forEach((c, i) => check(before[i] !== after[i], `the ${c} plot changed`));
+
+// The shown values are the REST estimate's, within display precision.
+const s = await api("GET", `/v1/sessions/${id}`);
+const e = s.latest.estimate;
+const shown = await page.evaluate(() => ({
+  xy: document.getElementById("v-xy").textContent, phi: document.getElementById("v-phi").textContent,
+}));
+const [sx, sy] = shown.xy.split(",").map(Number);
+check(Math.abs(sx - e.x * 1e3) <= 1e-4 * Math.abs(e.x * 1e3) + 1e-9 && Math.abs(sy - e.y * 1e3) <= 1e-4 * Math.abs(e.y * 1e3) + 1e-9,
+  `position shown ${shown.xy} mm = REST ${(e.x * 1e3).toPrecision(5)}, ${(e.y * 1e3).toPrecision(5)}`);
+const sphi = Number(shown.phi.split("±")[0]);
+check(Math.abs(sphi - e.phi) <= 1e-3 * Math.max(1, Math.abs(e.phi)), `heading shown ${shown.phi} = REST ${e.phi.toPrecision(4)}`);
+await page.screenshot({ path: `${OUT}/live.png` });
+
+// A job's progress shows and moves.
+const job = await api("POST", "/v1/jobs/replay", { recording: id, estimator: { kind: "sdc" } });
+await page.waitForFunction((jid) => [...document.querySelectorAll("#jobs tbody tr")].some((tr) =>
+  tr.textContent.startsWith(jid.slice(0, 8)) && tr.textContent.includes("succeeded")), job.id, { timeout: 15000 });
+check(true, "a replay job shows up and reaches succeeded");
+await page.screenshot({ path: `${OUT}/jobs.png` });
+
+// An unknown session shows an error.
+await page.goto(URL + "/?session=00000000-0000-4000-8000-000000000000");
+await page.waitForFunction(() => document.getElementById("live-error").textContent.length > 0, null, { timeout: 5000 });
+check(true, "an unknown session id shows an error: " + await page.textContent("#live-error"));
+await page.screenshot({ path: `${OUT}/unknown.png` });
+await browser.close();
+console.log(`[browser] screenshots in ${OUT}`);
