@@ -40,6 +40,8 @@ enum Command {
     Optimize(cli::optimize::OptimizeArgs),
     /// API keys: create (prints the token once), list, revoke.
     Keys(cli::keys::KeysArgs),
+    /// A virtual swimmer: a simulated run streamed to a running service (watch it at /).
+    Demo(cli::demo::DemoArgs),
 }
 
 /// Flags override the environment (`MICROSWIM_<KEY>`), which overrides the config file.
@@ -106,6 +108,10 @@ struct ServeArgs {
     /// Failed authentications per client address and minute [default: 30].
     #[arg(long)]
     auth_failures_per_min: Option<f64>,
+    /// Also run a virtual swimmer against this service (`microswim demo`, forever): open
+    /// http://127.0.0.1:8080/ to watch it.
+    #[arg(long)]
+    demo: bool,
 }
 
 impl ServeArgs {
@@ -176,6 +182,7 @@ fn main() -> ExitCode {
         Command::ClosedLoop(a) => cli::closed_loop::run(a),
         Command::Optimize(a) => cli::optimize::run(a),
         Command::Keys(a) => cli::keys::run(a),
+        Command::Demo(a) => cli::demo::run(a),
     };
     match offline {
         Ok(()) => ExitCode::SUCCESS,
@@ -206,8 +213,32 @@ fn serve(args: &ServeArgs) -> ExitCode {
             return ExitCode::FAILURE;
         }
     };
+    let demo = args.demo;
     let result = runtime.block_on(async move {
         let app = Application::build(config).await?;
+        if demo {
+            let addr = app.local_addr()?;
+            let args = cli::demo::DemoArgs {
+                url: format!("http://{addr}"),
+                key: app
+                    .state()
+                    .config
+                    .bootstrap_key
+                    .as_ref()
+                    .map(|t| t.reveal()),
+                estimator: "sdc".into(),
+                seed: 1,
+                speed: 1.0,
+                runs: 0,
+            };
+            tokio::spawn(async move {
+                // Give the listener a moment to serve.
+                tokio::time::sleep(std::time::Duration::from_millis(200)).await;
+                if let Err(e) = cli::demo::stream(args).await {
+                    tracing::warn!(error = %e, "the demo swimmer stopped");
+                }
+            });
+        }
         app.run_until_stopped(shutdown_signal()).await
     });
     match result {

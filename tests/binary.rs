@@ -129,3 +129,56 @@ async fn the_store_is_on_by_default_and_can_be_turned_off() {
         assert_eq!(dir.join("microswim.db").exists(), expect_db, "{flags:?}");
     }
 }
+
+/// `serve --demo`: a virtual swimmer streams into the service within seconds of its start,
+/// and `microswim demo` streams a whole run into a running service.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_demo_swimmer_streams_a_live_session() {
+    let started = std::time::Instant::now();
+    let (child, addr) = serve(&["--demo"]);
+    // Killed however the test ends (a live child would hold the test's output open).
+    struct Kill(std::process::Child);
+    impl Drop for Kill {
+        fn drop(&mut self) {
+            let _ = self.0.kill();
+            let _ = self.0.wait();
+        }
+    }
+    let _child = Kill(child);
+    let url = format!("http://{addr}");
+    let client = reqwest::Client::new();
+    let live = loop {
+        let v: serde_json::Value = client
+            .get(format!("{url}/v1/sessions"))
+            .send()
+            .await
+            .unwrap()
+            .json()
+            .await
+            .unwrap();
+        if v["sessions"][0]["frames"].as_u64().unwrap_or(0) >= 10 {
+            break started.elapsed();
+        }
+        assert!(
+            started.elapsed().as_secs() < 30,
+            "no live demo session: {v}"
+        );
+        tokio::time::sleep(std::time::Duration::from_millis(50)).await;
+    };
+    println!(
+        "serve --demo: a live session with 10 frames {:.2} s after start",
+        live.as_secs_f64()
+    );
+    // The dashboard is there to watch it.
+    let page = client.get(&url).send().await.unwrap();
+    assert_eq!(page.status(), 200);
+    assert!(page.text().await.unwrap().contains("<canvas"));
+    // The command against the same service: a whole run, fast.
+    let out = Command::new(BIN)
+        .args(["demo", "--url", &url, "--speed", "50", "--estimator", "ekf"])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{err}");
+    assert!(err.contains("frames streamed"), "{err}");
+}

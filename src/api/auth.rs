@@ -259,6 +259,9 @@ pub async fn list_keys(State(app): State<AppState>) -> Result<Json<KeyList>, Api
     request_body = CreateKey,
     responses(
         (status = 201, description = "The key and its token (shown once)", body = CreatedKey),
+        (status = 400, description = "Malformed JSON", body = Problem, content_type = "application/problem+json"),
+        (status = 413, description = "Body too large", body = Problem, content_type = "application/problem+json"),
+        (status = 415, description = "Not JSON", body = Problem, content_type = "application/problem+json"),
         (status = 401, description = "No valid key", body = Problem, content_type = "application/problem+json"),
         (status = 403, description = "Not an admin key", body = Problem, content_type = "application/problem+json"),
         (status = 409, description = "The service runs without a store", body = Problem, content_type = "application/problem+json"),

@@ -414,7 +414,10 @@ const DASHBOARD_HTML: &str = include_str!("dashboard/index.html");
 pub async fn dashboard() -> Response {
     (
         [
-            (header::CONTENT_TYPE, HeaderValue::from_static("text/html; charset=utf-8")),
+            (
+                header::CONTENT_TYPE,
+                HeaderValue::from_static("text/html; charset=utf-8"),
+            ),
             (header::CACHE_CONTROL, HeaderValue::from_static("no-cache")),
         ],
         DASHBOARD_HTML,

@@ -2,6 +2,7 @@
 //! `optimize`, and `keys` (API keys in the store). Thin: they read files, call the core and print tables.
 
 pub mod closed_loop;
+pub mod demo;
 pub mod estimate;
 pub mod keys;
 pub mod optimize;

@@ -1,0 +1,149 @@
+//! `microswim demo`: a virtual swimmer. The simulated plant and ultrasound of `crate::sim`
+//! (the circle scenario, default preset) streamed at 30 frames/s to a running service as a
+//! client of its real API: a session created over REST, frames over the WebSocket, so that the
+//! dashboard shows a live session at once and a lab can rehearse without a tank. `serve --demo`
+//! starts one against the service itself.
+
+use std::time::Duration;
+
+use clap::Args;
+use futures_util::{SinkExt, StreamExt};
+use serde_json::{Value, json};
+use tokio_tungstenite::tungstenite::Message;
+use tokio_tungstenite::tungstenite::client::IntoClientRequest;
+
+use crate::model::SwimmerParams;
+use crate::sim::scenario::OpenLoop;
+
+/// `microswim demo`.
+#[derive(Debug, Clone, Args)]
+pub struct DemoArgs {
+    /// The service.
+    #[arg(long, default_value = "http://127.0.0.1:8080")]
+    pub url: String,
+    /// API key, when the service requires one.
+    #[arg(long, env = "MICROSWIM_API_KEY", hide_env_values = true)]
+    pub key: Option<String>,
+    /// Estimator of the session: ekf, sdc or ukf.
+    #[arg(long, default_value = "sdc")]
+    pub estimator: String,
+    /// Simulation seed.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Playback speed (1 = real time, 30 frames/s).
+    #[arg(long, default_value_t = 1.0)]
+    pub speed: f64,
+    /// Runs to stream one after another (each a new session); 0 = forever.
+    #[arg(long, default_value_t = 1)]
+    pub runs: u64,
+}
+
+/// Runs the demo (blocking).
+pub fn run(args: &DemoArgs) -> Result<(), String> {
+    tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .map_err(|e| e.to_string())?
+        .block_on(stream(args.clone()))
+}
+
+/// Streams `args.runs` simulated runs to the service.
+pub async fn stream(args: DemoArgs) -> Result<(), String> {
+    if !(args.speed.is_finite() && args.speed > 0.0) {
+        return Err("--speed must be positive".into());
+    }
+    let base = args.url.trim_end_matches('/').to_string();
+    let host = base
+        .strip_prefix("http://")
+        .ok_or("--url must be http://HOST:PORT")?
+        .to_string();
+    let mut k = 0;
+    while args.runs == 0 || k < args.runs {
+        let (run, _) = OpenLoop::circle(SwimmerParams::default_preset(), args.seed + k).run();
+        let first = run.frames.first().ok_or("the scenario produced no frame")?;
+        let body = json!({
+            "estimator": {"kind": args.estimator},
+            "initial": {"x": first.x, "y": first.y},
+        });
+        let created = post(&host, "/v1/sessions", args.key.as_deref(), &body).await?;
+        let id = created["id"]
+            .as_str()
+            .ok_or("no session id in the answer")?;
+        eprintln!("demo: session {id}: watch it at {base}/?session={id}");
+        let mut req = format!("ws://{host}/v1/sessions/{id}/stream")
+            .into_client_request()
+            .map_err(|e| e.to_string())?;
+        if let Some(key) = &args.key {
+            let v = format!("Bearer {key}").parse().map_err(|_| "bad key")?;
+            req.headers_mut().insert("authorization", v);
+        }
+        let (mut ws, _) = tokio_tungstenite::connect_async(req)
+            .await
+            .map_err(|e| format!("stream: {e}"))?;
+        let period = Duration::from_secs_f64(1.0 / 30.0 / args.speed);
+        let mut tick = tokio::time::interval(period);
+        for (seq, f) in run.frames.iter().enumerate() {
+            tick.tick().await;
+            let mut msg = json!({"op": "frame", "seq": seq, "t": f.t,
+                "applied": {"force": f.force, "torque": f.torque}});
+            for (name, v) in [("x", f.x), ("y", f.y)] {
+                if let Some(v) = v {
+                    msg[name] = json!(v);
+                }
+            }
+            ws.send(Message::text(msg.to_string()))
+                .await
+                .map_err(|e| format!("stream: {e}"))?;
+            // One answer per frame (estimate or error); pings are answered by the library.
+            loop {
+                match ws.next().await {
+                    Some(Ok(Message::Text(t))) => {
+                        let v: Value = serde_json::from_str(&t).unwrap_or(Value::Null);
+                        if v["op"] == "error" {
+                            eprintln!("demo: frame {seq} refused: {}", v["error"]["detail"]);
+                        }
+                        if v["op"] == "estimate" || v["op"] == "error" {
+                            break;
+                        }
+                    }
+                    Some(Ok(Message::Close(c))) => return Err(format!("stream closed: {c:?}")),
+                    Some(Ok(_)) => {}
+                    Some(Err(e)) => return Err(format!("stream: {e}")),
+                    None => return Err("stream ended".into()),
+                }
+            }
+        }
+        let _ = ws.close(None).await;
+        eprintln!("demo: session {id}: {} frames streamed", run.frames.len());
+        k += 1;
+    }
+    Ok(())
+}
+
+/// `POST path` with a JSON body over HTTP/1.1 (one request per connection), the JSON answer.
+async fn post(host: &str, path: &str, key: Option<&str>, body: &Value) -> Result<Value, String> {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let mut tcp = tokio::net::TcpStream::connect(host)
+        .await
+        .map_err(|e| format!("{host}: {e}"))?;
+    let body = body.to_string();
+    let auth = key.map_or(String::new(), |k| format!("Authorization: Bearer {k}\r\n"));
+    let req = format!(
+        "POST {path} HTTP/1.1\r\nHost: {host}\r\nContent-Type: application/json\r\n{auth}Content-Length: {}\r\nConnection: close\r\n\r\n{body}",
+        body.len()
+    );
+    tcp.write_all(req.as_bytes())
+        .await
+        .map_err(|e| e.to_string())?;
+    let mut answer = Vec::new();
+    tcp.read_to_end(&mut answer)
+        .await
+        .map_err(|e| e.to_string())?;
+    let text = String::from_utf8_lossy(&answer);
+    let (head, json) = text.split_once("\r\n\r\n").ok_or("not an HTTP answer")?;
+    let status = head.split_whitespace().nth(1).unwrap_or("");
+    if !status.starts_with('2') {
+        return Err(format!("POST {path}: {status} {json}"));
+    }
+    serde_json::from_str(json).map_err(|e| format!("POST {path}: {e}"))
+}
