@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Lint and validate everything around the service: Dockerfile, Kubernetes manifests, example config,
-# Prometheus config/rules (+ rule unit tests), the OpenAPI document and the shell scripts.
+# Prometheus config/rules (+ rule unit tests), the Grafana dashboard, the OpenAPI document and the
+# shell scripts.
 # Runs every check, then exits non-zero if any failed. Needs the tools from .ci/tools.sh (it runs
 # that first when they are missing). Offline; takes a few seconds.
 #
@@ -125,6 +126,60 @@ EOF
 check "promtool check config deploy/prometheus/prometheus-kubernetes.yml" prom_k8s
 check "promtool check rules deploy/prometheus/alerts.yml" promtool check rules deploy/prometheus/alerts.yml
 check "promtool test rules deploy/prometheus/alerts_test.yml" promtool test rules deploy/prometheus/alerts_test.yml
+
+# ---- Grafana ----------------------------------------------------------------------------------
+# Types: every dashboard satisfies @grafana/schema's Dashboard (tsc; npm packages cached).
+check "grafana-check.sh deploy/grafana (@grafana/schema + tsc)" bash "$ROOT/.ci/grafana-check.sh"
+
+# Drift: every metric a dashboard queries is exported by src/metrics.rs (or the process
+# collector it registers), every microswim_* metric there is on a dashboard, panel ids are
+# unique, and every query is valid PromQL (promtool, with the Grafana variables filled in).
+grafana_metrics() {
+  local rc=0
+  "$PY" - "$TMP/grafana-rules.json" deploy/grafana/*.json <<'EOF' || rc=1
+import json, re, sys
+out, files = sys.argv[1], sys.argv[2:]
+src = open("src/metrics.rs").read()
+exported = set(re.findall(r'"(microswim_[a-z0-9_]+)"', src))
+if "ProcessCollector" in src:  # what the prometheus crate's process collector exports (Linux)
+    exported |= {"process_cpu_seconds_total", "process_open_fds", "process_max_fds",
+                 "process_virtual_memory_bytes", "process_resident_memory_bytes",
+                 "process_start_time_seconds", "process_threads"}
+fill = [("$__rate_interval", "5m"), ("$__range", "1h"), ("$__interval", "1m"),
+        ("$job", ".*"), ("$instance", ".*")]
+rules, queried, bad = [], set(), []
+for f in files:
+    d = json.load(open(f))
+    panels = [p for top in d["panels"] for p in [top, *top.get("panels", [])]]
+    ids = [p["id"] for p in panels]
+    if len(ids) != len(set(ids)):
+        bad.append(f"{f}: duplicate panel ids {sorted(i for i in set(ids) if ids.count(i) > 1)}")
+    exprs = [(p["title"], t["expr"]) for p in panels for t in p.get("targets", [])]
+    exprs += [(f"variable {v['name']}", v["query"]["query"]) for v in d["templating"]["list"]
+              if v.get("type") == "query"]
+    for where, e in exprs:
+        for name in re.findall(r"\b((?:microswim|process)_[a-z0-9_]+)", e):
+            base = re.sub(r"_(bucket|sum|count)$", "", name)
+            if name not in exported and base not in exported:
+                bad.append(f"{f}: {where}: {name} is not exported by src/metrics.rs")
+            queried.add(name if name in exported else base)
+        if not e.startswith("label_values("):
+            for k, v in fill:
+                e = e.replace(k, v)
+            rules.append({"record": f"grafana:query_{len(rules)}", "expr": e})
+    print(f"{f}: {len(panels)} panels, {len(exprs)} queries")
+missing = sorted(n for n in exported - queried if n.startswith("microswim_"))
+if missing:
+    bad.append(f"metrics in src/metrics.rs on no dashboard: {', '.join(missing)}")
+json.dump({"groups": [{"name": "grafana", "rules": rules}]}, open(out, "w"))
+print(f"{len(queried)} metric names queried; {len(exported)} exported")
+if bad:
+    sys.exit("\n".join(bad))
+EOF
+  promtool check rules "$TMP/grafana-rules.json" || rc=1
+  return $rc
+}
+check "grafana: queried metrics exist in src/metrics.rs, PromQL parses" grafana_metrics
 
 # ---- OpenAPI ----------------------------------------------------------------------------------
 # MICROSWIM_OPENAPI: another path, e.g. a document dumped from a running server with
