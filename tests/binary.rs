@@ -129,3 +129,89 @@ async fn the_store_is_on_by_default_and_can_be_turned_off() {
         assert_eq!(dir.join("microswim.db").exists(), expect_db, "{flags:?}");
     }
 }
+
+/// Vertex counts of the `<polyline>`s of an SVG document, after checking that it is one
+/// well-formed-looking SVG document.
+fn svg_polylines(path: &std::path::Path) -> Vec<usize> {
+    let svg = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    let name = path.display();
+    assert!(
+        svg.starts_with("<svg"),
+        "{name}: {}",
+        &svg[..svg.len().min(80)]
+    );
+    assert!(
+        svg.contains(r#"xmlns="http://www.w3.org/2000/svg""#),
+        "{name}"
+    );
+    assert!(svg.trim_end().ends_with("</svg>"), "{name}");
+    assert_eq!(svg.matches("<svg").count(), 1, "{name}");
+    assert_eq!(
+        svg.matches("<text").count(),
+        svg.matches("</text>").count(),
+        "{name}"
+    );
+    assert_eq!(svg.matches('<').count(), svg.matches('>').count(), "{name}");
+    svg.split("<polyline")
+        .skip(1)
+        .map(|p| {
+            let pts = p.split("points=\"").nth(1).expect("points attribute");
+            pts[..pts.find('"').unwrap()].split_whitespace().count()
+        })
+        .collect()
+}
+
+fn run_ok(args: &[&str]) {
+    let out = Command::new(BIN).args(args).output().unwrap();
+    assert!(
+        out.status.success(),
+        "{args:?}: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
+
+/// `--plot DIR` writes SVG figures whose lines carry the data (not an empty frame).
+#[test]
+fn plot_writes_svg_figures() {
+    let data = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/tests/data/circle_default.ultrasound.csv"
+    );
+    let dir = workdir();
+    let d = |s: &str| dir.join(s).display().to_string();
+
+    run_ok(&["estimate", data, "--plot", &d("estimate")]);
+    for (fig, min_points) in [("trajectory", 800), ("heading", 800), ("error", 800)] {
+        let lines = svg_polylines(&dir.join("estimate").join(format!("{fig}.svg")));
+        // truth or ultrasound plus ekf, sdc and ukf, each with a point per frame (903)
+        let long = lines.iter().filter(|&&n| n >= min_points).count();
+        assert!(long >= 4, "{fig}: {lines:?}");
+    }
+    let traj = std::fs::read_to_string(dir.join("estimate/trajectory.svg")).unwrap();
+    for label in ["truth", "ultrasound", "ekf", "sdc", "ukf", "x [mm]"] {
+        assert!(traj.contains(label), "{label}");
+    }
+    // 903 fixes, thinned evenly to at most MAX_MARKERS (600)
+    assert!(traj.matches("<circle").count() >= 400, "ultrasound fixes");
+    let heading = std::fs::read_to_string(dir.join("estimate/heading.svg")).unwrap();
+    assert!(heading.matches("<polygon").count() >= 6, "±2σ bands");
+
+    run_ok(&["closed-loop", "--duration", "4", "--plot", &d("loop")]);
+    for fig in ["trajectory", "heading", "tracking_error", "amplitudes"] {
+        let lines = svg_polylines(&dir.join("loop").join(format!("{fig}.svg")));
+        assert!(lines.iter().any(|&n| n >= 120), "{fig}: {lines:?}");
+    }
+
+    run_ok(&[
+        "optimize",
+        data,
+        "--max-evals",
+        "40",
+        "--grid",
+        "0",
+        "--plot",
+        &d("opt"),
+    ]);
+    let lines = svg_polylines(&dir.join("opt/objective.svg"));
+    assert!(lines.iter().any(|&n| n >= 20), "{lines:?}");
+}

@@ -29,6 +29,10 @@ pub struct ClosedLoopArgs {
     /// Write one CSV row per frame (truth, estimate, reference, applied force, amplitudes).
     #[arg(long)]
     pub out: Option<PathBuf>,
+    /// Write SVG figures to DIR: `trajectory.svg`, `heading.svg`, `tracking_error.svg`,
+    /// `amplitudes.svg`.
+    #[arg(long, value_name = "DIR")]
+    pub plot: Option<PathBuf>,
     /// Print the summary as JSON.
     #[arg(long)]
     pub json: bool,
@@ -85,6 +89,10 @@ pub fn run(args: &ClosedLoopArgs) -> Result<(), String> {
             s.push('\n');
         }
         super::write_atomic(path, &s)?;
+    }
+    if let Some(dir) = &args.plot {
+        let kind = cl.estimator.kind().as_str();
+        super::plot::write_all(dir, &super::plot::closed_loop_figures(&samples, kind))?;
     }
     if args.json {
         println!(

@@ -23,6 +23,10 @@ pub struct EstimateArgs {
     /// (SI) and the calibrated gains.
     #[arg(long, value_name = "DIR")]
     pub out: Option<PathBuf>,
+    /// Write SVG figures to DIR: `trajectory.svg` (truth, ultrasound, estimates),
+    /// `heading.svg` (φ and its error with ±2σ bands), `error.svg` (position error).
+    #[arg(long, value_name = "DIR")]
+    pub plot: Option<PathBuf>,
     /// Seconds of initial transient left out of the scores.
     #[arg(long, default_value_t = 1.0)]
     pub skip: f64,
@@ -315,6 +319,9 @@ pub fn run(args: &EstimateArgs) -> Result<(), String> {
             let path = dir.join(format!("{name}.csv"));
             super::write_atomic(&path, &estimates_csv(est))?;
         }
+    }
+    if let Some(dir) = &args.plot {
+        super::plot::write_all(dir, &super::plot::estimate_figures(&run, &series))?;
     }
     if args.json {
         println!(

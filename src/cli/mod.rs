@@ -5,6 +5,7 @@ pub mod closed_loop;
 pub mod estimate;
 pub mod keys;
 pub mod optimize;
+pub mod plot;
 pub mod simulate;
 
 use std::path::Path;

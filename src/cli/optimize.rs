@@ -29,6 +29,10 @@ pub struct OptimizeArgs {
     /// Also write the JSON report to this file (atomically, after success).
     #[arg(long, value_name = "FILE")]
     pub out: Option<PathBuf>,
+    /// Write SVG figures to DIR: `objective.svg` (best J against evaluations, with the
+    /// baselines).
+    #[arg(long, value_name = "DIR")]
+    pub plot: Option<PathBuf>,
     /// A JSON job spec (`TuningSpec`: benchmark, objective, optimizer, holdout_fraction);
     /// the flags below override its fields.
     #[arg(long, value_name = "FILE")]
@@ -196,6 +200,13 @@ impl OptimizeArgs {
 
 /// Reads the files, runs the job (progress on stderr) and returns the report.
 pub fn execute(args: &OptimizeArgs) -> Result<TuningReport, OptimizeCliError> {
+    execute_traced(args).map(|(report, _)| report)
+}
+
+/// As [`execute`], also returning every progress report (one per evaluation), for plots.
+pub fn execute_traced(
+    args: &OptimizeArgs,
+) -> Result<(TuningReport, Vec<Progress>), OptimizeCliError> {
     let spec = args.spec()?;
     let fit = load(&args.ultrasound, args.camera.as_deref())?;
     let other = match args.validate_on.as_deref() {
@@ -210,9 +221,13 @@ pub fn execute(args: &OptimizeArgs) -> Result<TuningReport, OptimizeCliError> {
     }
     let never = AtomicBool::new(false);
     let mut line = ProgressLine::new();
-    let report = run_job(&spec, &fit, other.as_ref(), &never, |p| line.show(p));
+    let mut trace = Vec::new();
+    let report = run_job(&spec, &fit, other.as_ref(), &never, |p| {
+        line.show(p);
+        trace.push(*p);
+    });
     line.finish();
-    Ok(report?)
+    Ok((report?, trace))
 }
 
 /// Warnings about a recording whose camera track may not belong to its ultrasound run.
@@ -369,7 +384,10 @@ fn r_start(r: &TuningReport) -> Rho {
 
 /// Entry point of `microswim optimize`.
 pub fn run(args: &OptimizeArgs) -> Result<(), String> {
-    let report = execute(args).map_err(|e| e.to_string())?;
+    let (report, trace) = execute_traced(args).map_err(|e| e.to_string())?;
+    if let Some(dir) = &args.plot {
+        super::plot::write_all(dir, &super::plot::optimize_figures(&trace, &report))?;
+    }
     let json = serde_json::to_string_pretty(&report).map_err(|e| e.to_string())?;
     if let Some(path) = &args.out {
         super::write_atomic(path, &json)?;
