@@ -72,9 +72,14 @@ fn main() {
         i += 1;
     }
     println!("seed  rms_mm  rms_widths  max_mm  clipped  saturated  switches  max_|w_aux|");
-    for seed in seeds.0..=seeds.1 {
+    // One progress bar over every frame of every seed (stderr, only on a terminal).
+    let runs = (seeds.0..=seeds.1).count();
+    for (i, seed) in (seeds.0..=seeds.1).enumerate() {
         cl.seed = seed;
-        match cl.run(|_, _| {}) {
+        let result =
+            cl.run(|done, total| microswim::cli::progress("sweep", i * total + done, runs * total));
+        microswim::cli::progress_clear();
+        match result {
             Ok((samples, s)) => {
                 println!(
                     "{seed:>4}  {:.4}  {:.3}       {:.4}  {:>7}  {:>9}  {:>8}  {:.3}",

@@ -220,7 +220,7 @@ pub fn execute_traced(
         }
     }
     let never = AtomicBool::new(false);
-    let mut line = ProgressLine::new();
+    let mut line = ProgressLine::new(&spec);
     let mut trace = Vec::new();
     let report = run_job(&spec, &fit, other.as_ref(), &never, |p| {
         line.show(p);
@@ -255,18 +255,24 @@ pub fn consistency_warnings(rec: &Recording, spec: &TuningSpec) -> Vec<String> {
     out
 }
 
-/// An in-place progress line on stderr, at most ~10 updates per second.
+/// An in-place progress bar on stderr, at most ~10 updates per second, only on a terminal.
+/// The bar shows the larger of the used evaluation budget and the used wall time; the
+/// search may stop earlier (converged), never later.
 struct ProgressLine {
     tty: bool,
     last: Option<Instant>,
+    max_evaluations: usize,
+    max_wall_time: f64,
 }
 
 impl ProgressLine {
-    fn new() -> Self {
+    fn new(spec: &TuningSpec) -> Self {
         use std::io::IsTerminal;
         ProgressLine {
             tty: std::io::stderr().is_terminal(),
             last: None,
+            max_evaluations: spec.optimizer.max_evaluations,
+            max_wall_time: spec.optimizer.max_wall_time,
         }
     }
 
@@ -277,10 +283,18 @@ impl ProgressLine {
             return;
         }
         self.last = Some(Instant::now());
+        let fraction = if p.phase == Phase::Done {
+            1.0
+        } else {
+            let by_evals = p.evaluations as f64 / self.max_evaluations.max(1) as f64;
+            let by_time = p.elapsed / self.max_wall_time;
+            by_evals.max(by_time).min(0.99)
+        };
         let w = p.best_rho.weights();
         let _ = write!(
             std::io::stderr().lock(),
-            "\roptimize: {:>5} evals  best J {:.5}  ρ [{:.3} {:.3} {:.3} {:.3} {:.3}]  {:<8} {:>5.1} s",
+            "\roptimize {} {:>5} evals  best J {:.5}  ρ [{:.3} {:.3} {:.3} {:.3} {:.3}]  {:<8} {:>5.1} s",
+            super::bar(fraction),
             p.evaluations,
             p.best_cost,
             w[0],
