@@ -29,6 +29,10 @@ pub struct OptimizeArgs {
     /// Also write the JSON report to this file (atomically, after success).
     #[arg(long, value_name = "FILE")]
     pub out: Option<PathBuf>,
+    /// Write SVG figures to DIR: `objective.svg` (best J against evaluations, with the
+    /// baselines).
+    #[arg(long, value_name = "DIR")]
+    pub plot: Option<PathBuf>,
     /// A JSON job spec (`TuningSpec`: benchmark, objective, optimizer, holdout_fraction);
     /// the flags below override its fields.
     #[arg(long, value_name = "FILE")]
@@ -196,6 +200,13 @@ impl OptimizeArgs {
 
 /// Reads the files, runs the job (progress on stderr) and returns the report.
 pub fn execute(args: &OptimizeArgs) -> Result<TuningReport, OptimizeCliError> {
+    execute_traced(args).map(|(report, _)| report)
+}
+
+/// As [`execute`], also returning every progress report (one per evaluation), for plots.
+pub fn execute_traced(
+    args: &OptimizeArgs,
+) -> Result<(TuningReport, Vec<Progress>), OptimizeCliError> {
     let spec = args.spec()?;
     let fit = load(&args.ultrasound, args.camera.as_deref())?;
     let other = match args.validate_on.as_deref() {
@@ -209,10 +220,14 @@ pub fn execute(args: &OptimizeArgs) -> Result<TuningReport, OptimizeCliError> {
         }
     }
     let never = AtomicBool::new(false);
-    let mut line = ProgressLine::new();
-    let report = run_job(&spec, &fit, other.as_ref(), &never, |p| line.show(p));
+    let mut line = ProgressLine::new(&spec);
+    let mut trace = Vec::new();
+    let report = run_job(&spec, &fit, other.as_ref(), &never, |p| {
+        line.show(p);
+        trace.push(*p);
+    });
     line.finish();
-    Ok(report?)
+    Ok((report?, trace))
 }
 
 /// Warnings about a recording whose camera track may not belong to its ultrasound run.
@@ -240,18 +255,24 @@ pub fn consistency_warnings(rec: &Recording, spec: &TuningSpec) -> Vec<String> {
     out
 }
 
-/// An in-place progress line on stderr, at most ~10 updates per second.
+/// An in-place progress bar on stderr, at most ~10 updates per second, only on a terminal.
+/// The bar shows the larger of the used evaluation budget and the used wall time; the
+/// search may stop earlier (converged), never later.
 struct ProgressLine {
     tty: bool,
     last: Option<Instant>,
+    max_evaluations: usize,
+    max_wall_time: f64,
 }
 
 impl ProgressLine {
-    fn new() -> Self {
+    fn new(spec: &TuningSpec) -> Self {
         use std::io::IsTerminal;
         ProgressLine {
             tty: std::io::stderr().is_terminal(),
             last: None,
+            max_evaluations: spec.optimizer.max_evaluations,
+            max_wall_time: spec.optimizer.max_wall_time,
         }
     }
 
@@ -262,10 +283,18 @@ impl ProgressLine {
             return;
         }
         self.last = Some(Instant::now());
+        let fraction = if p.phase == Phase::Done {
+            1.0
+        } else {
+            let by_evals = p.evaluations as f64 / self.max_evaluations.max(1) as f64;
+            let by_time = p.elapsed / self.max_wall_time;
+            by_evals.max(by_time).min(0.99)
+        };
         let w = p.best_rho.weights();
         let _ = write!(
             std::io::stderr().lock(),
-            "\roptimize: {:>5} evals  best J {:.5}  ρ [{:.3} {:.3} {:.3} {:.3} {:.3}]  {:<8} {:>5.1} s",
+            "\roptimize {} {:>5} evals  best J {:.5}  ρ [{:.3} {:.3} {:.3} {:.3} {:.3}]  {:<8} {:>5.1} s",
+            super::bar(fraction),
             p.evaluations,
             p.best_cost,
             w[0],
@@ -369,7 +398,10 @@ fn r_start(r: &TuningReport) -> Rho {
 
 /// Entry point of `microswim optimize`.
 pub fn run(args: &OptimizeArgs) -> Result<(), String> {
-    let report = execute(args).map_err(|e| e.to_string())?;
+    let (report, trace) = execute_traced(args).map_err(|e| e.to_string())?;
+    if let Some(dir) = &args.plot {
+        super::plot::write_all(dir, &super::plot::optimize_figures(&trace, &report))?;
+    }
     let json = serde_json::to_string_pretty(&report).map_err(|e| e.to_string())?;
     if let Some(path) = &args.out {
         super::write_atomic(path, &json)?;
