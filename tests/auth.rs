@@ -225,7 +225,8 @@ async fn every_route_refuses_the_wrong_caller_and_changes_nothing() {
             _ => return None,
         })
     };
-    let open = ["/healthz", "/readyz", "/openapi.json"];
+    // Open: probes, the document, and the dashboard page (it asks for a key for its data).
+    let open = ["/", "/healthz", "/readyz", "/openapi.json"];
     let (mut attempts, mut refused) = (0u32, 0u32);
     let mut failures = Vec::new();
     for (method, path) in operations() {

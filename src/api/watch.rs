@@ -13,7 +13,7 @@ use std::sync::Arc;
 use axum::extract::ws::rejection::WebSocketUpgradeRejection;
 use axum::extract::ws::{CloseFrame, Message, Utf8Bytes, WebSocket, WebSocketUpgrade};
 use axum::extract::{Path, Query, State};
-use axum::response::{IntoResponse, Response};
+use axum::response::Response;
 use serde::Serialize;
 use tokio::sync::broadcast::error::RecvError;
 use utoipa::ToSchema;
@@ -21,8 +21,8 @@ use utoipa::ToSchema;
 use super::auth::{Caller, TicketQuery};
 use super::dto::EstimateReply;
 use super::dto::reply::CommandDto;
-use super::problem::{ApiError, Problem, ProblemType};
-use super::routes::{CovarianceQuery, lookup};
+use super::problem::{ApiError, Problem};
+use super::routes::CovarianceQuery;
 use super::ws::close_code;
 use crate::app::AppState;
 use crate::session::{Observed, Session};
@@ -94,18 +94,9 @@ pub async fn watch(
     Query(q): Query<CovarianceQuery>,
     ws: Result<WebSocketUpgrade, WebSocketUpgradeRejection>,
 ) -> Result<Response, ApiError> {
-    let session = lookup(&app, &caller, &id)?;
-    if app.shutdown.is_cancelled() {
-        return Err(ApiError::new(
-            ProblemType::ShuttingDown,
-            "the service is shutting down",
-            "",
-        ));
-    }
-    let ws = match ws {
-        Ok(ws) => ws,
-        // Rewritten into a problem document by `problem_responses`.
-        Err(rejection) => return Ok(rejection.into_response()),
+    let (session, ws) = match super::ws::upgrade_of(&app, &caller, &id, ws) {
+        Ok(both) => both,
+        Err(answer) => return Ok(answer),
     };
     // Subscribed before the upgrade completes: nothing after this answer is missed.
     let rx = session.watch();

@@ -52,6 +52,28 @@ pub mod close_code {
     pub const TOO_BIG: u16 = 1009;
 }
 
+/// The session `caller` may see and the upgrade of a stream or watch request, or the answer to
+/// give instead: 404 unknown session, 503 shutting down, 400/426 not a valid upgrade (the
+/// rejection is rewritten into a problem document by `problem_responses`).
+pub(super) fn upgrade_of(
+    app: &AppState,
+    caller: &crate::auth::Principal,
+    id: &str,
+    ws: Result<WebSocketUpgrade, WebSocketUpgradeRejection>,
+) -> Result<(Arc<Session>, WebSocketUpgrade), Response> {
+    let session = lookup(app, caller, id).map_err(IntoResponse::into_response)?;
+    if app.shutdown.is_cancelled() {
+        return Err(ApiError::new(
+            ProblemType::ShuttingDown,
+            "the service is shutting down",
+            "",
+        )
+        .into_response());
+    }
+    let ws = ws.map_err(IntoResponse::into_response)?;
+    Ok((session, ws))
+}
+
 /// How long a closing connection waits for the client's close reply.
 const CLOSE_LINGER: Duration = Duration::from_secs(2);
 
@@ -81,18 +103,9 @@ pub async fn stream(
     Query(q): Query<CovarianceQuery>,
     ws: Result<WebSocketUpgrade, WebSocketUpgradeRejection>,
 ) -> Result<Response, ApiError> {
-    let session = lookup(&app, &caller, &id)?;
-    if app.shutdown.is_cancelled() {
-        return Err(ApiError::new(
-            ProblemType::ShuttingDown,
-            "the service is shutting down",
-            "",
-        ));
-    }
-    let ws = match ws {
-        Ok(ws) => ws,
-        // Rewritten into a problem document by `problem_responses`.
-        Err(rejection) => return Ok(rejection.into_response()),
+    let (session, ws) = match upgrade_of(&app, &caller, &id, ws) {
+        Ok(both) => both,
+        Err(answer) => return Ok(answer),
     };
     let guard = session.attach_stream().ok_or_else(|| {
         ApiError::new(
