@@ -215,34 +215,30 @@ impl Limits {
     }
 
     /// The readings of `z` the estimator may fuse, and which were dropped as implausible
-    /// (live steps and every replay go through this one rule).
+    /// (live steps and every replay go through this one rule): a position outside the
+    /// workspace drops that axis (position and velocity), a velocity beyond the maximum
+    /// speed drops that velocity.
     pub fn admit(&self, mut z: Measurement) -> (Measurement, Gated) {
-        let gated = self.gate(z.x, z.y, z.vx, z.vy);
-        if gated.x {
-            (z.x, z.vx) = (None, None);
-        }
-        if gated.y {
-            (z.y, z.vy) = (None, None);
-        }
-        let fast = |v: Option<f64>| v.is_some_and(|v| v.is_nan() || v.abs() > self.speed);
-        if fast(z.vx) {
-            z.vx = None;
-        }
-        if fast(z.vy) {
-            z.vy = None;
-        }
-        (z, gated)
-    }
-
-    /// The readings of a frame that are implausible (to be dropped, not fused).
-    pub fn gate(&self, x: Option<f64>, y: Option<f64>, vx: Option<f64>, vy: Option<f64>) -> Gated {
         let out = |v: Option<f64>, r: [f64; 2]| v.is_some_and(|v| !(r[0] <= v && v <= r[1]));
         let fast = |v: Option<f64>| v.is_some_and(|v| v.is_nan() || v.abs() > self.speed);
-        Gated {
-            x: out(x, self.x),
-            y: out(y, self.y),
-            velocity: fast(vx) || fast(vy),
+        let gated = Gated {
+            x: out(z.x, self.x),
+            y: out(z.y, self.y),
+            velocity: fast(z.vx) || fast(z.vy),
+        };
+        if gated.x || fast(z.vx) {
+            z.vx = None;
         }
+        if gated.y || fast(z.vy) {
+            z.vy = None;
+        }
+        if gated.x {
+            z.x = None;
+        }
+        if gated.y {
+            z.y = None;
+        }
+        (z, gated)
     }
 }
 
@@ -360,7 +356,9 @@ mod tests {
             l.check_initial(0.0, 0.0, 0.0, 0.0, 51.0).unwrap_err().field,
             "initial.omega"
         );
-        let g = l.gate(Some(0.5), Some(3e-3), None, Some(1.0));
+        let z = |x, y, vx, vy| Measurement { x, y, vx, vy };
+        let (kept, g) = l.admit(z(Some(0.5), Some(3e-3), None, Some(1.0)));
+        assert_eq!(kept, z(None, Some(3e-3), None, None));
         assert_eq!(
             g,
             Gated {
@@ -369,7 +367,8 @@ mod tests {
                 velocity: true
             }
         );
-        assert!(!l.gate(Some(3e-3), None, Some(1e-4), None).any());
+        let ok = z(Some(3e-3), None, Some(1e-4), None);
+        assert_eq!(l.admit(ok), (ok, Gated::default()));
         assert!(l.check_amplitudes([50e-6, 0.0, 50e-6]).is_ok());
         assert_eq!(
             l.check_amplitudes([0.0, 60e-6, 0.0]).unwrap_err().field,
