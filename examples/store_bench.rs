@@ -219,7 +219,9 @@ fn row_writer(
                             continue;
                         };
                         let (sid, next) = *entry;
-                        if let Some((want, f)) = (next..).zip(&frames).find(|(k, f)| f.seq != *k) {
+                        if let Some((want, f)) =
+                            (next..).zip(&frames).find(|(k, f)| f.seq.get() != *k)
+                        {
                             acks.push((done, Err(format!("expected seq {want}, got {}", f.seq))));
                             continue;
                         }
@@ -332,7 +334,7 @@ fn dir_bytes(dir: &Path) -> u64 {
 fn frame(seq: u64) -> FrameRecord {
     let t = seq as f64 / 30.0;
     FrameRecord {
-        seq,
+        seq: microswim::ids::Seq(seq),
         t,
         force: 3.433e-9,
         torque: 9.44e-13,

@@ -34,7 +34,7 @@ use crate::auth::{Access, AuthMode, Gate, GateLimits, KeyRecord, KeySet, Role, T
 use crate::config::ServiceConfig;
 use crate::jobs::JobManager;
 use crate::metrics::Metrics;
-use crate::session::{Registry, Session};
+use crate::session::Registry;
 use crate::store::{SessionRow, Store, StoreOptions};
 
 /// Everything handlers share.
@@ -74,7 +74,7 @@ impl Deref for AppState {
 
 impl AppState {
     /// State for `config`: opens the store (if any) and lists its open sessions, which
-    /// [`restore_sessions`] rebuilds (the state reports [`AppState::is_restoring`] until then).
+    /// [`crate::session::durable::restore_all`] rebuilds (the state reports [`AppState::is_restoring`] until then).
     fn new(config: ServiceConfig) -> std::io::Result<(Self, Vec<SessionRow>)> {
         let metrics = Metrics::new().map_err(std::io::Error::other)?;
         let mut pending = Vec::new();
@@ -357,7 +357,15 @@ impl Application {
         if !pending.is_empty() {
             let restorer = state.clone();
             tokio::task::spawn_blocking(move || {
-                restore_sessions(&restorer, pending);
+                if let Some(store) = restorer.registry.store() {
+                    crate::session::durable::restore_all(
+                        &restorer.registry,
+                        store,
+                        pending,
+                        &restorer.metrics,
+                        &restorer.shutdown,
+                    );
+                }
                 restorer.restoring.store(false, Ordering::Release);
                 tracing::info!("ready: restore finished");
             });
@@ -416,105 +424,6 @@ impl Application {
         state.registry.clear();
         tracing::info!("stopped");
         Ok(())
-    }
-}
-
-/// Rebuilds every open session of the registry's store (start-up), on one thread per core
-/// (the replay is CPU-bound, and nothing else runs until it ends), longest records first so
-/// that the threads finish together. A session whose record cannot be rebuilt any more (its
-/// configuration no longer valid for this build) is logged and left in the store untouched,
-/// so nothing is lost; it is not served.
-fn restore_sessions(state: &AppState, mut rows: Vec<SessionRow>) {
-    use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize};
-    let Some(store) = state.registry.store().cloned() else {
-        return;
-    };
-    let started = std::time::Instant::now();
-    rows.sort_by_key(|r| std::cmp::Reverse(r.frames));
-    let threads = std::thread::available_parallelism()
-        .map_or(1, std::num::NonZeroUsize::get)
-        .clamp(1, rows.len().max(1));
-    let next = AtomicUsize::new(0);
-    let (restored, frames) = (AtomicU64::new(0), AtomicU64::new(0));
-    let stop = AtomicBool::new(false);
-    std::thread::scope(|scope| {
-        for _ in 0..threads {
-            scope.spawn(|| {
-                while !stop.load(Ordering::Relaxed) {
-                    if state.shutdown.is_cancelled() {
-                        if !stop.swap(true, Ordering::Relaxed) {
-                            tracing::warn!("shutdown during the restore: the remaining sessions stay in the store");
-                        }
-                        break;
-                    }
-                    let Some(row) = rows.get(next.fetch_add(1, Ordering::Relaxed)) else {
-                        break;
-                    };
-                    match restore_one(state, &store, row) {
-                        Restored::Session(n) => {
-                            restored.fetch_add(1, Ordering::Relaxed);
-                            frames.fetch_add(n, Ordering::Relaxed);
-                        }
-                        Restored::Failed => {}
-                        Restored::CapReached => {
-                            stop.store(true, Ordering::Relaxed);
-                        }
-                    }
-                }
-            });
-        }
-    });
-    let restored = restored.into_inner();
-    if restored > 0 {
-        tracing::info!(
-            sessions = restored,
-            frames = frames.into_inner(),
-            threads,
-            secs = started.elapsed().as_secs_f64(),
-            "sessions restored from the store"
-        );
-    }
-}
-
-/// What became of one stored session at start-up.
-enum Restored {
-    /// Serving again; frames replayed.
-    Session(u64),
-    /// Logged and left in the store.
-    Failed,
-    /// The session cap is reached: stop restoring.
-    CapReached,
-}
-
-fn restore_one(state: &AppState, store: &Arc<Store>, row: &SessionRow) -> Restored {
-    let (registry, metrics) = (&state.registry, &state.metrics);
-    let rebuilt = (|| {
-        let id =
-            uuid::Uuid::parse_str(&row.id).map_err(|e| format!("session id `{}`: {e}", row.id))?;
-        let spec = api::dto::CreateSession::resolve_stored(&row.config_json)?;
-        let tenant = crate::session::StoredConfig::tenant_of(&row.config_json)
-            .ok_or_else(|| format!("session `{}`: unreadable owner", row.id))?;
-        let record = store.record(&row.id).map_err(|e| e.to_string())?;
-        Session::restore(id, tenant, spec, &record, Arc::clone(store)).map_err(|e| e.to_string())
-    })();
-    match rebuilt {
-        Ok((session, report)) => {
-            if !report.is_exact() {
-                tracing::warn!(session = %row.id, refused = report.refused, max_state_diff = report.max_state_diff,
-                    "restored session differs from its recording (recorded by another build?)");
-            }
-            if !registry.insert_restored(session) {
-                tracing::error!(session = %row.id, max = registry.max(),
-                    "session cap reached while restoring; raise max_sessions to serve the rest");
-                return Restored::CapReached;
-            }
-            metrics.sessions_restored.inc();
-            Restored::Session(report.frames)
-        }
-        Err(e) => {
-            tracing::error!(session = %row.id, error = %e, "cannot restore the session; its record is kept");
-            Restored::Failed
-        }
     }
 }
 

@@ -12,6 +12,7 @@
 //! | [`estimate`] | core | `Estimator` trait, SDC estimator, EKF |
 //! | [`control`] | core | tracking controller (thesis §5.1 / App. A), reference trajectories |
 //! | [`sim`] | core | stiff-safe plant integration, sensor models, scenarios |
+//! | [`ids`] | core | `SessionId`, `JobId`, `Seq`: ids and frame positions as types |
 //! | [`data`] | core | the recorded-run CSV format of `shared/data` (parsing only, no I/O) |
 //! | [`session`] | service | per-swimmer sessions (estimator + controller) and the capped, expiring registry |
 //! | [`api`] | service | REST and WebSocket routes, wire DTOs, RFC 9457 problems, OpenAPI |
@@ -35,6 +36,7 @@ pub mod control;
 pub mod data;
 pub mod estimate;
 pub mod eval;
+pub mod ids;
 pub mod linalg;
 pub mod model;
 pub mod sim;

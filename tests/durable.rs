@@ -125,7 +125,8 @@ async fn a_session_continues_after_a_restart_exactly_and_its_record_exports() {
         .collect();
     assert_eq!(lines.len(), n + 1);
     assert_eq!(lines[0]["type"], "session");
-    assert_eq!(lines[0]["config"]["create"]["estimator"]["kind"], "ekf");
+    assert_eq!(lines[0]["config"]["spec"]["estimator"]["kind"], "ekf");
+    assert_eq!(lines[0]["config"]["format"], 2);
     assert_eq!(lines[n]["seq"], n - 1);
     assert_eq!(lines[n]["output"]["reply"]["source"], "none");
 

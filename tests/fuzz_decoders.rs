@@ -130,7 +130,7 @@ async fn generated_frames_batches_and_stream_messages() {
     let session = app
         .state
         .registry
-        .get(&uuid::Uuid::parse_str(&id).unwrap())
+        .get(&id.parse::<microswim::ids::SessionId>().unwrap())
         .unwrap();
     let router = microswim::app::router(app.state.clone());
     let mut r = Rng(0x9e37_79b9_7f4a_7c15);

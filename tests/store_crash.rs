@@ -8,6 +8,7 @@
 //! (`Child::kill` on Unix) after some acknowledgements, reads what was printed before the
 //! kill, reopens the database and checks it.
 
+use microswim::ids::Seq;
 use std::io::{BufRead, BufReader, Write};
 use std::process::{Command, Stdio};
 use std::sync::Arc;
@@ -27,7 +28,7 @@ fn batch(session: usize, first: u64) -> Vec<FrameRecord> {
     };
     (first..first + len)
         .map(|seq| FrameRecord {
-            seq,
+            seq: Seq(seq),
             t: seq as f64 / 30.0,
             force: first as f64,
             torque: len as f64,
@@ -67,7 +68,7 @@ fn crash_child() {
                 let start = Instant::now();
                 while start.elapsed() < Duration::from_secs(60) {
                     let frames = batch(s, next);
-                    let last = frames[frames.len() - 1].seq;
+                    let last = frames[frames.len() - 1].seq.get();
                     store.append_frames(&id, frames).wait().unwrap();
                     let mut out = std::io::stdout().lock();
                     writeln!(out, "ack {s} {last}").unwrap();
@@ -118,17 +119,18 @@ fn verify(path: &std::path::Path, acked: &[Option<u64>]) -> Vec<u64> {
         }
         let mut expected = Vec::new();
         for (k, f) in frames.iter().enumerate() {
-            assert_eq!(f.seq, k as u64, "{id}: seqs not contiguous");
+            assert_eq!(f.seq, Seq(k as u64), "{id}: seqs not contiguous");
+            let seq = f.seq.get();
             let (first, len) = (f.force as u64, f.torque as u64);
             assert!(
-                first <= f.seq && f.seq < first + len && first + len <= n,
+                first <= seq && seq < first + len && first + len <= n,
                 "{id}: half batch: frame {} of batch {first}+{len}, {n} stored",
                 f.seq
             );
-            if f.seq == first {
+            if seq == first {
                 expected = batch(s, first);
             }
-            assert_eq!(f, &expected[(f.seq - first) as usize]);
+            assert_eq!(f, &expected[(seq - first) as usize]);
         }
         counts.push(n);
     }

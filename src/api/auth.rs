@@ -382,7 +382,8 @@ pub async fn stream_ticket(
     Path(id): Path<String>,
 ) -> Result<Response, ApiError> {
     let session = lookup(&app, &caller, &id)?;
-    let id = session.id_text();
+    let id = session.id();
+    let id = id.as_str();
     let t = app
         .gate
         .tickets()

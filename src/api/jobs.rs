@@ -17,13 +17,10 @@ use axum::http::{HeaderValue, StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
-use uuid::Uuid;
 
 use super::auth::Caller;
 use super::dto::control::RobustDto;
-use super::dto::{
-    CreateSession, EstimatorDto, EstimatorRequest, InitialDto, RobustCountersDto, SessionDto,
-};
+use super::dto::{EstimatorDto, EstimatorRequest, InitialDto, RobustCountersDto, SessionDto};
 use super::problem::{ApiError, ApiJson, Problem, ProblemType, check_json_content_type, join_path};
 use super::routes::lookup;
 use crate::app::AppState;
@@ -31,12 +28,13 @@ use crate::auth::Principal;
 use crate::data::DataError;
 use crate::estimate::EstimatorConfig;
 use crate::estimate::robust::RobustEstimator;
+use crate::ids::JobId;
 use crate::jobs::replay::{HealthCounts, SeriesPoint};
 use crate::jobs::{
     Job, JobInput, JobKind, JobRequest, JobResult, JobState, ReplayInput, ReplayReport,
 };
 use crate::model::sdc::Rho;
-use crate::session::SessionSpec;
+use crate::session::{SessionSpec, StoredConfig};
 use crate::store::{SessionRow, Store, StoreError};
 use crate::tuning::{
     Benchmark, BenchmarkError, Objective, Phase, Recording, TuningError, TuningReport, TuningSpec,
@@ -117,7 +115,8 @@ pub struct ReplayProgressDto {
 #[derive(Debug, Clone, Serialize, ToSchema)]
 pub struct JobDto {
     /// Job id.
-    pub id: Uuid,
+    #[schema(value_type = uuid::Uuid)]
+    pub id: JobId,
     /// `rho-optimization` or `replay`.
     #[schema(example = "replay")]
     pub kind: String,
@@ -433,7 +432,7 @@ fn job_lookup(
             field,
         )
     };
-    let uuid = Uuid::parse_str(id).map_err(|_| not_found())?;
+    let uuid: JobId = id.parse().map_err(|_| not_found())?;
     app.jobs
         .get(&uuid)
         .filter(|j| caller.sees(j.tenant()))
@@ -619,7 +618,7 @@ pub struct ReplaySeriesPointDto {
 impl From<&SeriesPoint> for ReplaySeriesPointDto {
     fn from(p: &SeriesPoint) -> Self {
         ReplaySeriesPointDto {
-            seq: p.seq,
+            seq: p.seq.get(),
             t: p.t,
             recorded: p.recorded.map(Into::into),
             replayed: p.replayed.map(Into::into),
@@ -761,7 +760,7 @@ impl ReplayReportDto {
             replayed: r.replayed,
             refused: r.refused,
             first_refused: r.first_refused.as_ref().map(|(seq, reason)| RefusalDto {
-                seq: *seq,
+                seq: seq.get(),
                 reason: reason.clone(),
             }),
             events: ReplayEventsDto {
@@ -897,7 +896,9 @@ fn recorded_spec(
             "recording",
         )
     };
-    let spec = CreateSession::resolve_stored(&row.config_json).map_err(unreadable)?;
+    let spec = StoredConfig::read(&row.config_json)
+        .map_err(|e| unreadable(e.to_string()))?
+        .spec;
     Ok((row, spec))
 }
 

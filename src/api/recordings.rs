@@ -20,6 +20,7 @@ use super::problem::{ApiError, Problem, ProblemType};
 use crate::app::AppState;
 use crate::auth::{Principal, Role};
 use crate::data::{NoiseHeader, RunHeader};
+use crate::ids::SessionId;
 use crate::session::StoredConfig;
 use crate::store::{SessionRow, Store, StoreError};
 
@@ -52,10 +53,11 @@ pub struct RecordingList {
 }
 
 fn dto(app: &AppState, r: SessionRow) -> RecordingDto {
-    let live = uuid::Uuid::parse_str(&r.id)
-        .ok()
-        .and_then(|id| app.registry.get(&id))
-        .is_some();
+    let live =
+        r.id.parse::<SessionId>()
+            .ok()
+            .and_then(|id| app.registry.get(&id))
+            .is_some();
     RecordingDto {
         id: r.id,
         created_at_ms: r.created_at_ms,
@@ -264,7 +266,7 @@ pub async fn delete_recording(
     blocking(move || visible_row(&reader, &caller, &key))
         .await?
         .ok_or_else(|| not_found(&id))?;
-    if let Ok(uuid) = uuid::Uuid::parse_str(&id)
+    if let Ok(uuid) = id.parse::<SessionId>()
         && app.registry.get(&uuid).is_some()
     {
         return Err(ApiError::new(
@@ -283,7 +285,7 @@ pub async fn delete_recording(
 /// The CSV header of a recording: its swimmer and noise, from the stored configuration when
 /// it still resolves (else the default swimmer).
 fn header_for(row: &SessionRow) -> RunHeader {
-    let spec = super::dto::CreateSession::resolve_stored(&row.config_json).ok();
+    let spec = StoredConfig::read(&row.config_json).ok().map(|c| c.spec);
     run_header(row.id.clone(), spec.as_ref())
 }
 

@@ -9,7 +9,6 @@ use axum::response::{IntoResponse, Response};
 use serde::Deserialize;
 use serde::de::DeserializeOwned;
 use utoipa::IntoParams;
-use uuid::Uuid;
 
 use super::auth::Caller;
 use super::dto::{
@@ -19,6 +18,7 @@ use super::dto::{
 use super::problem::{ApiError, ApiJson, Problem, ProblemType, check_json_content_type, read_body};
 use crate::app::AppState;
 use crate::auth::Principal;
+use crate::ids::SessionId;
 use crate::session::{CreateError, Session, SessionError, StoredConfig};
 
 /// `?covariance=true` adds the full covariance to each estimate.
@@ -48,30 +48,6 @@ impl<T: DeserializeOwned + Default, S: Send + Sync> FromRequest<S> for OptionalJ
     }
 }
 
-/// Like [`OptionalJson`], keeping the body text too (a session's creation request is stored
-/// verbatim, so a restart rebuilds it exactly as created).
-#[derive(Debug, Clone)]
-pub struct OptionalJsonText<T>(pub T, pub String);
-
-impl<T: DeserializeOwned + Default, S: Send + Sync> FromRequest<S> for OptionalJsonText<T> {
-    type Rejection = ApiError;
-
-    async fn from_request(req: Request, state: &S) -> Result<Self, Self::Rejection> {
-        let headers = req.headers().clone();
-        let bytes = read_body(req, state).await?;
-        if bytes.iter().all(u8::is_ascii_whitespace) {
-            return Ok(OptionalJsonText(T::default(), String::new()));
-        }
-        check_json_content_type(&headers)?;
-        let value = super::problem::parse_json(&bytes)?;
-        // `parse_json` accepted it, so it is UTF-8.
-        Ok(OptionalJsonText(
-            value,
-            String::from_utf8_lossy(&bytes).into_owned(),
-        ))
-    }
-}
-
 /// The live session `id` if `caller` may see it (404 problem naming `id` otherwise: another
 /// tenant's session is answered like an unknown one).
 pub fn lookup(app: &AppState, caller: &Principal, id: &str) -> Result<Arc<Session>, ApiError> {
@@ -82,7 +58,7 @@ pub fn lookup(app: &AppState, caller: &Principal, id: &str) -> Result<Arc<Sessio
             "id",
         )
     };
-    let uuid = Uuid::parse_str(id).map_err(|_| not_found())?;
+    let uuid: SessionId = id.parse().map_err(|_| not_found())?;
     app.registry
         .get(&uuid)
         .filter(|s| caller.sees(s.tenant()))
@@ -120,14 +96,13 @@ fn shutting_down() -> ApiError {
 pub async fn create_session(
     State(app): State<AppState>,
     Caller(caller): Caller,
-    OptionalJsonText(req, body): OptionalJsonText<CreateSession>,
+    OptionalJson(req): OptionalJson<CreateSession>,
 ) -> Result<Response, ApiError> {
     if app.shutdown.is_cancelled() {
         return Err(shutting_down());
     }
     let spec = req.resolve()?;
-    let stored = StoredConfig::for_request(&body, &caller.tenant)
-        .map_err(|e| ApiError::new(ProblemType::MalformedJson, e.to_string(), ""))?;
+    let stored = StoredConfig::new(&spec, &caller.tenant).to_json();
     let session = app
         .registry
         .create(spec, &caller.tenant, app.config.tenant_max_sessions)
@@ -149,7 +124,7 @@ pub async fn create_session(
     let id = session.id();
     if let Some(store) = session.store() {
         let created = store
-            .create_session(session.id_text(), &stored, crate::store::unix_ms_now())
+            .create_session(id.as_str(), &stored, crate::store::unix_ms_now())
             .await;
         if let Err(e) = created {
             app.registry.discard(&id);

@@ -23,8 +23,8 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard, PoisonError};
 use std::time::{Duration, Instant, SystemTime};
 
+use crate::ids::JobId;
 use tokio::sync::Semaphore;
-use uuid::Uuid;
 
 use crate::auth::TenantId;
 use crate::metrics::Metrics;
@@ -148,7 +148,7 @@ pub struct JobStatus {
 /// One job.
 #[derive(Debug)]
 pub struct Job {
-    id: Uuid,
+    id: JobId,
     tenant: TenantId,
     kind: JobKind,
     name: String,
@@ -159,7 +159,7 @@ pub struct Job {
 
 impl Job {
     /// The id.
-    pub fn id(&self) -> Uuid {
+    pub fn id(&self) -> JobId {
         self.id
     }
 
@@ -279,7 +279,7 @@ pub enum SubmitError {
 /// Holds the jobs; cheap to share behind the app state.
 #[derive(Debug)]
 pub struct JobManager {
-    jobs: Mutex<HashMap<Uuid, Arc<Job>>>,
+    jobs: Mutex<HashMap<JobId, Arc<Job>>>,
     permits: Arc<Semaphore>,
     concurrency: usize,
     queue_depth: usize,
@@ -301,7 +301,7 @@ impl JobManager {
         }
     }
 
-    fn lock(&self) -> MutexGuard<'_, HashMap<Uuid, Arc<Job>>> {
+    fn lock(&self) -> MutexGuard<'_, HashMap<JobId, Arc<Job>>> {
         self.jobs.lock().unwrap_or_else(PoisonError::into_inner)
     }
 
@@ -346,7 +346,7 @@ impl JobManager {
                 });
             }
             let job = Arc::new(Job {
-                id: Uuid::new_v4(),
+                id: JobId::random(),
                 tenant: tenant.clone(),
                 kind: input.kind(),
                 name: input.name().to_string(),
@@ -441,7 +441,7 @@ impl JobManager {
     }
 
     /// The job `id`.
-    pub fn get(&self, id: &Uuid) -> Option<Arc<Job>> {
+    pub fn get(&self, id: &JobId) -> Option<Arc<Job>> {
         let mut jobs = self.lock();
         prune(&mut jobs);
         jobs.get(id).cloned()
@@ -487,12 +487,12 @@ impl JobManager {
 }
 
 /// Drops finished records past the TTL, then the oldest beyond [`MAX_FINISHED`].
-fn prune(jobs: &mut HashMap<Uuid, Arc<Job>>) {
+fn prune(jobs: &mut HashMap<JobId, Arc<Job>>) {
     jobs.retain(|_, j| {
         j.finished_since()
             .is_none_or(|t| t.elapsed() < FINISHED_TTL)
     });
-    let mut finished: Vec<(Instant, Uuid)> = jobs
+    let mut finished: Vec<(Instant, JobId)> = jobs
         .values()
         .filter_map(|j| j.finished_since().map(|t| (t, j.id)))
         .collect();

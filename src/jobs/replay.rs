@@ -3,8 +3,9 @@
 //!
 //! The worker reads the record (row, frames, events) from the store, builds a
 //! [`RobustEstimator`] from the job's configuration (swimmer parameters from the recording),
-//! then feeds the frames in `seq` order with their stored applied input, exactly as
-//! [`crate::store::replay::replay`] does, with the recorded events applied in place:
+//! then feeds the frames in `seq` order with their stored applied input, with
+//! [`crate::session::replay::replay`], the engine a session's restore uses, and this
+//! policy for the recorded events:
 //!
 //! * `rho` (new SDC weights): applied only when the replay runs an SDC estimator whose ρ was
 //!   not given explicitly by the job (otherwise the job's ρ is the point of the replay);
@@ -24,10 +25,12 @@ use serde::Serialize;
 use crate::estimate::limits::Limits;
 use crate::estimate::robust::{Counters, RobustConfig, RobustEstimator};
 use crate::estimate::{EstimatorConfig, InitialState};
+use crate::ids::Seq;
+use crate::model::StateIndex;
 use crate::model::SwimmerParams;
 use crate::session::SessionEvent;
-use crate::store::replay::{Comparison, ReplaySummary};
-use crate::store::{Store, StoreError};
+use crate::session::replay::{Comparison, Ending, EventError, ReplayPolicy, ReplaySummary, replay};
+use crate::store::{FrameRecord, Store, StoreError};
 
 /// Frames between two cancellation checks.
 pub const CANCEL_CHECK_FRAMES: usize = 100;
@@ -96,7 +99,7 @@ impl HealthCounts {
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct SeriesPoint {
     /// Sequence number.
-    pub seq: u64,
+    pub seq: Seq,
     /// Frame time, s.
     pub t: f64,
     /// Recorded [x, y, φ] (None: the frame has no stored output).
@@ -133,7 +136,7 @@ pub struct ReplayReport {
     /// Frames the replayed estimator refused.
     pub refused: usize,
     /// The first refusal: seq and reason.
-    pub first_refused: Option<(u64, String)>,
+    pub first_refused: Option<(Seq, String)>,
     /// Recorded events applied or skipped.
     pub events: EventCounts,
     /// Recorded vs replayed.
@@ -167,7 +170,7 @@ pub enum ReplayError {
     #[error("recorded event at frame {at_seq}: {message}")]
     Event {
         /// Where.
-        at_seq: u64,
+        at_seq: Seq,
         /// What.
         message: String,
     },
@@ -178,6 +181,105 @@ fn add_counters(total: &mut Counters, c: Counters) {
     total.too_late += c.too_late;
     total.resets += c.resets;
     total.stale_readings += c.stale_readings;
+}
+
+impl From<EventError> for ReplayError {
+    fn from(e: EventError) -> Self {
+        ReplayError::Event {
+            at_seq: e.at_seq,
+            message: e.message,
+        }
+    }
+}
+
+/// A replay job as a [`ReplayPolicy`]: steps the job's estimator and compares.
+struct JobReplay<'a, P: FnMut(usize)> {
+    input: &'a ReplayInput,
+    est: RobustEstimator,
+    counters: Counters,
+    events: EventCounts,
+    cmp: Comparison,
+    recorded_health: HealthCounts,
+    replayed_health: HealthCounts,
+    series: Option<Vec<SeriesPoint>>,
+    cancel: &'a AtomicBool,
+    progress: P,
+}
+
+impl<P: FnMut(usize)> JobReplay<'_, P> {
+    fn build(
+        &self,
+        cfg: &EstimatorConfig,
+        init: &InitialState,
+    ) -> Result<RobustEstimator, ReplayError> {
+        build_estimator(self.input, cfg, init)
+    }
+}
+
+fn build_estimator(
+    input: &ReplayInput,
+    cfg: &EstimatorConfig,
+    init: &InitialState,
+) -> Result<RobustEstimator, ReplayError> {
+    RobustEstimator::new(&input.params, cfg, init, input.robust)
+        .map_err(|e| ReplayError::Estimator(e.to_string()))
+}
+
+impl<P: FnMut(usize)> ReplayPolicy for JobReplay<'_, P> {
+    type Error = ReplayError;
+
+    fn stop_before(&mut self, index: usize) -> bool {
+        if index % CANCEL_CHECK_FRAMES != 0 || index == 0 {
+            return false;
+        }
+        (self.progress)(index);
+        self.cancel.load(Ordering::Acquire)
+    }
+
+    fn event(&mut self, _at_seq: Seq, event: SessionEvent) -> Result<(), ReplayError> {
+        match event {
+            SessionEvent::Rho { rho } => {
+                if self.input.apply_rho_events && self.est.set_rho(rho) {
+                    self.events.rho_applied += 1;
+                } else {
+                    self.events.rho_skipped += 1;
+                }
+            }
+            SessionEvent::Reset { initial } => {
+                add_counters(&mut self.counters, self.est.counters());
+                let cfg = self.est.config().clone();
+                self.est = self.build(&cfg, initial.as_ref().unwrap_or(&self.input.initial))?;
+                self.events.resets += 1;
+            }
+        }
+        Ok(())
+    }
+
+    fn frame(&mut self, f: &FrameRecord) -> Result<(), ReplayError> {
+        // The readings the live session fused: the same physical limits drop the same ones.
+        let (z, _) = self.input.limits.admit(f.measurement());
+        let step = self.est.step(f.t, f.input(), &z);
+        self.cmp
+            .add(f, step.as_ref().map(|tr| (&tr.estimate, tr.health)));
+        if let Some(o) = &f.output {
+            self.recorded_health.add(&o.health);
+        }
+        let step = step.ok();
+        if let Some(tr) = &step {
+            self.replayed_health.add(tr.health.as_str());
+        }
+        if let Some(series) = &mut self.series {
+            let pose = |q: &[f64]| [q[StateIndex::X], q[StateIndex::Y], q[StateIndex::PHI]];
+            series.push(SeriesPoint {
+                seq: f.seq,
+                t: f.t,
+                recorded: f.output.as_ref().map(|o| pose(&o.state)),
+                replayed: step.map(|tr| pose(tr.estimate.state.as_slice())),
+                replayed_std: step.map(|tr| pose(tr.estimate.std().as_slice())),
+            });
+        }
+        Ok(())
+    }
 }
 
 /// Runs the replay (blocking: call it on the blocking pool).
@@ -191,101 +293,40 @@ pub fn run_replay(
     let read_secs = read_start.elapsed().as_secs_f64();
     let started = Instant::now();
     let total = record.frames.len();
-    let mut report = |frames_done: usize| {
+    let report = |frames_done: usize| {
         progress(&ReplayProgress {
             frames_done,
             frames_total: total,
             elapsed: started.elapsed().as_secs_f64(),
         });
     };
-    report(0);
-    let build = |cfg: &EstimatorConfig, init: &InitialState| {
-        RobustEstimator::new(&input.params, cfg, init, input.robust)
-            .map_err(|e| ReplayError::Estimator(e.to_string()))
+    let mut job = JobReplay {
+        input,
+        est: build_estimator(input, &input.estimator, &input.initial)?,
+        counters: Counters::default(),
+        events: EventCounts::default(),
+        cmp: Comparison::new(),
+        recorded_health: HealthCounts::default(),
+        replayed_health: HealthCounts::default(),
+        series: input.series.then(|| Vec::with_capacity(total)),
+        cancel,
+        progress: report,
     };
-    let mut est = build(&input.estimator, &input.initial)?;
-    let mut counters = Counters::default();
-    let mut events = EventCounts::default();
-    let mut cmp = Comparison::new();
-    let (mut recorded_health, mut replayed_health) =
-        (HealthCounts::default(), HealthCounts::default());
-    let mut series = input
-        .series
-        .then(|| Vec::with_capacity(record.frames.len()));
-    let mut pending = record.events.iter().peekable();
-    let mut cancelled = false;
-    // Applies the events recorded before frame `upto` (all remaining for u64::MAX).
-    let mut apply = |est: &mut RobustEstimator,
-                     counters: &mut Counters,
-                     upto: u64|
-     -> Result<(), ReplayError> {
-        while let Some(e) = pending.next_if(|e| e.at_seq <= upto) {
-            let event: SessionEvent =
-                serde_json::from_str(&e.payload_json).map_err(|err| ReplayError::Event {
-                    at_seq: e.at_seq,
-                    message: err.to_string(),
-                })?;
-            match event {
-                SessionEvent::Rho { rho } => {
-                    if input.apply_rho_events && est.set_rho(rho) {
-                        events.rho_applied += 1;
-                    } else {
-                        events.rho_skipped += 1;
-                    }
-                }
-                SessionEvent::Reset { initial } => {
-                    add_counters(counters, est.counters());
-                    let cfg = est.config().clone();
-                    *est = build(&cfg, initial.as_ref().unwrap_or(&input.initial))?;
-                    events.resets += 1;
-                }
-            }
-        }
-        Ok(())
-    };
-    for (k, f) in record.frames.iter().enumerate() {
-        if k % CANCEL_CHECK_FRAMES == 0 && k > 0 {
-            report(k);
-            if cancel.load(Ordering::Acquire) {
-                cancelled = true;
-                break;
-            }
-        }
-        apply(&mut est, &mut counters, f.seq)?;
-        // The readings the live session fused: the same physical limits drop the same ones.
-        let (z, _) = input.limits.admit(f.measurement());
-        let step = cmp.step(&mut est, f, &z);
-        if let Some(o) = &f.output {
-            recorded_health.add(&o.health);
-        }
-        if let Some(tr) = &step {
-            replayed_health.add(tr.health.as_str());
-        }
-        if let Some(series) = &mut series {
-            series.push(SeriesPoint {
-                seq: f.seq,
-                t: f.t,
-                recorded: f
-                    .output
-                    .as_ref()
-                    .map(|o| [o.state[0], o.state[2], o.state[4]]),
-                replayed: step.map(|tr| {
-                    let q = &tr.estimate.state;
-                    [q[0], q[2], q[4]]
-                }),
-                replayed_std: step.map(|tr| {
-                    let s = tr.estimate.std();
-                    [s[0], s[2], s[4]]
-                }),
-            });
-        }
-    }
+    (job.progress)(0);
+    let ending = replay(&record, &mut job)?;
+    let cancelled = matches!(ending, Ending::Stopped { .. });
     if !cancelled {
-        apply(&mut est, &mut counters, u64::MAX)?;
-        report(total);
+        (job.progress)(total);
     }
-    add_counters(&mut counters, est.counters());
-    let (comparison, _) = cmp.finish();
+    let mut counters = job.counters;
+    add_counters(&mut counters, job.est.counters());
+    let comparison = job.cmp.finish();
+    let (events, recorded_health, replayed_health, series) = (
+        job.events,
+        job.recorded_health,
+        job.replayed_health,
+        job.series,
+    );
     Ok(ReplayReport {
         recording: input.recording.clone(),
         estimator: input.estimator.clone(),

@@ -16,6 +16,25 @@ pub type State = nalgebra::SVector<f64, 6>;
 /// 6×6 matrix on the state (covariances, Jacobians, SDC matrices).
 pub type StateCov = nalgebra::SMatrix<f64, 6, 6>;
 
+/// Where each component of a [`State`] sits: `q[StateIndex::PHI]` is the heading φ.
+#[derive(Debug, Clone, Copy)]
+pub struct StateIndex;
+
+impl StateIndex {
+    /// x, world frame (m; mm inside the model).
+    pub const X: usize = 0;
+    /// ẋ.
+    pub const VX: usize = 1;
+    /// y, world frame.
+    pub const Y: usize = 2;
+    /// ẏ.
+    pub const VY: usize = 3;
+    /// Heading φ, rad, unwrapped.
+    pub const PHI: usize = 4;
+    /// Yaw rate φ̇, rad/s.
+    pub const OMEGA: usize = 5;
+}
+
 /// Invalid model parameters or inputs.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum ModelError {

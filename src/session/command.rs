@@ -117,7 +117,8 @@ impl Command {
 }
 
 /// Configuration of a session's controller (internal units, as the core takes it).
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct ControllerSpec {
     /// Reference trajectory (mm, rad, s).
     pub reference: Reference,

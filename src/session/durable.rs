@@ -27,24 +27,32 @@ use super::{
 use crate::auth::TenantId;
 use crate::estimate::InitialState;
 use crate::model::sdc::Rho;
+use tokio_util::sync::CancellationToken;
+
+use super::registry::Registry;
+use super::replay::{Comparison, EventError, ReplayPolicy, replay};
+use crate::ids::{Seq, SessionId};
+use crate::metrics::Metrics;
 use crate::store::{
-    Ack, EventRecord, FrameOutput, FrameRecord, SessionRecord, Store, StoreError, unix_ms_now,
+    Ack, EventRecord, FrameOutput, FrameRecord, SessionRecord, SessionRow, Store, StoreError,
+    unix_ms_now,
 };
 
-/// Version of the `config_json` document a session is stored with.
-pub const CONFIG_FORMAT: u32 = 1;
+/// Version of the `config_json` document a session is stored with: 2 holds the resolved
+/// [`SessionSpec`], so a restore needs nothing from the service layer and cannot resolve a
+/// request differently from creation.
+pub const CONFIG_FORMAT: u32 = 2;
 
-/// The stored configuration of a session: the creation request as the client sent it (the
-/// service layer resolves it again on restore, exactly as at creation).
-#[derive(Debug, Clone, Serialize, Deserialize)]
+/// The stored configuration of a session: its resolved spec and its tenant.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct StoredConfig {
     /// [`CONFIG_FORMAT`].
     pub format: u32,
-    /// The `POST /v1/sessions` body (`{}` when empty).
-    pub create: Box<serde_json::value::RawValue>,
-    /// The tenant the session belongs to (records written before tenants: `default`).
-    #[serde(default)]
+    /// The tenant the session belongs to.
     pub tenant: TenantId,
+    /// The configuration the session was created with (ρ changes are events).
+    pub spec: SessionSpec,
 }
 
 /// A state change between frames, as recorded.
@@ -71,7 +79,7 @@ impl SessionEvent {
         }
     }
 
-    pub(super) fn record(&self, at_seq: u64) -> EventRecord {
+    pub(super) fn record(&self, at_seq: Seq) -> EventRecord {
         EventRecord {
             at_seq,
             kind: self.kind().to_string(),
@@ -79,13 +87,6 @@ impl SessionEvent {
             payload_json: serde_json::to_string(self).unwrap_or_else(|_| "{}".into()),
             at_ms: unix_ms_now(),
         }
-    }
-
-    fn parse(e: &EventRecord) -> Result<Self, RestoreError> {
-        serde_json::from_str(&e.payload_json).map_err(|err| RestoreError::Event {
-            at_seq: e.at_seq,
-            message: err.to_string(),
-        })
     }
 }
 
@@ -103,7 +104,7 @@ struct StoredCommand {
 }
 
 /// The store record of one accepted frame.
-pub(super) fn frame_record(seq: u64, frame: &FrameInput, out: &super::StepOutput) -> FrameRecord {
+pub(super) fn frame_record(seq: Seq, frame: &FrameInput, out: &super::StepOutput) -> FrameRecord {
     let c = &out.command;
     let cmd = StoredCommand {
         applied_source: match out.applied_source {
@@ -192,7 +193,7 @@ pub enum RestoreError {
     #[error("event at frame {at_seq}: {message}")]
     Event {
         /// Where.
-        at_seq: u64,
+        at_seq: Seq,
         /// What.
         message: String,
     },
@@ -210,7 +211,7 @@ pub struct RestoreReport {
     pub events: u64,
     /// Frames the estimator refused on replay (0 for the build that recorded them).
     pub refused: u64,
-    /// Largest |replayed − recorded| over the state components (φ unwrapped), SI; 0 when
+    /// Largest |replayed − recorded| over the state components (φ wrapped), SI; 0 when
     /// the replay is exact.
     pub max_state_diff: f64,
 }
@@ -240,84 +241,106 @@ fn recorded_source(f: &FrameRecord) -> Option<AppliedSource> {
     }
 }
 
-/// Rebuilds the mutable state of a session with `spec` from its record.
-pub(super) fn rebuild(
-    spec: &SessionSpec,
-    record: &SessionRecord,
-) -> Result<(SessionState, RestoreReport), RestoreError> {
-    let mut st = SessionState::new(spec)?;
-    let mut report = RestoreReport {
-        frames: 0,
-        events: 0,
-        refused: 0,
-        max_state_diff: 0.0,
-    };
-    let mut events = record.events.iter().peekable();
-    let mut apply_events = |st: &mut SessionState, upto: u64, report: &mut RestoreReport| {
-        while let Some(e) = events.next_if(|e| e.at_seq <= upto) {
-            match SessionEvent::parse(e)? {
-                SessionEvent::Rho { rho } => {
-                    st.estimator.set_rho(rho);
-                }
-                SessionEvent::Reset { initial } => {
-                    st.apply_reset(spec, initial.as_ref())
-                        .map_err(|err| RestoreError::Event {
-                            at_seq: e.at_seq,
-                            message: err.to_string(),
-                        })?
-                }
+/// A session's restore as a [`ReplayPolicy`]: steps the session state as live, with each
+/// frame's stored applied input.
+struct Rebuild<'a> {
+    spec: &'a SessionSpec,
+    st: SessionState,
+    cmp: Comparison,
+    events: u64,
+}
+
+impl ReplayPolicy for Rebuild<'_> {
+    type Error = RestoreError;
+
+    fn event(&mut self, at_seq: Seq, event: SessionEvent) -> Result<(), RestoreError> {
+        match event {
+            SessionEvent::Rho { rho } => {
+                self.st.estimator.set_rho(rho);
             }
-            report.events += 1;
+            SessionEvent::Reset { initial } => self
+                .st
+                .apply_reset(self.spec, initial.as_ref())
+                .map_err(|err| RestoreError::Event {
+                    at_seq,
+                    message: err.to_string(),
+                })?,
         }
-        Ok::<(), RestoreError>(())
-    };
-    for f in &record.frames {
-        apply_events(&mut st, f.seq, &mut report)?;
+        self.events += 1;
+        Ok(())
+    }
+
+    fn frame(&mut self, f: &FrameRecord) -> Result<(), RestoreError> {
         let input = FrameInput {
             t: f.t,
             z: f.measurement(),
             applied: Some(AppliedSpec::Force(f.input())),
         };
         // Replay steps are not observed in the service's metrics.
-        match st.step(spec, &input, None) {
-            Ok(mut out) => {
-                // Reported only: the input itself is the stored one either way.
-                if recorded_source(f) == Some(AppliedSource::LastCommand) {
-                    out.applied_source = AppliedSource::LastCommand;
-                    if let Some(last) = &mut st.last {
-                        last.applied_source = AppliedSource::LastCommand;
-                    }
-                }
-                if let Some(o) = &f.output {
-                    for (i, rec) in o.state.iter().enumerate() {
-                        let d = (out.estimate.state[i] - rec).abs();
-                        report.max_state_diff = if d.is_nan() {
-                            f64::INFINITY
-                        } else {
-                            report.max_state_diff.max(d)
-                        };
-                    }
-                }
+        let step = self.st.step(self.spec, &input, None);
+        if step.is_ok() && recorded_source(f) == Some(AppliedSource::LastCommand) {
+            // Reported only: the input itself is the stored one either way.
+            if let Some(last) = &mut self.st.last {
+                last.applied_source = AppliedSource::LastCommand;
             }
-            Err(_) => report.refused += 1,
         }
-        report.frames += 1;
+        self.cmp
+            .add(f, step.as_ref().map(|out| (&out.estimate, out.health)));
+        Ok(())
     }
-    apply_events(&mut st, u64::MAX, &mut report)?;
+}
+
+impl From<EventError> for RestoreError {
+    fn from(e: EventError) -> Self {
+        RestoreError::Event {
+            at_seq: e.at_seq,
+            message: e.message,
+        }
+    }
+}
+
+/// Rebuilds the mutable state of a session with `spec` from its record.
+pub(super) fn rebuild(
+    spec: &SessionSpec,
+    record: &SessionRecord,
+) -> Result<(SessionState, RestoreReport), RestoreError> {
+    let mut rebuild = Rebuild {
+        spec,
+        st: SessionState::new(spec)?,
+        cmp: Comparison::new(),
+        events: 0,
+    };
+    replay(record, &mut rebuild)?;
+    let summary = rebuild.cmp.finish();
+    let mut st = rebuild.st;
     // Frames count from the record: every stored frame was accepted live.
     st.frames = record.frames.len() as u64;
-    Ok((st, report))
+    Ok((
+        st,
+        RestoreReport {
+            frames: summary.frames as u64,
+            events: rebuild.events,
+            refused: summary.refused as u64,
+            max_state_diff: summary.max_state_diff(),
+        },
+    ))
 }
 
 impl StoredConfig {
-    /// The stored configuration for a creation request body (`{}` when empty).
-    pub fn for_request(body: &str, tenant: &TenantId) -> Result<String, serde_json::Error> {
-        let body = if body.trim().is_empty() { "{}" } else { body };
-        serde_json::to_string(&StoredConfig {
+    /// The document stored for a new session.
+    pub fn new(spec: &SessionSpec, tenant: &TenantId) -> Self {
+        StoredConfig {
             format: CONFIG_FORMAT,
-            create: serde_json::value::RawValue::from_string(body.to_string())?,
             tenant: tenant.clone(),
-        })
+            spec: spec.clone(),
+        }
+    }
+
+    /// As the store's `config_json` text (f64 written shortest-exact, so [`StoredConfig::read`]
+    /// gives back the same bits).
+    pub fn to_json(&self) -> String {
+        // A spec is plain numbers, enums and options: serialising it cannot fail.
+        serde_json::to_string(self).expect("a session spec serialises")
     }
 
     /// The tenant of a stored configuration (`None` when it cannot be read: then nobody but
@@ -325,7 +348,6 @@ impl StoredConfig {
     pub fn tenant_of(config_json: &str) -> Option<TenantId> {
         #[derive(Deserialize)]
         struct Owner {
-            #[serde(default)]
             tenant: TenantId,
         }
         serde_json::from_str::<Owner>(config_json)
@@ -333,17 +355,21 @@ impl StoredConfig {
             .map(|o| o.tenant)
     }
 
-    /// Parses a stored configuration; the creation body as text.
-    pub fn parse(config_json: &str) -> Result<(String, TenantId), RestoreError> {
-        let c: StoredConfig =
+    /// Reads a stored configuration; `Err` says why this build cannot.
+    pub fn read(config_json: &str) -> Result<Self, RestoreError> {
+        #[derive(Deserialize)]
+        struct Format {
+            format: u32,
+        }
+        let f: Format =
             serde_json::from_str(config_json).map_err(|e| RestoreError::Config(e.to_string()))?;
-        if c.format != CONFIG_FORMAT {
+        if f.format != CONFIG_FORMAT {
             return Err(RestoreError::Config(format!(
                 "stored config format {} is not {CONFIG_FORMAT}",
-                c.format
+                f.format
             )));
         }
-        Ok((c.create.get().to_string(), c.tenant))
+        serde_json::from_str(config_json).map_err(|e| RestoreError::Config(e.to_string()))
     }
 }
 
@@ -351,7 +377,7 @@ impl Session {
     /// A session rebuilt from its stored record (service startup): same id, same spec, the
     /// state after the last recorded frame.
     pub fn restore(
-        id: uuid::Uuid,
+        id: SessionId,
         tenant: TenantId,
         spec: SessionSpec,
         record: &SessionRecord,
@@ -410,7 +436,7 @@ impl Session {
     /// Rebuilds the state from the record; true when done (the session takes frames again).
     fn recover(&self, store: &Store) -> bool {
         let result = store
-            .record(&self.id_text)
+            .record(self.id.as_str())
             .map_err(RestoreError::from)
             .and_then(|record| rebuild(&self.spec, &record));
         match result {
@@ -429,6 +455,113 @@ impl Session {
                 tracing::error!(session = %self.id, error = %e, "rebuilding the session from its record failed; retrying");
                 false
             }
+        }
+    }
+}
+
+/// Rebuilds every open session of the registry's store (start-up), on one thread per core
+/// (the replay is CPU-bound, and nothing else runs until it ends), longest records first so
+/// that the threads finish together. A session whose record cannot be rebuilt any more (its
+/// configuration no longer valid for this build) is logged and left in the store untouched,
+/// so nothing is lost; it is not served.
+pub fn restore_all(
+    registry: &Registry,
+    store: &Arc<Store>,
+    mut rows: Vec<SessionRow>,
+    metrics: &Metrics,
+    shutdown: &CancellationToken,
+) {
+    use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize};
+    let started = std::time::Instant::now();
+    rows.sort_by_key(|r| std::cmp::Reverse(r.frames));
+    let threads = std::thread::available_parallelism()
+        .map_or(1, std::num::NonZeroUsize::get)
+        .clamp(1, rows.len().max(1));
+    let next = AtomicUsize::new(0);
+    let (restored, frames) = (AtomicU64::new(0), AtomicU64::new(0));
+    let stop = AtomicBool::new(false);
+    std::thread::scope(|scope| {
+        for _ in 0..threads {
+            scope.spawn(|| {
+                while !stop.load(Ordering::Relaxed) {
+                    if shutdown.is_cancelled() {
+                        if !stop.swap(true, Ordering::Relaxed) {
+                            tracing::warn!("shutdown during the restore: the remaining sessions stay in the store");
+                        }
+                        break;
+                    }
+                    let Some(row) = rows.get(next.fetch_add(1, Ordering::Relaxed)) else {
+                        break;
+                    };
+                    match restore_one(registry, store, metrics, row) {
+                        Restored::Session(n) => {
+                            restored.fetch_add(1, Ordering::Relaxed);
+                            frames.fetch_add(n, Ordering::Relaxed);
+                        }
+                        Restored::Failed => {}
+                        Restored::CapReached => {
+                            stop.store(true, Ordering::Relaxed);
+                        }
+                    }
+                }
+            });
+        }
+    });
+    let restored = restored.into_inner();
+    if restored > 0 {
+        tracing::info!(
+            sessions = restored,
+            frames = frames.into_inner(),
+            threads,
+            secs = started.elapsed().as_secs_f64(),
+            "sessions restored from the store"
+        );
+    }
+}
+
+/// What became of one stored session at start-up.
+enum Restored {
+    /// Serving again; frames replayed.
+    Session(u64),
+    /// Logged and left in the store.
+    Failed,
+    /// The session cap is reached: stop restoring.
+    CapReached,
+}
+
+fn restore_one(
+    registry: &Registry,
+    store: &Arc<Store>,
+    metrics: &Metrics,
+    row: &SessionRow,
+) -> Restored {
+    let rebuilt = (|| {
+        let id = row
+            .id
+            .parse::<SessionId>()
+            .map_err(|e| format!("session id `{}`: {e}", row.id))?;
+        let stored = StoredConfig::read(&row.config_json).map_err(|e| e.to_string())?;
+        let record = store.record(&row.id).map_err(|e| e.to_string())?;
+        Session::restore(id, stored.tenant, stored.spec, &record, Arc::clone(store))
+            .map_err(|e| e.to_string())
+    })();
+    match rebuilt {
+        Ok((session, report)) => {
+            if !report.is_exact() {
+                tracing::warn!(session = %row.id, refused = report.refused, max_state_diff = report.max_state_diff,
+                    "restored session differs from its recording (recorded by another build?)");
+            }
+            if !registry.insert_restored(session) {
+                tracing::error!(session = %row.id, max = registry.max(),
+                    "session cap reached while restoring; raise max_sessions to serve the rest");
+                return Restored::CapReached;
+            }
+            metrics.sessions_restored.inc();
+            Restored::Session(report.frames)
+        }
+        Err(e) => {
+            tracing::error!(session = %row.id, error = %e, "cannot restore the session; its record is kept");
+            Restored::Failed
         }
     }
 }

@@ -3,7 +3,7 @@
 
 use std::sync::Arc;
 
-use uuid::Uuid;
+use crate::ids::SessionId;
 
 use super::*;
 use crate::control::Reference;
@@ -40,8 +40,11 @@ fn frame(k: usize) -> FrameInput {
 }
 
 fn durable(spec: SessionSpec, store: &Arc<Store>) -> Arc<Session> {
-    let s = Session::new(Uuid::new_v4(), spec).unwrap();
-    store.create_session(s.id_text(), "{}", 0).wait().unwrap();
+    let s = Session::new(SessionId::random(), spec).unwrap();
+    store
+        .create_session(s.id().as_str(), "{}", 0)
+        .wait()
+        .unwrap();
     Arc::new(s.with_store(Arc::clone(store)))
 }
 
@@ -83,7 +86,7 @@ fn a_session_rebuilt_from_its_record_is_the_same_session() {
             k += 1;
         }
 
-        let record = store.record(live.id_text()).unwrap();
+        let record = store.record(live.id().as_str()).unwrap();
         assert_eq!(record.frames.len(), 75);
         assert_eq!(record.events.len(), if kind_is_sdc(&spec) { 2 } else { 1 });
         let (restored, report) = Session::restore(
@@ -153,7 +156,7 @@ fn a_failed_write_is_refused_and_the_session_falls_back_to_its_record() {
     let (out, p) = s.step(&frame(10), &m).unwrap();
     commit(p);
     assert_eq!(out.frame, 11);
-    assert_eq!(store.frames(s.id_text()).unwrap().len(), 11);
+    assert_eq!(store.frames(s.id().as_str()).unwrap().len(), 11);
 }
 
 #[test]
@@ -163,7 +166,7 @@ fn the_watchdog_zeroes_the_command_until_the_next_frame() {
     if let Some(c) = &mut spec.controller {
         c.watchdog_secs = 0.2;
     }
-    let s = Session::new(Uuid::new_v4(), spec).unwrap();
+    let s = Session::new(SessionId::random(), spec).unwrap();
     assert!(
         s.check_watchdog(now_ms() + 10_000).is_none(),
         "not armed before a frame"
@@ -197,7 +200,7 @@ fn the_watchdog_zeroes_the_command_until_the_next_frame() {
     assert!(!s.watchdog_tripped());
     // Sessions without a controller have no watchdog.
     let plain = Session::new(
-        Uuid::new_v4(),
+        SessionId::random(),
         SessionSpec {
             controller: None,
             ..controlled_spec(EstimatorConfig::default())
@@ -211,7 +214,11 @@ fn the_watchdog_zeroes_the_command_until_the_next_frame() {
 #[test]
 fn commands_are_held_at_zero_while_the_track_is_lost() {
     let m = Metrics::new().unwrap();
-    let s = Session::new(Uuid::new_v4(), controlled_spec(EstimatorConfig::default())).unwrap();
+    let s = Session::new(
+        SessionId::random(),
+        controlled_spec(EstimatorConfig::default()),
+    )
+    .unwrap();
     for k in 0..30 {
         let _ = s.step(&frame(k), &m).unwrap();
     }
@@ -246,4 +253,34 @@ fn commands_are_held_at_zero_while_the_track_is_lost() {
     let health = s.snapshot().last.unwrap().health;
     assert!(!health.holds_commands(), "found again: {health:?}");
     assert_eq!(s.current_command().source, CommandSource::Controller);
+}
+
+/// The stored configuration is the resolved spec: it reads back equal, and written again it
+/// is the same text (every f64 bit for bit, `-0.0` included), for every estimator kind, the
+/// thesis preset, a controller and explicit limits.
+#[test]
+fn a_stored_spec_reads_back_bit_for_bit() {
+    use crate::estimate::{SdcConfig, UkfConfig};
+    let tenant = crate::auth::TenantId::default();
+    let mut thesis = controlled_spec(EstimatorConfig::Sdc(SdcConfig::default()));
+    thesis.preset = Preset::Thesis;
+    thesis.params = SwimmerParams::thesis();
+    thesis.initial.phi = -0.0;
+    thesis.initial.x = 1.0 / 3.0 * 1e-3;
+    let mut bounded = controlled_spec(EstimatorConfig::Ukf(UkfConfig::default()));
+    bounded.controller = None;
+    bounded.limits.max_speed = 0.01;
+    bounded.limits.max_force = Some(2e-8);
+    for spec in [controlled_spec(EstimatorConfig::default()), thesis, bounded] {
+        let json = StoredConfig::new(&spec, &tenant).to_json();
+        let back = StoredConfig::read(&json).unwrap();
+        assert_eq!(back.spec, spec);
+        assert_eq!(back.tenant, tenant);
+        assert_eq!(StoredConfig::new(&back.spec, &tenant).to_json(), json);
+        assert_eq!(StoredConfig::tenant_of(&json), Some(tenant.clone()));
+    }
+    // Another format is refused with the reason, not misread.
+    let old = r#"{"format":1,"create":{},"tenant":"default"}"#;
+    let err = StoredConfig::read(old).unwrap_err().to_string();
+    assert!(err.contains("format 1"), "{err}");
 }

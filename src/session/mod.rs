@@ -9,13 +9,13 @@
 pub mod command;
 pub mod durable;
 pub mod registry;
+pub mod replay;
 
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard, OnceLock, PoisonError};
 use std::time::Instant;
 
 use tokio_util::sync::CancellationToken;
-use uuid::Uuid;
 
 pub use command::{
     Command, CommandSource, ControlLoop, ControlSetupError, ControllerSpec, Tracking,
@@ -34,6 +34,7 @@ use crate::estimate::{
     AppliedInput, Estimate, EstimateError, Estimator, EstimatorConfig, InitialState, Measurement,
     SdcMode,
 };
+use crate::ids::{Seq, SessionId};
 use crate::metrics::{FrameOutcome, Metrics};
 use crate::model::sdc::Rho;
 use crate::model::{Preset, SwimmerParams};
@@ -42,7 +43,8 @@ use crate::store::Store;
 /// The resolved, validated configuration of a session as created (immutable; the SDC
 /// weights in force may since have been replaced, see [`Session::set_rho`] and
 /// [`Session::estimator_config`]).
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct SessionSpec {
     /// Preset the parameters started from.
     pub preset: Preset,
@@ -270,9 +272,7 @@ static NEXT_SERIAL: AtomicU64 = AtomicU64::new(0);
 /// One swimmer: its configuration, estimator and controller.
 #[derive(Debug)]
 pub struct Session {
-    id: Uuid,
-    /// `id` as text (the store's key), made once.
-    id_text: String,
+    id: SessionId,
     spec: SessionSpec,
     care_mode: bool,
     created_ms: u64,
@@ -324,12 +324,11 @@ pub enum SessionError {
 
 impl Session {
     /// Builds the estimator (and controller) of `spec`.
-    pub fn new(id: Uuid, spec: SessionSpec) -> Result<Self, SessionError> {
+    pub fn new(id: SessionId, spec: SessionSpec) -> Result<Self, SessionError> {
         let state = SessionState::new(&spec)?;
         let now = now_ms();
         Ok(Session {
             id,
-            id_text: id.to_string(),
             care_mode: matches!(&spec.estimator, EstimatorConfig::Sdc(c) if c.mode == SdcMode::Care),
             created_ms: now,
             serial: NEXT_SERIAL.fetch_add(1, std::sync::atomic::Ordering::Relaxed),
@@ -370,8 +369,8 @@ impl Session {
         self.store.as_ref()
     }
 
-    /// The id.
-    pub fn id(&self) -> Uuid {
+    /// The id (`id().as_str()` is the store's key).
+    pub fn id(&self) -> SessionId {
         self.id
     }
 
@@ -449,8 +448,8 @@ impl Session {
         let result = st.step(&self.spec, frame, Some(metrics));
         let pending = match (&result, &self.store) {
             (Ok(out), Some(store)) => Pending(Some(store.append_frames(
-                &self.id_text,
-                vec![durable::frame_record(out.frame - 1, frame, out)],
+                self.id.as_str(),
+                vec![durable::frame_record(Seq(out.frame - 1), frame, out)],
             ))),
             _ => Pending::none(),
         };
@@ -492,11 +491,11 @@ impl Session {
             pending = match &self.store {
                 Some(store) => Pending(Some(
                     store.append_frames(
-                        &self.id_text,
+                        self.id.as_str(),
                         frames
                             .iter()
                             .zip(&out[start..])
-                            .map(|(f, o)| durable::frame_record(o.frame - 1, f, o))
+                            .map(|(f, o)| durable::frame_record(Seq(o.frame - 1), f, o))
                             .collect::<Vec<_>>(),
                     ),
                 )),
@@ -523,7 +522,7 @@ impl Session {
     fn record_event(&self, st: &SessionState, event: &SessionEvent) -> Pending {
         match &self.store {
             Some(store) => Pending(Some(
-                store.append_event(&self.id_text, event.record(st.frames)),
+                store.append_event(self.id.as_str(), event.record(Seq(st.frames))),
             )),
             None => Pending::none(),
         }
@@ -626,11 +625,6 @@ impl Session {
     /// Resolves when the watchdog next changes the command.
     pub fn command_changed(&self) -> tokio::sync::futures::Notified<'_> {
         self.command_changed.notified()
-    }
-
-    /// The session id as text (the store's key).
-    pub fn id_text(&self) -> &str {
-        &self.id_text
     }
 
     fn observe_refusal(&self, e: &FrameError, metrics: &Metrics) {
@@ -837,7 +831,7 @@ mod tests {
     #[test]
     fn refused_frames_and_batches_change_nothing() {
         let m = Metrics::new().unwrap();
-        let s = Session::new(Uuid::new_v4(), spec()).unwrap();
+        let s = Session::new(SessionId::random(), spec()).unwrap();
         let (first, _) = s.step(&frame(0.0), &m).unwrap();
         assert_eq!(first.frame, 1);
         let before = s.snapshot();
@@ -862,13 +856,13 @@ mod tests {
     #[test]
     fn set_rho_keeps_the_state_and_refuses_the_ekf() {
         let m = Metrics::new().unwrap();
-        let ekf = Session::new(Uuid::new_v4(), spec()).unwrap();
+        let ekf = Session::new(SessionId::random(), spec()).unwrap();
         assert!(ekf.set_rho(Rho::TABLE6).unwrap().is_none());
         let sdc_spec = SessionSpec {
             estimator: EstimatorConfig::Sdc(Default::default()),
             ..spec()
         };
-        let s = Session::new(Uuid::new_v4(), sdc_spec).unwrap();
+        let s = Session::new(SessionId::random(), sdc_spec).unwrap();
         let _ = s.step(&frame(0.0), &m).unwrap();
         let _ = s.step(&frame(0.1), &m).unwrap();
         let before = s.snapshot();
@@ -884,7 +878,7 @@ mod tests {
 
     #[test]
     fn one_stream_at_a_time() {
-        let s = Arc::new(Session::new(Uuid::new_v4(), spec()).unwrap());
+        let s = Arc::new(Session::new(SessionId::random(), spec()).unwrap());
         let g = s.attach_stream().unwrap();
         assert!(s.is_streaming());
         assert!(s.attach_stream().is_none());

@@ -9,7 +9,7 @@ use std::collections::HashMap;
 use std::sync::{Arc, PoisonError, RwLock};
 use std::time::Duration;
 
-use uuid::Uuid;
+use crate::ids::SessionId;
 
 use super::{Session, SessionError, SessionSpec, now_ms};
 use crate::auth::TenantId;
@@ -41,7 +41,7 @@ pub enum CreateError {
 /// Live sessions.
 #[derive(Debug)]
 pub struct Registry {
-    sessions: RwLock<HashMap<Uuid, Arc<Session>>>,
+    sessions: RwLock<HashMap<SessionId, Arc<Session>>>,
     max: usize,
     ttl_ms: u64,
     metrics: Metrics,
@@ -88,7 +88,7 @@ impl Registry {
     }
 
     /// Forgets a session whose creation could not be recorded (it never existed durably).
-    pub fn discard(&self, id: &Uuid) {
+    pub fn discard(&self, id: &SessionId) {
         self.remove_if(id, |_| true);
     }
 
@@ -121,7 +121,7 @@ impl Registry {
             // Cheap early refusal before building an estimator; re-checked under the lock.
             self.reap();
         }
-        let mut session = Session::new(Uuid::new_v4(), spec)?.with_tenant(tenant.clone());
+        let mut session = Session::new(SessionId::random(), spec)?.with_tenant(tenant.clone());
         if let Some(store) = &self.store {
             session = session.with_store(Arc::clone(store));
         }
@@ -154,7 +154,7 @@ impl Registry {
     }
 
     /// The live session `id`, marked as used.
-    pub fn get(&self, id: &Uuid) -> Option<Arc<Session>> {
+    pub fn get(&self, id: &SessionId) -> Option<Arc<Session>> {
         let s = self
             .sessions
             .read()
@@ -175,7 +175,7 @@ impl Registry {
 
     /// Removes `id`; its streams are told to close, and its record is closed in the store
     /// (kept for export; the returned write says when that is durable).
-    pub fn remove(&self, id: &Uuid) -> Option<(Arc<Session>, Option<Ack>)> {
+    pub fn remove(&self, id: &SessionId) -> Option<(Arc<Session>, Option<Ack>)> {
         let s = self.get(id)?;
         self.remove_if(id, |_| true);
         let ack = self.close_record(&s);
@@ -185,7 +185,7 @@ impl Registry {
     fn close_record(&self, s: &Session) -> Option<Ack> {
         self.store
             .as_ref()
-            .map(|st| st.close_session(s.id_text(), unix_ms_now()))
+            .map(|st| st.close_session(s.id().as_str(), unix_ms_now()))
     }
 
     /// All live sessions (unordered).
@@ -203,7 +203,7 @@ impl Registry {
     /// Removes expired sessions; returns how many.
     pub fn reap(&self) -> usize {
         let now = now_ms();
-        let expired: Vec<Uuid> = self
+        let expired: Vec<SessionId> = self
             .sessions
             .read()
             .unwrap_or_else(PoisonError::into_inner)
@@ -243,11 +243,11 @@ impl Registry {
                 > self.ttl_ms
     }
 
-    fn remove_if(&self, id: &Uuid, pred: impl Fn(&Session) -> bool) -> bool {
+    fn remove_if(&self, id: &SessionId, pred: impl Fn(&Session) -> bool) -> bool {
         self.take_if(id, pred).is_some()
     }
 
-    fn take_if(&self, id: &Uuid, pred: impl Fn(&Session) -> bool) -> Option<Arc<Session>> {
+    fn take_if(&self, id: &SessionId, pred: impl Fn(&Session) -> bool) -> Option<Arc<Session>> {
         let mut map = self
             .sessions
             .write()
@@ -267,7 +267,7 @@ impl Registry {
 
 /// Logs a failed close of an expired session's record (in the background when inside a
 /// runtime; the write itself is queued either way).
-fn log_failure(ack: Ack, id: Uuid) {
+fn log_failure(ack: Ack, id: SessionId) {
     if let Ok(rt) = tokio::runtime::Handle::try_current() {
         rt.spawn(async move {
             if let Err(e) = ack.await {
@@ -346,7 +346,10 @@ mod tests {
         let a = create(&r);
         let b = create(&r);
         for s in [&a, &b] {
-            store.create_session(s.id_text(), "{}", 0).wait().unwrap();
+            store
+                .create_session(s.id().as_str(), "{}", 0)
+                .wait()
+                .unwrap();
         }
         assert!(
             a.store().is_some(),

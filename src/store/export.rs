@@ -24,6 +24,7 @@ use serde_json::value::RawValue;
 
 use super::{EventRecord, FrameRecord, SessionRow, StoreError};
 use crate::data::{RunHeader, UltrasoundFrame, UltrasoundRun};
+use crate::ids::Seq;
 
 /// The CSV text (see the module docs).
 pub(super) fn csv(header: RunHeader, frames: &[FrameRecord]) -> String {
@@ -102,7 +103,7 @@ struct OutputLine<'a> {
 struct FrameLine<'a> {
     #[serde(rename = "type")]
     kind: &'static str,
-    seq: u64,
+    seq: Seq,
     t: f64,
     force: f64,
     torque: f64,
@@ -142,7 +143,7 @@ fn line(s: &mut String, v: &impl Serialize) -> Result<(), StoreError> {
 struct EventLine<'a> {
     #[serde(rename = "type")]
     kind: &'static str,
-    at_seq: u64,
+    at_seq: Seq,
     event: &'a str,
     at_ms: i64,
     payload: Box<RawValue>,
@@ -155,7 +156,7 @@ pub(super) fn ndjson(
     events: &[EventRecord],
 ) -> Result<String, StoreError> {
     let mut events = events.iter().peekable();
-    let mut event_lines = |s: &mut String, before: u64| -> Result<(), StoreError> {
+    let mut event_lines = |s: &mut String, before: Seq| -> Result<(), StoreError> {
         while let Some(e) = events.next_if(|e| e.at_seq <= before) {
             line(
                 s,
@@ -212,6 +213,6 @@ pub(super) fn ndjson(
             },
         )?;
     }
-    event_lines(&mut s, u64::MAX)?;
+    event_lines(&mut s, Seq::END)?;
     Ok(s)
 }

@@ -30,8 +30,10 @@ use std::sync::atomic::Ordering;
 use std::sync::{Arc, Mutex, MutexGuard, PoisonError};
 
 use super::log::{self as frame_log, FrameLog};
+use super::types::{OpenSession, RowId};
 use super::writer::check_seq;
 use super::{Counters, FrameRecord, StoreError};
+use crate::ids::Seq;
 
 /// Inbox size (frames) at which an appender wakes the writer.
 pub(super) const NUDGE_FRAMES: usize = 256;
@@ -41,8 +43,8 @@ pub(super) const NUDGE_FRAMES: usize = 256;
 /// growing the log and the pending set without bound.
 pub(super) const INBOX_CAP: usize = 1024;
 
-/// Per session id: (row id, next seq) of an open session.
-pub(super) type Cache = HashMap<String, (i64, u64)>;
+/// Per session id: what the writer knows of an open session.
+pub(super) type Cache = HashMap<String, OpenSession>;
 
 /// Frames logged by callers and not yet taken by the writer: their records as written to the
 /// log (the writer stores them as they are), one [`Run`] per append call.
@@ -56,14 +58,14 @@ pub(super) struct Inbox {
 /// One logged append call in an [`Inbox`].
 pub(super) struct Run {
     /// Session row id.
-    pub(super) sid: i64,
+    pub(super) sid: RowId,
     /// Log segment written to (set by [`Inbox::written`]).
     pub(super) segment: u64,
     /// End of its records in [`Inbox::bytes`] (they start where the previous run ends).
     pub(super) end: usize,
     pub(super) frames: usize,
     /// Seq after its last frame.
-    pub(super) next_seq: u64,
+    pub(super) next_seq: Seq,
     /// Time of its last frame.
     pub(super) last_t: f64,
 }
@@ -71,7 +73,7 @@ pub(super) struct Run {
 impl Inbox {
     /// Encodes one append call of session row `sid` at the end: `frames` continue it at seq
     /// `next` (checked by the caller). Nothing for no frames.
-    pub(super) fn add(&mut self, sid: i64, next: u64, frames: &[FrameRecord]) {
+    pub(super) fn add(&mut self, sid: RowId, next: Seq, frames: &[FrameRecord]) {
         let Some(last) = frames.last() else {
             return;
         };
@@ -81,7 +83,7 @@ impl Inbox {
             segment: 0,
             end: self.bytes.len(),
             frames: frames.len(),
-            next_seq: next + frames.len() as u64,
+            next_seq: next.after(frames.len() as u64),
             last_t: last.t,
         });
     }
@@ -182,11 +184,11 @@ impl Front {
             self.queued(id);
             return Appended::Queue;
         };
-        let (sid, next) = *entry;
+        let OpenSession { row, next } = *entry;
         // Encoded straight into the inbox: the writer stores the very bytes logged.
         let mark = self.inbox.mark();
         let result = check_seq(id, next, frames).and_then(|()| {
-            self.inbox.add(sid, next, frames);
+            self.inbox.add(row, next, frames);
             self.log.append(self.inbox.since(mark)).map_err(|e| {
                 tracing::error!(error = %e, "frame log write failed");
                 StoreError::Log(Arc::new(e))
@@ -195,7 +197,7 @@ impl Front {
         match &result {
             Ok(()) => {
                 let n = frames.len();
-                entry.1 = next + n as u64;
+                entry.next = next.after(n as u64);
                 c.groups.fetch_add(1, Ordering::Relaxed);
                 c.writes.fetch_add(1, Ordering::Relaxed);
                 c.frames.fetch_add(n as u64, Ordering::Relaxed);

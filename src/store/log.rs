@@ -15,7 +15,7 @@
 //! ## Files and records
 //! Segments are `<database file>-frames-<n>` (n = 1, 2, …) beside the database. A record is
 //! `len: u32 LE, crc32(payload): u32 LE, payload` with the payload
-//! `sid: i64, seq: u64, t, force, torque: f64, flags: u8 (x, y, vx, vy, output, reply, END),
+//! `sid: RowId, seq: u64, t, force, torque: f64, flags: u8 (x, y, vx, vy, output, reply, END),
 //! [x, y, vx, vy: f64 if flagged],
 //! [state: 6 × f64, nis: f64, health: u16-length string, [reply: u32-length string]]` (all
 //! little-endian; f64 as raw bits, NaN kept).
@@ -44,7 +44,9 @@ use std::sync::atomic::{AtomicBool, Ordering};
 
 use rusqlite::{Connection, TransactionBehavior};
 
+use super::types::RowId;
 use super::{FrameOutput, FrameRecord, StoreError, Synchronous, query};
+use crate::ids::Seq;
 
 /// Where the log's bytes go.
 enum Sink {
@@ -273,7 +275,7 @@ fn create_segment(dir: &Path, stem: &str, n: u64, sync: Synchronous) -> Result<F
 }
 
 /// Row id of the marker record that opens every segment: session row ids start at 1.
-const MARKER_SID: i64 = -1;
+const MARKER_SID: RowId = RowId(-1);
 
 /// Length of the marker record: header 8, sid, seq, t, force, torque 40, flags 1.
 const MARKER_LEN: u64 = 49;
@@ -283,7 +285,7 @@ const MARKER_LEN: u64 = 49;
 /// alone). An older build that reads it finds a record of no session and skips it.
 fn marker() -> Vec<u8> {
     let format = FrameRecord {
-        seq: 1,
+        seq: Seq(1),
         t: 0.0,
         force: 0.0,
         torque: 0.0,
@@ -326,8 +328,8 @@ pub(super) fn recover(conn: &mut Connection, db: &Path) -> Result<(u64, u64), St
     let mut inserted = 0;
     // Per session row id: the next seq not yet stored (`None`: the session is gone), and the
     // records to store.
-    let mut stored: HashMap<i64, Option<u64>> = HashMap::new();
-    let mut recovered: BTreeMap<i64, Vec<u8>> = BTreeMap::new();
+    let mut stored: HashMap<RowId, Option<Seq>> = HashMap::new();
+    let mut recovered: BTreeMap<RowId, Vec<u8>> = BTreeMap::new();
     for (n, path) in &found {
         let mut bytes = Vec::new();
         File::open(path)
@@ -356,13 +358,13 @@ pub(super) fn recover(conn: &mut Connection, db: &Path) -> Result<(u64, u64), St
             if f.seq > *next {
                 // Never written so (appends are checked to continue the seq); kept anyway.
                 tracing::warn!(
-                    sid,
-                    expected = *next,
-                    got = f.seq,
+                    sid = sid.0,
+                    expected = next.0,
+                    got = f.seq.0,
                     "frame log: a gap in a session's seq"
                 );
             }
-            *next = f.seq + 1;
+            *next = f.seq.next();
             encode(recovered.entry(sid).or_default(), sid, &f);
             inserted += 1;
         }
@@ -383,7 +385,7 @@ pub(super) fn recover(conn: &mut Connection, db: &Path) -> Result<(u64, u64), St
 /// its records before the cut are whole, but the call was never acknowledged, and a batch is
 /// all or nothing). Returns them, the frames of an unfinished call left out, and the length
 /// of a torn tail. A segment without the opening marker predates [`END`]: each record counts.
-fn segment_frames(bytes: &[u8]) -> (Vec<(i64, FrameRecord)>, usize, usize) {
+fn segment_frames(bytes: &[u8]) -> (Vec<(RowId, FrameRecord)>, usize, usize) {
     let (records, torn) = decode_marked(bytes);
     let calls = records.first().is_some_and(|(sid, ..)| *sid == MARKER_SID);
     let mut out = Vec::with_capacity(records.len());
@@ -398,7 +400,7 @@ fn segment_frames(bytes: &[u8]) -> (Vec<(i64, FrameRecord)>, usize, usize) {
 
 /// Decodes a segment: its whole records, and the length of a torn tail (0 if none).
 #[cfg(test)]
-fn decode_all(bytes: &[u8]) -> (Vec<(i64, FrameRecord)>, usize) {
+fn decode_all(bytes: &[u8]) -> (Vec<(RowId, FrameRecord)>, usize) {
     let (records, torn) = decode_marked(bytes);
     (
         records.into_iter().map(|(sid, f, _)| (sid, f)).collect(),
@@ -423,7 +425,7 @@ fn decode_marked(mut bytes: &[u8]) -> (Vec<Decoded>, usize) {
 /// back to back, as [`encode`] wrote them) onto `out`. `None` if any record is cut short,
 /// fails its checksum or names another session: unlike the log's tail, a stored chunk was
 /// written whole, so any of these is damage.
-pub(super) fn decode_chunk(mut bytes: &[u8], sid: i64, out: &mut Vec<FrameRecord>) -> Option<()> {
+pub(super) fn decode_chunk(mut bytes: &[u8], sid: RowId, out: &mut Vec<FrameRecord>) -> Option<()> {
     while !bytes.is_empty() {
         let ((owner, f, _), rest) = decode_one(bytes)?;
         if owner != sid {
@@ -438,8 +440,8 @@ pub(super) fn decode_chunk(mut bytes: &[u8], sid: i64, out: &mut Vec<FrameRecord
 /// A run of whole records of one session, as stored in one row of `frame_chunks`.
 pub(super) struct Chunk<'a> {
     pub(super) records: &'a [u8],
-    pub(super) first_seq: u64,
-    pub(super) last_seq: u64,
+    pub(super) first_seq: Seq,
+    pub(super) last_seq: Seq,
     pub(super) last_t: f64,
 }
 
@@ -454,13 +456,13 @@ pub(super) fn chunks(records: &[u8], max: usize) -> Option<Vec<Chunk<'_>>> {
     let mut rest = records;
     while !rest.is_empty() {
         let (mut len, mut n) = (0, 0);
-        let (mut first_seq, mut last_seq, mut last_t) = (0, 0, 0.0);
+        let (mut first_seq, mut last_seq, mut last_t) = (Seq::FIRST, Seq::FIRST, 0.0);
         while n < max.max(1) && len < rest.len() {
             let rec = &rest[len..];
             let size = 8 + u32::from_le_bytes(rec.get(0..4)?.try_into().ok()?) as usize;
             let rec = rec.get(..size)?;
             // After the length and checksum: sid at 8, seq at 16, t at 24.
-            let seq = field(rec, 16)?;
+            let seq = Seq(field(rec, 16)?);
             last_t = f64::from_bits(field(rec, 24)?);
             if n == 0 {
                 first_seq = seq;
@@ -482,7 +484,7 @@ pub(super) fn chunks(records: &[u8], max: usize) -> Option<Vec<Chunk<'_>>> {
 }
 
 /// One decoded record: session row id, frame, and whether it ends its append call ([`END`]).
-type Decoded = (i64, FrameRecord, bool);
+type Decoded = (RowId, FrameRecord, bool);
 
 fn decode_one(bytes: &[u8]) -> Option<(Decoded, &[u8])> {
     let len = u32::from_le_bytes(bytes.get(0..4)?.try_into().ok()?) as usize;
@@ -506,23 +508,23 @@ const REPLY: u8 = 32;
 const END: u8 = 64;
 
 /// Appends the record of frame `f` of session row `sid` to `buf` (stored chunks; recovery).
-pub(super) fn encode(buf: &mut Vec<u8>, sid: i64, f: &FrameRecord) {
+pub(super) fn encode(buf: &mut Vec<u8>, sid: RowId, f: &FrameRecord) {
     encode_record(buf, sid, f, false);
 }
 
 /// Appends the records of one append call's `frames` to `buf`, the last marked [`END`]: the
 /// log's unit of recovery.
-pub(super) fn encode_batch(buf: &mut Vec<u8>, sid: i64, frames: &[FrameRecord]) {
+pub(super) fn encode_batch(buf: &mut Vec<u8>, sid: RowId, frames: &[FrameRecord]) {
     for (i, f) in frames.iter().enumerate() {
         encode_record(buf, sid, f, i + 1 == frames.len());
     }
 }
 
-fn encode_record(buf: &mut Vec<u8>, sid: i64, f: &FrameRecord, end: bool) {
+fn encode_record(buf: &mut Vec<u8>, sid: RowId, f: &FrameRecord, end: bool) {
     let start = buf.len();
     buf.extend_from_slice(&[0; 8]); // length and checksum, filled in below
-    buf.extend_from_slice(&sid.to_le_bytes());
-    buf.extend_from_slice(&f.seq.to_le_bytes());
+    buf.extend_from_slice(&sid.0.to_le_bytes());
+    buf.extend_from_slice(&f.seq.0.to_le_bytes());
     for v in [f.t, f.force, f.torque] {
         buf.extend_from_slice(&v.to_le_bytes());
     }
@@ -582,8 +584,8 @@ impl Reader<'_> {
         String::from_utf8(self.take(n)?.to_vec()).ok()
     }
     fn record(&mut self) -> Option<Decoded> {
-        let sid = self.u64()? as i64;
-        let seq = self.u64()?;
+        let sid = RowId(self.u64()? as i64);
+        let seq = Seq(self.u64()?);
         let (t, force, torque) = (self.f64()?, self.f64()?, self.f64()?);
         let flags = self.take(1)?[0];
         let mut opt = |bit: u8| {
@@ -643,7 +645,7 @@ mod tests {
 
     fn frame(seq: u64, output: bool, reply: bool) -> FrameRecord {
         FrameRecord {
-            seq,
+            seq: Seq(seq),
             t: seq as f64 / 30.0,
             force: 3.4e-9,
             torque: -9.4e-13,
@@ -664,7 +666,7 @@ mod tests {
         // Bitwise, so that NaN and -0.0 count.
         let bits = |f: &FrameRecord| {
             let mut v = Vec::new();
-            encode(&mut v, 0, f);
+            encode(&mut v, RowId(0), f);
             v
         };
         bits(a) == bits(b)
@@ -696,7 +698,7 @@ mod tests {
         )
             .prop_map(
                 |(seq, (t, force, torque), [x, y, vx, vy], output)| FrameRecord {
-                    seq,
+                    seq: Seq(seq),
                     t,
                     force,
                     torque,
@@ -720,14 +722,14 @@ mod tests {
             let mut buf = Vec::new();
             let mut ends = Vec::new();
             for (sid, f) in &frames {
-                encode(&mut buf, *sid, f);
+                encode(&mut buf, RowId(*sid), f);
                 ends.push(buf.len());
             }
             let (back, torn) = decode_all(&buf);
             proptest::prop_assert_eq!(torn, 0);
             proptest::prop_assert_eq!(back.len(), frames.len());
             for ((sid, f), (osid, orig)) in back.iter().zip(&frames) {
-                proptest::prop_assert_eq!(sid, osid);
+                proptest::prop_assert_eq!(*sid, RowId(*osid));
                 proptest::prop_assert!(same(f, orig));
             }
             let at = (cut * buf.len() as f64) as usize;
@@ -749,7 +751,7 @@ mod tests {
         ) {
             let mut buf = Vec::new();
             for f in &frames {
-                encode(&mut buf, 9, f);
+                encode(&mut buf, RowId(9), f);
             }
             let chunks = chunks(&buf, max).unwrap();
             let total: usize = chunks.iter().map(|c| c.records.len()).sum();
@@ -757,8 +759,8 @@ mod tests {
             let mut at = 0;
             for c in &chunks {
                 let mut back = Vec::new();
-                proptest::prop_assert!(decode_chunk(c.records, 9, &mut back).is_some());
-                proptest::prop_assert!(decode_chunk(c.records, 8, &mut Vec::new()).is_none());
+                proptest::prop_assert!(decode_chunk(c.records, RowId(9), &mut back).is_some());
+                proptest::prop_assert!(decode_chunk(c.records, RowId(8), &mut Vec::new()).is_none());
                 proptest::prop_assert!(!back.is_empty() && back.len() <= max);
                 let mine = &frames[at..at + back.len()];
                 proptest::prop_assert!(back.iter().zip(mine).all(|(a, b)| same(a, b)));
@@ -816,7 +818,7 @@ mod tests {
             let mut buf = marker();
             let mut ends = Vec::new();
             for (k, frames) in calls.iter().enumerate() {
-                encode_batch(&mut buf, k as i64 + 1, frames);
+                encode_batch(&mut buf, RowId(k as i64 + 1), frames);
                 ends.push(buf.len());
             }
             let at = MARKER_LEN as usize + (cut * (buf.len() - MARKER_LEN as usize) as f64) as usize;
@@ -829,7 +831,7 @@ mod tests {
                 .collect();
             proptest::prop_assert_eq!(kept.len(), expected.len());
             for ((sid, f), (esid, ef)) in kept.iter().zip(&expected) {
-                proptest::prop_assert_eq!(sid, esid);
+                proptest::prop_assert_eq!(*sid, RowId(*esid));
                 proptest::prop_assert!(same(f, ef));
             }
             let (all, unfinished, _) = segment_frames(&buf);
@@ -842,7 +844,7 @@ mod tests {
         // As the build before END records wrote them: each record alone.
         let mut buf = Vec::new();
         for seq in 0..3 {
-            encode(&mut buf, 4, &frame(seq, true, true));
+            encode(&mut buf, RowId(4), &frame(seq, true, true));
         }
         let (kept, unfinished, torn) = segment_frames(&buf[..buf.len() - 5]);
         assert_eq!((kept.len(), unfinished), (2, 0));
@@ -879,13 +881,13 @@ mod tests {
         ];
         let mut buf = Vec::new();
         for (k, f) in frames.iter().enumerate() {
-            encode(&mut buf, 7 + k as i64, f);
+            encode(&mut buf, RowId(7 + k as i64), f);
         }
         let (back, torn) = decode_all(&buf);
         assert_eq!(torn, 0);
         assert_eq!(back.len(), 3);
         for (k, ((sid, f), orig)) in back.iter().zip(&frames).enumerate() {
-            assert_eq!(*sid, 7 + k as i64);
+            assert_eq!(*sid, RowId(7 + k as i64));
             assert!(same(f, orig), "{f:?} != {orig:?}");
         }
         assert!(back[0].1.output.as_ref().unwrap().state[1].is_nan());
@@ -894,9 +896,9 @@ mod tests {
     #[test]
     fn a_torn_or_corrupt_tail_ends_the_segment() {
         let mut buf = Vec::new();
-        encode(&mut buf, 1, &frame(0, true, true));
+        encode(&mut buf, RowId(1), &frame(0, true, true));
         let whole = buf.len();
-        encode(&mut buf, 1, &frame(1, true, true));
+        encode(&mut buf, RowId(1), &frame(1, true, true));
         for cut in [whole + 3, whole + 8, buf.len() - 1] {
             let (back, torn) = decode_all(&buf[..cut]);
             assert_eq!((back.len(), torn), (1, cut - whole), "cut at {cut}");

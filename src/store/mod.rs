@@ -21,8 +21,8 @@
 //! ## Resume by deterministic replay
 //! The estimators are deterministic, so the configuration and the accepted inputs, replayed in
 //! `seq` order (arrival order: late frames stay where they arrived), rebuild exactly the state
-//! the process had when it died; [`replay::replay`] does it and reports the deviation from the
-//! recorded outputs (zero for the same build). Refused frames are not stored: they changed no
+//! the process had when it died; the session layer's engine, [`crate::session::replay`], does
+//! it and reports the deviation from the recorded outputs (zero for the same build). Refused frames are not stored: they changed no
 //! state (only the wrapper's `too_late` counter, which is therefore not restored).
 //!
 //! ## Durability
@@ -49,8 +49,9 @@
 //!
 //! ## Use from the session layer
 //! * Startup: [`Store::open_with`]; for each [`Store::list_sessions`] row rebuild the session
-//!   from `config_json`, feed [`Store::frames`] to [`replay::replay`] (expect
-//!   [`replay::ReplaySummary::is_exact`]); the next `seq` is `row.frames`.
+//!   from `config_json` and its [`Store::record`] with [`crate::session::replay::replay`]
+//!   (expect [`crate::session::replay::ReplaySummary::is_exact`]); the next `seq` is
+//!   [`SessionRow::next_seq`].
 //! * Create: `create_session(id, config, unix_ms_now()).await` before answering.
 //! * Each accepted frame, before replying: `append_frames(id, [FrameRecord::new(seq, t, u, &z,
 //!   Some(FrameOutput::from_tracked(&tracked, Some(reply))))]).await`. On an error the frame is
@@ -70,7 +71,6 @@ mod keys;
 mod log;
 mod pending;
 mod query;
-pub mod replay;
 mod schema;
 #[cfg(test)]
 mod tests;
@@ -177,7 +177,7 @@ impl Store {
             seen,
             segments,
             inbox: front::Inbox::default(),
-            pending: pending::Pending::new(o.flush_frames),
+            pending: pending::PendingFrames::new(o.flush_frames),
             max_frames: o.max_group_frames.max(1),
             idle: std::time::Duration::from_millis(o.flush_idle_ms.max(1)),
             retry_at: None,

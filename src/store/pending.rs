@@ -14,7 +14,9 @@ use std::collections::{BTreeMap, HashMap, VecDeque};
 use rusqlite::{Connection, TransactionBehavior};
 
 use super::front::Run;
+use super::types::RowId;
 use super::{StoreError, query};
+use crate::ids::Seq;
 
 /// Frames at most in one flush transaction.
 pub(super) const ROUND_FRAMES: usize = 512;
@@ -26,17 +28,17 @@ struct SessionFrames {
     /// (log segment, frames in it), in log order.
     segments: Vec<(u64, usize)>,
     frames: usize,
-    next_seq: u64,
+    next_seq: Seq,
     last_t: f64,
 }
 
 /// The writer's pending frames.
-pub(super) struct Pending {
+pub(super) struct PendingFrames {
     /// Per session row id: its pending frames.
-    by_sid: HashMap<i64, SessionFrames>,
+    by_sid: HashMap<RowId, SessionFrames>,
     /// Sessions due for a flush (may repeat, or name a session flushed meanwhile).
-    due: VecDeque<i64>,
-    /// Pending frames per log segment.
+    due: VecDeque<RowId>,
+    /// PendingFrames frames per log segment.
     per_segment: BTreeMap<u64, usize>,
     total: usize,
     threshold: usize,
@@ -49,9 +51,9 @@ pub(super) struct Pending {
 /// Emptied [`SessionFrames`] kept at most (each holds about `threshold` records' bytes).
 const SPARE: usize = 256;
 
-impl Pending {
+impl PendingFrames {
     pub(super) fn new(threshold: usize) -> Self {
-        Pending {
+        PendingFrames {
             by_sid: HashMap::new(),
             due: VecDeque::new(),
             per_segment: BTreeMap::new(),
@@ -73,12 +75,12 @@ impl Pending {
     }
 
     /// The next seq of session `sid` if it has pending frames.
-    pub(super) fn next_seq(&self, sid: i64) -> Option<u64> {
+    pub(super) fn next_seq(&self, sid: RowId) -> Option<Seq> {
         self.last(sid).map(|(next, _)| next)
     }
 
     /// (Seq after the last, time of the last) of session `sid`'s pending frames, if any.
-    pub(super) fn last(&self, sid: i64) -> Option<(u64, f64)> {
+    pub(super) fn last(&self, sid: RowId) -> Option<(Seq, f64)> {
         self.by_sid.get(&sid).map(|s| (s.next_seq, s.last_t))
     }
 
@@ -95,7 +97,7 @@ impl Pending {
                 records: Vec::with_capacity(records.len() / n * (threshold + threshold / 4)),
                 segments: Vec::with_capacity(2),
                 frames: 0,
-                next_seq: 0,
+                next_seq: Seq::FIRST,
                 last_t: 0.0,
             })
         });
@@ -116,7 +118,7 @@ impl Pending {
     }
 
     /// Forgets a deleted session's frames; returns retired segments left with none.
-    pub(super) fn forget(&mut self, sid: i64, active: u64) -> Vec<u64> {
+    pub(super) fn forget(&mut self, sid: RowId, active: u64) -> Vec<u64> {
         match self.by_sid.remove(&sid) {
             Some(s) => {
                 let empty = self.release(&s, active);
@@ -175,7 +177,7 @@ impl Pending {
     pub(super) fn flush_session(
         &mut self,
         conn: &mut Connection,
-        sid: i64,
+        sid: RowId,
         active: u64,
     ) -> Result<Vec<u64>, StoreError> {
         self.flush_sids(conn, &[sid], active)
@@ -184,7 +186,7 @@ impl Pending {
     fn flush_sids(
         &mut self,
         conn: &mut Connection,
-        sids: &[i64],
+        sids: &[RowId],
         active: u64,
     ) -> Result<Vec<u64>, StoreError> {
         if sids.iter().all(|s| !self.by_sid.contains_key(s)) {
@@ -196,7 +198,7 @@ impl Pending {
                 query::insert_chunks(&tx, *sid, &s.records).inspect_err(|e| {
                     // The frames were validated and their seq checked before they were logged:
                     // only a database failure gets here. They stay pending.
-                    tracing::error!(error = %e, sid, frames = s.frames, "flushing logged frames failed");
+                    tracing::error!(error = %e, sid = sid.0, frames = s.frames, "flushing logged frames failed");
                 })?;
             }
         }

@@ -3,7 +3,9 @@
 use rusqlite::{Connection, OptionalExtension, params};
 
 use super::log as frame_log;
+use super::types::{KnownSession, OpenSession, RowId};
 use super::{EventRecord, FrameRecord, SessionRow, StoreError};
+use crate::ids::Seq;
 
 /// Frames at most in one row of `frame_chunks`. Flushes store about
 /// [`StoreOptions::flush_frames`](super::StoreOptions::flush_frames) a row; longer runs
@@ -14,7 +16,7 @@ pub(super) const CHUNK_FRAMES: usize = 1024;
 pub(super) fn session_state(
     conn: &Connection,
     id: &str,
-) -> Result<Option<(i64, u64, bool)>, StoreError> {
+) -> Result<Option<KnownSession>, StoreError> {
     let mut st = conn.prepare_cached(
         "SELECT s.sid,
              (SELECT c.last_seq FROM frame_chunks c WHERE c.sid = s.sid
@@ -25,16 +27,22 @@ pub(super) fn session_state(
     let row = st
         .query_row([id], |r| {
             Ok((
-                r.get::<_, i64>(0)?,
+                r.get::<_, RowId>(0)?,
                 r.get::<_, Option<u64>>(1)?,
                 r.get::<_, bool>(2)?,
             ))
         })
         .optional()?;
-    Ok(row.map(|(sid, max, closed)| (sid, max.map_or(0, |m| m + 1), closed)))
+    Ok(row.map(|(row, max, closed)| KnownSession {
+        open: OpenSession {
+            row,
+            next: Seq(max.map_or(0, |m| m + 1)),
+        },
+        closed,
+    }))
 }
 
-pub(super) fn close_session(conn: &Connection, sid: i64, at_ms: i64) -> Result<(), StoreError> {
+pub(super) fn close_session(conn: &Connection, sid: RowId, at_ms: i64) -> Result<(), StoreError> {
     conn.prepare_cached(
         "UPDATE sessions SET closed_at_ms = ?2 WHERE sid = ?1 AND closed_at_ms IS NULL",
     )?
@@ -42,7 +50,11 @@ pub(super) fn close_session(conn: &Connection, sid: i64, at_ms: i64) -> Result<(
     Ok(())
 }
 
-pub(super) fn insert_event(conn: &Connection, sid: i64, e: &EventRecord) -> Result<(), StoreError> {
+pub(super) fn insert_event(
+    conn: &Connection,
+    sid: RowId,
+    e: &EventRecord,
+) -> Result<(), StoreError> {
     conn.prepare_cached(
         "INSERT INTO events (sid, at_seq, kind, payload_json, at_ms) VALUES (?1, ?2, ?3, ?4, ?5)",
     )?
@@ -67,7 +79,7 @@ pub(super) fn events(conn: &Connection, id: &str) -> Result<Vec<EventRecord>, St
     Ok(rows.collect::<Result<_, _>>()?)
 }
 
-fn sid_of(conn: &Connection, id: &str) -> Result<i64, StoreError> {
+fn sid_of(conn: &Connection, id: &str) -> Result<RowId, StoreError> {
     conn.query_row("SELECT sid FROM sessions WHERE id = ?1", [id], |r| r.get(0))
         .optional()?
         .ok_or_else(|| StoreError::UnknownSession(id.to_string()))
@@ -78,7 +90,7 @@ pub(super) fn insert_session(
     id: &str,
     config_json: &str,
     created_at_ms: i64,
-) -> Result<i64, StoreError> {
+) -> Result<RowId, StoreError> {
     conn.prepare_cached(
         "INSERT INTO sessions (sid, id, config_json, created_at_ms)
          SELECT next, ?1, ?2, ?3 FROM sid_counter",
@@ -86,10 +98,10 @@ pub(super) fn insert_session(
     .execute(params![id, config_json, created_at_ms])?;
     conn.prepare_cached("UPDATE sid_counter SET next = next + 1")?
         .execute([])?;
-    Ok(conn.last_insert_rowid())
+    Ok(RowId(conn.last_insert_rowid()))
 }
 
-pub(super) fn delete_session(conn: &Connection, sid: i64) -> Result<(), StoreError> {
+pub(super) fn delete_session(conn: &Connection, sid: RowId) -> Result<(), StoreError> {
     conn.prepare_cached("DELETE FROM frame_chunks WHERE sid = ?1")?
         .execute([sid])?;
     conn.prepare_cached("DELETE FROM events WHERE sid = ?1")?
@@ -101,7 +113,11 @@ pub(super) fn delete_session(conn: &Connection, sid: i64) -> Result<(), StoreErr
 
 /// Stores `records` (whole frame-log records of session `sid`, in seq order, continuing what
 /// is stored) as rows of `frame_chunks`, at most [`CHUNK_FRAMES`] frames a row.
-pub(super) fn insert_chunks(conn: &Connection, sid: i64, records: &[u8]) -> Result<(), StoreError> {
+pub(super) fn insert_chunks(
+    conn: &Connection,
+    sid: RowId,
+    records: &[u8],
+) -> Result<(), StoreError> {
     let chunks = frame_log::chunks(records, CHUNK_FRAMES).ok_or_else(|| {
         StoreError::Invalid(format!("malformed frame records of session row {sid}"))
     })?;
@@ -117,7 +133,7 @@ pub(super) fn insert_chunks(conn: &Connection, sid: i64, records: &[u8]) -> Resu
 
 /// The next seq not yet stored of session row `sid` (0 if none is), or `None` if the session
 /// does not exist (deleted).
-pub(super) fn stored_next_seq(conn: &Connection, sid: i64) -> Result<Option<u64>, StoreError> {
+pub(super) fn stored_next_seq(conn: &Connection, sid: RowId) -> Result<Option<Seq>, StoreError> {
     let mut st = conn.prepare_cached(
         "SELECT (SELECT c.last_seq FROM frame_chunks c WHERE c.sid = s.sid
                  ORDER BY c.first_seq DESC LIMIT 1)
@@ -126,7 +142,7 @@ pub(super) fn stored_next_seq(conn: &Connection, sid: i64) -> Result<Option<u64>
     let last = st
         .query_row([sid], |r| r.get::<_, Option<u64>>(0))
         .optional()?;
-    Ok(last.map(|l| l.map_or(0, |l| l + 1)))
+    Ok(last.map(|l| Seq(l.map_or(0, |l| l + 1))))
 }
 
 /// A session's frames in seq order.
@@ -161,7 +177,7 @@ pub(super) fn sessions(conn: &Connection, id: Option<&str>) -> Result<Vec<Sessio
 pub(super) fn sessions_by_sid(
     conn: &Connection,
     id: Option<&str>,
-) -> Result<Vec<(i64, SessionRow)>, StoreError> {
+) -> Result<Vec<(RowId, SessionRow)>, StoreError> {
     let mut st = conn.prepare_cached(
         "SELECT s.sid, s.id, s.config_json, s.created_at_ms,
              (SELECT c.last_seq FROM frame_chunks c WHERE c.sid = s.sid

@@ -7,6 +7,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::estimate::robust::Tracked;
 use crate::estimate::{AppliedInput, Measurement};
+use crate::ids::Seq;
 
 /// A store failure.
 #[derive(Debug, thiserror::Error)]
@@ -35,9 +36,9 @@ pub enum StoreError {
         /// Session id.
         id: String,
         /// The next sequence number the store expects.
-        expected: u64,
+        expected: Seq,
         /// The one supplied.
-        got: u64,
+        got: Seq,
     },
     /// An argument is invalid (non-finite input, malformed JSON, empty id, …).
     #[error("invalid: {0}")]
@@ -145,7 +146,7 @@ impl FrameOutput {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct FrameRecord {
     /// Position in the session's arrival order, from 0, contiguous.
-    pub seq: u64,
+    pub seq: Seq,
     /// Frame time, s.
     pub t: f64,
     /// Thrust applied since the previous accepted frame, N.
@@ -167,14 +168,14 @@ pub struct FrameRecord {
 impl FrameRecord {
     /// A record of the step `step(t, u, z)`.
     pub fn new(
-        seq: u64,
+        seq: impl Into<Seq>,
         t: f64,
         u: AppliedInput,
         z: &Measurement,
         output: Option<FrameOutput>,
     ) -> Self {
         FrameRecord {
-            seq,
+            seq: seq.into(),
             t,
             force: u.force,
             torque: u.torque,
@@ -221,6 +222,59 @@ impl FrameRecord {
     }
 }
 
+/// A session's row id in the file (`sessions.sid`): never reused, internal to the store
+/// (the API names sessions by their [`crate::ids::SessionId`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub(crate) struct RowId(pub(crate) i64);
+
+impl std::fmt::Display for RowId {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        self.0.fmt(f)
+    }
+}
+
+/// What the writer knows of an open session.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) struct OpenSession {
+    /// Its row.
+    pub(crate) row: RowId,
+    /// The `seq` its next frame must have.
+    pub(crate) next: Seq,
+}
+
+/// What the store knows of a session by id.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) struct KnownSession {
+    /// Its row and next seq.
+    pub(crate) open: OpenSession,
+    /// Closed: readable, not extendable.
+    pub(crate) closed: bool,
+}
+
+impl rusqlite::ToSql for RowId {
+    fn to_sql(&self) -> rusqlite::Result<rusqlite::types::ToSqlOutput<'_>> {
+        self.0.to_sql()
+    }
+}
+
+impl rusqlite::types::FromSql for RowId {
+    fn column_result(v: rusqlite::types::ValueRef<'_>) -> rusqlite::types::FromSqlResult<Self> {
+        i64::column_result(v).map(RowId)
+    }
+}
+
+impl rusqlite::ToSql for Seq {
+    fn to_sql(&self) -> rusqlite::Result<rusqlite::types::ToSqlOutput<'_>> {
+        self.0.to_sql()
+    }
+}
+
+impl rusqlite::types::FromSql for Seq {
+    fn column_result(v: rusqlite::types::ValueRef<'_>) -> rusqlite::types::FromSqlResult<Self> {
+        u64::column_result(v).map(Seq)
+    }
+}
+
 /// A stored session.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct SessionRow {
@@ -230,7 +284,7 @@ pub struct SessionRow {
     pub config_json: String,
     /// Creation time, ms since the Unix epoch (as given).
     pub created_at_ms: i64,
-    /// Frames stored; also the next `seq` to append.
+    /// Frames stored; also the next `seq` to append ([`SessionRow::next_seq`]).
     pub frames: u64,
     /// Time of the last frame in arrival order, s.
     pub last_t: Option<f64>,
@@ -241,12 +295,19 @@ pub struct SessionRow {
     pub events: u64,
 }
 
+impl SessionRow {
+    /// The `seq` the next appended frame must have.
+    pub fn next_seq(&self) -> Seq {
+        Seq(self.frames)
+    }
+}
+
 /// A session event between frames: something that changed the session's state outside a
 /// frame step (new SDC weights, a client reset). Replay re-applies it after `at_seq` frames.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct EventRecord {
     /// Frames of the session before the event (the next frame's `seq`).
-    pub at_seq: u64,
+    pub at_seq: Seq,
     /// What happened (`rho`, `reset`, …; the session layer's vocabulary).
     pub kind: String,
     /// Its arguments as JSON text (must be valid JSON).

@@ -19,8 +19,10 @@ use tokio::sync::oneshot;
 use super::checkpoint::{self, Checkpointer, WalState};
 use super::front::{Cache, Front, Inbox, Shared};
 use super::log::Segments;
-use super::pending::Pending;
+use super::pending::PendingFrames;
+use super::types::{KnownSession, OpenSession, RowId};
 use super::{Counters, EventRecord, FrameRecord, SessionRow, StoreError, query};
+use crate::ids::Seq;
 
 /// Completes one write's acknowledgement.
 pub(super) type Done = oneshot::Sender<Result<(), StoreError>>;
@@ -126,7 +128,7 @@ pub(super) struct Writer {
     pub(super) conn: Connection,
     /// The frame log, the open-session cache and the inbox of directly logged frames.
     pub(super) front: Shared,
-    pub(super) pending: Pending,
+    pub(super) pending: PendingFrames,
     pub(super) max_frames: usize,
     /// With frames pending, how long the queue must stay empty before they are all flushed.
     pub(super) idle: Duration,
@@ -185,7 +187,7 @@ pub(super) fn run(mut w: Writer, rx: Receiver<Op>, c: &Counters) {
             Op::Flush(scope, reply) => {
                 let r = match scope {
                     Some(id) => {
-                        let sid = w.take(&front).open.get(&id).map(|e| e.0);
+                        let sid = w.take(&front).open.get(&id).map(|e| e.row);
                         w.flush_id(sid, &id, c)
                     }
                     None => {
@@ -299,7 +301,7 @@ impl Writer {
             .into_iter()
             .map(|(sid, mut row)| {
                 if let Some((next, t)) = self.pending.last(sid) {
-                    row.frames = next;
+                    row.frames = next.get();
                     row.last_t = Some(t);
                 }
                 row
@@ -324,9 +326,10 @@ impl Writer {
             };
             f.done(&id);
             match check_append(&self.conn, &f.open, &self.pending, &id, &frames) {
-                Ok((sid, next)) => {
-                    logged.add(sid, next, &frames);
-                    f.open.insert(id, (sid, next + frames.len() as u64));
+                Ok(open) => {
+                    logged.add(open.row, open.next, &frames);
+                    let next = open.next.after(frames.len() as u64);
+                    f.open.insert(id, OpenSession { next, ..open });
                     accepted.push((done, frames.len()));
                 }
                 Err(e) => {
@@ -435,11 +438,11 @@ impl Writer {
 
     /// Flushes session `id`'s pending frames (before a read of it; the caller took the
     /// inbox). `sid`: its row id if the cache knows it.
-    fn flush_id(&mut self, sid: Option<i64>, id: &str, c: &Counters) -> Result<(), StoreError> {
+    fn flush_id(&mut self, sid: Option<RowId>, id: &str, c: &Counters) -> Result<(), StoreError> {
         let sid = match sid {
             Some(sid) => sid,
             None => match query::session_state(&self.conn, id)? {
-                Some((sid, _, _)) => sid,
+                Some(known) => known.open.row,
                 None => return Ok(()),
             },
         };
@@ -487,21 +490,21 @@ impl Writer {
 fn check_append(
     conn: &Connection,
     cache: &Cache,
-    pending: &Pending,
+    pending: &PendingFrames,
     id: &str,
     frames: &[FrameRecord],
-) -> Result<(i64, u64), StoreError> {
-    let (sid, next) = open_session(conn, cache, pending, id)?;
-    check_seq(id, next, frames)?;
-    Ok((sid, next))
+) -> Result<OpenSession, StoreError> {
+    let open = open_session(conn, cache, pending, id)?;
+    check_seq(id, open.next, frames)?;
+    Ok(open)
 }
 
 /// Checks that `frames` continue session `id` at seq `next`, contiguously.
-pub(super) fn check_seq(id: &str, next: u64, frames: &[FrameRecord]) -> Result<(), StoreError> {
-    match (next..).zip(frames).find(|(k, f)| f.seq != *k) {
+pub(super) fn check_seq(id: &str, next: Seq, frames: &[FrameRecord]) -> Result<(), StoreError> {
+    match (next.0..).zip(frames).find(|(k, f)| f.seq.0 != *k) {
         Some((expected, f)) => Err(StoreError::Seq {
             id: id.to_string(),
-            expected,
+            expected: Seq(expected),
             got: f.seq,
         }),
         None => Ok(()),
@@ -523,9 +526,9 @@ fn commit_group(
     conn: &mut Connection,
     f: &mut Front,
     group: &mut Vec<(Write, Done)>,
-    pending: &Pending,
+    pending: &PendingFrames,
     c: &Counters,
-) -> Vec<i64> {
+) -> Vec<RowId> {
     for (w, _) in group.iter() {
         f.done(w.id());
     }
@@ -590,20 +593,20 @@ fn in_savepoint(
     tx: &mut Transaction<'_>,
     w: &Write,
     cache: &mut Cache,
-    pending: &Pending,
-    deleted: &mut Vec<i64>,
+    pending: &PendingFrames,
+    deleted: &mut Vec<RowId>,
 ) -> Result<Result<u64, StoreError>, rusqlite::Error> {
     let run = |sql: &str| tx.prepare_cached(sql).and_then(|mut st| st.execute([]));
     run("SAVEPOINT w")?;
     match apply(tx, w, cache, pending) {
-        Ok((n, update, gone)) => {
+        Ok(applied) => {
             run("RELEASE w")?;
-            deleted.extend(gone);
-            match update {
-                Some(entry) => cache.insert(w.id().to_string(), entry),
+            deleted.extend(applied.deleted);
+            match applied.open {
+                Some(open) => cache.insert(w.id().to_string(), open),
                 None => cache.remove(w.id()),
             };
-            Ok(Ok(n))
+            Ok(Ok(applied.frames))
         }
         Err(e) => {
             run("ROLLBACK TO w")?;
@@ -613,18 +616,25 @@ fn in_savepoint(
     }
 }
 
-/// Row id, next seq and closed flag of a session (the cache holds open sessions only; on a
-/// miss the next seq counts the frames still pending in the log).
+/// What the store knows of session `id` (the cache holds open sessions only; on a miss the
+/// next seq counts the frames still pending in the log).
 fn lookup(
     conn: &Connection,
     cache: &Cache,
-    pending: &Pending,
+    pending: &PendingFrames,
     id: &str,
-) -> Result<Option<(i64, u64, bool)>, StoreError> {
+) -> Result<Option<KnownSession>, StoreError> {
     match cache.get(id) {
-        Some(&(sid, next)) => Ok(Some((sid, next, false))),
-        None => Ok(query::session_state(conn, id)?
-            .map(|(sid, next, closed)| (sid, pending.next_seq(sid).unwrap_or(next), closed))),
+        Some(&open) => Ok(Some(KnownSession {
+            open,
+            closed: false,
+        })),
+        None => Ok(query::session_state(conn, id)?.map(|mut known| {
+            if let Some(next) = pending.next_seq(known.open.row) {
+                known.open.next = next;
+            }
+            known
+        })),
     }
 }
 
@@ -632,26 +642,32 @@ fn lookup(
 fn open_session(
     conn: &Connection,
     cache: &Cache,
-    pending: &Pending,
+    pending: &PendingFrames,
     id: &str,
-) -> Result<(i64, u64), StoreError> {
+) -> Result<OpenSession, StoreError> {
     match lookup(conn, cache, pending, id)? {
         None => Err(StoreError::UnknownSession(id.to_string())),
-        Some((_, _, true)) => Err(StoreError::SessionClosed(id.to_string())),
-        Some((sid, next, false)) => Ok((sid, next)),
+        Some(KnownSession { closed: true, .. }) => Err(StoreError::SessionClosed(id.to_string())),
+        Some(KnownSession { open, .. }) => Ok(open),
     }
 }
 
-/// The result of one write: frames written, the new cache entry (`None`: remove) and the row
-/// id of a session it deleted.
-type Applied = (u64, Option<(i64, u64)>, Option<i64>);
+/// The result of one write.
+struct Applied {
+    /// Frames written.
+    frames: u64,
+    /// The session's cache entry after the write (`None`: not open any more).
+    open: Option<OpenSession>,
+    /// The row of a session the write deleted.
+    deleted: Option<RowId>,
+}
 
 /// Performs one SQLite write (appends go to the log: [`Writer::append_run`]).
 fn apply(
     conn: &Connection,
     w: &Write,
     cache: &Cache,
-    pending: &Pending,
+    pending: &PendingFrames,
 ) -> Result<Applied, StoreError> {
     match w {
         Write::Create {
@@ -662,33 +678,52 @@ fn apply(
             if lookup(conn, cache, pending, id)?.is_some() {
                 return Err(StoreError::SessionExists(id.clone()));
             }
-            let sid = query::insert_session(conn, id, config_json, *created_at_ms)?;
-            Ok((0, Some((sid, 0)), None))
+            let row = query::insert_session(conn, id, config_json, *created_at_ms)?;
+            Ok(Applied {
+                frames: 0,
+                open: Some(OpenSession {
+                    row,
+                    next: Seq::FIRST,
+                }),
+                deleted: None,
+            })
         }
         Write::Append { .. } => unreachable!("appends are logged, not applied"),
         Write::Delete { id } => {
-            let (sid, _, _) = lookup(conn, cache, pending, id)?
+            let known = lookup(conn, cache, pending, id)?
                 .ok_or_else(|| StoreError::UnknownSession(id.clone()))?;
-            query::delete_session(conn, sid)?;
-            Ok((0, None, Some(sid)))
+            query::delete_session(conn, known.open.row)?;
+            Ok(Applied {
+                frames: 0,
+                open: None,
+                deleted: Some(known.open.row),
+            })
         }
         Write::Event { id, event } => {
-            let (sid, next) = open_session(conn, cache, pending, id)?;
-            if event.at_seq != next {
+            let open = open_session(conn, cache, pending, id)?;
+            if event.at_seq != open.next {
                 return Err(StoreError::Seq {
                     id: id.clone(),
-                    expected: next,
+                    expected: open.next,
                     got: event.at_seq,
                 });
             }
-            query::insert_event(conn, sid, event)?;
-            Ok((0, Some((sid, next)), None))
+            query::insert_event(conn, open.row, event)?;
+            Ok(Applied {
+                frames: 0,
+                open: Some(open),
+                deleted: None,
+            })
         }
         Write::Close { id, at_ms } => {
-            let (sid, _, _) = lookup(conn, cache, pending, id)?
+            let known = lookup(conn, cache, pending, id)?
                 .ok_or_else(|| StoreError::UnknownSession(id.clone()))?;
-            query::close_session(conn, sid, *at_ms)?;
-            Ok((0, None, None))
+            query::close_session(conn, known.open.row, *at_ms)?;
+            Ok(Applied {
+                frames: 0,
+                open: None,
+                deleted: None,
+            })
         }
     }
 }

@@ -7,9 +7,9 @@ pub mod frame;
 pub mod reply;
 pub mod ws;
 
+use crate::ids::SessionId;
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
-use uuid::Uuid;
 
 pub use config::{
     EstimatorDto, EstimatorRequest, InitialDto, KindDto, SwimmerParamsDto, SwimmerRequest,
@@ -43,22 +43,6 @@ pub struct CreateSession {
 }
 
 impl CreateSession {
-    /// The configuration a recording was created with (its store `config_json`, a
-    /// [`crate::session::StoredConfig`]), resolved again as at creation; `Err` says why it no
-    /// longer resolves in this build.
-    pub fn resolve_stored(config_json: &str) -> Result<SessionSpec, String> {
-        let (body, _tenant) =
-            crate::session::StoredConfig::parse(config_json).map_err(|e| e.to_string())?;
-        let request: CreateSession = if body.trim().is_empty() {
-            CreateSession::default()
-        } else {
-            serde_json::from_str(&body).map_err(|e| format!("stored request: {e}"))?
-        };
-        request
-            .resolve()
-            .map_err(|e| format!("stored request: {}", e.problem.detail))
-    }
-
     /// The validated session configuration.
     pub fn resolve(&self) -> Result<SessionSpec, ApiError> {
         let (preset, params) = self.swimmer.resolve()?;
@@ -86,7 +70,8 @@ impl CreateSession {
 #[derive(Debug, Clone, PartialEq, Serialize, ToSchema)]
 pub struct SessionDto {
     /// Session id.
-    pub id: Uuid,
+    #[schema(value_type = uuid::Uuid)]
+    pub id: SessionId,
     /// Swimmer parameters in use.
     pub swimmer: SwimmerParamsDto,
     /// Estimator settings in use.
@@ -174,7 +159,8 @@ pub struct RobustCountersDto {
 #[derive(Debug, Clone, PartialEq, Serialize, ToSchema)]
 pub struct SessionSummary {
     /// Session id.
-    pub id: Uuid,
+    #[schema(value_type = uuid::Uuid)]
+    pub id: SessionId,
     /// Estimator kind.
     pub kind: KindDto,
     /// Frames accepted.

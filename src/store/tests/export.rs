@@ -1,5 +1,6 @@
 use super::{CFG, recs, store_with};
 use crate::data::{RunHeader, UltrasoundRun};
+use crate::ids::Seq;
 use crate::store::*;
 
 fn header() -> RunHeader {
@@ -22,7 +23,7 @@ fn csv_export_parses_back_identically() {
     let s = store_with("a", 0);
     let frames: Vec<FrameRecord> = (0..40u64)
         .map(|k| FrameRecord {
-            seq: k,
+            seq: Seq(k),
             t: exact(&format!("{}e-6", 33_333 * k)),
             force: exact(&format!("{}e-12", 3000 + k)),
             torque: exact(&format!("-{}e-15", 900 + k)),
@@ -53,8 +54,8 @@ fn csv_export_parses_back_identically() {
 #[test]
 fn csv_export_orders_late_frames_and_merges_split_axes() {
     let s = store_with("a", 0);
-    let f = |seq, t: f64, x: Option<f64>, y: Option<f64>, force| FrameRecord {
-        seq,
+    let f = |seq: u64, t: f64, x: Option<f64>, y: Option<f64>, force| FrameRecord {
+        seq: Seq(seq),
         t,
         force,
         torque: 0.0,
@@ -108,7 +109,7 @@ fn ndjson_export_is_lossless() {
     assert_eq!(lines[0]["frames"], 12);
     for (l, f) in lines[1..].iter().zip(recs(0..12)) {
         assert_eq!(l["type"], "frame");
-        assert_eq!(l["seq"], f.seq);
+        assert_eq!(l["seq"], f.seq.get());
         assert_eq!(l["t"].as_f64(), Some(f.t));
         assert_eq!(l["x"].as_f64(), f.x);
         assert_eq!(l["y"].as_f64(), f.y);

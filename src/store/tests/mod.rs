@@ -2,6 +2,7 @@ mod export;
 mod replay;
 
 use super::*;
+use crate::ids::Seq;
 
 const CFG: &str =
     "{\n  \"estimator\": {\"kind\": \"ekf\", \"note\": \"a \\\" b\\\\\"},\n  \"x\": 0.1\n}";
@@ -9,7 +10,7 @@ const CFG: &str =
 fn rec(seq: u64, t: f64) -> FrameRecord {
     let k = seq as f64;
     FrameRecord {
-        seq,
+        seq: Seq(seq),
         t,
         force: 3.4e-9 + k * 1e-12,
         torque: 9.4e-13,
@@ -82,12 +83,12 @@ fn nan_outputs_read_back_as_nan() {
 fn a_batch_is_all_or_nothing() {
     let s = store_with("a", 3);
     let mut bad = recs(3..8);
-    bad[3].seq = 9; // a gap inside the batch
+    bad[3].seq = Seq(9); // a gap inside the batch
     assert!(matches!(
         s.append_frames("a", bad).wait(),
         Err(StoreError::Seq {
-            expected: 6,
-            got: 9,
+            expected: Seq(6),
+            got: Seq(9),
             ..
         })
     ));
@@ -145,7 +146,10 @@ fn a_flush_failing_in_the_database_keeps_the_frames_pending() {
     assert_eq!(s.stats().pending_frames, 5);
     assert!(matches!(
         s.append_frames("a", recs(7..8)).wait(),
-        Err(StoreError::Seq { expected: 8, .. })
+        Err(StoreError::Seq {
+            expected: Seq(8),
+            ..
+        })
     ));
     s.exec_on_writer("DROP TRIGGER boom").unwrap();
     assert_eq!(s.frames("a").unwrap(), recs(0..8));
@@ -202,8 +206,8 @@ fn order_is_kept_across_threads_and_seqs_are_checked() {
     assert!(matches!(
         gap,
         Err(StoreError::Seq {
-            expected: 200,
-            got: 201,
+            expected: Seq(200),
+            got: Seq(201),
             ..
         })
     ));
@@ -211,8 +215,8 @@ fn order_is_kept_across_threads_and_seqs_are_checked() {
     assert!(matches!(
         dup,
         Err(StoreError::Seq {
-            expected: 200,
-            got: 199,
+            expected: Seq(200),
+            got: Seq(199),
             ..
         })
     ));
@@ -383,7 +387,7 @@ async fn acks_can_be_awaited() {
 
 fn event(at_seq: u64, kind: &str) -> EventRecord {
     EventRecord {
-        at_seq,
+        at_seq: Seq(at_seq),
         kind: kind.into(),
         payload_json: format!(r#"{{"at":{at_seq}}}"#),
         at_ms: 1_700_000_000_000 + at_seq as i64,
@@ -399,7 +403,7 @@ fn events_are_ordered_with_the_frames_and_closed_sessions_take_nothing() {
     for wrong in [2, 4] {
         let e = s.append_event("a", event(wrong, "rho")).wait().unwrap_err();
         assert!(
-            matches!(e, StoreError::Seq { expected: 3, got, .. } if got == wrong),
+            matches!(e, StoreError::Seq { expected: Seq(3), got, .. } if got == Seq(wrong)),
             "{e}"
         );
     }
@@ -420,7 +424,7 @@ fn events_are_ordered_with_the_frames_and_closed_sessions_take_nothing() {
         .iter()
         .map(|e| (e.at_seq, e.kind.as_str()))
         .collect();
-    assert_eq!(kinds, [(3, "rho"), (3, "reset"), (5, "rho")]);
+    assert_eq!(kinds, [(Seq(3), "rho"), (Seq(3), "reset"), (Seq(5), "rho")]);
     assert_eq!((record.row.events, record.row.closed_at_ms), (3, None));
 
     // NDJSON: events in place (after frame at_seq - 1), the trailing one last.
@@ -722,7 +726,10 @@ fn a_torn_log_tail_is_ignored_and_the_session_continues() {
     assert_eq!(s.frames("a").unwrap(), recs(0..9));
     assert!(matches!(
         s.append_frames("a", recs(10..11)).wait(),
-        Err(StoreError::Seq { expected: 9, .. })
+        Err(StoreError::Seq {
+            expected: Seq(9),
+            ..
+        })
     ));
     s.append_frames("a", recs(9..11)).wait().unwrap();
     s.close().unwrap();
@@ -780,7 +787,16 @@ fn a_direct_append_checks_the_seq() {
     s.append_frames("a", recs(3..4)).wait().unwrap();
     for wrong in [recs(3..4), recs(5..6), recs(0..2)] {
         let e = s.append_frames("a", wrong).wait().unwrap_err();
-        assert!(matches!(e, StoreError::Seq { expected: 4, .. }), "{e}");
+        assert!(
+            matches!(
+                e,
+                StoreError::Seq {
+                    expected: Seq(4),
+                    ..
+                }
+            ),
+            "{e}"
+        );
     }
     s.append_frames("a", recs(4..6)).wait().unwrap();
     assert_eq!(s.frames("a").unwrap(), recs(0..6));

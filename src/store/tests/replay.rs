@@ -2,9 +2,10 @@ use super::store_with;
 use crate::estimate::robust::{RobustConfig, RobustEstimator};
 use crate::estimate::{EkfConfig, EstimatorConfig, InitialState};
 use crate::model::SwimmerParams;
+use crate::session::SessionEvent;
+use crate::session::replay::{Comparison, EventError, ReplayPolicy, ReplaySummary, replay};
 use crate::sim::scenario::OpenLoop;
 use crate::sim::sensors::UltrasoundModel;
-use crate::store::replay::replay;
 use crate::store::*;
 
 /// A messy live stream: dropouts, frozen tracker, outliers and bursts of late frames.
@@ -64,6 +65,43 @@ fn estimator(sigma_pos: f64) -> RobustEstimator {
     .unwrap()
 }
 
+/// Steps a bare estimator over a record (events: none are recorded here).
+struct Resume<'a> {
+    est: &'a mut RobustEstimator,
+    cmp: Comparison,
+    replayed: Vec<Option<[f64; 6]>>,
+}
+
+impl ReplayPolicy for Resume<'_> {
+    type Error = EventError;
+    fn event(&mut self, at_seq: crate::ids::Seq, _: SessionEvent) -> Result<(), EventError> {
+        panic!("no event was recorded, got one at {at_seq}")
+    }
+    fn frame(&mut self, f: &FrameRecord) -> Result<(), EventError> {
+        let step = self.est.step(f.t, f.input(), &f.measurement());
+        self.cmp
+            .add(f, step.as_ref().map(|tr| (&tr.estimate, tr.health)));
+        self.replayed.push(
+            step.ok()
+                .map(|tr| std::array::from_fn(|i| tr.estimate.state[i])),
+        );
+        Ok(())
+    }
+}
+
+fn resume(
+    est: &mut RobustEstimator,
+    record: &SessionRecord,
+) -> (ReplaySummary, Vec<Option<[f64; 6]>>) {
+    let mut policy = Resume {
+        est,
+        cmp: Comparison::new(),
+        replayed: Vec::new(),
+    };
+    replay(record, &mut policy).unwrap();
+    (policy.cmp.finish(), policy.replayed)
+}
+
 #[test]
 fn replay_resumes_exactly_and_compares_other_configs() {
     let s = store_with("a", 0);
@@ -78,16 +116,17 @@ fn replay_resumes_exactly_and_compares_other_configs() {
         seq += 1;
     }
     assert!(live.counters().late_accepted > 0 && live.counters().stale_readings > 0);
-    let frames = s.frames("a").unwrap();
+    let record = s.record("a").unwrap();
     let mut resumed = estimator(5e-5);
-    let r = replay(&mut resumed, &frames, false);
-    assert!(r.summary.is_exact(), "{:?}", r.summary);
-    assert_eq!(r.summary.compared, frames.len());
+    let (summary, _) = resume(&mut resumed, &record);
+    assert!(summary.is_exact(), "{summary:?}");
+    assert_eq!(summary.compared, record.frames.len());
     assert_eq!(resumed.latest(), live.latest());
     // Another configuration: a comparison, not an identity.
     let mut other = estimator(2e-4);
-    let cmp = replay(&mut other, &frames, true);
-    assert_eq!(cmp.series.len(), frames.len());
-    assert!(!cmp.summary.is_exact());
-    assert!(cmp.summary.rms_position_diff > 0.0 && cmp.summary.rms_position_diff < 1e-3);
+    let (summary, series) = resume(&mut other, &record);
+    assert_eq!(series.len(), record.frames.len());
+    assert!(series.iter().all(Option::is_some));
+    assert!(!summary.is_exact());
+    assert!(summary.rms_position_diff > 0.0 && summary.rms_position_diff < 1e-3);
 }
