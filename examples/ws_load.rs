@@ -19,6 +19,11 @@
 //! [`PauseWatch`]); besides the plain percentiles the run prints them for the frames that were
 //! not in flight during a pause, and for those sent well after one (the server between pauses).
 //! `--probe-pauses --duration 20` measures the idle machine's pauses alone.
+//!
+//! `--observers K` also opens K read-only watchers (`GET /v1/sessions/{id}/watch`) on every
+//! session, on a client thread of their own, and prints what they received and missed: run
+//! `--sessions 1 --observers 0` and `--observers 20` one after the other to see what the
+//! observers cost the producer's round trip.
 
 use std::time::{Duration, Instant};
 
@@ -66,6 +71,9 @@ struct Args {
     /// (the baseline a run's pause count is compared with), then exit.
     #[arg(long)]
     probe_pauses: bool,
+    /// Read-only watchers per session (`/watch`), on a client thread of their own (≤ 64).
+    #[arg(long, default_value_t = 0)]
+    observers: usize,
 }
 
 const RING: usize = 4096;
@@ -286,6 +294,14 @@ async fn run(args: Args) {
     while let Some(k) = ready_rx.recv().await {
         connected += k;
     }
+    assert!(args.observers <= 64, "--observers in 0..=64");
+    let watch_urls: Vec<String> = ids
+        .iter()
+        .flat_map(|id| {
+            std::iter::repeat_n(format!("{ws_base}/v1/sessions/{id}/watch"), args.observers)
+        })
+        .collect();
+    let observers = (!watch_urls.is_empty()).then(|| Observers::start(watch_urls, cfg.stop));
     let rss_connected = rss(&client, &base).await;
     println!(
         "{} sessions streaming on {} client thread(s){}; server RSS {:.1} MiB ({:.1} KiB per session with an open stream)",
@@ -322,6 +338,15 @@ async fn run(args: Args) {
         all.merge(s);
     }
     let pauses = pause_watch.finish();
+    if let Some(o) = observers {
+        let (watchers, messages, missed) = tokio::task::spawn_blocking(move || o.finish())
+            .await
+            .unwrap();
+        println!(
+            "observers: {watchers} watching ({} per session), {messages} messages received, {missed} reported missed",
+            args.observers
+        );
+    }
     let (server_cpu1, own_cpu1) = (cpu_of_server(&client).await, own_cpu());
     let rss_end = rss(&client, &base).await;
     let measured = all.latencies_us.len();
@@ -408,6 +433,79 @@ async fn run(args: Args) {
         rss_end / 1048576.0
     );
     delete_sessions(&client, &base, &ids).await;
+}
+
+/// Read-only watchers on a thread of their own: each reads its watch stream until `stop`
+/// after the start, counting messages and the `missed` notices' counts.
+struct Observers {
+    thread: std::thread::JoinHandle<(usize, u64, u64)>,
+}
+
+impl Observers {
+    /// Returns once every watcher is connected.
+    fn start(urls: Vec<String>, stop: Duration) -> Self {
+        let (connected_tx, connected_rx) = std::sync::mpsc::channel();
+        let thread = std::thread::spawn(move || {
+            let rt = tokio::runtime::Builder::new_current_thread()
+                .enable_all()
+                .build()
+                .unwrap();
+            rt.block_on(async move {
+                let t0 = Instant::now();
+                let mut sockets = Vec::with_capacity(urls.len());
+                for url in urls {
+                    let (ws, _) = tokio_tungstenite::connect_async(url.as_str())
+                        .await
+                        .expect("watch connect");
+                    sockets.push(ws);
+                }
+                let _ = connected_tx.send(());
+                let mut tasks = Vec::with_capacity(sockets.len());
+                for ws in sockets {
+                    tasks.push(tokio::spawn(async move {
+                        let (mut messages, mut missed) = (0u64, 0u64);
+                        let (_tx, mut rx) = ws.split();
+                        // The producers start after every watcher connected: a second of margin.
+                        let deadline =
+                            tokio::time::sleep_until((t0 + stop + Duration::from_secs(1)).into());
+                        tokio::pin!(deadline);
+                        loop {
+                            tokio::select! {
+                                m = rx.next() => match m {
+                                    Some(Ok(Message::Text(t))) => {
+                                        messages += 1;
+                                        if t.contains("\"op\":\"missed\"") {
+                                            let v: serde_json::Value =
+                                                serde_json::from_str(&t).unwrap_or_default();
+                                            missed += v["count"].as_u64().unwrap_or(0);
+                                        }
+                                    }
+                                    Some(Ok(_)) => {}
+                                    _ => break,
+                                },
+                                () = &mut deadline => break,
+                            }
+                        }
+                        (messages, missed)
+                    }));
+                }
+                let n = tasks.len();
+                let (mut messages, mut missed) = (0, 0);
+                for t in tasks {
+                    let (a, b) = t.await.unwrap();
+                    messages += a;
+                    missed += b;
+                }
+                (n, messages, missed)
+            })
+        });
+        let _ = connected_rx.recv();
+        Observers { thread }
+    }
+
+    fn finish(self) -> (usize, u64, u64) {
+        self.thread.join().expect("observer thread")
+    }
 }
 
 /// p50 / p90 / p99 / max of latencies in µs, printed in ms.

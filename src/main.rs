@@ -230,6 +230,9 @@ fn serve(args: &ServeArgs) -> ExitCode {
                 seed: 1,
                 speed: 1.0,
                 runs: 0,
+                thrust_gain: 1.0,
+                torque_gain: 1.0,
+                dropout: 0.0,
             };
             tokio::spawn(async move {
                 // Give the listener a moment to serve.

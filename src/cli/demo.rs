@@ -2,7 +2,8 @@
 //! (the circle scenario, default preset) streamed at 30 frames/s to a running service as a
 //! client of its real API: a session created over REST, frames over the WebSocket, so that the
 //! dashboard shows a live session at once and a lab can rehearse without a tank. `serve --demo`
-//! starts one against the service itself.
+//! starts one against the service itself. `--thrust-gain`, `--torque-gain` and `--dropout`
+//! make the simulated tank differ from the model the frames report, as a real one does.
 
 use std::time::Duration;
 
@@ -36,6 +37,34 @@ pub struct DemoArgs {
     /// Runs to stream one after another (each a new session); 0 = forever.
     #[arg(long, default_value_t = 1)]
     pub runs: u64,
+    /// The simulated tank's thrust over the thrust the frames report (a miscalibrated
+    /// actuator: 0.93 is 7 % weaker than believed; 1 = the model).
+    #[arg(long, default_value_t = 1.0)]
+    pub thrust_gain: f64,
+    /// The simulated tank's torque over the torque the frames report.
+    #[arg(long, default_value_t = 1.0)]
+    pub torque_gain: f64,
+    /// Probability that an ultrasound axis drops a frame, in [0, 1).
+    #[arg(long, default_value_t = 0.0)]
+    pub dropout: f64,
+}
+
+impl DemoArgs {
+    /// The simulation these arguments ask for, run `k` (seed + k).
+    fn scenario(&self, k: u64) -> Result<OpenLoop, String> {
+        let gain_ok = |g: f64| g.is_finite() && (0.5..=2.0).contains(&g);
+        if !gain_ok(self.thrust_gain) || !gain_ok(self.torque_gain) {
+            return Err("--thrust-gain and --torque-gain must be in [0.5, 2]".into());
+        }
+        let mut sim = OpenLoop::circle(SwimmerParams::default_preset(), self.seed + k);
+        sim.mismatch.thrust = self.thrust_gain;
+        sim.mismatch.torque = self.torque_gain;
+        sim.ultrasound.dropout = self.dropout;
+        if !(0.0..1.0).contains(&self.dropout) {
+            return Err("--dropout must be in [0, 1)".into());
+        }
+        Ok(sim)
+    }
 }
 
 /// Runs the demo (blocking).
@@ -59,7 +88,7 @@ pub async fn stream(args: DemoArgs) -> Result<(), String> {
         .to_string();
     let mut k = 0;
     while args.runs == 0 || k < args.runs {
-        let (run, _) = OpenLoop::circle(SwimmerParams::default_preset(), args.seed + k).run();
+        let (run, _) = args.scenario(k)?.run();
         let first = run.frames.first().ok_or("the scenario produced no frame")?;
         let body = json!({
             "estimator": {"kind": args.estimator},
@@ -146,4 +175,66 @@ async fn post(host: &str, path: &str, key: Option<&str>, body: &Value) -> Result
         return Err(format!("POST {path}: {status} {json}"));
     }
     serde_json::from_str(json).map_err(|e| format!("POST {path}: {e}"))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn args() -> DemoArgs {
+        DemoArgs {
+            url: "http://127.0.0.1:8080".into(),
+            key: None,
+            estimator: "ekf".into(),
+            seed: 3,
+            speed: 1.0,
+            runs: 1,
+            thrust_gain: 1.0,
+            torque_gain: 1.0,
+            dropout: 0.0,
+        }
+    }
+
+    #[test]
+    fn the_demo_tank_differs_from_the_model_as_asked_and_refuses_nonsense() {
+        let sim = DemoArgs {
+            thrust_gain: 0.93,
+            torque_gain: 1.08,
+            dropout: 0.15,
+            ..args()
+        }
+        .scenario(2)
+        .unwrap();
+        assert_eq!((sim.mismatch.thrust, sim.mismatch.torque), (0.93, 1.08));
+        assert_eq!((sim.ultrasound.dropout, sim.seed), (0.15, 5));
+        // The frames report the nominal inputs while the tank is off: the same seed's
+        // positions differ, the reported thrust does not.
+        let (exact, _) = args().scenario(2).unwrap().run();
+        let (off, _) = DemoArgs {
+            thrust_gain: 0.93,
+            ..args()
+        }
+        .scenario(2)
+        .unwrap()
+        .run();
+        let last = exact.frames.len() - 1;
+        assert_eq!(exact.frames[last].force, off.frames[last].force);
+        assert_ne!(exact.frames[last].x, off.frames[last].x);
+        for bad in [
+            DemoArgs {
+                thrust_gain: f64::NAN,
+                ..args()
+            },
+            DemoArgs {
+                torque_gain: 3.0,
+                ..args()
+            },
+            DemoArgs {
+                dropout: 1.0,
+                ..args()
+            },
+        ] {
+            assert!(bad.scenario(0).is_err());
+        }
+    }
 }

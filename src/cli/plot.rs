@@ -11,6 +11,8 @@ use std::path::{Path, PathBuf};
 
 use plotters::prelude::*;
 
+use crate::model::StateIndex;
+
 /// Most points drawn per line; longer series are thinned evenly.
 pub const MAX_POINTS: usize = 2000;
 /// Most markers drawn per marker series (a marker costs ~10x a polyline vertex in SVG).
@@ -427,15 +429,18 @@ pub fn estimate_figures(
             color,
             Style::Line,
             est.iter()
-                .map(|e| (e.state[0] * MM, e.state[2] * MM))
+                .map(|e| (e.state[StateIndex::X] * MM, e.state[StateIndex::Y] * MM))
                 .collect(),
         ));
         let first_truth = est
             .iter()
             .find_map(|e| truth.get(&e.t.to_bits()))
             .map_or(anchor, |tr| tr.phi);
-        let deg = unwrapped_deg(est.iter().map(|e| e.state[4]), first_truth);
-        let two_sigma: Vec<f64> = est.iter().map(|e| 2.0 * e.std()[4].to_degrees()).collect();
+        let deg = unwrapped_deg(est.iter().map(|e| e.state[StateIndex::PHI]), first_truth);
+        let two_sigma: Vec<f64> = est
+            .iter()
+            .map(|e| 2.0 * e.std()[StateIndex::PHI].to_degrees())
+            .collect();
         phi.bands.push(Band {
             name: format!("{name} ±2σ"),
             points: est
@@ -464,8 +469,14 @@ pub fn estimate_figures(
         let (mut herr, mut perr) = (Vec::new(), Vec::new());
         for e in est {
             if let Some(tr) = truth.get(&e.t.to_bits()) {
-                herr.push((e.t, wrap_angle(e.state[4] - tr.phi).to_degrees()));
-                perr.push((e.t, (e.state[0] - tr.x).hypot(e.state[2] - tr.y) * UM));
+                herr.push((
+                    e.t,
+                    wrap_angle(e.state[StateIndex::PHI] - tr.phi).to_degrees(),
+                ));
+                perr.push((
+                    e.t,
+                    (e.state[StateIndex::X] - tr.x).hypot(e.state[StateIndex::Y] - tr.y) * UM,
+                ));
             }
         }
         phi_err

@@ -229,7 +229,7 @@ impl<P: FnMut(usize)> ReplayPolicy for JobReplay<'_, P> {
     type Error = ReplayError;
 
     fn stop_before(&mut self, index: usize) -> bool {
-        if index % CANCEL_CHECK_FRAMES != 0 || index == 0 {
+        if !index.is_multiple_of(CANCEL_CHECK_FRAMES) || index == 0 {
             return false;
         }
         (self.progress)(index);

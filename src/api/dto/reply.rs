@@ -6,6 +6,7 @@ use utoipa::ToSchema;
 use super::frame::AmplitudesDto;
 use crate::estimate::robust::{Health, ResetReason};
 use crate::estimate::{ChannelOutcome, GainMethod};
+use crate::model::StateIndex;
 use crate::session::command::{TorqueGate, TorqueSign};
 use crate::session::{AppliedSource, Command, CommandSource, StepOutput};
 
@@ -476,20 +477,20 @@ impl EstimateReply {
             t: e.t,
             frame: o.frame,
             estimate: EstimateDto {
-                x: e.state[0],
-                y: e.state[2],
+                x: e.state[StateIndex::X],
+                y: e.state[StateIndex::Y],
                 phi: e.phi_wrapped(),
-                phi_unwrapped: e.state[4],
-                vx: e.state[1],
-                vy: e.state[3],
-                omega: e.state[5],
+                phi_unwrapped: e.state[StateIndex::PHI],
+                vx: e.state[StateIndex::VX],
+                vy: e.state[StateIndex::VY],
+                omega: e.state[StateIndex::OMEGA],
                 std: StdDto {
-                    x: s[0],
-                    y: s[2],
-                    phi: s[4],
-                    vx: s[1],
-                    vy: s[3],
-                    omega: s[5],
+                    x: s[StateIndex::X],
+                    y: s[StateIndex::Y],
+                    phi: s[StateIndex::PHI],
+                    vx: s[StateIndex::VX],
+                    vy: s[StateIndex::VY],
+                    omega: s[StateIndex::OMEGA],
                 },
                 covariance: covariance.then(|| {
                     std::array::from_fn(|i| std::array::from_fn(|j| e.covariance[(i, j)]))
