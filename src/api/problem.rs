@@ -8,6 +8,9 @@
 //! `problem/from.rs`.
 
 mod from;
+mod strict;
+
+pub use strict::Strict;
 
 use std::borrow::Cow;
 
@@ -404,8 +407,9 @@ impl IntoResponse for ApiError {
 
 /// Deserialises a JSON object, mapping failures to problems that name the field.
 ///
-/// Every request body of this API is an object; a top-level array is refused (serde would
-/// otherwise read `[1, 2]` as a struct by position).
+/// Every request body of this API is an object; a top-level array is refused, and so is an
+/// array wherever a struct is expected (serde would otherwise read `[1, 2]` as a struct by
+/// position; see [`Strict`]).
 pub fn parse_json<T: DeserializeOwned>(bytes: &[u8]) -> Result<T, ApiError> {
     if bytes.iter().find(|b| !b.is_ascii_whitespace()) == Some(&b'[') {
         return Err(ApiError::new(
@@ -416,12 +420,16 @@ pub fn parse_json<T: DeserializeOwned>(bytes: &[u8]) -> Result<T, ApiError> {
     }
     // Fast path: a plain parse (what `serde_path_to_error` wraps, so it accepts exactly the
     // same documents). The path-tracking parse, which is slower, runs only to explain a
-    // failure.
-    if let Ok(value) = serde_json::from_slice(bytes) {
+    // failure. Both read through `Strict`: a struct only from an object, at every depth.
+    let mut de = serde_json::Deserializer::from_slice(bytes);
+    if let Ok(value) = T::deserialize(Strict(&mut de))
+        && de.end().is_ok()
+    {
         return Ok(value);
     }
     let mut de = serde_json::Deserializer::from_slice(bytes);
-    let value = serde_path_to_error::deserialize(&mut de).map_err(|e| json_error(bytes, &e))?;
+    let value =
+        serde_path_to_error::deserialize(Strict(&mut de)).map_err(|e| json_error(bytes, &e))?;
     de.end().map_err(|e| {
         ApiError::new(
             ProblemType::MalformedJson,

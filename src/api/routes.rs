@@ -21,16 +21,19 @@ use crate::app::AppState;
 use crate::auth::Principal;
 use crate::session::{CreateError, Session, SessionError, StoredConfig};
 
-/// `?covariance=true` adds the full covariance to each estimate.
+/// `?covariance=true` adds the full covariance to each estimate (any other parameter is
+/// refused with 400).
 #[derive(Debug, Clone, Copy, Default, Deserialize, IntoParams)]
 #[into_params(parameter_in = Query)]
+#[serde(deny_unknown_fields)]
 pub struct CovarianceQuery {
     /// Include the full 6×6 covariance (default false).
     #[serde(default)]
     pub covariance: bool,
 }
 
-/// A JSON body that may be empty (then `T::default()`).
+/// A JSON body that may be absent: no bytes at all read as `T::default()` (the OpenAPI
+/// document says the body is optional). A body of only whitespace is not JSON: 400 problem.
 #[derive(Debug, Clone)]
 pub struct OptionalJson<T>(pub T);
 
@@ -38,13 +41,8 @@ impl<T: DeserializeOwned + Default, S: Send + Sync> FromRequest<S> for OptionalJ
     type Rejection = ApiError;
 
     async fn from_request(req: Request, state: &S) -> Result<Self, Self::Rejection> {
-        let headers = req.headers().clone();
-        let bytes = read_body(req, state).await?;
-        if bytes.iter().all(u8::is_ascii_whitespace) {
-            return Ok(OptionalJson(T::default()));
-        }
-        check_json_content_type(&headers)?;
-        super::problem::parse_json(&bytes).map(OptionalJson)
+        let OptionalJsonText(value, _) = OptionalJsonText::from_request(req, state).await?;
+        Ok(OptionalJson(value))
     }
 }
 
@@ -59,7 +57,7 @@ impl<T: DeserializeOwned + Default, S: Send + Sync> FromRequest<S> for OptionalJ
     async fn from_request(req: Request, state: &S) -> Result<Self, Self::Rejection> {
         let headers = req.headers().clone();
         let bytes = read_body(req, state).await?;
-        if bytes.iter().all(u8::is_ascii_whitespace) {
+        if bytes.is_empty() {
             return Ok(OptionalJsonText(T::default(), String::new()));
         }
         check_json_content_type(&headers)?;
