@@ -37,6 +37,7 @@ pub mod estimate;
 pub mod eval;
 pub mod linalg;
 pub mod model;
+pub mod schema;
 pub mod sim;
 pub mod store;
 pub mod tuning;

@@ -182,7 +182,7 @@ pub struct CreateKey {
     #[schema(pattern = "^[a-z0-9][a-z0-9_-]{0,62}$", example = "lab-a")]
     pub tenant: String,
     /// Powers.
-    #[schema(value_type = String, example = "operator")]
+    #[schema(example = "operator")]
     pub role: RoleDto,
     /// Free text (who holds the key), at most 200 characters.
     #[serde(default)]
@@ -354,11 +354,16 @@ pub struct TicketDto {
     pub url: String,
 }
 
-/// `?ticket=` of a stream upgrade (browsers, which cannot set `Authorization` on a
-/// WebSocket).
+/// The query of a WebSocket upgrade (`/stream`, `/watch`): `?covariance=` and the
+/// `?ticket=` of browsers, which cannot set `Authorization` on a WebSocket (the access gate
+/// reads it); any other parameter is refused with 400.
 #[derive(Debug, Clone, Default, Deserialize, IntoParams)]
 #[into_params(parameter_in = Query)]
-pub struct TicketQuery {
+#[serde(deny_unknown_fields)]
+pub struct StreamQuery {
+    /// Include the full 6×6 covariance in each estimate (default false).
+    #[serde(default)]
+    pub covariance: bool,
     /// A ticket from `POST /v1/sessions/{id}/stream-ticket`, instead of the header.
     pub ticket: Option<String>,
 }

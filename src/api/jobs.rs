@@ -51,8 +51,10 @@ pub const JOB_BODY_LIMIT: usize = 4 * 1024 * 1024;
 #[serde(deny_unknown_fields)]
 pub struct DatasetDto {
     /// `*.ultrasound.csv`: a `# {json header}` line, then `t,x,vx,y,vy,x_valid,y_valid,F,tau[,true_*]`.
+    #[schema(min_length = 1)]
     pub ultrasound_csv: String,
     /// `*.camera.csv`: `t,x,y,phi`.
+    #[schema(min_length = 1)]
     pub camera_csv: String,
     /// A label for the report (default `holdout`).
     #[serde(default)]
@@ -67,12 +69,14 @@ pub struct CreateRhoJob {
     /// `*.ultrasound.csv` of the recording to fit on (the format of `shared/data`); exactly
     /// one of this and `recording`.
     #[serde(default)]
+    #[schema(min_length = 1)]
     pub ultrasound_csv: Option<String>,
     /// Id of a recorded session in the store to fit on instead (its frames as the
     /// ultrasound run, its swimmer parameters and `sigma_pos` as the run's header).
     #[serde(default)]
     pub recording: Option<String>,
     /// `*.camera.csv`, the benchmark.
+    #[schema(min_length = 1)]
     pub camera_csv: String,
     /// A label for the report (default `dataset`, or the recording's id).
     #[serde(default)]
@@ -216,6 +220,7 @@ pub struct JobList {
 pub struct ApplyRho {
     /// Weights of A1–A5 on the probability simplex.
     #[serde(default)]
+    #[schema(value_type = Option<[crate::schema::Fraction; 5]>, inline, min_items = 5, max_items = 5)]
     pub rho: Option<[f64; 5]>,
     /// A succeeded `rho-optimization` job whose fitted ρ to apply.
     #[serde(default)]

@@ -34,24 +34,31 @@ pub const DERIVED_MARGIN: f64 = 10.0;
 #[serde(default, deny_unknown_fields)]
 pub struct PhysicalLimits {
     /// [min, max] of x, m (default: the 7.29 mm field of view with 2 mm on each side).
+    #[schema(min_items = 2, max_items = 2)]
     pub x_range: [f64; 2],
     /// [min, max] of y, m.
+    #[schema(min_items = 2, max_items = 2)]
     pub y_range: [f64; 2],
     /// Largest speed, m/s (default 0.05, about 100× the swimmer's fastest).
+    #[schema(exclusive_minimum = 0.0)]
     pub max_speed: f64,
     /// Largest yaw rate, rad/s (default 50).
+    #[schema(exclusive_minimum = 0.0)]
     pub max_rate: f64,
     /// Largest applied force, N (default: [`DERIVED_MARGIN`] × the forward tube's thrust at
     /// its amplitude limit).
     #[serde(skip_serializing_if = "Option::is_none")]
+    #[schema(exclusive_minimum = 0.0)]
     pub max_force: Option<f64>,
     /// Largest applied |torque|, N·m (default: [`DERIVED_MARGIN`] × the larger torque set's
     /// couple at its amplitude limit).
     #[serde(skip_serializing_if = "Option::is_none")]
+    #[schema(exclusive_minimum = 0.0)]
     pub max_torque: Option<f64>,
     /// Largest applied amplitude, m (default: the input switch's limit, else each tube's
     /// radius).
     #[serde(skip_serializing_if = "Option::is_none")]
+    #[schema(exclusive_minimum = 0.0)]
     pub max_amplitude: Option<f64>,
 }
 

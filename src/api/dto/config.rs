@@ -52,20 +52,25 @@ pub struct SwimmerRequest {
     /// Preset the parameters start from.
     pub preset: PresetDto,
     /// Mass, kg.
+    #[schema(exclusive_minimum = 0.0)]
     pub mass: Option<f64>,
     /// Yaw inertia, kg·m².
+    #[schema(exclusive_minimum = 0.0)]
     pub inertia: Option<f64>,
     /// Surge drag, N·s/m.
+    #[schema(exclusive_minimum = 0.0)]
     pub xv1: Option<f64>,
     /// Sway drag, N·s/m.
+    #[schema(exclusive_minimum = 0.0)]
     pub yv2: Option<f64>,
     /// Yaw drag, N·m·s.
+    #[schema(exclusive_minimum = 0.0)]
     pub nv3: Option<f64>,
-    /// Coulomb friction [surge N, sway N, yaw N·m].
-    #[schema(min_items = 3, max_items = 3)]
+    /// Coulomb friction [surge N, sway N, yaw N·m], each ≥ 0.
+    #[schema(value_type = Option<[crate::schema::NonNegative; 3]>, inline, min_items = 3, max_items = 3)]
     pub friction: Option<[f64; 3]>,
-    /// Friction smoothing [m/s, rad/s].
-    #[schema(min_items = 2, max_items = 2)]
+    /// Friction smoothing [m/s, rad/s], each > 0.
+    #[schema(value_type = Option<[crate::schema::Positive; 2]>, inline, min_items = 2, max_items = 2)]
     pub friction_eps: Option<[f64; 2]>,
 }
 
@@ -164,13 +169,16 @@ pub struct EstimatorRequest {
     /// Estimator kind.
     pub kind: KindDto,
     /// SDC: convex weights ρ of A1–A5, non-negative, summing to 1 (default uniform 0.2).
-    #[schema(min_items = 5, max_items = 5)]
+    #[schema(value_type = Option<[crate::schema::Fraction; 5]>, inline, min_items = 5, max_items = 5)]
     pub rho: Option<[f64; 5]>,
     /// SDC: ε of the singularity-free blend, rad (default 0.1).
+    #[schema(exclusive_minimum = 0.0)]
     pub eps_phi: Option<f64>,
     /// SDC: prescribed degree of stability α, 1/s, in [0, 50] (default 0).
+    #[schema(minimum = 0.0, maximum = 50.0)]
     pub alpha: Option<f64>,
     /// SDC: Riccati factor c ∈ {1, 2} (default 1).
+    #[schema(minimum = 1, maximum = 2)]
     pub riccati_factor: Option<u8>,
     /// SDC: covariance mode (default `propagate`).
     pub mode: Option<SdcModeDto>,
@@ -396,13 +404,16 @@ pub enum SdcGainDto {
 #[serde(default, deny_unknown_fields)]
 pub struct SdcDto {
     /// Convex weights ρ of A1–A5: non-negative, summing to 1 (default uniform 0.2).
-    #[schema(min_items = 5, max_items = 5)]
+    #[schema(value_type = [crate::schema::Fraction; 5], inline, min_items = 5, max_items = 5)]
     pub rho: [f64; 5],
     /// ε of the singularity-free blend, rad (default 0.1).
+    #[schema(exclusive_minimum = 0.0)]
     pub eps_phi: f64,
     /// Prescribed degree of stability α, 1/s, in [0, 50] (default 0).
+    #[schema(minimum = 0.0, maximum = 50.0)]
     pub alpha: f64,
     /// Riccati factor c ∈ {1, 2} (default 1).
+    #[schema(minimum = 1, maximum = 2)]
     pub riccati_factor: u8,
     /// Covariance mode.
     pub mode: SdcModeDto,
@@ -433,9 +444,11 @@ pub struct FilterDto {
     /// χ² innovation gate.
     pub gate: GateDto,
     /// Largest accepted gap between frames, s (default 10).
+    #[schema(exclusive_minimum = 0.0)]
     pub max_gap: f64,
     /// Largest substep of the nonlinear prediction, s (default 1/30 for ekf and ukf, 1/60 for
     /// sdc).
+    #[schema(exclusive_minimum = 0.0)]
     pub max_substep: f64,
     /// Innovation-adaptive process noise.
     pub adaptive: AdaptiveNoiseConfig,
@@ -456,9 +469,11 @@ pub struct FilterRequest {
     /// χ² innovation gate.
     pub gate: GateDto,
     /// Largest accepted gap between frames, s (default 10).
+    #[schema(exclusive_minimum = 0.0)]
     pub max_gap: Option<f64>,
     /// Largest substep of the nonlinear prediction, s (default 1/30 for ekf and ukf, 1/60 for
     /// sdc).
+    #[schema(exclusive_minimum = 0.0)]
     pub max_substep: Option<f64>,
     /// Innovation-adaptive process noise.
     pub adaptive: AdaptiveNoiseConfig,
@@ -481,24 +496,33 @@ impl FilterRequest {
 #[serde(default, deny_unknown_fields)]
 pub struct NoiseDto {
     /// Ultrasound position noise σ per axis, m (default 5e-5).
+    #[schema(exclusive_minimum = 0.0)]
     pub sigma_pos: f64,
     /// Fuse finite-difference velocities (default false).
     pub use_velocity: bool,
     /// Velocity noise σ, m/s; null → √2 σ_pos / Δt.
+    #[schema(exclusive_minimum = 0.0)]
     pub sigma_vel: Option<f64>,
     /// Thrust uncertainty as a fraction of |F| (default 0.05).
+    #[schema(minimum = 0.0)]
     pub thrust_noise: f64,
     /// Torque uncertainty as a fraction of |τ| (default 0.05).
+    #[schema(minimum = 0.0)]
     pub torque_noise: f64,
     /// Correlation time of the actuation fluctuations, s (default 0.02).
+    #[schema(exclusive_minimum = 0.0)]
     pub correlation_time: f64,
     /// Floor of the acceleration noise density, m²/s³ (default 1e-9).
+    #[schema(minimum = 0.0)]
     pub accel_psd: f64,
     /// Floor of the yaw acceleration noise density, rad²/s³ (default 1e-4).
+    #[schema(minimum = 0.0)]
     pub yaw_accel_psd: f64,
     /// Position random-walk density, m²/s (default 1e-12).
+    #[schema(minimum = 0.0)]
     pub position_psd: f64,
     /// Heading random-walk density, rad²/s (default 1e-6).
+    #[schema(minimum = 0.0)]
     pub heading_psd: f64,
 }
 
@@ -515,8 +539,10 @@ pub struct GateDto {
     /// Gate on (default true).
     pub enabled: bool,
     /// Threshold on ν²/s (default 16, i.e. 4σ).
+    #[schema(exclusive_minimum = 0.0)]
     pub threshold: f64,
     /// Consecutive rejections after which a channel is re-acquired (default 10).
+    #[schema(format = Int64, maximum = 4294967295_u64)]
     pub reacquire_after: u32,
 }
 
@@ -545,14 +571,18 @@ pub struct InitialDto {
     /// φ̇, rad/s (default 0).
     pub omega: f64,
     /// σ of the position prior, m (default 1e-4).
+    #[schema(exclusive_minimum = 0.0)]
     pub sigma_pos: f64,
     /// σ of the velocity prior, m/s (default 1e-3).
+    #[schema(exclusive_minimum = 0.0)]
     pub sigma_vel: f64,
     /// σ of the heading prior, rad (default 0.5 with `phi`, π without: unknown). From 1 rad
     /// on, a bank of heading hypotheses acquires the heading.
     #[serde(default)]
+    #[schema(exclusive_minimum = 0.0)]
     pub sigma_phi: Option<f64>,
     /// σ of the yaw-rate prior, rad/s (default 0.5).
+    #[schema(exclusive_minimum = 0.0)]
     pub sigma_omega: f64,
 }
 

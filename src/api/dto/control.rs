@@ -71,18 +71,25 @@ pub struct ReferenceDto {
 #[serde(default, deny_unknown_fields)]
 pub struct GainsDto {
     /// λ_r, 1/s (default 2).
+    #[schema(exclusive_minimum = 0.0)]
     pub lambda_r: f64,
     /// k1 (default 1).
+    #[schema(exclusive_minimum = 0.0)]
     pub k1: f64,
     /// k2 (default 1).
+    #[schema(exclusive_minimum = 0.0)]
     pub k2: f64,
     /// k3 (default 3).
+    #[schema(exclusive_minimum = 0.0)]
     pub k3: f64,
     /// γ0 (default 0.5).
+    #[schema(exclusive_minimum = 0.0)]
     pub gamma0: f64,
     /// γ1, 1/s (default 0.3).
+    #[schema(exclusive_minimum = 0.0)]
     pub gamma1: f64,
     /// ε1 (default 0.2; keep ≥ 0.2 at 30 Hz).
+    #[schema(exclusive_minimum = 0.0)]
     pub eps1: f64,
 }
 
@@ -130,8 +137,10 @@ pub enum YawDto {
 #[serde(default, deny_unknown_fields)]
 pub struct OscillatorLimitDto {
     /// Ω_max, rad/s (default 20).
+    #[schema(exclusive_minimum = 0.0)]
     pub omega_max: f64,
     /// κ, 1/s (default 50).
+    #[schema(exclusive_minimum = 0.0)]
     pub rise_rate: f64,
 }
 
@@ -162,6 +171,7 @@ pub struct ControllerDto {
     /// Safety watchdog, s (default 0.5): when no frame arrives for this long the command goes
     /// to all tubes off (`source: "watchdog"`; pushed to an attached stream as an `op:
     /// "command"` message) until the next frame.
+    #[schema(exclusive_minimum = 0.0, maximum = 3600.0)]
     pub watchdog_secs: f64,
 }
 
@@ -179,13 +189,38 @@ impl Default for ControllerDto {
 }
 
 /// `false` (off) or the limit's settings.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, ToSchema)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, ToSchema)]
 #[serde(untagged)]
 pub enum OscillatorSetting {
     /// `false`: no limit.
     Off(bool),
     /// The limit.
     On(OscillatorLimitDto),
+}
+
+/// A boolean or an object, as the schema says (serde's `untagged` would buffer the value
+/// and read the limit from an array by position too).
+impl<'de> Deserialize<'de> for OscillatorSetting {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        struct Setting;
+        impl<'de> serde::de::Visitor<'de> for Setting {
+            type Value = OscillatorSetting;
+            fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+                f.write_str("false, true or an object {omega_max, rise_rate}")
+            }
+            fn visit_bool<E: serde::de::Error>(self, v: bool) -> Result<Self::Value, E> {
+                Ok(OscillatorSetting::Off(v))
+            }
+            fn visit_map<A: serde::de::MapAccess<'de>>(
+                self,
+                map: A,
+            ) -> Result<Self::Value, A::Error> {
+                OscillatorLimitDto::deserialize(serde::de::value::MapAccessDeserializer::new(map))
+                    .map(OscillatorSetting::On)
+            }
+        }
+        d.deserialize_any(Setting)
+    }
 }
 
 fn invalid(detail: impl Into<String>, field: &str) -> ApiError {
@@ -394,18 +429,24 @@ impl ControllerDto {
 pub struct RobustDto {
     /// Late frames up to this many frames old are inserted and the window re-run (flagged
     /// `revised`); 0 (the default) refuses any frame not after the previous one.
+    #[schema(maximum = 300)]
     pub rewind_frames: usize,
     /// Frames in the NIS consistency window (default 30).
+    #[schema(minimum = 1, maximum = 10000)]
     pub nis_window: usize,
     /// Health is `lost` when no channel was accepted for this long, s (default 1).
+    #[schema(exclusive_minimum = 0.0)]
     pub lost_after: f64,
     /// Windowed mean NIS per channel above this is divergence: the filter is re-initialised
     /// from recent measurements (default 25).
+    #[schema(exclusive_minimum = 1.0)]
     pub diverged_nis: f64,
     /// An axis repeating exactly the same value this many times is a frozen tracker; its
     /// readings are ignored until it changes (default 3).
+    #[schema(format = Int64, maximum = 4294967295_u64)]
     pub stale_repeats: u32,
     /// Accepted measurements kept to re-initialise after divergence (default 10).
+    #[schema(maximum = 10000)]
     pub reset_history: usize,
 }
 

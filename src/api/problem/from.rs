@@ -86,7 +86,7 @@ impl From<EstimateError> for ApiError {
             EstimateError::InvalidField { field, .. } => match *field {
                 f if f.starts_with("initial.") => f.to_string(),
                 f @ ("eps_phi" | "alpha" | "riccati_factor") => format!("estimator.{f}"),
-                f if f.starts_with("adaptive") => format!("estimator.filter.{f}"),
+                f if f.starts_with("adaptive.") => format!("estimator.filter.{f}"),
                 f if f.starts_with("calibration")
                     || f.starts_with("heading_bank")
                     || f.starts_with("sigma_points")
