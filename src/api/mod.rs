@@ -20,6 +20,7 @@
 //! | `GET /healthz`, `/readyz`, `/metrics`, `/openapi.json` | operations |
 
 pub mod auth;
+mod doc;
 pub mod dto;
 pub mod jobs;
 pub mod problem;
@@ -126,6 +127,7 @@ pub fn openapi() -> utoipa::openapi::OpenApi {
     let mut doc = api_router().split_for_parts().1;
     document_restoring(&mut doc);
     document_access(&mut doc);
+    doc::document_rules(&mut doc);
     doc
 }
 

@@ -18,11 +18,10 @@ use serde::Serialize;
 use tokio::sync::broadcast::error::RecvError;
 use utoipa::ToSchema;
 
-use super::auth::{Caller, TicketQuery};
+use super::auth::{Caller, StreamQuery};
 use super::dto::EstimateReply;
 use super::dto::reply::CommandDto;
 use super::problem::{ApiError, Problem};
-use super::routes::CovarianceQuery;
 use super::ws::close_code;
 use crate::app::AppState;
 use crate::session::{Observed, Session};
@@ -78,9 +77,9 @@ pub enum WatchMessage {
 /// `?ticket=`.
 #[utoipa::path(
     get, path = "/v1/sessions/{id}/watch", tag = "stream",
-    params(("id" = String, Path, description = "Session id (UUID)"), CovarianceQuery, TicketQuery),
+    params(("id" = String, Path, description = "Session id (UUID)"), StreamQuery),
     responses(
-        (status = 101, description = "Switching Protocols: `WatchMessage`s follow", body = WatchMessage),
+        (status = 101, description = "Switching Protocols: `WatchMessage`s follow"),
         (status = 400, description = "Not a valid WebSocket upgrade request", body = Problem, content_type = "application/problem+json"),
         (status = 404, description = "Unknown session", body = Problem, content_type = "application/problem+json"),
         (status = 426, description = "Upgrade required", body = Problem, content_type = "application/problem+json"),
@@ -91,7 +90,7 @@ pub async fn watch(
     State(app): State<AppState>,
     Caller(caller): Caller,
     Path(id): Path<String>,
-    Query(q): Query<CovarianceQuery>,
+    Query(q): Query<StreamQuery>,
     ws: Result<WebSocketUpgrade, WebSocketUpgradeRejection>,
 ) -> Result<Response, ApiError> {
     let (session, ws) = match super::ws::upgrade_of(&app, &caller, &id, ws) {

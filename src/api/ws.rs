@@ -26,7 +26,7 @@ use futures_util::{SinkExt, StreamExt};
 use tokio::sync::oneshot;
 use tokio::time::Instant;
 
-use super::auth::{Caller, TicketQuery};
+use super::auth::{Caller, StreamQuery};
 use super::dto::frame::FrameOrBatch;
 use super::dto::ws::{
     SeqOnly, WsCommand, WsError, WsEstimate, WsEstimates, WsOp, WsRequest, WsResetDone,
@@ -34,7 +34,7 @@ use super::dto::ws::{
 };
 use super::dto::{EstimateReply, Frames};
 use super::problem::{ApiError, Problem, ProblemType, parse_json};
-use super::routes::{CovarianceQuery, lookup};
+use super::routes::lookup;
 use crate::app::AppState;
 use crate::session::{Pending, Session, StreamGuard};
 
@@ -85,7 +85,7 @@ const CLOSE_LINGER: Duration = Duration::from_secs(2);
 /// "diagnostics": …}`. One stream per session at a time.
 #[utoipa::path(
     get, path = "/v1/sessions/{id}/stream", tag = "stream",
-    params(("id" = String, Path, description = "Session id (UUID)"), CovarianceQuery, TicketQuery),
+    params(("id" = String, Path, description = "Session id (UUID)"), StreamQuery),
     responses(
         (status = 101, description = "Switching Protocols: the WebSocket stream begins"),
         (status = 400, description = "Not a valid WebSocket upgrade request", body = Problem, content_type = "application/problem+json"),
@@ -100,7 +100,7 @@ pub async fn stream(
     State(app): State<AppState>,
     Caller(caller): Caller,
     Path(id): Path<String>,
-    Query(q): Query<CovarianceQuery>,
+    Query(q): Query<StreamQuery>,
     ws: Result<WebSocketUpgrade, WebSocketUpgradeRejection>,
 ) -> Result<Response, ApiError> {
     let (session, ws) = match upgrade_of(&app, &caller, &id, ws) {
