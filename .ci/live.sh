@@ -21,12 +21,14 @@ DATA="${DATA:-$ROOT/tests/data}"
 WORK="$(mktemp -d)"
 LOG="$WORK/server.log"
 # Keys required, as in a deployment: a throw-away bootstrap admin key, sent by every client
-# below; /metrics also on its own open address.
+# below; /metrics also on its own open address. Failed authentications are not limited per
+# address here: schemathesis sends bad and missing credentials on purpose, and the default
+# limit (30 a minute) would answer everything after them 429.
 MICROSWIM_API_KEY="$("$BIN" keys token)"
 export MICROSWIM_API_KEY
 MICROSWIM_BOOTSTRAP_KEY="$MICROSWIM_API_KEY" MICROSWIM_DB_PATH="$WORK/microswim.db" \
   "$BIN" serve --listen 127.0.0.1:0 --metrics-listen 127.0.0.1:0 --auth required \
-  --log-format json --shutdown-grace-secs 5 2>"$LOG" &
+  --auth-failures-per-min 1000000 --log-format json --shutdown-grace-secs 5 2>"$LOG" &
 PID=$!
 cleanup() { kill -9 "$PID" 2>/dev/null || true; rm -rf "$WORK"; }
 trap cleanup EXIT

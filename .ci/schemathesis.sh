@@ -10,14 +10,19 @@
 # Reports: junit.xml and events.ndjson in the report dir (overwritten each run); schemathesis' own state
 # (.hypothesis/, .schemathesis/) is kept there too, not in the repository.
 #
-# Checks (the server must pass all of them):
-#   not_a_server_error           no 5xx for any generated request (valid or invalid)
-#   status_code_conformance      every status code returned is declared for the operation
-#   content_type_conformance     Content-Type matches the declared media types
-#   response_schema_conformance  bodies match the declared response schemas
-#   unsupported_method           undeclared methods (TRACE, PUT, ...) get 405 with an Allow header;
-#                                kept on purpose: axum's method router does exactly that, so a
-#                                failure means a custom fallback broke it.
+# Checks: all of them (`--checks all`): no 5xx, declared status codes, content types, headers
+# and response schemas; schema-valid requests accepted (positive_data_acceptance) and
+# schema-violating ones refused (negative_data_rejection); missing required headers and bad
+# credentials refused; undeclared methods 405 with `Allow`; deleted resources gone and
+# created ones available; one tenant's objects not another's. Nothing is excluded.
+# `.ci/schemathesis.toml` (read with --config-file) widens, per operation and with its
+# reason, the statuses two checks accept: 101 for the WebSocket upgrades, and 422 for
+# schema-valid data where a rule spans several values or the session's state.
+# Phases: examples, coverage, fuzzing and the stateful phase, which follows the document's
+# links (create a session → frames → ρ → replay and ρ jobs; see src/api/doc.rs).
+# The server must run with a high `auth_failures_per_min` (as .ci/live.sh starts it): the
+# ignored_auth and missing-header checks send bad credentials on purpose, and the default
+# (30 per minute and address) would answer the rest of the run 429.
 # Only loopback targets are accepted: the server under test must run on this machine.
 set -euo pipefail
 
@@ -38,7 +43,7 @@ MAX_EXAMPLES="${SCHEMATHESIS_MAX_EXAMPLES:-30}"
 SEED="${SCHEMATHESIS_SEED:-1}"
 TIMEOUT="${SCHEMATHESIS_TIMEOUT:-300}"
 REPORT_DIR="${SCHEMATHESIS_REPORT_DIR:-/tmp/microswim-schemathesis}"
-CHECKS=not_a_server_error,status_code_conformance,content_type_conformance,response_schema_conformance,unsupported_method
+CHECKS=all
 
 AUTH=()
 if [[ -n "${MICROSWIM_API_KEY:-}" ]]; then
@@ -50,12 +55,13 @@ mkdir -p "$REPORT_DIR"
 cd "$REPORT_DIR"
 
 echo "[schemathesis] target $URL/openapi.json, max $MAX_EXAMPLES examples/operation, seed $SEED, limit ${TIMEOUT}s"
-echo "[schemathesis] checks: $CHECKS"
+echo "[schemathesis] checks: $CHECKS (per-operation statuses: .ci/schemathesis.toml)"
 echo "[schemathesis] authentication: ${MICROSWIM_API_KEY:+API key (header)}${MICROSWIM_API_KEY:-none}" | sed 's/msk_[0-9a-f_]*/…/' 
 echo "[schemathesis] reports: $REPORT_DIR"
 t0=$SECONDS
 rc=0
-timeout --kill-after=10 "$TIMEOUT" "$VENV/bin/schemathesis" run "$URL/openapi.json" \
+timeout --kill-after=10 "$TIMEOUT" "$VENV/bin/schemathesis" \
+  --config-file "$ROOT/.ci/schemathesis.toml" run "$URL/openapi.json" \
   --url "$URL" \
   "${AUTH[@]}" \
   --checks "$CHECKS" \
