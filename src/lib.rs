@@ -39,6 +39,7 @@ pub mod eval;
 pub mod ids;
 pub mod linalg;
 pub mod model;
+pub mod schema;
 pub mod sim;
 pub mod store;
 pub mod tuning;
