@@ -303,14 +303,7 @@ async fn bodies_are_read_as_the_document_says() {
         assert_eq!(status, 400, "{body:?}: {answer}");
         assert_eq!(answer["type"], "urn:microswim:problem:malformed-json");
     }
-    // No body at all is the documented default.
-    let res = app
-        .client
-        .post(app.url("/v1/sessions"))
-        .send()
-        .await
-        .unwrap();
-    assert_eq!(res.status(), 201);
+    // (No body at all is the documented default: `session_crud` in tests/api.rs.)
     let (status, answer) = raw("/v1/sessions", r#"{"robust": {"nis_window": 40.0}}"#).await;
     assert_eq!(status, 201, "{answer}");
     assert_eq!(answer["robust"]["nis_window"], 40);

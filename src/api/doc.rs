@@ -123,12 +123,8 @@ fn upgrade_headers(doc: &mut OpenApi) {
     }
 }
 
-/// What a response leads to: `(path, method, status, link name, target operationId,
-/// parameters, request body)`.
-type LinkRow = (
-    &'static str,
-    &'static str,
-    &'static str,
+/// A link from a response: `(link name, target operationId, parameters, request body)`.
+type Target = (
     &'static str,
     &'static str,
     &'static [(&'static str, &'static str)],
@@ -139,183 +135,92 @@ type LinkRow = (
 const SESSION: &[(&str, &str)] = &[("id", "$response.body#/id")];
 /// The session of the request path.
 const SAME_SESSION: &[(&str, &str)] = &[("id", "$request.path.id")];
-/// The job's id in a response that is a job (`JobDto`).
-const JOB: &[(&str, &str)] = &[("id", "$response.body#/id")];
 
-const LINKS: &[LinkRow] = &[
-    // A new session: frames, reset, ρ, a replay of its recording, reads.
+/// A job's answer (`JobDto`): read it, cancel it.
+const JOB: &[Target] = &[
+    ("GetJob", "get_job", &[("id", "$response.body#/id")], None),
     (
-        "/v1/sessions",
-        "post",
-        "201",
-        "PostMeasurements",
-        "post_measurements",
-        SESSION,
-        None,
-    ),
-    (
-        "/v1/sessions",
-        "post",
-        "201",
-        "ResetSession",
-        "reset_session",
-        SESSION,
-        None,
-    ),
-    (
-        "/v1/sessions",
-        "post",
-        "201",
-        "ApplyRho",
-        "apply_rho",
-        SESSION,
-        None,
-    ),
-    (
-        "/v1/sessions",
-        "post",
-        "201",
-        "GetSession",
-        "get_session",
-        SESSION,
-        None,
-    ),
-    (
-        "/v1/sessions",
-        "post",
-        "201",
-        "GetRecording",
-        "get_recording",
-        SESSION,
-        None,
-    ),
-    (
-        "/v1/sessions",
-        "post",
-        "201",
-        "DeleteSession",
-        "delete_session",
-        SESSION,
-        None,
-    ),
-    // After frames: more frames, ρ, a replay of what was recorded, reads.
-    (
-        "/v1/sessions/{id}/measurements",
-        "post",
-        "200",
-        "PostMoreMeasurements",
-        "post_measurements",
-        SAME_SESSION,
-        None,
-    ),
-    (
-        "/v1/sessions/{id}/measurements",
-        "post",
-        "200",
-        "ApplyRho",
-        "apply_rho",
-        SAME_SESSION,
-        None,
-    ),
-    (
-        "/v1/sessions/{id}/measurements",
-        "post",
-        "200",
-        "ReplayRecording",
-        "create_replay_job",
-        &[],
-        Some(|| json!({"recording": "$request.path.id"})),
-    ),
-    (
-        "/v1/sessions/{id}/measurements",
-        "post",
-        "200",
-        "ExportCsv",
-        "export_csv",
-        SAME_SESSION,
-        None,
-    ),
-    (
-        "/v1/sessions/{id}/measurements",
-        "post",
-        "200",
-        "ExportNdjson",
-        "export_ndjson",
-        SAME_SESSION,
-        None,
-    ),
-    // After ρ: frames with it, a replay, ρ fitted on the recording.
-    (
-        "/v1/sessions/{id}/rho",
-        "post",
-        "200",
-        "PostMeasurements",
-        "post_measurements",
-        SESSION,
-        None,
-    ),
-    (
-        "/v1/sessions/{id}/rho",
-        "post",
-        "200",
-        "ReplayRecording",
-        "create_replay_job",
-        &[],
-        Some(|| json!({"recording": "$response.body#/id"})),
-    ),
-    // A job: read it, cancel it.
-    (
-        "/v1/jobs/replay",
-        "post",
-        "202",
-        "GetJob",
-        "get_job",
-        JOB,
-        None,
-    ),
-    (
-        "/v1/jobs/replay",
-        "post",
-        "202",
         "CancelJob",
         "cancel_job",
-        JOB,
-        None,
-    ),
-    (
-        "/v1/jobs/rho-optimization",
-        "post",
-        "202",
-        "GetJob",
-        "get_job",
-        JOB,
-        None,
-    ),
-    (
-        "/v1/jobs/rho-optimization",
-        "post",
-        "202",
-        "CancelJob",
-        "cancel_job",
-        JOB,
+        &[("id", "$response.body#/id")],
         None,
     ),
 ];
 
+/// What each response leads to: `(path, method, status, links)`.
+const LINKS: &[(&str, &str, &str, &[Target])] = &[
+    // A new session: frames, reset, ρ, its recording, reads.
+    (
+        "/v1/sessions",
+        "post",
+        "201",
+        &[
+            ("PostMeasurements", "post_measurements", SESSION, None),
+            ("ResetSession", "reset_session", SESSION, None),
+            ("ApplyRho", "apply_rho", SESSION, None),
+            ("GetSession", "get_session", SESSION, None),
+            ("GetRecording", "get_recording", SESSION, None),
+            ("DeleteSession", "delete_session", SESSION, None),
+        ],
+    ),
+    // After frames: more frames, ρ, a replay of what was recorded, exports.
+    (
+        "/v1/sessions/{id}/measurements",
+        "post",
+        "200",
+        &[
+            (
+                "PostMoreMeasurements",
+                "post_measurements",
+                SAME_SESSION,
+                None,
+            ),
+            ("ApplyRho", "apply_rho", SAME_SESSION, None),
+            (
+                "ReplayRecording",
+                "create_replay_job",
+                &[],
+                Some(|| json!({"recording": "$request.path.id"})),
+            ),
+            ("ExportCsv", "export_csv", SAME_SESSION, None),
+            ("ExportNdjson", "export_ndjson", SAME_SESSION, None),
+        ],
+    ),
+    // After ρ: frames with it, a replay of the recording.
+    (
+        "/v1/sessions/{id}/rho",
+        "post",
+        "200",
+        &[
+            ("PostMeasurements", "post_measurements", SESSION, None),
+            (
+                "ReplayRecording",
+                "create_replay_job",
+                &[],
+                Some(|| json!({"recording": "$response.body#/id"})),
+            ),
+        ],
+    ),
+    ("/v1/jobs/replay", "post", "202", JOB),
+    ("/v1/jobs/rho-optimization", "post", "202", JOB),
+];
+
 fn links(doc: &mut OpenApi) {
-    for &(path, method, status, name, target, parameters, body) in LINKS {
+    for &(path, method, status, targets) in LINKS {
         let Some(op) = operation(doc, path, method) else {
             continue;
         };
         let Some(RefOr::T(response)) = op.responses.responses.get_mut(status) else {
             continue;
         };
-        let mut link = Link::builder().operation_id(target);
-        for (parameter, expression) in parameters {
-            link = link.parameter(*parameter, *expression);
+        for &(name, target, parameters, body) in targets {
+            let mut link = Link::builder().operation_id(target);
+            for (parameter, expression) in parameters {
+                link = link.parameter(*parameter, *expression);
+            }
+            link = link.request_body(body.map(|b| b()));
+            response.links.insert(name.to_string(), link.build().into());
         }
-        link = link.request_body(body.map(|b| b()));
-        response.links.insert(name.to_string(), link.build().into());
     }
 }
 
@@ -337,7 +242,10 @@ mod tests {
                 }
             }
         }
-        for &(path, method, status, name, target, parameters, _) in LINKS {
+        let all = LINKS.iter().flat_map(|&(path, method, status, targets)| {
+            targets.iter().map(move |t| (path, method, status, t))
+        });
+        for (path, method, status, &(name, target, parameters, _)) in all {
             let link = &value["paths"][path][method]["responses"][status]["links"][name];
             assert_eq!(
                 link["operationId"], target,

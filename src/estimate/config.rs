@@ -8,29 +8,39 @@ use super::calibration::CalibrationConfig;
 use crate::model::sdc::Rho;
 
 /// Measurement and process noise (SI).
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(default, deny_unknown_fields)]
+#[schema(as = NoiseDto)]
 pub struct NoiseConfig {
     /// Ultrasound position noise σ per axis, m (default 5e-5).
+    #[schema(exclusive_minimum = 0.0)]
     pub sigma_pos: f64,
     /// Fuse finite-difference velocities as measurements (default false: positions only,
     /// model.md §3.5 — their noise √2σ/Δt ≈ 2 mm/s dwarfs a 0.5 mm/s swimmer).
     pub use_velocity: bool,
-    /// Velocity noise σ, m/s; `None` → √2 σ_pos / Δt.
+    /// Velocity noise σ, m/s; null (`None`) → √2 σ_pos / Δt.
+    #[schema(exclusive_minimum = 0.0)]
     pub sigma_vel: Option<f64>,
     /// Thrust uncertainty as a fraction of |F| (white acceleration noise, default 0.05).
+    #[schema(minimum = 0.0)]
     pub thrust_noise: f64,
     /// Torque uncertainty as a fraction of |τ| (default 0.05).
+    #[schema(minimum = 0.0)]
     pub torque_noise: f64,
     /// Correlation time of the actuation fluctuations, s (default 0.02).
+    #[schema(exclusive_minimum = 0.0)]
     pub correlation_time: f64,
     /// Floor of the acceleration noise spectral density, m²/s³ (default 1e-9).
+    #[schema(minimum = 0.0)]
     pub accel_psd: f64,
     /// Floor of the yaw acceleration noise spectral density, rad²/s³ (default 1e-4).
+    #[schema(minimum = 0.0)]
     pub yaw_accel_psd: f64,
     /// Position random-walk density keeping P well conditioned, m²/s (default 1e-12).
+    #[schema(minimum = 0.0)]
     pub position_psd: f64,
     /// Heading random-walk density, rad²/s (default 1e-6).
+    #[schema(minimum = 0.0)]
     pub heading_psd: f64,
 }
 
@@ -52,15 +62,18 @@ impl Default for NoiseConfig {
 }
 
 /// χ² innovation gate per scalar channel.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(default, deny_unknown_fields)]
+#[schema(as = GateDto)]
 pub struct GateConfig {
     /// Gate on (default true).
     pub enabled: bool,
     /// Threshold on ν²/s (1 degree of freedom; default 16, i.e. 4σ).
+    #[schema(exclusive_minimum = 0.0)]
     pub threshold: f64,
     /// After this many consecutive rejections on a channel the next frame is accepted with
     /// an inflated covariance (re-acquisition instead of lock-out; default 10).
+    #[schema(format = Int64, maximum = 4294967295_u64)]
     pub reacquire_after: u32,
 }
 
@@ -135,18 +148,21 @@ impl AdaptiveNoiseConfig {
 }
 
 /// Settings shared by both estimators.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(default, deny_unknown_fields)]
+#[schema(as = FilterDto)]
 pub struct FilterConfig {
     /// Noise model.
     pub noise: NoiseConfig,
     /// Innovation gate.
     pub gate: GateConfig,
     /// Largest accepted gap between frames, s (default 10).
+    #[schema(exclusive_minimum = 0.0)]
     pub max_gap: f64,
-    /// Largest substep of the nonlinear prediction, s (default 1/60: two exponential Rosenbrock steps per
-    /// 30 FPS frame; the SDC estimator's heading is sensitive to it, 2.0° → 0.34° RMSE on
-    /// circle_default going from one to two).
+    /// Largest substep of the nonlinear prediction, s (default 1/30 for ekf and ukf; 1/60 for
+    /// sdc: two exponential Rosenbrock steps per 30 FPS frame, as the SDC estimator's heading
+    /// is sensitive to it, 2.0° → 0.34° RMSE on circle_default going from one to two).
+    #[schema(exclusive_minimum = 0.0)]
     pub max_substep: f64,
     /// Innovation-adaptive process noise.
     pub adaptive: AdaptiveNoiseConfig,

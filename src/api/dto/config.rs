@@ -346,7 +346,7 @@ pub struct UkfDto {
     /// Sigma-point scaling.
     pub sigma_points: SigmaPoints,
     /// Shared filter settings.
-    pub filter: FilterDto,
+    pub filter: FilterConfig,
     /// Online calibration.
     pub calibration: CalibrationConfig,
     /// Heading hypotheses while the heading is unknown.
@@ -358,7 +358,7 @@ impl Default for UkfDto {
         let c = UkfConfig::default();
         UkfDto {
             sigma_points: c.sigma_points,
-            filter: c.filter.into(),
+            filter: c.filter,
             calibration: c.calibration,
             heading_bank: c.heading_bank,
         }
@@ -370,7 +370,7 @@ impl Default for UkfDto {
 #[serde(default, deny_unknown_fields)]
 pub struct EkfDto {
     /// Shared filter settings.
-    pub filter: FilterDto,
+    pub filter: FilterConfig,
     /// Online calibration.
     pub calibration: CalibrationConfig,
     /// Heading hypotheses while the heading is unknown.
@@ -422,7 +422,7 @@ pub struct SdcDto {
     /// Adaptive ρ (with `gain: sdc`).
     pub adaptive_rho: AdaptiveRhoConfig,
     /// Shared filter settings.
-    pub filter: FilterDto,
+    pub filter: FilterConfig,
     /// Online calibration.
     pub calibration: CalibrationConfig,
     /// Heading hypotheses while the heading is unknown.
@@ -435,39 +435,14 @@ impl Default for SdcDto {
     }
 }
 
-/// Settings shared by both estimators.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
-#[serde(default, deny_unknown_fields)]
-pub struct FilterDto {
-    /// Noise model.
-    pub noise: NoiseDto,
-    /// χ² innovation gate.
-    pub gate: GateDto,
-    /// Largest accepted gap between frames, s (default 10).
-    #[schema(exclusive_minimum = 0.0)]
-    pub max_gap: f64,
-    /// Largest substep of the nonlinear prediction, s (default 1/30 for ekf and ukf, 1/60 for
-    /// sdc).
-    #[schema(exclusive_minimum = 0.0)]
-    pub max_substep: f64,
-    /// Innovation-adaptive process noise.
-    pub adaptive: AdaptiveNoiseConfig,
-}
-
-impl Default for FilterDto {
-    fn default() -> Self {
-        FilterConfig::default().into()
-    }
-}
-
 /// Shared filter settings of a new session; absent members take the kind's defaults.
-#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize, ToSchema)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize, ToSchema)]
 #[serde(default, deny_unknown_fields)]
 pub struct FilterRequest {
     /// Noise model.
-    pub noise: NoiseDto,
+    pub noise: NoiseConfig,
     /// χ² innovation gate.
-    pub gate: GateDto,
+    pub gate: GateConfig,
     /// Largest accepted gap between frames, s (default 10).
     #[schema(exclusive_minimum = 0.0)]
     pub max_gap: Option<f64>,
@@ -480,75 +455,14 @@ pub struct FilterRequest {
 }
 
 impl FilterRequest {
-    fn over(&self, base: FilterConfig) -> FilterDto {
-        FilterDto {
-            noise: self.noise.clone(),
-            gate: self.gate.clone(),
+    fn over(&self, base: FilterConfig) -> FilterConfig {
+        FilterConfig {
+            noise: self.noise,
+            gate: self.gate,
             max_gap: self.max_gap.unwrap_or(base.max_gap),
             max_substep: self.max_substep.unwrap_or(base.max_substep),
             adaptive: self.adaptive,
         }
-    }
-}
-
-/// Measurement and process noise (SI).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
-#[serde(default, deny_unknown_fields)]
-pub struct NoiseDto {
-    /// Ultrasound position noise σ per axis, m (default 5e-5).
-    #[schema(exclusive_minimum = 0.0)]
-    pub sigma_pos: f64,
-    /// Fuse finite-difference velocities (default false).
-    pub use_velocity: bool,
-    /// Velocity noise σ, m/s; null → √2 σ_pos / Δt.
-    #[schema(exclusive_minimum = 0.0)]
-    pub sigma_vel: Option<f64>,
-    /// Thrust uncertainty as a fraction of |F| (default 0.05).
-    #[schema(minimum = 0.0)]
-    pub thrust_noise: f64,
-    /// Torque uncertainty as a fraction of |τ| (default 0.05).
-    #[schema(minimum = 0.0)]
-    pub torque_noise: f64,
-    /// Correlation time of the actuation fluctuations, s (default 0.02).
-    #[schema(exclusive_minimum = 0.0)]
-    pub correlation_time: f64,
-    /// Floor of the acceleration noise density, m²/s³ (default 1e-9).
-    #[schema(minimum = 0.0)]
-    pub accel_psd: f64,
-    /// Floor of the yaw acceleration noise density, rad²/s³ (default 1e-4).
-    #[schema(minimum = 0.0)]
-    pub yaw_accel_psd: f64,
-    /// Position random-walk density, m²/s (default 1e-12).
-    #[schema(minimum = 0.0)]
-    pub position_psd: f64,
-    /// Heading random-walk density, rad²/s (default 1e-6).
-    #[schema(minimum = 0.0)]
-    pub heading_psd: f64,
-}
-
-impl Default for NoiseDto {
-    fn default() -> Self {
-        NoiseConfig::default().into()
-    }
-}
-
-/// χ² innovation gate per scalar channel.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
-#[serde(default, deny_unknown_fields)]
-pub struct GateDto {
-    /// Gate on (default true).
-    pub enabled: bool,
-    /// Threshold on ν²/s (default 16, i.e. 4σ).
-    #[schema(exclusive_minimum = 0.0)]
-    pub threshold: f64,
-    /// Consecutive rejections after which a channel is re-acquired (default 10).
-    #[schema(format = Int64, maximum = 4294967295_u64)]
-    pub reacquire_after: u32,
-}
-
-impl Default for GateDto {
-    fn default() -> Self {
-        GateConfig::default().into()
     }
 }
 
@@ -603,14 +517,14 @@ impl From<EstimatorConfig> for EstimatorDto {
     fn from(c: EstimatorConfig) -> Self {
         match c {
             EstimatorConfig::Ekf(c) => EstimatorDto::Ekf(EkfDto {
-                filter: c.filter.into(),
+                filter: c.filter,
                 calibration: c.calibration,
                 heading_bank: c.heading_bank,
             }),
             EstimatorConfig::Sdc(c) => EstimatorDto::Sdc(c.into()),
             EstimatorConfig::Ukf(c) => EstimatorDto::Ukf(UkfDto {
                 sigma_points: c.sigma_points,
-                filter: c.filter.into(),
+                filter: c.filter,
                 calibration: c.calibration,
                 heading_bank: c.heading_bank,
             }),
@@ -634,48 +548,9 @@ impl From<SdcConfig> for SdcDto {
                 SdcGain::Hybrid => SdcGainDto::Hybrid,
             },
             adaptive_rho: c.adaptive_rho,
-            filter: c.filter.into(),
+            filter: c.filter,
             calibration: c.calibration,
             heading_bank: c.heading_bank,
-        }
-    }
-}
-
-impl From<FilterConfig> for FilterDto {
-    fn from(c: FilterConfig) -> Self {
-        FilterDto {
-            noise: c.noise.into(),
-            gate: c.gate.into(),
-            max_gap: c.max_gap,
-            max_substep: c.max_substep,
-            adaptive: c.adaptive,
-        }
-    }
-}
-
-impl From<NoiseConfig> for NoiseDto {
-    fn from(n: NoiseConfig) -> Self {
-        NoiseDto {
-            sigma_pos: n.sigma_pos,
-            use_velocity: n.use_velocity,
-            sigma_vel: n.sigma_vel,
-            thrust_noise: n.thrust_noise,
-            torque_noise: n.torque_noise,
-            correlation_time: n.correlation_time,
-            accel_psd: n.accel_psd,
-            yaw_accel_psd: n.yaw_accel_psd,
-            position_psd: n.position_psd,
-            heading_psd: n.heading_psd,
-        }
-    }
-}
-
-impl From<GateConfig> for GateDto {
-    fn from(g: GateConfig) -> Self {
-        GateDto {
-            enabled: g.enabled,
-            threshold: g.threshold,
-            reacquire_after: g.reacquire_after,
         }
     }
 }
@@ -704,13 +579,13 @@ impl EstimatorDto {
     pub fn resolve(&self) -> Result<EstimatorConfig, ApiError> {
         let cfg = match self {
             EstimatorDto::Ekf(e) => EstimatorConfig::Ekf(EkfConfig {
-                filter: e.filter.to_core(),
+                filter: e.filter,
                 calibration: e.calibration,
                 heading_bank: e.heading_bank,
             }),
             EstimatorDto::Ukf(u) => EstimatorConfig::Ukf(UkfConfig {
                 sigma_points: u.sigma_points,
-                filter: u.filter.to_core(),
+                filter: u.filter,
                 calibration: u.calibration,
                 heading_bank: u.heading_bank,
             }),
@@ -730,7 +605,7 @@ impl EstimatorDto {
                         SdcGainDto::Hybrid => SdcGain::Hybrid,
                     },
                     adaptive_rho: s.adaptive_rho,
-                    filter: s.filter.to_core(),
+                    filter: s.filter,
                     calibration: s.calibration,
                     heading_bank: s.heading_bank,
                 })
@@ -738,34 +613,6 @@ impl EstimatorDto {
         };
         cfg.validate()?;
         Ok(cfg)
-    }
-}
-
-impl FilterDto {
-    fn to_core(&self) -> FilterConfig {
-        let n = &self.noise;
-        FilterConfig {
-            noise: NoiseConfig {
-                sigma_pos: n.sigma_pos,
-                use_velocity: n.use_velocity,
-                sigma_vel: n.sigma_vel,
-                thrust_noise: n.thrust_noise,
-                torque_noise: n.torque_noise,
-                correlation_time: n.correlation_time,
-                accel_psd: n.accel_psd,
-                yaw_accel_psd: n.yaw_accel_psd,
-                position_psd: n.position_psd,
-                heading_psd: n.heading_psd,
-            },
-            gate: GateConfig {
-                enabled: self.gate.enabled,
-                threshold: self.gate.threshold,
-                reacquire_after: self.gate.reacquire_after,
-            },
-            max_gap: self.max_gap,
-            max_substep: self.max_substep,
-            adaptive: self.adaptive,
-        }
     }
 }
 
