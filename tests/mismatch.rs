@@ -13,8 +13,7 @@ use microswim::eval;
 use microswim::model::{
     GeneralizedForce, State, SwimmerParams, integrate::rosenbrock_step, jacobian,
 };
-use microswim::sim::rng::Rng;
-use microswim::sim::{InputSchedule, InputSegment, OpenLoop, PlantMismatch};
+use microswim::sim::{OpenLoop, PlantMismatch};
 
 fn golden(name: &str) -> UltrasoundRun {
     let path = microswim::data::golden_dir().join(name);
@@ -396,42 +395,8 @@ fn the_session_api_refuses_calibration_and_bank_settings_out_of_range() {
 #[test]
 fn monte_carlo_over_plant_mismatch_and_unknown_heading() {
     let params = SwimmerParams::default_preset();
-    let circle = InputSchedule::circle(&params);
-    let (f0, t0) = circle.at(0.0);
     let runs = 300;
-    let mut rng = Rng::new(14);
-    let sims: Vec<_> = (0..runs)
-        .map(|i| {
-            let mut sim = OpenLoop::circle(params, rng.next_u64());
-            sim.duration = 20.0;
-            sim.start[2] = rng.uniform(-std::f64::consts::PI, std::f64::consts::PI);
-            sim.ultrasound.dropout = 0.05;
-            sim.mismatch = PlantMismatch {
-                thrust: rng.uniform(0.8, 1.2),
-                torque: rng.uniform(0.8, 1.2),
-                drag: rng.uniform(0.7, 1.3),
-                friction: rng.uniform(0.7, 1.3),
-            };
-            if i % 2 == 1 {
-                // Left, then right: the turn reverses at 10 s.
-                sim.inputs = InputSchedule {
-                    segments: vec![
-                        InputSegment {
-                            t: 0.0,
-                            force: f0,
-                            torque: t0,
-                        },
-                        InputSegment {
-                            t: 10.0,
-                            force: f0,
-                            torque: -t0,
-                        },
-                    ],
-                };
-            }
-            sim
-        })
-        .collect();
+    let sims = microswim::sim::mismatch_monte_carlo(&params, 14, runs);
     let kinds = [
         EstimatorConfig::Ekf(EkfConfig::default()),
         EstimatorConfig::Sdc(SdcConfig::default()),

@@ -8,7 +8,7 @@ pub mod rng;
 pub mod scenario;
 pub mod sensors;
 
-pub use scenario::{InputSchedule, InputSegment, OpenLoop, PlantMismatch};
+pub use scenario::{InputSchedule, InputSegment, OpenLoop, PlantMismatch, mismatch_monte_carlo};
 pub use sensors::{CameraModel, UltrasoundModel, UltrasoundTracker};
 
 /// Substep of the plant integration used for ground truth, s (model.md §3.3).

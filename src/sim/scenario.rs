@@ -123,6 +123,47 @@ impl Default for PlantMismatch {
     }
 }
 
+/// Issue 14's Monte Carlo draws: `runs` open-loop runs of 20 s for `params`, the plant's thrust
+/// and torque gains in ±20 %, drag and friction scales in ±30 %, the start heading anywhere in
+/// ±π, 5 % drop-outs; even runs are circles, odd runs turn left and then right (the turn
+/// reverses at 10 s). The same `seed` gives the same runs (the test uses 14).
+pub fn mismatch_monte_carlo(params: &SwimmerParams, seed: u64, runs: usize) -> Vec<OpenLoop> {
+    let circle = InputSchedule::circle(params);
+    let (f0, t0) = circle.at(0.0);
+    let mut rng = Rng::new(seed);
+    (0..runs)
+        .map(|i| {
+            let mut sim = OpenLoop::circle(*params, rng.next_u64());
+            sim.duration = 20.0;
+            sim.start[2] = rng.uniform(-std::f64::consts::PI, std::f64::consts::PI);
+            sim.ultrasound.dropout = 0.05;
+            sim.mismatch = PlantMismatch {
+                thrust: rng.uniform(0.8, 1.2),
+                torque: rng.uniform(0.8, 1.2),
+                drag: rng.uniform(0.7, 1.3),
+                friction: rng.uniform(0.7, 1.3),
+            };
+            if i % 2 == 1 {
+                sim.inputs = InputSchedule {
+                    segments: vec![
+                        InputSegment {
+                            t: 0.0,
+                            force: f0,
+                            torque: t0,
+                        },
+                        InputSegment {
+                            t: 10.0,
+                            force: f0,
+                            torque: -t0,
+                        },
+                    ],
+                };
+            }
+            sim
+        })
+        .collect()
+}
+
 /// Everything an open-loop simulation needs.
 #[derive(Debug, Clone, PartialEq)]
 pub struct OpenLoop {
