@@ -315,20 +315,11 @@ impl Filter {
         let mut q = self.belief.q;
         let mut phi = StateCov::identity();
         let mut gamma = nalgebra::SMatrix::<f64, 6, N_CAL>::zeros();
-        let mut qd = StateCov::zeros();
-        let qc = noise.map(|nz| {
-            let mut m = StateCov::from_diagonal(&State::from(nz.diag));
-            m[(5, 5)] = 0.0;
-            m
-        });
-        let mut yaw_rate = 0.0;
+        let mut qd = noise.map(NoiseSum::new);
         let mut reversal = false;
         let calibrating = self.active.iter().any(|a| *a);
         for k in 0..n {
             let jac = jacobian(&plant, &q, u);
-            if k == 0 {
-                yaw_rate = -jac[(5, 5)];
-            }
             let step = rosenbrock_step(&plant, &q, u, &jac, h);
             let phi_k = step.phi;
             if calibrating {
@@ -338,23 +329,14 @@ impl Filter {
             reversal |= friction_reversal(&plant, &q, &step.q);
             q = step.q;
             phi = phi_k * phi;
-            if let Some(qc) = &qc {
-                qd = phi_k * qd * phi_k.transpose()
-                    + (qc + phi_k * qc * phi_k.transpose()) * (0.5 * h);
-            }
-        }
-        let mut qd_aug = AugCov::zeros();
-        if let Some(nz) = noise {
-            super::process::add_yaw_noise(&mut qd, yaw_rate, nz.diag[5], dt);
-            qd_aug.fixed_view_mut::<6, 6>(0, 0).copy_from(&qd);
-            for (i, v) in self.calibration_noise(dt).into_iter().enumerate() {
-                qd_aug[(6 + i, 6 + i)] = v;
+            if let Some(qd) = &mut qd {
+                qd.add_substep(k, -jac[(5, 5)], &phi_k, h);
             }
         }
         let pred = Prediction {
             q,
             phi: augmented_transition(&phi, &gamma),
-            qd: qd_aug,
+            qd: qd.map_or_else(AugCov::zeros, |qd| qd.finish(self, dt)),
         };
         (pred, reversal)
     }
@@ -566,6 +548,54 @@ impl Filter {
             noise_scale: self.noise_scale,
         };
         Ok(self.last)
+    }
+}
+
+/// The discrete process noise of one prediction, summed over its substeps: the composite
+/// trapezoid `Q_d ← Φ_k Q_d Φ_kᵀ + (Q + Φ_k Q Φ_kᵀ) h/2` for everything but the stiff yaw-rate
+/// noise, which is added in closed form at the end (with the damping of the first substep),
+/// and the log-gains' random walk.
+#[derive(Debug, Clone, Copy)]
+pub struct NoiseSum {
+    qc: StateCov,
+    qd: StateCov,
+    yaw_psd: f64,
+    yaw_rate: f64,
+}
+
+impl NoiseSum {
+    /// An empty sum for the continuous noise `noise`.
+    pub fn new(noise: &ProcessNoise) -> Self {
+        let mut qc = StateCov::from_diagonal(&State::from(noise.diag));
+        qc[(5, 5)] = 0.0;
+        NoiseSum {
+            qc,
+            qd: StateCov::zeros(),
+            yaw_psd: noise.diag[5],
+            yaw_rate: 0.0,
+        }
+    }
+
+    /// Adds substep `k` of length `h`, whose yaw damping rate is `yaw_rate` (−J₅₅) and
+    /// transition `phi_k`.
+    pub fn add_substep(&mut self, k: usize, yaw_rate: f64, phi_k: &StateCov, h: f64) {
+        if k == 0 {
+            self.yaw_rate = yaw_rate;
+        }
+        let qc = &self.qc;
+        self.qd =
+            phi_k * self.qd * phi_k.transpose() + (qc + phi_k * qc * phi_k.transpose()) * (0.5 * h);
+    }
+
+    /// The augmented Q_d over the whole interval `dt` of `filter`'s prediction.
+    pub fn finish(mut self, filter: &Filter, dt: f64) -> AugCov {
+        super::process::add_yaw_noise(&mut self.qd, self.yaw_rate, self.yaw_psd, dt);
+        let mut qd_aug = AugCov::zeros();
+        qd_aug.fixed_view_mut::<6, 6>(0, 0).copy_from(&self.qd);
+        for (i, v) in filter.calibration_noise(dt).into_iter().enumerate() {
+            qd_aug[(6 + i, 6 + i)] = v;
+        }
+        qd_aug
     }
 }
 

@@ -7,7 +7,11 @@
 //! its own gains. The stiff modes (yaw damping, friction inside its smoothing band) forbid an
 //! explicit step, so every point takes its own exponential Rosenbrock–Euler step (its own
 //! Jacobian: a Ψ frozen at the central point mis-damps the points outside the friction band).
-//! Mean and covariance are the weighted sample moments plus the same Q_d as the EKF's. The
+//! The points need only their state, so the step is
+//! [`LinearFlow`](crate::model::integrate::LinearFlow): the same linearised step solved
+//! through the Jacobian's block structure with scalar φ-functions instead of a 6×6 matrix
+//! exponential per point. Mean and covariance are the weighted sample moments plus the EKF's
+//! Q_d, with the central point's transition. The
 //! measurements are linear (positions), so the update is the shared Kalman update, which the
 //! unscented transform would reproduce exactly.
 //!
@@ -24,12 +28,13 @@ use nalgebra::SVector;
 use serde::{Deserialize, Serialize};
 
 use super::calibration::{AugCov, CalibrationConfig, N_AUG, effective};
-use super::filter::{Belief, Filter, Prior};
+use super::filter::{Belief, Filter, NoiseSum, Prior};
 use super::{
     AppliedInput, Estimate, EstimateError, Estimator, EstimatorKind, FilterConfig, GainMethod,
     HeadingBankConfig, InitialState, Measurement,
 };
-use crate::model::{GeneralizedForce, State, SwimmerParams, integrate::rosenbrock_step, jacobian};
+use crate::model::integrate::LinearFlow;
+use crate::model::{GeneralizedForce, State, SwimmerParams};
 
 /// Largest number of sigma points (2·N_AUG + 1).
 const MAX_POINTS: usize = 2 * N_AUG + 1;
@@ -195,15 +200,23 @@ fn sigma_point_prior(
     let steps = (dt / filter.config().max_substep - 1e-9).ceil().max(1.0) as usize;
     let h = dt / steps as f64;
     let plant = filter.plant();
-    for _ in 0..steps {
-        for pt in pts.iter_mut().take(count) {
+    let noise = filter.process_noise(u);
+    let mut qd = NoiseSum::new(&noise);
+    for k in 0..steps {
+        for (i, pt) in pts.iter_mut().take(count).enumerate() {
             let theta = pt
                 .fixed_rows::<{ super::calibration::N_CAL }>(6)
                 .into_owned();
             let (pi, ui) = effective(plant, u, &theta);
             let q: State = pt.fixed_rows::<6>(0).into_owned();
-            let step = rosenbrock_step(&pi, &q, ui, &jacobian(&pi, &q, ui), h);
-            pt.fixed_rows_mut::<6>(0).copy_from(&step.q);
+            let flow = LinearFlow::new(&pi, &q, ui, h);
+            if i == 0 {
+                // The central point (the posterior mean) also carries the transition of the
+                // additive process noise Q_d.
+                qd.add_substep(k, flow.yaw_damping(), &flow.transition(), h);
+            }
+            pt.fixed_rows_mut::<6>(0)
+                .copy_from(&(q + flow.apply(&State::zeros(), true)));
         }
     }
     let mut mean = pts[0] * wm0;
@@ -221,8 +234,7 @@ fn sigma_point_prior(
             p[(i, i)] = post.p[(i, i)];
         }
     }
-    let noise = filter.process_noise(u);
-    p += filter.predict(u, dt, Some(&noise)).qd;
+    p += qd.finish(filter, dt);
     let p = (p + p.transpose()) * 0.5;
     Ok(Belief {
         q: mean.fixed_rows::<6>(0).into_owned(),

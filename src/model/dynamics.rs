@@ -98,7 +98,11 @@ fn terms(p: &Plant, q: &State, u: GeneralizedForce) -> Terms {
 
 /// q̇ = f(q, u) (model.md §1.2).
 pub fn f(p: &Plant, q: &State, u: GeneralizedForce) -> State {
-    let t = terms(p, q, u);
+    f_from(p, q, u, &terms(p, q, u))
+}
+
+#[inline]
+fn f_from(p: &Plant, q: &State, u: GeneralizedForce, t: &Terms) -> State {
     // R b − R D_t v  (with v = Rᵀ ṗ), divided by m.
     let g1 = t.b1 - p.xv1 * t.v1;
     let g2 = t.b2 - p.yv2 * t.v2;
@@ -110,7 +114,18 @@ pub fn f(p: &Plant, q: &State, u: GeneralizedForce) -> State {
 
 /// Analytic Jacobian ∂f/∂q (model.md §4, smooth-friction form).
 pub fn jacobian(p: &Plant, q: &State, u: GeneralizedForce) -> StateCov {
+    jacobian_from(p, &terms(p, q, u))
+}
+
+/// f(q, u) and ∂f/∂q together, sharing one evaluation of the trigonometric and friction terms
+/// (the UKF's sigma points need both at every point).
+pub fn f_and_jacobian(p: &Plant, q: &State, u: GeneralizedForce) -> (State, StateCov) {
     let t = terms(p, q, u);
+    (f_from(p, q, u, &t), jacobian_from(p, &t))
+}
+
+#[inline]
+fn jacobian_from(p: &Plant, t: &Terms) -> StateCov {
     let (c, s) = (t.c, t.s);
     // Body-frame damping including the friction stiffness: Dk = diag(Xv1 + k1, Yv2 + k2).
     let d1 = p.xv1 + t.k1;

@@ -8,7 +8,7 @@ pub mod params;
 pub mod propulsion;
 pub mod sdc;
 
-pub use dynamics::{GeneralizedForce, body_velocity, f, jacobian};
+pub use dynamics::{GeneralizedForce, body_velocity, f, f_and_jacobian, jacobian};
 pub use params::{Geometry, Plant, Preset, SwimmerParams, Tube, TubeSet};
 
 /// Estimator / plant state q = [x, ẋ, y, ẏ, φ, φ̇].
