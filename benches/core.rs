@@ -84,6 +84,18 @@ fn bench_steps(c: &mut Criterion) {
         // The bank's first second (it may not collapse before 30 frames; given time all
         // eight hypotheses converge and it collapses even at this weight).
         ("bank8_ekf_step", bank, bank_init, 0, 29),
+        // One member of that bank alone over the same frames (its prior: the true heading
+        // with the member's σ_φ = π/8): what "8× one filter" is measured against.
+        (
+            "bank_member_ekf_step",
+            ekf.clone(),
+            InitialState {
+                sigma_phi: std::f64::consts::PI / 8.0,
+                ..init
+            },
+            0,
+            29,
+        ),
     ];
     for (name, cfg, init, warm, cycle) in cases {
         // Warm the estimator up on the first `warm` frames, then cycle through the next
