@@ -12,9 +12,7 @@
 //!     [--config JSON]     # any estimator configuration, e.g. '{"kind":"ekf","heading_bank":{"hypotheses":12}}'
 //! ```
 
-use microswim::estimate::{
-    EkfConfig, EstimatorConfig, InitialState, SdcConfig, UkfConfig, wrap_angle,
-};
+use microswim::estimate::{EkfConfig, EstimatorConfig, SdcConfig, UkfConfig, wrap_angle};
 use microswim::model::SwimmerParams;
 
 fn main() {
@@ -112,14 +110,7 @@ fn main() {
             continue;
         }
         let (run, _) = sim.run();
-        let init = InitialState {
-            x: run.frames[0].x.unwrap_or(sim.start[0]),
-            y: run.frames[0].y.unwrap_or(sim.start[1]),
-            phi: 0.0,
-            sigma_pos: 5e-5,
-            sigma_phi: std::f64::consts::PI,
-            ..InitialState::default()
-        };
+        let init = microswim::eval::unknown_heading(&run, [sim.start[0], sim.start[1]]);
         let mut est = cfg.build(&params, &init).unwrap();
         let rep = microswim::eval::replay(&run, &mut est);
         let mut history = Vec::new();

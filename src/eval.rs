@@ -77,6 +77,20 @@ pub fn initial_from_run(run: &UltrasoundRun, sigma_phi: f64) -> InitialState {
     }
 }
 
+/// The initial state of a run whose heading is unknown: the first fix (`fallback` for a
+/// missing axis), φ = 0 with σ_φ = π, so a heading bank acquires it (issue 14's Monte Carlo).
+pub fn unknown_heading(run: &UltrasoundRun, fallback: [f64; 2]) -> InitialState {
+    let f0 = run.frames.first();
+    InitialState {
+        x: f0.and_then(|f| f.x).unwrap_or(fallback[0]),
+        y: f0.and_then(|f| f.y).unwrap_or(fallback[1]),
+        phi: 0.0,
+        sigma_pos: 5e-5,
+        sigma_phi: std::f64::consts::PI,
+        ..InitialState::default()
+    }
+}
+
 /// Runs an estimator over every frame. Input ZOH: frame k's (F, τ) acts until frame k+1.
 pub fn replay(run: &UltrasoundRun, est: &mut impl Estimator) -> Replay {
     let mut out = Replay {

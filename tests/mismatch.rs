@@ -406,14 +406,7 @@ fn monte_carlo_over_plant_mismatch_and_unknown_heading() {
         // (final heading error, position RMSE / raw, all finite)
         let per_run = |sim: &OpenLoop| {
             let (run, _) = sim.run();
-            let init = InitialState {
-                x: run.frames[0].x.unwrap_or(sim.start[0]),
-                y: run.frames[0].y.unwrap_or(sim.start[1]),
-                phi: 0.0,
-                sigma_pos: 5e-5,
-                sigma_phi: std::f64::consts::PI,
-                ..InitialState::default()
-            };
+            let init = eval::unknown_heading(&run, [sim.start[0], sim.start[1]]);
             let mut est = cfg.build(&params, &init).unwrap();
             let rep = microswim::eval::replay(&run, &mut est);
             let finite = rep.estimates.iter().all(|e| {
