@@ -206,16 +206,6 @@ struct JobReplay<'a, P: FnMut(usize)> {
     progress: P,
 }
 
-impl<P: FnMut(usize)> JobReplay<'_, P> {
-    fn build(
-        &self,
-        cfg: &EstimatorConfig,
-        init: &InitialState,
-    ) -> Result<RobustEstimator, ReplayError> {
-        build_estimator(self.input, cfg, init)
-    }
-}
-
 fn build_estimator(
     input: &ReplayInput,
     cfg: &EstimatorConfig,
@@ -248,7 +238,11 @@ impl<P: FnMut(usize)> ReplayPolicy for JobReplay<'_, P> {
             SessionEvent::Reset { initial } => {
                 add_counters(&mut self.counters, self.est.counters());
                 let cfg = self.est.config().clone();
-                self.est = self.build(&cfg, initial.as_ref().unwrap_or(&self.input.initial))?;
+                self.est = build_estimator(
+                    self.input,
+                    &cfg,
+                    initial.as_ref().unwrap_or(&self.input.initial),
+                )?;
                 self.events.resets += 1;
             }
         }

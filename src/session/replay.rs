@@ -219,11 +219,6 @@ impl Comparison {
         }
     }
 
-    /// Frames added so far.
-    pub fn frames(&self) -> usize {
-        self.s.frames
-    }
-
     /// The summary.
     pub fn finish(self) -> ReplaySummary {
         let mut s = self.s;
