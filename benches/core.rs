@@ -103,7 +103,7 @@ fn bench_steps(c: &mut Criterion) {
         let base = {
             let mut e = cfg.build(&params, &init).unwrap();
             if warm > 0 {
-                let _ = eval::replay(
+                let _ = eval::run_estimator(
                     &UltrasoundRun {
                         header: run.header.clone(),
                         frames: run.frames[..warm].to_vec(),

@@ -68,7 +68,7 @@ fn main() {
             }
         }
         for (name, c) in [("on", cfg.clone()), ("off", cfg.without_calibration())] {
-            let rep = microswim::eval::replay_config(&run, &c, &init).unwrap();
+            let rep = microswim::eval::run_config(&run, &c, &init).unwrap();
             let acc = microswim::eval::accuracy(&run, &rep.estimates, 1.0, &p).unwrap();
             let cal = rep
                 .estimates
@@ -112,7 +112,7 @@ fn main() {
         let (run, _) = sim.run();
         let init = microswim::eval::unknown_heading(&run, [sim.start[0], sim.start[1]]);
         let mut est = cfg.build(&params, &init).unwrap();
-        let rep = microswim::eval::replay(&run, &mut est);
+        let rep = microswim::eval::run_estimator(&run, &mut est);
         let mut history = Vec::new();
         let mut collapsed_at = None;
         for (e, f) in rep.estimates.iter().zip(&run.frames) {

@@ -1,4 +1,4 @@
-//! Replaying an estimator over a recorded run and scoring it (thesis Fig. 10 metric).
+//! Running an estimator over a golden run (CSV) and scoring it (thesis Fig. 10 metric).
 //!
 //! Position RMSE is normalised by the swimmer width (0.46 mm) as in the thesis; heading RMSE
 //! uses wrapped differences. Scores skip an initial transient (default 1 s) so that the
@@ -13,7 +13,7 @@ use crate::estimate::{
 };
 use crate::model::SwimmerParams;
 
-/// Accuracy of a replay against ground truth (SI).
+/// Accuracy of a run against ground truth (SI).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct Accuracy {
     /// Position RMSE, m.
@@ -41,9 +41,9 @@ impl Accuracy {
     }
 }
 
-/// Per-frame estimates of a replay plus bookkeeping.
+/// Per-frame estimates of a run plus bookkeeping.
 #[derive(Debug, Clone)]
-pub struct Replay {
+pub struct RunEstimates {
     /// One estimate per accepted frame.
     pub estimates: Vec<Estimate>,
     /// Frames refused by the estimator (should be 0 on clean data).
@@ -86,14 +86,14 @@ pub fn unknown_heading(run: &UltrasoundRun, fallback: [f64; 2]) -> InitialState 
         y: f0.and_then(|f| f.y).unwrap_or(fallback[1]),
         phi: 0.0,
         sigma_pos: 5e-5,
-        sigma_phi: std::f64::consts::PI,
+        sigma_phi: InitialState::UNKNOWN_SIGMA_PHI,
         ..InitialState::default()
     }
 }
 
 /// Runs an estimator over every frame. Input ZOH: frame k's (F, τ) acts until frame k+1.
-pub fn replay(run: &UltrasoundRun, est: &mut impl Estimator) -> Replay {
-    let mut out = Replay {
+pub fn run_estimator(run: &UltrasoundRun, est: &mut impl Estimator) -> RunEstimates {
+    let mut out = RunEstimates {
         estimates: Vec::with_capacity(run.frames.len()),
         refused: Vec::new(),
         gated: 0,
@@ -128,15 +128,15 @@ pub fn replay(run: &UltrasoundRun, est: &mut impl Estimator) -> Replay {
     out
 }
 
-/// Builds the configured estimator for a run (plant from the header) and replays it.
-pub fn replay_config(
+/// Builds the configured estimator for a run (plant from the header) and runs it over the frames.
+pub fn run_config(
     run: &UltrasoundRun,
     cfg: &EstimatorConfig,
     init: &InitialState,
-) -> Result<Replay, EstimateError> {
+) -> Result<RunEstimates, EstimateError> {
     let params = run.header.params();
     let mut est = cfg.build(&params, init)?;
-    Ok(replay(run, &mut est))
+    Ok(run_estimator(run, &mut est))
 }
 
 /// Scores estimates against the run's truth after `skip` seconds.

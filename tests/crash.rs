@@ -27,7 +27,7 @@ async fn every_acknowledged_frame_survives_kill_9() {
     let run = UltrasoundRun::parse(&shared_data("circle_default.ultrasound.csv")).unwrap();
     let (_, configs, init) = eval::default_setup(&run);
     let cfg = &configs[0];
-    let lib = eval::replay_config(&run, cfg, &init).unwrap();
+    let lib = eval::run_config(&run, cfg, &init).unwrap();
     let n = run.frames.len();
     let dir = tempfile::tempdir().unwrap();
     let http = reqwest::Client::new();

@@ -36,7 +36,7 @@ async fn a_session_continues_after_a_restart_exactly_and_its_record_exports() {
     let run = UltrasoundRun::parse(&shared_data("circle_default.ultrasound.csv")).unwrap();
     let (_, configs, init) = eval::default_setup(&run);
     let cfg = &configs[0];
-    let lib = eval::replay_config(&run, cfg, &init).unwrap();
+    let lib = eval::run_config(&run, cfg, &init).unwrap();
     let n = run.frames.len();
     let split = n / 2;
     let dir = tempfile::tempdir().unwrap();

@@ -1,5 +1,5 @@
 //! Streaming a recorded run through the WebSocket gives the same estimates as the library
-//! replay (`eval::replay_config`, what `microswim estimate` runs) with the same configuration.
+//! run (`eval::run_config`, what `microswim estimate` runs) with the same configuration.
 //!
 //! Configuration as in the CLI (`eval::default_setup`): swimmer = the file header's
 //! parameters, EKF and SDC with defaults except `filter.noise.sigma_pos = header.noise.sigma`,
@@ -46,7 +46,7 @@ async fn stream_matches_library(file: &str) {
     let h = &run.header;
     let app = spawn(common::config()).await;
     for cfg in configs {
-        let lib = eval::replay_config(&run, &cfg, &init).unwrap();
+        let lib = eval::run_config(&run, &cfg, &init).unwrap();
         assert!(lib.refused.is_empty(), "{:?}", lib.refused);
         let id = app
             .create(json!({
@@ -77,7 +77,7 @@ async fn stream_matches_library(file: &str) {
         let s = app.session(&id).await;
         assert_eq!(s["frames"], run.frames.len());
         eprintln!(
-            "{file} {}: {} frames agree with the library replay to 1e-9, {identical} bit for bit",
+            "{file} {}: {} frames agree with the library run to 1e-9, {identical} bit for bit",
             cfg.kind().as_str(),
             run.frames.len()
         );
@@ -86,12 +86,12 @@ async fn stream_matches_library(file: &str) {
 }
 
 #[tokio::test]
-async fn circle_default_stream_equals_library_replay() {
+async fn circle_default_stream_equals_library_run() {
     stream_matches_library("circle_default.ultrasound.csv").await;
 }
 
 #[tokio::test]
-async fn circle_thesis_stream_equals_library_replay() {
+async fn circle_thesis_stream_equals_library_run() {
     stream_matches_library("circle_thesis.ultrasound.csv").await;
 }
 

@@ -189,7 +189,7 @@ fn heading_errors(
 ) -> Vec<(f64, f64)> {
     let params = run.header.params();
     let mut est = cfg.build(&params, init).unwrap();
-    let rep = eval::replay(run, &mut est);
+    let rep = eval::run_estimator(run, &mut est);
     assert!(rep.refused.is_empty());
     rep.estimates
         .iter()
@@ -324,7 +324,7 @@ fn calibration_on_simulated_mismatch() {
         let (p, configs, init) = eval::default_setup(&run);
         let raw = eval::raw_accuracy(&run, 1.0, &p).unwrap().position_rmse;
         for cfg in &configs {
-            let rep = eval::replay_config(&run, cfg, &init).unwrap();
+            let rep = eval::run_config(&run, cfg, &init).unwrap();
             let acc = eval::accuracy(&run, &rep.estimates, 1.0, &p).unwrap();
             eprintln!(
                 "seed {seed} {:?} {}: {:.1} % of raw, heading {:.2}°",
@@ -408,7 +408,7 @@ fn monte_carlo_over_plant_mismatch_and_unknown_heading() {
             let (run, _) = sim.run();
             let init = eval::unknown_heading(&run, [sim.start[0], sim.start[1]]);
             let mut est = cfg.build(&params, &init).unwrap();
-            let rep = microswim::eval::replay(&run, &mut est);
+            let rep = microswim::eval::run_estimator(&run, &mut est);
             let finite = rep.estimates.iter().all(|e| {
                 e.state
                     .iter()
@@ -469,14 +469,14 @@ fn adaptive_noise_widens_the_filter_only_when_the_model_is_off() {
     if let EstimatorConfig::Ekf(c) = &mut fixed {
         c.filter.adaptive.enabled = false;
     }
-    let adaptive = eval::replay_config(&run, &nocal, &init).unwrap();
-    let frozen = eval::replay_config(&run, &fixed, &init).unwrap();
+    let adaptive = eval::run_config(&run, &nocal, &init).unwrap();
+    let frozen = eval::run_config(&run, &fixed, &init).unwrap();
     let widened = adaptive
         .estimates
         .iter()
         .filter(|e| e.noise_scale > 1.0)
         .count();
-    let rmse = |r: &eval::Replay| {
+    let rmse = |r: &eval::RunEstimates| {
         eval::accuracy(&run, &r.estimates, 1.0, &p)
             .unwrap()
             .position_rmse
@@ -500,7 +500,7 @@ fn adaptive_noise_widens_the_filter_only_when_the_model_is_off() {
     let exact = golden("circle_default.ultrasound.csv");
     let (_, [ekf, sdc], init) = eval::default_setup(&exact);
     for cfg in [ekf, sdc] {
-        let rep = eval::replay_config(&exact, &cfg, &init).unwrap();
+        let rep = eval::run_config(&exact, &cfg, &init).unwrap();
         let n = rep.estimates.iter().filter(|e| e.noise_scale > 1.0).count();
         assert_eq!(n, 0, "{:?} widened on an exact-model run", cfg.kind());
     }
@@ -551,7 +551,7 @@ fn adaptive_rho_against_fixed_weights() {
             ),
         ] {
             let mut est = microswim::estimate::SdcEstimator::new(&p, &cfg, &init).unwrap();
-            let rep = eval::replay(&run, &mut est);
+            let rep = eval::run_estimator(&run, &mut est);
             assert!(rep.refused.is_empty(), "{name} {label}");
             let acc = eval::accuracy(&run, &rep.estimates, 1.0, &p).unwrap();
             line += &format!(

@@ -330,7 +330,7 @@ async fn cancelled_replay_stops_within_100_frames() {
         params: run.header.params(),
         estimator: Default::default(),
         initial: eval::initial_from_run(&run, 0.1),
-        robust: microswim::session::default_robust(),
+        robust: microswim::estimate::robust::RobustConfig::default(),
         limits: microswim::estimate::limits::PhysicalLimits::default()
             .resolve(&run.header.params().tubes, None)
             .unwrap(),

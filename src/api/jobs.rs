@@ -19,15 +19,14 @@ use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
 use super::auth::Caller;
-use super::dto::control::RobustDto;
-use super::dto::{EstimatorDto, EstimatorRequest, InitialDto, RobustCountersDto, SessionDto};
+use super::dto::{EstimatorRequest, InitialDto, RobustCountersDto, SessionDto};
 use super::problem::{ApiError, ApiJson, Problem, ProblemType, check_json_content_type, join_path};
 use super::routes::lookup;
 use crate::app::AppState;
 use crate::auth::Principal;
 use crate::data::DataError;
 use crate::estimate::EstimatorConfig;
-use crate::estimate::robust::RobustEstimator;
+use crate::estimate::robust::{RobustConfig, RobustEstimator};
 use crate::ids::JobId;
 use crate::jobs::replay::{HealthCounts, SeriesPoint};
 use crate::jobs::{
@@ -579,7 +578,7 @@ pub struct CreateReplayJob {
     pub estimator: Option<EstimatorRequest>,
     /// Robust wrapper settings (default: the recording's).
     #[serde(default)]
-    pub robust: Option<RobustDto>,
+    pub robust: Option<RobustConfig>,
     /// Initial state, also for recorded resets without their own (default: the recording's).
     #[serde(default)]
     pub initial: Option<InitialDto>,
@@ -724,7 +723,7 @@ pub struct ReplayReportDto {
     /// The recorded session's id.
     pub recording: String,
     /// Estimator settings replayed with (as started; recorded ρ events may change ρ).
-    pub estimator: EstimatorDto,
+    pub estimator: EstimatorConfig,
     /// Frames in the recording.
     pub frames: usize,
     /// Frames fed to the replayed estimator (all unless cancelled).
@@ -760,7 +759,7 @@ impl ReplayReportDto {
         let d = c.max_abs_diff.map(finite);
         ReplayReportDto {
             recording: r.recording.clone(),
-            estimator: r.estimator.clone().into(),
+            estimator: r.estimator.clone(),
             frames: r.frames,
             replayed: r.replayed,
             refused: r.refused,
@@ -934,10 +933,7 @@ fn validate_replay(
         Some(e) => e.resolve()?,
         None => spec.estimator.clone(),
     };
-    let robust = match &req.robust {
-        Some(r) => r.resolve()?,
-        None => spec.robust,
-    };
+    let robust = req.robust.unwrap_or(spec.robust);
     let initial = match &req.initial {
         Some(i) => i.resolve()?,
         None => spec.initial,

@@ -12,7 +12,7 @@ use utoipa::IntoParams;
 
 use super::auth::Caller;
 use super::dto::{
-    BatchReply, CreateSession, EstimateReply, FrameOrBatch, Frames, Health, ResetRequest,
+    BatchReply, CreateSession, EstimateReply, FrameMessage, Frames, Health, ResetRequest,
     SessionDto, SessionList, SessionSummary,
 };
 use super::problem::{ApiError, ApiJson, Problem, ProblemType, check_json_content_type, read_body};
@@ -274,10 +274,10 @@ pub async fn post_measurements(
     Caller(caller): Caller,
     Path(id): Path<String>,
     Query(q): Query<CovarianceQuery>,
-    ApiJson(body): ApiJson<FrameOrBatch>,
+    ApiJson(body): ApiJson<FrameMessage>,
 ) -> Result<Response, ApiError> {
     let session = lookup(&app, &caller, &id)?;
-    match body.into_frames(app.config.max_batch_frames)? {
+    match body.rest_body()?.into_frames(app.config.max_batch_frames)? {
         Frames::Single(f) => {
             let (out, pending) = session.step(&f, &app.metrics)?;
             pending.committed(&session).await?;

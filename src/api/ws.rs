@@ -27,10 +27,9 @@ use tokio::sync::oneshot;
 use tokio::time::Instant;
 
 use super::auth::{Caller, StreamQuery};
-use super::dto::frame::FrameOrBatch;
+use super::dto::frame::FrameMessage;
 use super::dto::ws::{
-    SeqOnly, WsCommand, WsError, WsEstimate, WsEstimates, WsOp, WsRequest, WsResetDone,
-    WsServerMessage,
+    SeqOnly, WsCommand, WsError, WsEstimate, WsEstimates, WsOp, WsResetDone, WsServerMessage,
 };
 use super::dto::{EstimateReply, Frames};
 use super::problem::{ApiError, Problem, ProblemType, parse_json};
@@ -541,7 +540,7 @@ impl Handler<'_> {
     /// Parses and executes one message; returns the answer, the `seq` it answers and the
     /// store write that must commit before the answer may be sent.
     fn handle(&self, text: &str) -> (Message, Option<u64>, Pending) {
-        let req: WsRequest = match parse_json(text.as_bytes()) {
+        let req: FrameMessage = match parse_json(text.as_bytes()) {
             Ok(r) => r,
             Err(e) => {
                 let seq = serde_json::from_str::<SeqOnly>(text)
@@ -561,18 +560,17 @@ impl Handler<'_> {
         (encode(&answer), seq, pending)
     }
 
-    fn execute(&self, req: WsRequest) -> Result<(WsServerMessage, Pending), ApiError> {
+    fn execute(&self, mut req: FrameMessage) -> Result<(WsServerMessage, Pending), ApiError> {
         let app = self.app;
         let seq = req.seq;
-        let body = FrameOrBatch {
-            t: req.t,
-            x: req.x,
-            y: req.y,
-            vx: req.vx,
-            vy: req.vy,
-            applied: req.applied,
-            frames: req.frames,
-        };
+        let op = req.op.ok_or_else(|| {
+            ApiError::new(
+                ProblemType::InvalidField,
+                "missing field `op` (`frame`, `frames` or `reset`)",
+                "op",
+            )
+        })?;
+        let initial = req.initial.take();
         let unexpected = |field: &str, op: &str| {
             ApiError::new(
                 ProblemType::InvalidField,
@@ -580,17 +578,15 @@ impl Handler<'_> {
                 field,
             )
         };
-        match req.op {
-            WsOp::Frame | WsOp::Frames if req.initial.is_some() => {
-                Err(unexpected("initial", "frame"))
-            }
-            WsOp::Frame if body.frames.is_some() => Err(unexpected("frames", "frame")),
-            WsOp::Frames if body.frames.is_none() => Err(ApiError::new(
+        match op {
+            WsOp::Frame | WsOp::Frames if initial.is_some() => Err(unexpected("initial", "frame")),
+            WsOp::Frame if req.frames.is_some() => Err(unexpected("frames", "frame")),
+            WsOp::Frames if req.frames.is_none() => Err(ApiError::new(
                 ProblemType::InvalidField,
                 "op `frames` needs `frames`",
                 "frames",
             )),
-            WsOp::Frame | WsOp::Frames => match body.into_frames(app.config.max_batch_frames)? {
+            WsOp::Frame | WsOp::Frames => match req.into_frames(app.config.max_batch_frames)? {
                 Frames::Single(f) => {
                     let (out, pending) = self.session.step(&f, &app.metrics)?;
                     let reply = WsServerMessage::Estimate(WsEstimate {
@@ -613,10 +609,10 @@ impl Handler<'_> {
                 }
             },
             WsOp::Reset => {
-                if body != FrameOrBatch::default() {
+                if !req.has_no_frame() {
                     return Err(unexpected("t", "reset"));
                 }
-                let initial = req.initial.as_ref().map(|i| i.resolve()).transpose()?;
+                let initial = initial.as_ref().map(|i| i.resolve()).transpose()?;
                 let pending = self.session.reset(initial.as_ref())?;
                 app.metrics
                     .resets

@@ -184,7 +184,7 @@ pub fn compare_with(
         .map(|c| (c.kind().as_str().to_string(), c.clone()))
         .chain(uncalibrated);
     for (name, cfg) in runs {
-        let rep = eval::replay_config(run, &cfg, &init).map_err(|e| e.to_string())?;
+        let rep = eval::run_config(run, &cfg, &init).map_err(|e| e.to_string())?;
         let acc = eval::accuracy(run, &rep.estimates, skip, &params).ok_or("no frames to score")?;
         rows.push(Row {
             method: name.clone(),

@@ -235,8 +235,9 @@ impl FilterConfig {
 }
 
 /// EKF configuration.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(default, deny_unknown_fields)]
+#[schema(as = EkfDto)]
 pub struct EkfConfig {
     /// Shared filter settings (default `max_substep` 1/30 s: one Rosenbrock step per frame,
     /// which is as accurate as four on the golden runs; also when `filter` is given in part).
@@ -305,8 +306,9 @@ impl Default for EkfConfig {
 }
 
 /// How the SDC estimator obtains P each frame (model.md §3.4).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default, utoipa::ToSchema)]
 #[serde(rename_all = "lowercase")]
+#[schema(as = SdcModeDto)]
 pub enum SdcMode {
     /// Propagate P with Φ = e^{A(ρ,q)Δt} (SDC-KF; recommended, the default).
     #[default]
@@ -323,8 +325,9 @@ pub enum SdcMode {
 /// φ = 0 and fades as 1/|q5|; it cannot pull a wrong heading back
 /// (`sdc_thesis_gain_loses_a_wrong_heading_the_hybrid_recovers_it` in the estimator tests, and
 /// model.md §3.6). `Sdc` stays available, faithful to the thesis, for reproduction.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default, utoipa::ToSchema)]
 #[serde(rename_all = "lowercase")]
+#[schema(as = SdcGainDto)]
 pub enum SdcGain {
     /// Σρ_i A_i(q) with the ε-blend (the thesis's estimator).
     Sdc,
@@ -366,16 +369,21 @@ impl Default for AdaptiveRhoConfig {
 }
 
 /// SDC estimator configuration.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(default, deny_unknown_fields)]
+#[schema(as = SdcDto)]
 pub struct SdcConfig {
-    /// Convex weights of A1–A5 (default uniform).
+    /// Convex weights ρ of A1–A5: non-negative, summing to 1 (default uniform 0.2).
+    #[schema(value_type = [crate::schema::Fraction; 5], inline, min_items = 5, max_items = 5)]
     pub rho: Rho,
     /// ε of the singularity-free blend, rad (default 0.1).
+    #[schema(exclusive_minimum = 0.0)]
     pub eps_phi: f64,
-    /// Prescribed degree of stability α, 1/s (default 0).
+    /// Prescribed degree of stability α, 1/s, in [0, 50] (default 0).
+    #[schema(minimum = 0.0, maximum = 50.0)]
     pub alpha: f64,
     /// Riccati factor c ∈ {1, 2} of the CARE's quadratic term (default 1).
+    #[schema(minimum = 1, maximum = 2)]
     pub riccati_factor: u8,
     /// Propagated or per-frame CARE covariance.
     pub mode: SdcMode,
@@ -506,6 +514,21 @@ impl Default for InitialState {
 }
 
 impl InitialState {
+    /// σ_φ of a heading nobody knows, rad: the whole circle. From
+    /// [`super::bank::BANK_SIGMA_PHI`] on, a heading bank acquires the heading.
+    pub const UNKNOWN_SIGMA_PHI: f64 = std::f64::consts::PI;
+
+    /// σ_φ of a prior given as an optional heading and an optional σ_φ: σ_φ if given, else
+    /// the default 0.5 rad with a heading, else [`Self::UNKNOWN_SIGMA_PHI`] (no heading: φ = 0
+    /// stands for "unknown").
+    pub fn sigma_phi_for(phi: Option<f64>, sigma_phi: Option<f64>) -> f64 {
+        match (sigma_phi, phi) {
+            (Some(s), _) => s,
+            (None, Some(_)) => InitialState::default().sigma_phi,
+            (None, None) => Self::UNKNOWN_SIGMA_PHI,
+        }
+    }
+
     /// Validates every field.
     pub fn validate(&self) -> Result<(), EstimateError> {
         for (name, v) in [

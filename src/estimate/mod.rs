@@ -245,10 +245,12 @@ impl EstimateError {
 }
 
 /// The estimator kinds.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(rename_all = "lowercase")]
+#[schema(as = KindDto)]
 pub enum EstimatorKind {
-    /// Extended Kalman filter (baseline).
+    /// Extended Kalman filter (baseline; the default).
+    #[default]
     Ekf,
     /// State-dependent coefficient estimator (thesis).
     Sdc,

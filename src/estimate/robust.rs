@@ -18,35 +18,99 @@ use super::{
 };
 use crate::model::SwimmerParams;
 
-/// Settings of the robust wrapper.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+/// Settings of the robust wrapper. The wire form of a session's `robust` member: every
+/// member optional, [`RobustConfig::validate`] the one place its limits are checked.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(default, deny_unknown_fields)]
+#[schema(as = RobustDto)]
 pub struct RobustConfig {
-    /// Late frames up to this many frames old are inserted and re-run (0 disables; default 15).
+    /// Late frames up to this many frames old are inserted and the window re-run (flagged
+    /// `revised`); 0 (the default) refuses any frame not after the previous one.
+    #[schema(maximum = 300)]
     pub rewind_frames: usize,
     /// Frames in the NIS consistency window (default 30).
+    #[schema(minimum = 1, maximum = 10000)]
     pub nis_window: usize,
-    /// Health is `lost` when no channel has been accepted for this long, s (default 1).
+    /// Health is `lost` when no channel was accepted for this long, s (default 1).
+    #[schema(exclusive_minimum = 0.0)]
     pub lost_after: f64,
-    /// Windowed mean NIS per channel above this means divergence → reset (default 25).
+    /// Windowed mean NIS per channel above this is divergence: the filter is re-initialised
+    /// from recent measurements (default 25).
+    #[schema(exclusive_minimum = 1.0)]
     pub diverged_nis: f64,
     /// An axis repeating exactly the same value this many times is a frozen tracker; its
     /// readings are ignored until it changes (default 3).
+    #[schema(format = Int64, maximum = 4294967295_u64)]
     pub stale_repeats: u32,
     /// Accepted measurements kept to re-initialise after divergence (default 10).
+    #[schema(maximum = 10000)]
     pub reset_history: usize,
 }
 
+/// Largest rewind window, frames (10 s at 30 Hz): each late frame re-runs the window.
+pub const MAX_REWIND_FRAMES: usize = 300;
+/// Largest NIS window and reset history, frames: both are preallocated per session.
+pub const MAX_ROBUST_WINDOW: usize = 10_000;
+
 impl Default for RobustConfig {
+    /// The rewind window is off, so timestamps must increase strictly (the service's
+    /// contract); a session opts in to late frames with `rewind_frames > 0`.
     fn default() -> Self {
         RobustConfig {
-            rewind_frames: 15,
+            rewind_frames: 0,
             nis_window: 30,
             lost_after: 1.0,
             diverged_nis: 25.0,
             stale_repeats: 3,
             reset_history: 10,
         }
+    }
+}
+
+impl RobustConfig {
+    /// Validates every field; errors name `robust.<field>`.
+    pub fn validate(&self) -> Result<(), EstimateError> {
+        use crate::estimate::limits::Num;
+        if self.rewind_frames > MAX_REWIND_FRAMES {
+            return Err(EstimateError::field(
+                "robust.rewind_frames",
+                format!(
+                    "must be at most {MAX_REWIND_FRAMES} (got {})",
+                    self.rewind_frames
+                ),
+            ));
+        }
+        if self.nis_window == 0 || self.nis_window > MAX_ROBUST_WINDOW {
+            return Err(EstimateError::field(
+                "robust.nis_window",
+                format!(
+                    "must be in 1 ..= {MAX_ROBUST_WINDOW} (got {})",
+                    self.nis_window
+                ),
+            ));
+        }
+        if self.reset_history > MAX_ROBUST_WINDOW {
+            return Err(EstimateError::field(
+                "robust.reset_history",
+                format!(
+                    "must be at most {MAX_ROBUST_WINDOW} (got {})",
+                    self.reset_history
+                ),
+            ));
+        }
+        if !(self.lost_after.is_finite() && self.lost_after > 0.0) {
+            return Err(EstimateError::field(
+                "robust.lost_after",
+                format!("must be positive (got {})", Num(self.lost_after)),
+            ));
+        }
+        if !(self.diverged_nis.is_finite() && self.diverged_nis > 1.0) {
+            return Err(EstimateError::field(
+                "robust.diverged_nis",
+                format!("must be greater than 1 (got {})", Num(self.diverged_nis)),
+            ));
+        }
+        Ok(())
     }
 }
 
@@ -199,15 +263,7 @@ impl RobustEstimator {
         init: &InitialState,
         cfg: RobustConfig,
     ) -> Result<Self, EstimateError> {
-        if !(cfg.lost_after.is_finite()
-            && cfg.lost_after > 0.0
-            && cfg.diverged_nis.is_finite()
-            && cfg.diverged_nis > 1.0)
-            || cfg.nis_window == 0
-            || cfg.rewind_frames > 300
-        {
-            return Err(EstimateError::Config("robust: invalid settings".into()));
-        }
+        cfg.validate()?;
         let live = est_cfg.build(params, init)?;
         Ok(RobustEstimator {
             cfg,
@@ -550,6 +606,14 @@ mod tests {
     use crate::estimate::{EkfConfig, SdcConfig};
     use crate::sim::{OpenLoop, UltrasoundModel};
 
+    /// A rewind window of 15 frames (half a second at 30 Hz), for the late-frame tests.
+    fn rewind_15() -> RobustConfig {
+        RobustConfig {
+            rewind_frames: 15,
+            ..RobustConfig::default()
+        }
+    }
+
     /// Per-axis streams: x on even and y on odd frames of a 60 Hz simulation, so each
     /// transducer runs at 30 Hz with its own timestamps.
     struct Stream {
@@ -627,7 +691,7 @@ mod tests {
             sigma_phi: 0.1,
             ..InitialState::default()
         };
-        let mut est = RobustEstimator::new(&s.params, cfg, &init, RobustConfig::default()).unwrap();
+        let mut est = RobustEstimator::new(&s.params, cfg, &init, rewind_15()).unwrap();
         let (mut se, mut n, mut refused) = (0.0, 0usize, 0usize);
         for (t, u, z) in &s.frames {
             let Ok(tr) = est.step(*t, *u, z) else {
@@ -688,8 +752,7 @@ mod tests {
     fn frames_older_than_the_window_are_refused_and_change_nothing() {
         let s = stream(12, false);
         let (cfg, init) = ekf_at_start(&s);
-        let mut est =
-            RobustEstimator::new(&s.params, &cfg, &init, RobustConfig::default()).unwrap();
+        let mut est = RobustEstimator::new(&s.params, &cfg, &init, rewind_15()).unwrap();
         for (t, u, z) in &s.frames[..100] {
             est.step(*t, *u, z).unwrap();
         }

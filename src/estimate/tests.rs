@@ -187,7 +187,7 @@ fn heading_is_recovered_from_a_wrong_prior_by_the_ekf() {
     let mut est = EstimatorConfig::Ekf(EkfConfig::default())
         .build(&run.header.params(), &init)
         .unwrap();
-    let rep = crate::eval::replay(&run, &mut est);
+    let rep = crate::eval::run_estimator(&run, &mut est);
     let last = rep.estimates.last().unwrap();
     let truth = run.frames.last().unwrap().truth.unwrap();
     assert!(
@@ -220,7 +220,7 @@ fn heading_is_flagged_unobservable_and_stops_being_learned_while_coasting() {
     // The 6-state filters: with calibration the gains' correlations with the measured
     // positions legitimately keep refining φ a little after the stop (−17 % over 4 s here).
     for cfg in configs().map(|c| c.without_calibration()) {
-        let rep = crate::eval::replay(&run, &mut build(&cfg, &run));
+        let rep = crate::eval::run_estimator(&run, &mut build(&cfg, &run));
         let at = |t: f64| {
             rep.estimates
                 .iter()
@@ -266,7 +266,7 @@ fn sdre_mode_solves_the_care_each_frame_and_falls_back_when_undetectable() {
         gain: SdcGain::Sdc,
         ..SdcConfig::default()
     };
-    let rep = crate::eval::replay(&run, &mut build(&EstimatorConfig::Sdc(cfg), &run));
+    let rep = crate::eval::run_estimator(&run, &mut build(&EstimatorConfig::Sdc(cfg), &run));
     assert!(rep.refused.is_empty());
     let solved = rep
         .estimates
@@ -299,7 +299,7 @@ fn sdre_mode_solves_the_care_each_frame_and_falls_back_when_undetectable() {
     // so every predicted frame falls back to propagation and says so (model.md §2.3).
     cfg.rho = crate::model::sdc::Rho::new([1.0, 0.0, 0.0, 0.0, 0.0]).unwrap();
     cfg.alpha = 0.5;
-    let rep = crate::eval::replay(&run, &mut build(&EstimatorConfig::Sdc(cfg), &run));
+    let rep = crate::eval::run_estimator(&run, &mut build(&EstimatorConfig::Sdc(cfg), &run));
     assert!(rep.refused.is_empty());
     assert!(
         rep.estimates[1..]

@@ -66,8 +66,9 @@ impl Default for SigmaPoints {
 }
 
 /// UKF configuration.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(default, deny_unknown_fields)]
+#[schema(as = UkfDto)]
 pub struct UkfConfig {
     /// Sigma-point scaling.
     pub sigma_points: SigmaPoints,

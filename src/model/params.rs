@@ -138,8 +138,9 @@ pub struct SwimmerParams {
 }
 
 /// The named parameter presets.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default, utoipa::ToSchema)]
 #[serde(rename_all = "lowercase")]
+#[schema(as = PresetDto)]
 pub enum Preset {
     /// model.md §7.6: self-consistent parameters (the production default).
     #[default]

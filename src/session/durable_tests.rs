@@ -15,7 +15,7 @@ fn controlled_spec(kind: EstimatorConfig) -> SessionSpec {
         params: SwimmerParams::default_preset(),
         estimator: kind,
         initial: InitialState::default(),
-        robust: default_robust(),
+        robust: crate::estimate::robust::RobustConfig::default(),
         limits: Default::default(),
         controller: Some(ControllerSpec::validated(Reference::default())),
     }

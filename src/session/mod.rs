@@ -74,16 +74,6 @@ impl SessionSpec {
     }
 }
 
-/// The robust wrapper settings a session uses by default: the core's, but with the rewind
-/// window off, so that timestamps must increase strictly (the wire contract); a session may
-/// opt in to accepting late frames with `rewind_frames > 0`.
-pub fn default_robust() -> RobustConfig {
-    RobustConfig {
-        rewind_frames: 0,
-        ..RobustConfig::default()
-    }
-}
-
 /// The input a frame says was applied since the previous frame.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum AppliedSpec {
@@ -814,7 +804,7 @@ mod tests {
             params: SwimmerParams::default_preset(),
             estimator: EstimatorConfig::default(),
             initial: InitialState::default(),
-            robust: default_robust(),
+            robust: RobustConfig::default(),
             limits: Default::default(),
             controller: None,
         }

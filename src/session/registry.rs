@@ -290,7 +290,7 @@ mod tests {
             params: SwimmerParams::default_preset(),
             estimator: EstimatorConfig::default(),
             initial: InitialState::default(),
-            robust: super::super::default_robust(),
+            robust: crate::estimate::robust::RobustConfig::default(),
             limits: Default::default(),
             controller: None,
         }

@@ -1,8 +1,11 @@
-//! Wire types of a session's configuration (SI units) and their validation.
+//! Request forms of a session's configuration (SI units): the members a client may leave out,
+//! resolved over the core's defaults and validated by the core's `validate`.
 //!
-//! The estimator settings have exactly the serde shape of the core's `EstimatorConfig`
-//! (`{"kind": "sdc", "rho": [...], "filter": {"noise": {...}}}`), so a config file written
-//! for the CLI can be posted as is; every member is optional and defaults to the core's value.
+//! Replies and stored specs use the core types themselves (`EstimatorConfig`, `RobustConfig`,
+//! `Preset`, ...), which carry their own schema. A request has exactly the serde shape of the
+//! core's `EstimatorConfig` (`{"kind": "sdc", "rho": [...], "filter": {"noise": {...}}}`), so a
+//! config file written for the CLI can be posted as is; here every member is optional, `kind`
+//! included, and a member of another kind is refused by name.
 
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
@@ -10,47 +13,18 @@ use utoipa::ToSchema;
 use crate::api::problem::{ApiError, ProblemType};
 use crate::estimate::{
     AdaptiveNoiseConfig, AdaptiveRhoConfig, CalibrationConfig, EkfConfig, EstimatorConfig,
-    FilterConfig, GateConfig, HeadingBankConfig, InitialState, NoiseConfig, SdcConfig, SdcGain,
-    SdcMode, SigmaPoints, UkfConfig,
+    EstimatorKind, FilterConfig, GateConfig, HeadingBankConfig, InitialState, NoiseConfig,
+    SdcConfig, SdcGain, SdcMode, SigmaPoints, UkfConfig,
 };
 use crate::model::sdc::Rho;
 use crate::model::{Preset, SwimmerParams};
-
-/// Named parameter set.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, ToSchema)]
-#[serde(rename_all = "lowercase")]
-pub enum PresetDto {
-    /// The self-consistent parameters of model.md §7.6 (production default).
-    #[default]
-    Default,
-    /// Thesis Tables 2–5 as printed (physically inconsistent; for reproduction).
-    Thesis,
-}
-
-impl From<PresetDto> for Preset {
-    fn from(p: PresetDto) -> Self {
-        match p {
-            PresetDto::Default => Preset::Default,
-            PresetDto::Thesis => Preset::Thesis,
-        }
-    }
-}
-
-impl From<Preset> for PresetDto {
-    fn from(p: Preset) -> Self {
-        match p {
-            Preset::Default => PresetDto::Default,
-            Preset::Thesis => PresetDto::Thesis,
-        }
-    }
-}
 
 /// Swimmer: a preset plus optional overrides (SI). `{}` is the default preset.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, ToSchema)]
 #[serde(default, deny_unknown_fields)]
 pub struct SwimmerRequest {
     /// Preset the parameters start from.
-    pub preset: PresetDto,
+    pub preset: Preset,
     /// Mass, kg.
     #[schema(exclusive_minimum = 0.0)]
     pub mass: Option<f64>,
@@ -78,7 +52,7 @@ pub struct SwimmerRequest {
 #[derive(Debug, Clone, PartialEq, Serialize, ToSchema)]
 pub struct SwimmerParamsDto {
     /// Preset the parameters started from.
-    pub preset: PresetDto,
+    pub preset: Preset,
     /// Mass, kg.
     pub mass: f64,
     /// Yaw inertia, kg·m².
@@ -105,7 +79,7 @@ impl SwimmerParamsDto {
     /// The wire form of `p`.
     pub fn new(preset: Preset, p: &SwimmerParams) -> Self {
         SwimmerParamsDto {
-            preset: preset.into(),
+            preset,
             mass: p.mass,
             inertia: p.inertia,
             xv1: p.xv1,
@@ -122,7 +96,7 @@ impl SwimmerParamsDto {
 impl SwimmerRequest {
     /// The validated parameters; errors name `swimmer.<field>`.
     pub fn resolve(&self) -> Result<(Preset, SwimmerParams), ApiError> {
-        let preset = Preset::from(self.preset);
+        let preset = self.preset;
         let mut p = SwimmerParams::preset(preset);
         let set = |dst: &mut f64, v: Option<f64>| {
             if let Some(v) = v {
@@ -146,19 +120,6 @@ impl SwimmerRequest {
     }
 }
 
-/// Estimator kinds.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, ToSchema)]
-#[serde(rename_all = "lowercase")]
-pub enum KindDto {
-    /// Extended Kalman filter (baseline; the default).
-    #[default]
-    Ekf,
-    /// State-dependent coefficient estimator (thesis §4.3).
-    Sdc,
-    /// Unscented Kalman filter.
-    Ukf,
-}
-
 /// Estimator settings of a new session: `kind` plus that kind's settings, every member
 /// optional (core defaults). The members marked SDC (UKF) are refused for the other kinds.
 /// The shape is the
@@ -167,7 +128,7 @@ pub enum KindDto {
 #[serde(default, deny_unknown_fields)]
 pub struct EstimatorRequest {
     /// Estimator kind.
-    pub kind: KindDto,
+    pub kind: EstimatorKind,
     /// SDC: convex weights ρ of A1–A5, non-negative, summing to 1 (default uniform 0.2).
     #[schema(value_type = Option<[crate::schema::Fraction; 5]>, inline, min_items = 5, max_items = 5)]
     pub rho: Option<[f64; 5]>,
@@ -181,9 +142,9 @@ pub struct EstimatorRequest {
     #[schema(minimum = 1, maximum = 2)]
     pub riccati_factor: Option<u8>,
     /// SDC: covariance mode (default `propagate`).
-    pub mode: Option<SdcModeDto>,
+    pub mode: Option<SdcMode>,
     /// SDC: gain matrix (default `hybrid`).
-    pub gain: Option<SdcGainDto>,
+    pub gain: Option<SdcGain>,
     /// Shared filter settings.
     pub filter: FilterRequest,
     /// Online calibration of the actuator gains (default: thrust and torque gains estimated).
@@ -225,213 +186,41 @@ impl EstimatorRequest {
 
     /// The validated core configuration; errors name `estimator.<field>`.
     pub fn resolve(&self) -> Result<EstimatorConfig, ApiError> {
-        let dto = match self.kind {
-            KindDto::Ekf => {
-                self.refuse_foreign("ekf")?;
-                EstimatorDto::Ekf(EkfDto {
-                    filter: self.filter.over(EkfConfig::default().filter),
-                    calibration: self.calibration.unwrap_or_default(),
-                    heading_bank: self.heading_bank.unwrap_or_default(),
-                })
-            }
-            KindDto::Ukf => {
-                self.refuse_foreign("ukf")?;
-                EstimatorDto::Ukf(UkfDto {
-                    sigma_points: self.sigma_points.unwrap_or_default(),
-                    filter: self.filter.over(UkfConfig::default().filter),
-                    calibration: self.calibration.unwrap_or_default(),
-                    heading_bank: self.heading_bank.unwrap_or_default(),
-                })
-            }
-            KindDto::Sdc => {
-                self.refuse_foreign("sdc")?;
-                let d = SdcDto::default();
-                EstimatorDto::Sdc(SdcDto {
-                    calibration: self.calibration.unwrap_or_default(),
-                    heading_bank: self.heading_bank.unwrap_or_default(),
-                    rho: self.rho.unwrap_or(d.rho),
+        self.refuse_foreign(self.kind.as_str())?;
+        let cfg = match self.kind {
+            EstimatorKind::Ekf => EstimatorConfig::Ekf(EkfConfig {
+                filter: self.filter.over(EkfConfig::default().filter),
+                calibration: self.calibration.unwrap_or_default(),
+                heading_bank: self.heading_bank.unwrap_or_default(),
+            }),
+            EstimatorKind::Ukf => EstimatorConfig::Ukf(UkfConfig {
+                sigma_points: self.sigma_points.unwrap_or_default(),
+                filter: self.filter.over(UkfConfig::default().filter),
+                calibration: self.calibration.unwrap_or_default(),
+                heading_bank: self.heading_bank.unwrap_or_default(),
+            }),
+            EstimatorKind::Sdc => {
+                let d = SdcConfig::default();
+                let rho = match self.rho {
+                    Some(w) => Rho::new(w).map_err(|e| ApiError::from(e).under("estimator"))?,
+                    None => d.rho,
+                };
+                EstimatorConfig::Sdc(SdcConfig {
+                    rho,
                     eps_phi: self.eps_phi.unwrap_or(d.eps_phi),
                     alpha: self.alpha.unwrap_or(d.alpha),
                     riccati_factor: self.riccati_factor.unwrap_or(d.riccati_factor),
                     mode: self.mode.unwrap_or(d.mode),
                     gain: self.gain.unwrap_or(d.gain),
                     adaptive_rho: self.adaptive_rho.unwrap_or(d.adaptive_rho),
-                    filter: self.filter.over(SdcConfig::default().filter),
+                    filter: self.filter.over(d.filter),
+                    calibration: self.calibration.unwrap_or_default(),
+                    heading_bank: self.heading_bank.unwrap_or_default(),
                 })
             }
         };
-        dto.resolve()
-    }
-}
-
-/// Estimator settings, tagged by `kind` (default `{"kind": "ekf"}` with core defaults).
-///
-/// The schema is written by hand (below) so that `kind` sits in the same object as the
-/// variant's fields: the derived `allOf` would combine `additionalProperties: false` with a
-/// separate `kind`, which no document satisfies.
-#[derive(Debug, Clone, PartialEq, Serialize)]
-#[serde(tag = "kind", rename_all = "lowercase")]
-pub enum EstimatorDto {
-    /// Extended Kalman filter (baseline).
-    Ekf(EkfDto),
-    /// State-dependent coefficient estimator (thesis §4.3).
-    Sdc(SdcDto),
-    /// Unscented Kalman filter.
-    Ukf(UkfDto),
-}
-
-impl Default for EstimatorDto {
-    fn default() -> Self {
-        EstimatorConfig::default().into()
-    }
-}
-
-impl utoipa::PartialSchema for EstimatorDto {
-    fn schema() -> utoipa::openapi::RefOr<utoipa::openapi::schema::Schema> {
-        use utoipa::openapi::RefOr;
-        use utoipa::openapi::schema::{ObjectBuilder, OneOfBuilder, Schema, Type};
-        let variant = |kind: &str, doc: &str, s: RefOr<Schema>| match s {
-            RefOr::T(Schema::Object(mut o)) => {
-                let tag = ObjectBuilder::new()
-                    .schema_type(Type::String)
-                    .enum_values(Some([kind]))
-                    .description(Some("Estimator kind."));
-                o.properties.insert("kind".into(), tag.into());
-                o.required.insert(0, "kind".into());
-                o.description = Some(doc.into());
-                RefOr::T(Schema::Object(o))
-            }
-            other => other,
-        };
-        OneOfBuilder::new()
-            .item(variant(
-                "ekf",
-                "Extended Kalman filter (baseline).",
-                <EkfDto as utoipa::PartialSchema>::schema(),
-            ))
-            .item(variant(
-                "sdc",
-                "State-dependent coefficient estimator (thesis §4.3).",
-                <SdcDto as utoipa::PartialSchema>::schema(),
-            ))
-            .item(variant(
-                "ukf",
-                "Unscented Kalman filter.",
-                <UkfDto as utoipa::PartialSchema>::schema(),
-            ))
-            .description(Some(
-                "Estimator settings, tagged by `kind`; every other member is optional (core defaults).",
-            ))
-            .into()
-    }
-}
-
-impl ToSchema for EstimatorDto {
-    fn schemas(
-        schemas: &mut Vec<(
-            String,
-            utoipa::openapi::RefOr<utoipa::openapi::schema::Schema>,
-        )>,
-    ) {
-        <EkfDto as ToSchema>::schemas(schemas);
-        <SdcDto as ToSchema>::schemas(schemas);
-        <UkfDto as ToSchema>::schemas(schemas);
-    }
-}
-
-/// UKF settings.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
-#[serde(default, deny_unknown_fields)]
-pub struct UkfDto {
-    /// Sigma-point scaling.
-    pub sigma_points: SigmaPoints,
-    /// Shared filter settings.
-    pub filter: FilterConfig,
-    /// Online calibration.
-    pub calibration: CalibrationConfig,
-    /// Heading hypotheses while the heading is unknown.
-    pub heading_bank: HeadingBankConfig,
-}
-
-impl Default for UkfDto {
-    fn default() -> Self {
-        let c = UkfConfig::default();
-        UkfDto {
-            sigma_points: c.sigma_points,
-            filter: c.filter,
-            calibration: c.calibration,
-            heading_bank: c.heading_bank,
-        }
-    }
-}
-
-/// EKF settings.
-#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize, ToSchema)]
-#[serde(default, deny_unknown_fields)]
-pub struct EkfDto {
-    /// Shared filter settings.
-    pub filter: FilterConfig,
-    /// Online calibration.
-    pub calibration: CalibrationConfig,
-    /// Heading hypotheses while the heading is unknown.
-    pub heading_bank: HeadingBankConfig,
-}
-
-/// How the SDC estimator obtains P each frame.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, ToSchema)]
-#[serde(rename_all = "lowercase")]
-pub enum SdcModeDto {
-    /// Propagate P with Φ = e^{A(ρ,q)Δt} (SDC-KF; default).
-    #[default]
-    Propagate,
-    /// Solve the filter-form CARE every frame (the thesis's SDRE observer).
-    Care,
-}
-
-/// Which matrix provides the SDC gain.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, ToSchema)]
-#[serde(rename_all = "lowercase")]
-pub enum SdcGainDto {
-    /// Σρ_i A_i(q) with the ε-blend (the thesis's gain, which cannot recover a wrong heading).
-    Sdc,
-    /// A1 velocity block (sway friction factored in) plus the Jacobian heading column (default).
-    #[default]
-    Hybrid,
-}
-
-/// SDC estimator settings.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
-#[serde(default, deny_unknown_fields)]
-pub struct SdcDto {
-    /// Convex weights ρ of A1–A5: non-negative, summing to 1 (default uniform 0.2).
-    #[schema(value_type = [crate::schema::Fraction; 5], inline, min_items = 5, max_items = 5)]
-    pub rho: [f64; 5],
-    /// ε of the singularity-free blend, rad (default 0.1).
-    #[schema(exclusive_minimum = 0.0)]
-    pub eps_phi: f64,
-    /// Prescribed degree of stability α, 1/s, in [0, 50] (default 0).
-    #[schema(minimum = 0.0, maximum = 50.0)]
-    pub alpha: f64,
-    /// Riccati factor c ∈ {1, 2} (default 1).
-    #[schema(minimum = 1, maximum = 2)]
-    pub riccati_factor: u8,
-    /// Covariance mode.
-    pub mode: SdcModeDto,
-    /// Gain matrix.
-    pub gain: SdcGainDto,
-    /// Adaptive ρ (with `gain: sdc`).
-    pub adaptive_rho: AdaptiveRhoConfig,
-    /// Shared filter settings.
-    pub filter: FilterConfig,
-    /// Online calibration.
-    pub calibration: CalibrationConfig,
-    /// Heading hypotheses while the heading is unknown.
-    pub heading_bank: HeadingBankConfig,
-}
-
-impl Default for SdcDto {
-    fn default() -> Self {
-        SdcConfig::default().into()
+        cfg.validate()?;
+        Ok(cfg)
     }
 }
 
@@ -466,7 +255,9 @@ impl FilterRequest {
     }
 }
 
-/// Initial state and its uncertainty (SI; heading prior `phi` ± `sigma_phi`).
+/// Initial state and its uncertainty (SI; heading prior `phi` ± `sigma_phi`): the wire form
+/// of the core's `InitialState`, which always has a heading. Here `phi` may be absent, which
+/// means unknown (`InitialState::sigma_phi_for`); replies carry it.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
 #[serde(default, deny_unknown_fields)]
 pub struct InitialDto {
@@ -511,49 +302,7 @@ impl Default for InitialDto {
     }
 }
 
-// === conversions core → wire ===
-
-impl From<EstimatorConfig> for EstimatorDto {
-    fn from(c: EstimatorConfig) -> Self {
-        match c {
-            EstimatorConfig::Ekf(c) => EstimatorDto::Ekf(EkfDto {
-                filter: c.filter,
-                calibration: c.calibration,
-                heading_bank: c.heading_bank,
-            }),
-            EstimatorConfig::Sdc(c) => EstimatorDto::Sdc(c.into()),
-            EstimatorConfig::Ukf(c) => EstimatorDto::Ukf(UkfDto {
-                sigma_points: c.sigma_points,
-                filter: c.filter,
-                calibration: c.calibration,
-                heading_bank: c.heading_bank,
-            }),
-        }
-    }
-}
-
-impl From<SdcConfig> for SdcDto {
-    fn from(c: SdcConfig) -> Self {
-        SdcDto {
-            rho: c.rho.weights(),
-            eps_phi: c.eps_phi,
-            alpha: c.alpha,
-            riccati_factor: c.riccati_factor,
-            mode: match c.mode {
-                SdcMode::Propagate => SdcModeDto::Propagate,
-                SdcMode::Care => SdcModeDto::Care,
-            },
-            gain: match c.gain {
-                SdcGain::Sdc => SdcGainDto::Sdc,
-                SdcGain::Hybrid => SdcGainDto::Hybrid,
-            },
-            adaptive_rho: c.adaptive_rho,
-            filter: c.filter,
-            calibration: c.calibration,
-            heading_bank: c.heading_bank,
-        }
-    }
-}
+// === conversions ===
 
 impl From<InitialState> for InitialDto {
     fn from(i: InitialState) -> Self {
@@ -572,50 +321,6 @@ impl From<InitialState> for InitialDto {
     }
 }
 
-// === conversions wire → core (validated) ===
-
-impl EstimatorDto {
-    /// The validated core configuration; errors name `estimator.<field>`.
-    pub fn resolve(&self) -> Result<EstimatorConfig, ApiError> {
-        let cfg = match self {
-            EstimatorDto::Ekf(e) => EstimatorConfig::Ekf(EkfConfig {
-                filter: e.filter,
-                calibration: e.calibration,
-                heading_bank: e.heading_bank,
-            }),
-            EstimatorDto::Ukf(u) => EstimatorConfig::Ukf(UkfConfig {
-                sigma_points: u.sigma_points,
-                filter: u.filter,
-                calibration: u.calibration,
-                heading_bank: u.heading_bank,
-            }),
-            EstimatorDto::Sdc(s) => {
-                let rho = Rho::new(s.rho).map_err(|e| ApiError::from(e).under("estimator"))?;
-                EstimatorConfig::Sdc(SdcConfig {
-                    rho,
-                    eps_phi: s.eps_phi,
-                    alpha: s.alpha,
-                    riccati_factor: s.riccati_factor,
-                    mode: match s.mode {
-                        SdcModeDto::Propagate => SdcMode::Propagate,
-                        SdcModeDto::Care => SdcMode::Care,
-                    },
-                    gain: match s.gain {
-                        SdcGainDto::Sdc => SdcGain::Sdc,
-                        SdcGainDto::Hybrid => SdcGain::Hybrid,
-                    },
-                    adaptive_rho: s.adaptive_rho,
-                    filter: s.filter,
-                    calibration: s.calibration,
-                    heading_bank: s.heading_bank,
-                })
-            }
-        };
-        cfg.validate()?;
-        Ok(cfg)
-    }
-}
-
 impl InitialDto {
     /// The validated initial state; errors name `initial.<field>`.
     pub fn resolve(&self) -> Result<InitialState, ApiError> {
@@ -628,11 +333,7 @@ impl InitialDto {
             omega: self.omega,
             sigma_pos: self.sigma_pos,
             sigma_vel: self.sigma_vel,
-            sigma_phi: match (self.sigma_phi, self.phi) {
-                (Some(s), _) => s,
-                (None, Some(_)) => InitialState::default().sigma_phi,
-                (None, None) => std::f64::consts::PI,
-            },
+            sigma_phi: InitialState::sigma_phi_for(self.phi, self.sigma_phi),
             sigma_omega: self.sigma_omega,
         };
         i.validate()?;
@@ -653,7 +354,6 @@ mod tests {
             let core = serde_json::to_value(&cfg).unwrap();
             let req: EstimatorRequest = serde_json::from_value(core.clone()).unwrap();
             assert_eq!(req.resolve().unwrap(), cfg);
-            assert_eq!(serde_json::to_value(EstimatorDto::from(cfg)).unwrap(), core);
         }
         let d: EstimatorRequest = serde_json::from_str(r#"{"kind": "sdc"}"#).unwrap();
         assert_eq!(

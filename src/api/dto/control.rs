@@ -14,7 +14,6 @@ use crate::api::problem::{ApiError, ProblemType};
 use crate::control::{
     Circle, Figure8, Hold, OscillatorLimit, Reference, TrackingGains, YawRealisation,
 };
-use crate::estimate::robust::RobustConfig;
 use crate::model::SwimmerParams;
 use crate::model::propulsion::SwitchConfig;
 use crate::session::command::{ControlLoop, ControllerSpec};
@@ -420,81 +419,6 @@ impl ControllerDto {
             },
             watchdog_secs: spec.watchdog_secs,
         }
-    }
-}
-
-/// Robust wrapper settings.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, ToSchema)]
-#[serde(default, deny_unknown_fields)]
-pub struct RobustDto {
-    /// Late frames up to this many frames old are inserted and the window re-run (flagged
-    /// `revised`); 0 (the default) refuses any frame not after the previous one.
-    #[schema(maximum = 300)]
-    pub rewind_frames: usize,
-    /// Frames in the NIS consistency window (default 30).
-    #[schema(minimum = 1, maximum = 10000)]
-    pub nis_window: usize,
-    /// Health is `lost` when no channel was accepted for this long, s (default 1).
-    #[schema(exclusive_minimum = 0.0)]
-    pub lost_after: f64,
-    /// Windowed mean NIS per channel above this is divergence: the filter is re-initialised
-    /// from recent measurements (default 25).
-    #[schema(exclusive_minimum = 1.0)]
-    pub diverged_nis: f64,
-    /// An axis repeating exactly the same value this many times is a frozen tracker; its
-    /// readings are ignored until it changes (default 3).
-    #[schema(format = Int64, maximum = 4294967295_u64)]
-    pub stale_repeats: u32,
-    /// Accepted measurements kept to re-initialise after divergence (default 10).
-    #[schema(maximum = 10000)]
-    pub reset_history: usize,
-}
-
-impl Default for RobustDto {
-    fn default() -> Self {
-        crate::session::default_robust().into()
-    }
-}
-
-impl From<RobustConfig> for RobustDto {
-    fn from(c: RobustConfig) -> Self {
-        RobustDto {
-            rewind_frames: c.rewind_frames,
-            nis_window: c.nis_window,
-            lost_after: c.lost_after,
-            diverged_nis: c.diverged_nis,
-            stale_repeats: c.stale_repeats,
-            reset_history: c.reset_history,
-        }
-    }
-}
-
-impl RobustDto {
-    /// The validated settings; errors name `robust.<field>`.
-    pub fn resolve(&self) -> Result<RobustConfig, ApiError> {
-        if self.rewind_frames > 300 {
-            return Err(invalid("must be at most 300", "robust.rewind_frames"));
-        }
-        if self.nis_window == 0 || self.nis_window > 10_000 {
-            return Err(invalid("must be in 1 ..= 10000", "robust.nis_window"));
-        }
-        if self.reset_history > 10_000 {
-            return Err(invalid("must be at most 10000", "robust.reset_history"));
-        }
-        if !(self.lost_after.is_finite() && self.lost_after > 0.0) {
-            return Err(invalid("must be positive", "robust.lost_after"));
-        }
-        if !(self.diverged_nis.is_finite() && self.diverged_nis > 1.0) {
-            return Err(invalid("must be greater than 1", "robust.diverged_nis"));
-        }
-        Ok(RobustConfig {
-            rewind_frames: self.rewind_frames,
-            nis_window: self.nis_window,
-            lost_after: self.lost_after,
-            diverged_nis: self.diverged_nis,
-            stale_repeats: self.stale_repeats,
-            reset_history: self.reset_history,
-        })
     }
 }
 

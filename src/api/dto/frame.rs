@@ -8,6 +8,8 @@
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
+use super::config::InitialDto;
+use super::ws::WsOp;
 use crate::api::problem::{ApiError, ProblemType};
 use crate::estimate::{AppliedInput, Measurement};
 use crate::session::{AppliedSpec, FrameInput, TubeAmplitudes};
@@ -81,11 +83,20 @@ pub enum MeasurementRequest {
     Batch(BatchDto),
 }
 
-/// What the parser accepts for [`MeasurementRequest`] (one struct, so errors carry the
-/// field path instead of "did not match any variant").
+/// What the parser reads for frames, over REST and WebSocket alike: one struct, so that
+/// errors carry the field path instead of "did not match any variant", and the frame's members
+/// are declared here and in [`FrameDto`] only. A REST body ([`MeasurementRequest`]) is one
+/// frame or `frames`; a WebSocket message adds the envelope `op` and `seq` and, for op `reset`,
+/// `initial` ([`super::ws::WsClientMessage`]), which a REST body refuses as unknown members.
 #[derive(Debug, Clone, PartialEq, Default, Deserialize)]
 #[serde(deny_unknown_fields)]
-pub struct FrameOrBatch {
+pub struct FrameMessage {
+    /// WebSocket operation.
+    #[serde(default)]
+    pub op: Option<WsOp>,
+    /// WebSocket sequence number, echoed in the answer.
+    #[serde(default)]
+    pub seq: Option<u64>,
     /// Time of a single frame.
     #[serde(default)]
     pub t: Option<f64>,
@@ -107,6 +118,9 @@ pub struct FrameOrBatch {
     /// Batch.
     #[serde(default)]
     pub frames: Option<Vec<FrameDto>>,
+    /// New initial state (WebSocket op `reset`).
+    #[serde(default)]
+    pub initial: Option<InitialDto>,
 }
 
 /// Validated frames.
@@ -118,7 +132,32 @@ pub enum Frames {
     Batch(Vec<FrameInput>),
 }
 
-impl FrameOrBatch {
+impl FrameMessage {
+    /// A REST body: refuses the WebSocket envelope, as any unknown member.
+    pub fn rest_body(self) -> Result<Self, ApiError> {
+        let envelope = [
+            ("op", self.op.is_some()),
+            ("seq", self.seq.is_some()),
+            ("initial", self.initial.is_some()),
+        ];
+        match envelope.iter().find(|(_, set)| *set) {
+            Some((name, _)) => Err(ApiError::new(
+                ProblemType::InvalidField,
+                format!(
+                    "unknown field `{name}`, expected one of `t`, `x`, `y`, `vx`, `vy`, `applied`, `frames` (`{name}` belongs to the WebSocket stream)"
+                ),
+                name,
+            )),
+            None => Ok(self),
+        }
+    }
+
+    /// True when no frame member is set (a WebSocket `reset`).
+    pub fn has_no_frame(&self) -> bool {
+        let single = [self.x, self.y, self.vx, self.vy, self.t];
+        single.iter().all(Option::is_none) && self.applied.is_none() && self.frames.is_none()
+    }
+
     /// Validates; `max_batch` bounds the batch length.
     pub fn into_frames(self, max_batch: usize) -> Result<Frames, ApiError> {
         match self.frames {
@@ -269,7 +308,9 @@ mod tests {
     use crate::api::problem::parse_json;
 
     fn frames(s: &str) -> Result<Frames, ApiError> {
-        parse_json::<FrameOrBatch>(s.as_bytes())?.into_frames(3)
+        parse_json::<FrameMessage>(s.as_bytes())?
+            .rest_body()?
+            .into_frames(3)
     }
 
     #[test]
@@ -316,5 +357,7 @@ mod tests {
         );
         assert_eq!(field(r#"{"t": 1, "frames": [{"t": 1}]}"#), "frames");
         assert_eq!(field(r#"{"t": 1, "z": 3}"#), "z");
+        assert_eq!(field(r#"{"t": 1, "seq": 3}"#), "seq");
+        assert_eq!(field(r#"{"op": "frame", "t": 1}"#), "op");
     }
 }

@@ -11,14 +11,13 @@ use crate::ids::SessionId;
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
-pub use config::{
-    EstimatorDto, EstimatorRequest, InitialDto, KindDto, SwimmerParamsDto, SwimmerRequest,
-};
-pub use frame::{FrameDto, FrameOrBatch, Frames, MeasurementRequest};
+pub use config::{EstimatorRequest, InitialDto, SwimmerParamsDto, SwimmerRequest};
+pub use frame::{FrameDto, FrameMessage, Frames, MeasurementRequest};
 pub use reply::{BatchReply, EstimateReply};
 
 use crate::api::problem::ApiError;
 use crate::estimate::limits::PhysicalLimits;
+use crate::estimate::robust::RobustConfig;
 use crate::session::{Session, SessionSpec};
 
 /// Body of `POST /v1/sessions`; every member is optional.
@@ -32,7 +31,7 @@ pub struct CreateSession {
     /// Initial state and heading prior.
     pub initial: InitialDto,
     /// Robust wrapper (late frames, divergence reset, frozen-tracker detection).
-    pub robust: control::RobustDto,
+    pub robust: RobustConfig,
     /// Tracking controller (reference trajectory, gains, input switch); null/absent: none,
     /// every command is "all tubes off".
     pub controller: Option<control::ControllerDto>,
@@ -48,7 +47,8 @@ impl CreateSession {
         let (preset, params) = self.swimmer.resolve()?;
         let estimator = self.estimator.resolve()?;
         let initial = self.initial.resolve()?;
-        let robust = self.robust.resolve()?;
+        let robust = self.robust;
+        robust.validate()?;
         let controller = self
             .controller
             .as_ref()
@@ -75,11 +75,11 @@ pub struct SessionDto {
     /// Swimmer parameters in use.
     pub swimmer: SwimmerParamsDto,
     /// Estimator settings in use.
-    pub estimator: EstimatorDto,
+    pub estimator: crate::estimate::EstimatorConfig,
     /// Initial state the estimator starts from (and resets to).
     pub initial: InitialDto,
     /// Robust wrapper settings in use.
-    pub robust: control::RobustDto,
+    pub robust: RobustConfig,
     /// Controller settings (null: none).
     pub controller: Option<control::ControllerDto>,
     /// Counters of the robust wrapper since creation or the last reset.
@@ -117,9 +117,9 @@ impl SessionDto {
         SessionDto {
             id: s.id(),
             swimmer: SwimmerParamsDto::new(spec.preset, &spec.params),
-            estimator: s.estimator_config().into(),
+            estimator: s.estimator_config(),
             initial: spec.initial.into(),
-            robust: spec.robust.into(),
+            robust: spec.robust,
             controller: spec.controller.as_ref().map(control::ControllerDto::new),
             robust_counters: RobustCountersDto {
                 late_accepted: snap.robust.late_accepted,
@@ -162,7 +162,7 @@ pub struct SessionSummary {
     #[schema(value_type = uuid::Uuid)]
     pub id: SessionId,
     /// Estimator kind.
-    pub kind: KindDto,
+    pub kind: crate::estimate::EstimatorKind,
     /// Frames accepted.
     pub frames: u64,
     /// Time of the latest estimate, s.
@@ -179,11 +179,7 @@ impl SessionSummary {
         let snap = s.snapshot();
         SessionSummary {
             id: s.id(),
-            kind: match s.spec().estimator.kind() {
-                crate::estimate::EstimatorKind::Ekf => KindDto::Ekf,
-                crate::estimate::EstimatorKind::Sdc => KindDto::Sdc,
-                crate::estimate::EstimatorKind::Ukf => KindDto::Ukf,
-            },
+            kind: s.spec().estimator.kind(),
             frames: snap.frames,
             last_t: snap.last.as_ref().map(|o| o.estimate.t),
             streaming: s.is_streaming(),

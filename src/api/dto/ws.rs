@@ -12,7 +12,7 @@ use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
 use super::config::InitialDto;
-use super::frame::{AppliedDto, FrameDto};
+use super::frame::FrameDto;
 use super::reply::{CommandDto, EstimateReply};
 use crate::api::problem::Problem;
 
@@ -28,41 +28,6 @@ pub enum WsOp {
     Reset,
 }
 
-/// What the parser accepts from clients (one struct, so errors carry field paths).
-#[derive(Debug, Clone, PartialEq, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct WsRequest {
-    /// Operation.
-    pub op: WsOp,
-    /// Client sequence number, echoed in the answer.
-    #[serde(default)]
-    pub seq: Option<u64>,
-    /// Frame time (op `frame`).
-    #[serde(default)]
-    pub t: Option<f64>,
-    /// x (op `frame`).
-    #[serde(default)]
-    pub x: Option<f64>,
-    /// y (op `frame`).
-    #[serde(default)]
-    pub y: Option<f64>,
-    /// ẋ (op `frame`).
-    #[serde(default)]
-    pub vx: Option<f64>,
-    /// ẏ (op `frame`).
-    #[serde(default)]
-    pub vy: Option<f64>,
-    /// Applied input (op `frame`).
-    #[serde(default)]
-    pub applied: Option<AppliedDto>,
-    /// Batch (op `frames`).
-    #[serde(default)]
-    pub frames: Option<Vec<FrameDto>>,
-    /// New initial state (op `reset`).
-    #[serde(default)]
-    pub initial: Option<InitialDto>,
-}
-
 /// Just the `seq` of a message that failed to parse (to echo it in the error).
 #[derive(Debug, Deserialize)]
 pub struct SeqOnly {
@@ -71,23 +36,53 @@ pub struct SeqOnly {
     pub seq: Option<u64>,
 }
 
-/// `{"op": "frame", "seq": n, "t": …, "x": …}`: a frame (see `FrameDto`) with `seq`.
-#[derive(Debug, Clone, Serialize, ToSchema)]
+/// `{"op": "frame", "seq": n, "t": …, "x": …}`: a frame ([`FrameDto`]'s members) with `seq`.
+#[derive(Debug, Clone, Serialize)]
 pub struct WsFrame {
     /// Sequence number, echoed in the answer.
     pub seq: Option<u64>,
-    /// Time, s; strictly increasing per session.
-    pub t: f64,
-    /// x, m.
-    pub x: Option<f64>,
-    /// y, m.
-    pub y: Option<f64>,
-    /// ẋ, m/s.
-    pub vx: Option<f64>,
-    /// ẏ, m/s.
-    pub vy: Option<f64>,
-    /// Input applied over (t_prev, t].
-    pub applied: Option<AppliedDto>,
+    /// The frame, inline.
+    #[serde(flatten)]
+    pub frame: FrameDto,
+}
+
+/// `FrameDto`'s schema plus `seq`, open to the envelope's `op` (which `WsClientMessage` adds).
+impl utoipa::PartialSchema for WsFrame {
+    fn schema() -> utoipa::openapi::RefOr<utoipa::openapi::schema::Schema> {
+        use utoipa::openapi::RefOr;
+        use utoipa::openapi::schema::Schema;
+        let mut schema = <FrameDto as utoipa::PartialSchema>::schema();
+        if let RefOr::T(Schema::Object(o)) = &mut schema {
+            o.additional_properties = None;
+            o.description = Some(
+                "`{\"op\": \"frame\", \"seq\": n, \"t\": …, \"x\": …}`: a frame (`FrameDto`'s members) with `seq`."
+                    .into(),
+            );
+            let seq = utoipa::openapi::schema::ObjectBuilder::new()
+                .schema_type(utoipa::openapi::schema::SchemaType::from_iter([
+                    utoipa::openapi::schema::Type::Integer,
+                    utoipa::openapi::schema::Type::Null,
+                ]))
+                .format(Some(utoipa::openapi::schema::SchemaFormat::KnownFormat(
+                    utoipa::openapi::schema::KnownFormat::Int64,
+                )))
+                .minimum(Some(0))
+                .description(Some("Sequence number, echoed in the answer."));
+            o.properties.insert("seq".into(), seq.into());
+        }
+        schema
+    }
+}
+
+impl ToSchema for WsFrame {
+    fn schemas(
+        schemas: &mut Vec<(
+            String,
+            utoipa::openapi::RefOr<utoipa::openapi::schema::Schema>,
+        )>,
+    ) {
+        <FrameDto as ToSchema>::schemas(schemas);
+    }
 }
 
 /// `{"op": "frames", "seq": n, "frames": [...]}`.

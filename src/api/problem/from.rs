@@ -76,15 +76,15 @@ impl From<ControlSetupError> for ApiError {
     }
 }
 
-/// An estimator or initial-state setting, with the paths of a session request. The core
-/// names the initial state `initial.<field>` and the estimator's settings relative to the
+/// An estimator, initial-state or robust setting, with the paths of a session request. The
+/// core names the initial state `initial.<field>`, the robust wrapper `robust.<field>`, and the estimator's settings relative to the
 /// kind's configuration (`noise.sigma_pos`, `alpha`, `calibration.rate`); any other estimator
 /// error is about `estimator` as a whole.
 impl From<EstimateError> for ApiError {
     fn from(e: EstimateError) -> Self {
         let field = match &e {
             EstimateError::InvalidField { field, .. } => match *field {
-                f if f.starts_with("initial.") => f.to_string(),
+                f if f.starts_with("initial.") || f.starts_with("robust.") => f.to_string(),
                 f @ ("eps_phi" | "alpha" | "riccati_factor") => format!("estimator.{f}"),
                 f if f.starts_with("adaptive.") => format!("estimator.filter.{f}"),
                 f if f.starts_with("calibration")

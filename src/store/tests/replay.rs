@@ -60,7 +60,11 @@ fn estimator(sigma_pos: f64) -> RobustEstimator {
         &p,
         &EstimatorConfig::Ekf(cfg),
         &init,
-        RobustConfig::default(),
+        // Late frames are part of what the replay must reproduce.
+        RobustConfig {
+            rewind_frames: 15,
+            ..RobustConfig::default()
+        },
     )
     .unwrap()
 }
