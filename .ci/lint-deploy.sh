@@ -82,6 +82,8 @@ config_keys() {
   "$PY" - <<'EOF'
 import re, sys, tomllib, yaml
 example = tomllib.load(open("deploy/config.example.toml", "rb"))
+# Keys without a default value (unset) are documented as comments: `# key = value`.
+example.update({k: None for k in re.findall(r"^# ?([a-z_]+) = ", open("deploy/config.example.toml").read(), re.M)})
 cm = yaml.safe_load(open("deploy/k8s/configmap.yaml"))
 k8s = tomllib.loads(cm["data"]["config.toml"])
 print(f"config.example.toml: {len(example)} keys: {', '.join(example)}")

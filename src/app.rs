@@ -380,6 +380,7 @@ impl Application {
         let reaper = spawn_reaper(state.clone());
         let key_reloader = spawn_key_reloader(state.clone());
         let watchdog = spawn_watchdog(state.clone());
+        let retention = spawn_retention(state.clone());
         let token = state.shutdown.clone();
         let grace = state.config.shutdown_grace();
         // Small request/response messages: no Nagle delay (axum leaves it on).
@@ -421,6 +422,7 @@ impl Application {
         reaper.abort();
         key_reloader.abort();
         watchdog.abort();
+        retention.abort();
         state.registry.clear();
         tracing::info!("stopped");
         Ok(())
@@ -473,6 +475,50 @@ fn spawn_key_reloader(state: AppState) -> tokio::task::JoinHandle<()> {
                             state.gate.set_keys(KeySet::new(keys), epoch);
                         }
                         Ok(Err(e)) => tracing::warn!(error = %e, "reloading the API keys failed; the previous set stays in force"),
+                        Err(_) => {}
+                    }
+                }
+                () = state.shutdown.cancelled() => break,
+            }
+        }
+    })
+}
+
+/// Every `retention_interval_secs`, measures the recordings (`microswim_store_recording_bytes`)
+/// and deletes the closed ones the retention policy selects (`microswim_recordings_purged_total`).
+/// Without a store nothing runs; with a policy that keeps everything only the measuring does.
+fn spawn_retention(state: AppState) -> tokio::task::JoinHandle<()> {
+    tokio::spawn(async move {
+        let Some(store) = state.registry.store().cloned() else {
+            return;
+        };
+        let policy = state.config.retention();
+        let mut tick = tokio::time::interval(state.config.retention_interval());
+        tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+        loop {
+            tokio::select! {
+                _ = tick.tick() => {
+                    let store = store.clone();
+                    let now = crate::store::unix_ms_now();
+                    let run = tokio::task::spawn_blocking(move || {
+                        if policy.keeps_everything() {
+                            let bytes = store.recording_sizes()?.iter().map(|r| r.bytes).sum();
+                            return Ok((crate::store::PurgePlan { bytes_before: bytes, bytes_after: bytes, ..Default::default() }, None));
+                        }
+                        store.purge(&policy, now)
+                    });
+                    match run.await {
+                        Ok(Ok((plan, failed))) => {
+                            state.metrics.recording_bytes.set(plan.bytes_after.min(i64::MAX as u64) as i64);
+                            for (r, why) in &plan.delete {
+                                state.metrics.recordings_purged.with_label_values(&[why.as_str()]).inc();
+                                tracing::info!(recording = %r.id, bytes = r.bytes, reason = why.as_str(), "retention: recording deleted");
+                            }
+                            if let Some(e) = failed {
+                                tracing::warn!(error = %e, "retention: a recording could not be deleted; retrying next run");
+                            }
+                        }
+                        Ok(Err(e)) => tracing::warn!(error = %e, "retention: reading the recordings' sizes failed"),
                         Err(_) => {}
                     }
                 }

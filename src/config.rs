@@ -28,6 +28,9 @@
 //! | `tenant_max_jobs` | 4 | queued and running jobs per tenant (429 past it) |
 //! | `tenant_requests_per_sec` | 2000 | REST requests per tenant and second, bursts of twice that (429 with `Retry-After` past it; WebSocket messages are not counted) |
 //! | `auth_failures_per_min` | 30 | failed authentications per client address and minute before it is answered 429 |
+//! | `retention_max_age_secs` | unset | closed recordings (sessions deleted or expired) older than this are deleted from the store; unset: kept |
+//! | `retention_max_bytes` | unset | while the recordings hold more than this many bytes, the oldest closed ones are deleted (live sessions' never); unset: no limit |
+//! | `retention_interval_secs` | 60 | how often the retention policy runs |
 
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
@@ -93,6 +96,13 @@ pub struct ServiceConfig {
     pub tenant_requests_per_sec: f64,
     /// Failed authentications per client address and minute.
     pub auth_failures_per_min: f64,
+    /// Closed recordings older than this are deleted, s (unset: kept).
+    pub retention_max_age_secs: Option<f64>,
+    /// Largest total of recordings, bytes, kept by deleting the oldest closed ones (unset: no
+    /// limit).
+    pub retention_max_bytes: Option<u64>,
+    /// Period of the retention policy, s.
+    pub retention_interval_secs: f64,
     /// The bootstrap admin token, from `MICROSWIM_BOOTSTRAP_KEY` or `bootstrap_key_file`
     /// (never from a flag or the file itself, never serialised; its `Debug` hides the secret).
     #[serde(skip)]
@@ -123,13 +133,16 @@ impl Default for ServiceConfig {
             tenant_max_jobs: 4,
             tenant_requests_per_sec: 2000.0,
             auth_failures_per_min: 30.0,
+            retention_max_age_secs: None,
+            retention_max_bytes: None,
+            retention_interval_secs: 60.0,
             bootstrap_key: None,
         }
     }
 }
 
 /// Every configuration key, in documentation order.
-pub const KEYS: [&str; 21] = [
+pub const KEYS: [&str; 24] = [
     "listen",
     "max_sessions",
     "session_ttl_secs",
@@ -151,6 +164,9 @@ pub const KEYS: [&str; 21] = [
     "tenant_max_jobs",
     "tenant_requests_per_sec",
     "auth_failures_per_min",
+    "retention_max_age_secs",
+    "retention_max_bytes",
+    "retention_interval_secs",
 ];
 
 /// Prefix of the environment variables.
@@ -256,6 +272,7 @@ impl ServiceConfig {
             ("ws_ping_interval_secs", self.ws_ping_interval_secs),
             ("request_timeout_secs", self.request_timeout_secs),
             ("shutdown_grace_secs", self.shutdown_grace_secs),
+            ("retention_interval_secs", self.retention_interval_secs),
         ];
         for (key, v) in positive {
             if !(v.is_finite() && v > 0.0 && v < 1e9) {
@@ -275,6 +292,14 @@ impl ServiceConfig {
                     message: format!("must be a positive rate (got {v})"),
                 });
             }
+        }
+        if let Some(v) = self.retention_max_age_secs
+            && !(0.0..1e12).contains(&v)
+        {
+            return Err(ConfigError::Invalid {
+                key: "retention_max_age_secs",
+                message: format!("must be a non-negative number of seconds (got {v})"),
+            });
         }
         let at_least = [
             ("max_sessions", self.max_sessions, 1),
@@ -301,6 +326,21 @@ impl ServiceConfig {
         self.db_path
             .as_deref()
             .filter(|p| !p.as_os_str().is_empty())
+    }
+
+    /// What the store keeps of closed recordings.
+    pub fn retention(&self) -> crate::store::RetentionPolicy {
+        crate::store::RetentionPolicy {
+            max_age_ms: self
+                .retention_max_age_secs
+                .map(|s| (s * 1e3).round() as i64),
+            max_bytes: self.retention_max_bytes,
+        }
+    }
+
+    /// Period of the retention policy.
+    pub fn retention_interval(&self) -> Duration {
+        Duration::from_secs_f64(self.retention_interval_secs)
     }
 
     /// Session TTL.
@@ -431,6 +471,15 @@ mod tests {
         }
         let c = ServiceConfig::load(Some(&example), &no_env, &toml::Table::new()).unwrap();
         assert_eq!(c.log_format, Some(LogFormat::Json));
+        // Every key is documented there: set to its default, or as `# key = …` when unset.
+        let text = std::fs::read_to_string(&example).unwrap();
+        for key in KEYS {
+            let documented = text.lines().any(|l| {
+                let l = l.strip_prefix("# ").unwrap_or(l);
+                l.starts_with(&format!("{key} = "))
+            });
+            assert!(documented, "{key} is not in deploy/config.example.toml");
+        }
         let cm = std::fs::read_to_string(root.join("deploy/k8s/configmap.yaml")).unwrap();
         let body: String = cm
             .lines()
@@ -444,6 +493,13 @@ mod tests {
         std::fs::write(&path, body).unwrap();
         let c = ServiceConfig::load(Some(&path), &no_env, &toml::Table::new()).unwrap();
         assert_eq!(c.max_sessions, 1024);
+        assert_eq!(
+            c.retention(),
+            crate::store::RetentionPolicy {
+                max_age_ms: Some(30 * 86_400_000),
+                max_bytes: Some(600_000_000),
+            }
+        );
     }
 
     #[test]

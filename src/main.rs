@@ -108,6 +108,16 @@ struct ServeArgs {
     /// Failed authentications per client address and minute [default: 30].
     #[arg(long)]
     auth_failures_per_min: Option<f64>,
+    /// Delete closed recordings older than this, s [default: keep].
+    #[arg(long)]
+    retention_max_age_secs: Option<f64>,
+    /// Delete the oldest closed recordings while all hold more than this, bytes [default: no
+    /// limit].
+    #[arg(long)]
+    retention_max_bytes: Option<u64>,
+    /// How often the retention policy runs, s [default: 60].
+    #[arg(long)]
+    retention_interval_secs: Option<f64>,
     /// Also run a virtual swimmer against this service (`microswim demo`, forever): open
     /// http://127.0.0.1:8080/ to watch it.
     #[arg(long)]
@@ -158,6 +168,16 @@ impl ServeArgs {
             float(self.tenant_requests_per_sec),
         );
         put("auth_failures_per_min", float(self.auth_failures_per_min));
+        put("retention_max_age_secs", float(self.retention_max_age_secs));
+        put(
+            "retention_max_bytes",
+            self.retention_max_bytes
+                .map(|v| toml::Value::Integer(v.min(i64::MAX as u64) as i64)),
+        );
+        put(
+            "retention_interval_secs",
+            float(self.retention_interval_secs),
+        );
         t
     }
 }

@@ -97,6 +97,12 @@ pub struct Metrics {
     /// `microswim_implausible_total{what}`: values refused or gated as physically implausible
     /// (`frame` refused, `position` gated outside the workspace, `initial` refused).
     pub implausible: IntCounterVec,
+    /// `microswim_store_recording_bytes`: bytes the recordings' rows hold (live and closed), as
+    /// of the retention policy's last run.
+    pub recording_bytes: IntGauge,
+    /// `microswim_recordings_purged_total{reason}`: closed recordings deleted by the retention
+    /// policy (`age`, `bytes`).
+    pub recordings_purged: IntCounterVec,
     store_commits: IntCounter,
     store_frames: IntCounter,
     store_failures: IntCounter,
@@ -201,6 +207,14 @@ impl Metrics {
             "WAL checkpoints of the durable store by mode: background (its own thread) or catch_up (the writer, between groups, so the WAL can restart).",
             &["mode"],
         )?;
+        let recordings_purged = counter_vec(
+            "microswim_recordings_purged_total",
+            "Closed recordings deleted by the retention policy, by reason (age, bytes).",
+            &["reason"],
+        )?;
+        for r in ["age", "bytes"] {
+            recordings_purged.with_label_values(&[r]);
+        }
         let process = prometheus::process_collector::ProcessCollector::for_self();
         registry.register(Box::new(process))?;
 
@@ -222,6 +236,11 @@ impl Metrics {
                 &NIS_BUCKETS,
             )?,
             sessions_active: gauge("microswim_sessions_active", "Live estimation sessions.")?,
+            recording_bytes: gauge(
+                "microswim_store_recording_bytes",
+                "Bytes the recordings' rows hold in the durable store (live and closed), as of the retention policy's last run.",
+            )?,
+            recordings_purged,
             sessions_max: gauge(
                 "microswim_sessions_max",
                 "Configured maximum number of sessions.",

@@ -24,3 +24,9 @@ data:
     shutdown_grace_secs = 10
     job_concurrency = 1
     job_queue_depth = 8
+    # The 1 GiB PVC holds about 36 session-hours of recordings (≈ 255 bytes per frame at 30 Hz,
+    # docs/store.md): closed ones go after 30 days, or sooner, oldest first, once the recordings
+    # hold 600 MB (room left for SQLite's page overhead, the WAL and the frame log).
+    retention_max_age_secs = 2592000
+    retention_max_bytes = 600000000
+    retention_interval_secs = 60

@@ -60,7 +60,8 @@
 //! * State changes between frames (new ρ, client reset): `append_event(id, EventRecord {
 //!   at_seq: frames so far, .. })`; replay re-applies them after `at_seq` frames.
 //! * Session ends (deleted or expired in the service): `close_session`; the record stays.
-//! * Purge: `delete_session(id).await`. Reads and exports block: call them from
+//! * Purge: `delete_session(id).await`; [`Store::purge`] deletes the closed recordings a
+//!   [`RetentionPolicy`] selects (the service runs it periodically). Reads and exports block: call them from
 //!   `spawn_blocking`. [`Ack::wait`] is for sync code only. `append_frames` blocks only while
 //!   the writer's queue ([`StoreOptions::queue_capacity`]) is full.
 
@@ -71,6 +72,7 @@ mod keys;
 mod log;
 mod pending;
 mod query;
+mod retention;
 mod schema;
 #[cfg(test)]
 mod tests;
@@ -88,6 +90,7 @@ use rusqlite::Connection;
 use crate::data::RunHeader;
 
 pub use keys::KeyFile;
+pub use retention::{PurgePlan, PurgeReason, RecordingSize, RetentionPolicy};
 pub use schema::SCHEMA_VERSION;
 use types::{Counters, check_id, check_json};
 pub use types::{
@@ -331,6 +334,33 @@ impl Store {
                 .ok_or_else(|| StoreError::UnknownSession(id.clone()))?;
             export::ndjson(&s, &query::frames(c, &id)?, &query::events(c, &id)?)
         })
+    }
+
+    /// Every recording's size (live ones included), after flushing the frame log into SQLite.
+    pub fn recording_sizes(&self) -> Result<Vec<RecordingSize>, StoreError> {
+        self.read(None, query::recording_sizes)
+    }
+
+    /// Deletes the closed recordings `policy` selects at `now_ms` ([`retention::plan`]) and
+    /// says which went. A recording that could not be deleted is left out of the answer's
+    /// `delete`; the error of the first such is returned beside the plan.
+    pub fn purge(
+        &self,
+        policy: &RetentionPolicy,
+        now_ms: i64,
+    ) -> Result<(PurgePlan, Option<StoreError>), StoreError> {
+        let mut plan = retention::plan(&self.recording_sizes()?, policy, now_ms);
+        let mut first_error = None;
+        plan.delete
+            .retain(|(r, _)| match self.delete_session(&r.id).wait() {
+                Ok(()) => true,
+                Err(e) => {
+                    plan.bytes_after += r.bytes;
+                    first_error.get_or_insert(e);
+                    false
+                }
+            });
+        Ok((plan, first_error))
     }
 
     /// Writer counters since open.

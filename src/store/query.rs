@@ -111,6 +111,27 @@ pub(super) fn delete_session(conn: &Connection, sid: RowId) -> Result<(), StoreE
     Ok(())
 }
 
+/// Every recording's size: the bytes of its frames' records, events' payloads and
+/// configuration, with its closing time.
+pub(super) fn recording_sizes(
+    conn: &Connection,
+) -> Result<Vec<super::retention::RecordingSize>, StoreError> {
+    let mut st = conn.prepare_cached(
+        "SELECT s.id, s.closed_at_ms, length(s.config_json)
+             + COALESCE((SELECT SUM(length(c.records)) FROM frame_chunks c WHERE c.sid = s.sid), 0)
+             + COALESCE((SELECT SUM(length(e.payload_json)) FROM events e WHERE e.sid = s.sid), 0)
+         FROM sessions s ORDER BY s.sid",
+    )?;
+    let rows = st.query_map([], |r| {
+        Ok(super::retention::RecordingSize {
+            id: r.get(0)?,
+            closed_at_ms: r.get(1)?,
+            bytes: r.get::<_, i64>(2)?.max(0) as u64,
+        })
+    })?;
+    Ok(rows.collect::<Result<_, _>>()?)
+}
+
 /// Stores `records` (whole frame-log records of session `sid`, in seq order, continuing what
 /// is stored) as rows of `frame_chunks`, at most [`CHUNK_FRAMES`] frames a row.
 pub(super) fn insert_chunks(

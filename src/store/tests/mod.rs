@@ -878,3 +878,62 @@ fn the_listing_counts_logged_frames_without_flushing_them() {
     assert_eq!(s.session("a").unwrap().unwrap().frames, 45);
     assert_eq!(s.session("b").unwrap().unwrap().last_t, t(2));
 }
+
+#[test]
+fn purge_deletes_closed_recordings_by_age_and_size_and_keeps_live_ones() {
+    let dir = tempfile::tempdir().unwrap();
+    let s = Store::open(dir.path().join("r.db")).unwrap();
+    for (id, n) in [("live", 300), ("old", 300), ("mid", 300), ("new", 300)] {
+        s.create_session(id, CFG, 0).wait().unwrap();
+        s.append_frames(id, recs(0..n)).wait().unwrap();
+    }
+    s.close_session("old", 1_000).wait().unwrap();
+    s.close_session("mid", 2_000).wait().unwrap();
+    s.close_session("new", 3_000).wait().unwrap();
+    let sizes = s.recording_sizes().unwrap();
+    let of = |id: &str| sizes.iter().find(|r| r.id == id).unwrap().bytes;
+    // 300 frames with their outputs: tens of bytes each, the same for every recording.
+    assert!(of("live") > 300 * 40, "{sizes:?}");
+    assert_eq!(of("old"), of("live"));
+    let total: u64 = sizes.iter().map(|r| r.bytes).sum();
+
+    // Age: closed more than 1.5 s before t = 3 s.
+    let by_age = RetentionPolicy {
+        max_age_ms: Some(1_500),
+        max_bytes: None,
+    };
+    let (plan, err) = s.purge(&by_age, 3_000).unwrap();
+    assert!(err.is_none());
+    assert_eq!(plan.delete.len(), 1);
+    assert_eq!(plan.delete[0].0.id, "old");
+    assert_eq!(plan.delete[0].1, PurgeReason::Age);
+    assert_eq!(
+        (plan.bytes_before, plan.bytes_after),
+        (total, total - of("old"))
+    );
+    assert!(s.session("old").unwrap().is_none());
+
+    // Size: room for two recordings; the oldest closed one goes, the live one stays.
+    let by_size = RetentionPolicy {
+        max_age_ms: None,
+        max_bytes: Some(2 * of("live")),
+    };
+    let (plan, _) = s.purge(&by_size, 3_000).unwrap();
+    let gone: Vec<_> = plan.delete.iter().map(|(r, _)| r.id.as_str()).collect();
+    assert_eq!(gone, ["mid"]);
+    let left: Vec<_> = s
+        .list_sessions()
+        .unwrap()
+        .into_iter()
+        .map(|r| r.id)
+        .collect();
+    assert_eq!(left, ["live", "new"]);
+    // Nothing more to do: a second pass deletes nothing.
+    assert!(s.purge(&by_size, 3_000).unwrap().0.delete.is_empty());
+    // The live session goes on recording; once the total is over the limit again, the
+    // remaining closed recording goes, never the live one.
+    s.append_frames("live", recs(300..301)).wait().unwrap();
+    let (plan, _) = s.purge(&by_size, 3_000).unwrap();
+    assert_eq!(plan.delete[0].0.id, "new");
+    assert_eq!(s.frames("live").unwrap().len(), 301);
+}
