@@ -253,6 +253,7 @@ fn serve(args: &ServeArgs) -> ExitCode {
                 thrust_gain: 1.0,
                 torque_gain: 1.0,
                 dropout: 0.0,
+                closed_loop: false,
             };
             tokio::spawn(async move {
                 // Give the listener a moment to serve.
