@@ -194,7 +194,7 @@ else
 fi
 
 # ---- shell scripts ----------------------------------------------------------------------------
-mapfile -t SCRIPTS < <(ls .ci/*.sh deploy/*.sh 2>/dev/null)
+mapfile -t SCRIPTS < <(ls .ci/*.sh deploy/*.sh benches/compare/*.sh 2>/dev/null)
 shell_syntax() { local s rc=0; for s in "${SCRIPTS[@]}"; do bash -n "$s" || rc=1; done; return $rc; }
 check "bash -n ${SCRIPTS[*]}" shell_syntax
 if command -v shellcheck >/dev/null; then
