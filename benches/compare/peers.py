@@ -98,58 +98,56 @@ def process_noise(dt):
     return q
 
 
-def time_ekf(sw, frames, sigma):
-    ekf = ExtendedKalmanFilter(dim_x=6, dim_z=2)
-    t0, x0, y0, _, _ = frames[0]
-    ekf.x = np.array([x0, 0.0, y0, 0.0, 0.0, 0.0])
-    ekf.P = np.diag([1e-8, 1e-6, 1e-8, 1e-6, 0.25, 0.25])
-    ekf.R = np.eye(2) * sigma * sigma
-    hj = lambda x: H  # noqa: E731
-    hx = lambda x: H @ x  # noqa: E731
+def timed(frames, step):
+    """Calls step(z, u, dt) for every frame after the first (u: the previous frame's input,
+    held over the interval) and returns the time of each call, s."""
     times = []
     prev = frames[0]
     for fr in frames[1:]:
-        t, x, y = fr[0], fr[1], fr[2]
+        z = np.array([fr[1], fr[2]])
         u = (prev[3], prev[4])
-        dt = t - prev[0]
+        dt = fr[0] - prev[0]
         start = time.perf_counter()
-        fq, j = sw.f_and_jacobian(ekf.x, u)
-        xn, phi = rosenbrock(ekf.x, fq, j, dt)
-        ekf.x = xn
-        ekf.F = phi
-        ekf.P = phi @ ekf.P @ phi.T + process_noise(dt)
-        ekf.update(np.array([x, y]), hj, hx)
+        step(z, u, dt)
         times.append(time.perf_counter() - start)
         prev = fr
     return times
 
 
+def time_ekf(sw, frames, sigma):
+    ekf = ExtendedKalmanFilter(dim_x=6, dim_z=2)
+    ekf.x = np.array([frames[0][1], 0.0, frames[0][2], 0.0, 0.0, 0.0])
+    ekf.P = np.diag([1e-8, 1e-6, 1e-8, 1e-6, 0.25, 0.25])
+    ekf.R = np.eye(2) * sigma * sigma
+
+    def step(z, u, dt):
+        fq, j = sw.f_and_jacobian(ekf.x, u)
+        ekf.x, ekf.F = rosenbrock(ekf.x, fq, j, dt)
+        ekf.P = ekf.F @ ekf.P @ ekf.F.T + process_noise(dt)
+        ekf.update(z, lambda x: H, lambda x: H @ x)
+
+    return timed(frames, step)
+
+
 def time_sdc(sw, frames, sigma):
-    x = np.array([frames[0][1], 0.0, frames[0][2], 0.0, 0.0, 0.0])
     r = np.eye(2) * sigma * sigma
-    times = []
-    prev = frames[0]
-    for fr in frames[1:]:
-        t, zx, zy = fr[0], fr[1], fr[2]
-        u = (prev[3], prev[4])
-        dt = t - prev[0]
-        start = time.perf_counter()
+    x = np.array([frames[0][1], 0.0, frames[0][2], 0.0, 0.0, 0.0])
+
+    def step(z, u, dt):
+        nonlocal x
         fq, j = sw.f_and_jacobian(x, u)
         # A(q): the Jacobian with a slight heading leak, so that the CARE has a stabilising
         # solution also at rest, where the heading is unobservable (microswim's SDC handles
         # that with its ε-blend and a fallback). Any solvable 6×6 costs the CARE the same.
         a = j.copy()
         a[4, 4] = -1e-2
-        q = process_noise(1.0)
         # Filter-form CARE: A P + P Aᵀ − P Hᵀ R⁻¹ H P + Q = 0 (the dual of the control CARE).
-        p = scipy.linalg.solve_continuous_are(a.T, H.T, q, r)
+        p = scipy.linalg.solve_continuous_are(a.T, H.T, process_noise(1.0), r)
         x, _ = rosenbrock(x, fq, j, dt)
-        s = H @ p @ H.T + r
-        k = p @ H.T @ np.linalg.inv(s)
-        x = x + k @ (np.array([zx, zy]) - H @ x)
-        times.append(time.perf_counter() - start)
-        prev = fr
-    return times
+        k = p @ H.T @ np.linalg.inv(H @ p @ H.T + r)
+        x = x + k @ (z - H @ x)
+
+    return timed(frames, step)
 
 
 def summary(samples):

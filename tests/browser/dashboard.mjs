@@ -96,11 +96,23 @@ check(Math.abs(sphi - e.phi) <= 1e-3 * Math.max(1, Math.abs(e.phi)), `heading sh
 await page.screenshot({ path: `${OUT}/live.png` });
 
 // A job's progress shows and moves.
-const job = await api("POST", "/v1/jobs/replay", { recording: id, estimator: { kind: "sdc" } });
+const job = await api("POST", "/v1/jobs/replay", { recording: id, estimator: { kind: "sdc" }, series: true });
 await page.waitForFunction((jid) => [...document.querySelectorAll("#jobs tbody tr")].some((tr) =>
   tr.textContent.startsWith(jid.slice(0, 8)) && tr.textContent.includes("succeeded")), job.id, { timeout: 15000 });
 check(true, "a replay job shows up and reaches succeeded");
 await page.screenshot({ path: `${OUT}/jobs.png` });
+
+// Its comparison: the summary states the job's own figure, and both plots are drawn.
+const blank = await page.evaluate(() => ["cmp-traj", "cmp-diff"].map((c) => document.getElementById(c).toDataURL()));
+await page.click(`button[data-job="${job.id}"]`, { timeout: 5000 });
+await page.waitForFunction(() => document.getElementById("cmp-summary").textContent.includes("frames replayed"), null, { timeout: 5000 });
+const report = (await api("GET", `/v1/jobs/${job.id}`)).result;
+const summaryText = await page.textContent("#cmp-summary");
+check(summaryText.startsWith(`${report.replayed} frames replayed`) && report.series.length === report.replayed,
+  `the comparison shows the job's report: "${summaryText}"`);
+const drawn = await page.evaluate(() => ["cmp-traj", "cmp-diff"].map((c) => document.getElementById(c).toDataURL()));
+["cmp-traj", "cmp-diff"].forEach((c, i) => check(blank[i] !== drawn[i], `the ${c} plot is drawn`));
+await page.locator("#compare").screenshot({ path: `${OUT}/compare.png` });
 
 // An unknown session shows an error.
 await page.goto(URL + "/?session=00000000-0000-4000-8000-000000000000");
