@@ -485,47 +485,48 @@ fn spawn_key_reloader(state: AppState) -> tokio::task::JoinHandle<()> {
 }
 
 /// Every `retention_interval_secs`, measures the recordings (`microswim_store_recording_bytes`)
-/// and deletes the closed ones the retention policy selects (`microswim_recordings_purged_total`).
-/// Without a store nothing runs; with a policy that keeps everything only the measuring does.
+/// and deletes the closed ones the retention policy selects (`microswim_recordings_purged_total`;
+/// a policy that keeps everything deletes nothing). Without a store nothing runs.
 fn spawn_retention(state: AppState) -> tokio::task::JoinHandle<()> {
     tokio::spawn(async move {
         let Some(store) = state.registry.store().cloned() else {
             return;
         };
-        let policy = state.config.retention();
         let mut tick = tokio::time::interval(state.config.retention_interval());
         tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
         loop {
             tokio::select! {
-                _ = tick.tick() => {
-                    let store = store.clone();
-                    let now = crate::store::unix_ms_now();
-                    let run = tokio::task::spawn_blocking(move || {
-                        if policy.keeps_everything() {
-                            let bytes = store.recording_sizes()?.iter().map(|r| r.bytes).sum();
-                            return Ok((crate::store::PurgePlan { bytes_before: bytes, bytes_after: bytes, ..Default::default() }, None));
-                        }
-                        store.purge(&policy, now)
-                    });
-                    match run.await {
-                        Ok(Ok((plan, failed))) => {
-                            state.metrics.recording_bytes.set(plan.bytes_after.min(i64::MAX as u64) as i64);
-                            for (r, why) in &plan.delete {
-                                state.metrics.recordings_purged.with_label_values(&[why.as_str()]).inc();
-                                tracing::info!(recording = %r.id, bytes = r.bytes, reason = why.as_str(), "retention: recording deleted");
-                            }
-                            if let Some(e) = failed {
-                                tracing::warn!(error = %e, "retention: a recording could not be deleted; retrying next run");
-                            }
-                        }
-                        Ok(Err(e)) => tracing::warn!(error = %e, "retention: reading the recordings' sizes failed"),
-                        Err(_) => {}
-                    }
-                }
+                _ = tick.tick() => retention_pass(&state, store.clone()).await,
                 () = state.shutdown.cancelled() => break,
             }
         }
     })
+}
+
+/// One run of the retention policy, off the async workers (the store's reads block).
+async fn retention_pass(state: &AppState, store: Arc<Store>) {
+    let policy = state.config.retention();
+    let now = crate::store::unix_ms_now();
+    match tokio::task::spawn_blocking(move || store.purge(&policy, now)).await {
+        Ok(Ok((plan, failed))) => {
+            let bytes = i64::try_from(plan.bytes_after).unwrap_or(i64::MAX);
+            state.metrics.recording_bytes.set(bytes);
+            for (r, why) in &plan.delete {
+                let reason = why.as_str();
+                state
+                    .metrics
+                    .recordings_purged
+                    .with_label_values(&[reason])
+                    .inc();
+                tracing::info!(recording = %r.id, bytes = r.bytes, reason, "retention: recording deleted");
+            }
+            if let Some(e) = failed {
+                tracing::warn!(error = %e, "retention: a recording could not be deleted; retrying next run");
+            }
+        }
+        Ok(Err(e)) => tracing::warn!(error = %e, "retention: reading the recordings' sizes failed"),
+        Err(_) => {}
+    }
 }
 
 /// How often the store's keys are re-read.

@@ -80,19 +80,25 @@ pub struct ClosedLoopOutcome {
 }
 
 impl DemoArgs {
-    /// The simulation these arguments ask for, run `k` (seed + k).
-    fn scenario(&self, k: u64) -> Result<OpenLoop, String> {
+    /// Checks the simulated tank's settings (open and closed loop alike).
+    fn check_tank(&self) -> Result<(), String> {
         let gain_ok = |g: f64| g.is_finite() && (0.5..=2.0).contains(&g);
         if !gain_ok(self.thrust_gain) || !gain_ok(self.torque_gain) {
             return Err("--thrust-gain and --torque-gain must be in [0.5, 2]".into());
         }
+        if !(0.0..1.0).contains(&self.dropout) {
+            return Err("--dropout must be in [0, 1)".into());
+        }
+        Ok(())
+    }
+
+    /// The simulation these arguments ask for, run `k` (seed + k).
+    fn scenario(&self, k: u64) -> Result<OpenLoop, String> {
+        self.check_tank()?;
         let mut sim = OpenLoop::circle(SwimmerParams::default_preset(), self.seed + k);
         sim.mismatch.thrust = self.thrust_gain;
         sim.mismatch.torque = self.torque_gain;
         sim.ultrasound.dropout = self.dropout;
-        if !(0.0..1.0).contains(&self.dropout) {
-            return Err("--dropout must be in [0, 1)".into());
-        }
         Ok(sim)
     }
 }
@@ -231,8 +237,7 @@ pub async fn closed_loop(
     base: &str,
     k: u64,
 ) -> Result<ClosedLoopOutcome, String> {
-    // The same checks as the open-loop scenario.
-    args.scenario(k)?;
+    args.check_tank()?;
     let params = SwimmerParams::default_preset();
     let plant = params.to_plant();
     let reference = Reference::default();

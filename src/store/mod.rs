@@ -61,9 +61,10 @@
 //!   at_seq: frames so far, .. })`; replay re-applies them after `at_seq` frames.
 //! * Session ends (deleted or expired in the service): `close_session`; the record stays.
 //! * Purge: `delete_session(id).await`; [`Store::purge`] deletes the closed recordings a
-//!   [`RetentionPolicy`] selects (the service runs it periodically). Reads and exports block: call them from
-//!   `spawn_blocking`. [`Ack::wait`] is for sync code only. `append_frames` blocks only while
-//!   the writer's queue ([`StoreOptions::queue_capacity`]) is full.
+//!   [`RetentionPolicy`] selects (the service runs it periodically). Reads and exports
+//!   block: call them from `spawn_blocking`. [`Ack::wait`] is for sync code only.
+//!   `append_frames` blocks only while the writer's queue ([`StoreOptions::queue_capacity`])
+//!   is full.
 
 mod checkpoint;
 mod export;

@@ -6,23 +6,14 @@
 //! the configuration (SQLite's page and index overhead comes on top, and a deleted
 //! recording's pages are reused by later writes rather than returned to the file system).
 
-use serde::{Deserialize, Serialize};
-
 /// What the store may keep of closed recordings. Both limits unset: everything, forever.
-#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct RetentionPolicy {
     /// A recording closed longer ago than this is deleted, ms.
     pub max_age_ms: Option<i64>,
     /// While all recordings together (live ones included) hold more than this, the oldest
     /// closed ones are deleted, bytes.
     pub max_bytes: Option<u64>,
-}
-
-impl RetentionPolicy {
-    /// True when the policy deletes nothing, ever.
-    pub fn keeps_everything(&self) -> bool {
-        self.max_age_ms.is_none() && self.max_bytes.is_none()
-    }
 }
 
 /// One recording's size and state.
@@ -178,7 +169,6 @@ mod tests {
             [("a", PurgeReason::Age), ("b", PurgeReason::Bytes)]
         );
         let none = RetentionPolicy::default();
-        assert!(none.keeps_everything());
         assert!(plan(&rs, &none, i64::MAX).delete.is_empty());
     }
 }
