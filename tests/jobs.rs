@@ -238,12 +238,15 @@ async fn golden_job_succeeds_and_its_rho_applies_to_a_live_session() {
     let (st, p) = post(&ekf, json!({"job": id})).await;
     assert_eq!(st, 409, "{p}");
     assert_eq!(p["type"], "urn:microswim:problem:estimator-not-sdc");
+    // The session exists, so a body naming no job is the content's fault (422), not a
+    // missing target (404).
     let (st, p) = post(&sdc, json!({"job": uuid::Uuid::new_v4().to_string()})).await;
     assert_eq!(
         (st, p["errors"][0]["field"].as_str()),
-        (404, Some("job")),
+        (422, Some("job")),
         "{p}"
     );
+    assert_eq!(p["type"], "urn:microswim:problem:unknown-job-reference");
     let (st, _) = post(&sdc, json!({})).await;
     assert_eq!(st, 422);
 

@@ -423,15 +423,18 @@ pub async fn list_jobs(State(app): State<AppState>, Caller(caller): Caller) -> J
     })
 }
 
+/// Finds a job the caller may see. `problem` is [`ProblemType::JobNotFound`] for the job in
+/// the path and [`ProblemType::UnknownJobReference`] for one named in a body.
 fn job_lookup(
     app: &AppState,
     caller: &Principal,
     id: &str,
     field: &str,
+    problem: ProblemType,
 ) -> Result<std::sync::Arc<Job>, ApiError> {
     let not_found = || {
         ApiError::new(
-            ProblemType::JobNotFound,
+            problem,
             format!("no job `{id}` (finished jobs are kept for an hour)"),
             field,
         )
@@ -457,7 +460,7 @@ pub async fn get_job(
     Caller(caller): Caller,
     Path(id): Path<String>,
 ) -> Result<Json<JobDto>, ApiError> {
-    let job = job_lookup(&app, &caller, &id, "id")?;
+    let job = job_lookup(&app, &caller, &id, "id", ProblemType::JobNotFound)?;
     Ok(Json(JobDto::new(&job)))
 }
 
@@ -479,7 +482,7 @@ pub async fn cancel_job(
     Caller(caller): Caller,
     Path(id): Path<String>,
 ) -> Result<(StatusCode, Json<JobDto>), ApiError> {
-    let job = job_lookup(&app, &caller, &id, "id")?;
+    let job = job_lookup(&app, &caller, &id, "id", ProblemType::JobNotFound)?;
     app.jobs.cancel(&job);
     tracing::info!(job = %job.id(), "job cancellation requested");
     Ok((StatusCode::ACCEPTED, Json(JobDto::new(&job))))
@@ -497,10 +500,10 @@ pub async fn cancel_job(
     responses(
         (status = 200, description = "Applied; the session with its new estimator settings", body = SessionDto),
         (status = 400, description = "Malformed JSON", body = Problem, content_type = "application/problem+json"),
-        (status = 404, description = "Unknown session or job", body = Problem, content_type = "application/problem+json"),
+        (status = 404, description = "Unknown session", body = Problem, content_type = "application/problem+json"),
         (status = 409, description = "The session is not SDC, or the job has not succeeded", body = Problem, content_type = "application/problem+json"),
         (status = 415, description = "Not JSON", body = Problem, content_type = "application/problem+json"),
-        (status = 422, description = "rho off the simplex, or not exactly one of rho and job", body = Problem, content_type = "application/problem+json"),
+        (status = 422, description = "rho off the simplex, not exactly one of rho and job, or no such job", body = Problem, content_type = "application/problem+json"),
     )
 )]
 pub async fn apply_rho(
@@ -513,7 +516,13 @@ pub async fn apply_rho(
     let rho = match (req.rho, req.job.as_deref()) {
         (Some(w), None) => Rho::new(w)?,
         (None, Some(job_id)) => {
-            let job = job_lookup(&app, &caller, job_id, "job")?;
+            let job = job_lookup(
+                &app,
+                &caller,
+                job_id,
+                "job",
+                ProblemType::UnknownJobReference,
+            )?;
             let st = job.status();
             match (st.result.as_ref().and_then(JobResult::tuning), st.state) {
                 (Some(r), JobState::Succeeded) => r.fit.best.rho,

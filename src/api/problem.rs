@@ -88,8 +88,11 @@ pub enum ProblemType {
     Restoring,
     /// A dataset (CSV) is malformed or does not make a benchmark (422).
     InvalidDataset,
-    /// No such job (404).
+    /// No such job (404): the job named in the path.
     JobNotFound,
+    /// The body names a job that does not exist (422): the path's resource exists, so the
+    /// request's content, not its target, is wrong.
+    UnknownJobReference,
     /// Jobs queued and running are at their limit (429).
     JobQueueFull,
     /// The job has not succeeded, so it has no ρ to apply (409).
@@ -198,6 +201,11 @@ impl ProblemType {
                 "urn:microswim:problem:job-not-found",
                 "Job not found",
                 StatusCode::NOT_FOUND,
+            ),
+            UnknownJobReference => (
+                "urn:microswim:problem:unknown-job-reference",
+                "Unknown job reference",
+                StatusCode::UNPROCESSABLE_ENTITY,
             ),
             JobQueueFull => (
                 "urn:microswim:problem:job-queue-full",
