@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Idempotent installer of the verification tools CI needs for the deploy files.
 #
-#   bash .ci/tools.sh               # promtool (apt `prometheus`), yamllint, and the Python venv
+#   bash .ci/tools.sh               # promtool (apt `prometheus`), yamllint, the PostgreSQL server
+#                                   # (the PostgreSQL store tests), and the Python venv
 #   bash .ci/tools.sh --containers  # additionally podman/buildah/runc/debootstrap for deploy/container-smoke.sh
 #
 # The venv lives at $MICROSWIM_VENV (default: <repo>/.venv, git-ignored). Other scripts find the
@@ -20,7 +21,9 @@ PIP_PKGS=(
   "schemathesis==4.32.5"
   "websockets==17.4"
 )
-APT_PKGS=(prometheus yamllint shellcheck curl ca-certificates)
+# postgresql: the server binaries the PostgreSQL store tests start in a temporary directory
+# (tests/common/postgres.rs); the package starts no server of its own here.
+APT_PKGS=(prometheus yamllint shellcheck curl ca-certificates postgresql)
 CONTAINER_PKGS=(podman buildah runc debootstrap skopeo uidmap fuse-overlayfs slirp4netns)
 
 want_containers=0
@@ -53,6 +56,7 @@ else
   log "apt: already installed: ${APT_PKGS[*]}"
 fi
 log "promtool: $(promtool --version 2>&1 | head -1)"
+log "postgresql: $(ls -d /usr/lib/postgresql/*/bin 2>/dev/null | tr '\n' ' ')"
 
 # ---- python venv --------------------------------------------------------------------------
 stamp="$VENV/.microswim-tools-stamp"

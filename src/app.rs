@@ -80,15 +80,15 @@ impl AppState {
         let mut pending = Vec::new();
         let mut registry =
             Registry::new(config.max_sessions, config.session_ttl(), metrics.clone());
-        if let Some(path) = config.store_path() {
+        if let Some(location) = config.store_location() {
             let opts = StoreOptions {
                 synchronous: config.db_synchronous,
                 ..StoreOptions::default()
             };
-            let store = Store::open_with(path, opts).map_err(|e| {
-                std::io::Error::other(format!("opening the store {}: {e}", path.display()))
+            let store = Store::open_at(&location, opts).map_err(|e| {
+                std::io::Error::other(format!("opening the store ({location}): {e}"))
             })?;
-            tracing::info!(path = %path.display(), synchronous = ?config.db_synchronous, "store open");
+            tracing::info!(store = %location, synchronous = ?config.db_synchronous, "store open");
             pending = store
                 .list_sessions()
                 .map_err(|e| std::io::Error::other(format!("reading the store: {e}")))?

@@ -18,6 +18,7 @@
 //! | `log_format` | auto | `json` or `pretty`; auto = pretty on a terminal, else json |
 //! | `max_batch_frames` | 1024 | frames per batch (REST and WebSocket); the body limit follows from it |
 //! | `db_path` | `microswim.db` | the durable store (SQLite file, created if missing): sessions, every accepted frame, events; sessions survive restarts. Empty (`""`) runs without a store: memory only, nothing survives |
+//! | `db_url` | unset | a PostgreSQL store instead of the SQLite file (`postgres://user:password@host:5432/db`, shared by replicas); its migrations run at start; `db_path` is then not used |
 //! | `db_synchronous` | `normal` | `normal`: a committed frame survives `kill -9` and crashes of the process; `full`: also power loss (fsync per group commit) |
 //! | `job_concurrency` | 1 | tuning jobs running at the same time (`/v1/jobs`) |
 //! | `job_queue_depth` | 8 | tuning jobs waiting beyond the running ones (429 past it) |
@@ -76,6 +77,8 @@ pub struct ServiceConfig {
     pub max_batch_frames: usize,
     /// Path of the durable store; `None` or empty: no store (memory only).
     pub db_path: Option<PathBuf>,
+    /// PostgreSQL store URL; when set (non-empty) it is the store and `db_path` is not used.
+    pub db_url: Option<String>,
     /// Durability of the store's commits.
     pub db_synchronous: crate::store::Synchronous,
     /// Tuning jobs running at the same time (at least 1).
@@ -123,6 +126,7 @@ impl Default for ServiceConfig {
             log_format: None,
             max_batch_frames: 1024,
             db_path: Some(PathBuf::from("microswim.db")),
+            db_url: None,
             db_synchronous: crate::store::Synchronous::Normal,
             job_concurrency: 1,
             job_queue_depth: 8,
@@ -142,7 +146,7 @@ impl Default for ServiceConfig {
 }
 
 /// Every configuration key, in documentation order.
-pub const KEYS: [&str; 24] = [
+pub const KEYS: [&str; 25] = [
     "listen",
     "max_sessions",
     "session_ttl_secs",
@@ -154,6 +158,7 @@ pub const KEYS: [&str; 24] = [
     "log_format",
     "max_batch_frames",
     "db_path",
+    "db_url",
     "db_synchronous",
     "job_concurrency",
     "job_queue_depth",
@@ -321,11 +326,17 @@ impl ServiceConfig {
         Ok(())
     }
 
-    /// The store's file, unless the service runs without one (`db_path` unset or empty).
-    pub fn store_path(&self) -> Option<&Path> {
+    /// Where the store is: PostgreSQL when `db_url` is set, else the SQLite file, unless the
+    /// service runs without one (`db_path` unset or empty).
+    pub fn store_location(&self) -> Option<crate::store::StoreLocation> {
+        use crate::store::StoreLocation;
+        if let Some(url) = self.db_url.as_deref().filter(|u| !u.is_empty()) {
+            return Some(StoreLocation::Postgres(url.to_string()));
+        }
         self.db_path
             .as_deref()
             .filter(|p| !p.as_os_str().is_empty())
+            .map(|p| StoreLocation::Sqlite(p.to_path_buf()))
     }
 
     /// What the store keeps of closed recordings.

@@ -83,6 +83,9 @@ struct ServeArgs {
     /// Durable store (SQLite file) [default: microswim.db]; "" runs without a store.
     #[arg(long)]
     db_path: Option<String>,
+    /// PostgreSQL store (postgres://user:password@host:port/db) instead of the SQLite file.
+    #[arg(long)]
+    db_url: Option<String>,
     /// Store durability: normal (survives kill -9) or full (also power loss) [default: normal].
     #[arg(long, value_parser = ["normal", "full"])]
     db_synchronous: Option<String>,
@@ -147,6 +150,7 @@ impl ServeArgs {
         put("log_format", string(self.log_format.clone()));
         put("max_batch_frames", int(self.max_batch_frames));
         put("db_path", string(self.db_path.clone()));
+        put("db_url", string(self.db_url.clone()));
         put("db_synchronous", string(self.db_synchronous.clone()));
         put("auth", string(self.auth.clone()));
         put(

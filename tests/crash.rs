@@ -1,9 +1,12 @@
 //! Crash test of the real binary: stream a recorded run over the WebSocket (pipelined, as an
 //! imaging PC does), `kill -9` the server mid-stream, restart it on the same store, and check
 //! that every acknowledged frame is in the exported record and that the session continues
-//! exactly (bit for bit) where its record stops.
+//! exactly (bit for bit) where its record stops. On both stores: the SQLite file, and
+//! PostgreSQL, where the restarted process stands for the replica that takes over.
 
 mod common;
+#[path = "common/postgres.rs"]
+mod pg;
 
 use std::process::Child;
 use std::time::Duration;
@@ -17,13 +20,28 @@ use tokio_tungstenite::tungstenite::Message;
 
 const BIN: &str = env!("CARGO_BIN_EXE_microswim");
 
-/// `microswim serve` in `dir` (its default store `microswim.db` there) on a free port.
-fn serve(dir: &std::path::Path) -> (Child, String) {
-    common::serve_binary(BIN, dir, &[])
+/// `microswim serve` in `dir` on a free port, on the store `db_url` (PostgreSQL) or, with
+/// `None`, its default store `microswim.db` in `dir`.
+fn serve(dir: &std::path::Path, db_url: Option<&str>) -> (Child, String) {
+    match db_url {
+        Some(url) => common::serve_binary(BIN, dir, &["--db-url", url]),
+        None => common::serve_binary(BIN, dir, &[]),
+    }
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn every_acknowledged_frame_survives_kill_9() {
+    kill_9_and_resume(None).await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn every_acknowledged_frame_survives_kill_9_on_postgres() {
+    if let Some(url) = pg::fresh_database("crash") {
+        kill_9_and_resume(Some(&url)).await;
+    }
+}
+
+async fn kill_9_and_resume(db_url: Option<&str>) {
     let run = UltrasoundRun::parse(&shared_data("circle_default.ultrasound.csv")).unwrap();
     let (_, configs, init) = eval::default_setup(&run);
     let cfg = &configs[0];
@@ -32,7 +50,7 @@ async fn every_acknowledged_frame_survives_kill_9() {
     let dir = tempfile::tempdir().unwrap();
     let http = reqwest::Client::new();
 
-    let (mut child, addr) = serve(dir.path());
+    let (mut child, addr) = serve(dir.path(), db_url);
     let res = http
         .post(format!("http://{addr}/v1/sessions"))
         .json(&run_session_body(&run, cfg, &init))
@@ -81,7 +99,7 @@ async fn every_acknowledged_frame_survives_kill_9() {
     );
 
     // Restart on the same store.
-    let (mut child, addr) = serve(dir.path());
+    let (mut child, addr) = serve(dir.path(), db_url);
     let s: Value = http
         .get(format!("http://{addr}/v1/sessions/{id}"))
         .send()

@@ -1,14 +1,18 @@
 //! Durable sessions through the real server (in process, a store in a temporary directory):
 //! a session continues after a restart exactly where it stopped, its record exports as the
 //! `shared/data` CSV and as NDJSON, deleted sessions are not restored but their records stay
-//! until deleted; and the safety watchdog zeroes the command when frames stop.
+//! until deleted (on the SQLite file and on PostgreSQL); and the safety watchdog zeroes the
+//! command when frames stop.
 
 mod common;
+#[path = "common/postgres.rs"]
+mod pg;
 
 use common::{
     assert_bit_identical, config, config_with_store, recv, run_frame_msg, run_session_body, send,
     shared_data, spawn,
 };
+use microswim::config::ServiceConfig;
 use microswim::data::UltrasoundRun;
 use microswim::eval;
 use serde_json::{Value, json};
@@ -33,17 +37,34 @@ async fn delete(app: &common::TestApp, path: &str) -> u16 {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_session_continues_after_a_restart_exactly_and_its_record_exports() {
+    let dir = tempfile::tempdir().unwrap();
+    let db = dir.path().join("microswim.db");
+    restart_and_export(|| config_with_store(&db)).await;
+}
+
+/// The same on PostgreSQL: the second process stands for the replica that takes over.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_session_continues_after_a_restart_exactly_and_its_record_exports_on_postgres() {
+    let Some(url) = pg::fresh_database("durable") else {
+        return;
+    };
+    restart_and_export(|| ServiceConfig {
+        db_url: Some(url.clone()),
+        ..config()
+    })
+    .await;
+}
+
+async fn restart_and_export(store: impl Fn() -> ServiceConfig) {
     let run = UltrasoundRun::parse(&shared_data("circle_default.ultrasound.csv")).unwrap();
     let (_, configs, init) = eval::default_setup(&run);
     let cfg = &configs[0];
     let lib = eval::run_config(&run, cfg, &init).unwrap();
     let n = run.frames.len();
     let split = n / 2;
-    let dir = tempfile::tempdir().unwrap();
-    let db = dir.path().join("microswim.db");
 
     // First life: half the run.
-    let app = spawn(config_with_store(&db)).await;
+    let app = spawn(store()).await;
     let id = app.create(run_session_body(&run, cfg, &init)).await;
     let gone = app.create(json!({})).await;
     let mut ws = app.ws(&id).await;
@@ -59,7 +80,7 @@ async fn a_session_continues_after_a_restart_exactly_and_its_record_exports() {
     app.stop().await;
 
     // Second life: the session is back with its state; the deleted one is not.
-    let app = spawn(config_with_store(&db)).await;
+    let app = spawn(store()).await;
     let (_, list) = get(&app, "/v1/sessions").await;
     let ids: Vec<&str> = list["sessions"]
         .as_array()

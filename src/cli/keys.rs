@@ -20,6 +20,9 @@ pub struct KeysArgs {
         global = true
     )]
     pub db_path: PathBuf,
+    /// A PostgreSQL store instead (`postgres://…`); the service's `db_url`.
+    #[arg(long, env = "MICROSWIM_DB_URL", global = true)]
+    pub db_url: Option<String>,
     #[command(subcommand)]
     command: KeysCommand,
 }
@@ -55,8 +58,12 @@ pub fn run(args: &KeysArgs) -> Result<(), String> {
         println!("{}", fresh()?.reveal());
         return Ok(());
     }
-    let store =
-        KeyFile::open(&args.db_path).map_err(|e| format!("{}: {e}", args.db_path.display()))?;
+    let store = match args.db_url.as_deref().filter(|u| !u.is_empty()) {
+        Some(url) => KeyFile::connect(url).map_err(|e| format!("--db-url: {e}"))?,
+        None => {
+            KeyFile::open(&args.db_path).map_err(|e| format!("{}: {e}", args.db_path.display()))?
+        }
+    };
     match &args.command {
         KeysCommand::Create {
             tenant,

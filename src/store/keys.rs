@@ -7,10 +7,10 @@ use std::path::Path;
 
 use rusqlite::{Connection, params};
 
-use super::{Store, StoreError, schema};
+use super::{PgStore, SqliteStore, Store, StoreError, schema};
 use crate::auth::{KeyId, KeyRecord, Role, SecretHash, TenantId};
 
-impl Store {
+impl SqliteStore {
     /// Every key record, revoked ones included, by id.
     pub fn keys(&self) -> Result<Vec<KeyRecord>, StoreError> {
         self.with_keys(list)
@@ -43,14 +43,19 @@ impl Store {
     }
 }
 
-/// The `api_keys` table of a store file, opened alone: for the `microswim keys` command, which
-/// may run while a service has the store open (a second [`Store`] on the same file would
-/// also open its frame log, which belongs to one process). A missing file is created with
-/// the schema first (no service can be using it).
-pub struct KeyFile(Connection);
+/// The `api_keys` table of a store, opened alone: for the `microswim keys` command, which may
+/// run while a service has the store open (a second SQLite store on the same file would also
+/// open its frame log, which belongs to one process; PostgreSQL has no such limit). A missing
+/// SQLite file is created with the schema first (no service can be using it).
+pub enum KeyFile {
+    /// The table in a SQLite file.
+    Sqlite(Connection),
+    /// The table in PostgreSQL.
+    Postgres(PgStore),
+}
 
 impl KeyFile {
-    /// Opens the keys of the store at `path`.
+    /// Opens the keys of the SQLite store at `path`.
     pub fn open(path: &Path) -> Result<KeyFile, StoreError> {
         if !path.exists() {
             Store::open(path)?.close()?;
@@ -64,22 +69,40 @@ impl KeyFile {
                 schema::SCHEMA_VERSION
             )));
         }
-        Ok(KeyFile(conn))
+        Ok(KeyFile::Sqlite(conn))
+    }
+
+    /// Opens the keys of the PostgreSQL store at `url` (migrating it if needed).
+    pub fn connect(url: &str) -> Result<KeyFile, StoreError> {
+        let opts = super::StoreOptions {
+            queue_capacity: 1,
+            ..super::StoreOptions::default()
+        };
+        PgStore::connect(url, opts).map(KeyFile::Postgres)
     }
 
     /// Every key record, by id.
     pub fn keys(&self) -> Result<Vec<KeyRecord>, StoreError> {
-        list(&self.0)
+        match self {
+            KeyFile::Sqlite(c) => list(c),
+            KeyFile::Postgres(s) => s.keys(),
+        }
     }
 
     /// Adds a key.
     pub fn insert_key(&self, record: &KeyRecord) -> Result<(), StoreError> {
-        insert(&self.0, record)
+        match self {
+            KeyFile::Sqlite(c) => insert(c, record),
+            KeyFile::Postgres(s) => s.insert_key(record),
+        }
     }
 
     /// Revokes a key (see [`Store::revoke_key`]).
     pub fn revoke_key(&self, id: &KeyId, at_ms: i64) -> Result<Option<KeyRecord>, StoreError> {
-        revoke(&self.0, id, at_ms)
+        match self {
+            KeyFile::Sqlite(c) => revoke(c, id, at_ms),
+            KeyFile::Postgres(s) => s.revoke_key(id, at_ms),
+        }
     }
 }
 

@@ -18,6 +18,10 @@ pub enum StoreError {
     /// The group transaction this write belonged to failed to commit; nothing of it is stored.
     #[error("commit failed: {0}")]
     Commit(Arc<rusqlite::Error>),
+    /// PostgreSQL reported an error (or the connection failed); nothing of the write is
+    /// stored.
+    #[error("PostgreSQL: {0}")]
+    Postgres(Arc<postgres::Error>),
     /// Writing the frame log failed (disk full, I/O error); the frames are not stored.
     #[error("frame log write failed: {0}")]
     Log(Arc<std::io::Error>),
@@ -57,6 +61,12 @@ pub enum StoreError {
     /// The writer thread has stopped.
     #[error("the store writer has stopped")]
     Closed,
+}
+
+impl From<postgres::Error> for StoreError {
+    fn from(e: postgres::Error) -> Self {
+        StoreError::Postgres(Arc::new(e))
+    }
 }
 
 /// `PRAGMA synchronous` of the write connection.

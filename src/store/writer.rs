@@ -512,7 +512,7 @@ pub(super) fn check_seq(id: &str, next: Seq, frames: &[FrameRecord]) -> Result<(
 }
 
 impl Write {
-    fn frames(&self) -> usize {
+    pub(super) fn frames(&self) -> usize {
         match self {
             Write::Append { frames, .. } => frames.len().max(1),
             _ => 1,

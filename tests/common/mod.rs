@@ -430,6 +430,7 @@ pub fn serve_binary(
         .env_remove("MICROSWIM_CONFIG")
         .env_remove("MICROSWIM_LISTEN")
         .env_remove("MICROSWIM_DB_PATH")
+        .env_remove("MICROSWIM_DB_URL")
         .current_dir(dir)
         .stderr(Stdio::piped())
         .spawn()

@@ -40,9 +40,84 @@ fn store_with(id: &str, n: u64) -> Store {
     s
 }
 
-#[test]
-fn round_trip_and_listing() {
-    let s = store_with("a", 10);
+/// The PostgreSQL server of the tests (the integration tests use the same harness).
+#[path = "../../../tests/common/postgres.rs"]
+mod pg_server;
+
+/// A backend the store contract is checked on.
+#[derive(Debug, Clone, Copy)]
+enum Backend {
+    /// A SQLite file in a temporary directory.
+    Sqlite,
+    /// A fresh database on the test PostgreSQL server.
+    Postgres,
+}
+
+/// A store that keeps its temporary directory while it lives.
+struct Opened {
+    store: Store,
+    _dir: Option<tempfile::TempDir>,
+}
+
+impl std::ops::Deref for Opened {
+    type Target = Store;
+    fn deref(&self) -> &Store {
+        &self.store
+    }
+}
+
+/// An empty store of backend `b`; `None` when this machine has no PostgreSQL (the harness
+/// says so, or fails the test when PostgreSQL is required).
+fn empty(b: Backend) -> Option<Opened> {
+    match b {
+        Backend::Sqlite => {
+            let dir = tempfile::tempdir().unwrap();
+            let store = Store::open(dir.path().join("db.sqlite")).unwrap();
+            Some(Opened {
+                store,
+                _dir: Some(dir),
+            })
+        }
+        Backend::Postgres => {
+            let url = pg_server::fresh_database("store")?;
+            let store = Store::Postgres(PgStore::connect(&url, StoreOptions::default()).unwrap());
+            Some(Opened { store, _dir: None })
+        }
+    }
+}
+
+/// [`empty`] with session `id` holding frames `0..n`.
+fn opened(b: Backend, id: &str, n: u64) -> Option<Opened> {
+    let s = empty(b)?;
+    s.create_session(id, CFG, 1_700_000_000_000).wait().unwrap();
+    s.append_frames(id, recs(0..n)).wait().unwrap();
+    Some(s)
+}
+
+/// `fn name(b: Backend) { … }` as the tests `name::sqlite` and `name::postgres`.
+macro_rules! on_both_backends {
+    (fn $name:ident($b:ident: Backend) $body:block) => {
+        mod $name {
+            #[allow(unused_imports)]
+            use super::*;
+            fn check($b: Backend) $body
+            #[test]
+            fn sqlite() {
+                check(Backend::Sqlite)
+            }
+            #[test]
+            fn postgres() {
+                check(Backend::Postgres)
+            }
+        }
+    };
+}
+
+on_both_backends! {
+fn round_trip_and_listing(b: Backend) {
+    let Some(s) = opened(b, "a", 10) else {
+        return;
+    };
     assert_eq!(s.frames("a").unwrap(), recs(0..10));
     let row = s.session("a").unwrap().unwrap();
     assert_eq!((row.frames, row.last_t), (10, Some(9.0 / 30.0)));
@@ -62,10 +137,13 @@ fn round_trip_and_listing() {
     let st = s.stats();
     assert_eq!((st.writes, st.frames, st.failed), (3, 10, 0));
 }
+}
 
-#[test]
-fn nan_outputs_read_back_as_nan() {
-    let s = store_with("a", 0);
+on_both_backends! {
+fn nan_outputs_read_back_as_nan(b: Backend) {
+    let Some(s) = opened(b, "a", 0) else {
+        return;
+    };
     let mut f = rec(0, 0.0);
     f.output.as_mut().unwrap().nis = f64::NAN;
     s.append_frames("a", [f]).wait().unwrap();
@@ -78,10 +156,13 @@ fn nan_outputs_read_back_as_nan() {
             .is_nan()
     );
 }
+}
 
-#[test]
-fn a_batch_is_all_or_nothing() {
-    let s = store_with("a", 3);
+on_both_backends! {
+fn a_batch_is_all_or_nothing(b: Backend) {
+    let Some(s) = opened(b, "a", 3) else {
+        return;
+    };
     let mut bad = recs(3..8);
     bad[3].seq = Seq(9); // a gap inside the batch
     assert!(matches!(
@@ -107,6 +188,7 @@ fn a_batch_is_all_or_nothing() {
     assert_eq!(s.frames("a").unwrap(), recs(0..3));
     s.append_frames("a", recs(3..8)).wait().unwrap();
     assert_eq!(s.frames("a").unwrap(), recs(0..8));
+}
 }
 
 #[test]
@@ -157,9 +239,11 @@ fn a_flush_failing_in_the_database_keeps_the_frames_pending() {
     assert_eq!(s.frames("a").unwrap(), recs(0..9));
 }
 
-#[test]
-fn failures_inside_a_group_do_not_spoil_the_others() {
-    let s = store_with("a", 0);
+on_both_backends! {
+fn failures_inside_a_group_do_not_spoil_the_others(b: Backend) {
+    let Some(s) = opened(b, "a", 0) else {
+        return;
+    };
     // Queued without waiting, so they normally share one group transaction.
     let acks: Vec<Ack> = (0..50u64)
         .map(|k| match k % 5 {
@@ -179,10 +263,14 @@ fn failures_inside_a_group_do_not_spoil_the_others() {
     assert_eq!(s.frames("a").unwrap(), recs(0..30));
     assert!(s.stats().groups < 50);
 }
+}
 
-#[test]
-fn order_is_kept_across_threads_and_seqs_are_checked() {
-    let s = std::sync::Arc::new(Store::in_memory().unwrap());
+on_both_backends! {
+fn order_is_kept_across_threads_and_seqs_are_checked(b: Backend) {
+    let Some(s) = empty(b) else {
+        return;
+    };
+    let s = std::sync::Arc::new(s);
     let handles: Vec<_> = (0..4)
         .map(|i| {
             let s = s.clone();
@@ -221,10 +309,13 @@ fn order_is_kept_across_threads_and_seqs_are_checked() {
         })
     ));
 }
+}
 
-#[test]
-fn create_delete_and_errors() {
-    let s = store_with("a", 5);
+on_both_backends! {
+fn create_delete_and_errors(b: Backend) {
+    let Some(s) = opened(b, "a", 5) else {
+        return;
+    };
     assert!(matches!(
         s.create_session("a", CFG, 0).wait(),
         Err(StoreError::SessionExists(_))
@@ -251,6 +342,7 @@ fn create_delete_and_errors() {
     s.create_session("a", "{}", 2).wait().unwrap();
     s.append_frames("a", recs(0..1)).wait().unwrap();
     assert_eq!(s.frames("a").unwrap(), recs(0..1));
+}
 }
 
 #[test]
@@ -394,9 +486,11 @@ fn event(at_seq: u64, kind: &str) -> EventRecord {
     }
 }
 
-#[test]
-fn events_are_ordered_with_the_frames_and_closed_sessions_take_nothing() {
-    let s = store_with("a", 3);
+on_both_backends! {
+fn events_are_ordered_with_the_frames_and_closed_sessions_take_nothing(b: Backend) {
+    let Some(s) = opened(b, "a", 3) else {
+        return;
+    };
     s.append_event("a", event(3, "rho")).wait().unwrap();
     s.append_event("a", event(3, "reset")).wait().unwrap();
     // An event must sit at the current frame count: not before, not ahead.
@@ -468,6 +562,7 @@ fn events_are_ordered_with_the_frames_and_closed_sessions_take_nothing() {
     // The id is free again, with no leftover events.
     s.create_session("a", "{}", 1).wait().unwrap();
     assert!(s.events("a").unwrap().is_empty());
+}
 }
 
 /// Continuous commits never let a PASSIVE checkpoint rewind the WAL by itself; the writer's
@@ -632,7 +727,7 @@ fn log_segments_rotate_and_are_deleted_once_flushed() {
     }
     // Once the writer has caught up (a read of everything flushes it all), the old segments
     // are gone.
-    s.read(None, |_| Ok(())).unwrap();
+    s.sqlite().read(None, |_| Ok(())).unwrap();
     assert!(
         segments(dir.path()).len() <= 2,
         "{:?}",
@@ -665,13 +760,14 @@ fn the_full_durability_mode_recovers_the_same_record() {
     assert_eq!(s.frames("a").unwrap(), recs(0..50));
 }
 
-/// A read sees every frame acknowledged before it began, as a contiguous prefix, while
-/// appends go on (each read flushes the session's logged frames first).
-#[test]
-fn reads_see_every_acknowledged_frame_while_appends_go_on() {
-    let dir = tempfile::tempdir().unwrap();
-    let path = dir.path().join("db.sqlite");
-    let s = std::sync::Arc::new(Store::open(&path).unwrap());
+// A read sees every frame acknowledged before it began, as a contiguous prefix, while
+// appends go on (each read flushes the session's logged frames first).
+on_both_backends! {
+fn reads_see_every_acknowledged_frame_while_appends_go_on(b: Backend) {
+    let Some(s) = empty(b) else {
+        return;
+    };
+    let s = std::sync::Arc::new(s);
     s.create_session("a", CFG, 0).wait().unwrap();
     let acked = std::sync::Arc::new(std::sync::atomic::AtomicU64::new(0));
     let writer = {
@@ -696,6 +792,7 @@ fn reads_see_every_acknowledged_frame_while_appends_go_on() {
     }
     writer.join().unwrap();
     assert!(reads > 1);
+}
 }
 
 /// A crash in the middle of a log write leaves a torn record at the end of the segment: the
@@ -816,12 +913,13 @@ fn a_writer_that_falls_behind_holds_appends_back() {
     let reader = {
         let s = s.clone();
         std::thread::spawn(move || {
-            s.read(None, move |_| {
-                held_tx.send(()).unwrap();
-                hold_rx.recv().unwrap();
-                Ok(())
-            })
-            .unwrap()
+            s.sqlite()
+                .read(None, move |_| {
+                    held_tx.send(()).unwrap();
+                    hold_rx.recv().unwrap();
+                    Ok(())
+                })
+                .unwrap()
         })
     };
     held_rx.recv().unwrap();
@@ -879,10 +977,11 @@ fn the_listing_counts_logged_frames_without_flushing_them() {
     assert_eq!(s.session("b").unwrap().unwrap().last_t, t(2));
 }
 
-#[test]
-fn purge_deletes_closed_recordings_by_age_and_size_and_keeps_live_ones() {
-    let dir = tempfile::tempdir().unwrap();
-    let s = Store::open(dir.path().join("r.db")).unwrap();
+on_both_backends! {
+fn purge_deletes_closed_recordings_by_age_and_size_and_keeps_live_ones(b: Backend) {
+    let Some(s) = empty(b) else {
+        return;
+    };
     for (id, n) in [("live", 300), ("old", 300), ("mid", 300), ("new", 300)] {
         s.create_session(id, CFG, 0).wait().unwrap();
         s.append_frames(id, recs(0..n)).wait().unwrap();
@@ -936,4 +1035,102 @@ fn purge_deletes_closed_recordings_by_age_and_size_and_keeps_live_ones() {
     let (plan, _) = s.purge(&by_size, 3_000).unwrap();
     assert_eq!(plan.delete[0].0.id, "new");
     assert_eq!(s.frames("live").unwrap().len(), 301);
+}
+}
+
+/// Migrations run once however many replicas connect at the same time; reconnecting applies
+/// nothing and keeps the data; a database a newer build migrated is refused and untouched.
+#[test]
+fn postgres_migrations_run_once_and_a_newer_schema_is_refused() {
+    let Some(url) = pg_server::fresh_database("migrations") else {
+        return;
+    };
+    let stores: Vec<_> = (0..3)
+        .map(|_| {
+            let url = url.clone();
+            std::thread::spawn(move || PgStore::connect(&url, StoreOptions::default()).unwrap())
+        })
+        .collect::<Vec<_>>()
+        .into_iter()
+        .map(|h| h.join().unwrap())
+        .collect();
+    stores[0].create_session("a", CFG, 0).wait().unwrap();
+    stores[1].append_frames("a", recs(0..3)).wait().unwrap();
+    assert_eq!(stores[2].frames("a").unwrap(), recs(0..3));
+    drop(stores);
+    let again = PgStore::connect(&url, StoreOptions::default()).unwrap();
+    assert_eq!(again.frames("a").unwrap(), recs(0..3));
+    drop(again);
+
+    let mut admin = postgres::Client::connect(&url, postgres::NoTls).unwrap();
+    let applied: Vec<i32> = admin
+        .query("SELECT version FROM microswim_schema ORDER BY version", &[])
+        .unwrap()
+        .iter()
+        .map(|r| r.get(0))
+        .collect();
+    let shipped: Vec<i32> = POSTGRES_MIGRATIONS.iter().map(|m| m.0).collect();
+    assert_eq!(applied, shipped);
+    admin
+        .execute("INSERT INTO microswim_schema (version) VALUES (999)", &[])
+        .unwrap();
+    match PgStore::connect(&url, StoreOptions::default()) {
+        Err(StoreError::UnknownSchema { found: 999, .. }) => {}
+        other => panic!("a newer schema must be refused, got {other:?}"),
+    }
+    let frames: i64 = admin
+        .query_one("SELECT next_seq FROM sessions WHERE id = 'a'", &[])
+        .unwrap()
+        .get(0);
+    assert_eq!(frames, 3, "left untouched");
+}
+
+/// The server ends the store's connections (a restart, a failover of the database): the
+/// store reconnects, and neither the next write nor the next read sees an error.
+#[test]
+fn postgres_connections_that_break_are_reopened() {
+    let Some(url) = pg_server::fresh_database("reconnect") else {
+        return;
+    };
+    let s = PgStore::connect(&url, StoreOptions::default()).unwrap();
+    s.create_session("a", CFG, 0).wait().unwrap();
+    s.append_frames("a", recs(0..2)).wait().unwrap();
+    let mut admin = postgres::Client::connect(&url, postgres::NoTls).unwrap();
+    let ended = admin
+        .query(
+            "SELECT pg_terminate_backend(pid) FROM pg_stat_activity
+             WHERE application_name = 'microswim' AND datname = current_database()",
+            &[],
+        )
+        .unwrap()
+        .len();
+    assert_eq!(ended, 2, "the writer's and the reader's connections");
+    // The next write finds its connection dead before COMMIT, so it is retried on a new one;
+    // the next read likewise.
+    s.append_frames("a", recs(2..3)).wait().unwrap();
+    assert_eq!(s.frames("a").unwrap(), recs(0..3));
+    s.append_frames("a", recs(3..5)).wait().unwrap();
+    assert_eq!(s.session("a").unwrap().unwrap().frames, 5);
+}
+
+on_both_backends! {
+fn api_keys_are_stored_listed_and_revoked(b: Backend) {
+    use crate::auth::{ApiToken, KeyRecord, Role};
+    let Some(s) = empty(b) else {
+        return;
+    };
+    let token = ApiToken::generate().unwrap();
+    let key = KeyRecord::new(&token, "lab-a".parse().unwrap(), Role::Operator, "rig 2".into(), 7);
+    s.insert_key(&key).unwrap();
+    assert!(matches!(s.insert_key(&key), Err(StoreError::Invalid(_))), "the id exists");
+    assert_eq!(s.keys().unwrap(), std::slice::from_ref(&key));
+    let revoked = s.revoke_key(&key.id, 9).unwrap().unwrap();
+    assert_eq!(revoked.revoked_at_ms, Some(9));
+    // Revoking twice keeps the first time; an unknown id is None.
+    assert_eq!(s.revoke_key(&key.id, 11).unwrap().unwrap().revoked_at_ms, Some(9));
+    let other = ApiToken::generate().unwrap();
+    let other = KeyRecord::new(&other, "lab-b".parse().unwrap(), Role::Viewer, String::new(), 8);
+    assert!(s.revoke_key(&other.id, 12).unwrap().is_none());
+    assert_eq!(s.keys().unwrap(), [revoked]);
+}
 }

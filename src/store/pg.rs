@@ -1,0 +1,877 @@
+//! The PostgreSQL backend (`db_url = "postgres://…"`): the same records and the same
+//! acknowledgement contract as the SQLite store, in a server several replicas share.
+//!
+//! ## Schema and migrations
+//! [`MIGRATIONS`] are applied in order at connect, each once, in one transaction under a
+//! transaction-level advisory lock (replicas starting together migrate once); applied versions
+//! are rows of `microswim_schema`. A database with a version this build does not know is
+//! refused ([`StoreError::UnknownSchema`]) and left untouched.
+//! * `sessions`: id, configuration JSON, creation and closing times, and the running totals
+//!   the listing reports (`next_seq`, `last_t`, `events`), so that listing reads one table.
+//! * `frame_chunks`: one row per acknowledged append call: its frames as the frame-log records
+//!   of `log.rs` back to back (checksummed; the record's session field is 0 here, the row's
+//!   `sid` says whose they are), `first_seq..=last_seq`.
+//! * `events`, `api_keys`: as in SQLite.
+//!
+//! ## Writes
+//! One writer thread owns one connection and commits everything queued together, one
+//! transaction per group, with PostgreSQL's `synchronous_commit` (the server's default, `on`):
+//! an [`Ack`] resolves `Ok` only after the server has made the group durable. Each write is a
+//! guarded statement that either changes nothing and is refused (unknown or closed session,
+//! wrong `seq`: `UPDATE … WHERE next_seq = $expected … RETURNING`) or succeeds, so a refusal
+//! does not spoil its group; a database error aborts the group, which is then retried one write
+//! per transaction so that only the failing write fails. A broken connection is reopened at the
+//! next group. Reads run on a second connection (`REPEATABLE READ` for a whole record): every
+//! acknowledged write is committed, so every read sees it.
+
+use std::sync::atomic::Ordering;
+use std::sync::mpsc::{self, Receiver, SyncSender};
+use std::sync::{Arc, Mutex};
+use std::thread::JoinHandle;
+use std::time::Duration;
+
+use postgres::{Client, IsolationLevel, NoTls, Statement, Transaction};
+
+use super::log as frame_log;
+use super::types::{Counters, RowId, check_id, check_json};
+use super::writer::{Ack, Done, Write, check_seq};
+use super::{
+    EventRecord, FrameRecord, RecordingSize, SessionRecord, SessionRow, StoreError, StoreOptions,
+    StoreStats,
+};
+use crate::auth::{KeyId, KeyRecord, Role, SecretHash, TenantId};
+use crate::ids::Seq;
+
+/// Session field of the frame records kept in `frame_chunks` (the row's `sid` is the owner).
+const RECORD_SID: RowId = RowId(0);
+
+/// The key of the advisory lock migrations run under.
+const MIGRATION_LOCK: i64 = 0x6d69_6372_6f73_7769; // "microswi"
+
+/// Versioned migrations, applied in order; never edit one that has shipped, add the next.
+pub const MIGRATIONS: &[(i32, &str)] = &[(
+    1,
+    "
+CREATE TABLE sessions (
+    sid           bigint GENERATED ALWAYS AS IDENTITY PRIMARY KEY,
+    id            text   NOT NULL UNIQUE,
+    config_json   text   NOT NULL,
+    created_at_ms bigint NOT NULL,
+    closed_at_ms  bigint,
+    next_seq      bigint NOT NULL DEFAULT 0 CHECK (next_seq >= 0),
+    last_t        double precision,
+    events        bigint NOT NULL DEFAULT 0
+);
+CREATE TABLE frame_chunks (
+    sid       bigint NOT NULL REFERENCES sessions (sid) ON DELETE CASCADE,
+    first_seq bigint NOT NULL,
+    last_seq  bigint NOT NULL,
+    records   bytea  NOT NULL,
+    PRIMARY KEY (sid, first_seq)
+);
+CREATE TABLE events (
+    eid          bigint GENERATED ALWAYS AS IDENTITY PRIMARY KEY,
+    sid          bigint NOT NULL REFERENCES sessions (sid) ON DELETE CASCADE,
+    at_seq       bigint NOT NULL,
+    kind         text   NOT NULL,
+    payload_json text   NOT NULL,
+    at_ms        bigint NOT NULL
+);
+CREATE INDEX events_by_session ON events (sid, eid);
+CREATE TABLE api_keys (
+    id            text   PRIMARY KEY,
+    tenant        text   NOT NULL,
+    role          text   NOT NULL CHECK (role IN ('admin', 'operator', 'viewer')),
+    secret_sha256 bytea  NOT NULL CHECK (octet_length(secret_sha256) = 32),
+    label         text   NOT NULL DEFAULT '',
+    created_at_ms bigint NOT NULL,
+    revoked_at_ms bigint
+);
+",
+)];
+
+/// The newest schema version this build writes.
+pub fn schema_version() -> i32 {
+    MIGRATIONS.last().map_or(0, |m| m.0)
+}
+
+/// What the writer thread receives.
+enum Op {
+    Write(Write, Done),
+}
+
+/// The PostgreSQL store: see the module docs. Share it as `Arc`; dropping it commits what is
+/// queued and stops the writer.
+pub struct PgStore {
+    tx: Option<SyncSender<Op>>,
+    thread: Option<JoinHandle<()>>,
+    reader: Reader,
+    counters: Arc<Counters>,
+}
+
+/// A connection that reopens itself after it broke.
+struct Conn {
+    config: postgres::Config,
+    client: Option<Client>,
+}
+
+impl Conn {
+    fn open(config: &postgres::Config) -> Result<Conn, StoreError> {
+        let client = config.connect(NoTls)?;
+        Ok(Conn {
+            config: config.clone(),
+            client: Some(client),
+        })
+    }
+
+    /// Runs `f` on the connection; a database failure drops it (the next use opens a new
+    /// one: a connection the server ended is not always seen as closed at once).
+    fn run<T>(
+        &mut self,
+        f: impl FnOnce(&mut Client) -> Result<T, StoreError>,
+    ) -> Result<T, StoreError> {
+        let out = self.get().and_then(f);
+        if matches!(out, Err(StoreError::Postgres(_))) {
+            self.client = None;
+        }
+        out
+    }
+
+    fn get(&mut self) -> Result<&mut Client, StoreError> {
+        if self.client.as_ref().is_none_or(Client::is_closed) {
+            self.client = None;
+            self.client = Some(self.config.connect(NoTls)?);
+        }
+        Ok(self.client.as_mut().expect("just connected"))
+    }
+}
+
+impl PgStore {
+    /// Connects to `url` (`postgres://user@host:port/db`, libpq syntax also accepted), applies
+    /// the missing migrations and starts the writer.
+    pub fn connect(url: &str, opts: StoreOptions) -> Result<PgStore, StoreError> {
+        let mut config: postgres::Config = url
+            .parse()
+            .map_err(|e| StoreError::Invalid(format!("db_url: {e}")))?;
+        if config.get_connect_timeout().is_none() {
+            config.connect_timeout(Duration::from_secs(5));
+        }
+        config.application_name("microswim");
+        // The client blocks on a runtime of its own, which panics on a thread that drives an
+        // async runtime: every connection lives on a thread of the store's.
+        let (tx, rx) = mpsc::sync_channel(opts.queue_capacity.max(1));
+        let counters = Arc::new(Counters::default());
+        let c = counters.clone();
+        let max_frames = opts.max_group_frames.max(1);
+        let (ready_tx, ready_rx) = mpsc::sync_channel(1);
+        let writer_config = config.clone();
+        let thread = std::thread::Builder::new()
+            .name("microswim-pg-store".into())
+            .spawn(move || {
+                let opened =
+                    Conn::open(&writer_config).and_then(|mut w| migrate(w.get()?).map(|()| w));
+                match opened {
+                    Ok(w) => {
+                        let _ = ready_tx.send(Ok(()));
+                        run(w, rx, max_frames, &c);
+                    }
+                    Err(e) => {
+                        let _ = ready_tx.send(Err(e));
+                    }
+                }
+            })
+            .map_err(|e| StoreError::Invalid(format!("cannot start the writer thread: {e}")))?;
+        ready_rx.recv().map_err(|_| StoreError::Closed)??;
+        let reader = Reader::start(&config)?;
+        Ok(PgStore {
+            tx: Some(tx),
+            thread: Some(thread),
+            reader,
+            counters,
+        })
+    }
+
+    /// See [`super::Store::create_session`].
+    pub fn create_session(&self, id: &str, config_json: &str, created_at_ms: i64) -> Ack {
+        if let Err(e) = check_id(id).and_then(|()| check_json(config_json)) {
+            return Ack::ready(Err(e));
+        }
+        self.send(Write::Create {
+            id: id.to_string(),
+            config_json: config_json.to_string(),
+            created_at_ms,
+        })
+    }
+
+    /// See [`super::Store::append_frames`].
+    pub fn append_frames(&self, id: &str, frames: Vec<FrameRecord>) -> Ack {
+        if let Err(e) = check_id(id).and_then(|()| frames.iter().try_for_each(|f| f.validate())) {
+            return Ack::ready(Err(e));
+        }
+        self.send(Write::Append {
+            id: id.to_string(),
+            frames,
+        })
+    }
+
+    /// See [`super::Store::delete_session`].
+    pub fn delete_session(&self, id: &str) -> Ack {
+        self.send(Write::Delete { id: id.to_string() })
+    }
+
+    /// See [`super::Store::append_event`].
+    pub fn append_event(&self, id: &str, event: EventRecord) -> Ack {
+        if let Err(e) = check_id(id).and_then(|()| check_json(&event.payload_json)) {
+            return Ack::ready(Err(e));
+        }
+        self.send(Write::Event {
+            id: id.to_string(),
+            event,
+        })
+    }
+
+    /// See [`super::Store::close_session`].
+    pub fn close_session(&self, id: &str, at_ms: i64) -> Ack {
+        self.send(Write::Close {
+            id: id.to_string(),
+            at_ms,
+        })
+    }
+
+    /// Every session, by id.
+    pub fn list_sessions(&self) -> Result<Vec<SessionRow>, StoreError> {
+        self.read(|c| sessions(c, None))
+    }
+
+    /// One session, if it exists.
+    pub fn session(&self, id: &str) -> Result<Option<SessionRow>, StoreError> {
+        let id = id.to_string();
+        self.read(move |c| Ok(sessions(c, Some(&id))?.pop()))
+    }
+
+    /// A session's frames in `seq` order.
+    pub fn frames(&self, id: &str) -> Result<Vec<FrameRecord>, StoreError> {
+        let id = id.to_string();
+        self.read(move |c| {
+            let id = id.as_str();
+            let mut tx = snapshot(c)?;
+            let sid = sid_of(&mut tx, id)?;
+            let out = frames(&mut tx, id, sid)?;
+            tx.commit()?;
+            Ok(out)
+        })
+    }
+
+    /// A session's events in order.
+    pub fn events(&self, id: &str) -> Result<Vec<EventRecord>, StoreError> {
+        let id = id.to_string();
+        self.read(move |c| {
+            let id = id.as_str();
+            let mut tx = snapshot(c)?;
+            let sid = sid_of(&mut tx, id)?;
+            let out = events(&mut tx, sid)?;
+            tx.commit()?;
+            Ok(out)
+        })
+    }
+
+    /// A session's whole record, read in one snapshot.
+    pub fn record(&self, id: &str) -> Result<SessionRecord, StoreError> {
+        let id = id.to_string();
+        self.read(move |c| {
+            let id = id.as_str();
+            let mut tx = snapshot(c)?;
+            let row = sessions(&mut tx, Some(id))?
+                .pop()
+                .ok_or_else(|| StoreError::UnknownSession(id.to_string()))?;
+            let sid = sid_of(&mut tx, id)?;
+            let frames = frames(&mut tx, id, sid)?;
+            let events = events(&mut tx, sid)?;
+            tx.commit()?;
+            Ok(SessionRecord {
+                row,
+                frames,
+                events,
+            })
+        })
+    }
+
+    /// Every recording's size: configuration, frame records and event payloads, in bytes.
+    pub fn recording_sizes(&self) -> Result<Vec<RecordingSize>, StoreError> {
+        let rows = self.read(|c| {
+            Ok(c.query(
+                "SELECT s.id, s.closed_at_ms, octet_length(s.config_json)::bigint
+                     + COALESCE((SELECT sum(octet_length(c.records)) FROM frame_chunks c WHERE c.sid = s.sid), 0)::bigint
+                     + COALESCE((SELECT sum(octet_length(e.payload_json)) FROM events e WHERE e.sid = s.sid), 0)::bigint
+                 FROM sessions s ORDER BY s.sid",
+                &[],
+            )?)
+        })?;
+        Ok(rows
+            .iter()
+            .map(|r| RecordingSize {
+                id: r.get(0),
+                closed_at_ms: r.get(1),
+                bytes: r.get::<_, i64>(2).max(0) as u64,
+            })
+            .collect())
+    }
+
+    /// Writer counters since connect (the SQLite-only fields stay 0).
+    pub fn stats(&self) -> StoreStats {
+        let c = &self.counters;
+        StoreStats {
+            groups: c.groups.load(Ordering::Relaxed),
+            writes: c.writes.load(Ordering::Relaxed),
+            frames: c.frames.load(Ordering::Relaxed),
+            failed: c.failed.load(Ordering::Relaxed),
+            ..StoreStats::default()
+        }
+    }
+
+    /// Every key record, revoked ones included, by id.
+    pub fn keys(&self) -> Result<Vec<KeyRecord>, StoreError> {
+        self.read(list_keys)
+    }
+
+    /// Adds a key. Fails with [`StoreError::Invalid`] if its id exists.
+    pub fn insert_key(&self, r: &KeyRecord) -> Result<(), StoreError> {
+        let exists = format!("key {} exists", r.id);
+        let r = r.clone();
+        let n = self.once(move |c| {
+            Ok(c.execute(
+                "INSERT INTO api_keys (id, tenant, role, secret_sha256, label, created_at_ms, revoked_at_ms)
+                 VALUES ($1, $2, $3, $4, $5, $6, $7) ON CONFLICT (id) DO NOTHING",
+                &[
+                    &r.id.as_str(),
+                    &r.tenant.as_str(),
+                    &r.role.as_str(),
+                    &&r.hash.0[..],
+                    &r.label,
+                    &r.created_at_ms,
+                    &r.revoked_at_ms,
+                ],
+            )?)
+        })?;
+        if n == 0 {
+            return Err(StoreError::Invalid(exists));
+        }
+        Ok(())
+    }
+
+    /// Revokes a key (see [`super::Store::revoke_key`]).
+    pub fn revoke_key(&self, id: &KeyId, at_ms: i64) -> Result<Option<KeyRecord>, StoreError> {
+        let id = id.clone();
+        self.once(move |c| {
+            c.execute(
+                "UPDATE api_keys SET revoked_at_ms = $2 WHERE id = $1 AND revoked_at_ms IS NULL",
+                &[&id.as_str(), &at_ms],
+            )?;
+            Ok(list_keys(c)?.into_iter().find(|r| r.id == id))
+        })
+    }
+
+    /// Commits everything queued and stops the writer.
+    pub fn close(mut self) -> Result<(), StoreError> {
+        self.shutdown()
+    }
+
+    fn shutdown(&mut self) -> Result<(), StoreError> {
+        drop(self.tx.take());
+        match self.thread.take() {
+            Some(t) => t.join().map_err(|_| StoreError::Closed),
+            None => Ok(()),
+        }
+    }
+
+    fn send(&self, w: Write) -> Ack {
+        let (done, ack) = Ack::pair();
+        match &self.tx {
+            Some(tx) if tx.send(Op::Write(w, done)).is_ok() => ack,
+            _ => Ack::ready(Err(StoreError::Closed)),
+        }
+    }
+
+    /// Runs the read `f` on the read thread's connection. A database failure drops the
+    /// connection, and the read is tried once more on a new one: a connection the server ended
+    /// since the last read (a restart, a failover) costs no error. Reads change nothing, so a
+    /// retry is safe.
+    fn read<T: Send + 'static>(
+        &self,
+        f: impl Fn(&mut Client) -> Result<T, StoreError> + Send + 'static,
+    ) -> Result<T, StoreError> {
+        self.reader.call(move |conn| match conn.run(&f) {
+            Err(StoreError::Postgres(_)) => conn.run(&f),
+            other => other,
+        })
+    }
+
+    /// Runs `f` once on the read thread's connection (for writes outside the frame path).
+    fn once<T: Send + 'static>(
+        &self,
+        f: impl FnOnce(&mut Client) -> Result<T, StoreError> + Send + 'static,
+    ) -> Result<T, StoreError> {
+        self.reader.call(move |conn| conn.run(f))
+    }
+}
+
+/// A job of the read thread.
+type ReadJob = Box<dyn FnOnce(&mut Conn) + Send>;
+
+/// The thread that owns the read connection and runs reads one at a time.
+struct Reader {
+    tx: Mutex<Option<mpsc::Sender<ReadJob>>>,
+    thread: Option<JoinHandle<()>>,
+}
+
+impl Reader {
+    fn start(config: &postgres::Config) -> Result<Reader, StoreError> {
+        let (tx, rx) = mpsc::channel::<ReadJob>();
+        let (ready_tx, ready_rx) = mpsc::sync_channel(1);
+        let config = config.clone();
+        let thread = std::thread::Builder::new()
+            .name("microswim-pg-read".into())
+            .spawn(move || match Conn::open(&config) {
+                Ok(mut conn) => {
+                    let _ = ready_tx.send(Ok(()));
+                    for job in rx {
+                        job(&mut conn);
+                    }
+                }
+                Err(e) => {
+                    let _ = ready_tx.send(Err(e));
+                }
+            })
+            .map_err(|e| StoreError::Invalid(format!("cannot start the read thread: {e}")))?;
+        ready_rx.recv().map_err(|_| StoreError::Closed)??;
+        Ok(Reader {
+            tx: Mutex::new(Some(tx)),
+            thread: Some(thread),
+        })
+    }
+
+    /// Runs `f` on the read thread and waits for its answer.
+    fn call<T: Send + 'static>(
+        &self,
+        f: impl FnOnce(&mut Conn) -> Result<T, StoreError> + Send + 'static,
+    ) -> Result<T, StoreError> {
+        let (done, answer) = mpsc::sync_channel(1);
+        let job: ReadJob = Box::new(move |conn| {
+            let _ = done.send(f(conn));
+        });
+        let sent = match &*self.tx.lock().unwrap_or_else(|p| p.into_inner()) {
+            Some(tx) => tx.send(job).is_ok(),
+            None => false,
+        };
+        if !sent {
+            return Err(StoreError::Closed);
+        }
+        answer.recv().map_err(|_| StoreError::Closed)?
+    }
+}
+
+impl Drop for Reader {
+    fn drop(&mut self) {
+        drop(self.tx.lock().unwrap_or_else(|p| p.into_inner()).take());
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
+impl std::fmt::Debug for PgStore {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("PgStore")
+            .field("stats", &self.stats())
+            .finish_non_exhaustive()
+    }
+}
+
+impl Drop for PgStore {
+    fn drop(&mut self) {
+        let _ = self.shutdown();
+    }
+}
+
+fn migrate(client: &mut Client) -> Result<(), StoreError> {
+    let mut tx = client.transaction()?;
+    tx.execute("SELECT pg_advisory_xact_lock($1)", &[&MIGRATION_LOCK])?;
+    tx.batch_execute(
+        "CREATE TABLE IF NOT EXISTS microswim_schema (
+             version    integer PRIMARY KEY,
+             applied_at timestamptz NOT NULL DEFAULT now()
+         )",
+    )?;
+    let found: Option<i32> = tx
+        .query_one("SELECT max(version) FROM microswim_schema", &[])?
+        .get(0);
+    let found = found.unwrap_or(0);
+    if found > schema_version() {
+        return Err(StoreError::UnknownSchema {
+            found: found.into(),
+            supported: schema_version().into(),
+        });
+    }
+    for (version, sql) in MIGRATIONS.iter().filter(|(v, _)| *v > found) {
+        tx.batch_execute(sql)?;
+        tx.execute(
+            "INSERT INTO microswim_schema (version) VALUES ($1)",
+            &[version],
+        )?;
+        tracing::info!(version, "PostgreSQL store: migration applied");
+    }
+    tx.commit()?;
+    Ok(())
+}
+
+/// The writer's prepared statements.
+struct Statements {
+    create: Statement,
+    /// Advances an open session's `next_seq` from the expected value: the append's guard.
+    advance: Statement,
+    insert_chunk: Statement,
+    /// Counts an event of an open session whose frame count is the event's `at_seq`.
+    count_event: Statement,
+    insert_event: Statement,
+    close: Statement,
+    delete: Statement,
+    /// Why a guarded write changed nothing: the session's `next_seq` and closed flag.
+    state: Statement,
+}
+
+impl Statements {
+    fn prepare(c: &mut Client) -> Result<Statements, StoreError> {
+        Ok(Statements {
+            create: c.prepare(
+                "INSERT INTO sessions (id, config_json, created_at_ms) VALUES ($1, $2, $3)
+                 ON CONFLICT (id) DO NOTHING",
+            )?,
+            advance: c.prepare(
+                "UPDATE sessions SET next_seq = $3, last_t = $4
+                 WHERE id = $1 AND next_seq = $2 AND closed_at_ms IS NULL RETURNING sid",
+            )?,
+            insert_chunk: c.prepare(
+                "INSERT INTO frame_chunks (sid, first_seq, last_seq, records) VALUES ($1, $2, $3, $4)",
+            )?,
+            count_event: c.prepare(
+                "UPDATE sessions SET events = events + 1
+                 WHERE id = $1 AND next_seq = $2 AND closed_at_ms IS NULL RETURNING sid",
+            )?,
+            insert_event: c.prepare(
+                "INSERT INTO events (sid, at_seq, kind, payload_json, at_ms) VALUES ($1, $2, $3, $4, $5)",
+            )?,
+            close: c.prepare(
+                "UPDATE sessions SET closed_at_ms = COALESCE(closed_at_ms, $2) WHERE id = $1",
+            )?,
+            delete: c.prepare("DELETE FROM sessions WHERE id = $1")?,
+            state: c.prepare(
+                "SELECT next_seq, closed_at_ms IS NOT NULL FROM sessions WHERE id = $1",
+            )?,
+        })
+    }
+}
+
+/// The writer loop: returns when every handle is gone and the queue is drained.
+fn run(mut conn: Conn, rx: Receiver<Op>, max_frames: usize, c: &Counters) {
+    let mut prepared: Option<Statements> = None;
+    let mut buf = Vec::new();
+    let mut group: Vec<(Write, Done)> = Vec::new();
+    while let Ok(Op::Write(first, done)) = rx.recv() {
+        let mut frames = first.frames();
+        group.push((first, done));
+        while frames < max_frames {
+            match rx.try_recv() {
+                Ok(Op::Write(w, done)) => {
+                    frames += w.frames();
+                    group.push((w, done));
+                }
+                Err(_) => break,
+            }
+        }
+        let results = commit(&mut conn, &mut prepared, &group, &mut buf);
+        c.groups.fetch_add(1, Ordering::Relaxed);
+        for ((w, done), r) in group.drain(..).zip(results) {
+            match &r {
+                Ok(()) => {
+                    c.writes.fetch_add(1, Ordering::Relaxed);
+                    if let Write::Append { frames, .. } = &w {
+                        c.frames.fetch_add(frames.len() as u64, Ordering::Relaxed);
+                    }
+                }
+                Err(_) => {
+                    c.failed.fetch_add(1, Ordering::Relaxed);
+                }
+            }
+            let _ = done.send(r);
+        }
+    }
+}
+
+/// Commits `group` in one transaction. If the transaction fails before its `COMMIT` was sent
+/// (a write the database refused, a connection found dead), each write is tried again in a
+/// transaction of its own on a working connection, so that only a failing write fails and a
+/// dropped connection costs nothing. A failure of the `COMMIT` itself is not retried: the
+/// server may have committed, so the group's writes answer the error (not acknowledged),
+/// and a retried append would be refused for its `seq`. One result per write, in order.
+fn commit(
+    conn: &mut Conn,
+    prepared: &mut Option<Statements>,
+    group: &[(Write, Done)],
+    buf: &mut Vec<u8>,
+) -> Vec<Result<(), StoreError>> {
+    let all = || group.iter().map(|(w, _)| w);
+    match commit_writes(conn, prepared, all(), buf) {
+        Ok(results) => results,
+        Err(Failed::Before(_)) => all()
+            .map(
+                |w| match commit_writes(conn, prepared, std::iter::once(w), buf) {
+                    Ok(mut r) => r.pop().unwrap_or(Err(StoreError::Closed)),
+                    Err(Failed::Before(e)) => Err(e),
+                    Err(Failed::AtCommit(e)) => Err(StoreError::Postgres(e)),
+                },
+            )
+            .collect(),
+        Err(Failed::AtCommit(e)) => group
+            .iter()
+            .map(|_| Err(StoreError::Postgres(e.clone())))
+            .collect(),
+    }
+}
+
+/// How a group's transaction failed; nothing of it is acknowledged either way.
+enum Failed {
+    /// Before `COMMIT` was sent: nothing of it is stored.
+    Before(StoreError),
+    /// At `COMMIT`: the server may or may not have committed it.
+    AtCommit(Arc<postgres::Error>),
+}
+
+/// One transaction over `writes`: `Ok` holds each write's outcome (a refusal is `Err` in it
+/// and changed nothing). After any failure the connection is dropped (the next use opens a
+/// new one): a session cut by the server is not always seen as closed at once.
+fn commit_writes<'a>(
+    conn: &mut Conn,
+    prepared: &mut Option<Statements>,
+    writes: impl Iterator<Item = &'a Write>,
+    buf: &mut Vec<u8>,
+) -> Result<Vec<Result<(), StoreError>>, Failed> {
+    let outcome = (|| {
+        let client = conn.get().map_err(Failed::Before)?;
+        if prepared.is_none() {
+            *prepared = Some(Statements::prepare(client).map_err(Failed::Before)?);
+        }
+        let st = prepared.as_ref().expect("prepared above");
+        let mut tx = client.transaction().map_err(|e| Failed::Before(e.into()))?;
+        let mut results = Vec::new();
+        for w in writes {
+            results.push(apply(&mut tx, st, w, buf).map_err(Failed::Before)?);
+        }
+        tx.commit().map_err(|e| Failed::AtCommit(Arc::new(e)))?;
+        Ok(results)
+    })();
+    if outcome.is_err() {
+        conn.client = None;
+        *prepared = None;
+    }
+    outcome
+}
+
+/// Performs one write: `Ok(Err(refusal))` when a guard refused it (nothing changed).
+fn apply(
+    tx: &mut Transaction<'_>,
+    st: &Statements,
+    w: &Write,
+    buf: &mut Vec<u8>,
+) -> Result<Result<(), StoreError>, StoreError> {
+    match w {
+        Write::Create {
+            id,
+            config_json,
+            created_at_ms,
+        } => {
+            let n = tx.execute(&st.create, &[id, config_json, created_at_ms])?;
+            Ok(if n == 1 {
+                Ok(())
+            } else {
+                Err(StoreError::SessionExists(id.clone()))
+            })
+        }
+        Write::Append { id, frames } => {
+            let first = frames.first().map_or(Seq::FIRST, |f| f.seq);
+            if let Err(e) = check_seq(id, first, frames) {
+                return Ok(Err(e));
+            }
+            let Some(last) = frames.last() else {
+                return refusal(tx, st, id, None);
+            };
+            let next = to_i64(last.seq.next())?;
+            let advanced = tx.query_opt(&st.advance, &[id, &to_i64(first)?, &next, &last.t])?;
+            let Some(row) = advanced else {
+                return refusal(tx, st, id, Some(first));
+            };
+            let sid: i64 = row.get(0);
+            buf.clear();
+            frame_log::encode_batch(buf, RECORD_SID, frames);
+            tx.execute(
+                &st.insert_chunk,
+                &[&sid, &to_i64(first)?, &to_i64(last.seq)?, &buf.as_slice()],
+            )?;
+            Ok(Ok(()))
+        }
+        Write::Event { id, event } => {
+            let at = to_i64(event.at_seq)?;
+            let Some(row) = tx.query_opt(&st.count_event, &[id, &at])? else {
+                return refusal(tx, st, id, Some(event.at_seq));
+            };
+            let sid: i64 = row.get(0);
+            tx.execute(
+                &st.insert_event,
+                &[&sid, &at, &event.kind, &event.payload_json, &event.at_ms],
+            )?;
+            Ok(Ok(()))
+        }
+        Write::Close { id, at_ms } => Ok(match tx.execute(&st.close, &[id, at_ms])? {
+            0 => Err(StoreError::UnknownSession(id.clone())),
+            _ => Ok(()),
+        }),
+        Write::Delete { id } => Ok(match tx.execute(&st.delete, &[id])? {
+            0 => Err(StoreError::UnknownSession(id.clone())),
+            _ => Ok(()),
+        }),
+    }
+}
+
+/// Why a guarded write to session `id` changed nothing; `got` is the seq it supplied
+/// (`None`: it only needed the session open).
+fn refusal(
+    tx: &mut Transaction<'_>,
+    st: &Statements,
+    id: &str,
+    got: Option<Seq>,
+) -> Result<Result<(), StoreError>, StoreError> {
+    let Some(row) = tx.query_opt(&st.state, &[&id])? else {
+        return Ok(Err(StoreError::UnknownSession(id.to_string())));
+    };
+    let (next, closed): (i64, bool) = (row.get(0), row.get(1));
+    if closed {
+        return Ok(Err(StoreError::SessionClosed(id.to_string())));
+    }
+    let expected = Seq(next as u64);
+    Ok(match got {
+        Some(got) if got != expected => Err(StoreError::Seq {
+            id: id.to_string(),
+            expected,
+            got,
+        }),
+        _ => Ok(()),
+    })
+}
+
+fn to_i64(s: Seq) -> Result<i64, StoreError> {
+    i64::try_from(s.0).map_err(|_| StoreError::Invalid(format!("seq {s} beyond the store's range")))
+}
+
+fn sessions(
+    c: &mut impl postgres::GenericClient,
+    id: Option<&str>,
+) -> Result<Vec<SessionRow>, StoreError> {
+    let rows = c.query(
+        "SELECT id, config_json, created_at_ms, next_seq, last_t, closed_at_ms, events
+         FROM sessions WHERE $1::text IS NULL OR id = $1 ORDER BY id",
+        &[&id],
+    )?;
+    Ok(rows
+        .iter()
+        .map(|r| SessionRow {
+            id: r.get(0),
+            config_json: r.get(1),
+            created_at_ms: r.get(2),
+            frames: r.get::<_, i64>(3) as u64,
+            last_t: r.get(4),
+            closed_at_ms: r.get(5),
+            events: r.get::<_, i64>(6) as u64,
+        })
+        .collect())
+}
+
+/// A read-only `REPEATABLE READ` transaction: its reads see one snapshot.
+fn snapshot(c: &mut Client) -> Result<Transaction<'_>, StoreError> {
+    Ok(c.build_transaction()
+        .isolation_level(IsolationLevel::RepeatableRead)
+        .read_only(true)
+        .start()?)
+}
+
+fn sid_of(c: &mut impl postgres::GenericClient, id: &str) -> Result<i64, StoreError> {
+    c.query_opt("SELECT sid FROM sessions WHERE id = $1", &[&id])?
+        .map(|r| r.get(0))
+        .ok_or_else(|| StoreError::UnknownSession(id.to_string()))
+}
+
+fn frames(
+    c: &mut impl postgres::GenericClient,
+    id: &str,
+    sid: i64,
+) -> Result<Vec<FrameRecord>, StoreError> {
+    let rows = c.query(
+        "SELECT first_seq, records FROM frame_chunks WHERE sid = $1 ORDER BY first_seq",
+        &[&sid],
+    )?;
+    let mut out = Vec::new();
+    for r in &rows {
+        let first: i64 = r.get(0);
+        let records: &[u8] = r.get(1);
+        frame_log::decode_chunk(records, RECORD_SID, &mut out).ok_or_else(|| {
+            StoreError::Invalid(format!(
+                "the stored frames of session `{id}` from seq {first} are damaged"
+            ))
+        })?;
+    }
+    Ok(out)
+}
+
+fn events(c: &mut impl postgres::GenericClient, sid: i64) -> Result<Vec<EventRecord>, StoreError> {
+    let rows = c.query(
+        "SELECT at_seq, kind, payload_json, at_ms FROM events WHERE sid = $1 ORDER BY eid",
+        &[&sid],
+    )?;
+    Ok(rows
+        .iter()
+        .map(|r| EventRecord {
+            at_seq: Seq(r.get::<_, i64>(0) as u64),
+            kind: r.get(1),
+            payload_json: r.get(2),
+            at_ms: r.get(3),
+        })
+        .collect())
+}
+
+fn list_keys(c: &mut Client) -> Result<Vec<KeyRecord>, StoreError> {
+    let rows = c.query(
+        "SELECT id, tenant, role, secret_sha256, label, created_at_ms, revoked_at_ms
+         FROM api_keys ORDER BY id",
+        &[],
+    )?;
+    let mut out = Vec::with_capacity(rows.len());
+    for r in &rows {
+        let id: &str = r.get(0);
+        let bad = |what: &str| StoreError::Invalid(format!("api_keys row `{id}`: bad {what}"));
+        let hash: [u8; 32] = r.get::<_, &[u8]>(3).try_into().map_err(|_| bad("hash"))?;
+        out.push(KeyRecord {
+            id: id.parse().map_err(|_| bad("id"))?,
+            tenant: r
+                .get::<_, &str>(1)
+                .parse::<TenantId>()
+                .map_err(|_| bad("tenant"))?,
+            role: r
+                .get::<_, &str>(2)
+                .parse::<Role>()
+                .map_err(|_| bad("role"))?,
+            hash: SecretHash(hash),
+            label: r.get(4),
+            created_at_ms: r.get(5),
+            revoked_at_ms: r.get(6),
+        });
+    }
+    Ok(out)
+}
