@@ -1,8 +1,8 @@
 //! Throughput and acknowledgement latency of the session store's group-commit writer, against
 //! plain SQLite group commit.
 //!
-//! `cargo run --release --example store_bench -- [--mode log|rows] [--sessions N] [--rate HZ]
-//! [--seconds S] [--batch B] [--sync normal|full] [--dir PATH]`
+//! `cargo run --release --example store_bench -- [--mode log|rows|postgres] [--sessions N]
+//! [--rate HZ] [--seconds S] [--batch B] [--sync normal|full] [--dir PATH] [--db-url URL]`
 //!
 //! Each session is a tokio task that appends `B` frames (with a ~100-byte reply JSON, as the
 //! service would), awaits the acknowledgement, and repeats: as fast as it can (`--rate 0`,
@@ -17,6 +17,9 @@
 //! thread commits everything queued as one transaction (group commit), each frame a row of a
 //! `(sid, seq)`-keyed table, with the same WAL mode, `synchronous` setting, page cache and
 //! off-commit checkpoints as the store; each append is acknowledged after its commit.
+//! `--mode postgres --db-url postgres://…` measures the PostgreSQL backend ([`Store::Postgres`])
+//! on that server (the server's own durability settings apply: `synchronous_commit`, `fsync`);
+//! its sessions get ids of their own, so the database may be reused.
 
 use std::collections::HashMap;
 use std::path::Path;
@@ -26,15 +29,19 @@ use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
 use clap::Parser;
-use microswim::store::{FrameOutput, FrameRecord, Store, StoreOptions, Synchronous};
+use microswim::store::{FrameOutput, FrameRecord, Store, StoreLocation, StoreOptions, Synchronous};
 use rusqlite::{Connection, params};
 use tokio::sync::oneshot;
 
 #[derive(Parser)]
 struct Args {
-    /// `log`: the store (frame log); `rows`: plain SQLite group commit, a row per frame.
+    /// `log`: the store (frame log); `rows`: plain SQLite group commit, a row per frame;
+    /// `postgres`: the PostgreSQL store at `--db-url`.
     #[arg(long, default_value = "log")]
     mode: String,
+    /// The PostgreSQL database of `--mode postgres`.
+    #[arg(long)]
+    db_url: Option<String>,
     /// Concurrent sessions.
     #[arg(long, default_value_t = 256)]
     sessions: usize,
@@ -374,10 +381,28 @@ async fn main() -> Result<(), Box<dyn std::error::Error>> {
     let store = Arc::new(match a.mode.as_str() {
         "log" => Backend::Log(Store::open_with(&path, opts)?),
         "rows" => Backend::Rows(RowStore::open(&path, &opts)?),
-        m => return Err(format!("--mode {m}: expected log or rows").into()),
+        "postgres" => {
+            let url = a
+                .db_url
+                .as_deref()
+                .ok_or("--mode postgres needs --db-url")?;
+            Backend::Log(Store::open_at(
+                &StoreLocation::Postgres(url.to_string()),
+                opts,
+            )?)
+        }
+        m => return Err(format!("--mode {m}: expected log, rows or postgres").into()),
     });
+    // A tag of this run: a PostgreSQL database keeps the sessions of earlier runs.
+    let run = format!(
+        "{}-{}",
+        std::process::id(),
+        std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)?
+            .as_millis()
+    );
     for s in 0..a.sessions {
-        store.create_session(&format!("s{s}")).await?;
+        store.create_session(&format!("{run}-s{s}")).await?;
     }
     let cpu0 = cpu_seconds();
     let start = Instant::now();
@@ -387,8 +412,8 @@ async fn main() -> Result<(), Box<dyn std::error::Error>> {
         .map(|s| {
             let store = store.clone();
             let (batch, rate) = (a.batch, a.rate);
+            let id = format!("{run}-s{s}");
             tokio::spawn(async move {
-                let id = format!("s{s}");
                 let mut lat = Vec::new();
                 // Staggered phases, as cameras started at random moments would be (all
                 // sessions on one phase would measure a 1000-frame burst every period).
@@ -458,6 +483,9 @@ async fn main() -> Result<(), Box<dyn std::error::Error>> {
         pct(&lat, 1.0),
         lat.len()
     );
+    if a.mode == "postgres" {
+        return Ok(());
+    }
     let running = dir_bytes(tmp.path());
     match Arc::try_unwrap(store) {
         Ok(Backend::Log(s)) => s.close()?,

@@ -530,6 +530,10 @@ struct Statements {
     /// Advances an open session's `next_seq` from the expected value: the append's guard.
     advance: Statement,
     insert_chunk: Statement,
+    /// [`Statements::advance`] for many sessions at once (arrays of id, expected, next, last t).
+    advance_many: Statement,
+    /// [`Statements::insert_chunk`] for many chunks at once.
+    insert_chunks: Statement,
     /// Counts an event of an open session whose frame count is the event's `at_seq`.
     count_event: Statement,
     insert_event: Statement,
@@ -552,6 +556,17 @@ impl Statements {
             )?,
             insert_chunk: c.prepare(
                 "INSERT INTO frame_chunks (sid, first_seq, last_seq, records) VALUES ($1, $2, $3, $4)",
+            )?,
+            advance_many: c.prepare(
+                "UPDATE sessions s SET next_seq = i.next, last_t = i.last_t
+                 FROM unnest($1::text[], $2::bigint[], $3::bigint[], $4::float8[])
+                      AS i (id, first, next, last_t)
+                 WHERE s.id = i.id AND s.next_seq = i.first AND s.closed_at_ms IS NULL
+                 RETURNING s.id, s.sid",
+            )?,
+            insert_chunks: c.prepare(
+                "INSERT INTO frame_chunks (sid, first_seq, last_seq, records)
+                 SELECT * FROM unnest($1::bigint[], $2::bigint[], $3::bigint[], $4::bytea[])",
             )?,
             count_event: c.prepare(
                 "UPDATE sessions SET events = events + 1
@@ -662,18 +677,151 @@ fn commit_writes<'a>(
         }
         let st = prepared.as_ref().expect("prepared above");
         let mut tx = client.transaction().map_err(|e| Failed::Before(e.into()))?;
-        let mut results = Vec::new();
-        for w in writes {
-            results.push(apply(&mut tx, st, w, buf).map_err(Failed::Before)?);
+        let writes: Vec<&Write> = writes.collect();
+        let mut results: Vec<Option<Result<(), StoreError>>> = Vec::new();
+        results.resize_with(writes.len(), || None);
+        // Runs of appends in bulk, other writes one by one, in order.
+        let mut k = 0;
+        while k < writes.len() {
+            let end = (k..writes.len())
+                .find(|&j| !matches!(writes[j], Write::Append { .. }))
+                .unwrap_or(writes.len());
+            if end > k {
+                append_run(&mut tx, st, &writes[k..end], &mut results[k..end], buf)
+                    .map_err(Failed::Before)?;
+                k = end;
+            } else {
+                results[k] = Some(apply(&mut tx, st, writes[k], buf).map_err(Failed::Before)?);
+                k += 1;
+            }
         }
         tx.commit().map_err(|e| Failed::AtCommit(Arc::new(e)))?;
-        Ok(results)
+        Ok(results
+            .into_iter()
+            .map(|r| r.unwrap_or(Err(StoreError::Closed)))
+            .collect())
     })();
     if outcome.is_err() {
         conn.client = None;
         *prepared = None;
     }
     outcome
+}
+
+/// A session's appends of one run that continue one another: stored as one chunk.
+struct Chain {
+    id: String,
+    /// Indices of its writes in the run.
+    writes: Vec<usize>,
+    first: Seq,
+    /// The seq after its last frame.
+    next: Seq,
+    last_t: f64,
+}
+
+/// Stores a run of appends with two statements in all (the guards of every session at once,
+/// then every chunk), with the outcome one append at a time would have had: the appends of
+/// a session that continue one another form a chain, guarded and stored together; an append
+/// that does not continue its session's chain, and everything after it of that session, and
+/// a chain whose guard refused it, go through [`apply`] one by one afterwards (rare:
+/// refusals), in their order.
+fn append_run(
+    tx: &mut Transaction<'_>,
+    st: &Statements,
+    run: &[&Write],
+    results: &mut [Option<Result<(), StoreError>>],
+    buf: &mut Vec<u8>,
+) -> Result<(), StoreError> {
+    let mut chains: Vec<Chain> = Vec::new();
+    let mut chain_of: std::collections::HashMap<&str, Option<usize>> = Default::default();
+    let mut one_by_one: Vec<usize> = Vec::new();
+    for (k, w) in run.iter().enumerate() {
+        let Write::Append { id, frames } = w else {
+            unreachable!("a run of appends")
+        };
+        let (Some(first), Some(last)) = (frames.first(), frames.last()) else {
+            chain_of.insert(id, None);
+            one_by_one.push(k);
+            continue;
+        };
+        if let Err(e) = check_seq(id, first.seq, frames) {
+            results[k] = Some(Err(e));
+            continue;
+        }
+        match chain_of.get(id.as_str()).copied() {
+            None => {
+                chain_of.insert(id, Some(chains.len()));
+                chains.push(Chain {
+                    id: id.clone(),
+                    writes: vec![k],
+                    first: first.seq,
+                    next: last.seq.next(),
+                    last_t: last.t,
+                });
+            }
+            Some(Some(c)) if chains[c].next == first.seq => {
+                let chain = &mut chains[c];
+                chain.writes.push(k);
+                chain.next = last.seq.next();
+                chain.last_t = last.t;
+            }
+            Some(_) => {
+                // Off the chain: this and the session's later appends, one by one.
+                chain_of.insert(id, None);
+                one_by_one.push(k);
+            }
+        }
+    }
+    if !chains.is_empty() {
+        let ids: Vec<&str> = chains.iter().map(|c| c.id.as_str()).collect();
+        let firsts = chains
+            .iter()
+            .map(|c| to_i64(c.first))
+            .collect::<Result<Vec<_>, _>>()?;
+        let nexts = chains
+            .iter()
+            .map(|c| to_i64(c.next))
+            .collect::<Result<Vec<_>, _>>()?;
+        let last_ts: Vec<f64> = chains.iter().map(|c| c.last_t).collect();
+        let advanced = tx.query(&st.advance_many, &[&ids, &firsts, &nexts, &last_ts])?;
+        let sid_of: std::collections::HashMap<&str, i64> = advanced
+            .iter()
+            .map(|r| (r.get::<_, &str>(0), r.get::<_, i64>(1)))
+            .collect();
+        let (mut sids, mut chunk_firsts, mut chunk_lasts, mut records) =
+            (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+        let mut refused: Vec<usize> = Vec::new();
+        for (c, chain) in chains.iter().enumerate() {
+            match sid_of.get(chain.id.as_str()) {
+                Some(&sid) => {
+                    buf.clear();
+                    for &k in &chain.writes {
+                        if let Write::Append { frames, .. } = run[k] {
+                            frame_log::encode_batch(buf, RECORD_SID, frames);
+                        }
+                        results[k] = Some(Ok(()));
+                    }
+                    sids.push(sid);
+                    chunk_firsts.push(firsts[c]);
+                    chunk_lasts.push(nexts[c] - 1);
+                    records.push(buf.clone());
+                }
+                None => refused.extend(&chain.writes),
+            }
+        }
+        if !sids.is_empty() {
+            tx.execute(
+                &st.insert_chunks,
+                &[&sids, &chunk_firsts, &chunk_lasts, &records],
+            )?;
+        }
+        one_by_one.extend(refused);
+    }
+    one_by_one.sort_unstable();
+    for k in one_by_one {
+        results[k] = Some(apply(tx, st, run[k], buf)?);
+    }
+    Ok(())
 }
 
 /// Performs one write: `Ok(Err(refusal))` when a guard refused it (nothing changed).

@@ -642,7 +642,11 @@ fn logged_frames_survive_a_crash_and_deleted_ones_stay_deleted() {
     s.append_frames("gone", recs(0..5)).wait().unwrap();
     s.append_frames("a", recs(40..45)).wait().unwrap(); // pending, only in the log
     s.delete_session("gone").wait().unwrap();
-    assert_eq!(s.stats().flushed_frames, 40, "{:?}", s.stats());
+    // The deleted session's 5 frames are flushed before its deletion or dropped with it,
+    // depending on whether the writer had taken them from the front yet; a's last 5 wait.
+    let st = s.stats();
+    assert!(matches!(st.flushed_frames, 40 | 45), "{st:?}");
+    assert_eq!(st.pending_frames, 5, "{st:?}");
     s.crash();
     assert_eq!(segments(dir.path()), ["db.sqlite-frames-1"]);
     let s = Store::open(&path).unwrap();
@@ -1132,5 +1136,47 @@ fn api_keys_are_stored_listed_and_revoked(b: Backend) {
     let other = KeyRecord::new(&other, "lab-b".parse().unwrap(), Role::Viewer, String::new(), 8);
     assert!(s.revoke_key(&other.id, 12).unwrap().is_none());
     assert_eq!(s.keys().unwrap(), [revoked]);
+}
+}
+
+on_both_backends! {
+// Appends queued together are answered as if stored one at a time, whatever their mix:
+// a refused append leaves its session's count where it was, so the next one may fit.
+fn queued_appends_are_answered_as_one_at_a_time(b: Backend) {
+    let Some(s) = opened(b, "a", 5) else {
+        return;
+    };
+    s.create_session("b", CFG, 0).wait().unwrap();
+    s.create_session("closed", CFG, 0).wait().unwrap();
+    s.close_session("closed", 1).wait().unwrap();
+    let acks: Vec<Ack> = vec![
+        s.append_frames("a", recs(3..5)), // behind: expected 5
+        s.append_frames("b", recs(0..2)),
+        s.append_frames("a", recs(5..6)), // fits after the refusal
+        s.append_frames("closed", recs(0..1)),
+        s.append_frames("a", recs(6..8)),
+        s.append_frames("b", recs(3..4)), // a gap: expected 2
+        s.append_frames("b", recs(2..3)),
+        s.append_frames("a", Vec::new()), // nothing, on an open session: fine
+        s.append_frames("nope", recs(0..1)),
+        s.append_frames("a", recs(8..9)),
+    ];
+    let got: Vec<String> = acks
+        .into_iter()
+        .map(|a| match a.wait() {
+            Ok(()) => "ok".to_string(),
+            Err(StoreError::Seq { expected, got, .. }) => format!("seq {expected}/{got}"),
+            Err(StoreError::SessionClosed(_)) => "closed".into(),
+            Err(StoreError::UnknownSession(_)) => "unknown".into(),
+            Err(e) => format!("{e}"),
+        })
+        .collect();
+    assert_eq!(
+        got,
+        ["seq 5/3", "ok", "ok", "closed", "ok", "seq 2/3", "ok", "ok", "unknown", "ok"]
+    );
+    assert_eq!(s.frames("a").unwrap(), recs(0..9));
+    assert_eq!(s.frames("b").unwrap(), recs(0..3));
+    assert_eq!(s.session("closed").unwrap().unwrap().frames, 0);
 }
 }
