@@ -99,12 +99,13 @@ pub use pg::{MIGRATIONS as POSTGRES_MIGRATIONS, PgStore};
 pub use retention::{PurgePlan, PurgeReason, RecordingSize, RetentionPolicy};
 pub use schema::SCHEMA_VERSION;
 pub use sqlite::SqliteStore;
-use types::Counters;
+use types::{Counters, check_id, check_json};
 pub use types::{
     EventRecord, FrameOutput, FrameRecord, SessionRecord, SessionRow, StoreError, StoreOptions,
     StoreStats, Synchronous, unix_ms_now,
 };
 pub use writer::Ack;
+use writer::Write;
 
 /// Where the durable store lives: an embedded SQLite file (one process) or a PostgreSQL
 /// database (shared by replicas).
@@ -194,31 +195,60 @@ impl Store {
 
     /// Records a new session. Fails with [`StoreError::SessionExists`] for a used id.
     pub fn create_session(&self, id: &str, config_json: &str, created_at_ms: i64) -> Ack {
-        each!(self, s => s.create_session(id, config_json, created_at_ms))
+        if let Err(e) = check_id(id).and_then(|()| check_json(config_json)) {
+            return Ack::ready(Err(e));
+        }
+        self.write(Write::Create {
+            id: id.to_string(),
+            config_json: config_json.to_string(),
+            created_at_ms,
+        })
     }
 
     /// Appends accepted frames atomically (all or none). `frames[0].seq` must be the session's
     /// frame count and the seqs contiguous; the session must be open. Calls for one session
-    /// must not race one another (their order is the store's order).
+    /// must not race one another (their order is the store's order). On SQLite with
+    /// `synchronous = normal` the `Ack` is usually ready at once (the frame log).
     pub fn append_frames(&self, id: &str, frames: impl Into<Vec<FrameRecord>>) -> Ack {
-        each!(self, s => s.append_frames(id, frames.into()))
+        let frames = frames.into();
+        if let Err(e) = check_id(id).and_then(|()| frames.iter().try_for_each(|f| f.validate())) {
+            return Ack::ready(Err(e));
+        }
+        self.write(Write::Append {
+            id: id.to_string(),
+            frames,
+        })
     }
 
     /// Deletes a session, its frames and events (the id can then be reused).
     pub fn delete_session(&self, id: &str) -> Ack {
-        each!(self, s => s.delete_session(id))
+        self.write(Write::Delete { id: id.to_string() })
     }
 
     /// Records an event of an open session; `event.at_seq` must be its frame count (the
     /// event happened after every frame stored so far and before the next).
     pub fn append_event(&self, id: &str, event: EventRecord) -> Ack {
-        each!(self, s => s.append_event(id, event))
+        if let Err(e) = check_id(id).and_then(|()| check_json(&event.payload_json)) {
+            return Ack::ready(Err(e));
+        }
+        self.write(Write::Event {
+            id: id.to_string(),
+            event,
+        })
     }
 
     /// Closes a session: its record stays (readable, exportable, deletable) but takes no more
     /// frames or events, and [`Store::list_sessions`] reports `closed_at_ms`. Idempotent.
     pub fn close_session(&self, id: &str, at_ms: i64) -> Ack {
-        each!(self, s => s.close_session(id, at_ms))
+        self.write(Write::Close {
+            id: id.to_string(),
+            at_ms,
+        })
+    }
+
+    /// Hands a validated write to the backend.
+    fn write(&self, w: Write) -> Ack {
+        each!(self, s => s.write(w))
     }
 
     /// All sessions, by id, counting every acknowledged frame.

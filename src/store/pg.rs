@@ -33,8 +33,8 @@ use std::time::Duration;
 use postgres::{Client, IsolationLevel, NoTls, Statement, Transaction};
 
 use super::log as frame_log;
-use super::types::{Counters, RowId, check_id, check_json};
-use super::writer::{Ack, Done, Write, check_seq};
+use super::types::{Counters, RowId};
+use super::writer::{self, Ack, Done, Write, check_seq};
 use super::{
     EventRecord, FrameRecord, RecordingSize, SessionRecord, SessionRow, StoreError, StoreOptions,
     StoreStats,
@@ -191,53 +191,6 @@ impl PgStore {
         })
     }
 
-    /// See [`super::Store::create_session`].
-    pub fn create_session(&self, id: &str, config_json: &str, created_at_ms: i64) -> Ack {
-        if let Err(e) = check_id(id).and_then(|()| check_json(config_json)) {
-            return Ack::ready(Err(e));
-        }
-        self.send(Write::Create {
-            id: id.to_string(),
-            config_json: config_json.to_string(),
-            created_at_ms,
-        })
-    }
-
-    /// See [`super::Store::append_frames`].
-    pub fn append_frames(&self, id: &str, frames: Vec<FrameRecord>) -> Ack {
-        if let Err(e) = check_id(id).and_then(|()| frames.iter().try_for_each(|f| f.validate())) {
-            return Ack::ready(Err(e));
-        }
-        self.send(Write::Append {
-            id: id.to_string(),
-            frames,
-        })
-    }
-
-    /// See [`super::Store::delete_session`].
-    pub fn delete_session(&self, id: &str) -> Ack {
-        self.send(Write::Delete { id: id.to_string() })
-    }
-
-    /// See [`super::Store::append_event`].
-    pub fn append_event(&self, id: &str, event: EventRecord) -> Ack {
-        if let Err(e) = check_id(id).and_then(|()| check_json(&event.payload_json)) {
-            return Ack::ready(Err(e));
-        }
-        self.send(Write::Event {
-            id: id.to_string(),
-            event,
-        })
-    }
-
-    /// See [`super::Store::close_session`].
-    pub fn close_session(&self, id: &str, at_ms: i64) -> Ack {
-        self.send(Write::Close {
-            id: id.to_string(),
-            at_ms,
-        })
-    }
-
     /// Every session, by id.
     pub fn list_sessions(&self) -> Result<Vec<SessionRow>, StoreError> {
         self.read(|c| sessions(c, None))
@@ -319,14 +272,7 @@ impl PgStore {
 
     /// Writer counters since connect (the SQLite-only fields stay 0).
     pub fn stats(&self) -> StoreStats {
-        let c = &self.counters;
-        StoreStats {
-            groups: c.groups.load(Ordering::Relaxed),
-            writes: c.writes.load(Ordering::Relaxed),
-            frames: c.frames.load(Ordering::Relaxed),
-            failed: c.failed.load(Ordering::Relaxed),
-            ..StoreStats::default()
-        }
+        self.counters.writer_stats()
     }
 
     /// Every key record, revoked ones included, by id.
@@ -377,14 +323,11 @@ impl PgStore {
     }
 
     fn shutdown(&mut self) -> Result<(), StoreError> {
-        drop(self.tx.take());
-        match self.thread.take() {
-            Some(t) => t.join().map_err(|_| StoreError::Closed),
-            None => Ok(()),
-        }
+        writer::stop(&mut self.tx, &mut self.thread)
     }
 
-    fn send(&self, w: Write) -> Ack {
+    /// Queues a write [`super::Store`] validated to the writer.
+    pub(super) fn write(&self, w: Write) -> Ack {
         let (done, ack) = Ack::pair();
         match &self.tx {
             Some(tx) if tx.send(Op::Write(w, done)).is_ok() => ack,

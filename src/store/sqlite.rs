@@ -9,7 +9,7 @@ use std::thread::JoinHandle;
 
 use rusqlite::Connection;
 
-use super::types::{Counters, check_id, check_json};
+use super::types::Counters;
 use super::writer::{self, Ack, Op, Write, Writer};
 use super::{
     EventRecord, FrameRecord, RecordingSize, SessionRecord, SessionRow, StoreError, StoreOptions,
@@ -123,29 +123,15 @@ impl SqliteStore {
         })
     }
 
-    /// Records a new session. Fails with [`StoreError::SessionExists`] for a used id.
-    pub fn create_session(&self, id: &str, config_json: &str, created_at_ms: i64) -> Ack {
-        if let Err(e) = check_id(id).and_then(|()| check_json(config_json)) {
-            return Ack::ready(Err(e));
-        }
-        self.submit(Write::Create {
-            id: id.to_string(),
-            config_json: config_json.to_string(),
-            created_at_ms,
-        })
-    }
-
-    /// Appends accepted frames atomically (all or none). `frames[0].seq` must be the session's
-    /// frame count and the seqs contiguous. With `synchronous = normal` an open session's
-    /// frames are usually written to the frame log on the calling thread, and the `Ack` is
-    /// ready at once (`front.rs`); otherwise this blocks only while the writer queue is full.
-    /// Calls for one session must not race one another (their order is the store's order).
-    pub fn append_frames(&self, id: &str, frames: impl Into<Vec<FrameRecord>>) -> Ack {
-        let frames = frames.into();
-        if let Err(e) = check_id(id).and_then(|()| frames.iter().try_for_each(|f| f.validate())) {
-            return Ack::ready(Err(e));
-        }
-        let appended = front::Front::lock(&self.front).append(id, &frames, &self.counters);
+    /// Performs a write [`super::Store`] validated. With `synchronous = normal` an open
+    /// session's append is usually written to the frame log on the calling thread, and the
+    /// `Ack` is ready at once (`front.rs`); otherwise the write is queued to the writer, and
+    /// this blocks only while its queue is full.
+    pub(super) fn write(&self, w: Write) -> Ack {
+        let Write::Append { id, frames } = w else {
+            return self.submit(w);
+        };
+        let appended = front::Front::lock(&self.front).append(&id, &frames, &self.counters);
         match appended {
             front::Appended::Done { result, nudge } => {
                 if nudge && let Some(tx) = &self.tx {
@@ -154,37 +140,8 @@ impl SqliteStore {
                 }
                 Ack::ready(result)
             }
-            front::Appended::Queue => self.send(Write::Append {
-                id: id.to_string(),
-                frames,
-            }),
+            front::Appended::Queue => self.send(Write::Append { id, frames }),
         }
-    }
-
-    /// Deletes a session, its frames and events (the id can then be reused).
-    pub fn delete_session(&self, id: &str) -> Ack {
-        self.submit(Write::Delete { id: id.to_string() })
-    }
-
-    /// Records an event of an open session; `event.at_seq` must be its frame count (the
-    /// event happened after every frame stored so far and before the next).
-    pub fn append_event(&self, id: &str, event: EventRecord) -> Ack {
-        if let Err(e) = check_id(id).and_then(|()| check_json(&event.payload_json)) {
-            return Ack::ready(Err(e));
-        }
-        self.submit(Write::Event {
-            id: id.to_string(),
-            event,
-        })
-    }
-
-    /// Closes a session: its record stays (readable, exportable, deletable) but takes no more
-    /// frames or events, and [`Store::list_sessions`] reports `closed_at_ms`. Idempotent.
-    pub fn close_session(&self, id: &str, at_ms: i64) -> Ack {
-        self.submit(Write::Close {
-            id: id.to_string(),
-            at_ms,
-        })
     }
 
     /// All sessions, by id. Read on the writer's connection, with the frames still only in
@@ -246,10 +203,6 @@ impl SqliteStore {
     pub fn stats(&self) -> StoreStats {
         let c = &self.counters;
         StoreStats {
-            groups: c.groups.load(Ordering::Relaxed),
-            writes: c.writes.load(Ordering::Relaxed),
-            frames: c.frames.load(Ordering::Relaxed),
-            failed: c.failed.load(Ordering::Relaxed),
             background_checkpoints: self
                 .wal
                 .as_ref()
@@ -262,6 +215,7 @@ impl SqliteStore {
             recovered_frames: self.recovered,
             flush_failures: c.flush_failed.load(Ordering::Relaxed),
             pending_frames: c.pending.load(Ordering::Relaxed),
+            ..c.writer_stats()
         }
     }
 
@@ -271,11 +225,7 @@ impl SqliteStore {
     }
 
     fn shutdown(&mut self) -> Result<(), StoreError> {
-        drop(self.tx.take());
-        match self.thread.take() {
-            Some(t) => t.join().map_err(|_| StoreError::Closed),
-            None => Ok(()),
-        }
+        writer::stop(&mut self.tx, &mut self.thread)
     }
 
     /// Queues a write to the writer thread (counted as in flight for its session, so that no

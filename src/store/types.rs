@@ -373,6 +373,20 @@ pub(super) struct Counters {
     pub(super) pending: AtomicU64,
 }
 
+impl Counters {
+    /// The writer counters every backend keeps; backend-specific fields stay 0.
+    pub(super) fn writer_stats(&self) -> StoreStats {
+        let load = |a: &AtomicU64| a.load(std::sync::atomic::Ordering::Relaxed);
+        StoreStats {
+            groups: load(&self.groups),
+            writes: load(&self.writes),
+            frames: load(&self.frames),
+            failed: load(&self.failed),
+            ..StoreStats::default()
+        }
+    }
+}
+
 pub(super) fn check_json(text: &str) -> Result<(), StoreError> {
     serde_json::from_str::<serde::de::IgnoredAny>(text)
         .map(|_| ())

@@ -71,6 +71,19 @@ pub(super) enum Op {
     Crash,
 }
 
+/// Stops a writer thread: drops the queue's sender (the writer commits what is queued and
+/// returns) and joins the thread. Idempotent.
+pub(super) fn stop<T>(
+    tx: &mut Option<SyncSender<T>>,
+    thread: &mut Option<std::thread::JoinHandle<()>>,
+) -> Result<(), StoreError> {
+    drop(tx.take());
+    match thread.take() {
+        Some(t) => t.join().map_err(|_| StoreError::Closed),
+        None => Ok(()),
+    }
+}
+
 /// The acknowledgement of one write: resolves `Ok(())` once the write is committed, or with
 /// the reason it is not stored. `.await` it in async code; [`Ack::wait`] blocks.
 #[derive(Debug)]

@@ -1052,7 +1052,9 @@ fn postgres_migrations_run_once_and_a_newer_schema_is_refused() {
     let stores: Vec<_> = (0..3)
         .map(|_| {
             let url = url.clone();
-            std::thread::spawn(move || PgStore::connect(&url, StoreOptions::default()).unwrap())
+            std::thread::spawn(move || {
+                Store::Postgres(PgStore::connect(&url, StoreOptions::default()).unwrap())
+            })
         })
         .collect::<Vec<_>>()
         .into_iter()
@@ -1096,7 +1098,7 @@ fn postgres_connections_that_break_are_reopened() {
     let Some(url) = pg_server::fresh_database("reconnect") else {
         return;
     };
-    let s = PgStore::connect(&url, StoreOptions::default()).unwrap();
+    let s = Store::Postgres(PgStore::connect(&url, StoreOptions::default()).unwrap());
     s.create_session("a", CFG, 0).wait().unwrap();
     s.append_frames("a", recs(0..2)).wait().unwrap();
     let mut admin = postgres::Client::connect(&url, postgres::NoTls).unwrap();
