@@ -389,6 +389,7 @@ async fn main() -> Result<(), Box<dyn std::error::Error>> {
             Backend::Log(Store::open_at(
                 &StoreLocation::Postgres(url.to_string()),
                 opts,
+                microswim::store::Ownership::anonymous(),
             )?)
         }
         m => return Err(format!("--mode {m}: expected log, rows or postgres").into()),

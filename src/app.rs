@@ -37,6 +37,9 @@ use crate::metrics::Metrics;
 use crate::session::Registry;
 use crate::store::{SessionRow, Store, StoreOptions};
 
+/// The response header naming the replica that answered (its `replica_id`).
+pub const REPLICA_HEADER: HeaderName = HeaderName::from_static("x-microswim-replica");
+
 /// Everything handlers share.
 #[derive(Debug)]
 pub struct Shared {
@@ -85,16 +88,23 @@ impl AppState {
                 synchronous: config.db_synchronous,
                 ..StoreOptions::default()
             };
-            let store = Store::open_at(&location, opts).map_err(|e| {
+            let store = Store::open_at(&location, opts, config.ownership()).map_err(|e| {
                 std::io::Error::other(format!("opening the store ({location}): {e}"))
             })?;
             tracing::info!(store = %location, synchronous = ?config.db_synchronous, "store open");
-            pending = store
-                .list_sessions()
-                .map_err(|e| std::io::Error::other(format!("reading the store: {e}")))?
-                .into_iter()
-                .filter(|r| r.closed_at_ms.is_none())
-                .collect();
+            if let Some(pg) = store.postgres() {
+                // Shared by replicas: a session is rebuilt by the replica its requests reach,
+                // when that replica takes its lease (session::lease), not all at start-up.
+                tracing::info!(replica = %pg.ownership().replica, lease_secs = pg.ownership().lease_secs(),
+                    "PostgreSQL store: sessions are served under leases");
+            } else {
+                pending = store
+                    .list_sessions()
+                    .map_err(|e| std::io::Error::other(format!("reading the store: {e}")))?
+                    .into_iter()
+                    .filter(|r| r.closed_at_ms.is_none())
+                    .collect();
+            }
             registry = registry.with_store(Arc::new(store));
         } else {
             tracing::warn!(
@@ -197,6 +207,11 @@ pub fn router(state: AppState) -> Router {
     let (routes, _) = api::api_router().split_for_parts();
     let x_request_id = HeaderName::from_static("x-request-id");
     let config = &state.config;
+    // Which replica answered (behind a proxy, for logs and the failover rehearsal).
+    let replica = config
+        .replica_id
+        .as_deref()
+        .and_then(|r| axum::http::HeaderValue::from_str(r).ok());
     routes
         .fallback(api::problem::not_found)
         .layer(axum::middleware::from_fn_with_state(
@@ -249,6 +264,17 @@ pub fn router(state: AppState) -> Router {
                 ),
         )
         .layer(SetRequestIdLayer::new(x_request_id, MakeRequestUuid))
+        .layer(axum::middleware::map_response(
+            move |mut res: axum::response::Response| {
+                let replica = replica.clone();
+                async move {
+                    if let Some(r) = replica {
+                        res.headers_mut().insert(REPLICA_HEADER, r);
+                    }
+                    res
+                }
+            },
+        ))
         .with_state(state)
 }
 
@@ -293,6 +319,12 @@ impl Application {
             Some(addr) => Some(TcpListener::bind(addr).await?),
             None => None,
         };
+        let mut config = config;
+        if config.replica_id.is_none() {
+            // The bound port: `listen` may say 0.
+            let port = listener.local_addr()?.port();
+            config.replica_id = Some(crate::ids::ReplicaId::default_for_port(port).to_string());
+        }
         let (state, pending) = AppState::new(config)?;
         Ok(Application {
             listener,
@@ -381,6 +413,7 @@ impl Application {
         let key_reloader = spawn_key_reloader(state.clone());
         let watchdog = spawn_watchdog(state.clone());
         let retention = spawn_retention(state.clone());
+        let leases = spawn_lease_renewal(state.clone());
         let token = state.shutdown.clone();
         let grace = state.config.shutdown_grace();
         // Small request/response messages: no Nagle delay (axum leaves it on).
@@ -423,6 +456,19 @@ impl Application {
         key_reloader.abort();
         watchdog.abort();
         retention.abort();
+        leases.abort();
+        let releaser = state.clone();
+        match tokio::task::spawn_blocking(move || {
+            crate::session::lease::release_all(&releaser.registry)
+        })
+        .await
+        {
+            Ok(Ok(n)) if n > 0 => tracing::info!(sessions = n, "session leases released"),
+            Ok(Err(e)) => {
+                tracing::warn!(error = %e, "releasing the session leases failed; they expire instead")
+            }
+            _ => {}
+        }
         state.registry.clear();
         tracing::info!("stopped");
         Ok(())
@@ -527,6 +573,38 @@ async fn retention_pass(state: &AppState, store: Arc<Store>) {
         Ok(Err(e)) => tracing::warn!(error = %e, "retention: reading the recordings' sizes failed"),
         Err(_) => {}
     }
+}
+
+/// With a PostgreSQL store, renews this replica's session leases every quarter lease
+/// ([`crate::session::lease::renew`]); nothing runs with SQLite.
+fn spawn_lease_renewal(state: AppState) -> tokio::task::JoinHandle<()> {
+    tokio::spawn(async move {
+        let Some(lease) = state
+            .registry
+            .store()
+            .and_then(|s| s.postgres())
+            .map(|pg| pg.ownership().lease)
+        else {
+            return;
+        };
+        let mut tick = tokio::time::interval(crate::session::lease::renewal_period(lease));
+        tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+        loop {
+            tokio::select! {
+                _ = tick.tick() => {
+                    let s = state.clone();
+                    let renewed = tokio::task::spawn_blocking(move || {
+                        crate::session::lease::renew(&s.registry, &s.metrics)
+                    })
+                    .await;
+                    if let Ok(Err(e)) = renewed {
+                        tracing::warn!(error = %e, "renewing the session leases failed; retrying next period");
+                    }
+                }
+                () = state.shutdown.cancelled() => break,
+            }
+        }
+    })
 }
 
 /// How often the store's keys are re-read.

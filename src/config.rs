@@ -19,6 +19,8 @@
 //! | `max_batch_frames` | 1024 | frames per batch (REST and WebSocket); the body limit follows from it |
 //! | `db_path` | `microswim.db` | the durable store (SQLite file, created if missing): sessions, every accepted frame, events; sessions survive restarts. Empty (`""`) runs without a store: memory only, nothing survives |
 //! | `db_url` | unset | a PostgreSQL store instead of the SQLite file (`postgres://user:password@host:5432/db`, shared by replicas); its migrations run at start; `db_path` is then not used |
+//! | `replica_id` | `hostname:port` | this replica's name in the PostgreSQL store's session leases; unique among running replicas (the default is: the pod name in Kubernetes) |
+//! | `lease_secs` | 2 | PostgreSQL store: how long a replica's lease of a session lasts unrenewed (renewed every quarter of it while the session is used); a dead replica's sessions move after at most this long |
 //! | `db_synchronous` | `normal` | `normal`: a committed frame survives `kill -9` and crashes of the process; `full`: also power loss (fsync per group commit) |
 //! | `job_concurrency` | 1 | tuning jobs running at the same time (`/v1/jobs`) |
 //! | `job_queue_depth` | 8 | tuning jobs waiting beyond the running ones (429 past it) |
@@ -79,6 +81,10 @@ pub struct ServiceConfig {
     pub db_path: Option<PathBuf>,
     /// PostgreSQL store URL; when set (non-empty) it is the store and `db_path` is not used.
     pub db_url: Option<String>,
+    /// This replica's name in session leases (unset: `hostname:port`).
+    pub replica_id: Option<String>,
+    /// Length of a session lease (PostgreSQL store), s.
+    pub lease_secs: f64,
     /// Durability of the store's commits.
     pub db_synchronous: crate::store::Synchronous,
     /// Tuning jobs running at the same time (at least 1).
@@ -127,6 +133,8 @@ impl Default for ServiceConfig {
             max_batch_frames: 1024,
             db_path: Some(PathBuf::from("microswim.db")),
             db_url: None,
+            replica_id: None,
+            lease_secs: 2.0,
             db_synchronous: crate::store::Synchronous::Normal,
             job_concurrency: 1,
             job_queue_depth: 8,
@@ -146,7 +154,7 @@ impl Default for ServiceConfig {
 }
 
 /// Every configuration key, in documentation order.
-pub const KEYS: [&str; 25] = [
+pub const KEYS: [&str; 27] = [
     "listen",
     "max_sessions",
     "session_ttl_secs",
@@ -159,6 +167,8 @@ pub const KEYS: [&str; 25] = [
     "max_batch_frames",
     "db_path",
     "db_url",
+    "replica_id",
+    "lease_secs",
     "db_synchronous",
     "job_concurrency",
     "job_queue_depth",
@@ -278,6 +288,7 @@ impl ServiceConfig {
             ("request_timeout_secs", self.request_timeout_secs),
             ("shutdown_grace_secs", self.shutdown_grace_secs),
             ("retention_interval_secs", self.retention_interval_secs),
+            ("lease_secs", self.lease_secs),
         ];
         for (key, v) in positive {
             if !(v.is_finite() && v > 0.0 && v < 1e9) {
@@ -323,7 +334,27 @@ impl ServiceConfig {
                 });
             }
         }
+        if let Some(id) = &self.replica_id {
+            id.parse::<crate::ids::ReplicaId>()
+                .map_err(|e| ConfigError::Invalid {
+                    key: "replica_id",
+                    message: e.to_string(),
+                })?;
+        }
         Ok(())
+    }
+
+    /// Who this process is in the PostgreSQL store's leases: `replica_id`, else
+    /// `hostname:port` of `listen` (validated by [`ServiceConfig::validate`]).
+    pub fn ownership(&self) -> crate::store::Ownership {
+        crate::store::Ownership {
+            replica: self
+                .replica_id
+                .as_deref()
+                .and_then(|id| id.parse().ok())
+                .unwrap_or_else(|| crate::ids::ReplicaId::default_for_port(self.listen.port())),
+            lease: Duration::from_secs_f64(self.lease_secs),
+        }
     }
 
     /// Where the store is: PostgreSQL when `db_url` is set, else the SQLite file, unless the

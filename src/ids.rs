@@ -174,3 +174,56 @@ mod tests {
         assert!(Seq(u64::MAX - 1) < Seq::END);
     }
 }
+
+/// The name of one running replica of the service: the owner recorded in a session's lease
+/// (PostgreSQL store). Unique among live processes: the default is `hostname:port`, which two
+/// processes cannot share (the pod name in Kubernetes). At most 200 printable ASCII
+/// characters, no spaces.
+#[derive(Clone, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub struct ReplicaId(String);
+
+/// A replica id that breaks the rules of [`ReplicaId`].
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("a replica id is 1 to 200 printable ASCII characters without spaces, not `{0}`")]
+pub struct BadReplicaId(pub String);
+
+impl ReplicaId {
+    /// The id as text.
+    pub fn as_str(&self) -> &str {
+        &self.0
+    }
+
+    /// `host:port` for a process listening on `port` (the host name from `HOSTNAME`, else
+    /// `/etc/hostname`, else `localhost`).
+    pub fn default_for_port(port: u16) -> ReplicaId {
+        let host = std::env::var("HOSTNAME")
+            .ok()
+            .or_else(|| std::fs::read_to_string("/etc/hostname").ok())
+            .map(|h| h.trim().to_string())
+            .filter(|h| !h.is_empty() && h.parse::<ReplicaId>().is_ok())
+            .unwrap_or_else(|| "localhost".to_string());
+        ReplicaId(format!("{host}:{port}"))
+    }
+}
+
+impl FromStr for ReplicaId {
+    type Err = BadReplicaId;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        if s.is_empty() || s.len() > 200 || !s.bytes().all(|b| b.is_ascii_graphic()) {
+            return Err(BadReplicaId(s.to_string()));
+        }
+        Ok(ReplicaId(s.to_string()))
+    }
+}
+
+impl fmt::Display for ReplicaId {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(&self.0)
+    }
+}
+
+impl fmt::Debug for ReplicaId {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "ReplicaId({})", self.0)
+    }
+}

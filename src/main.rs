@@ -27,7 +27,7 @@ struct Cli {
 #[derive(Debug, Subcommand)]
 enum Command {
     /// Run the HTTP/WebSocket estimation service.
-    Serve(ServeArgs),
+    Serve(Box<ServeArgs>),
     /// Probe a running service: exit 0 iff `GET URL` answers 200.
     Healthcheck(HealthcheckArgs),
     /// Simulate a scenario: CSV of truth, measurements and estimates.
@@ -86,6 +86,12 @@ struct ServeArgs {
     /// PostgreSQL store (postgres://user:password@host:port/db) instead of the SQLite file.
     #[arg(long)]
     db_url: Option<String>,
+    /// This replica's name in the PostgreSQL store's session leases [default: hostname:port].
+    #[arg(long)]
+    replica_id: Option<String>,
+    /// PostgreSQL store: seconds a session lease lasts unrenewed [default: 2].
+    #[arg(long)]
+    lease_secs: Option<f64>,
     /// Store durability: normal (survives kill -9) or full (also power loss) [default: normal].
     #[arg(long, value_parser = ["normal", "full"])]
     db_synchronous: Option<String>,
@@ -151,6 +157,8 @@ impl ServeArgs {
         put("max_batch_frames", int(self.max_batch_frames));
         put("db_path", string(self.db_path.clone()));
         put("db_url", string(self.db_url.clone()));
+        put("replica_id", string(self.replica_id.clone()));
+        put("lease_secs", float(self.lease_secs));
         put("db_synchronous", string(self.db_synchronous.clone()));
         put("auth", string(self.auth.clone()));
         put(

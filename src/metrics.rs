@@ -88,6 +88,10 @@ pub struct Metrics {
     pub watchdog_trips: IntCounter,
     /// `microswim_sessions_restored_total`: sessions rebuilt from the store at start-up.
     pub sessions_restored: IntCounter,
+    /// `microswim_session_leases_total{event}` (PostgreSQL store): `taken` (this replica
+    /// rebuilt a session another held, or whose copy here was stale), `handed_over` (released
+    /// to the replica that asked), `lost` (another replica took it; this copy was dropped).
+    pub session_leases: IntCounterVec,
     /// `microswim_auth_refusals_total{reason}`: requests refused by the access gate
     /// (`unauthenticated`, `forbidden`, `auth_failures`, `rate_limited`).
     pub auth_refusals: IntCounterVec,
@@ -276,6 +280,11 @@ impl Metrics {
             sessions_restored: counter(
                 "microswim_sessions_restored_total",
                 "Sessions rebuilt from the durable store at start-up.",
+            )?,
+            session_leases: counter_vec(
+                "microswim_session_leases_total",
+                "Session lease changes of this replica (event: taken, handed_over, lost).",
+                &["event"],
             )?,
             auth_refusals: counter_vec(
                 "microswim_auth_refusals_total",

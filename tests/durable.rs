@@ -92,11 +92,14 @@ async fn restart_and_export(store: impl Fn() -> ServiceConfig) {
     let s = app.session(&id).await;
     assert_eq!(s["frames"], split);
     assert_bit_identical(&s["latest"], &lib.estimates[split - 1], split - 1);
-    assert!(
-        app.metrics()
-            .await
-            .contains("microswim_sessions_restored_total 1")
-    );
+    // SQLite rebuilds every open session at start-up; PostgreSQL when a replica takes the
+    // session's lease (here at the first request for it).
+    let rebuilt = if app.state.registry.store().unwrap().postgres().is_some() {
+        "microswim_session_leases_total{event=\"taken\"} 1"
+    } else {
+        "microswim_sessions_restored_total 1"
+    };
+    assert!(app.metrics().await.contains(rebuilt), "{rebuilt}");
     let mut ws = app.ws(&id).await;
     for k in split..n {
         send(&mut ws, run_frame_msg(&run, k)).await;

@@ -386,7 +386,7 @@ pub async fn stream_ticket(
     Caller(caller): Caller,
     Path(id): Path<String>,
 ) -> Result<Response, ApiError> {
-    let session = lookup(&app, &caller, &id)?;
+    let session = lookup(&app, &caller, &id).await?;
     let id = session.id();
     let id = id.as_str();
     let t = app

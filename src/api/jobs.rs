@@ -512,7 +512,7 @@ pub async fn apply_rho(
     Path(id): Path<String>,
     ApiJson(req): ApiJson<ApplyRho>,
 ) -> Result<Json<SessionDto>, ApiError> {
-    let session = lookup(&app, &caller, &id)?;
+    let session = lookup(&app, &caller, &id).await?;
     let rho = match (req.rho, req.job.as_deref()) {
         (Some(w), None) => Rho::new(w)?,
         (None, Some(job_id)) => {

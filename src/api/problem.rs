@@ -86,6 +86,8 @@ pub enum ProblemType {
     ShuttingDown,
     /// The service is still rebuilding its sessions from the store after a start (503).
     Restoring,
+    /// The session is served by another replica and moves here shortly (503, `Retry-After`).
+    SessionMoving,
     /// A dataset (CSV) is malformed or does not make a benchmark (422).
     InvalidDataset,
     /// No such job (404): the job named in the path.
@@ -266,6 +268,11 @@ impl ProblemType {
                 "urn:microswim:problem:key-not-found",
                 "API key not found",
                 StatusCode::NOT_FOUND,
+            ),
+            SessionMoving => (
+                "urn:microswim:problem:session-moving",
+                "Session moving between replicas",
+                StatusCode::SERVICE_UNAVAILABLE,
             ),
             Implausible => (
                 "urn:microswim:problem:implausible-value",

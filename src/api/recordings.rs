@@ -53,8 +53,11 @@ pub struct RecordingList {
 }
 
 fn dto(app: &AppState, r: SessionRow) -> RecordingDto {
-    let live =
-        r.id.parse::<SessionId>()
+    // Shared store: an open session is live on whichever replica serves it.
+    let shared = app.registry.store().is_some_and(|s| s.postgres().is_some());
+    let live = (shared && r.closed_at_ms.is_none())
+        || r.id
+            .parse::<SessionId>()
             .ok()
             .and_then(|id| app.registry.get(&id))
             .is_some();
@@ -263,12 +266,14 @@ pub async fn delete_recording(
 ) -> Result<StatusCode, ApiError> {
     let store = store_of(&app)?;
     let (reader, key) = (store.clone(), id.clone());
-    blocking(move || visible_row(&reader, &caller, &key))
+    let row = blocking(move || visible_row(&reader, &caller, &key))
         .await?
         .ok_or_else(|| not_found(&id))?;
-    if let Ok(uuid) = id.parse::<SessionId>()
-        && app.registry.get(&uuid).is_some()
-    {
+    // Live here, or (shared store) open and served by whichever replica holds it.
+    let live_here = id
+        .parse::<SessionId>()
+        .is_ok_and(|uuid| app.registry.get(&uuid).is_some());
+    if live_here || (store.postgres().is_some() && row.closed_at_ms.is_none()) {
         return Err(ApiError::new(
             ProblemType::RecordingLive,
             "the recording belongs to a live session; DELETE /v1/sessions/{id} first",

@@ -19,7 +19,7 @@ use super::problem::{ApiError, ApiJson, Problem, ProblemType, check_json_content
 use crate::app::AppState;
 use crate::auth::Principal;
 use crate::ids::SessionId;
-use crate::session::{CreateError, Session, SessionError, StoredConfig};
+use crate::session::{CreateError, Session, SessionError, StoredConfig, lease};
 
 /// `?covariance=true` adds the full covariance to each estimate (any other parameter is
 /// refused with 400).
@@ -52,8 +52,13 @@ impl<T: DeserializeOwned + Default, S: Send + Sync> FromRequest<S> for OptionalJ
 }
 
 /// The live session `id` if `caller` may see it (404 problem naming `id` otherwise: another
-/// tenant's session is answered like an unknown one).
-pub fn lookup(app: &AppState, caller: &Principal, id: &str) -> Result<Arc<Session>, ApiError> {
+/// tenant's session is answered like an unknown one). With a PostgreSQL store the session is
+/// served by this replica, taken over from another if need be ([`lease::serve_here`]).
+pub async fn lookup(
+    app: &AppState,
+    caller: &Principal,
+    id: &str,
+) -> Result<Arc<Session>, ApiError> {
     let not_found = || {
         ApiError::new(
             ProblemType::SessionNotFound,
@@ -62,8 +67,8 @@ pub fn lookup(app: &AppState, caller: &Principal, id: &str) -> Result<Arc<Sessio
         )
     };
     let uuid: SessionId = id.parse().map_err(|_| not_found())?;
-    app.registry
-        .get(&uuid)
+    lease::serve_here(&app.registry, uuid, &app.metrics)
+        .await?
         .filter(|s| caller.sees(s.tenant()))
         .ok_or_else(not_found)
 }
@@ -126,6 +131,7 @@ pub async fn create_session(
         })?;
     let id = session.id();
     if let Some(store) = session.store() {
+        let granted = crate::session::now_ms();
         let created = store
             .create_session(id.as_str(), &stored, crate::store::unix_ms_now())
             .await;
@@ -133,6 +139,7 @@ pub async fn create_session(
             app.registry.discard(&id);
             return Err(ApiError::from(e).context("the session could not be recorded"));
         }
+        lease::created(&session, granted);
     }
     let dto = SessionDto::new(&session);
     for w in &dto.warnings {
@@ -152,21 +159,66 @@ pub async fn create_session(
 /// List sessions.
 #[utoipa::path(
     get, path = "/v1/sessions", tag = "sessions",
-    responses((status = 200, description = "All live sessions, oldest first", body = SessionList))
+    responses(
+        (status = 200, description = "All live sessions, oldest first", body = SessionList),
+        (status = 503, description = "The shared store could not be read", body = Problem, content_type = "application/problem+json"),
+    )
 )]
 pub async fn list_sessions(
     State(app): State<AppState>,
     Caller(caller): Caller,
-) -> Json<SessionList> {
+) -> Result<Json<SessionList>, ApiError> {
+    if let Some(store) = app.registry.store().filter(|s| s.postgres().is_some()) {
+        return list_shared(&app, &caller, Arc::clone(store)).await;
+    }
     let mut sessions = app.registry.list();
     sessions.retain(|s| caller.sees(s.tenant()));
     // Oldest first, by creation order (creation times tie within a millisecond).
     sessions.sort_by_key(|s| s.serial());
-    Json(SessionList {
+    Ok(Json(SessionList {
         count: sessions.len(),
         max_sessions: app.registry.max(),
         sessions: sessions.iter().map(|s| SessionSummary::new(s)).collect(),
-    })
+    }))
+}
+
+/// The listing with a shared (PostgreSQL) store: every open session of the store the caller
+/// may see, oldest first; those this replica serves as [`SessionSummary::new`] says, the others
+/// from their rows.
+async fn list_shared(
+    app: &AppState,
+    caller: &Principal,
+    store: Arc<crate::store::Store>,
+) -> Result<Json<SessionList>, ApiError> {
+    let rows = tokio::task::spawn_blocking(move || store.list_sessions())
+        .await
+        .map_err(|e| ApiError::new(ProblemType::StoreUnavailable, e.to_string(), ""))?
+        .map_err(|e| ApiError::from(e).context("listing the sessions"))?;
+    let mut rows: Vec<_> = rows
+        .into_iter()
+        .filter(|r| r.closed_at_ms.is_none() && super::recordings::visible(caller, r))
+        .collect();
+    rows.sort_by(|a, b| (a.created_at_ms, &a.id).cmp(&(b.created_at_ms, &b.id)));
+    let now = crate::session::now_ms();
+    let sessions: Vec<SessionSummary> = rows
+        .iter()
+        .filter_map(|r| {
+            let local =
+                r.id.parse::<SessionId>()
+                    .ok()
+                    .and_then(|id| app.registry.peek(&id))
+                    .filter(|s| s.holds_lease(now));
+            match local {
+                Some(s) => Some(SessionSummary::new(&s)),
+                None => SessionSummary::from_row(r),
+            }
+        })
+        .collect();
+    Ok(Json(SessionList {
+        count: sessions.len(),
+        max_sessions: app.registry.max(),
+        sessions,
+    }))
 }
 
 /// Get a session: configuration, progress and the latest estimate.
@@ -183,7 +235,7 @@ pub async fn get_session(
     Caller(caller): Caller,
     Path(id): Path<String>,
 ) -> Result<Json<SessionDto>, ApiError> {
-    let s = lookup(&app, &caller, &id)?;
+    let s = lookup(&app, &caller, &id).await?;
     Ok(Json(SessionDto::new(&s)))
 }
 
@@ -202,7 +254,7 @@ pub async fn delete_session(
     Caller(caller): Caller,
     Path(id): Path<String>,
 ) -> Result<StatusCode, ApiError> {
-    let s = lookup(&app, &caller, &id)?;
+    let s = lookup(&app, &caller, &id).await?;
     if let Some((_, Some(ack))) = app.registry.remove(&s.id())
         && let Err(e) = ack.await
     {
@@ -238,7 +290,7 @@ pub async fn reset_session(
     Path(id): Path<String>,
     OptionalJson(req): OptionalJson<ResetRequest>,
 ) -> Result<Json<SessionDto>, ApiError> {
-    let s = lookup(&app, &caller, &id)?;
+    let s = lookup(&app, &caller, &id).await?;
     let initial = req.initial.as_ref().map(|i| i.resolve()).transpose()?;
     s.reset(initial.as_ref())?.committed(&s).await?;
     app.metrics
@@ -276,7 +328,7 @@ pub async fn post_measurements(
     Query(q): Query<CovarianceQuery>,
     ApiJson(body): ApiJson<FrameMessage>,
 ) -> Result<Response, ApiError> {
-    let session = lookup(&app, &caller, &id)?;
+    let session = lookup(&app, &caller, &id).await?;
     match body.rest_body()?.into_frames(app.config.max_batch_frames)? {
         Frames::Single(f) => {
             let (out, pending) = session.step(&f, &app.metrics)?;

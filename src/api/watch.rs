@@ -93,7 +93,7 @@ pub async fn watch(
     Query(q): Query<StreamQuery>,
     ws: Result<WebSocketUpgrade, WebSocketUpgradeRejection>,
 ) -> Result<Response, ApiError> {
-    let (session, ws) = match super::ws::upgrade_of(&app, &caller, &id, ws) {
+    let (session, ws) = match super::ws::upgrade_of(&app, &caller, &id, ws).await {
         Ok(both) => both,
         Err(answer) => return Ok(answer),
     };
@@ -168,7 +168,10 @@ async fn observe(
                     Message::Ping(axum::body::Bytes::from_static(b"keepalive"))
                 }
             }
-            () = deleted.cancelled() => close(close_code::NORMAL, "session deleted or expired"),
+            () = deleted.cancelled() => {
+                let (code, why) = super::ws::session_ended(&session);
+                close(code, why)
+            }
             () = shutdown.cancelled() => close(close_code::GOING_AWAY, "server shutting down"),
         };
         let closing = matches!(out, Message::Close(_));

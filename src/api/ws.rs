@@ -11,7 +11,7 @@
 //!
 //! Close codes: 1000 session deleted/expired, 1001 server shutting down, 1003 binary message,
 //! 1008 no traffic (not even a pong) for three ping intervals, 1009 message larger than
-//! `max_ws_message_bytes`. Malformed or refused messages are answered with an `error`
+//! `max_ws_message_bytes`, 1012 the session moved to another replica (reconnect). Malformed or refused messages are answered with an `error`
 //! message and the connection stays open.
 
 use std::sync::Arc;
@@ -49,18 +49,34 @@ pub mod close_code {
     pub const POLICY: u16 = 1008;
     /// Message larger than `max_ws_message_bytes`.
     pub const TOO_BIG: u16 = 1009;
+    /// The session moved to another replica (PostgreSQL store): reconnect, through the proxy.
+    pub const MOVED: u16 = 1012;
+}
+
+/// The close frame for a session whose `closed` token fired: moved (fenced) or gone.
+pub(super) fn session_ended(session: &Session) -> (u16, &'static str) {
+    if session.is_fenced() {
+        (
+            close_code::MOVED,
+            "session moved to another replica; reconnect",
+        )
+    } else {
+        (close_code::NORMAL, "session deleted or expired")
+    }
 }
 
 /// The session `caller` may see and the upgrade of a stream or watch request, or the answer to
 /// give instead: 404 unknown session, 503 shutting down, 400/426 not a valid upgrade (the
 /// rejection is rewritten into a problem document by `problem_responses`).
-pub(super) fn upgrade_of(
+pub(super) async fn upgrade_of(
     app: &AppState,
     caller: &crate::auth::Principal,
     id: &str,
     ws: Result<WebSocketUpgrade, WebSocketUpgradeRejection>,
 ) -> Result<(Arc<Session>, WebSocketUpgrade), Response> {
-    let session = lookup(app, caller, id).map_err(IntoResponse::into_response)?;
+    let session = lookup(app, caller, id)
+        .await
+        .map_err(IntoResponse::into_response)?;
     if app.shutdown.is_cancelled() {
         return Err(ApiError::new(
             ProblemType::ShuttingDown,
@@ -102,7 +118,7 @@ pub async fn stream(
     Query(q): Query<StreamQuery>,
     ws: Result<WebSocketUpgrade, WebSocketUpgradeRejection>,
 ) -> Result<Response, ApiError> {
-    let (session, ws) = match upgrade_of(&app, &caller, &id, ws) {
+    let (session, ws) = match upgrade_of(&app, &caller, &id, ws).await {
         Ok(both) => both,
         Err(answer) => return Ok(answer),
     };
@@ -149,10 +165,14 @@ async fn run(
     let watcher = {
         let shutdown = app.shutdown.clone();
         let deleted = session.closed().clone();
+        let ended = Arc::clone(&session);
         tokio::spawn(async move {
             let frame = tokio::select! {
                 () = shutdown.cancelled() => close_frame(close_code::GOING_AWAY, "server shutting down"),
-                () = deleted.cancelled() => close_frame(close_code::NORMAL, "session deleted or expired"),
+                () = deleted.cancelled() => {
+                    let (code, why) = session_ended(&ended);
+                    close_frame(code, why)
+                }
                 () = close_tx.closed() => return,
             };
             let _ = close_tx.send(frame);

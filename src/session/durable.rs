@@ -404,6 +404,11 @@ impl Session {
 
     /// A write of this session failed: refuse frames and rebuild from the record (once).
     fn store_failed(self: &Arc<Self>, e: &StoreError) {
+        if let StoreError::NotOwner { owner, .. } = e {
+            tracing::warn!(session = %self.id, owner = %owner, "another replica took the session; this copy stops serving it");
+            self.fence();
+            return;
+        }
         if self.broken.swap(true, Ordering::AcqRel) {
             return;
         }
@@ -529,35 +534,40 @@ enum Restored {
     CapReached,
 }
 
+/// Rebuilds session `id` from its record in `store` (blocking: reads and replays it). A
+/// record that replays differently (another build wrote it) is logged and served as rebuilt.
+pub fn rebuild_stored(store: &Arc<Store>, id: &str) -> Result<Session, String> {
+    let sid = id
+        .parse::<SessionId>()
+        .map_err(|e| format!("session id `{id}`: {e}"))?;
+    let record = store.record(id).map_err(|e| e.to_string())?;
+    let stored = StoredConfig::read(&record.row.config_json).map_err(|e| e.to_string())?;
+    let (session, report) =
+        Session::restore(sid, stored.tenant, stored.spec, &record, Arc::clone(store))
+            .map_err(|e| e.to_string())?;
+    if !report.is_exact() {
+        tracing::warn!(session = %id, refused = report.refused, max_state_diff = report.max_state_diff,
+            "restored session differs from its recording (recorded by another build?)");
+    }
+    Ok(session)
+}
+
 fn restore_one(
     registry: &Registry,
     store: &Arc<Store>,
     metrics: &Metrics,
     row: &SessionRow,
 ) -> Restored {
-    let rebuilt = (|| {
-        let id = row
-            .id
-            .parse::<SessionId>()
-            .map_err(|e| format!("session id `{}`: {e}", row.id))?;
-        let stored = StoredConfig::read(&row.config_json).map_err(|e| e.to_string())?;
-        let record = store.record(&row.id).map_err(|e| e.to_string())?;
-        Session::restore(id, stored.tenant, stored.spec, &record, Arc::clone(store))
-            .map_err(|e| e.to_string())
-    })();
-    match rebuilt {
-        Ok((session, report)) => {
-            if !report.is_exact() {
-                tracing::warn!(session = %row.id, refused = report.refused, max_state_diff = report.max_state_diff,
-                    "restored session differs from its recording (recorded by another build?)");
-            }
+    match rebuild_stored(store, &row.id) {
+        Ok(session) => {
+            let frames = session.snapshot().frames;
             if !registry.insert_restored(session) {
                 tracing::error!(session = %row.id, max = registry.max(),
                     "session cap reached while restoring; raise max_sessions to serve the rest");
                 return Restored::CapReached;
             }
             metrics.sessions_restored.inc();
-            Restored::Session(report.frames)
+            Restored::Session(frames)
         }
         Err(e) => {
             tracing::error!(session = %row.id, error = %e, "cannot restore the session; its record is kept");

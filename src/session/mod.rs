@@ -8,6 +8,7 @@
 
 pub mod command;
 pub mod durable;
+pub mod lease;
 pub mod registry;
 pub mod replay;
 
@@ -277,6 +278,12 @@ pub struct Session {
     tenant: TenantId,
     /// A write failed: frames are refused until the state is rebuilt from the record.
     broken: AtomicBool,
+    /// Another replica took the session's lease (PostgreSQL store): this copy is stale, takes
+    /// nothing more and is replaced by a copy rebuilt from the store at the next lookup.
+    fenced: AtomicBool,
+    /// Until when ([`now_ms`]) this replica holds the session's lease, by its own clock (set
+    /// short of the store's expiry); 0: not held. Unused with SQLite (one process).
+    lease_until_ms: AtomicU64,
     /// When the last frame was accepted ([`now_ms`]); 0 before the first.
     last_frame_ms: AtomicU64,
     /// The watchdog has zeroed the command since the last frame.
@@ -328,6 +335,8 @@ impl Session {
             store: None,
             tenant: TenantId::default_tenant(),
             broken: AtomicBool::new(false),
+            fenced: AtomicBool::new(false),
+            lease_until_ms: AtomicU64::new(0),
             last_frame_ms: AtomicU64::new(0),
             watchdog_tripped: AtomicBool::new(false),
             command_changed: tokio::sync::Notify::new(),
@@ -387,6 +396,32 @@ impl Session {
     /// Marks the session as used now.
     pub fn touch(&self) {
         self.last_seen_ms.store(now_ms(), Ordering::Relaxed);
+    }
+
+    /// True while this replica holds the session's lease at `now` ([`now_ms`]) and the
+    /// copy is not fenced.
+    pub fn holds_lease(&self, now: u64) -> bool {
+        now < self.lease_until_ms.load(Ordering::Acquire) && !self.is_fenced()
+    }
+
+    /// The lease is held until `until` ([`now_ms`]); 0 forgets it.
+    pub fn set_lease_until(&self, until: u64) {
+        self.lease_until_ms.store(until, Ordering::Release);
+    }
+
+    /// True once another replica took the session (this copy must not serve it).
+    pub fn is_fenced(&self) -> bool {
+        self.fenced.load(Ordering::Acquire)
+    }
+
+    /// Another replica took the session: refuse everything, forget the lease, and end the
+    /// streams (they reconnect and reach the new owner).
+    pub fn fence(&self) {
+        if !self.fenced.swap(true, Ordering::AcqRel) {
+            self.broken.store(true, Ordering::Release);
+            self.set_lease_until(0);
+            self.closed.cancel();
+        }
     }
 
     /// True while a WebSocket stream is attached.

@@ -87,6 +87,34 @@ impl Registry {
         true
     }
 
+    /// Registers a session rebuilt from the store in place of this replica's stale copy, if
+    /// any (whose streams are told to close); `None` when it is new here and the cap is
+    /// reached.
+    pub fn replace(&self, session: Session) -> Option<Arc<Session>> {
+        let session = Arc::new(session);
+        let mut map = self
+            .sessions
+            .write()
+            .unwrap_or_else(PoisonError::into_inner);
+        if !map.contains_key(&session.id()) && map.len() >= self.max {
+            return None;
+        }
+        if let Some(old) = map.insert(session.id(), Arc::clone(&session)) {
+            old.fence();
+        }
+        self.metrics.sessions_active.set(map.len() as i64);
+        Some(session)
+    }
+
+    /// The session `id` if held here, not marked as used, expired or not (lease upkeep).
+    pub fn peek(&self, id: &SessionId) -> Option<Arc<Session>> {
+        self.sessions
+            .read()
+            .unwrap_or_else(PoisonError::into_inner)
+            .get(id)
+            .cloned()
+    }
+
     /// Forgets a session whose creation could not be recorded (it never existed durably).
     pub fn discard(&self, id: &SessionId) {
         self.remove_if(id, |_| true);
@@ -270,8 +298,15 @@ impl Registry {
 fn log_failure(ack: Ack, id: SessionId) {
     if let Ok(rt) = tokio::runtime::Handle::try_current() {
         rt.spawn(async move {
-            if let Err(e) = ack.await {
-                tracing::error!(session = %id, error = %e, "closing the expired session's record failed");
+            match ack.await {
+                Ok(()) => {}
+                // A stale copy: the replica serving the session now closes it when it expires.
+                Err(crate::store::StoreError::NotOwner { owner, .. }) => {
+                    tracing::debug!(session = %id, owner = %owner, "expired copy of a session another replica serves dropped");
+                }
+                Err(e) => {
+                    tracing::error!(session = %id, error = %e, "closing the expired session's record failed");
+                }
             }
         });
     }

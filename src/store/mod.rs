@@ -95,14 +95,14 @@ use crate::auth::{KeyId, KeyRecord};
 use crate::data::RunHeader;
 
 pub use keys::KeyFile;
-pub use pg::{MIGRATIONS as POSTGRES_MIGRATIONS, PgStore};
+pub use pg::{LeaseGrant, MIGRATIONS as POSTGRES_MIGRATIONS, PgStore};
 pub use retention::{PurgePlan, PurgeReason, RecordingSize, RetentionPolicy};
 pub use schema::SCHEMA_VERSION;
 pub use sqlite::SqliteStore;
 use types::{Counters, check_id, check_json};
 pub use types::{
-    EventRecord, FrameOutput, FrameRecord, SessionRecord, SessionRow, StoreError, StoreOptions,
-    StoreStats, Synchronous, unix_ms_now,
+    EventRecord, FrameOutput, FrameRecord, Ownership, SessionRecord, SessionRow, StoreError,
+    StoreOptions, StoreStats, Synchronous, unix_ms_now,
 };
 pub use writer::Ack;
 use writer::Write;
@@ -162,11 +162,17 @@ macro_rules! each {
 }
 
 impl Store {
-    /// Opens the store at `location`.
-    pub fn open_at(location: &StoreLocation, opts: StoreOptions) -> Result<Store, StoreError> {
+    /// Opens the store at `location`, writing for `owner` (PostgreSQL; SQLite has no leases).
+    pub fn open_at(
+        location: &StoreLocation,
+        opts: StoreOptions,
+        owner: Ownership,
+    ) -> Result<Store, StoreError> {
         match location {
             StoreLocation::Sqlite(path) => SqliteStore::open_with(path, opts).map(Store::Sqlite),
-            StoreLocation::Postgres(url) => PgStore::connect(url, opts).map(Store::Postgres),
+            StoreLocation::Postgres(url) => {
+                PgStore::connect_as(url, opts, owner).map(Store::Postgres)
+            }
         }
     }
 
@@ -183,6 +189,15 @@ impl Store {
     /// A private in-memory SQLite database (tests).
     pub fn in_memory() -> Result<Store, StoreError> {
         SqliteStore::in_memory().map(Store::Sqlite)
+    }
+
+    /// The PostgreSQL store, whose sessions are leased to one replica at a time; `None` for
+    /// SQLite (one process owns everything in its file).
+    pub fn postgres(&self) -> Option<&PgStore> {
+        match self {
+            Store::Sqlite(_) => None,
+            Store::Postgres(s) => Some(s),
+        }
     }
 
     /// Which backend (for logs and metrics labels).

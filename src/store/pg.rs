@@ -33,7 +33,7 @@ use std::time::Duration;
 use postgres::{Client, IsolationLevel, NoTls, Statement, Transaction};
 
 use super::log as frame_log;
-use super::types::{Counters, RowId};
+use super::types::{Counters, Ownership, RowId};
 use super::writer::{self, Ack, Done, Write, check_seq};
 use super::{
     EventRecord, FrameRecord, RecordingSize, SessionRecord, SessionRow, StoreError, StoreOptions,
@@ -49,9 +49,10 @@ const RECORD_SID: RowId = RowId(0);
 const MIGRATION_LOCK: i64 = 0x6d69_6372_6f73_7769; // "microswi"
 
 /// Versioned migrations, applied in order; never edit one that has shipped, add the next.
-pub const MIGRATIONS: &[(i32, &str)] = &[(
-    1,
-    "
+pub const MIGRATIONS: &[(i32, &str)] = &[
+    (
+        1,
+        "
 CREATE TABLE sessions (
     sid           bigint GENERATED ALWAYS AS IDENTITY PRIMARY KEY,
     id            text   NOT NULL UNIQUE,
@@ -88,11 +89,42 @@ CREATE TABLE api_keys (
     revoked_at_ms bigint
 );
 ",
-)];
+    ),
+    (
+        2,
+        "
+ALTER TABLE sessions
+    ADD COLUMN owner       text,
+    ADD COLUMN lease_until timestamptz,
+    ADD COLUMN wanted_by   text;
+",
+    ),
+];
 
 /// The newest schema version this build writes.
 pub fn schema_version() -> i32 {
     MIGRATIONS.last().map_or(0, |m| m.0)
+}
+
+/// The answer to [`PgStore::acquire_lease`].
+#[derive(Debug, Clone, PartialEq)]
+pub enum LeaseGrant {
+    /// This replica holds the lease now. `previous` held it before (`None`: nobody since the
+    /// session was written without an owner); `previous` being this replica means nobody
+    /// else took it since, so a copy of the session in memory is current.
+    Acquired {
+        /// The previous holder.
+        previous: Option<String>,
+    },
+    /// Replica `owner` holds it for `remaining` more (it has been asked to hand it over).
+    Held {
+        /// The holder.
+        owner: String,
+        /// Until its lease expires, by the server's clock.
+        remaining: Duration,
+    },
+    /// No open session with this id.
+    Missing,
 }
 
 /// What the writer thread receives.
@@ -107,6 +139,7 @@ pub struct PgStore {
     thread: Option<JoinHandle<()>>,
     reader: Reader,
     counters: Arc<Counters>,
+    owner: Ownership,
 }
 
 /// A connection that reopens itself after it broke.
@@ -150,6 +183,16 @@ impl PgStore {
     /// Connects to `url` (`postgres://user@host:port/db`, libpq syntax also accepted), applies
     /// the missing migrations and starts the writer.
     pub fn connect(url: &str, opts: StoreOptions) -> Result<PgStore, StoreError> {
+        Self::connect_as(url, opts, Ownership::anonymous())
+    }
+
+    /// [`PgStore::connect`] for replica `owner.replica`: the sessions it creates are leased
+    /// to it, and it writes only to sessions whose lease it holds (or that have no owner).
+    pub fn connect_as(
+        url: &str,
+        opts: StoreOptions,
+        owner: Ownership,
+    ) -> Result<PgStore, StoreError> {
         let mut config: postgres::Config = url
             .parse()
             .map_err(|e| StoreError::Invalid(format!("db_url: {e}")))?;
@@ -165,6 +208,7 @@ impl PgStore {
         let max_frames = opts.max_group_frames.max(1);
         let (ready_tx, ready_rx) = mpsc::sync_channel(1);
         let writer_config = config.clone();
+        let writer_owner = owner.clone();
         let thread = std::thread::Builder::new()
             .name("microswim-pg-store".into())
             .spawn(move || {
@@ -173,7 +217,7 @@ impl PgStore {
                 match opened {
                     Ok(w) => {
                         let _ = ready_tx.send(Ok(()));
-                        run(w, rx, max_frames, &c);
+                        run(w, rx, max_frames, &c, &writer_owner);
                     }
                     Err(e) => {
                         let _ = ready_tx.send(Err(e));
@@ -188,6 +232,7 @@ impl PgStore {
             thread: Some(thread),
             reader,
             counters,
+            owner,
         })
     }
 
@@ -268,6 +313,90 @@ impl PgStore {
                 bytes: r.get::<_, i64>(2).max(0) as u64,
             })
             .collect())
+    }
+
+    /// The replica this store writes for.
+    pub fn ownership(&self) -> &Ownership {
+        &self.owner
+    }
+
+    /// Takes the lease of open session `id` for this replica if nobody holds it (no owner,
+    /// expired or released) or this replica does; otherwise records that this replica wants
+    /// it (the holder hands it over at its next renewal unless it still serves the session)
+    /// and says for how long it is held. Times are the server's (`clock_timestamp()`), so
+    /// replicas' clocks need not agree.
+    pub fn acquire_lease(&self, id: &str) -> Result<LeaseGrant, StoreError> {
+        let (id, me, secs) = (
+            id.to_string(),
+            self.owner.replica.to_string(),
+            self.owner.lease_secs(),
+        );
+        self.read(move |c| {
+            let taken = c.query_opt(
+                "UPDATE sessions s
+                 SET owner = $2, lease_until = clock_timestamp() + make_interval(secs => $3),
+                     wanted_by = NULL
+                 FROM (SELECT sid, owner FROM sessions
+                       WHERE id = $1 AND closed_at_ms IS NULL FOR UPDATE) AS cur
+                 WHERE s.sid = cur.sid
+                   AND (cur.owner IS NULL OR cur.owner = $2 OR s.lease_until IS NULL
+                        OR s.lease_until < clock_timestamp())
+                 RETURNING cur.owner",
+                &[&id, &me, &secs],
+            )?;
+            if let Some(row) = taken {
+                return Ok(LeaseGrant::Acquired {
+                    previous: row.get(0),
+                });
+            }
+            let held = c.query_opt(
+                "UPDATE sessions SET wanted_by = $2 WHERE id = $1 AND closed_at_ms IS NULL
+                 RETURNING owner,
+                     GREATEST(0, EXTRACT(EPOCH FROM lease_until - clock_timestamp()))::float8",
+                &[&id, &me],
+            )?;
+            Ok(match held {
+                None => LeaseGrant::Missing,
+                Some(row) => LeaseGrant::Held {
+                    owner: row.get::<_, Option<String>>(0).unwrap_or_default(),
+                    remaining: Duration::from_secs_f64(
+                        row.get::<_, Option<f64>>(1)
+                            .unwrap_or(0.0)
+                            .clamp(0.0, 3600.0),
+                    ),
+                },
+            })
+        })
+    }
+
+    /// Extends this replica's leases of the open sessions `ids`; answers the ids still
+    /// leased to it, each with whether another replica asked for it. An id missing from the
+    /// answer is another replica's now (or closed, or deleted).
+    pub fn renew_leases(&self, ids: Vec<String>) -> Result<Vec<(String, bool)>, StoreError> {
+        let (me, secs) = (self.owner.replica.to_string(), self.owner.lease_secs());
+        self.read(move |c| {
+            Ok(c.query(
+                "UPDATE sessions SET lease_until = clock_timestamp() + make_interval(secs => $3)
+                 WHERE owner = $1 AND id = ANY($2) AND closed_at_ms IS NULL
+                 RETURNING id, COALESCE(wanted_by <> $1, false)",
+                &[&me, &ids, &secs],
+            )?
+            .iter()
+            .map(|r| (r.get(0), r.get(1)))
+            .collect())
+        })
+    }
+
+    /// Gives up this replica's leases of `ids` at once (handover, shutdown): the next replica
+    /// asked takes them without waiting for them to expire. Returns how many it held.
+    pub fn release_leases(&self, ids: Vec<String>) -> Result<u64, StoreError> {
+        let me = self.owner.replica.to_string();
+        self.read(move |c| {
+            Ok(c.execute(
+                "UPDATE sessions SET lease_until = NULL WHERE owner = $1 AND id = ANY($2)",
+                &[&me, &ids],
+            )?)
+        })
     }
 
     /// Writer counters since connect (the SQLite-only fields stay 0).
@@ -482,20 +611,26 @@ struct Statements {
     insert_event: Statement,
     close: Statement,
     delete: Statement,
-    /// Why a guarded write changed nothing: the session's `next_seq` and closed flag.
+    /// Why a guarded write changed nothing: the session's `next_seq`, closed flag and owner.
     state: Statement,
+    /// The replica whose writes these are (the guards refuse writes to another's sessions).
+    owner: Ownership,
 }
 
 impl Statements {
-    fn prepare(c: &mut Client) -> Result<Statements, StoreError> {
+    fn prepare(c: &mut Client, owner: &Ownership) -> Result<Statements, StoreError> {
         Ok(Statements {
+            owner: owner.clone(),
+            // The creating replica holds the new session's lease.
             create: c.prepare(
-                "INSERT INTO sessions (id, config_json, created_at_ms) VALUES ($1, $2, $3)
+                "INSERT INTO sessions (id, config_json, created_at_ms, owner, lease_until)
+                 VALUES ($1, $2, $3, $4, clock_timestamp() + make_interval(secs => $5))
                  ON CONFLICT (id) DO NOTHING",
             )?,
             advance: c.prepare(
                 "UPDATE sessions SET next_seq = $3, last_t = $4
-                 WHERE id = $1 AND next_seq = $2 AND closed_at_ms IS NULL RETURNING sid",
+                 WHERE id = $1 AND next_seq = $2 AND closed_at_ms IS NULL
+                   AND (owner IS NULL OR owner = $5) RETURNING sid",
             )?,
             insert_chunk: c.prepare(
                 "INSERT INTO frame_chunks (sid, first_seq, last_seq, records) VALUES ($1, $2, $3, $4)",
@@ -505,6 +640,7 @@ impl Statements {
                  FROM unnest($1::text[], $2::bigint[], $3::bigint[], $4::float8[])
                       AS i (id, first, next, last_t)
                  WHERE s.id = i.id AND s.next_seq = i.first AND s.closed_at_ms IS NULL
+                   AND (s.owner IS NULL OR s.owner = $5)
                  RETURNING s.id, s.sid",
             )?,
             insert_chunks: c.prepare(
@@ -513,24 +649,30 @@ impl Statements {
             )?,
             count_event: c.prepare(
                 "UPDATE sessions SET events = events + 1
-                 WHERE id = $1 AND next_seq = $2 AND closed_at_ms IS NULL RETURNING sid",
+                 WHERE id = $1 AND next_seq = $2 AND closed_at_ms IS NULL
+                   AND (owner IS NULL OR owner = $3) RETURNING sid",
             )?,
             insert_event: c.prepare(
                 "INSERT INTO events (sid, at_seq, kind, payload_json, at_ms) VALUES ($1, $2, $3, $4, $5)",
             )?,
             close: c.prepare(
-                "UPDATE sessions SET closed_at_ms = COALESCE(closed_at_ms, $2) WHERE id = $1",
+                "UPDATE sessions SET closed_at_ms = COALESCE(closed_at_ms, $2), lease_until = NULL
+                 WHERE id = $1 AND (owner IS NULL OR owner = $3 OR closed_at_ms IS NOT NULL)",
             )?,
-            delete: c.prepare("DELETE FROM sessions WHERE id = $1")?,
+            // A closed recording is anyone's to delete; an open session only its owner's.
+            delete: c.prepare(
+                "DELETE FROM sessions
+                 WHERE id = $1 AND (owner IS NULL OR owner = $2 OR closed_at_ms IS NOT NULL)",
+            )?,
             state: c.prepare(
-                "SELECT next_seq, closed_at_ms IS NOT NULL FROM sessions WHERE id = $1",
+                "SELECT next_seq, closed_at_ms IS NOT NULL, owner FROM sessions WHERE id = $1",
             )?,
         })
     }
 }
 
 /// The writer loop: returns when every handle is gone and the queue is drained.
-fn run(mut conn: Conn, rx: Receiver<Op>, max_frames: usize, c: &Counters) {
+fn run(mut conn: Conn, rx: Receiver<Op>, max_frames: usize, c: &Counters, owner: &Ownership) {
     let mut prepared: Option<Statements> = None;
     let mut buf = Vec::new();
     let mut group: Vec<(Write, Done)> = Vec::new();
@@ -546,7 +688,7 @@ fn run(mut conn: Conn, rx: Receiver<Op>, max_frames: usize, c: &Counters) {
                 Err(_) => break,
             }
         }
-        let results = commit(&mut conn, &mut prepared, &group, &mut buf);
+        let results = commit(&mut conn, &mut prepared, &group, &mut buf, owner);
         c.groups.fetch_add(1, Ordering::Relaxed);
         for ((w, done), r) in group.drain(..).zip(results) {
             match &r {
@@ -576,13 +718,14 @@ fn commit(
     prepared: &mut Option<Statements>,
     group: &[(Write, Done)],
     buf: &mut Vec<u8>,
+    owner: &Ownership,
 ) -> Vec<Result<(), StoreError>> {
     let all = || group.iter().map(|(w, _)| w);
-    match commit_writes(conn, prepared, all(), buf) {
+    match commit_writes(conn, prepared, all(), buf, owner) {
         Ok(results) => results,
         Err(Failed::Before(_)) => all()
             .map(
-                |w| match commit_writes(conn, prepared, std::iter::once(w), buf) {
+                |w| match commit_writes(conn, prepared, std::iter::once(w), buf, owner) {
                     Ok(mut r) => r.pop().unwrap_or(Err(StoreError::Closed)),
                     Err(Failed::Before(e)) => Err(e),
                     Err(Failed::AtCommit(e)) => Err(StoreError::Postgres(e)),
@@ -612,11 +755,12 @@ fn commit_writes<'a>(
     prepared: &mut Option<Statements>,
     writes: impl Iterator<Item = &'a Write>,
     buf: &mut Vec<u8>,
+    owner: &Ownership,
 ) -> Result<Vec<Result<(), StoreError>>, Failed> {
     let outcome = (|| {
         let client = conn.get().map_err(Failed::Before)?;
         if prepared.is_none() {
-            *prepared = Some(Statements::prepare(client).map_err(Failed::Before)?);
+            *prepared = Some(Statements::prepare(client, owner).map_err(Failed::Before)?);
         }
         let st = prepared.as_ref().expect("prepared above");
         let mut tx = client.transaction().map_err(|e| Failed::Before(e.into()))?;
@@ -726,7 +870,10 @@ fn append_run(
             .map(|c| to_i64(c.next))
             .collect::<Result<Vec<_>, _>>()?;
         let last_ts: Vec<f64> = chains.iter().map(|c| c.last_t).collect();
-        let advanced = tx.query(&st.advance_many, &[&ids, &firsts, &nexts, &last_ts])?;
+        let advanced = tx.query(
+            &st.advance_many,
+            &[&ids, &firsts, &nexts, &last_ts, &st.owner.replica.as_str()],
+        )?;
         let sid_of: std::collections::HashMap<&str, i64> = advanced
             .iter()
             .map(|r| (r.get::<_, &str>(0), r.get::<_, i64>(1)))
@@ -780,7 +927,16 @@ fn apply(
             config_json,
             created_at_ms,
         } => {
-            let n = tx.execute(&st.create, &[id, config_json, created_at_ms])?;
+            let n = tx.execute(
+                &st.create,
+                &[
+                    id,
+                    config_json,
+                    created_at_ms,
+                    &st.owner.replica.as_str(),
+                    &st.owner.lease_secs(),
+                ],
+            )?;
             Ok(if n == 1 {
                 Ok(())
             } else {
@@ -796,7 +952,16 @@ fn apply(
                 return refusal(tx, st, id, None);
             };
             let next = to_i64(last.seq.next())?;
-            let advanced = tx.query_opt(&st.advance, &[id, &to_i64(first)?, &next, &last.t])?;
+            let advanced = tx.query_opt(
+                &st.advance,
+                &[
+                    id,
+                    &to_i64(first)?,
+                    &next,
+                    &last.t,
+                    &st.owner.replica.as_str(),
+                ],
+            )?;
             let Some(row) = advanced else {
                 return refusal(tx, st, id, Some(first));
             };
@@ -811,7 +976,9 @@ fn apply(
         }
         Write::Event { id, event } => {
             let at = to_i64(event.at_seq)?;
-            let Some(row) = tx.query_opt(&st.count_event, &[id, &at])? else {
+            let Some(row) =
+                tx.query_opt(&st.count_event, &[id, &at, &st.owner.replica.as_str()])?
+            else {
                 return refusal(tx, st, id, Some(event.at_seq));
             };
             let sid: i64 = row.get(0);
@@ -821,14 +988,16 @@ fn apply(
             )?;
             Ok(Ok(()))
         }
-        Write::Close { id, at_ms } => Ok(match tx.execute(&st.close, &[id, at_ms])? {
-            0 => Err(StoreError::UnknownSession(id.clone())),
-            _ => Ok(()),
-        }),
-        Write::Delete { id } => Ok(match tx.execute(&st.delete, &[id])? {
-            0 => Err(StoreError::UnknownSession(id.clone())),
-            _ => Ok(()),
-        }),
+        Write::Close { id, at_ms } => {
+            match tx.execute(&st.close, &[id, at_ms, &st.owner.replica.as_str()])? {
+                0 => refusal(tx, st, id, None),
+                _ => Ok(Ok(())),
+            }
+        }
+        Write::Delete { id } => match tx.execute(&st.delete, &[id, &st.owner.replica.as_str()])? {
+            0 => refusal(tx, st, id, None),
+            _ => Ok(Ok(())),
+        },
     }
 }
 
@@ -843,9 +1012,15 @@ fn refusal(
     let Some(row) = tx.query_opt(&st.state, &[&id])? else {
         return Ok(Err(StoreError::UnknownSession(id.to_string())));
     };
-    let (next, closed): (i64, bool) = (row.get(0), row.get(1));
+    let (next, closed, owner): (i64, bool, Option<String>) = (row.get(0), row.get(1), row.get(2));
     if closed {
         return Ok(Err(StoreError::SessionClosed(id.to_string())));
+    }
+    if let Some(owner) = owner.filter(|o| o != st.owner.replica.as_str()) {
+        return Ok(Err(StoreError::NotOwner {
+            id: id.to_string(),
+            owner,
+        }));
     }
     let expected = Seq(next as u64);
     Ok(match got {

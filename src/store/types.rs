@@ -2,12 +2,13 @@
 
 use std::sync::Arc;
 use std::sync::atomic::AtomicU64;
+use std::time::Duration;
 
 use serde::{Deserialize, Serialize};
 
 use crate::estimate::robust::Tracked;
 use crate::estimate::{AppliedInput, Measurement};
-use crate::ids::Seq;
+use crate::ids::{ReplicaId, Seq};
 
 /// A store failure.
 #[derive(Debug, thiserror::Error)]
@@ -61,6 +62,46 @@ pub enum StoreError {
     /// The writer thread has stopped.
     #[error("the store writer has stopped")]
     Closed,
+    /// Another replica holds the session's lease (PostgreSQL): this replica's copy is stale
+    /// and must not write; nothing of the write is stored.
+    #[error("session `{id}` is owned by replica `{owner}`")]
+    NotOwner {
+        /// Session id.
+        id: String,
+        /// The replica holding it.
+        owner: String,
+    },
+}
+
+/// The replica a store writes for and the length of the session leases it takes
+/// (PostgreSQL; the SQLite store belongs to one process and keeps no leases).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Ownership {
+    /// This replica.
+    pub replica: ReplicaId,
+    /// How long a lease lasts after it is taken or renewed.
+    pub lease: Duration,
+}
+
+impl Ownership {
+    /// The default lease length (renewed every quarter of it while the session is used).
+    pub const DEFAULT_LEASE: Duration = Duration::from_secs(2);
+
+    /// A replica of its own, named `tool-<uuid>` (tools and tests that create no sessions
+    /// other processes serve).
+    pub fn anonymous() -> Ownership {
+        Ownership {
+            replica: format!("tool-{}", uuid::Uuid::new_v4())
+                .parse()
+                .expect("a valid replica id"),
+            lease: Self::DEFAULT_LEASE,
+        }
+    }
+
+    /// The lease in seconds (the SQL interval).
+    pub fn lease_secs(&self) -> f64 {
+        self.lease.as_secs_f64()
+    }
 }
 
 impl From<postgres::Error> for StoreError {

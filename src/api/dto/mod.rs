@@ -167,10 +167,11 @@ pub struct SessionSummary {
     pub frames: u64,
     /// Time of the latest estimate, s.
     pub last_t: Option<f64>,
-    /// A stream is attached.
+    /// A stream is attached (to this replica).
     pub streaming: bool,
-    /// Seconds since the last request.
-    pub idle_secs: f64,
+    /// Seconds since the last request; null when another replica serves the session (shared
+    /// PostgreSQL store).
+    pub idle_secs: Option<f64>,
 }
 
 impl SessionSummary {
@@ -183,8 +184,22 @@ impl SessionSummary {
             frames: snap.frames,
             last_t: snap.last.as_ref().map(|o| o.estimate.t),
             streaming: s.is_streaming(),
-            idle_secs: s.idle_secs(),
+            idle_secs: Some(s.idle_secs()),
         }
+    }
+
+    /// Summarises an open session another replica serves (or none does now), from its row
+    /// in the shared store; `None` when its id or configuration no longer reads.
+    pub fn from_row(row: &crate::store::SessionRow) -> Option<Self> {
+        let stored = crate::session::StoredConfig::read(&row.config_json).ok()?;
+        Some(SessionSummary {
+            id: row.id.parse().ok()?,
+            kind: stored.spec.estimator.kind(),
+            frames: row.frames,
+            last_t: row.last_t,
+            streaming: false,
+            idle_secs: None,
+        })
     }
 }
 

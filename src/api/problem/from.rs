@@ -19,6 +19,7 @@ use crate::jobs::SubmitError;
 use crate::model::ModelError;
 use crate::model::sdc::RhoError;
 use crate::session::command::ControlSetupError;
+use crate::session::lease::LeaseError;
 use crate::session::{BatchError, CreateError, FrameError, ResetError, SessionError};
 use crate::store::StoreError;
 use crate::tuning::{BenchmarkError, TuningError};
@@ -229,12 +230,42 @@ impl From<crate::estimate::limits::LimitsError> for ApiError {
 /// doing: `.context("reading the store")`.
 impl From<StoreError> for ApiError {
     fn from(e: StoreError) -> Self {
+        if let StoreError::NotOwner { .. } = e {
+            return ApiError::new(
+                ProblemType::SessionMoving,
+                format!("{e}: it moved to another replica; nothing changed, retry"),
+                "id",
+            )
+            .retry_after(1);
+        }
         ApiError::new(
             ProblemType::StoreUnavailable,
             format!("{e}; nothing changed, retry"),
             "",
         )
         .retry_after(1)
+    }
+}
+
+/// A session this replica could not take over from another (503: retry, it moves shortly;
+/// or 503 `store-unavailable` when the store could not be asked or replayed).
+impl From<LeaseError> for ApiError {
+    fn from(e: LeaseError) -> Self {
+        match e {
+            LeaseError::Moving { retry_after, .. } => {
+                let secs = retry_after.as_secs_f64().ceil().clamp(1.0, 60.0) as u32;
+                ApiError::new(ProblemType::SessionMoving, e.to_string(), "id").retry_after(secs)
+            }
+            LeaseError::Store(e) => {
+                ApiError::from(e).context("taking the session over from another replica")
+            }
+            LeaseError::Rebuild { .. } => {
+                ApiError::new(ProblemType::StoreUnavailable, e.to_string(), "id").retry_after(5)
+            }
+            LeaseError::Full { .. } => {
+                ApiError::new(ProblemType::SessionLimit, e.to_string(), "").retry_after(5)
+            }
+        }
     }
 }
 

@@ -1049,11 +1049,13 @@ fn postgres_migrations_run_once_and_a_newer_schema_is_refused() {
     let Some(url) = pg_server::fresh_database("migrations") else {
         return;
     };
+    // One replica's three connections (another replica could not write to its session).
+    let owner = Ownership::anonymous();
     let stores: Vec<_> = (0..3)
         .map(|_| {
-            let url = url.clone();
+            let (url, owner) = (url.clone(), owner.clone());
             std::thread::spawn(move || {
-                Store::Postgres(PgStore::connect(&url, StoreOptions::default()).unwrap())
+                Store::Postgres(PgStore::connect_as(&url, StoreOptions::default(), owner).unwrap())
             })
         })
         .collect::<Vec<_>>()
@@ -1089,6 +1091,122 @@ fn postgres_migrations_run_once_and_a_newer_schema_is_refused() {
         .unwrap()
         .get(0);
     assert_eq!(frames, 3, "left untouched");
+}
+
+/// Two replicas share a database: a session's lease is its creator's; the other is refused
+/// every write to it (fenced), is told who holds it and for how long, and takes it once it is
+/// released (at once) or expired; the old holder is then fenced in turn, and a holder taking
+/// it back learns that another held it meanwhile (its copy is stale).
+#[test]
+fn postgres_leases_give_a_session_one_writer_at_a_time() {
+    use std::time::Duration;
+    let Some(url) = pg_server::fresh_database("leases") else {
+        return;
+    };
+    let replica = |name: &str| {
+        let owner = Ownership {
+            replica: name.parse().unwrap(),
+            lease: Duration::from_millis(400),
+        };
+        Store::Postgres(PgStore::connect_as(&url, StoreOptions::default(), owner).unwrap())
+    };
+    let (a, b) = (replica("a:1"), replica("b:1"));
+    let (pa, pb) = (a.postgres().unwrap(), b.postgres().unwrap());
+    let ids = |v: &[&str]| v.iter().map(ToString::to_string).collect::<Vec<_>>();
+    a.create_session("s", CFG, 0).wait().unwrap();
+    a.append_frames("s", recs(0..2)).wait().unwrap();
+
+    match pb.acquire_lease("s").unwrap() {
+        LeaseGrant::Held { owner, remaining } => {
+            assert_eq!(owner, "a:1");
+            assert!(remaining <= Duration::from_millis(400), "{remaining:?}");
+        }
+        other => panic!("a's lease is live: {other:?}"),
+    }
+    let fenced = |r: Result<(), StoreError>| matches!(r, Err(StoreError::NotOwner { ref owner, .. }) if owner == "a:1");
+    assert!(fenced(b.append_frames("s", recs(2..3)).wait()));
+    let ev = EventRecord {
+        at_seq: Seq(2),
+        kind: "reset".into(),
+        payload_json: "{}".into(),
+        at_ms: 1,
+    };
+    assert!(fenced(b.append_event("s", ev.clone()).wait()));
+    assert!(fenced(b.close_session("s", 5).wait()));
+    assert!(fenced(b.delete_session("s").wait()));
+    assert_eq!(
+        b.session("s").unwrap().unwrap().frames,
+        2,
+        "nothing changed"
+    );
+
+    // a renews and is told b asks for it; it hands it over.
+    assert_eq!(
+        pa.renew_leases(ids(&["s"])).unwrap(),
+        [("s".to_string(), true)]
+    );
+    assert_eq!(pa.release_leases(ids(&["s"])).unwrap(), 1);
+    assert_eq!(
+        pb.acquire_lease("s").unwrap(),
+        LeaseGrant::Acquired {
+            previous: Some("a:1".into())
+        }
+    );
+    b.append_frames("s", recs(2..3)).wait().unwrap();
+    b.append_event(
+        "s",
+        EventRecord {
+            at_seq: Seq(3),
+            ..ev
+        },
+    )
+    .wait()
+    .unwrap();
+    assert!(matches!(
+        a.append_frames("s", recs(3..4)).wait(),
+        Err(StoreError::NotOwner { ref owner, .. }) if owner == "b:1"
+    ));
+    assert!(
+        pa.renew_leases(ids(&["s"])).unwrap().is_empty(),
+        "a lost it"
+    );
+    assert_eq!(
+        pb.renew_leases(ids(&["s"])).unwrap(),
+        [("s".to_string(), false)]
+    );
+
+    // b stops renewing: a takes it once the lease expired, and learns b held it.
+    assert!(matches!(
+        pa.acquire_lease("s").unwrap(),
+        LeaseGrant::Held { .. }
+    ));
+    std::thread::sleep(Duration::from_millis(450));
+    assert_eq!(
+        pa.acquire_lease("s").unwrap(),
+        LeaseGrant::Acquired {
+            previous: Some("b:1".into())
+        }
+    );
+    assert_eq!(
+        pa.acquire_lease("s").unwrap(),
+        LeaseGrant::Acquired {
+            previous: Some("a:1".into())
+        },
+        "taking one's own lease again"
+    );
+    assert_eq!(a.record("s").unwrap().frames, recs(0..3));
+    a.close_session("s", 9).wait().unwrap();
+    assert_eq!(
+        pb.acquire_lease("s").unwrap(),
+        LeaseGrant::Missing,
+        "closed"
+    );
+    assert_eq!(pb.acquire_lease("nope").unwrap(), LeaseGrant::Missing);
+    b.delete_session("s").wait().unwrap();
+    assert!(
+        b.session("s").unwrap().is_none(),
+        "a closed recording is anyone's to delete"
+    );
 }
 
 /// The server ends the store's connections (a restart, a failover of the database): the

@@ -1,0 +1,228 @@
+//! Replicas sharing one PostgreSQL store: a session is served by one replica at a time (its
+//! lease), moves to the replica its requests reach (handover), stays put while a stream is
+//! attached, and moves off a replica killed with `kill -9` once its lease expires — each
+//! time rebuilt by replay, every reply bit-identical to the uninterrupted library run.
+
+mod common;
+#[path = "common/postgres.rs"]
+mod pg_server;
+
+use std::time::{Duration, Instant};
+
+use common::*;
+use futures_util::{SinkExt, StreamExt};
+use microswim::data::UltrasoundRun;
+use microswim::eval;
+use serde_json::{Value, json};
+use tokio_tungstenite::tungstenite::Message;
+
+/// A replica's configuration: `name`, the shared database, 1 s leases.
+fn replica(name: &str, db_url: &str) -> microswim::config::ServiceConfig {
+    microswim::config::ServiceConfig {
+        db_url: Some(db_url.to_string()),
+        replica_id: Some(name.to_string()),
+        lease_secs: 1.0,
+        ..config()
+    }
+}
+
+/// Frames `range` of `run` as a REST batch.
+fn batch(run: &UltrasoundRun, range: std::ops::Range<usize>) -> Value {
+    let frames: Vec<Value> = range
+        .map(|k| {
+            let mut m = run_frame_msg(run, k);
+            let o = m.as_object_mut().unwrap();
+            o.remove("op");
+            o.remove("seq");
+            m
+        })
+        .collect();
+    json!({ "frames": frames })
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_session_moves_to_the_replica_its_requests_reach_and_never_has_two_writers() {
+    let Some(url) = pg_server::fresh_database("handover") else {
+        return;
+    };
+    let run = UltrasoundRun::parse(&shared_data("circle_default.ultrasound.csv")).unwrap();
+    let (_, configs, init) = eval::default_setup(&run);
+    let lib = eval::run_config(&run, &configs[0], &init).unwrap();
+    let a = spawn(replica("a", &url)).await;
+    let b = spawn(replica("b", &url)).await;
+    let id = a.create(run_session_body(&run, &configs[0], &init)).await;
+
+    let check = |reply: &Value, from: usize| {
+        for (j, r) in reply["results"].as_array().unwrap().iter().enumerate() {
+            assert_bit_identical(r, &lib.estimates[from + j], from + j);
+        }
+    };
+    let (st, _, r) = a.post(&id, batch(&run, 0..100)).await;
+    assert_eq!(st, 200, "{r}");
+    check(&r, 0);
+
+    // The next requests reach b: it waits for a's handover (a idle for two renewal
+    // periods) and rebuilds the session from the store.
+    let t0 = Instant::now();
+    let (st, _, r) = b.post(&id, batch(&run, 100..200)).await;
+    assert_eq!(st, 200, "{r}");
+    check(&r, 100);
+    eprintln!("handover a → b answered in {:?}", t0.elapsed());
+    assert!(
+        t0.elapsed() < Duration::from_millis(1500),
+        "{:?}",
+        t0.elapsed()
+    );
+    assert_eq!(b.session(&id).await["frames"], 200);
+
+    // Back to a: its copy is stale (b wrote 100 frames), so it is rebuilt, not reused.
+    let (st, _, r) = a.post(&id, batch(&run, 200..300)).await;
+    assert_eq!(st, 200, "{r}");
+    check(&r, 200);
+    let metric = |text: &str, event: &str| {
+        text.lines()
+            .find(|l| {
+                l.starts_with(&format!(
+                    "microswim_session_leases_total{{event=\"{event}\"}}"
+                ))
+            })
+            .and_then(|l| l.rsplit(' ').next())
+            .and_then(|v| v.parse::<u64>().ok())
+            .unwrap_or(0)
+    };
+    let (ma, mb) = (a.metrics().await, b.metrics().await);
+    assert_eq!(metric(&ma, "handed_over"), 1, "{ma}");
+    assert_eq!(metric(&mb, "handed_over"), 1, "{mb}");
+    assert_eq!(metric(&ma, "taken"), 1);
+    assert_eq!(metric(&mb, "taken"), 1);
+
+    // A stream on a keeps the session there: b's request waits a lease and a half-second,
+    // then is told to retry; nothing is written by b.
+    let mut ws = a.ws(&id).await;
+    send(&mut ws, run_frame_msg(&run, 300)).await;
+    let r = recv(&mut ws).await;
+    assert_eq!(r["op"], "estimate", "{r}");
+    assert_bit_identical(&r, &lib.estimates[300], 300);
+    let res = b
+        .client
+        .post(b.url(&format!("/v1/sessions/{id}/measurements")))
+        .json(&batch(&run, 301..302))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(res.status(), 503);
+    assert!(res.headers().contains_key("retry-after"));
+    let p: Value = res.json().await.unwrap();
+    assert_eq!(p["type"], "urn:microswim:problem:session-moving", "{p}");
+    send(&mut ws, run_frame_msg(&run, 301)).await;
+    let r = recv(&mut ws).await;
+    assert_bit_identical(&r, &lib.estimates[301], 301);
+    assert_eq!(a.session(&id).await["frames"], 302);
+    drop(ws);
+    a.stop().await;
+    b.stop().await;
+}
+
+/// Starts the binary as replica `name` on the shared database.
+fn serve_replica(dir: &std::path::Path, name: &str, db_url: &str) -> (std::process::Child, String) {
+    serve_binary(
+        env!("CARGO_BIN_EXE_microswim"),
+        dir,
+        &[
+            "--db-url",
+            db_url,
+            "--replica-id",
+            name,
+            "--lease-secs",
+            "1",
+        ],
+    )
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_killed_replicas_stream_resumes_on_another_bit_identical() {
+    let Some(url) = pg_server::fresh_database("failover") else {
+        return;
+    };
+    let run = UltrasoundRun::parse(&shared_data("circle_default.ultrasound.csv")).unwrap();
+    let (_, configs, init) = eval::default_setup(&run);
+    let lib = eval::run_config(&run, &configs[0], &init).unwrap();
+    let n = run.frames.len();
+    let dir = tempfile::tempdir().unwrap();
+    let (mut a, addr_a) = serve_replica(dir.path(), "a", &url);
+    let (mut b, addr_b) = serve_replica(dir.path(), "b", &url);
+    let http = reqwest::Client::new();
+    let res = http
+        .post(format!("http://{addr_a}/v1/sessions"))
+        .json(&run_session_body(&run, &configs[0], &init))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(res.status(), 201);
+    let id = res.json::<Value>().await.unwrap()["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    let (mut ws, _) =
+        tokio_tungstenite::connect_async(format!("ws://{addr_a}/v1/sessions/{id}/stream"))
+            .await
+            .unwrap();
+    let kill_at = 300;
+    for k in 0..kill_at {
+        ws.send(Message::text(run_frame_msg(&run, k).to_string()))
+            .await
+            .unwrap();
+        let r = loop {
+            match ws.next().await {
+                Some(Ok(Message::Text(t))) => break serde_json::from_str::<Value>(&t).unwrap(),
+                Some(Ok(_)) => continue,
+                other => panic!("stream ended at frame {k}: {other:?}"),
+            }
+        };
+        assert_bit_identical(&r, &lib.estimates[k], k);
+    }
+    a.kill().unwrap(); // SIGKILL: no lease released
+    a.wait().unwrap();
+    let killed = Instant::now();
+    drop(ws);
+
+    // The client reconnects to b and resumes after the last stored frame.
+    let s: Value = loop {
+        let res = http
+            .get(format!("http://{addr_b}/v1/sessions/{id}"))
+            .send()
+            .await
+            .unwrap();
+        if res.status() == 200 {
+            break res.json().await.unwrap();
+        }
+        assert_eq!(res.status(), 503, "{:?}", res.text().await);
+        assert!(killed.elapsed() < Duration::from_secs(10));
+    };
+    let failover = killed.elapsed();
+    let stored = s["frames"].as_u64().unwrap() as usize;
+    assert_eq!(stored, kill_at, "every acknowledged frame, and only those");
+    assert_bit_identical(&s["latest"], &lib.estimates[stored - 1], stored - 1);
+    eprintln!("failover to b in {failover:?} (lease 1 s)");
+    assert!(failover < Duration::from_secs(3), "{failover:?}");
+    let (mut ws, _) =
+        tokio_tungstenite::connect_async(format!("ws://{addr_b}/v1/sessions/{id}/stream"))
+            .await
+            .unwrap();
+    for k in stored..n {
+        ws.send(Message::text(run_frame_msg(&run, k).to_string()))
+            .await
+            .unwrap();
+        let r = loop {
+            match ws.next().await {
+                Some(Ok(Message::Text(t))) => break serde_json::from_str::<Value>(&t).unwrap(),
+                Some(Ok(_)) => continue,
+                other => panic!("stream ended at frame {k}: {other:?}"),
+            }
+        };
+        assert_eq!(r["op"], "estimate", "frame {k}: {r}");
+        assert_bit_identical(&r, &lib.estimates[k], k);
+    }
+    b.kill().unwrap();
+    b.wait().unwrap();
+}
