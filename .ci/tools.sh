@@ -22,8 +22,9 @@ PIP_PKGS=(
   "websockets==17.4"
 )
 # postgresql: the server binaries the PostgreSQL store tests start in a temporary directory
-# (tests/common/postgres.rs); the package starts no server of its own here.
-APT_PKGS=(prometheus yamllint shellcheck curl ca-certificates postgresql)
+# (tests/common/postgres.rs); the package starts no server of its own here. nginx-light: the
+# proxy of deploy/rehearse.sh (its own config in a temporary directory).
+APT_PKGS=(prometheus yamllint shellcheck curl ca-certificates postgresql nginx-light)
 CONTAINER_PKGS=(podman buildah runc debootstrap skopeo uidmap fuse-overlayfs slirp4netns)
 
 want_containers=0
@@ -56,7 +57,8 @@ else
   log "apt: already installed: ${APT_PKGS[*]}"
 fi
 log "promtool: $(promtool --version 2>&1 | head -1)"
-log "postgresql: $(ls -d /usr/lib/postgresql/*/bin 2>/dev/null | tr '\n' ' ')"
+pg_bins=(/usr/lib/postgresql/*/bin)
+log "postgresql: ${pg_bins[*]}"
 
 # ---- python venv --------------------------------------------------------------------------
 stamp="$VENV/.microswim-tools-stamp"
