@@ -2,9 +2,10 @@
 # Failover rehearsal on one machine with real parts: a PostgreSQL server (Debian package,
 # started here in a temporary directory on a loopback port), three microswim replicas on
 # loopback sharing it, nginx (deploy/nginx/microswim.conf) in front. The client
-# (examples/rehearse.rs) streams circle_default through nginx, kill -9s the replica serving
-# the session at frame 300, reconnects through nginx and resumes; it exits non-zero when an
-# acknowledged frame is missing or an estimate differs from the uninterrupted run.
+# (examples/rehearse.rs) streams circle_default through nginx, submits a ρ-fitting job to the
+# replica serving the session, kill -9s that replica at frame 300, reconnects through nginx and
+# resumes; it exits non-zero when an acknowledged frame is missing, an estimate differs from the
+# uninterrupted run, or the job is not finished by another replica.
 #
 #   deploy/rehearse.sh                # the failover rehearsal (about a minute after the build)
 #   deploy/rehearse.sh --throughput   # then ws_load through nginx: 3 replicas, then 1
@@ -84,11 +85,13 @@ start_replica() { # NAME PORT
   wait_http "http://127.0.0.1:$2/readyz"
 }
 pid_list=""
+addr_list=""
 for i in 1 2 3; do
   port="$(free_port)"
   ports+=("$port")
   start_replica "r$i" "$port"
   pid_list+="${pid_list:+,}r$i=${replica_pids[-1]}"
+  addr_list+="${addr_list:+,}r$i=127.0.0.1:$port"
 done
 log "replicas r1 r2 r3 on ports ${ports[*]} (lease_secs $LEASE)"
 
@@ -112,7 +115,8 @@ log "nginx $(nginx -v 2>&1 | sed 's|.*/||') on 127.0.0.1:$NGINX_PORT"
 
 # ---- the rehearsal ---------------------------------------------------------------------------
 set +e
-"$CLIENT" --proxy "http://127.0.0.1:$NGINX_PORT" --pids "$pid_list" --kill-at 300 | tee "$WORK/client.out"
+"$CLIENT" --proxy "http://127.0.0.1:$NGINX_PORT" --pids "$pid_list" --addrs "$addr_list" \
+  --kill-at 300 | tee "$WORK/client.out"
 rc=${PIPESTATUS[0]}
 set -e
 if [[ $rc -ne 0 ]]; then
@@ -132,5 +136,5 @@ if [[ $THROUGHPUT == 1 ]]; then
   write_nginx "${ports[0]}"; nginx -p "$WORK/nginx/" -c "$WORK/nginx/nginx.conf" -s reload 2>/dev/null; sleep 1
   log "ws_load through nginx, 1 replica"
   load | sed 's/^/1 replica:  /'
+  tail -1 "$WORK/client.out"
 fi
-tail -1 "$WORK/client.out"

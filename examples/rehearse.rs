@@ -1,15 +1,18 @@
 //! The client of the failover rehearsal (`deploy/rehearse.sh` starts PostgreSQL, three
 //! replicas and nginx, then runs this): streams a recorded run over the WebSocket through the
-//! proxy, `kill -9`s the replica serving the session after `--kill-at` acknowledged frames,
-//! reconnects through the proxy, resumes after the last stored frame and streams the rest.
+//! proxy, submits a ρ-fitting job directly to the replica serving the session, `kill -9`s that
+//! replica after `--kill-at` acknowledged frames, reconnects through the proxy, resumes after
+//! the last stored frame and streams the rest, then waits for the job.
 //!
 //! Every reply is compared bit for bit with the library's uninterrupted run, and at the end
 //! so is the stored recording (every frame, in order). The last line reads
-//! `acknowledged N, lost L, failover S s, …`; the exit status is non-zero when anything
-//! acknowledged is missing or any estimate differs.
+//! `acknowledged N, lost L, failover S s, job finished by replica K`; the exit status is
+//! non-zero when anything acknowledged is missing, any estimate differs, or the job was not
+//! finished (succeeded) by another replica.
 //!
 //! ```text
-//! target/release/examples/rehearse --proxy http://127.0.0.1:18080 --pids r1=123,r2=124,r3=125
+//! target/release/examples/rehearse --proxy http://127.0.0.1:18080 \
+//!     --pids r1=123,r2=124,r3=125 --addrs r1=127.0.0.1:18081,r2=127.0.0.1:18082,r3=127.0.0.1:18083
 //! ```
 
 use std::collections::HashMap;
@@ -32,9 +35,16 @@ struct Args {
     /// `replica_id=pid` of every replica (the one serving the session is killed).
     #[arg(long, value_delimiter = ',')]
     pids: Vec<String>,
+    /// `replica_id=host:port` of every replica (the ρ-fitting job is submitted to the one
+    /// serving the session, directly).
+    #[arg(long, value_delimiter = ',')]
+    addrs: Vec<String>,
     /// Acknowledged frames before the kill.
     #[arg(long, default_value_t = 300)]
     kill_at: usize,
+    /// Evaluations of the ρ-fitting job (enough that it still runs at the kill).
+    #[arg(long, default_value_t = 400)]
+    job_evaluations: usize,
     /// The recorded run (default: the vendored circle_default).
     #[arg(long)]
     run: Option<std::path::PathBuf>,
@@ -110,6 +120,14 @@ async fn step(ws: &mut Ws, run: &UltrasoundRun, k: usize) -> Result<Value, Strin
 #[tokio::main(flavor = "current_thread")]
 async fn main() -> Result<(), Box<dyn std::error::Error>> {
     let a = Args::parse();
+    let addrs: HashMap<String, String> = a
+        .addrs
+        .iter()
+        .map(|p| {
+            let (name, addr) = p.split_once('=').ok_or("--addrs: name=host:port")?;
+            Ok::<_, Box<dyn std::error::Error>>((name.to_string(), addr.to_string()))
+        })
+        .collect::<Result<_, _>>()?;
     let pids: HashMap<String, u32> = a
         .pids
         .iter()
@@ -163,6 +181,34 @@ async fn main() -> Result<(), Box<dyn std::error::Error>> {
     );
     let (mut ws, owner) = connect(&ws_url).await?;
     println!("session {id}: created by {created_by}, streamed by {owner}");
+
+    // A ρ-fitting job on the replica that is about to die.
+    let dir = path
+        .parent()
+        .map(std::path::Path::to_path_buf)
+        .unwrap_or_default();
+    let camera = std::fs::read_to_string(dir.join("circle_default.camera.csv"))?;
+    let owner_addr = addrs
+        .get(&owner)
+        .ok_or_else(|| format!("replica `{owner}` is not in --addrs"))?;
+    let res = http
+        .post(format!("http://{owner_addr}/v1/jobs/rho-optimization"))
+        .json(&json!({
+            "name": "rehearsal",
+            "ultrasound_csv": std::fs::read_to_string(&path)?,
+            "camera_csv": camera,
+            "spec": {"optimizer": {"max_evaluations": a.job_evaluations, "max_wall_time": 600.0}},
+        }))
+        .send()
+        .await?;
+    if res.status() != 202 {
+        return Err(format!("submitting the job: {} {}", res.status(), res.text().await?).into());
+    }
+    let job_id = res.json::<Value>().await?["id"]
+        .as_str()
+        .ok_or("no job id")?
+        .to_string();
+    let job_url = format!("{}/v1/jobs/{job_id}", a.proxy);
     let mut mismatches = 0usize;
     let mut acknowledged = 0usize;
     for k in 0..a.kill_at.min(n) {
@@ -172,6 +218,13 @@ async fn main() -> Result<(), Box<dyn std::error::Error>> {
         }
         mismatches += usize::from(!identical(&r, &lib.estimates[k]));
         acknowledged += 1;
+    }
+    let before: Value = http.get(&job_url).send().await?.json().await?;
+    if before["state"] != "running" || before["replica"] != owner.as_str() {
+        return Err(format!(
+            "the job should be running on {owner} at the kill (raise --job-evaluations): {before}"
+        )
+        .into());
     }
     let pid = *pids
         .get(&owner)
@@ -238,14 +291,37 @@ async fn main() -> Result<(), Box<dyn std::error::Error>> {
         record_mismatches += usize::from(!same || f["seq"] != k);
     }
     let failover = failover.unwrap_or_default().as_secs_f64();
+
+    // The job: picked up by another replica once the dead one's heartbeat is stale.
+    let job = loop {
+        let j: Value = http.get(&job_url).send().await?.json().await?;
+        if matches!(
+            j["state"].as_str(),
+            Some("succeeded" | "failed" | "cancelled")
+        ) {
+            break j;
+        }
+        if killed.elapsed() > Duration::from_secs(120) {
+            return Err(format!("the job did not finish in 120 s after the kill: {j}").into());
+        }
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    };
+    let job_replica = job["replica"].as_str().unwrap_or("?").to_string();
+    let job_ok = job["state"] == "succeeded" && job_replica != owner;
+    println!(
+        "job {job_id}: {} on {job_replica} ({} evaluations), {:.1} s after the kill",
+        job["state"],
+        job["result"]["fit"]["evaluations"],
+        killed.elapsed().as_secs_f64()
+    );
     println!(
         "after the failover: {new_owner} resumed at frame {stored}; {} frames recorded; {mismatches} estimate(s) and {record_mismatches} recorded frame(s) differ from the uninterrupted run",
         recorded.len()
     );
     println!(
-        "acknowledged {acknowledged}, lost {lost}, failover {failover:.2} s, session taken over by replica {new_owner}"
+        "acknowledged {acknowledged}, lost {lost}, failover {failover:.2} s, job finished by replica {job_replica}"
     );
-    if lost > 0 || mismatches > 0 || record_mismatches > 0 {
+    if lost > 0 || mismatches > 0 || record_mismatches > 0 || !job_ok {
         return Err("the rehearsal failed".into());
     }
     Ok(())

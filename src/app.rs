@@ -112,11 +112,20 @@ impl AppState {
             );
         }
         let gate = build_gate(&config, registry.store().map(|s| &**s))?;
-        let jobs = Arc::new(JobManager::new(
+        let mut jobs = JobManager::new(
             config.job_concurrency,
             config.job_queue_depth,
             metrics.clone(),
-        ));
+        );
+        if let Some(store) = registry.store() {
+            // PostgreSQL: the jobs live in the store, shared by the replicas; their status is
+            // kept as `GET /v1/jobs/{id}` renders it. SQLite: replays read from the store.
+            let render: crate::jobs::shared::RenderStatus = Box::new(|job| {
+                serde_json::to_value(api::jobs::JobDto::new(job)).unwrap_or_default()
+            });
+            jobs = jobs.with_shared_queue(Arc::clone(store), render, config.ownership().lease);
+        }
+        let jobs = Arc::new(jobs);
         let state = AppState(Arc::new(Shared {
             config,
             metrics,
@@ -414,6 +423,7 @@ impl Application {
         let watchdog = spawn_watchdog(state.clone());
         let retention = spawn_retention(state.clone());
         let leases = spawn_lease_renewal(state.clone());
+        let claimer = tokio::spawn(Arc::clone(&state.jobs).run_claimer(state.shutdown.clone()));
         let token = state.shutdown.clone();
         let grace = state.config.shutdown_grace();
         // Small request/response messages: no Nagle delay (axum leaves it on).
@@ -457,6 +467,10 @@ impl Application {
         watchdog.abort();
         retention.abort();
         leases.abort();
+        claimer.abort();
+        if state.jobs.is_shared() {
+            state.jobs.wait_idle(Duration::from_secs(2)).await;
+        }
         let releaser = state.clone();
         match tokio::task::spawn_blocking(move || {
             crate::session::lease::release_all(&releaser.registry)

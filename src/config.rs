@@ -522,7 +522,7 @@ mod tests {
             });
             assert!(documented, "{key} is not in deploy/config.example.toml");
         }
-        let cm = std::fs::read_to_string(root.join("deploy/k8s/configmap.yaml")).unwrap();
+        let cm = std::fs::read_to_string(root.join("deploy/k8s/base/configmap.yaml")).unwrap();
         let body: String = cm
             .lines()
             .skip_while(|l| !l.trim_start().starts_with("config.toml: |"))

@@ -146,7 +146,7 @@ pub struct UltrasoundFrame {
 }
 
 /// A recorded ultrasound run.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct UltrasoundRun {
     /// The JSON header (plant and noise).
     pub header: RunHeader,

@@ -6,8 +6,8 @@ mod common;
 use std::process::Command;
 use std::time::{Duration, Instant};
 
-use common::{close_code, recv, send};
-use serde_json::{Value, json};
+use common::{close_code, create_at, recv, send, stream_at};
+use serde_json::json;
 
 const BIN: &str = env!("CARGO_BIN_EXE_microswim");
 
@@ -33,22 +33,8 @@ fn healthcheck(url: &str) -> i32 {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn sigterm_closes_streams_with_1001_and_exits() {
     let (mut child, addr) = serve(&["--shutdown-grace-secs", "5"]);
-    let client = reqwest::Client::new();
-    let res = client
-        .post(format!("http://{addr}/v1/sessions"))
-        .json(&json!({}))
-        .send()
-        .await
-        .unwrap();
-    assert_eq!(res.status(), 201);
-    let id = res.json::<Value>().await.unwrap()["id"]
-        .as_str()
-        .unwrap()
-        .to_string();
-    let (mut ws, _) =
-        tokio_tungstenite::connect_async(format!("ws://{addr}/v1/sessions/{id}/stream"))
-            .await
-            .unwrap();
+    let id = create_at(&addr, &json!({})).await;
+    let mut ws = stream_at(&addr, &id).await;
     send(
         &mut ws,
         json!({"op": "frame", "seq": 1, "t": 0.0, "x": 3.6e-3, "y": 3.6e-3}),

@@ -11,7 +11,9 @@ mod pg;
 use std::process::Child;
 use std::time::Duration;
 
-use common::{assert_bit_identical, run_frame_msg, run_session_body, shared_data};
+use common::{
+    assert_bit_identical, create_at, run_frame_msg, run_session_body, shared_data, stream_at,
+};
 use futures_util::{SinkExt, StreamExt};
 use microswim::data::UltrasoundRun;
 use microswim::eval;
@@ -51,20 +53,8 @@ async fn kill_9_and_resume(db_url: Option<&str>) {
     let http = reqwest::Client::new();
 
     let (mut child, addr) = serve(dir.path(), db_url);
-    let res = http
-        .post(format!("http://{addr}/v1/sessions"))
-        .json(&run_session_body(&run, cfg, &init))
-        .send()
-        .await
-        .unwrap();
-    assert_eq!(res.status(), 201);
-    let id = res.json::<Value>().await.unwrap()["id"]
-        .as_str()
-        .unwrap()
-        .to_string();
-    let url = format!("ws://{addr}/v1/sessions/{id}/stream");
-    let (ws, _) = tokio_tungstenite::connect_async(&url).await.unwrap();
-    let (mut tx, mut rx) = ws.split();
+    let id = create_at(&addr, &run_session_body(&run, cfg, &init)).await;
+    let (mut tx, mut rx) = stream_at(&addr, &id).await.split();
     // The writer sends every frame without waiting for answers; the reader collects the
     // acknowledgements and the process is killed once a third of them has arrived.
     let frames: Vec<String> = (0..n).map(|k| run_frame_msg(&run, k).to_string()).collect();
@@ -150,10 +140,7 @@ async fn kill_9_and_resume(db_url: Option<&str>) {
     );
 
     // Continue from where the record stops: bit-identical to an uninterrupted run.
-    let (mut ws, _) =
-        tokio_tungstenite::connect_async(format!("ws://{addr}/v1/sessions/{id}/stream"))
-            .await
-            .unwrap();
+    let mut ws = stream_at(&addr, &id).await;
     for k in stored..n {
         ws.send(Message::text(run_frame_msg(&run, k).to_string()))
             .await

@@ -9,7 +9,9 @@ mod common;
 
 use std::time::{Duration, Instant};
 
-use common::{TestApp, config, frame, recv, send, spawn, validate};
+use common::{
+    cancel_job, config, frame, job, recv, send, spawn, submit_job, validate, wait_for_job,
+};
 use serde_json::{Value, json};
 
 fn pair(name: &str) -> (String, String) {
@@ -23,64 +25,6 @@ fn pair(name: &str) -> (String, String) {
 
 fn budget() -> usize {
     if cfg!(debug_assertions) { 12 } else { 400 }
-}
-
-async fn submit(app: &TestApp, body: &Value) -> (u16, Value) {
-    let res = app
-        .client
-        .post(app.url("/v1/jobs/rho-optimization"))
-        .json(body)
-        .send()
-        .await
-        .unwrap();
-    let status = res.status().as_u16();
-    if status >= 400 {
-        let ct = res.headers()["content-type"].to_str().unwrap().to_string();
-        assert_eq!(ct, "application/problem+json");
-    }
-    (status, res.json().await.unwrap())
-}
-
-async fn job(app: &TestApp, id: &str) -> Value {
-    let res = app
-        .client
-        .get(app.url(&format!("/v1/jobs/{id}")))
-        .send()
-        .await
-        .unwrap();
-    assert_eq!(res.status(), 200);
-    res.json().await.unwrap()
-}
-
-async fn cancel(app: &TestApp, id: &str) -> Value {
-    let res = app
-        .client
-        .delete(app.url(&format!("/v1/jobs/{id}")))
-        .send()
-        .await
-        .unwrap();
-    assert_eq!(res.status(), 202);
-    res.json().await.unwrap()
-}
-
-async fn wait_for(
-    app: &TestApp,
-    id: &str,
-    timeout: Duration,
-    done: impl Fn(&Value) -> bool,
-) -> Value {
-    let t0 = Instant::now();
-    loop {
-        let j = job(app, id).await;
-        if done(&j) {
-            return j;
-        }
-        assert!(
-            t0.elapsed() < timeout,
-            "job did not get there in {timeout:?}: {j}"
-        );
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    }
 }
 
 fn terminal(j: &Value) -> bool {
@@ -134,7 +78,7 @@ async fn golden_job_succeeds_and_its_rho_applies_to_a_live_session() {
     let mut idle = ws_round_trips(&mut ws, &mut t, 100).await;
 
     let submitted = Instant::now();
-    let (status, j) = submit(&app, &body(&us, &cam, budget())).await;
+    let (status, j) = submit_job(&app, &body(&us, &cam, budget())).await;
     assert_eq!(status, 202, "{j}");
     validate(&spec, "JobDto", &j).unwrap();
     assert!(
@@ -144,7 +88,7 @@ async fn golden_job_succeeds_and_its_rho_applies_to_a_live_session() {
     let id = j["id"].as_str().unwrap().to_string();
 
     // Live latency while the job runs (the job keeps both cores busy).
-    wait_for(&app, &id, Duration::from_secs(30), |j| {
+    wait_for_job(&app, &id, Duration::from_secs(30), |j| {
         j["state"] == "running"
     })
     .await;
@@ -156,7 +100,7 @@ async fn golden_job_succeeds_and_its_rho_applies_to_a_live_session() {
         }
     }
     let during = busy.len();
-    let done = wait_for(&app, &id, Duration::from_secs(600), terminal).await;
+    let done = wait_for_job(&app, &id, Duration::from_secs(600), terminal).await;
     let job_secs = submitted.elapsed().as_secs_f64();
     validate(&spec, "JobDto", &done).unwrap();
     assert_eq!(done["state"], "succeeded", "{done}");
@@ -269,44 +213,44 @@ async fn cancellation_is_prompt_and_the_queue_is_bounded() {
     .await;
     let (us, cam) = pair("circle_default");
     let big = body(&us, &cam, 1_000_000);
-    let (s, a) = submit(&app, &big).await;
+    let (s, a) = submit_job(&app, &big).await;
     assert_eq!(s, 202, "{a}");
-    let (s, b) = submit(&app, &big).await;
+    let (s, b) = submit_job(&app, &big).await;
     assert_eq!(s, 202, "{b}");
-    let (s, p) = submit(&app, &big).await;
+    let (s, p) = submit_job(&app, &big).await;
     assert_eq!(s, 429, "{p}");
     assert_eq!(p["type"], "urn:microswim:problem:job-queue-full");
     let (a, b) = (a["id"].as_str().unwrap(), b["id"].as_str().unwrap());
     assert_eq!(job(&app, b).await["state"], "queued");
 
     // A queued job is cancelled at once and frees its queue slot.
-    let c = cancel(&app, b).await;
+    let c = cancel_job(&app, b).await;
     assert_eq!(c["state"], "cancelled", "{c}");
-    let (s, c2) = submit(&app, &big).await;
+    let (s, c2) = submit_job(&app, &big).await;
     assert_eq!(s, 202, "{c2}");
     let c2 = c2["id"].as_str().unwrap().to_string();
 
     // A running job stops promptly once past the (uninterruptible) baselines.
-    wait_for(&app, a, Duration::from_secs(120), |j| {
+    wait_for_job(&app, a, Duration::from_secs(120), |j| {
         j["progress"]["evaluations"].as_u64().unwrap_or(0) >= 4
     })
     .await;
     let t0 = Instant::now();
-    let r = cancel(&app, a).await;
+    let r = cancel_job(&app, a).await;
     assert_eq!(r["cancel_requested"], true);
-    let j = wait_for(&app, a, Duration::from_secs(10), terminal).await;
+    let j = wait_for_job(&app, a, Duration::from_secs(10), terminal).await;
     let took = t0.elapsed();
     eprintln!("DELETE → cancelled in {:.0} ms", took.as_secs_f64() * 1e3);
     assert_eq!(j["state"], "cancelled", "{j}");
     assert!(took < Duration::from_secs(2), "cancellation took {took:?}");
     assert_eq!(j["result"]["fit"]["termination"], "cancelled");
     // The next queued job starts; cancel it too.
-    wait_for(&app, &c2, Duration::from_secs(10), |j| {
+    wait_for_job(&app, &c2, Duration::from_secs(10), |j| {
         j["state"] == "running"
     })
     .await;
-    cancel(&app, &c2).await;
-    wait_for(&app, &c2, Duration::from_secs(60), terminal).await;
+    cancel_job(&app, &c2).await;
+    wait_for_job(&app, &c2, Duration::from_secs(60), terminal).await;
     // A cancelled job's ρ cannot be applied.
     let sdc = app.create(json!({"estimator": {"kind": "sdc"}})).await;
     let res = app
@@ -423,7 +367,7 @@ async fn malformed_datasets_are_refused_and_create_nothing() {
         ),
     ];
     for (what, b, field, detail) in cases {
-        let (status, p) = submit(&app, &b).await;
+        let (status, p) = submit_job(&app, &b).await;
         assert_eq!(status, 422, "{what}: {p}");
         validate(&common::spec(), "Problem", &p).unwrap();
         assert_eq!(p["errors"][0]["field"], field, "{what}: {p}");

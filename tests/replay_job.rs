@@ -325,7 +325,6 @@ async fn cancelled_replay_stops_within_100_frames() {
     stream(&app, &id, &run, 0..300).await;
     let store = app.state.registry.store().unwrap().clone();
     let input = microswim::jobs::ReplayInput {
-        store,
         recording: id.clone(),
         params: run.header.params(),
         estimator: Default::default(),
@@ -340,7 +339,8 @@ async fn cancelled_replay_stops_within_100_frames() {
     let cancel = AtomicBool::new(true);
     let (r, seen) = tokio::task::spawn_blocking(move || {
         let mut seen = Vec::new();
-        let r = microswim::jobs::replay::run_replay(&input, &cancel, |p| seen.push(*p)).unwrap();
+        let r = microswim::jobs::replay::run_replay(&store, &input, &cancel, |p| seen.push(*p))
+            .unwrap();
         (r, seen)
     })
     .await

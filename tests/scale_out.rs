@@ -10,11 +10,9 @@ mod pg_server;
 use std::time::{Duration, Instant};
 
 use common::*;
-use futures_util::{SinkExt, StreamExt};
 use microswim::data::UltrasoundRun;
 use microswim::eval;
 use serde_json::{Value, json};
-use tokio_tungstenite::tungstenite::Message;
 
 /// A replica's configuration: `name`, the shared database, 1 s leases.
 fn replica(name: &str, db_url: &str) -> microswim::config::ServiceConfig {
@@ -152,34 +150,12 @@ async fn a_killed_replicas_stream_resumes_on_another_bit_identical() {
     let (mut a, addr_a) = serve_replica(dir.path(), "a", &url);
     let (mut b, addr_b) = serve_replica(dir.path(), "b", &url);
     let http = reqwest::Client::new();
-    let res = http
-        .post(format!("http://{addr_a}/v1/sessions"))
-        .json(&run_session_body(&run, &configs[0], &init))
-        .send()
-        .await
-        .unwrap();
-    assert_eq!(res.status(), 201);
-    let id = res.json::<Value>().await.unwrap()["id"]
-        .as_str()
-        .unwrap()
-        .to_string();
-    let (mut ws, _) =
-        tokio_tungstenite::connect_async(format!("ws://{addr_a}/v1/sessions/{id}/stream"))
-            .await
-            .unwrap();
+    let id = create_at(&addr_a, &run_session_body(&run, &configs[0], &init)).await;
+    let mut ws = stream_at(&addr_a, &id).await;
     let kill_at = 300;
     for k in 0..kill_at {
-        ws.send(Message::text(run_frame_msg(&run, k).to_string()))
-            .await
-            .unwrap();
-        let r = loop {
-            match ws.next().await {
-                Some(Ok(Message::Text(t))) => break serde_json::from_str::<Value>(&t).unwrap(),
-                Some(Ok(_)) => continue,
-                other => panic!("stream ended at frame {k}: {other:?}"),
-            }
-        };
-        assert_bit_identical(&r, &lib.estimates[k], k);
+        send(&mut ws, run_frame_msg(&run, k)).await;
+        assert_bit_identical(&recv(&mut ws).await, &lib.estimates[k], k);
     }
     a.kill().unwrap(); // SIGKILL: no lease released
     a.wait().unwrap();
@@ -205,24 +181,95 @@ async fn a_killed_replicas_stream_resumes_on_another_bit_identical() {
     assert_bit_identical(&s["latest"], &lib.estimates[stored - 1], stored - 1);
     eprintln!("failover to b in {failover:?} (lease 1 s)");
     assert!(failover < Duration::from_secs(3), "{failover:?}");
-    let (mut ws, _) =
-        tokio_tungstenite::connect_async(format!("ws://{addr_b}/v1/sessions/{id}/stream"))
-            .await
-            .unwrap();
+    let mut ws = stream_at(&addr_b, &id).await;
     for k in stored..n {
-        ws.send(Message::text(run_frame_msg(&run, k).to_string()))
-            .await
-            .unwrap();
-        let r = loop {
-            match ws.next().await {
-                Some(Ok(Message::Text(t))) => break serde_json::from_str::<Value>(&t).unwrap(),
-                Some(Ok(_)) => continue,
-                other => panic!("stream ended at frame {k}: {other:?}"),
-            }
-        };
+        send(&mut ws, run_frame_msg(&run, k)).await;
+        let r = recv(&mut ws).await;
         assert_eq!(r["op"], "estimate", "frame {k}: {r}");
         assert_bit_identical(&r, &lib.estimates[k], k);
     }
     b.kill().unwrap();
     b.wait().unwrap();
+}
+
+/// A ρ-fitting job's body on the vendored circle_default (at most `evaluations`).
+fn rho_job(evaluations: usize) -> Value {
+    json!({
+        "name": "circle_default",
+        "ultrasound_csv": shared_data("circle_default.ultrasound.csv"),
+        "camera_csv": shared_data("circle_default.camera.csv"),
+        "spec": {"optimizer": {"max_evaluations": evaluations, "max_wall_time": 600.0}}
+    })
+}
+
+async fn submit(app: &TestApp, body: &Value) -> String {
+    let (status, v) = submit_job(app, body).await;
+    assert_eq!(status, 202, "{v}");
+    v["id"].as_str().unwrap().to_string()
+}
+
+/// Polls `id` on `app` until `done` holds (30 s).
+async fn job_until(app: &TestApp, id: &str, done: impl Fn(&Value) -> bool) -> Value {
+    wait_for_job(app, id, Duration::from_secs(30), done).await
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn jobs_are_answered_by_every_replica_and_move_when_their_replica_stops() {
+    let Some(url) = pg_server::fresh_database("jobs") else {
+        return;
+    };
+    let a = spawn(replica("a", &url)).await;
+    let b = spawn(replica("b", &url)).await;
+
+    // Submitted to a, run by a (its worker is free), read and applied on b.
+    let small = submit(&a, &rho_job(30)).await;
+    let done = job_until(&b, &small, |j| j["state"] == "succeeded").await;
+    assert_eq!(done["replica"], "a", "{done}");
+    assert_eq!(done["rho"].as_array().unwrap().len(), 5);
+    let sdc = b.create(json!({"estimator": {"kind": "sdc"}})).await;
+    let res = b
+        .client
+        .post(b.url(&format!("/v1/sessions/{sdc}/rho")))
+        .json(&json!({"job": small}))
+        .send()
+        .await
+        .unwrap();
+    let s: Value = res.json().await.unwrap();
+    assert_eq!(s["estimator"]["rho"], done["rho"], "{s}");
+
+    // A long job on a, cancelled from b: a stops it at its next heartbeat.
+    let long = submit(&a, &rho_job(1_000_000)).await;
+    job_until(&b, &long, |j| j["state"] == "running").await;
+    let res = b
+        .client
+        .delete(b.url(&format!("/v1/jobs/{long}")))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(res.status(), 202);
+    let j = job_until(&b, &long, |j| j["state"] == "cancelled").await;
+    assert_eq!(j["replica"], "a", "{j}");
+
+    // Another long job on a; a shuts down: the job goes back to the queue and b runs it.
+    let moved = submit(&a, &rho_job(1_000_000)).await;
+    job_until(&b, &moved, |j| {
+        j["state"] == "running" && j["replica"] == "a"
+    })
+    .await;
+    a.stop().await;
+    let j = job_until(&b, &moved, |j| {
+        j["state"] == "running" && j["replica"] == "b"
+    })
+    .await;
+    assert_eq!(j["cancel_requested"], false, "{j}");
+    let res = b.client.get(b.url("/v1/jobs")).send().await.unwrap();
+    let list: Value = res.json().await.unwrap();
+    assert_eq!(list["count"], 3, "{list}");
+    b.client
+        .delete(b.url(&format!("/v1/jobs/{moved}")))
+        .send()
+        .await
+        .unwrap();
+    job_until(&b, &moved, |j| j["state"] == "cancelled").await;
+    b.stop().await;
 }

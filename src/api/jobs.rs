@@ -150,6 +150,8 @@ pub struct JobDto {
     pub result: Option<JobResultDto>,
     /// Why the job failed.
     pub error: Option<String>,
+    /// The replica running the job, or that ran it (shared PostgreSQL store; null otherwise).
+    pub replica: Option<String>,
 }
 
 fn unix(t: SystemTime) -> f64 {
@@ -199,6 +201,7 @@ impl JobDto {
                 JobResult::Replay(r) => JobResultDto::Replay(Box::new(ReplayReportDto::new(&r))),
             }),
             error: st.error,
+            replica: st.replica,
         }
     }
 }
@@ -370,26 +373,31 @@ pub async fn create_rho_job(
     })
     .await
     .map_err(|e| ApiError::plain(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()))??;
-    submit(&app, &caller, input)
+    submit(&app, &caller, input).await
 }
 
 /// Queues a validated job: 202 with its location, or the queue's problem.
-fn submit(
+async fn submit(
     app: &AppState,
     caller: &Principal,
     input: impl Into<JobRequest>,
 ) -> Result<Response, ApiError> {
-    let job = app
-        .jobs
-        .submit(input, &caller.tenant, app.config.tenant_max_jobs)
-        .inspect_err(|e| {
-            if matches!(e, crate::jobs::SubmitError::TenantFull { .. }) {
-                app.metrics
-                    .quota_refusals
-                    .with_label_values(&["jobs"])
-                    .inc();
-            }
-        })?;
+    let submitted = if app.jobs.is_shared() {
+        app.jobs
+            .submit_shared(input, &caller.tenant, app.config.tenant_max_jobs)
+            .await
+    } else {
+        app.jobs
+            .submit(input, &caller.tenant, app.config.tenant_max_jobs)
+    };
+    let job = submitted.inspect_err(|e| {
+        if matches!(e, crate::jobs::SubmitError::TenantFull { .. }) {
+            app.metrics
+                .quota_refusals
+                .with_label_values(&["jobs"])
+                .inc();
+        }
+    })?;
     tracing::info!(job = %job.id(), kind = job.kind().as_str(), name = %job.name(), "job queued");
     let location = HeaderValue::from_str(&format!("/v1/jobs/{}", job.id()))
         .unwrap_or_else(|_| HeaderValue::from_static("/v1/jobs"));
@@ -406,7 +414,29 @@ fn submit(
     get, path = "/v1/jobs", tag = "jobs",
     responses((status = 200, description = "Jobs, newest first, without results", body = JobList))
 )]
-pub async fn list_jobs(State(app): State<AppState>, Caller(caller): Caller) -> Json<JobList> {
+pub async fn list_jobs(
+    State(app): State<AppState>,
+    Caller(caller): Caller,
+) -> Result<Response, ApiError> {
+    if app.jobs.is_shared() {
+        let rows = app
+            .jobs
+            .shared_jobs()
+            .await
+            .map_err(|e| ApiError::from(e).context("listing the jobs"))?;
+        let jobs: Vec<serde_json::Value> = rows
+            .into_iter()
+            .filter(|r| r.tenant.parse().is_ok_and(|t| caller.sees(&t)))
+            .map(|r| {
+                let mut v = r.status;
+                if let Some(o) = v.as_object_mut() {
+                    o.insert("result".into(), serde_json::Value::Null);
+                }
+                v
+            })
+            .collect();
+        return Ok(Json(serde_json::json!({"count": jobs.len(), "jobs": jobs})).into_response());
+    }
     let jobs: Vec<JobDto> = app
         .jobs
         .list()
@@ -417,21 +447,58 @@ pub async fn list_jobs(State(app): State<AppState>, Caller(caller): Caller) -> J
             ..JobDto::new(j)
         })
         .collect();
-    Json(JobList {
+    Ok(Json(JobList {
         count: jobs.len(),
         jobs,
     })
+    .into_response())
+}
+
+/// A job as a handler finds it: this process's, or a row of the shared queue.
+enum FoundJob {
+    Local(std::sync::Arc<Job>),
+    Shared(Box<crate::store::JobRow>),
+}
+
+impl FoundJob {
+    /// The job as the API shows it.
+    fn status(&self) -> serde_json::Value {
+        match self {
+            FoundJob::Local(j) => serde_json::to_value(JobDto::new(j)).unwrap_or_default(),
+            FoundJob::Shared(r) => r.status.clone(),
+        }
+    }
+
+    /// (kind, state, fitted ρ of a succeeded ρ fit).
+    fn outcome(&self) -> (String, String, Option<[f64; 5]>) {
+        match self {
+            FoundJob::Local(j) => {
+                let st = j.status();
+                let rho = match (st.result.as_ref().and_then(JobResult::tuning), st.state) {
+                    (Some(r), JobState::Succeeded) => Some(r.fit.best.rho.weights()),
+                    _ => None,
+                };
+                (j.kind().as_str().into(), st.state.as_str().into(), rho)
+            }
+            FoundJob::Shared(r) => {
+                let rho = (r.state == "succeeded")
+                    .then(|| serde_json::from_value::<[f64; 5]>(r.status["rho"].clone()).ok())
+                    .flatten();
+                (r.kind.clone(), r.state.clone(), rho)
+            }
+        }
+    }
 }
 
 /// Finds a job the caller may see. `problem` is [`ProblemType::JobNotFound`] for the job in
 /// the path and [`ProblemType::UnknownJobReference`] for one named in a body.
-fn job_lookup(
+async fn job_lookup(
     app: &AppState,
     caller: &Principal,
     id: &str,
     field: &str,
     problem: ProblemType,
-) -> Result<std::sync::Arc<Job>, ApiError> {
+) -> Result<FoundJob, ApiError> {
     let not_found = || {
         ApiError::new(
             problem,
@@ -440,9 +507,20 @@ fn job_lookup(
         )
     };
     let uuid: JobId = id.parse().map_err(|_| not_found())?;
+    if app.jobs.is_shared() {
+        return app
+            .jobs
+            .shared_job(uuid.as_str())
+            .await
+            .map_err(|e| ApiError::from(e).context("reading the job"))?
+            .filter(|r| r.tenant.parse().is_ok_and(|t| caller.sees(&t)))
+            .map(|r| FoundJob::Shared(Box::new(r)))
+            .ok_or_else(not_found);
+    }
     app.jobs
         .get(&uuid)
         .filter(|j| caller.sees(j.tenant()))
+        .map(FoundJob::Local)
         .ok_or_else(not_found)
 }
 
@@ -459,9 +537,9 @@ pub async fn get_job(
     State(app): State<AppState>,
     Caller(caller): Caller,
     Path(id): Path<String>,
-) -> Result<Json<JobDto>, ApiError> {
-    let job = job_lookup(&app, &caller, &id, "id", ProblemType::JobNotFound)?;
-    Ok(Json(JobDto::new(&job)))
+) -> Result<Json<serde_json::Value>, ApiError> {
+    let job = job_lookup(&app, &caller, &id, "id", ProblemType::JobNotFound).await?;
+    Ok(Json(job.status()))
 }
 
 /// Cancel a job.
@@ -481,11 +559,22 @@ pub async fn cancel_job(
     State(app): State<AppState>,
     Caller(caller): Caller,
     Path(id): Path<String>,
-) -> Result<(StatusCode, Json<JobDto>), ApiError> {
-    let job = job_lookup(&app, &caller, &id, "id", ProblemType::JobNotFound)?;
-    app.jobs.cancel(&job);
-    tracing::info!(job = %job.id(), "job cancellation requested");
-    Ok((StatusCode::ACCEPTED, Json(JobDto::new(&job))))
+) -> Result<(StatusCode, Json<serde_json::Value>), ApiError> {
+    let job = job_lookup(&app, &caller, &id, "id", ProblemType::JobNotFound).await?;
+    let now = match job {
+        FoundJob::Local(j) => {
+            app.jobs.cancel(&j);
+            FoundJob::Local(j)
+        }
+        FoundJob::Shared(row) => app
+            .jobs
+            .cancel_shared(&row)
+            .await
+            .map_err(|e| ApiError::from(e).context("cancelling the job"))?
+            .map_or(FoundJob::Shared(row), |r| FoundJob::Shared(Box::new(r))),
+    };
+    tracing::info!(job = %id, "job cancellation requested");
+    Ok((StatusCode::ACCEPTED, Json(now.status())))
 }
 
 /// Apply SDC weights to a live session, keeping its estimate.
@@ -522,26 +611,24 @@ pub async fn apply_rho(
                 job_id,
                 "job",
                 ProblemType::UnknownJobReference,
-            )?;
-            let st = job.status();
-            match (st.result.as_ref().and_then(JobResult::tuning), st.state) {
-                (Some(r), JobState::Succeeded) => r.fit.best.rho,
-                _ if job.kind() != JobKind::RhoOptimization => {
+            )
+            .await?;
+            match job.outcome() {
+                (_, _, Some(w)) => Rho::new(w)?,
+                (kind, _, None) if kind != JobKind::RhoOptimization.as_str() => {
                     return Err(ApiError::new(
                         ProblemType::JobNotSucceeded,
                         format!(
-                            "job `{job_id}` is a {} job; only a rho-optimization job's ρ can be applied",
-                            job.kind().as_str()
+                            "job `{job_id}` is a {kind} job; only a rho-optimization job's ρ can be applied"
                         ),
                         "job",
                     ));
                 }
-                _ => {
+                (_, state, None) => {
                     return Err(ApiError::new(
                         ProblemType::JobNotSucceeded,
                         format!(
-                            "job `{job_id}` is {}; only a succeeded job's ρ can be applied",
-                            st.state.as_str()
+                            "job `{job_id}` is {state}; only a succeeded job's ρ can be applied"
                         ),
                         "job",
                     ));
@@ -962,7 +1049,6 @@ fn validate_replay(
     let apply_rho_events = matches!(estimator, EstimatorConfig::Sdc(_)) && !explicit_rho;
     let limits = spec.resolved_limits()?;
     Ok(ReplayInput {
-        store,
         recording: req.recording,
         limits,
         params: spec.params,
@@ -1012,5 +1098,5 @@ pub async fn create_replay_job(
     let input = tokio::task::spawn_blocking(move || validate_replay(store, &who, req))
         .await
         .map_err(|e| ApiError::plain(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()))??;
-    submit(&app, &caller, input)
+    submit(&app, &caller, input).await
 }

@@ -101,7 +101,7 @@ pub struct LimitsError {
 }
 
 /// The bounds in force, every maximum resolved.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Limits {
     x: [f64; 2],
     y: [f64; 2],

@@ -17,6 +17,9 @@
 //!   [`MAX_FINISHED`] of them, oldest dropped first.
 //! - Metrics: `microswim_jobs_total{state}` and `microswim_job_duration_seconds` per finished
 //!   job.
+//! - Shared queue ([`shared`], PostgreSQL store): the jobs live in the store, every replica
+//!   answers for every job and runs any queued one; a job whose replica died is run again by
+//!   another.
 
 use std::collections::HashMap;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -24,13 +27,16 @@ use std::sync::{Arc, Mutex, MutexGuard, PoisonError};
 use std::time::{Duration, Instant, SystemTime};
 
 use crate::ids::JobId;
-use tokio::sync::Semaphore;
+use serde::{Deserialize, Serialize};
+use tokio::sync::{OwnedSemaphorePermit, Semaphore};
 
 use crate::auth::TenantId;
 use crate::metrics::Metrics;
+use crate::store::Store;
 use crate::tuning::{self, Progress, Recording, Termination, TuningReport, TuningSpec};
 
 pub mod replay;
+pub mod shared;
 
 pub use replay::{ReplayInput, ReplayReport};
 
@@ -82,6 +88,13 @@ pub enum JobKind {
 }
 
 impl JobKind {
+    /// The kind of wire name `s`.
+    pub fn parse(s: &str) -> Option<JobKind> {
+        [JobKind::RhoOptimization, JobKind::Replay]
+            .into_iter()
+            .find(|k| k.as_str() == s)
+    }
+
     /// The wire name.
     pub fn as_str(self) -> &'static str {
         match self {
@@ -143,6 +156,26 @@ pub struct JobStatus {
     pub started_at: Option<SystemTime>,
     /// When it finished.
     pub finished_at: Option<SystemTime>,
+    /// The replica running it, or that ran it (shared queue; `None` otherwise).
+    pub replica: Option<String>,
+}
+
+impl JobStatus {
+    /// A job submitted at `created_at`, waiting.
+    pub fn queued(created_at: SystemTime) -> Self {
+        JobStatus {
+            state: JobState::Queued,
+            progress: None,
+            replay_progress: None,
+            result: None,
+            error: None,
+            cancel_requested: false,
+            created_at,
+            started_at: None,
+            finished_at: None,
+            replica: None,
+        }
+    }
 }
 
 /// One job.
@@ -153,6 +186,10 @@ pub struct Job {
     kind: JobKind,
     name: String,
     cancel: AtomicBool,
+    /// Shared queue: the cancellation is a shutdown's, so the job goes back to the queue.
+    requeue: AtomicBool,
+    /// Shared queue: another replica took the job over; this run's outcome is not written.
+    lost: AtomicBool,
     status: Mutex<JobStatus>,
     finished: Mutex<Option<Instant>>,
 }
@@ -205,7 +242,7 @@ impl Job {
 }
 
 /// The data and settings of a ρ-fitting job (validated by the caller).
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct JobInput {
     /// Settings.
     pub spec: TuningSpec,
@@ -215,8 +252,9 @@ pub struct JobInput {
     pub holdout: Option<Recording>,
 }
 
-/// A job to run (validated by the caller).
-#[derive(Debug, Clone)]
+/// A job to run (validated by the caller). Its JSON is what the shared queue keeps.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(tag = "kind", content = "input", rename_all = "kebab-case")]
 pub enum JobRequest {
     /// ρ fitting.
     Rho(Box<JobInput>),
@@ -274,17 +312,34 @@ pub enum SubmitError {
     /// The service is shutting down.
     #[error("the service is shutting down")]
     ShuttingDown,
+    /// The shared queue (the store) could not be used; nothing was queued.
+    #[error("the shared job queue is unavailable: {0}")]
+    Store(String),
 }
 
 /// Holds the jobs; cheap to share behind the app state.
-#[derive(Debug)]
 pub struct JobManager {
+    /// Every job (memory mode), or the jobs running here (shared queue).
     jobs: Mutex<HashMap<JobId, Arc<Job>>>,
     permits: Arc<Semaphore>,
     concurrency: usize,
     queue_depth: usize,
     metrics: Metrics,
     closed: AtomicBool,
+    /// The store replays read their recordings from.
+    store: Option<Arc<Store>>,
+    /// The shared queue (PostgreSQL store), if any.
+    shared: Option<shared::SharedQueue>,
+}
+
+impl std::fmt::Debug for JobManager {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("JobManager")
+            .field("concurrency", &self.concurrency)
+            .field("queue_depth", &self.queue_depth)
+            .field("shared", &self.shared.is_some())
+            .finish_non_exhaustive()
+    }
 }
 
 impl JobManager {
@@ -298,7 +353,15 @@ impl JobManager {
             queue_depth,
             metrics,
             closed: AtomicBool::new(false),
+            store: None,
+            shared: None,
         }
+    }
+
+    /// Replays read their recordings from `store`.
+    pub fn with_store(mut self, store: Arc<Store>) -> Self {
+        self.store = Some(store);
+        self
     }
 
     fn lock(&self) -> MutexGuard<'_, HashMap<JobId, Arc<Job>>> {
@@ -308,6 +371,30 @@ impl JobManager {
     /// Queued plus running jobs allowed.
     pub fn limit(&self) -> usize {
         self.concurrency + self.queue_depth
+    }
+
+    /// Admits one more job of `tenant` with `active` jobs queued or running in all and `own`
+    /// of its own, or says why not.
+    fn admit(
+        &self,
+        active: usize,
+        own: usize,
+        tenant: &TenantId,
+        tenant_limit: usize,
+    ) -> Result<(), SubmitError> {
+        if active >= self.limit() {
+            return Err(SubmitError::QueueFull {
+                active,
+                limit: self.limit(),
+            });
+        }
+        if own >= tenant_limit {
+            return Err(SubmitError::TenantFull {
+                tenant: tenant.clone(),
+                limit: tenant_limit,
+            });
+        }
+        Ok(())
     }
 
     /// Queues a job of `tenant`, which may have at most `tenant_limit` queued or running
@@ -329,65 +416,45 @@ impl JobManager {
                 .values()
                 .filter(|j| !j.lock().state.is_terminal())
                 .count();
-            if active >= self.limit() {
-                return Err(SubmitError::QueueFull {
-                    active,
-                    limit: self.limit(),
-                });
-            }
             let own = jobs
                 .values()
                 .filter(|j| &j.tenant == tenant && !j.lock().state.is_terminal())
                 .count();
-            if own >= tenant_limit {
-                return Err(SubmitError::TenantFull {
-                    tenant: tenant.clone(),
-                    limit: tenant_limit,
-                });
-            }
-            let job = Arc::new(Job {
-                id: JobId::random(),
-                tenant: tenant.clone(),
-                kind: input.kind(),
-                name: input.name().to_string(),
-                cancel: AtomicBool::new(false),
-                status: Mutex::new(JobStatus {
-                    state: JobState::Queued,
-                    progress: None,
-                    replay_progress: None,
-                    result: None,
-                    error: None,
-                    cancel_requested: false,
-                    created_at: SystemTime::now(),
-                    started_at: None,
-                    finished_at: None,
-                }),
-                finished: Mutex::new(None),
-            });
+            self.admit(active, own, tenant, tenant_limit)?;
+            let job = Arc::new(Job::submitted(&input, tenant));
             jobs.insert(job.id, Arc::clone(&job));
             job
         };
         let manager = Arc::clone(self);
         let j = Arc::clone(&job);
-        tokio::spawn(async move { manager.drive(j, input).await });
+        tokio::spawn(async move {
+            let Ok(permit) = Arc::clone(&manager.permits).acquire_owned().await else {
+                return;
+            };
+            manager.execute(&j, input, permit).await;
+        });
         Ok(job)
     }
 
-    async fn drive(self: Arc<Self>, job: Arc<Job>, input: JobRequest) {
-        let Ok(permit) = Arc::clone(&self.permits).acquire_owned().await else {
-            return;
-        };
+    /// Runs `job` on the blocking pool holding `permit`; records its outcome and metrics.
+    async fn execute(
+        &self,
+        job: &Arc<Job>,
+        input: JobRequest,
+        permit: OwnedSemaphorePermit,
+    ) -> JobState {
         {
             let mut st = job.lock();
             if st.state.is_terminal() {
-                return; // cancelled while queued
+                return st.state; // cancelled while queued
             }
             st.state = JobState::Running;
             st.started_at = Some(SystemTime::now());
         }
+        let store = self.store.clone();
         tracing::info!(job = %job.id, kind = job.kind.as_str(), name = %job.name, "job started");
         let started = Instant::now();
-        let worker = Arc::clone(&job);
+        let worker = Arc::clone(job);
         let outcome = tokio::task::spawn_blocking(move || {
             let _permit = permit;
             match input {
@@ -404,7 +471,10 @@ impl JobManager {
                 JobRequest::Replay(input) => {
                     let progress =
                         |p: &replay::ReplayProgress| worker.lock().replay_progress = Some(*p);
-                    replay::run_replay(&input, &worker.cancel, progress)
+                    let Some(store) = store else {
+                        return Err("replays need the store".to_string());
+                    };
+                    replay::run_replay(&store, &input, &worker.cancel, progress)
                         .map(|r| {
                             let cancelled = r.cancelled;
                             (JobResult::Replay(r), cancelled)
@@ -438,6 +508,7 @@ impl JobManager {
         self.metrics.jobs.with_label_values(&[state.as_str()]).inc();
         self.metrics.job_duration.observe(secs);
         tracing::info!(job = %job.id, kind = job.kind.as_str(), state = state.as_str(), secs, "job finished");
+        state
     }
 
     /// The job `id`.
@@ -477,11 +548,17 @@ impl JobManager {
         }
     }
 
-    /// Refuses new jobs and cancels every active one (shutdown).
+    /// Refuses new jobs and cancels every active one (shutdown). With the shared queue the
+    /// jobs running here go back to the queue for another replica instead.
     pub fn close(&self) {
         self.closed.store(true, Ordering::Release);
         for j in self.lock().values() {
-            self.cancel(j);
+            if self.shared.is_some() {
+                j.requeue.store(true, Ordering::Release);
+                j.cancel.store(true, Ordering::Release);
+            } else {
+                self.cancel(j);
+            }
         }
     }
 }

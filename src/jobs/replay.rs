@@ -16,11 +16,10 @@
 //! Cancellation is checked every [`CANCEL_CHECK_FRAMES`] frames; a cancelled replay reports
 //! what it compared so far.
 
-use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
 
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use crate::estimate::limits::Limits;
 use crate::estimate::robust::{Counters, RobustConfig, RobustEstimator};
@@ -47,11 +46,10 @@ pub struct ReplayProgress {
     pub elapsed: f64,
 }
 
-/// A replay job's inputs (validated by the caller).
-#[derive(Debug, Clone)]
+/// A replay job's inputs (validated by the caller), without the store that holds the
+/// recording (each replica has its own handle on it).
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct ReplayInput {
-    /// The store holding the recording.
-    pub store: Arc<Store>,
     /// The recorded session's id.
     pub recording: String,
     /// Swimmer parameters (the recording's).
@@ -278,12 +276,13 @@ impl<P: FnMut(usize)> ReplayPolicy for JobReplay<'_, P> {
 
 /// Runs the replay (blocking: call it on the blocking pool).
 pub fn run_replay(
+    store: &Store,
     input: &ReplayInput,
     cancel: &AtomicBool,
     mut progress: impl FnMut(&ReplayProgress),
 ) -> Result<ReplayReport, ReplayError> {
     let read_start = Instant::now();
-    let record = input.store.record(&input.recording)?;
+    let record = store.record(&input.recording)?;
     let read_secs = read_start.elapsed().as_secs_f64();
     let started = Instant::now();
     let total = record.frames.len();

@@ -75,8 +75,9 @@ fn local_expiry(granted: u64, lease: Duration) -> u64 {
     granted + (lease.as_millis() as u64) * 9 / 10
 }
 
-/// Runs a blocking store call off the async workers.
-async fn blocking<T: Send + 'static>(
+/// Runs a blocking store call off the async workers (a worker that panicked reads as a
+/// closed store).
+pub(crate) async fn blocking<T: Send + 'static>(
     f: impl FnOnce() -> Result<T, StoreError> + Send + 'static,
 ) -> Result<T, StoreError> {
     tokio::task::spawn_blocking(f)

@@ -95,7 +95,7 @@ use crate::auth::{KeyId, KeyRecord};
 use crate::data::RunHeader;
 
 pub use keys::KeyFile;
-pub use pg::{LeaseGrant, MIGRATIONS as POSTGRES_MIGRATIONS, PgStore};
+pub use pg::{JobRow, LeaseGrant, MIGRATIONS as POSTGRES_MIGRATIONS, PgStore};
 pub use retention::{PurgePlan, PurgeReason, RecordingSize, RetentionPolicy};
 pub use schema::SCHEMA_VERSION;
 pub use sqlite::SqliteStore;

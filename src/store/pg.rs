@@ -99,11 +99,61 @@ ALTER TABLE sessions
     ADD COLUMN wanted_by   text;
 ",
     ),
+    (
+        3,
+        "
+CREATE TABLE jobs (
+    id               text    PRIMARY KEY,
+    tenant           text    NOT NULL,
+    kind             text    NOT NULL,
+    name             text    NOT NULL,
+    request_json     text    NOT NULL,
+    status           jsonb   NOT NULL,
+    state            text    NOT NULL
+                     CHECK (state IN ('queued', 'running', 'succeeded', 'failed', 'cancelled')),
+    cancel_requested boolean NOT NULL DEFAULT false,
+    owner            text,
+    heartbeat        timestamptz,
+    attempts         integer NOT NULL DEFAULT 0,
+    created_at_ms    bigint  NOT NULL,
+    finished_at_ms   bigint
+);
+CREATE INDEX jobs_waiting ON jobs (created_at_ms) WHERE state IN ('queued', 'running');
+",
+    ),
 ];
 
 /// The newest schema version this build writes.
 pub fn schema_version() -> i32 {
     MIGRATIONS.last().map_or(0, |m| m.0)
+}
+
+/// A job of the shared queue (PostgreSQL): what it is, its request as submitted (validated)
+/// and its status as the API shows it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct JobRow {
+    /// Job id.
+    pub id: String,
+    /// The tenant that submitted it.
+    pub tenant: String,
+    /// `rho-optimization` or `replay`.
+    pub kind: String,
+    /// Its label.
+    pub name: String,
+    /// The request, JSON (the jobs layer's own format).
+    pub request_json: String,
+    /// The status as the API renders it (JSON).
+    pub status: serde_json::Value,
+    /// `queued`, `running`, `succeeded`, `failed` or `cancelled`.
+    pub state: String,
+    /// A cancellation was requested.
+    pub cancel_requested: bool,
+    /// The replica running it (or that ran it).
+    pub owner: Option<String>,
+    /// Times it was started.
+    pub attempts: i32,
+    /// Submission time, Unix ms.
+    pub created_at_ms: i64,
 }
 
 /// The answer to [`PgStore::acquire_lease`].
@@ -395,6 +445,180 @@ impl PgStore {
             Ok(c.execute(
                 "UPDATE sessions SET lease_until = NULL WHERE owner = $1 AND id = ANY($2)",
                 &[&me, &ids],
+            )?)
+        })
+    }
+
+    /// Adds a job to the shared queue: `owner` `Some(me)` when this replica runs it at once
+    /// (state `running`), `None` to leave it `queued` for any replica.
+    pub fn insert_job(&self, job: JobRow) -> Result<(), StoreError> {
+        self.once(move |c| {
+            c.execute(
+                "INSERT INTO jobs (id, tenant, kind, name, request_json, status, state, owner,
+                     heartbeat, attempts, created_at_ms)
+                 VALUES ($1, $2, $3, $4, $5, $6, $7, $8,
+                     CASE WHEN $8::text IS NULL THEN NULL ELSE clock_timestamp() END, $9, $10)",
+                &[
+                    &job.id,
+                    &job.tenant,
+                    &job.kind,
+                    &job.name,
+                    &job.request_json,
+                    &postgres::types::Json(&job.status),
+                    &job.state,
+                    &job.owner,
+                    &job.attempts,
+                    &job.created_at_ms,
+                ],
+            )?;
+            Ok(())
+        })
+    }
+
+    /// Queued and running jobs: (all, `tenant`'s).
+    pub fn active_jobs(&self, tenant: &str) -> Result<(i64, i64), StoreError> {
+        let tenant = tenant.to_string();
+        self.read(move |c| {
+            let r = c.query_one(
+                "SELECT count(*), count(*) FILTER (WHERE tenant = $1) FROM jobs
+                 WHERE state IN ('queued', 'running')",
+                &[&tenant],
+            )?;
+            Ok((r.get(0), r.get(1)))
+        })
+    }
+
+    /// Takes the oldest job waiting for a replica for this one: queued, or running on a
+    /// replica whose heartbeat is older than `stale` (it died). `FOR UPDATE SKIP LOCKED`: two
+    /// replicas claiming at once take different jobs.
+    pub fn claim_job(&self, stale: Duration) -> Result<Option<JobRow>, StoreError> {
+        let (me, secs) = (self.owner.replica.to_string(), stale.as_secs_f64());
+        self.once(move |c| {
+            let row = c.query_opt(
+                "UPDATE jobs SET owner = $1, heartbeat = clock_timestamp(), state = 'running',
+                     attempts = attempts + 1
+                 WHERE id = (
+                     SELECT id FROM jobs
+                     WHERE (state = 'queued' AND NOT cancel_requested)
+                        OR (state = 'running'
+                            AND heartbeat < clock_timestamp() - make_interval(secs => $2))
+                     ORDER BY created_at_ms LIMIT 1 FOR UPDATE SKIP LOCKED)
+                 RETURNING id, tenant, kind, name, request_json, status, state,
+                     cancel_requested, owner, attempts, created_at_ms",
+                &[&me, &secs],
+            )?;
+            Ok(row.map(|r| job_row(&r)))
+        })
+    }
+
+    /// Writes the status of a job this replica runs and renews its heartbeat; `Ok(None)` when
+    /// it is not this replica's any more (another took it over), else whether a cancellation
+    /// was requested. `finished_at_ms` marks it finished.
+    pub fn update_job(
+        &self,
+        id: &str,
+        state: &str,
+        status: serde_json::Value,
+        finished_at_ms: Option<i64>,
+    ) -> Result<Option<bool>, StoreError> {
+        let (id, state, me) = (
+            id.to_string(),
+            state.to_string(),
+            self.owner.replica.to_string(),
+        );
+        self.read(move |c| {
+            let row = c.query_opt(
+                "UPDATE jobs SET status = $3, state = $4, heartbeat = clock_timestamp(),
+                     finished_at_ms = $5
+                 WHERE id = $1 AND owner = $2 AND state = 'running'
+                 RETURNING cancel_requested",
+                &[
+                    &id,
+                    &me,
+                    &postgres::types::Json(&status),
+                    &state,
+                    &finished_at_ms,
+                ],
+            )?;
+            Ok(row.map(|r| r.get(0)))
+        })
+    }
+
+    /// Gives a running job of this replica back to the queue (shutdown) with `status`.
+    pub fn requeue_job(&self, id: &str, status: serde_json::Value) -> Result<bool, StoreError> {
+        let (id, me) = (id.to_string(), self.owner.replica.to_string());
+        self.read(move |c| {
+            Ok(c.execute(
+                "UPDATE jobs SET state = 'queued', owner = NULL, heartbeat = NULL, status = $3
+                 WHERE id = $1 AND owner = $2 AND state = 'running'",
+                &[&id, &me, &postgres::types::Json(&status)],
+            )? == 1)
+        })
+    }
+
+    /// Requests a job's cancellation. A queued one is cancelled at once with `cancelled`
+    /// as its status; a running one is told at its replica's next heartbeat. Returns the
+    /// row as it is now (`None`: no such job).
+    pub fn cancel_job(
+        &self,
+        id: &str,
+        cancelled: serde_json::Value,
+        at_ms: i64,
+    ) -> Result<Option<JobRow>, StoreError> {
+        let id = id.to_string();
+        self.read(move |c| {
+            c.execute(
+                "UPDATE jobs SET state = 'cancelled', cancel_requested = true, status = $2,
+                     finished_at_ms = $3
+                 WHERE id = $1 AND state = 'queued'",
+                &[&id, &postgres::types::Json(&cancelled), &at_ms],
+            )?;
+            c.execute(
+                "UPDATE jobs SET cancel_requested = true,
+                     status = jsonb_set(status, '{cancel_requested}', 'true')
+                 WHERE id = $1 AND state = 'running'",
+                &[&id],
+            )?;
+            Ok(
+                c.query_opt(&format!("{JOB_COLUMNS} WHERE id = $1"), &[&id])?
+                    .map(|r| job_row(&r)),
+            )
+        })
+    }
+
+    /// One job.
+    pub fn job(&self, id: &str) -> Result<Option<JobRow>, StoreError> {
+        let id = id.to_string();
+        self.read(move |c| {
+            Ok(
+                c.query_opt(&format!("{JOB_COLUMNS} WHERE id = $1"), &[&id])?
+                    .map(|r| job_row(&r)),
+            )
+        })
+    }
+
+    /// Every job, newest first (finished ones until [`PgStore::prune_jobs`] drops them).
+    pub fn jobs(&self) -> Result<Vec<JobRow>, StoreError> {
+        self.read(|c| {
+            Ok(c.query(
+                &format!("{JOB_COLUMNS} ORDER BY created_at_ms DESC, id"),
+                &[],
+            )?
+            .iter()
+            .map(job_row)
+            .collect())
+        })
+    }
+
+    /// Deletes finished jobs that finished before `before_ms`, and the oldest finished ones
+    /// beyond `keep`; returns how many.
+    pub fn prune_jobs(&self, before_ms: i64, keep: i64) -> Result<u64, StoreError> {
+        self.read(move |c| {
+            Ok(c.execute(
+                "DELETE FROM jobs WHERE finished_at_ms IS NOT NULL AND (finished_at_ms < $1
+                     OR id NOT IN (SELECT id FROM jobs WHERE finished_at_ms IS NOT NULL
+                                   ORDER BY finished_at_ms DESC LIMIT $2))",
+                &[&before_ms, &keep],
             )?)
         })
     }
@@ -1031,6 +1255,25 @@ fn refusal(
         }),
         _ => Ok(()),
     })
+}
+
+const JOB_COLUMNS: &str = "SELECT id, tenant, kind, name, request_json, status, state,
+     cancel_requested, owner, attempts, created_at_ms FROM jobs";
+
+fn job_row(r: &postgres::Row) -> JobRow {
+    JobRow {
+        id: r.get(0),
+        tenant: r.get(1),
+        kind: r.get(2),
+        name: r.get(3),
+        request_json: r.get(4),
+        status: r.get::<_, postgres::types::Json<serde_json::Value>>(5).0,
+        state: r.get(6),
+        cancel_requested: r.get(7),
+        owner: r.get(8),
+        attempts: r.get(9),
+        created_at_ms: r.get(10),
+    }
 }
 
 fn to_i64(s: Seq) -> Result<i64, StoreError> {

@@ -33,7 +33,7 @@ pub struct TuningSpec {
 }
 
 /// A recording: ultrasound run and camera benchmark.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Recording {
     /// A label for reports (e.g. the file stem).
     pub name: String,

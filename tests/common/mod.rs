@@ -3,7 +3,7 @@
 #![allow(dead_code)]
 
 use std::net::SocketAddr;
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use futures_util::{SinkExt, StreamExt};
 use microswim::app::{AppState, Application};
@@ -167,6 +167,92 @@ impl TestApp {
             .await
             .unwrap()
     }
+}
+
+/// POST a ρ-fitting job; returns (status, body) (a refusal is problem+json).
+pub async fn submit_job(app: &TestApp, body: &Value) -> (u16, Value) {
+    let res = app
+        .client
+        .post(app.url("/v1/jobs/rho-optimization"))
+        .json(body)
+        .send()
+        .await
+        .unwrap();
+    let status = res.status().as_u16();
+    if status >= 400 {
+        let ct = res.headers()["content-type"].to_str().unwrap().to_string();
+        assert_eq!(ct, "application/problem+json");
+    }
+    (status, res.json().await.unwrap())
+}
+
+/// GET a job (asserting 200).
+pub async fn job(app: &TestApp, id: &str) -> Value {
+    let res = app
+        .client
+        .get(app.url(&format!("/v1/jobs/{id}")))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(res.status(), 200);
+    res.json().await.unwrap()
+}
+
+/// DELETE a job (asserting 202).
+pub async fn cancel_job(app: &TestApp, id: &str) -> Value {
+    let res = app
+        .client
+        .delete(app.url(&format!("/v1/jobs/{id}")))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(res.status(), 202);
+    res.json().await.unwrap()
+}
+
+/// Polls job `id` until `done` holds, at most `timeout`.
+pub async fn wait_for_job(
+    app: &TestApp,
+    id: &str,
+    timeout: Duration,
+    done: impl Fn(&Value) -> bool,
+) -> Value {
+    let t0 = Instant::now();
+    loop {
+        let j = job(app, id).await;
+        if done(&j) {
+            return j;
+        }
+        assert!(
+            t0.elapsed() < timeout,
+            "job did not get there in {timeout:?}: {j}"
+        );
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+}
+
+/// Creates a session on the server at `addr` (`host:port`, another process) with `body`
+/// (asserting 201); returns its id.
+pub async fn create_at(addr: &str, body: &Value) -> String {
+    let res = reqwest::Client::new()
+        .post(format!("http://{addr}/v1/sessions"))
+        .json(body)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(res.status(), 201);
+    res.json::<Value>().await.unwrap()["id"]
+        .as_str()
+        .unwrap()
+        .to_string()
+}
+
+/// Opens the stream of session `id` on the server at `addr`.
+pub async fn stream_at(addr: &str, id: &str) -> Ws {
+    tokio_tungstenite::connect_async(format!("ws://{addr}/v1/sessions/{id}/stream"))
+        .await
+        .unwrap()
+        .0
 }
 
 /// Sends a JSON text message.

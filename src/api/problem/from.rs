@@ -282,6 +282,9 @@ impl From<SubmitError> for ApiError {
             SubmitError::ShuttingDown => {
                 ApiError::new(ProblemType::ShuttingDown, e.to_string(), "").retry_after(1)
             }
+            SubmitError::Store(_) => {
+                ApiError::new(ProblemType::StoreUnavailable, e.to_string(), "").retry_after(1)
+            }
         }
     }
 }
