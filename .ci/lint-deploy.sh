@@ -40,36 +40,62 @@ skip() { printf '\n[lint-deploy] === %s\n[lint-deploy] SKIP %s: %s\n' "$1" "$1" 
 check "hadolint Dockerfile" "$VENV/bin/hadolint" --no-color --failure-threshold warning Dockerfile
 
 # ---- Kubernetes -------------------------------------------------------------------------------
-mapfile -t MANIFESTS < <(find deploy/k8s -name '*.yaml' ! -name 'kustomization.yaml' | sort)
+# Complete manifests, each validated alone: the base and the ha overlay's own objects (not its
+# patches, which are fragments until kustomize applies them).
+mapfile -t MANIFESTS < <(find deploy/k8s/base -name '*.yaml' ! -name 'kustomization.yaml' | sort)
+mapfile -t HA_OWN < <(sed -n 's|^  - \([a-z-]*\.yaml\)$|deploy/k8s/overlays/ha/\1|p' deploy/k8s/overlays/ha/kustomization.yaml | grep -v '/remove-\|/ingress-to-\|/config-ha')
 k8s_files() {
   local v rc=0
   for v in $KUBE_VERSIONS; do
-    echo "kubernetes-validate --strict -k $v ${MANIFESTS[*]}"
-    "$VENV/bin/kubernetes-validate" --strict --quiet -k "$v" "${MANIFESTS[@]}" || rc=1
+    echo "kubernetes-validate --strict -k $v ${MANIFESTS[*]} ${HA_OWN[*]}"
+    "$VENV/bin/kubernetes-validate" --strict --quiet -k "$v" "${MANIFESTS[@]}" "${HA_OWN[@]}" || rc=1
   done
   return $rc
 }
 check "kubernetes-validate --strict (each manifest)" k8s_files
 
-k8s_kustomize() {
-  local v rc=0
-  kubectl kustomize deploy/k8s >"$TMP/rendered.yaml" || return 1
-  # Every manifest file must be listed in kustomization.yaml (no forgotten resources).
-  local n_files n_docs
-  n_files=${#MANIFESTS[@]}
-  n_docs=$(grep -c '^kind:' "$TMP/rendered.yaml")
-  echo "kustomize rendered $n_docs objects from $n_files manifest files"
-  [[ $n_docs -eq $n_files ]] || { echo "kustomization.yaml does not list every file in deploy/k8s"; rc=1; }
+k8s_kustomize() { # DIR: render it and validate the result
+  local v rc=0 dir=$1
+  kubectl kustomize "$dir" >"$TMP/rendered.yaml" || return 1
+  echo "kustomize $dir rendered $(grep -c '^kind:' "$TMP/rendered.yaml") objects"
   for v in $KUBE_VERSIONS; do
     "$VENV/bin/kubernetes-validate" --strict --quiet -k "$v" "$TMP/rendered.yaml" || rc=1
   done
   return $rc
 }
+k8s_base_complete() {
+  # Every manifest file of the base is listed in its kustomization.yaml (no forgotten resource).
+  kubectl kustomize deploy/k8s/base >"$TMP/base.yaml" || return 1
+  local n_docs
+  n_docs=$(grep -c '^kind:' "$TMP/base.yaml")
+  echo "base: $n_docs objects from ${#MANIFESTS[@]} manifest files"
+  [[ $n_docs -eq ${#MANIFESTS[@]} ]]
+}
 if command -v kubectl >/dev/null; then
-  check "kubectl kustomize deploy/k8s | kubernetes-validate --strict" k8s_kustomize
+  check "kustomize deploy/k8s/base lists every manifest" k8s_base_complete
+  for overlay in deploy/k8s deploy/k8s/overlays/single deploy/k8s/overlays/ha; do
+    check "kubectl kustomize $overlay | kubernetes-validate --strict" k8s_kustomize "$overlay"
+  done
 else
   skip "kubectl kustomize deploy/k8s" "kubectl not installed (manifests were validated one by one above)"
 fi
+
+nginx_same_location() {
+  # The cluster proxy's location block is deploy/nginx/microswim.conf's (indentation aside).
+  "$PY" - <<'EOF'
+import re, sys, yaml
+def block(text):
+    m = re.search(r"location / \{(.*?)\n\s*\}", text, re.S)
+    return [l.strip() for l in m.group(1).splitlines() if l.strip() and not l.strip().startswith("#")]
+local = block(open("deploy/nginx/microswim.conf").read())
+cm = yaml.safe_load(open("deploy/k8s/overlays/ha/proxy-config.yaml"))
+cluster = block(cm["data"]["default.conf"])
+if local != cluster:
+    sys.exit(f"location / differs:\n  deploy/nginx: {local}\n  cluster:      {cluster}")
+print(f"location / of deploy/nginx/microswim.conf and the cluster proxy: {len(local)} directives, the same")
+EOF
+}
+check "nginx location block: deploy/nginx vs overlays/ha" nginx_same_location
 
 if command -v yamllint >/dev/null; then
   check "yamllint deploy/" yamllint -s -d '{extends: relaxed, rules: {line-length: disable}}' deploy/
@@ -84,7 +110,7 @@ import re, sys, tomllib, yaml
 example = tomllib.load(open("deploy/config.example.toml", "rb"))
 # Keys without a default value (unset) are documented as comments: `# key = value`.
 example.update({k: None for k in re.findall(r"^# ?([a-z_]+) = ", open("deploy/config.example.toml").read(), re.M)})
-cm = yaml.safe_load(open("deploy/k8s/configmap.yaml"))
+cm = yaml.safe_load(open("deploy/k8s/base/configmap.yaml"))
 k8s = tomllib.loads(cm["data"]["config.toml"])
 print(f"config.example.toml: {len(example)} keys: {', '.join(example)}")
 unknown = sorted(set(k8s) - set(example))

@@ -1,5 +1,6 @@
-# kubectl apply -k deploy/k8s      (or: kubectl kustomize deploy/k8s)
-# Set the image you pushed with:  cd deploy/k8s && kustomize edit set image microswim=REGISTRY/microswim:TAG
+# The manifests both overlays start from (overlays/single uses them as they are).
+# kubectl apply -k deploy/k8s      (the single overlay; or: kubectl kustomize deploy/k8s)
+# Set the image you pushed with:  cd deploy/k8s/base && kustomize edit set image microswim=REGISTRY/microswim:TAG
 apiVersion: kustomize.config.k8s.io/v1beta1
 kind: Kustomization
 namespace: microswim
