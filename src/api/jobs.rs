@@ -382,14 +382,10 @@ async fn submit(
     caller: &Principal,
     input: impl Into<JobRequest>,
 ) -> Result<Response, ApiError> {
-    let submitted = if app.jobs.is_shared() {
-        app.jobs
-            .submit_shared(input, &caller.tenant, app.config.tenant_max_jobs)
-            .await
-    } else {
-        app.jobs
-            .submit(input, &caller.tenant, app.config.tenant_max_jobs)
-    };
+    let submitted = app
+        .jobs
+        .submit(input, &caller.tenant, app.config.tenant_max_jobs)
+        .await;
     let job = submitted.inspect_err(|e| {
         if matches!(e, crate::jobs::SubmitError::TenantFull { .. }) {
             app.metrics

@@ -397,9 +397,9 @@ impl JobManager {
         Ok(())
     }
 
-    /// Queues a job of `tenant`, which may have at most `tenant_limit` queued or running
-    /// (call from within the tokio runtime).
-    pub fn submit(
+    /// Queues a job of `tenant`, which may have at most `tenant_limit` queued or running:
+    /// in this process, or in the shared queue ([`shared`]) when there is one.
+    pub async fn submit(
         self: &Arc<Self>,
         input: impl Into<JobRequest>,
         tenant: &TenantId,
@@ -409,6 +409,20 @@ impl JobManager {
         if self.closed.load(Ordering::Acquire) {
             return Err(SubmitError::ShuttingDown);
         }
+        if self.shared.is_some() {
+            self.submit_shared(input, tenant, tenant_limit).await
+        } else {
+            self.submit_here(input, tenant, tenant_limit)
+        }
+    }
+
+    /// [`JobManager::submit`] in this process.
+    fn submit_here(
+        self: &Arc<Self>,
+        input: JobRequest,
+        tenant: &TenantId,
+        tenant_limit: usize,
+    ) -> Result<Arc<Job>, SubmitError> {
         let job = {
             let mut jobs = self.lock();
             prune(&mut jobs);

@@ -97,16 +97,12 @@ impl JobManager {
     }
 
     /// [`JobManager::submit`] into the shared queue.
-    pub async fn submit_shared(
+    pub(super) async fn submit_shared(
         self: &Arc<Self>,
-        input: impl Into<JobRequest>,
+        input: JobRequest,
         tenant: &TenantId,
         tenant_limit: usize,
     ) -> Result<Arc<Job>, SubmitError> {
-        let input = input.into();
-        if self.closed.load(Ordering::Acquire) {
-            return Err(SubmitError::ShuttingDown);
-        }
         let q = self.queue();
         let store = Arc::clone(&q.store);
         let who = tenant.to_string();

@@ -299,25 +299,25 @@ impl PgStore {
 
     /// A session's frames in `seq` order.
     pub fn frames(&self, id: &str) -> Result<Vec<FrameRecord>, StoreError> {
-        let id = id.to_string();
-        self.read(move |c| {
-            let id = id.as_str();
-            let mut tx = snapshot(c)?;
-            let sid = sid_of(&mut tx, id)?;
-            let out = frames(&mut tx, id, sid)?;
-            tx.commit()?;
-            Ok(out)
-        })
+        self.of_session(id, |tx, id, sid| frames(tx, id, sid))
     }
 
     /// A session's events in order.
     pub fn events(&self, id: &str) -> Result<Vec<EventRecord>, StoreError> {
+        self.of_session(id, |tx, _, sid| events(tx, sid))
+    }
+
+    /// Reads `f` of session `id` (its id and row id given) in one snapshot.
+    fn of_session<T: Send + 'static>(
+        &self,
+        id: &str,
+        f: fn(&mut Transaction<'_>, &str, i64) -> Result<T, StoreError>,
+    ) -> Result<T, StoreError> {
         let id = id.to_string();
         self.read(move |c| {
-            let id = id.as_str();
             let mut tx = snapshot(c)?;
-            let sid = sid_of(&mut tx, id)?;
-            let out = events(&mut tx, sid)?;
+            let sid = sid_of(&mut tx, &id)?;
+            let out = f(&mut tx, &id, sid)?;
             tx.commit()?;
             Ok(out)
         })
