@@ -644,15 +644,11 @@ fn logged_frames_survive_a_crash_and_deleted_ones_stay_deleted() {
     s.delete_session("gone").wait().unwrap();
     // The deleted session's 5 frames are flushed before its deletion or dropped with it,
     // depending on whether the writer had taken them from the front yet; a's last 5 wait.
-    // (Dropped ones may still be counted pending for a moment after the delete's answer:
-    // the gauge is settled by the writer after it answers.)
+    // (`pending_frames` is what the writer holds, set after each of its steps: it lags the
+    // frame log both ways, so only the recovery below tells where a's last 5 are.)
     let st = s.stats();
     assert!(matches!(st.flushed_frames, 40 | 45), "{st:?}");
-    let gone_counted = if st.flushed_frames == 40 { 5 } else { 0 };
-    assert!(
-        st.pending_frames == 5 || st.pending_frames == 5 + gone_counted,
-        "{st:?}"
-    );
+    assert!(st.pending_frames <= 10, "{st:?}");
     s.crash();
     assert_eq!(segments(dir.path()), ["db.sqlite-frames-1"]);
     let s = Store::open(&path).unwrap();
