@@ -6,12 +6,16 @@
 //! transaction-level advisory lock (replicas starting together migrate once); applied versions
 //! are rows of `microswim_schema`. A database with a version this build does not know is
 //! refused ([`StoreError::UnknownSchema`]) and left untouched.
-//! * `sessions`: id, configuration JSON, creation and closing times, and the running totals
-//!   the listing reports (`next_seq`, `last_t`, `events`), so that listing reads one table.
+//! * `sessions`: id, configuration JSON, creation and closing times, the running totals
+//!   the listing reports (`next_seq`, `last_t`, `events`), so that listing reads one table,
+//!   and the session's lease (`owner`, `lease_until`, `wanted_by`; `session/lease.rs`).
 //! * `frame_chunks`: one row per acknowledged append call: its frames as the frame-log records
 //!   of `log.rs` back to back (checksummed; the record's session field is 0 here, the row's
 //!   `sid` says whose they are), `first_seq..=last_seq`.
 //! * `events`, `api_keys`: as in SQLite.
+//! * `jobs`: the shared job queue (`jobs/shared.rs`).
+//!
+//! Nothing has been released, so the schema is one migration; the next change adds version 2.
 //!
 //! ## Writes
 //! One writer thread owns one connection and commits everything queued together, one
@@ -61,7 +65,12 @@ CREATE TABLE sessions (
     closed_at_ms  bigint,
     next_seq      bigint NOT NULL DEFAULT 0 CHECK (next_seq >= 0),
     last_t        double precision,
-    events        bigint NOT NULL DEFAULT 0
+    events        bigint NOT NULL DEFAULT 0,
+    -- The session's lease (session/lease.rs): the replica serving it, until when by the
+    -- server's clock (NULL: released), and the replica that asked for it.
+    owner         text,
+    lease_until   timestamptz,
+    wanted_by     text
 );
 CREATE TABLE frame_chunks (
     sid       bigint NOT NULL REFERENCES sessions (sid) ON DELETE CASCADE,
@@ -88,20 +97,7 @@ CREATE TABLE api_keys (
     created_at_ms bigint NOT NULL,
     revoked_at_ms bigint
 );
-",
-    ),
-    (
-        2,
-        "
-ALTER TABLE sessions
-    ADD COLUMN owner       text,
-    ADD COLUMN lease_until timestamptz,
-    ADD COLUMN wanted_by   text;
-",
-    ),
-    (
-        3,
-        "
+-- The shared job queue (jobs/shared.rs).
 CREATE TABLE jobs (
     id               text    PRIMARY KEY,
     tenant           text    NOT NULL,
