@@ -74,8 +74,8 @@ async fn a_session_moves_to_the_replica_its_requests_reach_and_never_has_two_wri
     assert_eq!(st, 200, "{r}");
     check(&r, 0);
 
-    // The next requests reach b: it waits for a's handover (a idle for two renewal
-    // periods) and rebuilds the session from the store.
+    // The next requests reach b: a holds the lease since its own requests, so b waits for
+    // a's handover (a idle for two renewal periods) and rebuilds the session from the store.
     let t0 = Instant::now();
     let r = post_until_served(&b, &id, batch(&run, 100..200)).await;
     check(&r, 100);
@@ -101,6 +101,26 @@ async fn a_session_moves_to_the_replica_its_requests_reach_and_never_has_two_wri
     assert_eq!(metric(&mb, "handed_over"), 1, "{mb}");
     assert_eq!(metric(&ma, "taken"), 1);
     assert_eq!(metric(&mb, "taken"), 1);
+
+    // A session created on a and asked of b first: its lease is free, so b takes it at once
+    // (no handover wait); a's copy is dropped at its next renewal.
+    let lost_before = metric(&a.metrics().await, "lost");
+    let fresh = a.create(run_session_body(&run, &configs[0], &init)).await;
+    let t0 = Instant::now();
+    let (st, _, r) = b.post(&fresh, batch(&run, 0..10)).await;
+    assert_eq!(st, 200, "{r}");
+    check(&r, 0);
+    eprintln!("a session created on a answered by b in {:?}", t0.elapsed());
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while metric(&a.metrics().await, "lost") < lost_before + 1 {
+        assert!(Instant::now() < deadline, "a kept its copy");
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    assert_eq!(
+        metric(&b.metrics().await, "handed_over"),
+        1,
+        "no handover for it"
+    );
 
     // A stream on a keeps the session there: b's request waits a lease and a half-second,
     // then is told to retry; nothing is written by b.

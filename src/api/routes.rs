@@ -131,7 +131,6 @@ pub async fn create_session(
         })?;
     let id = session.id();
     if let Some(store) = session.store() {
-        let granted = crate::session::now_ms();
         let created = store
             .create_session(id.as_str(), &stored, crate::store::unix_ms_now())
             .await;
@@ -139,7 +138,6 @@ pub async fn create_session(
             app.registry.discard(&id);
             return Err(ApiError::from(e).context("the session could not be recorded"));
         }
-        lease::created(&session, granted);
     }
     let dto = SessionDto::new(&session);
     for w in &dto.warnings {

@@ -6,6 +6,10 @@
 //! store refuses every write to the session from any other replica
 //! ([`StoreError::NotOwner`]), so two replicas can never both extend one history.
 //!
+//! - **Creating**: the creating replica owns the new session with its lease free, so the
+//!   replica its next request reaches (the proxy hashes on the id, which the creation request
+//!   did not carry) takes it at once; on the creator that costs one statement, elsewhere one
+//!   replay of an empty record.
 //! - **Serving**: a request for a session whose lease this replica holds is served from
 //!   memory with no store round trip ([`Session::holds_lease`] by the local clock, set 10 %
 //!   short of the store's expiry).
@@ -14,9 +18,9 @@
 //!   did, rebuilds the session from its record by replay (bit-identical to the run that
 //!   recorded it) before answering. While another replica holds it, the request waits, and
 //!   the holder is asked to hand it over: it does at its next renewal unless it served the
-//!   session within the last two renewal periods. So a session created on one replica moves,
-//!   within a renewal period, to the replica the proxy sends its requests to, and a dead
-//!   replica's sessions move once its leases expire (`lease_secs`). A request that waited
+//!   session within the last two renewal periods. So a session moves to the replica the
+//!   proxy now sends its requests to (a ring change), and a dead replica's sessions move once
+//!   its leases expire (`lease_secs`). A request that waited
 //!   `lease_secs` + 0.5 s is answered 503 `session-moving` with `Retry-After`.
 //!   *Why takeover rather than forwarding*: the proxy already sends a session's traffic to
 //!   one replica; forwarding would add a second hop (and a WebSocket relay) for the rare
@@ -25,6 +29,8 @@
 //!   the last lease period, or streaming, are extended in one statement; a session missing
 //!   from the answer was taken by another replica: its copy here is fenced and dropped.
 //!   Idle sessions' leases lapse; their next request takes the lease again (one statement).
+//!   Copies here of sessions whose lease is not held are checked in the same pass: those
+//!   another replica owns now (or closed, or deleted) are dropped.
 //! - **Shutdown** ([`release_all`]): every lease is released, so the next replica asked
 //!   takes the sessions at once.
 
@@ -83,14 +89,6 @@ pub(crate) async fn blocking<T: Send + 'static>(
     tokio::task::spawn_blocking(f)
         .await
         .unwrap_or(Err(StoreError::Closed))
-}
-
-/// Marks a session this replica just created as leased to it (the store's create took the
-/// lease) from `granted` ([`now_ms`] before the create was sent).
-pub fn created(session: &Session, granted: u64) {
-    if let Some(pg) = session.store().and_then(|s| s.postgres()) {
-        session.set_lease_until(local_expiry(granted, pg.ownership().lease));
-    }
 }
 
 /// The session `id` served by this replica: from memory when it holds the lease, else after
@@ -197,8 +195,9 @@ pub fn renew(registry: &Registry, metrics: &Metrics) -> Result<(), StoreError> {
     let period = renewal_period(lease);
     let now = now_ms();
     let idle_ms = |s: &Session| (s.idle_secs() * 1e3) as u64;
-    let active: Vec<Arc<Session>> = registry
-        .list()
+    let held_or_not: Vec<Arc<Session>> = registry.list();
+    drop_stale(registry, pg, metrics, &held_or_not, now)?;
+    let active: Vec<Arc<Session>> = held_or_not
         .into_iter()
         // Only leases still held by the local clock: a lapsed or handed-over one is taken
         // again by the next request (a renewal could extend a lease already handed over).
@@ -244,6 +243,37 @@ pub fn renew(registry: &Registry, metrics: &Metrics) -> Result<(), StoreError> {
                 .with_label_values(&["handed_over"])
                 .inc();
             tracing::info!(session = %s.id(), "session handed over to the replica that asked for it");
+        }
+    }
+    Ok(())
+}
+
+/// Drops the copies among `sessions` whose lease this replica does not hold and that another
+/// replica owns now (or that are closed or deleted): they are stale, and the store has them.
+fn drop_stale(
+    registry: &Registry,
+    pg: &crate::store::PgStore,
+    metrics: &Metrics,
+    sessions: &[Arc<Session>],
+    now: u64,
+) -> Result<(), StoreError> {
+    let idle: Vec<String> = sessions
+        .iter()
+        .filter(|s| !s.holds_lease(now) && !s.is_streaming())
+        .map(|s| s.id().to_string())
+        .collect();
+    if idle.is_empty() {
+        return Ok(());
+    }
+    for id in pg.not_owned(idle)? {
+        if let Some(s) = id.parse().ok().and_then(|id| registry.peek(&id)) {
+            if s.holds_lease(now_ms()) {
+                continue; // taken back by a request meanwhile
+            }
+            s.fence();
+            registry.discard(&s.id());
+            metrics.session_leases.with_label_values(&["lost"]).inc();
+            tracing::info!(session = %s.id(), "copy of a session another replica serves dropped");
         }
     }
     Ok(())

@@ -53,10 +53,9 @@ const RECORD_SID: RowId = RowId(0);
 const MIGRATION_LOCK: i64 = 0x6d69_6372_6f73_7769; // "microswi"
 
 /// Versioned migrations, applied in order; never edit one that has shipped, add the next.
-pub const MIGRATIONS: &[(i32, &str)] = &[
-    (
-        1,
-        "
+pub const MIGRATIONS: &[(i32, &str)] = &[(
+    1,
+    "
 CREATE TABLE sessions (
     sid           bigint GENERATED ALWAYS AS IDENTITY PRIMARY KEY,
     id            text   NOT NULL UNIQUE,
@@ -116,8 +115,7 @@ CREATE TABLE jobs (
 );
 CREATE INDEX jobs_waiting ON jobs (created_at_ms) WHERE state IN ('queued', 'running');
 ",
-    ),
-];
+)];
 
 /// The newest schema version this build writes.
 pub fn schema_version() -> i32 {
@@ -429,6 +427,23 @@ impl PgStore {
             )?
             .iter()
             .map(|r| (r.get(0), r.get(1)))
+            .collect())
+        })
+    }
+
+    /// Of the sessions `ids`, those another replica owns now, or that are closed or gone
+    /// (copies of them here are stale).
+    pub fn not_owned(&self, ids: Vec<String>) -> Result<Vec<String>, StoreError> {
+        let me = self.owner.replica.to_string();
+        self.read(move |c| {
+            Ok(c.query(
+                "SELECT i.id FROM unnest($2::text[]) AS i (id)
+                 LEFT JOIN sessions s ON s.id = i.id
+                 WHERE s.id IS NULL OR s.closed_at_ms IS NOT NULL OR s.owner IS DISTINCT FROM $1",
+                &[&me, &ids],
+            )?
+            .iter()
+            .map(|r| r.get(0))
             .collect())
         })
     }
@@ -841,10 +856,12 @@ impl Statements {
     fn prepare(c: &mut Client, owner: &Ownership) -> Result<Statements, StoreError> {
         Ok(Statements {
             owner: owner.clone(),
-            // The creating replica holds the new session's lease.
+            // The creating replica owns the new session, its lease free: the replica the
+            // session's next request reaches takes it at once (creation requests carry no id
+            // the proxy could hash on, so they land anywhere).
             create: c.prepare(
-                "INSERT INTO sessions (id, config_json, created_at_ms, owner, lease_until)
-                 VALUES ($1, $2, $3, $4, clock_timestamp() + make_interval(secs => $5))
+                "INSERT INTO sessions (id, config_json, created_at_ms, owner)
+                 VALUES ($1, $2, $3, $4)
                  ON CONFLICT (id) DO NOTHING",
             )?,
             advance: c.prepare(
@@ -1149,13 +1166,7 @@ fn apply(
         } => {
             let n = tx.execute(
                 &st.create,
-                &[
-                    id,
-                    config_json,
-                    created_at_ms,
-                    &st.owner.replica.as_str(),
-                    &st.owner.lease_secs(),
-                ],
+                &[id, config_json, created_at_ms, &st.owner.replica.as_str()],
             )?;
             Ok(if n == 1 {
                 Ok(())

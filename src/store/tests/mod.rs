@@ -1095,8 +1095,8 @@ fn postgres_migrations_run_once_and_a_newer_schema_is_refused() {
     assert_eq!(frames, 3, "left untouched");
 }
 
-/// Two replicas share a database: a session's lease is its creator's; the other is refused
-/// every write to it (fenced), is told who holds it and for how long, and takes it once it is
+/// Two replicas share a database: a new session is its creator's with its lease free; once
+/// the creator holds it, the other is refused every write to it (fenced), is told who holds it and for how long, and takes it once it is
 /// released (at once) or expired; the old holder is then fenced in turn, and a holder taking
 /// it back learns that another held it meanwhile (its copy is stale).
 #[test]
@@ -1116,6 +1116,15 @@ fn postgres_leases_give_a_session_one_writer_at_a_time() {
     let (pa, pb) = (a.postgres().unwrap(), b.postgres().unwrap());
     let ids = |v: &[&str]| v.iter().map(ToString::to_string).collect::<Vec<_>>();
     a.create_session("s", CFG, 0).wait().unwrap();
+    // A new session is its creator's, with its lease free: whoever asks first takes it.
+    assert!(pb.not_owned(ids(&["s", "nope"])).unwrap() == ["s", "nope"]);
+    assert!(pa.not_owned(ids(&["s"])).unwrap().is_empty());
+    assert_eq!(
+        pa.acquire_lease("s").unwrap(),
+        LeaseGrant::Acquired {
+            previous: Some("a:1".into())
+        }
+    );
     a.append_frames("s", recs(0..2)).wait().unwrap();
 
     match pb.acquire_lease("s").unwrap() {
