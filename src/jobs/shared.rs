@@ -140,11 +140,7 @@ impl JobManager {
             .await
             .map_err(|e| SubmitError::Store(e.to_string()))?;
         match permit {
-            Some(permit) => {
-                // `execute` marks it running again (same state): reset to queued for it.
-                job.lock().state = JobState::Queued;
-                self.start(Arc::clone(&job), input, permit);
-            }
+            Some(permit) => self.start(Arc::clone(&job), input, permit),
             None => q.work.notify_one(),
         }
         Ok(job)

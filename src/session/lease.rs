@@ -161,8 +161,7 @@ pub async fn serve_here(
             }
             LeaseGrant::Missing => {
                 if let Some(s) = local {
-                    s.fence();
-                    registry.discard(&s.id());
+                    registry.drop_stale(&s);
                 }
                 return Ok(None);
             }
@@ -199,10 +198,13 @@ pub fn renew(registry: &Registry, metrics: &Metrics) -> Result<(), StoreError> {
     drop_stale(registry, pg, metrics, &held_or_not, now)?;
     let active: Vec<Arc<Session>> = held_or_not
         .into_iter()
-        // Only leases still held by the local clock: a lapsed or handed-over one is taken
-        // again by the next request (a renewal could extend a lease already handed over).
+        // Streams (never handed over), and leases still held by the local clock and used: a
+        // lapsed or handed-over one is taken again by the next request (renewing it could
+        // extend a lease already handed over). A stream whose renewal failed once is retried.
         .filter(|s| {
-            s.holds_lease(now) && (s.is_streaming() || idle_ms(s) < lease.as_millis() as u64)
+            !s.is_fenced()
+                && (s.is_streaming()
+                    || (s.holds_lease(now) && idle_ms(s) < lease.as_millis() as u64))
         })
         .collect();
     if active.is_empty() {
@@ -217,8 +219,7 @@ pub fn renew(registry: &Registry, metrics: &Metrics) -> Result<(), StoreError> {
         match held.get(s.id().as_str()) {
             None => {
                 // Another replica took it (or it was closed there): this copy is stale.
-                s.fence();
-                registry.discard(&s.id());
+                registry.drop_stale(s);
                 metrics.session_leases.with_label_values(&["lost"]).inc();
                 tracing::info!(session = %s.id(), "session lease lost to another replica; copy dropped");
             }
@@ -270,8 +271,7 @@ fn drop_stale(
             if s.holds_lease(now_ms()) {
                 continue; // taken back by a request meanwhile
             }
-            s.fence();
-            registry.discard(&s.id());
+            registry.drop_stale(&s);
             metrics.session_leases.with_label_values(&["lost"]).inc();
             tracing::info!(session = %s.id(), "copy of a session another replica serves dropped");
         }

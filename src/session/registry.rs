@@ -106,6 +106,15 @@ impl Registry {
         Some(session)
     }
 
+    /// Forgets `copy` of a session another replica serves now (not closing its record: it is
+    /// not this replica's to close), unless the registry holds a newer copy by then; its
+    /// streams are told to close (code 1012: reconnect).
+    pub fn drop_stale(&self, copy: &Arc<Session>) {
+        copy.fence();
+        let same = |s: &Session| std::ptr::eq(s, Arc::as_ptr(copy));
+        self.remove_if(&copy.id(), same);
+    }
+
     /// The session `id` if held here, not marked as used, expired or not (lease upkeep).
     pub fn peek(&self, id: &SessionId) -> Option<Arc<Session>> {
         self.sessions
