@@ -59,6 +59,8 @@ pub struct Shared {
     pub openapi_json: Bytes,
     /// Authentication, roles and rates.
     pub gate: Gate,
+    /// The simulated feeds running (`max_simulations`).
+    pub simulations: crate::session::simulation::SimulationSlots,
     ready: AtomicBool,
     /// Open sessions of the store are still being rebuilt (start-up, in the background).
     restoring: AtomicBool,
@@ -135,6 +137,7 @@ impl AppState {
             tracker: TaskTracker::new(),
             openapi_json: Bytes::from(api::openapi_json()),
             gate,
+            simulations: Default::default(),
             ready: AtomicBool::new(true),
             restoring: AtomicBool::new(!pending.is_empty()),
         }));

@@ -34,6 +34,7 @@
 //! | `retention_max_age_secs` | unset | closed recordings (sessions deleted or expired) older than this are deleted from the store; unset: kept |
 //! | `retention_max_bytes` | unset | while the recordings hold more than this many bytes, the oldest closed ones are deleted (live sessions' never); unset: no limit |
 //! | `retention_interval_secs` | 60 | how often the retention policy runs |
+//! | `max_simulations` | 16 | sessions the server feeds from a virtual swimmer at once (`POST /v1/sessions/{id}/simulation`, 503 past it; 0: none) |
 
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
@@ -77,6 +78,8 @@ pub struct ServiceConfig {
     pub log_format: Option<LogFormat>,
     /// Largest batch, frames.
     pub max_batch_frames: usize,
+    /// Simulated feeds running at once.
+    pub max_simulations: usize,
     /// Path of the durable store; `None` or empty: no store (memory only).
     pub db_path: Option<PathBuf>,
     /// PostgreSQL store URL; when set (non-empty) it is the store and `db_path` is not used.
@@ -131,6 +134,7 @@ impl Default for ServiceConfig {
             shutdown_grace_secs: 10.0,
             log_format: None,
             max_batch_frames: 1024,
+            max_simulations: 16,
             db_path: Some(PathBuf::from("microswim.db")),
             db_url: None,
             replica_id: None,
@@ -154,7 +158,7 @@ impl Default for ServiceConfig {
 }
 
 /// Every configuration key, in documentation order.
-pub const KEYS: [&str; 27] = [
+pub const KEYS: [&str; 28] = [
     "listen",
     "max_sessions",
     "session_ttl_secs",
@@ -182,6 +186,7 @@ pub const KEYS: [&str; 27] = [
     "retention_max_age_secs",
     "retention_max_bytes",
     "retention_interval_secs",
+    "max_simulations",
 ];
 
 /// Prefix of the environment variables.

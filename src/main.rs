@@ -80,6 +80,9 @@ struct ServeArgs {
     /// Largest batch, frames [default: 1024].
     #[arg(long)]
     max_batch_frames: Option<usize>,
+    /// Simulated feeds running at once (`POST /v1/sessions/{id}/simulation`) [default: 16].
+    #[arg(long)]
+    max_simulations: Option<usize>,
     /// Durable store (SQLite file) [default: microswim.db]; "" runs without a store.
     #[arg(long)]
     db_path: Option<String>,
@@ -155,6 +158,7 @@ impl ServeArgs {
         put("shutdown_grace_secs", float(self.shutdown_grace_secs));
         put("log_format", string(self.log_format.clone()));
         put("max_batch_frames", int(self.max_batch_frames));
+        put("max_simulations", int(self.max_simulations));
         put("db_path", string(self.db_path.clone()));
         put("db_url", string(self.db_url.clone()));
         put("replica_id", string(self.replica_id.clone()));

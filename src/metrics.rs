@@ -76,6 +76,8 @@ pub struct Metrics {
     pub watchers: IntGauge,
     /// `microswim_watch_missed_total`: messages observers lost by falling behind.
     pub watch_missed: IntCounter,
+    /// `microswim_simulations_running`: sessions fed from a virtual swimmer by the server.
+    pub simulations: IntGauge,
     /// `microswim_ws_messages_dropped_total`.
     pub ws_dropped: IntCounter,
     /// `microswim_estimator_resets_total{reason}`.
@@ -257,6 +259,10 @@ impl Metrics {
             watchers: gauge(
                 "microswim_watchers_active",
                 "Open read-only observers of sessions (/v1/sessions/{id}/watch).",
+            )?,
+            simulations: gauge(
+                "microswim_simulations_running",
+                "Sessions the server feeds from a virtual swimmer (/v1/sessions/{id}/simulation).",
             )?,
             watch_missed: counter(
                 "microswim_watch_missed_total",

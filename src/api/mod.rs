@@ -26,6 +26,7 @@ pub mod jobs;
 pub mod problem;
 pub mod recordings;
 pub mod routes;
+pub mod simulation;
 pub mod watch;
 pub mod ws;
 
@@ -54,6 +55,7 @@ WebSocket protocol of `/v1/sessions/{id}/stream` is described by the `WsClientMe
         (name = "recordings", description = "Durable session records: every accepted frame with its estimate and command; exports"),
         (name = "operations", description = "Health, readiness, metrics, this document"),
         (name = "keys", description = "API keys (admin only): create, list, revoke"),
+        (name = "simulation", description = "A virtual swimmer the server feeds a session from: rehearse without a tank"),
     ),
     modifiers(&BearerAuth),
     security(("bearer" = [])),
@@ -100,6 +102,11 @@ pub fn api_router() -> OpenApiRouter<AppState> {
         .routes(routes!(routes::post_measurements))
         .routes(routes!(ws::stream))
         .routes(routes!(watch::watch))
+        .routes(routes!(
+            simulation::start_simulation,
+            simulation::get_simulation,
+            simulation::stop_simulation
+        ))
         .routes(routes!(auth::stream_ticket))
         .routes(routes!(auth::list_keys, auth::create_key))
         .routes(routes!(auth::revoke_key))

@@ -122,6 +122,12 @@ pub enum ProblemType {
     /// A value no swimmer in this tank can have (force beyond what the tubes produce, a
     /// position far outside the field of view, …) (422).
     Implausible,
+    /// The session has no simulated feed (404).
+    SimulationNotFound,
+    /// The session cannot be fed by a simulation: it has frames, a stream or a simulation (409).
+    SimulationConflict,
+    /// `max_simulations` feeds are running (503).
+    SimulationLimit,
 }
 
 impl ProblemType {
@@ -278,6 +284,21 @@ impl ProblemType {
                 "urn:microswim:problem:implausible-value",
                 "Physically implausible value",
                 StatusCode::UNPROCESSABLE_ENTITY,
+            ),
+            SimulationNotFound => (
+                "urn:microswim:problem:simulation-not-found",
+                "Session has no simulation",
+                StatusCode::NOT_FOUND,
+            ),
+            SimulationConflict => (
+                "urn:microswim:problem:simulation-conflict",
+                "Session cannot be simulated",
+                StatusCode::CONFLICT,
+            ),
+            SimulationLimit => (
+                "urn:microswim:problem:simulation-limit",
+                "Simulation limit reached",
+                StatusCode::SERVICE_UNAVAILABLE,
             ),
         }
     }

@@ -24,7 +24,7 @@ use super::dto::reply::CommandDto;
 use super::problem::{ApiError, Problem};
 use super::ws::close_code;
 use crate::app::AppState;
-use crate::session::{Observed, Session};
+use crate::session::{Observed, ObservedStep, Session};
 
 /// A frame's readings as received.
 #[derive(Debug, Clone, Copy, Serialize, ToSchema)]
@@ -113,6 +113,25 @@ fn text(m: &WatchMessage) -> Message {
     ))
 }
 
+/// A step's message, encoded once per variant for all observers of the session.
+fn step_text(o: &ObservedStep, covariance: bool) -> Message {
+    let bytes = o.encoded[usize::from(covariance)].get_or_init(|| {
+        let m = WatchMessage::Estimate {
+            frame: o.out.frame,
+            measurement: MeasurementDto {
+                x: o.z.x,
+                y: o.z.y,
+                vx: o.z.vx,
+                vy: o.z.vy,
+            },
+            reply: Box::new(EstimateReply::new(&o.out, covariance)),
+        };
+        serde_json::to_vec(&m).unwrap_or_default().into()
+    });
+    // Valid UTF-8 by construction (serde_json's output); the check is a linear scan.
+    Message::Text(Utf8Bytes::try_from(bytes.clone()).unwrap_or_default())
+}
+
 fn close(code: u16, reason: &'static str) -> Message {
     Message::Close(Some(CloseFrame {
         code,
@@ -135,16 +154,7 @@ async fn observe(
     loop {
         let out = tokio::select! {
             r = rx.recv() => match r {
-                Ok(Observed::Step(o)) => text(&WatchMessage::Estimate {
-                    frame: o.out.frame,
-                    measurement: MeasurementDto {
-                        x: o.z.x,
-                        y: o.z.y,
-                        vx: o.z.vx,
-                        vy: o.z.vy,
-                    },
-                    reply: Box::new(EstimateReply::new(&o.out, covariance)),
-                }),
+                Ok(Observed::Step(o)) => step_text(&o, covariance),
                 Ok(Observed::Command(c)) => text(&WatchMessage::Command {
                     command: CommandDto::new(&c),
                 }),

@@ -311,6 +311,8 @@ struct Committer<'a> {
 struct Outbox {
     awaiting: std::collections::VecDeque<(Pending, Message, Option<u64>)>,
     queue: std::collections::VecDeque<Message>,
+    /// Committed steps to show the observers once this poll has written the answers.
+    released: Vec<Arc<crate::session::ObservedStep>>,
     depth: usize,
     unflushed: bool,
     watch_done: bool,
@@ -322,6 +324,7 @@ impl Outbox {
         Outbox {
             awaiting: std::collections::VecDeque::new(),
             queue: std::collections::VecDeque::new(),
+            released: Vec::new(),
             depth: depth.max(1),
             unflushed: false,
             watch_done: false,
@@ -334,11 +337,12 @@ impl Outbox {
         &mut self,
         msg: Message,
         seq: Option<u64>,
-        pending: Pending,
+        mut pending: Pending,
         metrics: &crate::metrics::Metrics,
     ) {
         if pending.is_none() && self.awaiting.is_empty() {
             self.push(msg, seq, metrics);
+            self.released.append(&mut pending.take_observed());
         } else {
             self.awaiting.push_back((pending, msg, seq));
         }
@@ -350,11 +354,14 @@ impl Outbox {
             let std::task::Poll::Ready(result) = pending.poll_committed(cx) else {
                 break;
             };
-            let Some((_, msg, seq)) = self.awaiting.pop_front() else {
+            let Some((mut pending, msg, seq)) = self.awaiting.pop_front() else {
                 break;
             };
             match result {
-                Ok(()) => self.push(msg, seq, c.metrics),
+                Ok(()) => {
+                    self.push(msg, seq, c.metrics);
+                    self.released.append(&mut pending.take_observed());
+                }
                 Err(e) => {
                     let refused = Pending::failed(c.session, &e);
                     self.push(error_message(seq, refused.into()), seq, c.metrics);
@@ -458,7 +465,14 @@ impl Outbox {
         if !self.awaiting.is_empty() {
             self.poll_awaiting(cx, committer);
         }
-        if self.poll_write(cx, ws).is_err() {
+        let written = self.poll_write(cx, ws);
+        if !self.released.is_empty() {
+            // After the answers went to the socket: observers' wake-ups cannot delay them.
+            committer
+                .session
+                .publish(std::mem::take(&mut self.released));
+        }
+        if written.is_err() {
             return Poll::Ready(Event::WriteFailed);
         }
         match linger {

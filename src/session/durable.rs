@@ -21,8 +21,8 @@ use std::time::Duration;
 use serde::{Deserialize, Serialize};
 
 use super::{
-    AppliedSource, AppliedSpec, FrameError, FrameInput, Session, SessionError, SessionSpec,
-    SessionState,
+    AppliedSource, AppliedSpec, FrameError, FrameInput, ObservedStep, Session, SessionError,
+    SessionSpec, SessionState,
 };
 use crate::auth::TenantId;
 use crate::estimate::InitialState;
@@ -137,31 +137,63 @@ pub(super) fn frame_record(seq: Seq, frame: &FrameInput, out: &super::StepOutput
 
 /// A write that must be committed before the step it belongs to is acknowledged to the
 /// client. Without a store it is committed already.
+///
+/// It also carries the accepted steps for the session's observers (`…/watch`), which are told
+/// only once the write has committed and after the producer got its answer: an observer never
+/// sees a step that is not recorded, and its wake-up never delays the producer's reply.
 #[derive(Debug)]
 #[must_use = "a step is durable only once its Pending write is committed"]
-pub struct Pending(pub(super) Option<Ack>);
+pub struct Pending {
+    pub(super) ack: Option<Ack>,
+    /// Empty when nobody watched at the time of the step (then nothing was built).
+    observed: Vec<Arc<ObservedStep>>,
+}
 
 impl Pending {
     /// Nothing to wait for (no store).
     pub fn none() -> Self {
-        Pending(None)
+        Pending {
+            ack: None,
+            observed: Vec::new(),
+        }
+    }
+
+    /// The store's acknowledgement of a write.
+    pub(super) fn of(ack: Option<Ack>) -> Self {
+        Pending {
+            ack,
+            observed: Vec::new(),
+        }
+    }
+
+    /// Adds the steps to show the observers once the write has committed.
+    pub(super) fn with_observed(mut self, observed: Vec<Arc<ObservedStep>>) -> Self {
+        self.observed = observed;
+        self
     }
 
     /// True when there is nothing to wait for.
     pub fn is_none(&self) -> bool {
-        self.0.is_none()
+        self.ack.is_none()
     }
 
     /// Polls the write (for hand-written poll loops); `Ready(Ok)` at once without a store.
+    /// Once it is `Ready(Ok)`, hand [`Pending::take_observed`] to [`Session::publish`] after
+    /// the answer is on its way.
     pub fn poll_committed(
         &mut self,
         cx: &mut std::task::Context<'_>,
     ) -> std::task::Poll<Result<(), StoreError>> {
         use std::future::Future;
-        match &mut self.0 {
+        match &mut self.ack {
             None => std::task::Poll::Ready(Ok(())),
             Some(ack) => std::pin::Pin::new(ack).poll(cx),
         }
+    }
+
+    /// The steps for the observers (empty after the first call).
+    pub fn take_observed(&mut self) -> Vec<Arc<ObservedStep>> {
+        std::mem::take(&mut self.observed)
     }
 
     /// Reports a failed write: marks the session broken and starts its rebuild.
@@ -172,11 +204,13 @@ impl Pending {
 
     /// Waits for the write. On failure the session is marked broken and rebuilt from its
     /// record in the background; the step must then be reported as not done.
+    /// Once committed the observers are told.
     pub async fn committed(self, session: &Arc<Session>) -> Result<(), FrameError> {
-        let Some(ack) = self.0 else {
-            return Ok(());
-        };
-        ack.await.map_err(|e| Pending::failed(session, &e))
+        if let Some(ack) = self.ack {
+            ack.await.map_err(|e| Pending::failed(session, &e))?;
+        }
+        session.publish(self.observed);
+        Ok(())
     }
 }
 

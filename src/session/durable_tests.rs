@@ -49,7 +49,7 @@ fn durable(spec: SessionSpec, store: &Arc<Store>) -> Arc<Session> {
 }
 
 fn commit(p: Pending) {
-    if let Some(ack) = p.0 {
+    if let Some(ack) = p.ack {
         ack.wait().unwrap();
     }
 }
@@ -117,7 +117,7 @@ fn a_session_rebuilt_from_its_record_is_the_same_session() {
             // The restored copy writes to the same record: its seq is now taken.
             let (b, pb) = b.unwrap();
             assert!(
-                pb.0.unwrap().wait().is_err(),
+                pb.ack.unwrap().wait().is_err(),
                 "the store refuses a duplicate seq"
             );
             assert_eq!(a, b);
@@ -141,7 +141,7 @@ fn a_failed_write_is_refused_and_the_session_falls_back_to_its_record() {
     let before = s.snapshot();
     store.fail_log_writes(true);
     let (_, pending) = s.step(&frame(10), &m).unwrap();
-    let err = pending.0.unwrap().wait().unwrap_err();
+    let err = pending.ack.unwrap().wait().unwrap_err();
     // What the API layer does with a failed write: refuse the frame, rebuild from the record
     // (inline here: no runtime).
     let refused = Pending::failed(&s, &err);

@@ -11,6 +11,7 @@ pub mod durable;
 pub mod lease;
 pub mod registry;
 pub mod replay;
+pub mod simulation;
 
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard, OnceLock, PoisonError};
@@ -240,12 +241,26 @@ struct SessionState {
 pub const WATCH_QUEUE: usize = 256;
 
 /// One accepted step as observers see it: the readings as received and what they produced.
-#[derive(Debug, Clone)]
+#[derive(Debug)]
 pub struct ObservedStep {
     /// The frame's readings, as received (before any was gated).
     pub z: Measurement,
     /// The step's output.
     pub out: StepOutput,
+    /// The step's wire encodings (index 1: with the covariance), each made once, by the first
+    /// observer that sends it, and shared by the rest.
+    pub encoded: [std::sync::OnceLock<bytes::Bytes>; 2],
+}
+
+impl ObservedStep {
+    /// A step not yet encoded.
+    pub fn new(z: Measurement, out: StepOutput) -> Self {
+        ObservedStep {
+            z,
+            out,
+            encoded: Default::default(),
+        }
+    }
 }
 
 /// What observers of a session receive.
@@ -293,6 +308,8 @@ pub struct Session {
     /// Read-only observers (`…/watch`): every accepted step and watchdog command, through a
     /// bounded ring ([`WATCH_QUEUE`]); a slow observer loses the oldest, never the producer.
     observers: tokio::sync::broadcast::Sender<Observed>,
+    /// The server's own feed of this session, once one was started (at most one, ever).
+    simulation: std::sync::OnceLock<Arc<simulation::Simulation>>,
     state: Mutex<SessionState>,
 }
 
@@ -341,6 +358,7 @@ impl Session {
             watchdog_tripped: AtomicBool::new(false),
             command_changed: tokio::sync::Notify::new(),
             observers: tokio::sync::broadcast::channel(WATCH_QUEUE).0,
+            simulation: std::sync::OnceLock::new(),
             state: Mutex::new(state),
             spec,
         })
@@ -472,18 +490,24 @@ impl Session {
         let mut st = self.lock();
         let result = st.step(&self.spec, frame, Some(metrics));
         let pending = match (&result, &self.store) {
-            (Ok(out), Some(store)) => Pending(Some(store.append_frames(
+            (Ok(out), Some(store)) => Pending::of(Some(store.append_frames(
                 self.id.as_str(),
                 vec![durable::frame_record(Seq(out.frame - 1), frame, out)],
             ))),
             _ => Pending::none(),
         };
         drop(st);
-        match &result {
-            Ok(out) => self.observe_step(frame, out, metrics),
-            Err(e) => self.observe_refusal(e, metrics),
+        match result {
+            Ok(out) => {
+                self.observe_step(&out, metrics);
+                let observed = self.for_observers(std::iter::once((frame, &out)));
+                Ok((out, pending.with_observed(observed)))
+            }
+            Err(e) => {
+                self.observe_refusal(&e, metrics);
+                Err(e)
+            }
         }
-        result.map(|out| (out, pending))
     }
 
     /// Fuses a batch atomically: every frame or none. Outputs are appended to `out`; the
@@ -514,7 +538,7 @@ impl Session {
                 }
             }
             pending = match &self.store {
-                Some(store) => Pending(Some(
+                Some(store) => Pending::of(Some(
                     store.append_frames(
                         self.id.as_str(),
                         frames
@@ -528,10 +552,11 @@ impl Session {
             };
             *st = scratch;
         }
-        for (f, o) in frames.iter().zip(&out[start..]) {
-            self.observe_step(f, o, metrics);
+        for o in &out[start..] {
+            self.observe_step(o, metrics);
         }
-        Ok(pending)
+        let observed = self.for_observers(frames.iter().zip(&out[start..]));
+        Ok(pending.with_observed(observed))
     }
 
     fn writable(&self) -> Result<(), FrameError> {
@@ -546,7 +571,7 @@ impl Session {
     /// Records `event` at the current frame count (under the session lock).
     fn record_event(&self, st: &SessionState, event: &SessionEvent) -> Pending {
         match &self.store {
-            Some(store) => Pending(Some(
+            Some(store) => Pending::of(Some(
                 store.append_event(self.id.as_str(), event.record(Seq(st.frames))),
             )),
             None => Pending::none(),
@@ -631,8 +656,13 @@ impl Session {
         let command = st.last_command;
         drop(st);
         self.command_changed.notify_waiters();
-        self.publish(|| Observed::Command(command));
+        self.notify(|| Observed::Command(command));
         Some(command)
+    }
+
+    /// The server's simulated feed of this session, if one was started.
+    pub fn simulation(&self) -> Option<&Arc<simulation::Simulation>> {
+        self.simulation.get()
     }
 
     /// A new observer of this session's steps and commands (see [`Observed`]).
@@ -641,10 +671,31 @@ impl Session {
     }
 
     /// Sends to the observers, if any (nothing is built or copied without one).
-    fn publish(&self, make: impl FnOnce() -> Observed) {
+    fn notify(&self, make: impl FnOnce() -> Observed) {
         if self.observers.receiver_count() > 0 {
             let _ = self.observers.send(make());
         }
+    }
+
+    /// Shows committed steps to the observers (from [`Pending::take_observed`]; the
+    /// producer's answer should be on its way first).
+    pub fn publish(&self, steps: Vec<Arc<ObservedStep>>) {
+        for step in steps {
+            let _ = self.observers.send(Observed::Step(step));
+        }
+    }
+
+    /// The steps as observers will see them; empty (nothing built) when nobody watches.
+    fn for_observers<'a>(
+        &self,
+        steps: impl Iterator<Item = (&'a FrameInput, &'a StepOutput)>,
+    ) -> Vec<Arc<ObservedStep>> {
+        if self.observers.receiver_count() == 0 {
+            return Vec::new();
+        }
+        steps
+            .map(|(f, o)| Arc::new(ObservedStep::new(f.z, o.clone())))
+            .collect()
     }
 
     /// Resolves when the watchdog next changes the command.
@@ -667,13 +718,7 @@ impl Session {
         }
     }
 
-    fn observe_step(&self, f: &FrameInput, o: &StepOutput, metrics: &Metrics) {
-        self.publish(|| {
-            Observed::Step(Arc::new(ObservedStep {
-                z: f.z,
-                out: o.clone(),
-            }))
-        });
+    fn observe_step(&self, o: &StepOutput, metrics: &Metrics) {
         self.last_frame_ms.store(now_ms().max(1), Ordering::Release);
         self.watchdog_tripped.store(false, Ordering::Release);
         metrics.observe_estimate(&o.estimate);

@@ -7,6 +7,7 @@ pub mod closed_loop;
 pub mod rng;
 pub mod scenario;
 pub mod sensors;
+pub mod virtual_swimmer;
 
 pub use scenario::{InputSchedule, InputSegment, OpenLoop, PlantMismatch, mismatch_monte_carlo};
 pub use sensors::{CameraModel, UltrasoundModel, UltrasoundTracker};

@@ -20,6 +20,7 @@ use crate::model::ModelError;
 use crate::model::sdc::RhoError;
 use crate::session::command::ControlSetupError;
 use crate::session::lease::LeaseError;
+use crate::session::simulation::SimulationError;
 use crate::session::{BatchError, CreateError, FrameError, ResetError, SessionError};
 use crate::store::StoreError;
 use crate::tuning::{BenchmarkError, TuningError};
@@ -350,6 +351,22 @@ impl From<TuningError> for ApiError {
             }
             TuningError::Internal(_) => {
                 ApiError::plain(StatusCode::INTERNAL_SERVER_ERROR, e.to_string())
+            }
+        }
+    }
+}
+
+/// A simulation setting out of range (422 naming it), a session that cannot be fed (409), or
+/// the server's feeds all taken (503, retry in a few seconds).
+impl From<SimulationError> for ApiError {
+    fn from(e: SimulationError) -> Self {
+        match &e {
+            SimulationError::Invalid { field, .. } => invalid(e.to_string(), field),
+            SimulationError::Conflict(_) => {
+                ApiError::new(ProblemType::SimulationConflict, e.to_string(), "id")
+            }
+            SimulationError::Limit(_) => {
+                ApiError::new(ProblemType::SimulationLimit, e.to_string(), "").retry_after(5)
             }
         }
     }
