@@ -600,7 +600,7 @@ impl NoiseSum {
 }
 
 /// True when a body velocity with friction crossed zero from outside the smoothing band.
-fn friction_reversal(p: &Plant, a: &State, b: &State) -> bool {
+pub(super) fn friction_reversal(p: &Plant, a: &State, b: &State) -> bool {
     let (a1, a2) = crate::model::body_velocity(a);
     let (b1, b2) = crate::model::body_velocity(b);
     let crossed =

@@ -10,7 +10,11 @@
 //! The points need only their state, so the step is
 //! [`LinearFlow`](crate::model::integrate::LinearFlow): the same linearised step solved
 //! through the Jacobian's block structure with scalar φ-functions instead of a 6×6 matrix
-//! exponential per point. Mean and covariance are the weighted sample moments plus the EKF's
+//! exponential per point. A point's substep is refined where a friction axis changes regime
+//! during it (stops, reverses or leaves the smoothing band; `propagate_point`): a single
+//! linearised step keeps the friction's frozen slope across the change, and points
+//! overshooting through v = 0 biased the predicted speed upwards, which the filter paid for
+//! with a thrust gain at the 0.25 clamp (issue 14's UKF failures). Mean and covariance are the weighted sample moments plus the EKF's
 //! Q_d, with the central point's transition. The
 //! measurements are linear (positions), so the update is the shared Kalman update, which the
 //! unscented transform would reproduce exactly.
@@ -28,13 +32,13 @@ use nalgebra::SVector;
 use serde::{Deserialize, Serialize};
 
 use super::calibration::{AugCov, CalibrationConfig, N_AUG, effective};
-use super::filter::{Belief, Filter, NoiseSum, Prior};
+use super::filter::{Belief, Filter, NoiseSum, Prior, friction_reversal};
 use super::{
     AppliedInput, Estimate, EstimateError, Estimator, EstimatorKind, FilterConfig, GainMethod,
     HeadingBankConfig, InitialState, Measurement,
 };
 use crate::model::integrate::LinearFlow;
-use crate::model::{GeneralizedForce, State, SwimmerParams};
+use crate::model::{GeneralizedForce, Plant, State, SwimmerParams};
 
 /// Largest number of sigma points (2·N_AUG + 1).
 const MAX_POINTS: usize = 2 * N_AUG + 1;
@@ -203,22 +207,16 @@ fn sigma_point_prior(
     let plant = filter.plant();
     let noise = filter.process_noise(u);
     let mut qd = NoiseSum::new(&noise);
-    for k in 0..steps {
-        for (i, pt) in pts.iter_mut().take(count).enumerate() {
-            let theta = pt
-                .fixed_rows::<{ super::calibration::N_CAL }>(6)
-                .into_owned();
-            let (pi, ui) = effective(plant, u, &theta);
-            let q: State = pt.fixed_rows::<6>(0).into_owned();
-            let flow = LinearFlow::new(&pi, &q, ui, h);
-            if i == 0 {
-                // The central point (the posterior mean) also carries the transition of the
-                // additive process noise Q_d.
-                qd.add_substep(k, flow.yaw_damping(), &flow.transition(), h);
-            }
-            pt.fixed_rows_mut::<6>(0)
-                .copy_from(&(q + flow.apply(&State::zeros(), true)));
-        }
+    for (i, pt) in pts.iter_mut().take(count).enumerate() {
+        let theta = pt
+            .fixed_rows::<{ super::calibration::N_CAL }>(6)
+            .into_owned();
+        let (pi, ui) = effective(plant, u, &theta);
+        let q: State = pt.fixed_rows::<6>(0).into_owned();
+        // The central point (the posterior mean) also carries the transition of the
+        // additive process noise Q_d.
+        let q = propagate_point(&pi, ui, &q, dt, h, (i == 0).then_some(&mut qd));
+        pt.fixed_rows_mut::<6>(0).copy_from(&q);
     }
     let mut mean = pts[0] * wm0;
     for pt in &pts[1..count] {
@@ -244,6 +242,67 @@ fn sigma_point_prior(
             .into_owned(),
         p,
     })
+}
+
+/// Shortest substep of a sigma point: a frame of 1/30 s in 64 pieces, as the EKF's refinement
+/// ([`Filter::predict`]).
+const MIN_SUBSTEP_FRACTION: f64 = 1.0 / 64.0;
+
+/// One sigma point over `dt` by linearised (Rosenbrock) substeps of at most `h`. A substep is
+/// redone in quarters (down to `dt`/64) when a Coulomb friction axis changes regime during
+/// it: its velocity crosses zero from outside the smoothing band (the EKF's friction-reversal
+/// test, [`Filter::predict`]) or leaves the band; after an accepted substep the length
+/// doubles back towards `h`. A linearisation freezes the friction's slope, so a single step
+/// across such a change is badly wrong: a point at sway 0.24 mm/s ends the frame at −0.30
+/// mm/s instead of ≈ 0 (the friction kept past the stop), a surge point at −0.2 mm/s under
+/// the circle's thrust at +1.05 mm/s instead of +0.13 (the friction kept pushing forward),
+/// one at +0.02 mm/s at 0.04 instead of 0.15 (the band's slope kept outside it). With the
+/// refinement the points end within 0.002 mm/s of a 10 µs RK4 reference
+/// (`sigma_points_stop_at_the_friction_band`). When `qd` is given, each accepted substep is
+/// added to it.
+fn propagate_point(
+    p: &Plant,
+    u: GeneralizedForce,
+    q0: &State,
+    dt: f64,
+    h: f64,
+    mut qd: Option<&mut NoiseSum>,
+) -> State {
+    let h_min = dt * MIN_SUBSTEP_FRACTION;
+    let mut q = *q0;
+    let (mut t, mut hk, mut k) = (0.0, h, 0);
+    while dt - t > 1e-12 * dt {
+        let step = hk.min(dt - t);
+        let flow = LinearFlow::new(p, &q, u, step);
+        let next = q + flow.apply(&State::zeros(), true);
+        if step > h_min * (1.0 + 1e-9)
+            && (friction_reversal(p, &q, &next) || leaves_band(p, &q, &next))
+        {
+            hk = (step * 0.25).max(h_min);
+            continue;
+        }
+        if let Some(qd) = qd.as_deref_mut() {
+            qd.add_substep(k, flow.yaw_damping(), &flow.transition(), step);
+        }
+        q = next;
+        t += step;
+        k += 1;
+        hk = (hk * 2.0).min(h);
+    }
+    q
+}
+
+/// True when a body velocity with friction starts inside the smoothing band (|v| < 1.5 ε)
+/// and ends outside it.
+fn leaves_band(p: &Plant, a: &State, b: &State) -> bool {
+    let (a1, a2) = crate::model::body_velocity(a);
+    let (b1, b2) = crate::model::body_velocity(b);
+    let out = |ffr: f64, eps: f64, va: f64, vb: f64| {
+        ffr > 0.0 && va.abs() < 1.5 * eps && vb.abs() > 1.5 * eps
+    };
+    out(p.ffr[0], p.v_eps, a1, b1)
+        || out(p.ffr[1], p.v_eps, a2, b2)
+        || out(p.ffr[2], p.w_eps, a[5], b[5])
 }
 
 impl Estimator for Ukf {
@@ -273,6 +332,52 @@ impl Estimator for Ukf {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Sigma points near the friction's smoothing band, one frame on the circle's input (and
+    /// on 80 % of its thrust, just below the surge friction): a single linearised step is up to
+    /// 0.9 mm/s off where a friction axis changes regime (stops, reverses, leaves the band);
+    /// the refined step ends within 0.003 mm/s (and 0.003 rad/s) of a 10 µs RK4 reference.
+    #[test]
+    fn sigma_points_stop_at_the_friction_band() {
+        let plant = SwimmerParams::default_preset().to_plant();
+        let dt = 1.0 / 30.0;
+        let body = |q: &State| {
+            let (s, c) = q[4].sin_cos();
+            [c * q[1] + s * q[3], -s * q[1] + c * q[3], q[5]]
+        };
+        let mut worst_single: f64 = 0.0;
+        for force in [3.433e-9, 0.8 * 3.433e-9] {
+            let u = GeneralizedForce::from_si(force, 9.44e-13);
+            // Body-frame surge, sway (mm/s) and yaw rate (rad/s) at heading 0.6 rad.
+            for (v1, v2, w) in [
+                (0.5, 0.24, 0.25),
+                (-0.2, 0.0, 0.25),
+                (0.07, -0.1, 0.25),
+                (0.5, 0.04, 0.25),
+                (0.1, 0.04, -0.1),
+                (0.02, 0.0, 0.3),
+                (-0.05, 0.03, 0.25),
+                (1.5, -0.5, 1.0),
+            ] {
+                let phi: f64 = 0.6;
+                let (s, c) = phi.sin_cos();
+                let q = State::new(3.0, c * v1 - s * v2, 2.0, s * v1 + c * v2, phi, w);
+                let reference = crate::model::integrate::propagate(&plant, &q, u, dt, 1e-5);
+                let single = q + LinearFlow::new(&plant, &q, u, dt).apply(&State::zeros(), true);
+                let refined = propagate_point(&plant, u, &q, dt, dt, None);
+                let (r, o, n) = (body(&reference), body(&single), body(&refined));
+                let err = |a: [f64; 3]| (0..3).map(|i| (a[i] - r[i]).abs()).fold(0.0, f64::max);
+                worst_single = worst_single.max(err(o));
+                assert!(
+                    err(n) < 3e-3,
+                    "start ({v1}, {v2}, {w}), F {force:e}: reference {r:?}, refined {n:?}, single {o:?}"
+                );
+                let dpos = (refined[0] - reference[0]).hypot(refined[2] - reference[2]);
+                assert!(dpos < 1e-4, "position off by {dpos} mm");
+            }
+        }
+        assert!(worst_single > 0.5, "{worst_single}");
+    }
 
     /// From the default prior (at rest, σ_v = 1 mm/s, σ_ω = 0.5 rad/s) under the circle's
     /// thrust and torque, a few predictions stay where the EKF's are: speed below 1 mm/s.
