@@ -10,7 +10,16 @@
 //!     [--file RUN.csv]    # instead: that recorded run (its header's σ), from its first truth
 //!     [--trace N]         # run N only, printing truth and estimate every 0.5 s
 //!     [--config JSON]     # any estimator configuration, e.g. '{"kind":"ekf","heading_bank":{"hypotheses":12}}'
+//!     [--oracle [both|plant|heading|medium]]   # the filter is given the plant (its true
+//!                         # gains, drag and friction, calibration off) and/or the true initial
+//!                         # heading with σ_φ = 0.05 rad (default both; plant: heading unknown,
+//!                         # a bank; heading: the calibration as configured; medium: the true
+//!                         # drag and friction only, gains calibrated, heading unknown)
 //! ```
+//!
+//! `--oracle` asks whether a run's final heading is information-limited: if a filter that
+//! knows the plant and the start heading still ends ≥ 5° off, the positions do not carry the
+//! heading there, whatever the calibration or the bank do.
 
 use microswim::estimate::{EkfConfig, EstimatorConfig, SdcConfig, UkfConfig, wrap_angle};
 use microswim::model::SwimmerParams;
@@ -24,7 +33,9 @@ fn main() {
     let mut config: Option<String> = None;
     let mut trace: Option<usize> = None;
     let mut file: Option<String> = None;
-    let mut args = std::env::args().skip(1);
+    // (true gains, true drag and friction, true initial heading)
+    let mut oracle: Option<(bool, bool, bool)> = None;
+    let mut args = std::env::args().skip(1).peekable();
     while let Some(a) = args.next() {
         match a.as_str() {
             "--seed" => seed = args.next().and_then(|v| v.parse().ok()).expect("--seed N"),
@@ -35,6 +46,16 @@ fn main() {
             "--all" => all = true,
             "--file" => file = args.next(),
             "--trace" => trace = args.next().and_then(|v| v.parse().ok()),
+            "--oracle" => {
+                let which = args.next_if(|v| !v.starts_with("--"));
+                oracle = Some(match which.as_deref() {
+                    None | Some("both") => (true, true, true),
+                    Some("plant") => (true, true, false),
+                    Some("heading") => (false, false, true),
+                    Some("medium") => (false, true, false),
+                    Some(other) => panic!("--oracle both|plant|heading|medium, not {other}"),
+                });
+            }
             other => panic!("unknown argument {other}"),
         }
     }
@@ -110,9 +131,43 @@ fn main() {
             continue;
         }
         let (run, _) = sim.run();
-        let init = microswim::eval::unknown_heading(&run, [sim.start[0], sim.start[1]]);
-        let mut est = cfg.build(&params, &init).unwrap();
-        let rep = microswim::eval::run_estimator(&run, &mut est);
+        let rep = match oracle {
+            None => {
+                let init = microswim::eval::unknown_heading(&run, [sim.start[0], sim.start[1]]);
+                let mut est = cfg.build(&params, &init).unwrap();
+                microswim::eval::run_estimator(&run, &mut est)
+            }
+            Some((true_gains, true_medium, true_heading)) => {
+                let mut init = microswim::eval::unknown_heading(&run, [sim.start[0], sim.start[1]]);
+                if true_heading {
+                    init.phi = sim.start[2];
+                    init.sigma_phi = 0.05;
+                }
+                // The plant as the simulator ran it: drag and friction scaled in the
+                // parameters, the delivered thrust and torque in the frames' inputs.
+                let m = sim.mismatch;
+                let mut plant = params;
+                if true_medium {
+                    plant.xv1 *= m.drag;
+                    plant.yv2 *= m.drag;
+                    plant.friction = plant.friction.map(|f| f * m.friction);
+                }
+                let mut delivered = run.clone();
+                if true_gains {
+                    for f in &mut delivered.frames {
+                        f.force *= m.thrust;
+                        f.torque *= m.torque;
+                    }
+                }
+                let c = if true_gains {
+                    cfg.without_calibration()
+                } else {
+                    cfg.clone()
+                };
+                let mut est = c.build(&plant, &init).unwrap();
+                microswim::eval::run_estimator(&delivered, &mut est)
+            }
+        };
         let mut history = Vec::new();
         let mut collapsed_at = None;
         for (e, f) in rep.estimates.iter().zip(&run.frames) {
@@ -190,8 +245,15 @@ fn main() {
     }
     ratios.sort_by(f64::total_cmp);
     println!(
-        "{kind}{}: final heading error < 5° in {ok}/{runs} ({:.1} %), median position RMSE {:.3} × raw",
+        "{kind}{}{}: final heading error < 5° in {ok}/{runs} ({:.1} %), median position RMSE {:.3} × raw",
         if friction { " +friction" } else { "" },
+        match oracle {
+            None => "",
+            Some((true, true, true)) => " oracle (plant, heading)",
+            Some((true, true, false)) => " oracle (plant)",
+            Some((false, true, false)) => " oracle (drag, friction)",
+            Some(_) => " oracle (heading)",
+        },
         100.0 * ok as f64 / runs as f64,
         ratios[ratios.len() / 2]
     );
