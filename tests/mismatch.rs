@@ -443,17 +443,14 @@ fn monte_carlo_over_plant_mismatch_and_unknown_heading() {
             ratios[ratios.len() * 9 / 10]
         );
         assert_eq!(non_finite, 0);
-        // Issue 14's targets are ≥ 97 % (EKF) and ≥ 90 % (SDC) with median ≤ 0.25 × raw; the
-        // assertion guards against regressions below what this build measured.
-        // Measured at this commit: EKF 91 %, SDC 90 %, UKF 80–84 % (the sigma points
-        // average the smoothed Coulomb friction over their spread; the failures are the
-        // runs with friction 20–30 % above the model, which the gains absorb only in part).
-        let floor = match cfg.kind() {
-            microswim::estimate::EstimatorKind::Ukf => 0.75,
-            _ => 0.85,
-        };
-        assert!(ok as f64 >= floor * runs as f64, "{ok}/{runs}");
-        assert!(median <= 0.35, "median {median}");
+        // Issue 14's targets are ≥ 97 % (EKF, UKF) and ≥ 90 % (SDC) with median ≤ 0.25 × raw;
+        // the heading assertion guards against regressions below what this build measured:
+        // EKF 91.3 %, SDC 90.3 %, UKF 94.3 % (seed 14; 85.7, 84.3, 90.7 % on seed 7), medians
+        // 0.198–0.200 × raw. Every failure is a swimmer within 5 % of being stuck by friction;
+        // an EKF given the true gains recovers all 300 (`examples/mismatch_mc.rs --oracle`).
+        // (The UKF's floor was 0.75 while its sigma points overshot the friction band.)
+        assert!(ok as f64 >= 0.85 * runs as f64, "{ok}/{runs}");
+        assert!(median <= 0.25, "median {median}");
     }
 }
 
