@@ -59,6 +59,8 @@ pub struct Shared {
     pub openapi_json: Bytes,
     /// Authentication, roles and rates.
     pub gate: Gate,
+    /// Past the overload budget? (`POST /v1/sessions` answers 503 while it is.)
+    pub overload: api::overload::Budget,
     ready: AtomicBool,
     /// Open sessions of the store are still being rebuilt (start-up, in the background).
     restoring: AtomicBool,
@@ -135,6 +137,7 @@ impl AppState {
             tracker: TaskTracker::new(),
             openapi_json: Bytes::from(api::openapi_json()),
             gate,
+            overload: api::overload::Budget::default(),
             ready: AtomicBool::new(true),
             restoring: AtomicBool::new(!pending.is_empty()),
         }));
@@ -421,6 +424,7 @@ impl Application {
         let reaper = spawn_reaper(state.clone());
         let key_reloader = spawn_key_reloader(state.clone());
         let watchdog = spawn_watchdog(state.clone());
+        let overload = spawn_overload_monitor(state.clone());
         let retention = spawn_retention(state.clone());
         let leases = spawn_lease_renewal(state.clone());
         let claimer = tokio::spawn(Arc::clone(&state.jobs).run_claimer(state.shutdown.clone()));
@@ -465,6 +469,7 @@ impl Application {
         reaper.abort();
         key_reloader.abort();
         watchdog.abort();
+        overload.abort();
         retention.abort();
         leases.abort();
         claimer.abort();
@@ -506,6 +511,34 @@ fn spawn_watchdog(state: AppState) -> tokio::task::JoinHandle<()> {
                                 "watchdog: no frame in time, command set to all tubes off");
                         }
                     }
+                }
+                () = state.shutdown.cancelled() => break,
+            }
+        }
+    })
+}
+
+/// The overload budget ([`api::overload`]): every [`api::overload::BUDGET_WINDOW`], the frames
+/// received and answered `overloaded` since the last run decide whether the service is past
+/// its budget. Nothing runs with shedding off (`overload_deadline_ms = 0`).
+fn spawn_overload_monitor(state: AppState) -> tokio::task::JoinHandle<()> {
+    tokio::spawn(async move {
+        if state.config.overload_deadline().is_none() {
+            return;
+        }
+        let mut tick = tokio::time::interval(api::overload::BUDGET_WINDOW);
+        tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+        let mut last = state.metrics.frames_received();
+        loop {
+            tokio::select! {
+                _ = tick.tick() => {
+                    let now = state.metrics.frames_received();
+                    state.overload.close_window(
+                        now.0.saturating_sub(last.0),
+                        now.1.saturating_sub(last.1),
+                        &state.metrics,
+                    );
+                    last = now;
                 }
                 () = state.shutdown.cancelled() => break,
             }

@@ -34,6 +34,7 @@
 //! | `retention_max_age_secs` | unset | closed recordings (sessions deleted or expired) older than this are deleted from the store; unset: kept |
 //! | `retention_max_bytes` | unset | while the recordings hold more than this many bytes, the oldest closed ones are deleted (live sessions' never); unset: no limit |
 //! | `retention_interval_secs` | 60 | how often the retention policy runs |
+//! | `overload_deadline_ms` | 100 | a WebSocket frame read later than this behind its stream's clock is answered `overloaded` at once, not stepped (3 frame periods at 30 Hz; docs/api.md#overload); past the budget new sessions get 503. `0` turns shedding off |
 
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
@@ -112,6 +113,11 @@ pub struct ServiceConfig {
     pub retention_max_bytes: Option<u64>,
     /// Period of the retention policy, s.
     pub retention_interval_secs: f64,
+    /// Overload deadline, ms: a WebSocket frame whose lateness (see
+    /// [`crate::api::overload::StreamClock`]) exceeds it is answered `overloaded` without a
+    /// step. 0: off (every frame is stepped, however late). Validated: 0 or in
+    /// [[`MIN_OVERLOAD_DEADLINE_MS`], [`MAX_OVERLOAD_DEADLINE_MS`]].
+    pub overload_deadline_ms: f64,
     /// The bootstrap admin token, from `MICROSWIM_BOOTSTRAP_KEY` or `bootstrap_key_file`
     /// (never from a flag or the file itself, never serialised; its `Debug` hides the secret).
     #[serde(skip)]
@@ -148,13 +154,14 @@ impl Default for ServiceConfig {
             retention_max_age_secs: None,
             retention_max_bytes: None,
             retention_interval_secs: 60.0,
+            overload_deadline_ms: 100.0,
             bootstrap_key: None,
         }
     }
 }
 
 /// Every configuration key, in documentation order.
-pub const KEYS: [&str; 27] = [
+pub const KEYS: [&str; 28] = [
     "listen",
     "max_sessions",
     "session_ttl_secs",
@@ -182,7 +189,13 @@ pub const KEYS: [&str; 27] = [
     "retention_max_age_secs",
     "retention_max_bytes",
     "retention_interval_secs",
+    "overload_deadline_ms",
 ];
+
+/// Smallest non-zero `overload_deadline_ms`: below it a scheduling hiccup alone sheds frames.
+pub const MIN_OVERLOAD_DEADLINE_MS: f64 = 1.0;
+/// Largest `overload_deadline_ms` (10 minutes; beyond that, turn shedding off with 0).
+pub const MAX_OVERLOAD_DEADLINE_MS: f64 = 600_000.0;
 
 /// Prefix of the environment variables.
 pub const ENV_PREFIX: &str = "MICROSWIM_";
@@ -334,6 +347,15 @@ impl ServiceConfig {
                 });
             }
         }
+        let d = self.overload_deadline_ms;
+        if !(d == 0.0 || (MIN_OVERLOAD_DEADLINE_MS..=MAX_OVERLOAD_DEADLINE_MS).contains(&d)) {
+            return Err(ConfigError::Invalid {
+                key: "overload_deadline_ms",
+                message: format!(
+                    "must be 0 (off) or between {MIN_OVERLOAD_DEADLINE_MS} and {MAX_OVERLOAD_DEADLINE_MS} milliseconds (got {d})"
+                ),
+            });
+        }
         if let Some(id) = &self.replica_id {
             id.parse::<crate::ids::ReplicaId>()
                 .map_err(|e| ConfigError::Invalid {
@@ -383,6 +405,12 @@ impl ServiceConfig {
     /// Period of the retention policy.
     pub fn retention_interval(&self) -> Duration {
         Duration::from_secs_f64(self.retention_interval_secs)
+    }
+
+    /// The overload deadline, or `None` when shedding is off (`overload_deadline_ms = 0`).
+    pub fn overload_deadline(&self) -> Option<Duration> {
+        (self.overload_deadline_ms > 0.0)
+            .then(|| Duration::from_secs_f64(self.overload_deadline_ms / 1e3))
     }
 
     /// Session TTL.

@@ -127,6 +127,10 @@ struct ServeArgs {
     /// How often the retention policy runs, s [default: 60].
     #[arg(long)]
     retention_interval_secs: Option<f64>,
+    /// A WebSocket frame later than this behind its stream's clock is answered `overloaded`
+    /// without a step, ms; 0 turns shedding off [default: 100].
+    #[arg(long)]
+    overload_deadline_ms: Option<f64>,
     /// Also run a virtual swimmer against this service (`microswim demo`, forever): open
     /// http://127.0.0.1:8080/ to watch it.
     #[arg(long)]
@@ -190,6 +194,7 @@ impl ServeArgs {
             "retention_interval_secs",
             float(self.retention_interval_secs),
         );
+        put("overload_deadline_ms", float(self.overload_deadline_ms));
         t
     }
 }

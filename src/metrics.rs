@@ -43,6 +43,9 @@ pub enum FrameOutcome {
     Gated,
     /// Refused by the service (bad value, time, gap, numerical failure); nothing changed.
     Rejected,
+    /// Answered `overloaded` without a step: read later than `overload_deadline_ms` behind its
+    /// stream's clock (WebSocket); nothing changed, nothing recorded.
+    Overloaded,
 }
 
 /// Every metric the service exports.
@@ -63,6 +66,7 @@ pub struct Metrics {
     frames_accepted: IntCounter,
     frames_gated: IntCounter,
     frames_rejected: IntCounter,
+    frames_overloaded: IntCounter,
     nis: Histogram,
     /// `microswim_sessions_active`.
     pub sessions_active: IntGauge,
@@ -70,6 +74,14 @@ pub struct Metrics {
     pub sessions_max: IntGauge,
     /// `microswim_sessions_rejected_total`.
     pub sessions_rejected: IntCounter,
+    /// `microswim_overload_fraction`: of the frames received in the last second, the fraction
+    /// answered `overloaded` (updated once a second).
+    pub overload_fraction: prometheus::Gauge,
+    /// `microswim_overload_active`: 1 while the service is past its budget (new sessions are
+    /// refused with 503), else 0.
+    pub overload_active: IntGauge,
+    /// `microswim_sessions_overload_refusals_total`: creations refused while past the budget.
+    pub overload_refusals: IntCounter,
     /// `microswim_ws_connections_active`.
     pub ws_connections: IntGauge,
     /// `microswim_watchers_active`: open read-only observers (`…/watch`).
@@ -183,7 +195,7 @@ impl Metrics {
         )?;
         let frames = counter_vec(
             "microswim_measurements_total",
-            "Received frames by outcome: accepted, gated (accepted with a channel gated) or rejected (refused, nothing changed).",
+            "Received frames by outcome: accepted, gated (accepted with a channel gated), rejected (refused, nothing changed) or overloaded (answered at once without a step: too late behind the stream's clock).",
             &["outcome"],
         )?;
         let resets = counter_vec(
@@ -234,6 +246,7 @@ impl Metrics {
             frames_accepted: frames.with_label_values(&["accepted"]),
             frames_gated: frames.with_label_values(&["gated"]),
             frames_rejected: frames.with_label_values(&["rejected"]),
+            frames_overloaded: frames.with_label_values(&["overloaded"]),
             nis: histogram(
                 "microswim_nis",
                 "Normalised innovation squared of fused frames (chi-squared with nis_dof degrees of freedom).",
@@ -252,6 +265,22 @@ impl Metrics {
             sessions_rejected: counter(
                 "microswim_sessions_rejected_total",
                 "Session creations refused because the session cap was reached.",
+            )?,
+            overload_fraction: {
+                let g = prometheus::Gauge::new(
+                    "microswim_overload_fraction",
+                    "Fraction of the frames received in the last second that were answered overloaded (not stepped).",
+                )?;
+                registry.register(Box::new(g.clone()))?;
+                g
+            },
+            overload_active: gauge(
+                "microswim_overload_active",
+                "1 while the service is past its budget (more than 10 % of the last second's frames answered overloaded): new sessions get 503.",
+            )?,
+            overload_refusals: counter(
+                "microswim_sessions_overload_refusals_total",
+                "Session creations refused with 503 because the service was past its budget.",
             )?,
             ws_connections: gauge("microswim_ws_connections_active", "Open WebSocket streams.")?,
             watchers: gauge(
@@ -377,7 +406,22 @@ impl Metrics {
             FrameOutcome::Accepted => self.frames_accepted.inc(),
             FrameOutcome::Gated => self.frames_gated.inc(),
             FrameOutcome::Rejected => self.frames_rejected.inc(),
+            FrameOutcome::Overloaded => self.frames_overloaded.inc(),
         }
+    }
+
+    /// Counts `n` frames answered `overloaded` (a batch counts each of its frames).
+    pub fn observe_overloaded(&self, n: u64) {
+        self.frames_overloaded.inc_by(n);
+    }
+
+    /// Frames received so far: (all outcomes, of which overloaded). Read by the budget
+    /// monitor once a second (nothing is added on the per-frame path for it).
+    pub fn frames_received(&self) -> (u64, u64) {
+        let overloaded = self.frames_overloaded.get();
+        let stepped =
+            self.frames_accepted.get() + self.frames_gated.get() + self.frames_rejected.get();
+        (stepped + overloaded, overloaded)
     }
 
     /// Counts a CARE step that failed outright (the frame was refused).

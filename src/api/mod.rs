@@ -23,6 +23,7 @@ pub mod auth;
 mod doc;
 pub mod dto;
 pub mod jobs;
+pub mod overload;
 pub mod problem;
 pub mod recordings;
 pub mod routes;

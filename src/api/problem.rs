@@ -122,6 +122,9 @@ pub enum ProblemType {
     /// A value no swimmer in this tank can have (force beyond what the tubes produce, a
     /// position far outside the field of view, …) (422).
     Implausible,
+    /// The service is past its overload budget: it answers frames `overloaded` and takes no
+    /// new session until the load drops (503, `Retry-After`).
+    Overloaded,
 }
 
 impl ProblemType {
@@ -278,6 +281,11 @@ impl ProblemType {
                 "urn:microswim:problem:implausible-value",
                 "Physically implausible value",
                 StatusCode::UNPROCESSABLE_ENTITY,
+            ),
+            Overloaded => (
+                "urn:microswim:problem:overloaded",
+                "Service overloaded",
+                StatusCode::SERVICE_UNAVAILABLE,
             ),
         }
     }

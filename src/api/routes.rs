@@ -97,7 +97,7 @@ fn shutting_down() -> ApiError {
         (status = 413, description = "Body too large", body = Problem, content_type = "application/problem+json"),
         (status = 415, description = "Not JSON", body = Problem, content_type = "application/problem+json"),
         (status = 422, description = "Invalid configuration (e.g. negative mass, rho off the simplex)", body = Problem, content_type = "application/problem+json"),
-        (status = 503, description = "Session cap reached or shutting down", body = Problem, content_type = "application/problem+json",
+        (status = 503, description = "Session cap reached, shutting down, or past the overload budget (`urn:microswim:problem:overloaded`: more than 10 % of the last second's frames were answered `overloaded`)", body = Problem, content_type = "application/problem+json",
             headers(("retry-after" = u32, description = "Seconds to wait"))),
     )
 )]
@@ -108,6 +108,18 @@ pub async fn create_session(
 ) -> Result<Response, ApiError> {
     if app.shutdown.is_cancelled() {
         return Err(shutting_down());
+    }
+    if app.overload.is_past() {
+        app.metrics.overload_refusals.inc();
+        return Err(ApiError::new(
+            ProblemType::Overloaded,
+            format!(
+                "the service is past its overload budget ({:.0} % of the last second's frames were answered `overloaded`); retry when the load drops",
+                100.0 * app.metrics.overload_fraction.get()
+            ),
+            "",
+        )
+        .retry_after(crate::api::overload::RETRY_AFTER_SECS));
     }
     let spec = req.resolve()?;
     let stored = StoredConfig::new(&spec, &caller.tenant).to_json();

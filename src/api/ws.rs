@@ -9,6 +9,12 @@
 //! dropped, counted, and a `dropped` notice is queued as soon as there is room, so a slow
 //! reader costs bounded memory. The server pings every `ws_ping_interval_secs`.
 //!
+//! Overload: a `frame` or `frames` message read more than `overload_deadline_ms` behind the
+//! stream's clock (its newest `t` mapped onto the server's monotonic clock by the stream's
+//! [`StreamClock`]) is answered `overloaded` at once, without a step or a record, so that a
+//! backlog in the sockets drains at the cost of parsing instead of stepping (rules and
+//! reasons in [`super::overload`]).
+//!
 //! Close codes: 1000 session deleted/expired, 1001 server shutting down, 1003 binary message,
 //! 1008 no traffic (not even a pong) for three ping intervals, 1009 message larger than
 //! `max_ws_message_bytes`, 1012 the session moved to another replica (reconnect). Malformed or refused messages are answered with an `error`
@@ -29,9 +35,11 @@ use tokio::time::Instant;
 use super::auth::{Caller, StreamQuery};
 use super::dto::frame::FrameMessage;
 use super::dto::ws::{
-    SeqOnly, WsCommand, WsError, WsEstimate, WsEstimates, WsOp, WsResetDone, WsServerMessage,
+    SeqOnly, WsCommand, WsError, WsEstimate, WsEstimates, WsOp, WsOverloaded, WsResetDone,
+    WsServerMessage,
 };
 use super::dto::{EstimateReply, Frames};
+use super::overload::StreamClock;
 use super::problem::{ApiError, Problem, ProblemType, parse_json};
 use super::routes::lookup;
 use crate::app::AppState;
@@ -178,10 +186,13 @@ async fn run(
             let _ = close_tx.send(frame);
         })
     };
-    let handler = Handler {
+    let mut handler = Handler {
         app: &app,
         session: &session,
         covariance,
+        opened: Instant::now(),
+        deadline: app.config.overload_deadline().map(|d| d.as_secs_f64()),
+        clock: StreamClock::new(),
     };
     let mut out = Outbox::new(app.config.ws_queue_depth);
     let every = app.config.ws_ping_interval();
@@ -214,7 +225,7 @@ async fn run(
             Event::Incoming(Message::Text(text)) => {
                 last_rx = Instant::now();
                 if !closing {
-                    let (reply, seq, pending) = handler.handle(text.as_str());
+                    let (reply, seq, pending) = handler.handle(text.as_str(), last_rx);
                     out.submit(reply, seq, pending, &app.metrics);
                 }
                 None
@@ -554,12 +565,18 @@ struct Handler<'a> {
     app: &'a AppState,
     session: &'a Arc<Session>,
     covariance: bool,
+    /// The origin of the arrival times given to `clock`.
+    opened: Instant,
+    /// `overload_deadline_ms` in s; `None`: every frame is stepped, however late.
+    deadline: Option<f64>,
+    /// The stream's clock (lateness of its frames).
+    clock: StreamClock,
 }
 
 impl Handler<'_> {
-    /// Parses and executes one message; returns the answer, the `seq` it answers and the
-    /// store write that must commit before the answer may be sent.
-    fn handle(&self, text: &str) -> (Message, Option<u64>, Pending) {
+    /// Parses and executes one message read at `arrival`; returns the answer, the `seq` it
+    /// answers and the store write that must commit before the answer may be sent.
+    fn handle(&mut self, text: &str, arrival: Instant) -> (Message, Option<u64>, Pending) {
         let req: FrameMessage = match parse_json(text.as_bytes()) {
             Ok(r) => r,
             Err(e) => {
@@ -570,7 +587,8 @@ impl Handler<'_> {
             }
         };
         let seq = req.seq;
-        let (answer, pending) = self.execute(req).unwrap_or_else(|e| {
+        let arrival = arrival.saturating_duration_since(self.opened).as_secs_f64();
+        let (answer, pending) = self.execute(req, arrival).unwrap_or_else(|e| {
             let error = WsServerMessage::Error(WsError {
                 seq,
                 error: *e.problem,
@@ -580,7 +598,29 @@ impl Handler<'_> {
         (encode(&answer), seq, pending)
     }
 
-    fn execute(&self, mut req: FrameMessage) -> Result<(WsServerMessage, Pending), ApiError> {
+    /// The `overloaded` answer to a message of `n` frames whose lateness is `lateness`, if
+    /// that is past the deadline (counted; nothing else is touched).
+    fn overloaded(&self, seq: Option<u64>, n: usize, lateness: f64) -> Option<WsServerMessage> {
+        let deadline = self.deadline?;
+        if lateness <= deadline {
+            return None;
+        }
+        self.app.metrics.observe_overloaded(n as u64);
+        let (command, frames) = self.session.in_force();
+        Some(WsServerMessage::Overloaded(WsOverloaded {
+            seq,
+            frames,
+            lateness,
+            deadline,
+            command: crate::api::dto::reply::CommandDto::new(&command),
+        }))
+    }
+
+    fn execute(
+        &mut self,
+        mut req: FrameMessage,
+        arrival: f64,
+    ) -> Result<(WsServerMessage, Pending), ApiError> {
         let app = self.app;
         let seq = req.seq;
         let op = req.op.ok_or_else(|| {
@@ -608,7 +648,11 @@ impl Handler<'_> {
             )),
             WsOp::Frame | WsOp::Frames => match req.into_frames(app.config.max_batch_frames)? {
                 Frames::Single(f) => {
+                    if let Some(shed) = self.overloaded(seq, 1, self.clock.lateness(arrival, f.t)) {
+                        return Ok((shed, Pending::none()));
+                    }
                     let (out, pending) = self.session.step(&f, &app.metrics)?;
+                    self.clock.commit(arrival, f.t);
                     let reply = WsServerMessage::Estimate(WsEstimate {
                         seq,
                         reply: EstimateReply::new(&out, self.covariance),
@@ -616,8 +660,15 @@ impl Handler<'_> {
                     Ok((reply, pending))
                 }
                 Frames::Batch(frames) => {
+                    // A batch is one message, answered as a whole: its newest time counts.
+                    let newest = frames.iter().map(|f| f.t).fold(f64::NEG_INFINITY, f64::max);
+                    let lateness = self.clock.lateness(arrival, newest);
+                    if let Some(shed) = self.overloaded(seq, frames.len(), lateness) {
+                        return Ok((shed, Pending::none()));
+                    }
                     let mut out = Vec::with_capacity(frames.len());
                     let pending = self.session.step_batch(&frames, &app.metrics, &mut out)?;
+                    self.clock.commit(arrival, newest);
                     let reply = WsServerMessage::Estimates(WsEstimates {
                         seq,
                         results: out
@@ -634,6 +685,8 @@ impl Handler<'_> {
                 }
                 let initial = initial.as_ref().map(|i| i.resolve()).transpose()?;
                 let pending = self.session.reset(initial.as_ref())?;
+                // The client may restart its time with the estimator.
+                self.clock.restart();
                 app.metrics
                     .resets
                     .with_label_values(&[crate::metrics::reset_reason::CLIENT])

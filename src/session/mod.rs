@@ -598,6 +598,13 @@ impl Session {
         self.lock().last_command
     }
 
+    /// The command in force (as [`Session::current_command`]) and the frames accepted so far,
+    /// read under one lock; for answers that step nothing.
+    pub fn in_force(&self) -> (Command, u64) {
+        let st = self.lock();
+        (st.last_command, st.frames)
+    }
+
     /// Seconds since the last accepted frame (`None` before the first).
     pub fn since_last_frame_secs(&self) -> Option<f64> {
         match self.last_frame_ms.load(Ordering::Acquire) {

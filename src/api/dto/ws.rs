@@ -6,7 +6,10 @@
 //! `frames`), `reset` (acknowledges), `error` (a problem document; the session is unchanged
 //! and the connection stays open), `dropped` (replies dropped because the client reads too
 //! slowly; sent before the next reply that fits), `command` (unsolicited: the safety watchdog
-//! zeroed the command because no frame arrived within the controller's `watchdog_secs`).
+//! zeroed the command because no frame arrived within the controller's `watchdog_secs`),
+//! `overloaded` (answers `frame` or `frames` read later than `overload_deadline_ms` behind the
+//! stream's clock: not stepped, not recorded, the session unchanged; see
+//! [`crate::api::overload`]).
 
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
@@ -177,6 +180,27 @@ pub struct WsCommand {
     pub frames: u64,
 }
 
+/// `{"op": "overloaded", "seq": n, "frames": n, "lateness": s, "deadline": s, "command": {...}}`:
+/// the answer to a `frame` or `frames` message that was read more than `deadline` late (the
+/// server is behind; docs/api.md#overload). It is **not an acknowledgement**: the frames were
+/// not stepped, not recorded and change nothing (`frames` is the session's count, as before);
+/// resend them or skip them. `command` is the command in force, by the same safety rules as
+/// for any interval without a new estimate: the last issued command, or all tubes off
+/// (`source: "watchdog"`) once no frame was stepped for the controller's `watchdog_secs`.
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct WsOverloaded {
+    /// The `seq` of the frame or batch.
+    pub seq: Option<u64>,
+    /// Frames accepted by the session so far (unchanged by this message).
+    pub frames: u64,
+    /// How late the message was when the server read it, s.
+    pub lateness: f64,
+    /// The deadline it missed (`overload_deadline_ms`), s.
+    pub deadline: f64,
+    /// The command in force (not a new one).
+    pub command: CommandDto,
+}
+
 /// Messages the server sends.
 #[derive(Debug, Clone, Serialize, ToSchema)]
 #[serde(tag = "op", rename_all = "lowercase")]
@@ -194,4 +218,6 @@ pub enum WsServerMessage {
     Dropped(WsDropped),
     /// The command changed without a frame (safety watchdog).
     Command(WsCommand),
+    /// A `frame` or `frames` answered without a step: read too late (the server is behind).
+    Overloaded(WsOverloaded),
 }
