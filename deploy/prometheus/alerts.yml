@@ -96,10 +96,10 @@ groups:
           (
             sum by (job, instance) (rate(microswim_measurements_total{outcome=~"gated|rejected"}[10m]))
             /
-            sum by (job, instance) (rate(microswim_measurements_total[10m]))
+            sum by (job, instance) (rate(microswim_measurements_total{outcome!="overloaded"}[10m]))
           ) > 0.25
           and
-          sum by (job, instance) (rate(microswim_measurements_total[10m])) > 0.5
+          sum by (job, instance) (rate(microswim_measurements_total{outcome!="overloaded"}[10m])) > 0.5
         for: 10m
         labels:
           severity: warning
@@ -144,6 +144,15 @@ groups:
         annotations:
           summary: "microswim {{ $labels.instance }} rejected {{ $value | humanize }} new sessions in 5 min"
           description: "POST /v1/sessions is refused because max_sessions is reached."
+
+      - alert: MicroswimOverloaded
+        expr: avg by (job, instance) (avg_over_time(microswim_overload_active[5m])) > 0.5
+        for: 5m
+        labels:
+          severity: warning
+        annotations:
+          summary: "microswim {{ $labels.instance }} was past its overload budget {{ $value | humanizePercentage }} of the last 5 min"
+          description: "More than 10 % of the frames are answered overloaded (not stepped: read later than overload_deadline_ms) most of the time for 10 minutes, and new sessions get 503: the frames offered exceed what the service steps. Add capacity or move sessions (microswim_overload_fraction)."
 
       - alert: MicroswimWsMessagesDropped
         expr: sum by (job, instance) (rate(microswim_ws_messages_dropped_total[5m])) > 1

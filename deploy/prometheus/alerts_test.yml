@@ -244,3 +244,27 @@ tests:
             exp_annotations:
               summary: "microswim a:8080: the safety watchdog zeroed 10 controller commands in 10 min"
               description: "Controlled sessions stopped receiving frames for longer than their watchdog_secs, so their commands went to all tubes off: the imaging PC or its network stalls."
+
+  # Overload: instance a is past its budget from 2m on and stays so -> fires 5m after the
+  # 5-minute average passes one half; instance b is past it in one scrape of 12 (a VM pause)
+  # and must not fire.
+  - interval: 1m
+    input_series:
+      - series: 'microswim_overload_active{job="microswim", instance="a:8080"}'
+        values: '0 0 1 1 1 1 1 1 1 1 1 1 1 1 1 1'
+      - series: 'microswim_overload_active{job="microswim", instance="b:8080"}'
+        values: '0 0 0 1 0 0 0 0 0 0 0 0 0 0 0 0'
+    alert_rule_test:
+      - eval_time: 4m
+        alertname: MicroswimOverloaded
+        exp_alerts: []
+      - eval_time: 15m
+        alertname: MicroswimOverloaded
+        exp_alerts:
+          - exp_labels:
+              severity: warning
+              job: microswim
+              instance: a:8080
+            exp_annotations:
+              summary: "microswim a:8080 was past its overload budget 100% of the last 5 min"
+              description: "More than 10 % of the frames are answered overloaded (not stepped: read later than overload_deadline_ms) most of the time for 10 minutes, and new sessions get 503: the frames offered exceed what the service steps. Add capacity or move sessions (microswim_overload_fraction)."
