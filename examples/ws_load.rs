@@ -10,7 +10,9 @@
 //! Each session streams a synthetic circle (with a micrometre jitter and the circle run's
 //! thrust/torque as `applied`) at `--rate` Hz with staggered phases, or, with `--flood`, keeps
 //! `--window` frames in flight and sends the next as soon as a reply arrives. Latency is the
-//! round trip from sending a frame to receiving the reply with its `seq`. Before the run it
+//! round trip from sending a frame to receiving the reply with its `seq`; frames the server
+//! answers `overloaded` (read later than its `overload_deadline_ms`, not stepped) are counted
+//! and timed apart from the estimates. Before the run it
 //! measures the server's memory per idle session (`--idle-sessions` created and deleted) from
 //! the server's own `process_resident_memory_bytes`. Loopback only; bounded in time (≤ 300 s)
 //! and in sessions (≤ 4096).
@@ -92,6 +94,10 @@ struct ConnStats {
     replies: u64,
     errors: u64,
     dropped: u64,
+    /// Frames answered `overloaded` (not stepped: read too late by the server).
+    overloaded: u64,
+    /// Round trips of the measured `overloaded` answers, µs.
+    overloaded_us: Vec<u32>,
 }
 
 fn main() {
@@ -378,7 +384,20 @@ async fn run(args: Args) {
         .filter(|&(&rtt, &sent)| pauses.settled(sent, sent.saturating_add(rtt), SETTLE_US))
         .map(|(&rtt, _)| rtt)
         .collect();
-    println!("round trip: {}", Percentiles::of(&mut all.latencies_us));
+    let shed = all.overloaded_us.len();
+    println!(
+        "overloaded: {:.0} answers/s over {} s ({} measured, {} total; {:.1} % of the measured answers), round trip {}",
+        shed as f64 / args.duration,
+        args.duration,
+        shed,
+        all.overloaded,
+        100.0 * shed as f64 / (shed + measured).max(1) as f64,
+        Percentiles::of(&mut all.overloaded_us)
+    );
+    println!(
+        "round trip (stepped frames): {}",
+        Percentiles::of(&mut all.latencies_us)
+    );
     println!("{}", pauses.summary());
     println!(
         "round trip of frames not in flight during a pause ({} of {} excluded, {:.2} %): {}",
@@ -638,6 +657,8 @@ impl ConnStats {
         self.replies += s.replies;
         self.errors += s.errors;
         self.dropped += s.dropped;
+        self.overloaded += s.overloaded;
+        self.overloaded_us.extend(s.overloaded_us);
     }
 }
 
@@ -816,7 +837,16 @@ async fn connection(
                 let now = t0.elapsed();
                 let Some(rseq) = seq_of(text) else { continue };
                 outstanding = outstanding.saturating_sub(1);
-                if !text.starts_with(r#"{"op":"estimate""#) {
+                if text.starts_with(r#"{"op":"overloaded""#) {
+                    // Not stepped: the server read it later than its overload deadline.
+                    stats.overloaded += 1;
+                    let at = sent[rseq as usize % RING];
+                    if at >= warm && at < stop {
+                        stats
+                            .overloaded_us
+                            .push(now.saturating_sub(at).as_micros().min(u32::MAX as u128) as u32);
+                    }
+                } else if !text.starts_with(r#"{"op":"estimate""#) {
                     stats.errors += 1;
                 } else {
                     stats.replies += 1;
