@@ -529,8 +529,17 @@ fn spawn_overload_monitor(state: AppState) -> tokio::task::JoinHandle<()> {
         let mut tick = tokio::time::interval(api::overload::BUDGET_WINDOW);
         tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
         let mut last = state.metrics.frames_received();
+        let probe = tokio::time::sleep(api::overload::LAG_PROBE);
+        tokio::pin!(probe);
+        let mut asked = tokio::time::Instant::now() + api::overload::LAG_PROBE;
         loop {
             tokio::select! {
+                () = &mut probe => {
+                    let now = tokio::time::Instant::now();
+                    state.overload.record_lag(now.saturating_duration_since(asked));
+                    asked = now + api::overload::LAG_PROBE;
+                    probe.as_mut().reset(asked);
+                }
                 _ = tick.tick() => {
                     let now = state.metrics.frames_received();
                     state.overload.close_window(

@@ -90,50 +90,75 @@ async fn a_late_frame_is_answered_overloaded_and_changes_nothing() {
         (first["op"].as_str(), first["frame"].as_u64()),
         (Some("estimate"), Some(1))
     );
-    let before = common::state_of(&app.session(&id).await);
-
-    // The next frame, 1/30 s later on the client's clock, read ≥ 0.5 s later on the server's.
-    tokio::time::sleep(Duration::from_millis(500)).await;
-    send(&mut ws, framed(1.0 / 30.0, 2)).await;
-    let shed = recv(&mut ws).await;
+    // Frames read 60 ms apart whose times advance 1 ms each: their answers fall behind the
+    // stream's clock by ≈ 59 ms a frame (frames waiting somewhere between the client's clock
+    // and the server's read; each gap is shorter than the deadline, so it is no pause of the
+    // stream). The first past 100 ms is shed.
+    let (mut before, mut recorded_n, mut last_cmd) = (
+        common::state_of(&app.session(&id).await),
+        1,
+        first["command"].clone(),
+    );
+    let mut k = 1u64;
+    let shed = loop {
+        tokio::time::sleep(Duration::from_millis(60)).await;
+        k += 1;
+        send(&mut ws, framed((k - 1) as f64 * 1e-3, k)).await;
+        let r = recv(&mut ws).await;
+        if r["op"] == "overloaded" {
+            break r;
+        }
+        assert_eq!(r["op"], "estimate", "{r}");
+        assert!(k < 20, "no frame was shed: {r}");
+        before = common::state_of(&app.session(&id).await);
+        recorded_n += 1;
+        last_cmd = r["command"].clone();
+    };
     validate(&spec, "WsServerMessage", &shed).unwrap();
-    assert_eq!(shed["op"], "overloaded", "{shed}");
-    assert_eq!(shed["seq"], 2);
-    assert_eq!(shed["frames"], 1, "the frame count is unchanged");
+    assert_eq!(shed["seq"], k);
+    assert_eq!(shed["frames"], recorded_n, "the frame count is unchanged");
     assert_eq!(shed["deadline"], 0.1);
     let lateness = shed["lateness"].as_f64().unwrap();
-    assert!(lateness >= 0.45, "{lateness}");
+    assert!(lateness > 0.1, "{lateness}");
     // The command in force: the last issued one (no watchdog hold yet).
-    assert_eq!(shed["command"], first["command"], "{shed}");
+    assert_eq!(shed["command"], last_cmd, "{shed}");
     assert_eq!(shed["command"]["source"], "controller");
+    let t_late = (k - 1) as f64 * 1e-3;
     // A batch as late is shed as a whole.
-    let batch = json!({"op": "frames", "seq": 3, "frames": [frame(0.05), frame(0.06)]});
+    k += 1;
+    let batch =
+        json!({"op": "frames", "seq": k, "frames": [frame(t_late + 1e-3), frame(t_late + 2e-3)]});
     send(&mut ws, batch).await;
     let shed = recv(&mut ws).await;
     assert_eq!(
         (shed["op"].as_str(), shed["seq"].as_u64()),
-        (Some("overloaded"), Some(3))
+        (Some("overloaded"), Some(k))
     );
     assert_eq!(common::state_of(&app.session(&id).await), before);
-    assert_eq!(recorded(&app, &id).await.len(), 1, "nothing was recorded");
+    assert_eq!(
+        recorded(&app, &id).await.len(),
+        recorded_n as usize,
+        "nothing was recorded"
+    );
     assert_eq!(overloaded_total(&app).await, 3.0);
 
     // A timely frame (its t at least the time elapsed on the server) is stepped as usual.
     let t = t0.elapsed().as_secs_f64() + 0.2;
-    send(&mut ws, framed(t, 4)).await;
+    k += 1;
+    send(&mut ws, framed(t, k)).await;
     let next = recv(&mut ws).await;
     assert_eq!(next["op"], "estimate", "{next}");
     assert_eq!(
         (next["seq"].as_u64(), next["frame"].as_u64()),
-        (Some(4), Some(2))
+        (Some(k), Some(recorded_n + 1))
     );
     assert_eq!(next["t"], t);
     let rec = recorded(&app, &id).await;
-    assert_eq!(rec.len(), 2);
-    assert_eq!(rec[1]["t"], t);
+    assert_eq!(rec.len(), recorded_n as usize + 1);
+    assert_eq!(rec[recorded_n as usize]["t"], t);
     // And so is the next one in real time after it.
     tokio::time::sleep(Duration::from_millis(40)).await;
-    send(&mut ws, framed(t + 0.04, 5)).await;
+    send(&mut ws, framed(t + 0.04, k + 1)).await;
     assert_eq!(recv(&mut ws).await["op"], "estimate");
     app.stop().await;
 }

@@ -116,6 +116,19 @@ impl StreamClock {
         self.last_arrival = arrival;
     }
 
+    /// A pause of the stream: when nothing was waiting at the server for this stream
+    /// (`idle_seen`: its socket was found empty after the last frame read, and the server's
+    /// runtime was not behind, [`Budget::server_behind`]) and this frame is read more than
+    /// `deadline` after the last one, the client paused; a pause is not a backlog, so the
+    /// clock starts again at this frame. (A client that sent ahead of real time and then
+    /// waited would otherwise read as late by the time it had got ahead.) A server that cannot
+    /// keep up is behind, so its delays are never taken for a client's pause.
+    pub fn note_pause(&mut self, arrival: f64, idle_seen: bool, deadline: f64) {
+        if self.anchored && idle_seen && arrival - self.last_arrival > deadline {
+            *self = StreamClock::new();
+        }
+    }
+
     /// Forgets everything (after a `reset`: the client may restart `t`).
     pub fn restart(&mut self) {
         *self = StreamClock::new();
@@ -127,7 +140,16 @@ impl StreamClock {
 #[derive(Debug, Default)]
 pub struct Budget {
     past: AtomicBool,
+    /// Recent scheduling lag of the server's runtime, µs: the largest lateness of a probe
+    /// timer ([`LAG_PROBE`]) decayed by [`LAG_DECAY`] per probe (≈ 250 ms memory).
+    lag_us: std::sync::atomic::AtomicU64,
 }
+
+/// Period of the scheduling-lag probe.
+pub const LAG_PROBE: Duration = Duration::from_millis(10);
+
+/// Decay of the recorded lag per probe (1/e after ≈ 25 probes, 250 ms).
+pub const LAG_DECAY: f64 = 0.96;
 
 /// One window of the budget: the fraction of frames answered `overloaded` and whether that is
 /// past the budget.
@@ -144,6 +166,23 @@ pub fn judge(received: u64, overloaded: u64) -> (f64, bool) {
 }
 
 impl Budget {
+    /// Records one probe's lateness (how much later than asked its timer woke it).
+    pub fn record_lag(&self, lag: Duration) {
+        let new = lag.as_micros().min(u128::from(u64::MAX)) as u64;
+        let _ = self
+            .lag_us
+            .fetch_update(Ordering::AcqRel, Ordering::Acquire, |old| {
+                Some(new.max((old as f64 * LAG_DECAY) as u64))
+            });
+    }
+
+    /// True when the server's runtime is behind: its probe timer woke more than a quarter of
+    /// `deadline` late recently. An idle or merely busy server wakes it within a millisecond or
+    /// two; one that cannot keep up with its work wakes it late by its run queue.
+    pub fn server_behind(&self, deadline: f64) -> bool {
+        self.lag_us.load(Ordering::Acquire) as f64 * 1e-6 > deadline / 4.0
+    }
+
     /// True while the last window was past the budget.
     pub fn is_past(&self) -> bool {
         self.past.load(Ordering::Acquire)
@@ -205,6 +244,47 @@ mod tests {
         assert!(c.lateness(a0 + 2.001, t0 + 1.8) < 3e-3);
         c.restart();
         assert_eq!(c.lateness(100.0, 0.0), 0.0);
+    }
+
+    #[test]
+    fn a_client_ahead_of_real_time_that_pauses_is_not_late_but_a_stalled_server_is() {
+        // 20 frames of 1/30 s sent in 20 ms, then a pause of 0.3 s, then the next frame.
+        let mut c = StreamClock::new();
+        for k in 0..20 {
+            c.commit(k as f64 * 1e-3, k as f64 / 30.0);
+        }
+        let (arrival, t) = (0.32, 20.0 / 30.0);
+        assert!(
+            c.lateness(arrival, t) > 0.25,
+            "without the pause rule it reads as late"
+        );
+        // The server had found the socket empty: a pause; the clock starts again.
+        let mut paused = c;
+        paused.note_pause(arrival, true, 0.1);
+        assert_eq!(paused.lateness(arrival, t), 0.0);
+        // The same gap with frames left in the socket (a stall of the server): still late.
+        let mut stalled = c;
+        stalled.note_pause(arrival, false, 0.1);
+        assert_eq!(stalled, c);
+        // A short gap is no pause, whatever the socket.
+        let mut short = c;
+        short.note_pause(0.05, true, 0.1);
+        assert_eq!(short, c);
+    }
+
+    #[test]
+    fn the_server_is_behind_while_its_probe_timer_wakes_late_and_recovers() {
+        let b = Budget::default();
+        assert!(!b.server_behind(0.1));
+        b.record_lag(Duration::from_millis(1));
+        assert!(!b.server_behind(0.1), "a busy server wakes within a millisecond or two");
+        b.record_lag(Duration::from_millis(60));
+        assert!(b.server_behind(0.1));
+        // Prompt probes decay it: after ≈ 250 ms of them the server is no longer behind.
+        for _ in 0..25 {
+            b.record_lag(Duration::from_micros(500));
+        }
+        assert!(!b.server_behind(0.1));
     }
 
     #[test]

@@ -225,7 +225,8 @@ async fn run(
             Event::Incoming(Message::Text(text)) => {
                 last_rx = Instant::now();
                 if !closing {
-                    let (reply, seq, pending) = handler.handle(text.as_str(), last_rx);
+                    let idle_seen = std::mem::take(&mut out.read_idle);
+                    let (reply, seq, pending) = handler.handle(text.as_str(), last_rx, idle_seen);
                     out.submit(reply, seq, pending, &app.metrics);
                 }
                 None
@@ -325,6 +326,9 @@ struct Outbox {
     depth: usize,
     unflushed: bool,
     watch_done: bool,
+    /// The socket had nothing to read at some poll since the last message was taken (nothing
+    /// was queued at the server for this stream).
+    read_idle: bool,
     drops: Drops,
 }
 
@@ -336,6 +340,7 @@ impl Outbox {
             depth: depth.max(1),
             unflushed: false,
             watch_done: false,
+            read_idle: false,
             drops: Drops::default(),
         }
     }
@@ -503,7 +508,10 @@ impl Outbox {
             Poll::Ready(Some(Ok(m))) => Poll::Ready(Event::Incoming(m)),
             Poll::Ready(Some(Err(e))) => Poll::Ready(Event::ReadFailed(e)),
             Poll::Ready(None) => Poll::Ready(Event::Ended),
-            Poll::Pending => Poll::Pending,
+            Poll::Pending => {
+                self.read_idle = true;
+                Poll::Pending
+            }
         }
     }
 }
@@ -576,7 +584,12 @@ struct Handler<'a> {
 impl Handler<'_> {
     /// Parses and executes one message read at `arrival`; returns the answer, the `seq` it
     /// answers and the store write that must commit before the answer may be sent.
-    fn handle(&mut self, text: &str, arrival: Instant) -> (Message, Option<u64>, Pending) {
+    fn handle(
+        &mut self,
+        text: &str,
+        arrival: Instant,
+        idle_seen: bool,
+    ) -> (Message, Option<u64>, Pending) {
         let req: FrameMessage = match parse_json(text.as_bytes()) {
             Ok(r) => r,
             Err(e) => {
@@ -588,6 +601,10 @@ impl Handler<'_> {
         };
         let seq = req.seq;
         let arrival = arrival.saturating_duration_since(self.opened).as_secs_f64();
+        if let Some(deadline) = self.deadline {
+            let nothing_waited = idle_seen && !self.app.overload.server_behind(deadline);
+            self.clock.note_pause(arrival, nothing_waited, deadline);
+        }
         let (answer, pending) = self.execute(req, arrival).unwrap_or_else(|e| {
             let error = WsServerMessage::Error(WsError {
                 seq,
