@@ -128,6 +128,9 @@ pub enum ProblemType {
     SimulationConflict,
     /// `max_simulations` feeds are running (503).
     SimulationLimit,
+    /// The service is past its overload budget: it answers frames `overloaded` and takes no
+    /// new session until the load drops (503, `Retry-After`).
+    Overloaded,
 }
 
 impl ProblemType {
@@ -298,6 +301,11 @@ impl ProblemType {
             SimulationLimit => (
                 "urn:microswim:problem:simulation-limit",
                 "Simulation limit reached",
+                StatusCode::SERVICE_UNAVAILABLE,
+            ),
+            Overloaded => (
+                "urn:microswim:problem:overloaded",
+                "Service overloaded",
                 StatusCode::SERVICE_UNAVAILABLE,
             ),
         }
