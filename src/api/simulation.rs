@@ -89,9 +89,7 @@ pub async fn get_simulation(
     Caller(caller): Caller,
     Path(id): Path<String>,
 ) -> Result<Json<SimulationStatus>, ApiError> {
-    let session = lookup(&app, &caller, &id).await?;
-    let sim = session.simulation().ok_or_else(not_simulated)?;
-    Ok(Json(sim.status()))
+    Ok(Json(simulation_of(&app, &caller, &id).await?.status()))
 }
 
 /// Stop a session's simulation (the session and its record stay; the feed ends before its
@@ -109,16 +107,24 @@ pub async fn stop_simulation(
     Caller(caller): Caller,
     Path(id): Path<String>,
 ) -> Result<Json<SimulationStatus>, ApiError> {
-    let session = lookup(&app, &caller, &id).await?;
-    let sim = session.simulation().ok_or_else(not_simulated)?;
+    let sim = simulation_of(&app, &caller, &id).await?;
     sim.stop();
     Ok(Json(sim.status()))
 }
 
-fn not_simulated() -> ApiError {
-    ApiError::new(
-        ProblemType::SimulationNotFound,
-        "the session has no simulation (none was started, or the server restarted since)",
-        "id",
-    )
+/// The simulation of session `id` (404 naming `id` for an unknown session or one never
+/// simulated by this process).
+async fn simulation_of(
+    app: &AppState,
+    caller: &crate::auth::Principal,
+    id: &str,
+) -> Result<std::sync::Arc<simulation::Simulation>, ApiError> {
+    let session = lookup(app, caller, id).await?;
+    session.simulation().cloned().ok_or_else(|| {
+        ApiError::new(
+            ProblemType::SimulationNotFound,
+            "the session has no simulation (none was started, or the server restarted since)",
+            "id",
+        )
+    })
 }
