@@ -206,6 +206,7 @@ async fn bad_settings_conflicts_the_limit_stop_and_deletion() {
             "start.phi",
         ),
         (json!({"closed_loop": true}), "closed_loop"),
+        (json!({"seed": 9007199254740992_u64}), "seed"),
     ] {
         let (s, v, _) = start(&app, &id, body.clone()).await;
         assert_eq!(s, 422, "{body}: {v}");

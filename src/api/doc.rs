@@ -30,10 +30,14 @@ fn operation<'a>(doc: &'a mut OpenApi, path: &str, method: &str) -> Option<&'a m
     }
 }
 
-/// `POST /v1/sessions` and `…/reset` read an empty body as `{}` (`OptionalJson` in
-/// routes.rs; a body of only whitespace is malformed JSON).
+/// `POST /v1/sessions`, `…/reset` and `…/simulation` read an empty body as `{}`
+/// (`OptionalJson` in routes.rs; a body of only whitespace is malformed JSON).
 fn optional_bodies(doc: &mut OpenApi) {
-    for path in ["/v1/sessions", "/v1/sessions/{id}/reset"] {
+    for path in [
+        "/v1/sessions",
+        "/v1/sessions/{id}/reset",
+        "/v1/sessions/{id}/simulation",
+    ] {
         if let Some(RefOr::T(RequestBody { required, .. })) =
             operation(doc, path, "post").and_then(|op| op.request_body.as_mut())
         {
@@ -161,7 +165,16 @@ const LINKS: &[(&str, &str, &str, &[Target])] = &[
             ("GetSession", "get_session", SESSION, None),
             ("GetRecording", "get_recording", SESSION, None),
             ("DeleteSession", "delete_session", SESSION, None),
+            ("StartSimulation", "start_simulation", SESSION, None),
         ],
+    ),
+    // A simulation started: follow it (stopping keeps its final status readable, as a
+    // cancelled job's, so no link leads to DELETE and then back to GET).
+    (
+        "/v1/sessions/{id}/simulation",
+        "post",
+        "202",
+        &[("GetSimulation", "get_simulation", SAME_SESSION, None)],
     ),
     // After frames: more frames, ρ, a replay of what was recorded, exports.
     (

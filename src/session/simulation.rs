@@ -27,6 +27,9 @@ use crate::units;
 /// Longest simulated run, s (an hour).
 pub const MAX_DURATION_SECS: f64 = 3600.0;
 
+/// Largest seed: the largest integer every JSON reader holds exactly.
+pub const MAX_SEED: u64 = (1 << 53) - 1;
+
 /// What to simulate (`POST /v1/sessions/{id}/simulation`). Every member is optional.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
 #[serde(default, deny_unknown_fields)]
@@ -37,8 +40,9 @@ pub struct SimulationSpec {
     /// Playback speed in [0.1, 20] (1: real time, one frame every 1/30 s).
     #[schema(minimum = 0.1, maximum = 20.0)]
     pub speed: f64,
-    /// Seed of the ultrasound noise and drop-outs (the same seed gives the same frames).
-    #[schema(minimum = 0)]
+    /// Seed of the ultrasound noise and drop-outs (the same seed gives the same frames), in
+    /// [0, 2^53 − 1] (exact in every JSON reader).
+    #[schema(minimum = 0, maximum = 9_007_199_254_740_991_u64)]
     pub seed: u64,
     /// Steer the simulated swimmer with the session's commands (the session needs a
     /// controller; the swimmer starts on the controller's reference); otherwise the thesis's
@@ -181,6 +185,12 @@ impl SimulationSpec {
         )?;
         let s = self.speed;
         check((0.1..=20.0).contains(&s), "speed", "in [0.1, 20]", s)?;
+        if self.seed > MAX_SEED {
+            return Err(SimulationError::Invalid {
+                field: "seed",
+                message: format!("must be at most 2^53 - 1 (got {})", self.seed),
+            });
+        }
         if let Some(st) = &self.start {
             check(
                 st.x.abs() <= 1.0,
