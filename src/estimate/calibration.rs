@@ -32,6 +32,8 @@ pub const N_AUG: usize = 6 + N_CAL;
 
 /// Augmented state covariance (kinematic block first, then the calibration block).
 pub type AugCov = SMatrix<f64, N_AUG, N_AUG>;
+/// Augmented state [q, θ] (or a column of an [`AugCov`]).
+pub type AugState = SVector<f64, N_AUG>;
 /// Log-gains θ = ln k, indexed by [`Gain`].
 pub type LogGains = SVector<f64, N_CAL>;
 /// Sensitivity of the kinematic state's derivative to the log-gains, ∂f/∂θ.

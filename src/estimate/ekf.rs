@@ -44,7 +44,7 @@ impl Estimator for Ekf {
             let post = f.belief();
             let noise = f.process_noise(input.u);
             let pred = f.predict(input.u, input.dt, Some(&noise));
-            let p = pred.phi * post.p * pred.phi.transpose() + pred.qd;
+            let p = pred.phi.propagate(&post.p, f.active_gains()) + pred.qd;
             let belief = Belief {
                 q: pred.q,
                 theta: post.theta,

@@ -3,13 +3,17 @@
 //! a χ² gate and the Joseph form, and a commit that refuses non-finite or indefinite results.
 
 use super::calibration::{
-    AugCov, CalibrationConfig, CalibrationEstimate, Gain, LogGains, MAX_LOG_GAIN, N_CAL, effective,
-    sensitivity,
+    AugCov, AugState, CalibrationConfig, CalibrationEstimate, Gain, GainSensitivity, LogGains,
+    MAX_LOG_GAIN, N_AUG, N_CAL, effective, sensitivity,
 };
 use super::process::ProcessNoise;
 use super::{
     AppliedInput, CareStats, Channel, ChannelOutcome, Estimate, EstimateError, FilterConfig,
     GainMethod, InitialState, Measurement,
+};
+use crate::linalg::checks::is_positive_definite_on;
+use crate::model::expm::{
+    TRANSITION_ROWS, congruence_diagonal, congruence_transition, has_pattern, mul_transition,
 };
 use crate::model::{
     GeneralizedForce, Plant, State, StateCov, SwimmerParams, integrate::rosenbrock_step, jacobian,
@@ -42,13 +46,91 @@ impl Belief {
     }
 }
 
-/// The augmented transition `[[Φ, Γ], [0, I]]` from the kinematic Φ and the sensitivity Γ of
-/// the state at the end of the interval to the log-gains.
-pub fn augmented_transition(phi: &StateCov, gamma: &nalgebra::SMatrix<f64, 6, N_CAL>) -> AugCov {
-    let mut m = AugCov::identity();
-    m.fixed_view_mut::<6, 6>(0, 0).copy_from(phi);
-    m.fixed_view_mut::<6, N_CAL>(0, 6).copy_from(gamma);
-    m
+/// The augmented transition `Φ_a = [[Φ, Γ], [0, I]]` of one interval: the kinematic Φ and
+/// the sensitivity Γ of the state at the end of the interval to the log-gains.
+#[derive(Debug, Clone, Copy)]
+pub struct Transition {
+    /// Kinematic transition Φ.
+    pub phi: StateCov,
+    /// ∂q(t+Δt)/∂θ; the columns of gains not calibrated are zero.
+    pub gamma: GainSensitivity,
+}
+
+impl Transition {
+    /// `Φ_a`, dense.
+    pub fn matrix(&self) -> AugCov {
+        let mut m = AugCov::identity();
+        m.fixed_view_mut::<6, 6>(0, 0).copy_from(&self.phi);
+        m.fixed_view_mut::<6, N_CAL>(0, 6).copy_from(&self.gamma);
+        m
+    }
+
+    /// `Φ_a P Φ_aᵀ` for the gains `active`, without the products by Φ_a's structural zeros:
+    /// the identity block, the columns of gains not calibrated (zero by construction) and, when
+    /// Φ has the model's transition pattern, Φ's own zeros. Each entry is summed over k
+    /// ascending like the dense product `Φ_a P Φ_aᵀ`, and the skipped terms are exact zeros, so
+    /// the result is the dense one bit for bit (`structured_propagation_equals_the_dense_one`).
+    pub fn propagate(&self, p: &AugCov, active: &[bool; N_CAL]) -> AugCov {
+        if has_pattern(&self.phi, &TRANSITION_ROWS) {
+            self.propagate_with(p, active, &TRANSITION_ROWS)
+        } else {
+            self.propagate_with(p, active, &[0b11_1111; 6])
+        }
+    }
+
+    #[inline(always)]
+    fn propagate_with(&self, p: &AugCov, active: &[bool; N_CAL], rows: &[u8; 6]) -> AugCov {
+        let (phi, gamma) = (&self.phi, &self.gamma);
+        // M = Φ_a P: rows 6.. are P's.
+        let mut m = *p;
+        for j in 0..N_AUG {
+            let mut col = [0.0; 6];
+            for k in 0..6 {
+                let pkj = p[(k, j)];
+                for (i, c) in col.iter_mut().enumerate() {
+                    if rows[k] & (1 << i) != 0 {
+                        *c += pkj * phi[(i, k)];
+                    }
+                }
+            }
+            for g in 0..N_CAL {
+                if active[g] {
+                    let pkj = p[(6 + g, j)];
+                    for (i, c) in col.iter_mut().enumerate() {
+                        *c += pkj * gamma[(i, g)];
+                    }
+                }
+            }
+            for (i, c) in col.into_iter().enumerate() {
+                m[(i, j)] = c;
+            }
+        }
+        // M Φ_aᵀ: columns 6.. are M's; column j < 6 is Σ_k M[:, k] Φ_a[j, k].
+        let mut out = m;
+        for j in 0..6 {
+            let mut col = [0.0; N_AUG];
+            for k in 0..6 {
+                if rows[k] & (1 << j) != 0 {
+                    let f = phi[(j, k)];
+                    for (i, c) in col.iter_mut().enumerate() {
+                        *c += f * m[(i, k)];
+                    }
+                }
+            }
+            for g in 0..N_CAL {
+                if active[g] {
+                    let f = gamma[(j, g)];
+                    for (i, c) in col.iter_mut().enumerate() {
+                        *c += f * m[(i, 6 + g)];
+                    }
+                }
+            }
+            for (i, c) in col.into_iter().enumerate() {
+                out[(i, j)] = c;
+            }
+        }
+        out
+    }
 }
 
 /// Result of the measurement update.
@@ -74,7 +156,7 @@ pub struct Prediction {
     /// Predicted kinematic mean (the log-gains are random walks: their mean does not move).
     pub q: State,
     /// Augmented Jacobian transition `[[Φ, Γ], [0, I]]` over the interval.
-    pub phi: AugCov,
+    pub phi: Transition,
     /// Augmented discrete process noise (zero when not requested).
     pub qd: AugCov,
 }
@@ -328,14 +410,14 @@ impl Filter {
             }
             reversal |= friction_reversal(&plant, &q, &step.q);
             q = step.q;
-            phi = phi_k * phi;
+            phi = mul_transition(&phi_k, &phi);
             if let Some(qd) = &mut qd {
                 qd.add_substep(k, -jac[(5, 5)], &phi_k, h);
             }
         }
         let pred = Prediction {
             q,
-            phi: augmented_transition(&phi, &gamma),
+            phi: Transition { phi, gamma },
             qd: qd.map_or_else(AugCov::zeros, |qd| qd.finish(self, dt)),
         };
         (pred, reversal)
@@ -434,14 +516,12 @@ impl Filter {
                 outcome = ChannelOutcome::Reacquired;
             }
             out.streak[k] = 0;
-            // Joseph form for H = e_jᵀ: P' = (I − K H) P (I − K H)ᵀ + r K Kᵀ.
             let pj = p.column(j).into_owned();
             let kg = pj / s;
             q += kg.fixed_rows::<6>(0) * nu;
             theta += kg.fixed_rows::<N_CAL>(6) * nu;
-            p = p - kg * pj.transpose() - pj * kg.transpose()
-                + kg * kg.transpose() * (p[(j, j)] + r);
-            p = (p + p.transpose()) * 0.5;
+            let c = p[(j, j)] + r;
+            joseph_update(&mut p, &pj, &kg, c);
             out.nis += nu * nu / s;
             out.dof += 1;
             out.channels[k] = outcome;
@@ -496,7 +576,12 @@ impl Filter {
         if p.iter().any(|v| !v.is_finite()) {
             return Err(EstimateError::Numerical("non-finite covariance"));
         }
-        if p.cholesky().is_none() {
+        // The gains not calibrated are decoupled unit placeholders (see `Belief`).
+        let mut included = [true; N_AUG];
+        for (g, on) in self.active.iter().enumerate() {
+            included[6 + g] = *on;
+        }
+        if !is_positive_definite_on(&p, &included) {
             return Err(EstimateError::Numerical("covariance not positive definite"));
         }
         if !upd.nis.is_finite() {
@@ -551,6 +636,23 @@ impl Filter {
     }
 }
 
+/// Joseph form for H = e_jᵀ, in place: P' = (I − K H) P (I − K H)ᵀ + r K Kᵀ
+/// = P − K pⱼᵀ − pⱼ Kᵀ + (P_jj + r) K Kᵀ with pⱼ = P e_j, then symmetrised as ½(P' + P'ᵀ).
+/// Each entry is computed with the operations, in the order, of that matrix expression.
+#[inline]
+fn joseph_update(p: &mut AugCov, pj: &AugState, kg: &AugState, c: f64) {
+    let entry = |p: &AugCov, a: usize, b: usize| {
+        p[(a, b)] - kg[a] * pj[b] - pj[a] * kg[b] + kg[a] * kg[b] * c
+    };
+    for b in 0..N_AUG {
+        for a in 0..=b {
+            let v = (entry(p, a, b) + entry(p, b, a)) * 0.5;
+            p[(a, b)] = v;
+            p[(b, a)] = v;
+        }
+    }
+}
+
 /// The discrete process noise of one prediction, summed over its substeps: the composite
 /// trapezoid `Q_d ← Φ_k Q_d Φ_kᵀ + (Q + Φ_k Q Φ_kᵀ) h/2` for everything but the stiff yaw-rate
 /// noise, which is added in closed form at the end (with the damping of the first substep),
@@ -558,6 +660,8 @@ impl Filter {
 #[derive(Debug, Clone, Copy)]
 pub struct NoiseSum {
     qc: StateCov,
+    /// The diagonal of `qc`.
+    qc_diag: [f64; 6],
     qd: StateCov,
     yaw_psd: f64,
     yaw_rate: f64,
@@ -566,10 +670,11 @@ pub struct NoiseSum {
 impl NoiseSum {
     /// An empty sum for the continuous noise `noise`.
     pub fn new(noise: &ProcessNoise) -> Self {
-        let mut qc = StateCov::from_diagonal(&State::from(noise.diag));
-        qc[(5, 5)] = 0.0;
+        let mut qc_diag = noise.diag;
+        qc_diag[5] = 0.0;
         NoiseSum {
-            qc,
+            qc: StateCov::from_diagonal(&State::from(qc_diag)),
+            qc_diag,
             qd: StateCov::zeros(),
             yaw_psd: noise.diag[5],
             yaw_rate: 0.0,
@@ -583,8 +688,9 @@ impl NoiseSum {
             self.yaw_rate = yaw_rate;
         }
         let qc = &self.qc;
-        self.qd =
-            phi_k * self.qd * phi_k.transpose() + (qc + phi_k * qc * phi_k.transpose()) * (0.5 * h);
+        // Φ_k's are the model Jacobian's exponentials: the transition pattern's products.
+        self.qd = congruence_transition(phi_k, &self.qd)
+            + (qc + congruence_diagonal(phi_k, &self.qc_diag)) * (0.5 * h);
     }
 
     /// The augmented Q_d over the whole interval `dt` of `filter`'s prediction.
@@ -621,4 +727,72 @@ fn heading_observable(q: &State, p: &StateCov, u: GeneralizedForce) -> bool {
         / speed2;
     let speed = speed2.sqrt();
     speed > 0.02 && speed > 3.0 * var.max(0.0).sqrt()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::integrate::rosenbrock_step;
+
+    fn bits_equal(a: &AugCov, b: &AugCov) -> bool {
+        a.iter().zip(b.iter()).all(|(x, y)| x == y)
+    }
+
+    #[test]
+    fn structured_propagation_equals_the_dense_one() {
+        let plant = SwimmerParams::default_preset().to_plant();
+        let mut r = crate::sim::rng::Rng::new(5);
+        for trial in 0..50 {
+            let q = State::new(
+                r.uniform(0.0, 7.0),
+                r.uniform(-1.0, 1.0),
+                r.uniform(0.0, 7.0),
+                r.uniform(-1.0, 1.0),
+                r.uniform(-20.0, 20.0),
+                r.uniform(-1.0, 1.0),
+            );
+            let u = GeneralizedForce::new(3.4, 0.9);
+            let jac = jacobian(&plant, &q, u);
+            let step = rosenbrock_step(&plant, &q, u, &jac, 1.0 / 60.0);
+            let active = [trial % 2 == 0, trial % 3 == 0, trial % 5 == 0, false];
+            let mut gamma = step.integral * sensitivity(&plant, &q, u, &active);
+            // A random SPD P whose inactive gains are decoupled unit variances, as in a Belief.
+            let mut l = AugCov::zeros();
+            for i in 0..N_AUG {
+                for j in 0..=i {
+                    l[(i, j)] = r.uniform(-1.0, 1.0);
+                }
+                l[(i, i)] += 2.0;
+            }
+            let mut p = l * l.transpose();
+            for (g, on) in active.iter().enumerate() {
+                if !on {
+                    p.row_mut(6 + g).fill(0.0);
+                    p.column_mut(6 + g).fill(0.0);
+                    p[(6 + g, 6 + g)] = 1.0;
+                    assert!(gamma.column(g).iter().all(|v| *v == 0.0));
+                }
+            }
+            let t = Transition {
+                phi: step.phi,
+                gamma,
+            };
+            let dense = t.matrix() * p * t.matrix().transpose();
+            assert!(
+                bits_equal(&t.propagate(&p, &active), &dense),
+                "trial {trial}"
+            );
+            // A Φ outside the model's pattern takes the dense loops: still the same bits.
+            let mut phi = step.phi;
+            phi[(5, 0)] = 0.3;
+            gamma[(0, 0)] += 1e-3;
+            let t = Transition { phi, gamma };
+            let dense = t.matrix() * p * t.matrix().transpose();
+            let all = [true; N_CAL];
+            assert!(
+                bits_equal(&t.propagate(&p, &all), &dense),
+                "trial {trial}, dense Φ"
+            );
+        }
+    }
 }

@@ -11,7 +11,7 @@
 //!   and says so ([`GainMethod::SdcCareFallback`]).
 
 use super::calibration::{AugCov, sensitivity};
-use super::filter::{Belief, Filter, Prior, StepInput, augmented_transition};
+use super::filter::{Belief, Filter, Prior, StepInput, Transition};
 use super::process::discretize;
 use super::{
     AppliedInput, Estimate, EstimateError, Estimator, EstimatorKind, GainMethod, InitialState,
@@ -147,13 +147,16 @@ impl SdcPrior<'_> {
         let post = self.filter.belief();
         let (plant, ue) = self.filter.effective(u);
         let g = sensitivity(&plant, &post.q, ue, self.filter.active_gains());
-        let phi = augmented_transition(&d.phi, &(d.integral * g));
+        let phi = Transition {
+            phi: d.phi,
+            gamma: d.integral * g,
+        };
         let mut qd = AugCov::zeros();
         qd.fixed_view_mut::<6, 6>(0, 0).copy_from(&d.qd);
         for (i, v) in self.filter.calibration_noise(dt).into_iter().enumerate() {
             qd[(6 + i, 6 + i)] = v;
         }
-        (phi * post.p * phi.transpose()) * (2.0 * self.cfg.alpha * dt).exp() + qd
+        phi.propagate(&post.p, self.filter.active_gains()) * (2.0 * self.cfg.alpha * dt).exp() + qd
     }
 
     /// The CARE's 6×6 solution as the kinematic block of the augmented prior; the

@@ -29,6 +29,53 @@ pub fn is_positive_definite<const N: usize>(p: &SMatrix<f64, N, N>) -> bool {
     all_finite(p) && Cholesky::new(*p).is_some()
 }
 
+/// [`is_positive_definite`] for a `P` whose rows and columns outside `include` are decoupled
+/// unit placeholders (zero off the diagonal, a positive diagonal), as the filter keeps the
+/// gains it does not calibrate: the factorisation then runs on the included block only. A `P`
+/// without that structure is factorised whole.
+pub fn is_positive_definite_on<const N: usize>(
+    p: &SMatrix<f64, N, N>,
+    include: &[bool; N],
+) -> bool {
+    if !all_finite(p) {
+        return false;
+    }
+    let decoupled = (0..N).filter(|&i| !include[i]).all(|i| {
+        p[(i, i)] > 0.0 && (0..N).all(|j| j == i || (p[(i, j)] == 0.0 && p[(j, i)] == 0.0))
+    });
+    if !decoupled {
+        return Cholesky::new(*p).is_some();
+    }
+    // Cholesky–Banachiewicz on the included block, in place on the stack.
+    let mut idx = [0usize; N];
+    let mut n = 0;
+    for (i, inc) in include.iter().enumerate() {
+        if *inc {
+            idx[n] = i;
+            n += 1;
+        }
+    }
+    let mut l = [[0.0f64; N]; N];
+    for r in 0..n {
+        for c in 0..=r {
+            let mut sum = p[(idx[r], idx[c])];
+            for k in 0..c {
+                sum -= l[r][k] * l[c][k];
+            }
+            if r == c {
+                // Also false for NaN.
+                if !(sum > 0.0) {
+                    return false;
+                }
+                l[r][r] = sum.sqrt();
+            } else {
+                l[r][c] = sum / l[c][c];
+            }
+        }
+    }
+    true
+}
+
 /// True when `P + δ I` is positive definite with `δ = rtol · max(‖P‖_F, f64::MIN_POSITIVE)`:
 /// positive semi-definite up to a relative rounding allowance `rtol` (e.g. 1e-9).
 pub fn is_positive_semidefinite<const N: usize>(p: &SMatrix<f64, N, N>, rtol: f64) -> bool {
@@ -96,6 +143,61 @@ mod tests {
         p[(1, 1)] = f64::NAN;
         assert!(!is_symmetric(&p, 1.0));
         assert!(!is_positive_definite(&p));
+    }
+
+    #[test]
+    fn definiteness_on_the_included_block_agrees_with_the_whole() {
+        let mut r = crate::sim::rng::Rng::new(3);
+        let mut seen = [0; 2];
+        for trial in 0..400 {
+            let mut p = nalgebra::Matrix5::<f64>::zeros();
+            for i in 0..5 {
+                for j in 0..=i {
+                    let v = r.uniform(-1.0, 1.0);
+                    p[(i, j)] = v;
+                    p[(j, i)] = v;
+                }
+                p[(i, i)] += r.uniform(0.0, 2.5);
+            }
+            let include = [true, true, trial % 2 == 0, true, trial % 3 != 0];
+            for i in 0..5 {
+                if !include[i] {
+                    p.row_mut(i).fill(0.0);
+                    p.column_mut(i).fill(0.0);
+                    p[(i, i)] = 1.0;
+                }
+            }
+            let whole = is_positive_definite(&p);
+            seen[usize::from(whole)] += 1;
+            assert_eq!(
+                is_positive_definite_on(&p, &include),
+                whole,
+                "trial {trial}: {p}"
+            );
+            // Without the placeholder structure the whole matrix decides.
+            if !include[2] {
+                let mut q = p;
+                q[(2, 2)] = -1.0;
+                assert!(!is_positive_definite_on(&q, &include));
+                q[(2, 2)] = 1.0;
+                q[(2, 0)] = 5.0;
+                q[(0, 2)] = 5.0;
+                assert_eq!(
+                    is_positive_definite_on(&q, &include),
+                    is_positive_definite(&q)
+                );
+            }
+        }
+        assert!(
+            seen[0] > 20 && seen[1] > 20,
+            "both outcomes drawn: {seen:?}"
+        );
+        let mut nan = nalgebra::Matrix5::<f64>::identity();
+        nan[(4, 4)] = f64::NAN;
+        assert!(!is_positive_definite_on(
+            &nan,
+            &[true, true, true, true, false]
+        ));
     }
 
     #[test]
