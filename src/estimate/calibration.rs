@@ -39,6 +39,42 @@ pub type LogGains = SVector<f64, N_CAL>;
 /// Sensitivity of the kinematic state's derivative to the log-gains, ∂f/∂θ.
 pub type GainSensitivity = SMatrix<f64, 6, N_CAL>;
 
+/// The indices of the augmented state in use, ascending: the six kinematic states and the
+/// calibrated gains. The others are decoupled unit placeholders (see `filter::Belief`), which
+/// a propagation or an update leaves exactly as they are, so loops may skip them.
+#[derive(Debug, Clone, Copy)]
+pub struct Included {
+    idx: [usize; N_AUG],
+    n: usize,
+}
+
+impl Included {
+    /// The kinematic states and the gains `active`.
+    pub fn new(active: &[bool; N_CAL]) -> Self {
+        let mut idx = [0; N_AUG];
+        let mut n = 0;
+        for (i, slot) in (0..N_AUG).filter(|&i| i < 6 || active[i - 6]).zip(0..) {
+            idx[slot] = i;
+            n = slot + 1;
+        }
+        Included { idx, n }
+    }
+
+    /// The indices, ascending.
+    pub fn indices(&self) -> &[usize] {
+        &self.idx[..self.n]
+    }
+
+    /// One flag per augmented index.
+    pub fn mask(&self) -> [bool; N_AUG] {
+        let mut m = [false; N_AUG];
+        for &i in self.indices() {
+            m[i] = true;
+        }
+        m
+    }
+}
+
 /// Largest |θ| = |ln k|: a gain is kept within [1/4, 4] of the model (a tank further off than
 /// that needs a new model, not a calibration).
 pub const MAX_LOG_GAIN: f64 = 1.386_294_361_119_890_6; // ln 4

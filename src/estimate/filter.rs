@@ -3,8 +3,8 @@
 //! a χ² gate and the Joseph form, and a commit that refuses non-finite or indefinite results.
 
 use super::calibration::{
-    AugCov, AugState, CalibrationConfig, CalibrationEstimate, Gain, GainSensitivity, LogGains,
-    MAX_LOG_GAIN, N_AUG, N_CAL, effective, sensitivity,
+    AugCov, AugState, CalibrationConfig, CalibrationEstimate, Gain, GainSensitivity, Included,
+    LogGains, MAX_LOG_GAIN, N_AUG, N_CAL, effective, sensitivity,
 };
 use super::process::ProcessNoise;
 use super::{
@@ -16,7 +16,8 @@ use crate::model::expm::{
     TRANSITION_ROWS, congruence_diagonal, congruence_transition, has_pattern, mul_transition,
 };
 use crate::model::{
-    GeneralizedForce, Plant, State, StateCov, SwimmerParams, integrate::rosenbrock_step, jacobian,
+    GeneralizedForce, Plant, State, StateCov, SwimmerParams, f_and_jacobian,
+    integrate::rosenbrock_step_from,
 };
 use crate::units;
 
@@ -81,9 +82,12 @@ impl Transition {
     #[inline(always)]
     fn propagate_with(&self, p: &AugCov, active: &[bool; N_CAL], rows: &[u8; 6]) -> AugCov {
         let (phi, gamma) = (&self.phi, &self.gamma);
+        // Rows and columns of gains not calibrated are P's (zero, and a unit diagonal) in M
+        // and in the result: only the included ones are computed.
+        let included = Included::new(active);
         // M = Φ_a P: rows 6.. are P's.
         let mut m = *p;
-        for j in 0..N_AUG {
+        for &j in included.indices() {
             let mut col = [0.0; 6];
             for k in 0..6 {
                 let pkj = p[(k, j)];
@@ -112,21 +116,21 @@ impl Transition {
             for k in 0..6 {
                 if rows[k] & (1 << j) != 0 {
                     let f = phi[(j, k)];
-                    for (i, c) in col.iter_mut().enumerate() {
-                        *c += f * m[(i, k)];
+                    for &i in included.indices() {
+                        col[i] += f * m[(i, k)];
                     }
                 }
             }
             for g in 0..N_CAL {
                 if active[g] {
                     let f = gamma[(j, g)];
-                    for (i, c) in col.iter_mut().enumerate() {
-                        *c += f * m[(i, 6 + g)];
+                    for &i in included.indices() {
+                        col[i] += f * m[(i, 6 + g)];
                     }
                 }
             }
-            for (i, c) in col.into_iter().enumerate() {
-                out[(i, j)] = c;
+            for &i in included.indices() {
+                out[(i, j)] = col[i];
             }
         }
         out
@@ -401,8 +405,8 @@ impl Filter {
         let mut reversal = false;
         let calibrating = self.active.iter().any(|a| *a);
         for k in 0..n {
-            let jac = jacobian(&plant, &q, u);
-            let step = rosenbrock_step(&plant, &q, u, &jac, h);
+            let (fq, jac) = f_and_jacobian(&plant, &q, u);
+            let step = rosenbrock_step_from(&q, &fq, &jac, h);
             let phi_k = step.phi;
             if calibrating {
                 // Γ ← Φ_k Γ + ∫₀ʰ e^{Js} ds · ∂f/∂θ (the gains are constant over the interval).
@@ -470,6 +474,7 @@ impl Filter {
             mut p,
         } = prior;
         let dt_v = if dt > 0.0 { dt } else { self.last_dt };
+        let included = Included::new(&self.active);
         let values = [z.x, z.y, z.vx, z.vy];
         let gate = &self.cfg.gate;
         let mut out = Update {
@@ -521,7 +526,7 @@ impl Filter {
             q += kg.fixed_rows::<6>(0) * nu;
             theta += kg.fixed_rows::<N_CAL>(6) * nu;
             let c = p[(j, j)] + r;
-            joseph_update(&mut p, &pj, &kg, c);
+            joseph_update(&mut p, &pj, &kg, c, &included);
             out.nis += nu * nu / s;
             out.dof += 1;
             out.channels[k] = outcome;
@@ -577,11 +582,7 @@ impl Filter {
             return Err(EstimateError::Numerical("non-finite covariance"));
         }
         // The gains not calibrated are decoupled unit placeholders (see `Belief`).
-        let mut included = [true; N_AUG];
-        for (g, on) in self.active.iter().enumerate() {
-            included[6 + g] = *on;
-        }
-        if !is_positive_definite_on(&p, &included) {
+        if !is_positive_definite_on(&p, &Included::new(&self.active).mask()) {
             return Err(EstimateError::Numerical("covariance not positive definite"));
         }
         if !upd.nis.is_finite() {
@@ -639,13 +640,15 @@ impl Filter {
 /// Joseph form for H = e_jᵀ, in place: P' = (I − K H) P (I − K H)ᵀ + r K Kᵀ
 /// = P − K pⱼᵀ − pⱼ Kᵀ + (P_jj + r) K Kᵀ with pⱼ = P e_j, then symmetrised as ½(P' + P'ᵀ).
 /// Each entry is computed with the operations, in the order, of that matrix expression.
+/// Entries outside `included` are left alone: there pⱼ and K are zero, so they would not move.
 #[inline]
-fn joseph_update(p: &mut AugCov, pj: &AugState, kg: &AugState, c: f64) {
+fn joseph_update(p: &mut AugCov, pj: &AugState, kg: &AugState, c: f64, included: &Included) {
     let entry = |p: &AugCov, a: usize, b: usize| {
         p[(a, b)] - kg[a] * pj[b] - pj[a] * kg[b] + kg[a] * kg[b] * c
     };
-    for b in 0..N_AUG {
-        for a in 0..=b {
+    let idx = included.indices();
+    for (nb, &b) in idx.iter().enumerate() {
+        for &a in &idx[..=nb] {
             let v = (entry(p, a, b) + entry(p, b, a)) * 0.5;
             p[(a, b)] = v;
             p[(b, a)] = v;
@@ -732,7 +735,7 @@ fn heading_observable(q: &State, p: &StateCov, u: GeneralizedForce) -> bool {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::model::integrate::rosenbrock_step;
+    use crate::model::{integrate::rosenbrock_step, jacobian};
 
     fn bits_equal(a: &AugCov, b: &AugCov) -> bool {
         a.iter().zip(b.iter()).all(|(x, y)| x == y)

@@ -37,41 +37,44 @@ pub fn is_positive_definite_on<const N: usize>(
     p: &SMatrix<f64, N, N>,
     include: &[bool; N],
 ) -> bool {
-    if !all_finite(p) {
-        return false;
-    }
     let decoupled = (0..N).filter(|&i| !include[i]).all(|i| {
-        p[(i, i)] > 0.0 && (0..N).all(|j| j == i || (p[(i, j)] == 0.0 && p[(j, i)] == 0.0))
+        p[(i, i)] > 0.0
+            && p[(i, i)].is_finite()
+            && (0..N).all(|j| j == i || (p[(i, j)] == 0.0 && p[(j, i)] == 0.0))
     });
     if !decoupled {
-        return Cholesky::new(*p).is_some();
+        return is_positive_definite(p);
     }
-    // Cholesky–Banachiewicz on the included block, in place on the stack.
-    let mut idx = [0usize; N];
-    let mut n = 0;
-    for (i, inc) in include.iter().enumerate() {
-        if *inc {
-            idx[n] = i;
-            n += 1;
+    // LDLᵀ over the included rows (P is PD iff every pivot d is positive); an excluded row of
+    // L is e_i, which adds nothing to any other, so its entries stay zero. A NaN or infinite
+    // entry makes some pivot NaN or −∞, or is an infinite diagonal, which is checked.
+    let mut l = SMatrix::<f64, N, N>::zeros();
+    let mut d = [0.0f64; N];
+    let mut inv_d = [0.0f64; N];
+    for r in 0..N {
+        if !include[r] {
+            continue;
         }
-    }
-    let mut l = [[0.0f64; N]; N];
-    for r in 0..n {
-        for c in 0..=r {
-            let mut sum = p[(idx[r], idx[c])];
+        for c in 0..r {
+            if !include[c] {
+                continue;
+            }
+            let mut sum = p[(r, c)];
             for k in 0..c {
-                sum -= l[r][k] * l[c][k];
+                sum -= l[(r, k)] * d[k] * l[(c, k)];
             }
-            if r == c {
-                // Also false for NaN.
-                if !(sum > 0.0) {
-                    return false;
-                }
-                l[r][r] = sum.sqrt();
-            } else {
-                l[r][c] = sum / l[c][c];
-            }
+            l[(r, c)] = sum * inv_d[c];
         }
+        let mut pivot = p[(r, r)];
+        for k in 0..r {
+            pivot -= l[(r, k)] * d[k] * l[(r, k)];
+        }
+        // Also false for NaN.
+        if !(pivot > 0.0 && p[(r, r)].is_finite()) {
+            return false;
+        }
+        d[r] = pivot;
+        inv_d[r] = 1.0 / pivot;
     }
     true
 }

@@ -88,7 +88,17 @@ pub fn rosenbrock_step(
     jac: &super::StateCov,
     h: f64,
 ) -> RosenbrockStep {
-    let fq = super::dynamics::f(p, q, u);
+    rosenbrock_step_from(q, &super::dynamics::f(p, q, u), jac, h)
+}
+
+/// [`rosenbrock_step`] from f(q, u) already evaluated (e.g. by
+/// [`super::dynamics::f_and_jacobian`], which shares the trigonometric and friction terms).
+pub fn rosenbrock_step_from(
+    q: &State,
+    fq: &State,
+    jac: &super::StateCov,
+    h: f64,
+) -> RosenbrockStep {
     let (phi, psi) = super::expm::exp_and_phi1(&(jac * h));
     let integral = psi * h;
     RosenbrockStep {
