@@ -1,6 +1,7 @@
 //! Wire types (serde + OpenAPI schemas) and their conversions to and from the core.
 //! SI units throughout; nalgebra types never appear on the wire.
 
+pub mod binary;
 pub mod config;
 pub mod control;
 pub mod frame;

@@ -119,7 +119,7 @@ pub enum WsClientMessage {
 }
 
 /// `{"op": "estimate", "seq": n, "t": …, "estimate": …, "command": …, "diagnostics": …}`.
-#[derive(Debug, Clone, Serialize, ToSchema)]
+#[derive(Debug, Clone, PartialEq, Serialize, ToSchema)]
 pub struct WsEstimate {
     /// The `seq` of the frame.
     pub seq: Option<u64>,
@@ -187,7 +187,7 @@ pub struct WsCommand {
 /// resend them or skip them. `command` is the command in force, by the same safety rules as
 /// for any interval without a new estimate: the last issued command, or all tubes off
 /// (`source: "watchdog"`) once no frame was stepped for the controller's `watchdog_secs`.
-#[derive(Debug, Clone, Serialize, ToSchema)]
+#[derive(Debug, Clone, PartialEq, Serialize, ToSchema)]
 pub struct WsOverloaded {
     /// The `seq` of the frame or batch.
     pub seq: Option<u64>,
