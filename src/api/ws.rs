@@ -15,10 +15,16 @@
 //! backlog in the sockets drains at the cost of parsing instead of stepping (rules and
 //! reasons in [`super::overload`]).
 //!
-//! Close codes: 1000 session deleted/expired, 1001 server shutting down, 1003 binary message,
-//! 1008 no traffic (not even a pong) for three ping intervals, 1009 message larger than
-//! `max_ws_message_bytes`, 1012 the session moved to another replica (reconnect). Malformed or refused messages are answered with an `error`
-//! message and the connection stays open.
+//! Binary frames: a client that offers the subprotocol `microswim.bin.v1` in the upgrade may
+//! send frames as binary messages ([`super::dto::binary`]); the `estimate` or `overloaded`
+//! answering one is binary too, every other message JSON text. A binary frame is validated and
+//! stepped by the same code as a JSON `frame` ([`Handler::single`]).
+//!
+//! Close codes: 1000 session deleted/expired, 1001 server shutting down, 1003 binary message
+//! on a JSON session, 1008 no traffic (not even a pong) for three ping intervals, 1009
+//! message larger than `max_ws_message_bytes`, 1012 the session moved to another replica
+//! (reconnect). Malformed or refused messages are answered with an `error` message and the
+//! connection stays open.
 
 use std::sync::Arc;
 use std::time::Duration;
@@ -33,6 +39,7 @@ use tokio::sync::oneshot;
 use tokio::time::Instant;
 
 use super::auth::{Caller, StreamQuery};
+use super::dto::binary::{self, ReplyEncoder};
 use super::dto::frame::FrameMessage;
 use super::dto::ws::{
     SeqOnly, WsCommand, WsError, WsEstimate, WsEstimates, WsOp, WsOverloaded, WsResetDone,
@@ -43,7 +50,7 @@ use super::overload::StreamClock;
 use super::problem::{ApiError, Problem, ProblemType, parse_json};
 use super::routes::lookup;
 use crate::app::AppState;
-use crate::session::{Pending, Session, StreamGuard};
+use crate::session::{FrameInput, Pending, Session, StepOutput, StreamGuard};
 
 /// WebSocket close codes used by the stream.
 pub mod close_code {
@@ -51,7 +58,7 @@ pub mod close_code {
     pub const NORMAL: u16 = 1000;
     /// Server shutting down.
     pub const GOING_AWAY: u16 = 1001;
-    /// Binary messages are not part of the protocol.
+    /// A binary message on a session that did not negotiate `microswim.bin.v1`.
     pub const UNSUPPORTED_DATA: u16 = 1003;
     /// Keepalive timeout.
     pub const POLICY: u16 = 1008;
@@ -105,7 +112,10 @@ const CLOSE_LINGER: Duration = Duration::from_secs(2);
 /// Upgrade to a WebSocket carrying JSON text messages (schemas `WsClientMessage` and
 /// `WsServerMessage`): send `{"op": "frame", "seq": 1, "t": 0.0, "x": 0.0036, "y": 0.0017}`,
 /// receive `{"op": "estimate", "seq": 1, "t": …, "estimate": …, "command": …,
-/// "diagnostics": …}`. One stream per session at a time.
+/// "diagnostics": …}`. One stream per session at a time. A client that offers the subprotocol
+/// `microswim.bin.v1` (`Sec-WebSocket-Protocol`, echoed in the 101 answer) may send frames as
+/// 80-byte binary messages and gets their `estimate` and `overloaded` answers as binary
+/// messages; every other message stays JSON text (layout: docs/api.md, "Binary frames").
 #[utoipa::path(
     get, path = "/v1/sessions/{id}/stream", tag = "stream",
     params(("id" = String, Path, description = "Session id (UUID)"), StreamQuery),
@@ -138,6 +148,9 @@ pub async fn stream(
         )
     })?;
     let max = app.config.max_ws_message_bytes;
+    // Binary frames when the client offers the subprotocol; JSON otherwise.
+    let ws = ws.protocols([binary::SUBPROTOCOL]);
+    let binary = ws.selected_protocol().is_some();
     let ws = ws
         .max_message_size(max)
         .max_frame_size(max)
@@ -152,7 +165,7 @@ pub async fn stream(
     // 1000 streams x 30 Hz).
     let span = tracing::Span::current();
     Ok(ws.on_upgrade(move |socket| {
-        tracker.track_future(run(socket, guard, app, q.covariance, span))
+        tracker.track_future(run(socket, guard, app, q.covariance, binary, span))
     }))
 }
 
@@ -162,11 +175,12 @@ async fn run(
     guard: StreamGuard,
     app: AppState,
     covariance: bool,
+    binary: bool,
     span: tracing::Span,
 ) {
     let session = Arc::clone(guard.session());
     app.metrics.ws_connections.inc();
-    span.in_scope(|| tracing::info!(session = %session.id(), "stream opened"));
+    span.in_scope(|| tracing::info!(session = %session.id(), binary, "stream opened"));
     let (mut close_tx, mut close_rx) = oneshot::channel();
     // Shutdown and session deletion are watched by a small task of their own, so that the
     // per-message loop never polls a cancellation token (each poll takes the token's lock).
@@ -194,6 +208,8 @@ async fn run(
         deadline: app.config.overload_deadline().map(|d| d.as_secs_f64()),
         clock: StreamClock::new(),
     };
+    // The binary answers' encoder, on a session that negotiated `microswim.bin.v1`.
+    let mut encoder = binary.then(ReplyEncoder::new);
     let mut out = Outbox::new(app.config.ws_queue_depth);
     let every = app.config.ws_ping_interval();
     let mut ping = tokio::time::interval_at(Instant::now() + every, every);
@@ -251,10 +267,22 @@ async fn run(
                 last_rx = Instant::now();
                 None
             }
-            Event::Incoming(Message::Binary(_)) => close_frame(
-                close_code::UNSUPPORTED_DATA,
-                "binary messages are not supported; send JSON text",
-            ),
+            Event::Incoming(Message::Binary(bytes)) => match encoder.as_mut() {
+                Some(encoder) => {
+                    last_rx = Instant::now();
+                    if !closing {
+                        let idle_seen = std::mem::take(&mut out.read_idle);
+                        let (reply, seq, pending) =
+                            handler.handle_binary(encoder, &bytes, last_rx, idle_seen);
+                        out.submit(reply, seq, pending, &app.metrics);
+                    }
+                    None
+                }
+                None => close_frame(
+                    close_code::UNSUPPORTED_DATA,
+                    "binary messages need the subprotocol microswim.bin.v1; send JSON text",
+                ),
+            },
             Event::Incoming(Message::Close(_)) | Event::Ended | Event::WriteFailed => break,
             Event::ReadFailed(e) => {
                 if is_too_big(e) && !closing {
@@ -595,6 +623,15 @@ struct Handler<'a> {
     clock: StreamClock,
 }
 
+/// What a single frame came to, before its answer is encoded (as JSON or binary).
+#[allow(clippy::large_enum_variant)] // built and encoded at once, never stored
+enum Single {
+    /// Stepped.
+    Stepped(StepOutput),
+    /// Read too late: answered `overloaded`, not stepped.
+    Shed(WsOverloaded),
+}
+
 impl Handler<'_> {
     /// Parses and executes one message read at `arrival`; returns the answer, the `seq` it
     /// answers and the store write that must commit before the answer may be sent.
@@ -614,11 +651,7 @@ impl Handler<'_> {
             }
         };
         let seq = req.seq;
-        let arrival = arrival.saturating_duration_since(self.opened).as_secs_f64();
-        if let Some(deadline) = self.deadline {
-            let nothing_waited = idle_seen && !self.app.overload.server_behind(deadline);
-            self.clock.note_pause(arrival, nothing_waited, deadline);
-        }
+        let arrival = self.arrived(arrival, idle_seen);
         let (answer, pending) = self.execute(req, arrival).unwrap_or_else(|e| {
             let error = WsServerMessage::Error(WsError {
                 seq,
@@ -629,22 +662,80 @@ impl Handler<'_> {
         (encode(&answer), seq, pending)
     }
 
+    /// Reads one binary frame (`microswim.bin.v1`) at `arrival` and executes it as
+    /// [`Handler::handle`] does a JSON `frame`: the same validation, overload rule and step.
+    /// The answer is a binary `estimate` or `overloaded`, or a JSON `error`.
+    fn handle_binary(
+        &mut self,
+        encoder: &mut ReplyEncoder,
+        bytes: &[u8],
+        arrival: Instant,
+        idle_seen: bool,
+    ) -> (Message, Option<u64>, Pending) {
+        let (seq, frame) = match binary::decode_frame(bytes) {
+            Ok(read) => read,
+            Err(e) => {
+                let seq = binary::frame_seq(bytes);
+                return (error_message(seq, e.into()), seq, Pending::none());
+            }
+        };
+        let arrival = self.arrived(arrival, idle_seen);
+        match frame.validate().and_then(|f| self.single(seq, &f, arrival)) {
+            Ok((Single::Stepped(out), pending)) => {
+                let reply = EstimateReply::new(&out, self.covariance);
+                (Message::Binary(encoder.estimate(seq, &reply)), seq, pending)
+            }
+            Ok((Single::Shed(o), pending)) => {
+                (Message::Binary(encoder.overloaded(&o)), seq, pending)
+            }
+            Err(e) => (error_message(seq, e), seq, Pending::none()),
+        }
+    }
+
+    /// The arrival time on the stream's clock (s since the stream opened), after telling the
+    /// clock whether the stream paused (`idle_seen`: its socket was found empty since the
+    /// last message).
+    fn arrived(&mut self, arrival: Instant, idle_seen: bool) -> f64 {
+        let arrival = arrival.saturating_duration_since(self.opened).as_secs_f64();
+        if let Some(deadline) = self.deadline {
+            let nothing_waited = idle_seen && !self.app.overload.server_behind(deadline);
+            self.clock.note_pause(arrival, nothing_waited, deadline);
+        }
+        arrival
+    }
+
     /// The `overloaded` answer to a message of `n` frames whose lateness is `lateness`, if
     /// that is past the deadline (counted; nothing else is touched).
-    fn overloaded(&self, seq: Option<u64>, n: usize, lateness: f64) -> Option<WsServerMessage> {
+    fn overloaded(&self, seq: Option<u64>, n: usize, lateness: f64) -> Option<WsOverloaded> {
         let deadline = self.deadline?;
         if lateness <= deadline {
             return None;
         }
         self.app.metrics.observe_overloaded(n as u64);
         let (command, frames) = self.session.in_force();
-        Some(WsServerMessage::Overloaded(WsOverloaded {
+        Some(WsOverloaded {
             seq,
             frames,
             lateness,
             deadline,
             command: crate::api::dto::reply::CommandDto::new(&command),
-        }))
+        })
+    }
+
+    /// One validated frame, JSON or binary: answered `overloaded` if read too late, else
+    /// stepped (the stream's clock then takes its time).
+    fn single(
+        &mut self,
+        seq: Option<u64>,
+        f: &FrameInput,
+        arrival: f64,
+    ) -> Result<(Single, Pending), ApiError> {
+        if let Some(shed) = self.overloaded(seq, 1, self.clock.lateness(arrival, f.t)) {
+            return Ok((Single::Shed(shed), Pending::none()));
+        }
+        let (out, pending) = self.session.step(f, &self.app.metrics)?;
+        self.clock.commit(arrival, f.t);
+        Ok((Single::Stepped(out), pending))
     }
 
     fn execute(
@@ -679,15 +770,14 @@ impl Handler<'_> {
             )),
             WsOp::Frame | WsOp::Frames => match req.into_frames(app.config.max_batch_frames)? {
                 Frames::Single(f) => {
-                    if let Some(shed) = self.overloaded(seq, 1, self.clock.lateness(arrival, f.t)) {
-                        return Ok((shed, Pending::none()));
-                    }
-                    let (out, pending) = self.session.step(&f, &app.metrics)?;
-                    self.clock.commit(arrival, f.t);
-                    let reply = WsServerMessage::Estimate(WsEstimate {
-                        seq,
-                        reply: EstimateReply::new(&out, self.covariance),
-                    });
+                    let (answer, pending) = self.single(seq, &f, arrival)?;
+                    let reply = match answer {
+                        Single::Stepped(out) => WsServerMessage::Estimate(WsEstimate {
+                            seq,
+                            reply: EstimateReply::new(&out, self.covariance),
+                        }),
+                        Single::Shed(o) => WsServerMessage::Overloaded(o),
+                    };
                     Ok((reply, pending))
                 }
                 Frames::Batch(frames) => {
@@ -695,7 +785,7 @@ impl Handler<'_> {
                     let newest = frames.iter().map(|f| f.t).fold(f64::NEG_INFINITY, f64::max);
                     let lateness = self.clock.lateness(arrival, newest);
                     if let Some(shed) = self.overloaded(seq, frames.len(), lateness) {
-                        return Ok((shed, Pending::none()));
+                        return Ok((WsServerMessage::Overloaded(shed), Pending::none()));
                     }
                     let mut out = Vec::with_capacity(frames.len());
                     let pending = self.session.step_batch(&frames, &app.metrics, &mut out)?;
