@@ -198,3 +198,98 @@ fn robust_wrapper_without_rewind_does_not_allocate_per_frame() {
         );
     }
 }
+
+/// The binary stream's codec: reading a frame (layout, then the JSON path's validation),
+/// building the reply and writing it allocate nothing per frame once the encoder's buffer
+/// exists (the answers are dropped as the socket writes them); the JSON path's parse and
+/// encode, for comparison, allocate a few times per frame.
+#[test]
+fn the_binary_codec_does_not_allocate_per_frame() {
+    use microswim::api::dto::EstimateReply;
+    use microswim::api::dto::binary::{ReplyEncoder, decode_frame, encode_frame};
+    use microswim::api::dto::frame::{AppliedDto, FrameDto};
+    let text = std::fs::read_to_string(
+        microswim::data::golden_dir().join("circle_default.ultrasound.csv"),
+    )
+    .unwrap();
+    let run = UltrasoundRun::parse(&text).unwrap();
+    let spec = microswim::api::dto::CreateSession::default()
+        .resolve()
+        .unwrap();
+    let session =
+        microswim::session::Session::new(microswim::ids::SessionId::random(), spec).unwrap();
+    let metrics = microswim::metrics::Metrics::new().unwrap();
+    // The frames as a client sends them, and what the session made of each (outside the
+    // count: the step itself is the estimator's, counted above).
+    let mut frames = Vec::new();
+    let mut outputs = Vec::new();
+    for (k, f) in run.frames.iter().enumerate().take(300) {
+        let dto = FrameDto {
+            t: f.t,
+            x: f.x,
+            y: f.y,
+            vx: None,
+            vy: None,
+            applied: Some(AppliedDto {
+                force: Some(f.force),
+                torque: Some(f.torque),
+                amplitudes: None,
+            }),
+        };
+        let bytes = encode_frame(Some(k as u64), &dto).unwrap();
+        let (out, _) = session.step(&dto.validate().unwrap(), &metrics).unwrap();
+        frames.push(bytes);
+        outputs.push(out);
+    }
+    let mut encoder = ReplyEncoder::new();
+    drop(encoder.estimate(None, &EstimateReply::new(&outputs[0], false)));
+    let before = allocations();
+    let mut written = 0;
+    for (bytes, out) in frames.iter().zip(&outputs) {
+        let (seq, dto) = decode_frame(bytes).unwrap();
+        let input = dto.validate().unwrap();
+        std::hint::black_box(&input);
+        let answer = encoder.estimate(seq, &EstimateReply::new(out, false));
+        written += answer.len();
+        drop(std::hint::black_box(answer));
+    }
+    let binary = allocations() - before;
+    let gated = outputs
+        .iter()
+        .filter(|o| !EstimateReply::new(o, false).diagnostics.gated.is_empty())
+        .count();
+    // The JSON path's parse and encode of the same frames (ws.rs: `parse_json`, `encode`).
+    let messages: Vec<String> = frames
+        .iter()
+        .map(|b| {
+            let (seq, dto) = decode_frame(b).unwrap();
+            let mut v = serde_json::to_value(dto).unwrap();
+            v["op"] = "frame".into();
+            v["seq"] = seq.into();
+            v.to_string()
+        })
+        .collect();
+    let before = allocations();
+    for (msg, out) in messages.iter().zip(&outputs) {
+        let req: microswim::api::dto::FrameMessage =
+            microswim::api::problem::parse_json(msg.as_bytes()).unwrap();
+        let reply = microswim::api::dto::ws::WsEstimate {
+            seq: req.seq,
+            reply: EstimateReply::new(out, false),
+        };
+        std::hint::black_box(serde_json::to_vec(&reply).unwrap());
+    }
+    let json = allocations() - before;
+    eprintln!(
+        "{} frames ({gated} with a gated channel): binary codec {binary} allocations \
+         ({written} bytes written), JSON parse + encode {json}",
+        frames.len()
+    );
+    assert!(gated > 0, "the frames exercise a gated reply");
+    assert_eq!(
+        binary,
+        0,
+        "{binary} allocations in {} binary frames",
+        frames.len()
+    );
+}

@@ -22,10 +22,10 @@ use bytes::{BufMut, Bytes, BytesMut};
 
 use super::frame::{AmplitudesDto, AppliedDto, FrameDto};
 use super::reply::{
-    AppliedOutDto, AppliedSourceDto, CareDto, ChannelDto, ChannelOutcomeDto, ChannelsDto,
-    CommandDto, CommandSourceDto, DiagnosticsDto, EstimateDto, EstimateReply, FrequenciesDto,
-    GainDto, HealthDto, ImplausibleDto, InnovationDto, NisWindowDto, ResetReasonDto, SaturationDto,
-    StaleDto, StdDto, TorqueGateDto, TorqueSignDto, TrackingDto,
+    AppliedOutDto, AppliedSourceDto, CareDto, ChannelOutcomeDto, ChannelsDto, CommandDto,
+    CommandSourceDto, DiagnosticsDto, EstimateDto, EstimateReply, FrequenciesDto, GainDto,
+    GatedDto, HealthDto, ImplausibleDto, InnovationDto, NisWindowDto, ResetReasonDto,
+    SaturationDto, StaleDto, StdDto, TorqueGateDto, TorqueSignDto, TrackingDto,
 };
 use super::ws::WsOverloaded;
 use crate::api::problem::{ApiError, ProblemType};
@@ -918,13 +918,6 @@ fn decode_estimate(b: &[u8]) -> Result<(Option<u64>, EstimateReply), WireError> 
     } else {
         None
     };
-    let names = [ChannelDto::X, ChannelDto::Y, ChannelDto::Vx, ChannelDto::Vy];
-    let gated = [channels.x, channels.y, channels.vx, channels.vy]
-        .iter()
-        .zip(names)
-        .filter(|(c, _)| **c == ChannelOutcomeDto::Gated)
-        .map(|(_, n)| n)
-        .collect();
     let reply = EstimateReply {
         t,
         frame,
@@ -958,7 +951,7 @@ fn decode_estimate(b: &[u8]) -> Result<(Option<u64>, EstimateReply), WireError> 
             nis,
             nis_dof,
             channels,
-            gated,
+            gated: GatedDto::of(channels),
             normalized_innovation: InnovationDto {
                 x: ni_x,
                 y: ni_y,

@@ -241,6 +241,43 @@ pub struct ChannelsDto {
     pub vy: ChannelOutcomeDto,
 }
 
+/// The channels rejected by the χ² gate in a frame, in the order x, y, vx, vy: a list on the
+/// wire, kept as the channels' outcomes, so that building a reply allocates nothing.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct GatedDto(ChannelsDto);
+
+impl GatedDto {
+    /// The gated channels among `channels`.
+    pub fn of(channels: ChannelsDto) -> Self {
+        GatedDto(channels)
+    }
+
+    /// The gated channels, in order.
+    pub fn iter(&self) -> impl Iterator<Item = ChannelDto> {
+        let c = self.0;
+        [
+            (c.x, ChannelDto::X),
+            (c.y, ChannelDto::Y),
+            (c.vx, ChannelDto::Vx),
+            (c.vy, ChannelDto::Vy),
+        ]
+        .into_iter()
+        .filter(|(o, _)| *o == ChannelOutcomeDto::Gated)
+        .map(|(_, n)| n)
+    }
+
+    /// No channel was gated.
+    pub fn is_empty(&self) -> bool {
+        self.iter().next().is_none()
+    }
+}
+
+impl Serialize for GatedDto {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        s.collect_seq(self.iter())
+    }
+}
+
 /// Normalised innovation ν/√s per channel (0 when absent; null when it exceeds the range of
 /// f64, as for an absurd reading such as y = 1e308 m, which is gated).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, ToSchema)]
@@ -403,7 +440,8 @@ pub struct DiagnosticsDto {
     /// Outcome per channel.
     pub channels: ChannelsDto,
     /// Channels rejected by the χ² gate in this frame.
-    pub gated: Vec<ChannelDto>,
+    #[schema(value_type = Vec<ChannelDto>)]
+    pub gated: GatedDto,
     /// Normalised innovations.
     pub normalized_innovation: InnovationDto,
     /// Gain method.
@@ -464,14 +502,12 @@ impl EstimateReply {
         let s = e.std();
         let c = &o.command;
         let channels = e.channels.map(ChannelOutcomeDto::from);
-        let names = [ChannelDto::X, ChannelDto::Y, ChannelDto::Vx, ChannelDto::Vy];
-        let gated = e
-            .channels
-            .iter()
-            .zip(names)
-            .filter(|(c, _)| **c == ChannelOutcome::Gated)
-            .map(|(_, n)| n)
-            .collect();
+        let channels = ChannelsDto {
+            x: channels[0],
+            y: channels[1],
+            vx: channels[2],
+            vy: channels[3],
+        };
         let ni = e.normalized_innovation;
         EstimateReply {
             t: e.t,
@@ -502,13 +538,8 @@ impl EstimateReply {
             diagnostics: DiagnosticsDto {
                 nis: e.nis,
                 nis_dof: e.nis_dof,
-                channels: ChannelsDto {
-                    x: channels[0],
-                    y: channels[1],
-                    vx: channels[2],
-                    vy: channels[3],
-                },
-                gated,
+                channels,
+                gated: GatedDto::of(channels),
                 normalized_innovation: {
                     let finite = |v: f64| v.is_finite().then_some(v);
                     InnovationDto {

@@ -326,7 +326,12 @@ fn full_reply() -> EstimateReply {
                 vx: ChannelOutcomeDto::Accepted,
                 vy: ChannelOutcomeDto::Gated,
             },
-            gated: vec![ChannelDto::X, ChannelDto::Vy],
+            gated: GatedDto::of(ChannelsDto {
+                x: ChannelOutcomeDto::Gated,
+                y: ChannelOutcomeDto::Reacquired,
+                vx: ChannelOutcomeDto::Accepted,
+                vy: ChannelOutcomeDto::Gated,
+            }),
             normalized_innovation: InnovationDto {
                 x: Some(next()),
                 y: Some(next()),
@@ -391,7 +396,7 @@ fn bare_reply() -> EstimateReply {
         vx: ChannelOutcomeDto::Absent,
         vy: ChannelOutcomeDto::Absent,
     };
-    d.gated = Vec::new();
+    d.gated = GatedDto::of(d.channels);
     d.normalized_innovation = InnovationDto {
         x: None,
         y: None,
