@@ -85,7 +85,8 @@ fn exactly_one_of(doc: &mut OpenApi, name: &str, a: &str, b: &str) {
 }
 
 /// A WebSocket route answers 400 unless the request is an upgrade (axum's
-/// `WebSocketUpgrade`): the four handshake headers of RFC 6455 are required.
+/// `WebSocketUpgrade`): the four handshake headers of RFC 6455 are required. The stream also
+/// takes the optional `Sec-WebSocket-Protocol` (binary frames).
 fn upgrade_headers(doc: &mut OpenApi) {
     let header = |name: &str, description: &str, schema: ObjectBuilder| {
         let mut p = Parameter::new(name);
@@ -124,6 +125,21 @@ fn upgrade_headers(doc: &mut OpenApi) {
                 .get_or_insert_with(Vec::new)
                 .extend(headers.iter().cloned().map(RefOr::T));
         }
+    }
+    // The stream's binary encoding is chosen by subprotocol; any other offer leaves it JSON.
+    let mut protocol = header(
+        "Sec-WebSocket-Protocol",
+        "Subprotocols the client offers (RFC 6455 §4.1). `microswim.bin.v1` selects binary \
+         frames and answers (echoed in the 101 answer; layout in docs/api.md, \"Binary \
+         frames\"); without it, or with only others (none is selected), the stream is JSON \
+         text.",
+        text(),
+    );
+    protocol.required = Required::False;
+    if let Some(op) = operation(doc, "/v1/sessions/{id}/stream", "get") {
+        op.parameters
+            .get_or_insert_with(Vec::new)
+            .push(RefOr::T(protocol));
     }
 }
 
