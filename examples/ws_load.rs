@@ -22,6 +22,12 @@
 //! not in flight during a pause, and for those sent well after one (the server between pauses).
 //! `--probe-pauses --duration 20` measures the idle machine's pauses alone.
 //!
+//! `--binary` streams binary frames instead of JSON (the subprotocol `microswim.bin.v1`,
+//! docs/api.md "Binary frames"): the same frames, answered by binary `estimate`s. Both
+//! encodings read only what they need of an answer (the JSON `op` and `seq`, the binary type
+//! and `seq`), so runs with and without it, alternated, compare the server's cost per frame
+//! of the two encodings.
+//!
 //! `--observers K` also opens K read-only watchers (`GET /v1/sessions/{id}/watch`) on every
 //! session, on a client thread of their own, and prints what they received and missed: run
 //! `--sessions 1 --observers 0` and `--observers 20` one after the other to see what the
@@ -31,7 +37,10 @@ use std::time::{Duration, Instant};
 
 use clap::Parser;
 use futures_util::{SinkExt, StreamExt};
+use microswim::api::dto::binary;
+use microswim::api::dto::frame::{AppliedDto, FrameDto};
 use tokio_tungstenite::tungstenite::Message;
+use tokio_tungstenite::tungstenite::client::IntoClientRequest;
 
 #[derive(Debug, Parser)]
 #[command(about = "WebSocket load generator for microswim (loopback only)")]
@@ -76,6 +85,10 @@ struct Args {
     /// Read-only watchers per session (`/watch`), on a client thread of their own (≤ 64).
     #[arg(long, default_value_t = 0)]
     observers: usize,
+    /// Send binary frames and read binary answers (subprotocol `microswim.bin.v1`) instead
+    /// of JSON text.
+    #[arg(long)]
+    binary: bool,
 }
 
 const RING: usize = 4096;
@@ -230,7 +243,7 @@ async fn run(args: Args) {
     let base = args.url.trim_end_matches('/').to_string();
     let client = reqwest::Client::new();
     println!(
-        "ws_load: {} sessions, {}, {} s (+{} s warm-up), estimator {}",
+        "ws_load: {} sessions, {}, {} s (+{} s warm-up), estimator {}, {} frames",
         args.sessions,
         if args.flood {
             format!("flood with {} in flight", args.window)
@@ -239,7 +252,12 @@ async fn run(args: Args) {
         },
         args.duration,
         args.warmup,
-        args.estimator
+        args.estimator,
+        if args.binary {
+            "binary (microswim.bin.v1)"
+        } else {
+            "JSON"
+        }
     );
 
     // Memory per idle session.
@@ -268,6 +286,7 @@ async fn run(args: Args) {
         stop: Duration::from_secs_f64(args.warmup + args.duration),
         rate: args.rate,
         flood: args.flood.then_some(args.window.max(1)),
+        binary: args.binary,
     };
     // Each client thread runs its own single-threaded runtime and owns every `threads`-th
     // connection: no work stealing and no cross-thread wake-ups per frame. `--multi-thread`
@@ -670,6 +689,8 @@ struct StreamCfg {
     stop: Duration,
     rate: f64,
     flood: Option<usize>,
+    /// Binary frames (`microswim.bin.v1`) instead of JSON.
+    binary: bool,
 }
 
 type Ws =
@@ -703,7 +724,14 @@ fn stream_shard(
             let config = tokio_tungstenite::tungstenite::protocol::WebSocketConfig::default()
                 .read_buffer_size(4096)
                 .write_buffer_size(0);
-            let (ws, _) = tokio_tungstenite::connect_async_with_config(url, Some(config), true)
+            let mut request = url.into_client_request().expect("stream URL");
+            if cfg.binary {
+                request.headers_mut().insert(
+                    "Sec-WebSocket-Protocol",
+                    binary::SUBPROTOCOL.parse().expect("a header value"),
+                );
+            }
+            let (ws, _) = tokio_tungstenite::connect_async_with_config(request, Some(config), true)
                 .await
                 .expect("websocket connect");
             sockets.push((i, ws));
@@ -731,14 +759,42 @@ fn stream_shard(
     })
 }
 
-/// A frame of a 2 mm circle at 0.25 rad/s with a micrometre jitter (numbers written by
-/// serde_json's shortest round-trip formatter, cheaper than `Display` for f64).
-fn frame_json(seq: u64, t: f64) -> String {
+/// The thrust and torque every frame reports as applied (the circle run's).
+const APPLIED: (f64, f64) = (3.433e-9, 9.44e-13);
+
+/// The position of frame `seq` at `t`: a 2 mm circle at 0.25 rad/s with a micrometre jitter.
+fn circle(seq: u64, t: f64) -> (f64, f64) {
     let w = 0.25 * t - std::f64::consts::FRAC_PI_2;
     let jx = (t * 37.0 + seq as f64).sin() * 5e-6;
     let jy = (t * 53.0).cos() * 5e-6;
-    let x = 3.645e-3 + 2e-3 * w.cos() + jx;
-    let y = 3.645e-3 + 2e-3 * w.sin() + jy;
+    (
+        3.645e-3 + 2e-3 * w.cos() + jx,
+        3.645e-3 + 2e-3 * w.sin() + jy,
+    )
+}
+
+/// A frame as binary (the same frame as [`frame_json`]'s).
+fn frame_binary(seq: u64, t: f64) -> [u8; binary::FRAME_LEN] {
+    let (x, y) = circle(seq, t);
+    let frame = FrameDto {
+        t,
+        x: Some(x),
+        y: Some(y),
+        vx: None,
+        vy: None,
+        applied: Some(AppliedDto {
+            force: Some(APPLIED.0),
+            torque: Some(APPLIED.1),
+            amplitudes: None,
+        }),
+    };
+    binary::encode_frame(Some(seq), &frame).expect("force with torque")
+}
+
+/// A frame as JSON (numbers written by serde_json's shortest round-trip formatter, cheaper
+/// than `Display` for f64).
+fn frame_json(seq: u64, t: f64) -> String {
+    let (x, y) = circle(seq, t);
     let mut buf = Vec::with_capacity(160);
     let num = |buf: &mut Vec<u8>, v: f64| {
         serde_json::to_writer(&mut *buf, &v).expect("finite");
@@ -751,8 +807,49 @@ fn frame_json(seq: u64, t: f64) -> String {
     num(&mut buf, x);
     buf.extend_from_slice(br#","y":"#);
     num(&mut buf, y);
+    // `APPLIED`, as serde_json writes it.
     buf.extend_from_slice(br#","applied":{"force":3.433e-9,"torque":9.44e-13}}"#);
     String::from_utf8(buf).expect("JSON is UTF-8")
+}
+
+/// What an answer is, read as far as the generator needs (JSON: `op` and `seq` without a
+/// full parse; binary: the type byte and `seq`).
+enum Answer {
+    Estimate(u64),
+    Overloaded(u64),
+    Dropped,
+    /// An error (with its `seq`, if any) or anything else.
+    Other(Option<u64>),
+}
+
+fn answer_of(m: &Message) -> Option<Answer> {
+    match m {
+        Message::Text(text) => {
+            let text = text.as_str();
+            // The server writes `op` first.
+            if text.starts_with(r#"{"op":"dropped""#) {
+                return Some(Answer::Dropped);
+            }
+            let seq = seq_of(text);
+            Some(if text.starts_with(r#"{"op":"overloaded""#) {
+                Answer::Overloaded(seq?)
+            } else if text.starts_with(r#"{"op":"estimate""#) {
+                Answer::Estimate(seq?)
+            } else {
+                Answer::Other(seq)
+            })
+        }
+        Message::Binary(b) if b.len() >= 16 => {
+            let seq = (b[1] & binary::reply_flag::SEQ != 0)
+                .then(|| u64::from_le_bytes(b[8..16].try_into().expect("8 bytes")));
+            Some(match b[0] {
+                binary::kind::ESTIMATE => Answer::Estimate(seq?),
+                binary::kind::OVERLOADED => Answer::Overloaded(seq?),
+                _ => Answer::Other(seq),
+            })
+        }
+        _ => None,
+    }
 }
 
 /// Finds `"seq":N` in a reply without parsing the whole document.
@@ -778,6 +875,7 @@ async fn connection(
         stop,
         rate,
         flood,
+        binary,
         ..
     } = cfg;
     let mut sent = vec![Duration::ZERO; RING];
@@ -799,9 +897,14 @@ async fn connection(
     let mut outstanding = 0usize;
     macro_rules! send_one {
         () => {{
-            let frame = frame_json(seq, seq as f64 * dt + index as f64 * 1e-9);
+            let t = seq as f64 * dt + index as f64 * 1e-9;
+            let frame = if binary {
+                Message::binary(frame_binary(seq, t).to_vec())
+            } else {
+                Message::text(frame_json(seq, t))
+            };
             sent[seq as usize % RING] = t0.elapsed();
-            if ws.send(Message::text(frame)).await.is_err() {
+            if ws.send(frame).await.is_err() {
                 break;
             }
             seq += 1;
@@ -827,37 +930,34 @@ async fn connection(
             () = &mut drain, if !sending => break,
             m = ws.next() => {
                 let Some(Ok(m)) = m else { break };
-                let Message::Text(text) = m else { continue };
-                let text = text.as_str();
-                // The server writes `op` first.
-                if text.starts_with(r#"{"op":"dropped""#) {
-                    stats.dropped += 1;
-                    continue;
-                }
+                let Some(answer) = answer_of(&m) else { continue };
                 let now = t0.elapsed();
-                let Some(rseq) = seq_of(text) else { continue };
-                outstanding = outstanding.saturating_sub(1);
-                if text.starts_with(r#"{"op":"overloaded""#) {
-                    // Not stepped: the server read it later than its overload deadline.
-                    stats.overloaded += 1;
-                    let at = sent[rseq as usize % RING];
-                    if at >= warm && at < stop {
-                        stats
-                            .overloaded_us
-                            .push(now.saturating_sub(at).as_micros().min(u32::MAX as u128) as u32);
+                let since = |at: Duration| now.saturating_sub(at).as_micros().min(u32::MAX as u128) as u32;
+                match answer {
+                    Answer::Dropped => {
+                        stats.dropped += 1;
+                        continue;
                     }
-                } else if !text.starts_with(r#"{"op":"estimate""#) {
-                    stats.errors += 1;
-                } else {
-                    stats.replies += 1;
-                    let at = sent[rseq as usize % RING];
-                    if at >= warm && at < stop {
-                        stats
-                            .latencies_us
-                            .push(now.saturating_sub(at).as_micros().min(u32::MAX as u128) as u32);
-                        stats.sent_us.push(at.as_micros().min(u32::MAX as u128) as u32);
+                    Answer::Other(None) => continue,
+                    Answer::Other(Some(_)) => stats.errors += 1,
+                    Answer::Overloaded(rseq) => {
+                        // Not stepped: the server read it later than its overload deadline.
+                        stats.overloaded += 1;
+                        let at = sent[rseq as usize % RING];
+                        if at >= warm && at < stop {
+                            stats.overloaded_us.push(since(at));
+                        }
+                    }
+                    Answer::Estimate(rseq) => {
+                        stats.replies += 1;
+                        let at = sent[rseq as usize % RING];
+                        if at >= warm && at < stop {
+                            stats.latencies_us.push(since(at));
+                            stats.sent_us.push(at.as_micros().min(u32::MAX as u128) as u32);
+                        }
                     }
                 }
+                outstanding = outstanding.saturating_sub(1);
                 if !sending && outstanding == 0 {
                     break;
                 }
