@@ -5,6 +5,7 @@
 //! target/release/microswim serve --listen 127.0.0.1:8080 --log-format json 2>/dev/null &
 //! target/release/examples/ws_load --sessions 1000 --rate 30 --duration 30     # paced, 30 Hz each
 //! target/release/examples/ws_load --sessions 64 --flood --window 8 --duration 20  # max throughput
+//! target/release/examples/ws_load --sessions 300 --duration 15 --binary         # binary frames
 //! ```
 //!
 //! Each session streams a synthetic circle (with a micrometre jitter and the circle run's
