@@ -118,12 +118,21 @@ fn estimates_on_the_golden_runs_match_the_reference() {
         assert_eq!((run, cfg), (run_now, cfg_now));
         for c in 0..9 {
             let (a, b) = (got[c], want[c]);
-            assert_eq!(a.is_nan(), b.is_nan(), "{run} {cfg} t = {} column {c}", want[0]);
+            assert_eq!(
+                a.is_nan(),
+                b.is_nan(),
+                "{run} {cfg} t = {} column {c}",
+                want[0]
+            );
             if b.is_nan() {
                 continue;
             }
             // The gains are printed with 9 decimals in the 75e387c reference: 1e-9 absolute.
-            let tol = if c >= 7 { 1e-9 } else { 1e-9 * b.abs().max(1e-3 * scale[c]) };
+            let tol = if c >= 7 {
+                1e-9
+            } else {
+                1e-9 * b.abs().max(1e-3 * scale[c])
+            };
             let err = (a - b).abs();
             worst = worst.max(err / b.abs().max(1e-3 * scale[c]).max(1e-300));
             assert!(
@@ -133,5 +142,8 @@ fn estimates_on_the_golden_runs_match_the_reference() {
             );
         }
     }
-    eprintln!("{} rows within 1e-9; worst relative difference {worst:e}", now.len());
+    eprintln!(
+        "{} rows within 1e-9; worst relative difference {worst:e}",
+        now.len()
+    );
 }

@@ -8,7 +8,7 @@ mod common;
 use std::time::Duration;
 
 use common::{recv, send, shared_data, spawn};
-use futures_util::{SinkExt, StreamExt};
+use futures_util::SinkExt;
 use microswim::api::dto::binary::{self, Reply};
 use microswim::api::dto::frame::{AmplitudesDto, AppliedDto, FrameDto};
 use microswim::api::dto::ws::WsEstimate;
@@ -48,20 +48,6 @@ async fn binary_stream(app: &common::TestApp, id: &str, query: &str) -> common::
     .await;
     assert_eq!(chosen.as_deref(), Some(binary::SUBPROTOCOL));
     ws
-}
-
-/// The next message, binary or text (answering pings on the way), within 10 s.
-async fn next(ws: &mut common::Ws) -> Message {
-    loop {
-        let m = tokio::time::timeout(Duration::from_secs(10), ws.next())
-            .await
-            .expect("no message within 10 s")
-            .expect("stream ended")
-            .expect("websocket error");
-        if !matches!(m, Message::Ping(_) | Message::Pong(_)) {
-            return m;
-        }
-    }
 }
 
 /// A binary answer, as the JSON answer would give it (`op` first, as the server writes).
@@ -139,8 +125,8 @@ async fn circle_default_streamed_binary_equals_the_json_stream_bit_for_bit() {
             send(&mut jws, common::run_frame_msg(&run, k)).await;
             let frame = binary::encode_frame(Some(k as u64), &run_frame(&run, k)).unwrap();
             send_binary(&mut bws, &frame).await;
-            let j = next(&mut jws).await;
-            let b = next(&mut bws).await;
+            let j = common::next_message(&mut jws).await;
+            let b = common::next_message(&mut bws).await;
             bytes_json += j.len();
             bytes_bin += b.len();
             let (j, b) = (text(&j), as_json(&b));
@@ -198,7 +184,7 @@ async fn refused_binary_frames_get_the_json_paths_problem_naming_the_field() {
     )
     .await;
     assert_eq!(recv(&mut jws).await["op"], "estimate");
-    assert_eq!(as_json(&next(&mut bws).await)["frame"], 1);
+    assert_eq!(as_json(&common::next_message(&mut bws).await)["frame"], 1);
 
     // Refused by the value rules: the same problem over both encodings.
     let mut negative = good(0.1);
@@ -228,7 +214,7 @@ async fn refused_binary_frames_get_the_json_paths_problem_naming_the_field() {
         send(&mut jws, as_msg(seq, &f)).await;
         send_binary(&mut bws, &binary::encode_frame(Some(seq), &f).unwrap()).await;
         let j = recv(&mut jws).await;
-        let b = text(&next(&mut bws).await);
+        let b = text(&common::next_message(&mut bws).await);
         assert_eq!(b["op"], "error", "{b}");
         assert_eq!(b, j, "seq {seq}");
         assert_eq!(b["seq"], seq);
@@ -247,7 +233,7 @@ async fn refused_binary_frames_get_the_json_paths_problem_naming_the_field() {
             let mut m = binary::encode_frame(Some(7), &good(0.2)).unwrap();
             m[at..at + 8].copy_from_slice(&bad.to_le_bytes());
             send_binary(&mut bws, &m).await;
-            let b = text(&next(&mut bws).await);
+            let b = text(&common::next_message(&mut bws).await);
             assert_eq!(b["op"], "error");
             assert_eq!(b["seq"], 7);
             assert_eq!(
@@ -289,7 +275,7 @@ async fn refused_binary_frames_get_the_json_paths_problem_naming_the_field() {
         (kind.to_vec(), "type", None),
     ] {
         send_binary(&mut bws, &bytes).await;
-        let b = text(&next(&mut bws).await);
+        let b = text(&common::next_message(&mut bws).await);
         assert_eq!(b["op"], "error", "{b}");
         assert_eq!(b["seq"], json!(seq), "{b}");
         assert_eq!(
@@ -307,7 +293,7 @@ async fn refused_binary_frames_get_the_json_paths_problem_naming_the_field() {
     )
     .await;
     let j = recv(&mut jws).await;
-    let b = as_json(&next(&mut bws).await);
+    let b = as_json(&common::next_message(&mut bws).await);
     assert_eq!(b, j);
     assert_eq!(b["frame"], 2);
     app.stop().await;
@@ -340,7 +326,7 @@ async fn a_binary_session_keeps_json_for_everything_but_frames_and_their_answers
         &binary::encode_frame(Some(1), &frame(0.0)).unwrap(),
     )
     .await;
-    let first = as_json(&next(&mut ws).await);
+    let first = as_json(&common::next_message(&mut ws).await);
     assert_eq!(
         (first["seq"].as_u64(), first["frame"].as_u64()),
         (Some(1), Some(1))
@@ -352,7 +338,7 @@ async fn a_binary_session_keeps_json_for_everything_but_frames_and_their_answers
         json!({"op": "frame", "seq": 2, "t": 0.05, "x": 3.6456e-3}),
     )
     .await;
-    let second = text(&next(&mut ws).await);
+    let second = text(&common::next_message(&mut ws).await);
     assert_eq!(
         (second["op"].as_str(), second["frame"].as_u64()),
         (Some("estimate"), Some(2))
@@ -363,15 +349,15 @@ async fn a_binary_session_keeps_json_for_everything_but_frames_and_their_answers
         json!({"op": "frames", "seq": 3, "frames": [{"t": 0.1, "x": 3.6457e-3}, {"t": 0.15, "y": 1.6451e-3}]}),
     )
     .await;
-    let batch = text(&next(&mut ws).await);
+    let batch = text(&common::next_message(&mut ws).await);
     assert_eq!(batch["op"], "estimates", "{batch}");
     assert_eq!(batch["results"].as_array().unwrap().len(), 2);
     // The watchdog's command is pushed as JSON text.
-    let pushed = text(&next(&mut ws).await);
+    let pushed = text(&common::next_message(&mut ws).await);
     assert_eq!(pushed["op"], "command", "{pushed}");
     assert_eq!(pushed["command"]["source"], "watchdog");
     send(&mut ws, json!({"op": "reset", "seq": 4})).await;
-    let reset = text(&next(&mut ws).await);
+    let reset = text(&common::next_message(&mut ws).await);
     assert_eq!(
         (reset["op"].as_str(), reset["seq"].as_u64()),
         (Some("reset"), Some(4))
@@ -379,7 +365,7 @@ async fn a_binary_session_keeps_json_for_everything_but_frames_and_their_answers
     let frames = reset["frames"].as_u64().unwrap();
     // After the reset, binary frames again.
     send_binary(&mut ws, &binary::encode_frame(None, &frame(0.0)).unwrap()).await;
-    let after = as_json(&next(&mut ws).await);
+    let after = as_json(&common::next_message(&mut ws).await);
     assert_eq!(after["op"], "estimate");
     assert_eq!(after["seq"], Value::Null);
     assert_eq!(after["frame"], frames + 1);
@@ -416,7 +402,7 @@ async fn a_late_binary_frame_is_answered_with_a_binary_overloaded() {
         k += 1;
         let f = binary::encode_frame(Some(k), &frame((k - 1) as f64 * 1e-3)).unwrap();
         send_binary(&mut ws, &f).await;
-        let m = next(&mut ws).await;
+        let m = common::next_message(&mut ws).await;
         let Message::Binary(b) = &m else {
             panic!("{m:?}")
         };

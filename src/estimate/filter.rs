@@ -746,14 +746,7 @@ mod tests {
         let plant = SwimmerParams::default_preset().to_plant();
         let mut r = crate::sim::rng::Rng::new(5);
         for trial in 0..50 {
-            let q = State::new(
-                r.uniform(0.0, 7.0),
-                r.uniform(-1.0, 1.0),
-                r.uniform(0.0, 7.0),
-                r.uniform(-1.0, 1.0),
-                r.uniform(-20.0, 20.0),
-                r.uniform(-1.0, 1.0),
-            );
+            let q = crate::model::random_state(&mut r);
             let u = GeneralizedForce::new(3.4, 0.9);
             let jac = jacobian(&plant, &q, u);
             let step = rosenbrock_step(&plant, &q, u, &jac, 1.0 / 60.0);

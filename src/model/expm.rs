@@ -206,14 +206,7 @@ mod tests {
             let p = params.to_plant();
             let mut r = crate::sim::rng::Rng::new(7);
             for _ in 0..200 {
-                let q = State::new(
-                    r.uniform(0.0, 7.0),
-                    r.uniform(-1.0, 1.0),
-                    r.uniform(0.0, 7.0),
-                    r.uniform(-1.0, 1.0),
-                    r.uniform(-20.0, 20.0),
-                    r.uniform(-1.0, 1.0),
-                );
+                let q = crate::model::random_state(&mut r);
                 let j = jacobian(&p, &q, GeneralizedForce::new(3.4, 0.9));
                 for h in [1.0 / 240.0, 1.0 / 60.0, 1.0 / 30.0, 0.5] {
                     let x = j * h;
@@ -244,14 +237,7 @@ mod tests {
             let p = params.to_plant();
             let mut r = crate::sim::rng::Rng::new(11);
             for _ in 0..100 {
-                let q = State::new(
-                    r.uniform(0.0, 7.0),
-                    r.uniform(-1.0, 1.0),
-                    r.uniform(0.0, 7.0),
-                    r.uniform(-1.0, 1.0),
-                    r.uniform(-20.0, 20.0),
-                    r.uniform(-1.0, 1.0),
-                );
+                let q = crate::model::random_state(&mut r);
                 let j = jacobian(&p, &q, GeneralizedForce::new(force, 0.9));
                 assert!(has_pattern(&j, &JACOBIAN_ROWS));
                 for h in [1.0 / 240.0, 1.0 / 60.0, 1.0 / 30.0, 0.5] {

@@ -16,6 +16,20 @@ pub type State = nalgebra::SVector<f64, 6>;
 /// 6×6 matrix on the state (covariances, Jacobians, SDC matrices).
 pub type StateCov = nalgebra::SMatrix<f64, 6, 6>;
 
+/// A state from the box the tests linearise the model at: positions in [0, 7] mm, velocities
+/// within ±1 mm/s, heading within ±20 rad, yaw rate within ±1 rad/s.
+#[cfg(test)]
+pub(crate) fn random_state(r: &mut crate::sim::rng::Rng) -> State {
+    State::new(
+        r.uniform(0.0, 7.0),
+        r.uniform(-1.0, 1.0),
+        r.uniform(0.0, 7.0),
+        r.uniform(-1.0, 1.0),
+        r.uniform(-20.0, 20.0),
+        r.uniform(-1.0, 1.0),
+    )
+}
+
 /// Where each component of a [`State`] sits: `q[StateIndex::PHI]` is the heading φ.
 #[derive(Debug, Clone, Copy)]
 pub struct StateIndex;

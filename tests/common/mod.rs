@@ -260,19 +260,25 @@ pub async fn send(ws: &mut Ws, v: Value) {
     ws.send(Message::text(v.to_string())).await.unwrap();
 }
 
-/// The next text message as JSON (answering pings on the way), within 10 s.
-pub async fn recv(ws: &mut Ws) -> Value {
+/// The next message other than a ping or pong, binary or text, within 10 s.
+pub async fn next_message(ws: &mut Ws) -> Message {
     loop {
         let m = tokio::time::timeout(Duration::from_secs(10), ws.next())
             .await
             .expect("no message within 10 s")
             .expect("stream ended")
             .expect("websocket error");
-        match m {
-            Message::Text(t) => return serde_json::from_str(t.as_str()).unwrap(),
-            Message::Ping(_) | Message::Pong(_) => continue,
-            other => panic!("unexpected message {other:?}"),
+        if !matches!(m, Message::Ping(_) | Message::Pong(_)) {
+            return m;
         }
+    }
+}
+
+/// The next text message as JSON (answering pings on the way), within 10 s.
+pub async fn recv(ws: &mut Ws) -> Value {
+    match next_message(ws).await {
+        Message::Text(t) => serde_json::from_str(t.as_str()).unwrap(),
+        other => panic!("unexpected message {other:?}"),
     }
 }
 
