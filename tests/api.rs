@@ -523,13 +523,7 @@ async fn session_cap_answers_503() {
     let app = spawn(cfg).await;
     let a = app.create(json!({})).await;
     app.create(json!({})).await;
-    let res = app
-        .client
-        .post(app.url("/v1/sessions"))
-        .json(&json!({}))
-        .send()
-        .await
-        .unwrap();
+    let res = app.create_response(&json!({})).await;
     assert_eq!(res.status(), 503);
     assert_eq!(res.headers()["retry-after"], "5");
     let ct = res.headers()["content-type"].to_str().unwrap().to_string();

@@ -30,14 +30,8 @@ fn framed(t: f64, seq: u64) -> Value {
 /// The frames of a recording as exported (`type: frame` lines of the NDJSON export).
 async fn recorded(app: &common::TestApp, id: &str) -> Vec<Value> {
     let nd = app
-        .client
-        .get(app.url(&format!("/v1/recordings/{id}/export.ndjson")))
-        .send()
-        .await
-        .unwrap()
-        .text()
-        .await
-        .unwrap();
+        .get_text(&format!("/v1/recordings/{id}/export.ndjson"))
+        .await;
     nd.lines()
         .map(|l| serde_json::from_str::<Value>(l).unwrap())
         .filter(|v| v["type"] == "frame")
@@ -55,13 +49,7 @@ async fn overloaded_total(app: &common::TestApp) -> f64 {
 
 /// POST /v1/sessions with the default body: (status, Retry-After, body).
 async fn try_create(app: &common::TestApp) -> (u16, Option<String>, Value) {
-    let res = app
-        .client
-        .post(app.url("/v1/sessions"))
-        .json(&json!({}))
-        .send()
-        .await
-        .unwrap();
+    let res = app.create_response(&json!({})).await;
     let status = res.status().as_u16();
     let retry = res
         .headers()

@@ -58,8 +58,9 @@ pub struct Transition {
 }
 
 impl Transition {
-    /// `Φ_a`, dense.
-    pub fn matrix(&self) -> AugCov {
+    /// `Φ_a`, dense: the reference the structured propagation is tested against.
+    #[cfg(test)]
+    fn matrix(&self) -> AugCov {
         let mut m = AugCov::identity();
         m.fixed_view_mut::<6, 6>(0, 0).copy_from(&self.phi);
         m.fixed_view_mut::<6, N_CAL>(0, 6).copy_from(&self.gamma);

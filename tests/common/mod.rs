@@ -95,15 +95,19 @@ impl TestApp {
             .unwrap();
     }
 
-    /// Creates a session (asserting 201) and returns its id.
-    pub async fn create(&self, body: Value) -> String {
-        let res = self
-            .client
+    /// POST /v1/sessions with `body`: the response, whatever its status.
+    pub async fn create_response(&self, body: &Value) -> reqwest::Response {
+        self.client
             .post(self.url("/v1/sessions"))
-            .json(&body)
+            .json(body)
             .send()
             .await
-            .unwrap();
+            .unwrap()
+    }
+
+    /// Creates a session (asserting 201) and returns its id.
+    pub async fn create(&self, body: Value) -> String {
+        let res = self.create_response(&body).await;
         let status = res.status();
         let v: Value = res.json().await.unwrap();
         assert_eq!(status, 201, "{v}");
@@ -156,16 +160,21 @@ impl TestApp {
         ws
     }
 
-    /// The metrics text.
-    pub async fn metrics(&self) -> String {
+    /// The body of GET `path` as text, whatever its status.
+    pub async fn get_text(&self, path: &str) -> String {
         self.client
-            .get(self.url("/metrics"))
+            .get(self.url(path))
             .send()
             .await
             .unwrap()
             .text()
             .await
             .unwrap()
+    }
+
+    /// The metrics text.
+    pub async fn metrics(&self) -> String {
+        self.get_text("/metrics").await
     }
 }
 
