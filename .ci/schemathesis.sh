@@ -14,10 +14,13 @@
 # and response schemas; schema-valid requests accepted (positive_data_acceptance) and
 # schema-violating ones refused (negative_data_rejection); missing required headers and bad
 # credentials refused; undeclared methods 405 with `Allow`; deleted resources gone and
-# created ones available; one tenant's objects not another's. Nothing is excluded.
+# created ones available; one tenant's objects not another's. One check is off for one
+# sub-resource (the simulation, which a new session does not have; see the .toml).
 # `.ci/schemathesis.toml` (read with --config-file) widens, per operation and with its
 # reason, the statuses two checks accept: 101 for the WebSocket upgrades, and 422 for
 # schema-valid data where a rule spans several values or the session's state.
+# `.ci/schemathesis_hooks.py` closes a connection after a 101: schemathesis' HTTP client is not
+# a WebSocket client and would otherwise read the stream's frames as its next HTTP response.
 # Phases: examples, coverage, fuzzing and the stateful phase, which follows the document's
 # links (create a session → frames → ρ → replay and ρ jobs; see src/api/doc.rs).
 # The server must run with a high `auth_failures_per_min` (as .ci/live.sh starts it): the
@@ -60,7 +63,8 @@ echo "[schemathesis] authentication: ${MICROSWIM_API_KEY:+API key (header)}${MIC
 echo "[schemathesis] reports: $REPORT_DIR"
 t0=$SECONDS
 rc=0
-timeout --kill-after=10 "$TIMEOUT" "$VENV/bin/schemathesis" \
+SCHEMATHESIS_HOOKS="$ROOT/.ci/schemathesis_hooks.py" \
+  timeout --kill-after=10 "$TIMEOUT" "$VENV/bin/schemathesis" \
   --config-file "$ROOT/.ci/schemathesis.toml" run "$URL/openapi.json" \
   --url "$URL" \
   "${AUTH[@]}" \

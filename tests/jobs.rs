@@ -1,5 +1,5 @@
 //! The jobs API over HTTP: a ρ fit of the golden `circle_default` recording polled to
-//! completion and applied to a live session, cancellation, the bounded queue, malformed
+//! completion and applied to a live session, cancellation, deletion, the bounded queue, malformed
 //! datasets, and live WebSocket latency while a job runs.
 //!
 //! Debug builds (one SDC evaluation ≈ 1 s) use the debug budget of `golden_tuning` (12
@@ -240,7 +240,7 @@ async fn cancellation_is_prompt_and_the_queue_is_bounded() {
     assert_eq!(r["cancel_requested"], true);
     let j = wait_for_job(&app, a, Duration::from_secs(10), terminal).await;
     let took = t0.elapsed();
-    eprintln!("DELETE → cancelled in {:.0} ms", took.as_secs_f64() * 1e3);
+    eprintln!("cancel → cancelled in {:.0} ms", took.as_secs_f64() * 1e3);
     assert_eq!(j["state"], "cancelled", "{j}");
     assert!(took < Duration::from_secs(2), "cancellation took {took:?}");
     assert_eq!(j["result"]["fit"]["termination"], "cancelled");
@@ -264,6 +264,75 @@ async fn cancellation_is_prompt_and_the_queue_is_bounded() {
     let m = app.metrics().await;
     assert!(
         m.contains("microswim_jobs_total{state=\"cancelled\"} 3"),
+        "{m}"
+    );
+    app.stop().await;
+}
+
+/// `DELETE` is not a cancel: the job is gone (404, left out of the list), a running one stops
+/// and frees its worker for the next, and a finished one is forgotten too.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_deleted_job_is_gone_and_frees_its_worker() {
+    let app = spawn(microswim::config::ServiceConfig {
+        job_concurrency: 1,
+        job_queue_depth: 1,
+        ..config()
+    })
+    .await;
+    let (us, cam) = pair("circle_default");
+    let big = body(&us, &cam, 1_000_000);
+    let (_, a) = submit_job(&app, &big).await;
+    let (_, b) = submit_job(&app, &big).await;
+    let (a, b) = (a["id"].as_str().unwrap(), b["id"].as_str().unwrap());
+    wait_for_job(&app, a, Duration::from_secs(120), |j| {
+        j["state"] == "running"
+    })
+    .await;
+    let url = |id: &str| app.url(&format!("/v1/jobs/{id}"));
+
+    let res = app.client.delete(url(a)).send().await.unwrap();
+    assert_eq!(res.status(), 204);
+    let res = app.client.get(url(a)).send().await.unwrap();
+    assert_eq!(res.status(), 404);
+    let p: Value = res.json().await.unwrap();
+    assert_eq!(p["type"], "urn:microswim:problem:job-not-found", "{p}");
+    let list: Value = app
+        .client
+        .get(app.url("/v1/jobs"))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    let ids: Vec<&str> = list["jobs"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|j| j["id"].as_str().unwrap())
+        .collect();
+    assert_eq!(ids, [b], "{list}");
+    assert_eq!(
+        app.client.delete(url(a)).send().await.unwrap().status(),
+        404
+    );
+
+    // a's worker goes to b once a has stopped.
+    wait_for_job(&app, b, Duration::from_secs(30), |j| {
+        j["state"] == "running"
+    })
+    .await;
+    // A finished job is deleted too.
+    cancel_job(&app, b).await;
+    wait_for_job(&app, b, Duration::from_secs(30), terminal).await;
+    assert_eq!(
+        app.client.delete(url(b)).send().await.unwrap().status(),
+        204
+    );
+    assert_eq!(app.client.get(url(b)).send().await.unwrap().status(), 404);
+    let m = app.metrics().await;
+    assert!(
+        m.contains("microswim_jobs_total{state=\"cancelled\"} 2"),
         "{m}"
     );
     app.stop().await;

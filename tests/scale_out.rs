@@ -271,7 +271,7 @@ async fn jobs_are_answered_by_every_replica_and_move_when_their_replica_stops() 
     job_until(&b, &long, |j| j["state"] == "running").await;
     let res = b
         .client
-        .delete(b.url(&format!("/v1/jobs/{long}")))
+        .post(b.url(&format!("/v1/jobs/{long}/cancel")))
         .send()
         .await
         .unwrap();
@@ -294,11 +294,32 @@ async fn jobs_are_answered_by_every_replica_and_move_when_their_replica_stops() 
     let res = b.client.get(b.url("/v1/jobs")).send().await.unwrap();
     let list: Value = res.json().await.unwrap();
     assert_eq!(list["count"], 3, "{list}");
-    b.client
+    // Deleted while b runs it: the row goes at once, b stops it and writes nothing back.
+    let res = b
+        .client
         .delete(b.url(&format!("/v1/jobs/{moved}")))
         .send()
         .await
         .unwrap();
-    job_until(&b, &moved, |j| j["state"] == "cancelled").await;
+    assert_eq!(res.status(), 204);
+    let res = b
+        .client
+        .get(b.url(&format!("/v1/jobs/{moved}")))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(res.status(), 404);
+    // b's worker is freed within a heartbeat and the optimiser's next check.
+    let t0 = Instant::now();
+    while !b.state.jobs.list().is_empty() {
+        assert!(
+            t0.elapsed() < Duration::from_secs(5),
+            "the deleted job still runs on b"
+        );
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    let res = b.client.get(b.url("/v1/jobs")).send().await.unwrap();
+    let list: Value = res.json().await.unwrap();
+    assert_eq!(list["count"], 2, "the deleted job came back: {list}");
     b.stop().await;
 }

@@ -238,7 +238,7 @@ async fn bad_settings_conflicts_the_limit_stop_and_deletion() {
     // Stop: the feed ends before its next frame and the slot is free again.
     let res = app
         .client
-        .delete(app.url(&format!("/v1/sessions/{id}/simulation")))
+        .post(app.url(&format!("/v1/sessions/{id}/simulation/stop")))
         .send()
         .await
         .unwrap();
@@ -262,6 +262,31 @@ async fn bad_settings_conflicts_the_limit_stop_and_deletion() {
         (409, Some("urn:microswim:problem:simulation-conflict")),
         "{v}"
     );
+    // Deleting the simulation ends its feed and its status: 404 from then on, the session
+    // stays (with the frames fed) and cannot be simulated again.
+    let fourth = app.create(json!({})).await;
+    let (s, _, _) = start(&app, &fourth, json!({"duration_secs": 600})).await;
+    assert_eq!(s, 202);
+    let sim = app.url(&format!("/v1/sessions/{fourth}/simulation"));
+    let res = app.client.delete(&sim).send().await.unwrap();
+    assert_eq!(res.status(), 204);
+    let res = app.client.get(&sim).send().await.unwrap();
+    assert_eq!(res.status(), 404);
+    let gone: Value = res.json().await.unwrap();
+    assert_eq!(
+        gone["type"], "urn:microswim:problem:simulation-not-found",
+        "{gone}"
+    );
+    assert_eq!(app.client.delete(&sim).send().await.unwrap().status(), 404);
+    let res = app
+        .client
+        .get(app.url(&format!("/v1/sessions/{fourth}")))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(res.status(), 200);
+    let (s, v, _) = start(&app, &fourth, json!({})).await;
+    assert_eq!(s, 409, "{v}");
     // Deleting a simulated session ends its feed.
     let third = app.create(json!({})).await;
     let (s, _, _) = start(&app, &third, json!({"duration_secs": 600})).await;

@@ -156,12 +156,18 @@ const SESSION: &[(&str, &str)] = &[("id", "$response.body#/id")];
 /// The session of the request path.
 const SAME_SESSION: &[(&str, &str)] = &[("id", "$request.path.id")];
 
-/// A job's answer (`JobDto`): read it, cancel it.
+/// A job's answer (`JobDto`): read it, cancel it, delete it.
 const JOB: &[Target] = &[
     ("GetJob", "get_job", &[("id", "$response.body#/id")], None),
     (
         "CancelJob",
         "cancel_job",
+        &[("id", "$response.body#/id")],
+        None,
+    ),
+    (
+        "DeleteJob",
+        "delete_job",
         &[("id", "$response.body#/id")],
         None,
     ),
@@ -184,13 +190,16 @@ const LINKS: &[(&str, &str, &str, &[Target])] = &[
             ("StartSimulation", "start_simulation", SESSION, None),
         ],
     ),
-    // A simulation started: follow it (stopping keeps its final status readable, as a
-    // cancelled job's, so no link leads to DELETE and then back to GET).
+    // A simulation started: follow it, stop it (its status stays readable), delete it.
     (
         "/v1/sessions/{id}/simulation",
         "post",
         "202",
-        &[("GetSimulation", "get_simulation", SAME_SESSION, None)],
+        &[
+            ("GetSimulation", "get_simulation", SAME_SESSION, None),
+            ("StopSimulation", "stop_simulation", SAME_SESSION, None),
+            ("DeleteSimulation", "delete_simulation", SAME_SESSION, None),
+        ],
     ),
     // After frames: more frames, ρ, a replay of what was recorded, exports.
     (

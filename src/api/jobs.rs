@@ -1,6 +1,7 @@
 //! The jobs API: `POST /v1/jobs/rho-optimization` (dataset inline as the CSV pair of
 //! `shared/data`), `POST /v1/jobs/replay` (a recorded session through another estimator
-//! configuration), `GET /v1/jobs`, `GET /v1/jobs/{id}`, `DELETE /v1/jobs/{id}` (cancel), and
+//! configuration), `GET /v1/jobs`, `GET /v1/jobs/{id}`, `POST /v1/jobs/{id}/cancel` (cancel,
+//! keeping the record), `DELETE /v1/jobs/{id}` (cancel and forget), and
 //! `POST /v1/sessions/{id}/rho` (apply a fitted ρ to a live SDC session).
 //!
 //! The dataset is parsed and validated (CSV, benchmark overlap, frame count, settings) in
@@ -538,13 +539,14 @@ pub async fn get_job(
     Ok(Json(job.status()))
 }
 
-/// Cancel a job.
+/// Cancel a job, keeping it.
 ///
 /// A queued job is `cancelled` at once; a running one stops at the optimiser's next check
 /// (between evaluations and every 100 frames inside one) and then reports `cancelled` with
-/// the best point so far. Finished jobs are unchanged. Answers the job as it is now.
+/// the best point so far, readable with `GET /v1/jobs/{id}` as any finished job's. Finished
+/// jobs are unchanged. Answers the job as it is now.
 #[utoipa::path(
-    delete, path = "/v1/jobs/{id}", tag = "jobs",
+    post, path = "/v1/jobs/{id}/cancel", tag = "jobs",
     params(("id" = String, Path, description = "Job id (UUID)")),
     responses(
         (status = 202, description = "Cancellation requested (or the job had finished)", body = JobDto),
@@ -571,6 +573,37 @@ pub async fn cancel_job(
     };
     tracing::info!(job = %id, "job cancellation requested");
     Ok((StatusCode::ACCEPTED, Json(now.status())))
+}
+
+/// Delete a job: cancel it if it is queued or running, and forget it.
+///
+/// From then on `GET /v1/jobs/{id}` answers 404 and the list leaves it out; a running job
+/// stops at its next check (as with `POST /v1/jobs/{id}/cancel`) and its result is dropped.
+/// To keep a cancelled job's best point, cancel it instead.
+#[utoipa::path(
+    delete, path = "/v1/jobs/{id}", tag = "jobs",
+    params(("id" = String, Path, description = "Job id (UUID)")),
+    responses(
+        (status = 204, description = "Deleted"),
+        (status = 404, description = "Unknown job", body = Problem, content_type = "application/problem+json"),
+    )
+)]
+pub async fn delete_job(
+    State(app): State<AppState>,
+    Caller(caller): Caller,
+    Path(id): Path<String>,
+) -> Result<StatusCode, ApiError> {
+    match job_lookup(&app, &caller, &id, "id", ProblemType::JobNotFound).await? {
+        FoundJob::Local(j) => app.jobs.delete(&j),
+        FoundJob::Shared(row) => {
+            app.jobs
+                .delete_shared(&row)
+                .await
+                .map_err(|e| ApiError::from(e).context("deleting the job"))?;
+        }
+    }
+    tracing::info!(job = %id, "job deleted");
+    Ok(StatusCode::NO_CONTENT)
 }
 
 /// Apply SDC weights to a live session, keeping its estimate.

@@ -13,7 +13,8 @@
 //! | `POST /v1/sessions/{id}/rho` | apply SDC weights (or a job's fitted ρ), keeping the state |
 //! | `POST /v1/jobs/rho-optimization` | submit a ρ-fitting job (CSV dataset inline) |
 //! | `GET /v1/jobs`, `GET /v1/jobs/{id}` | jobs: state, progress, result |
-//! | `DELETE /v1/jobs/{id}` | cancel a job |
+//! | `POST /v1/jobs/{id}/cancel` | cancel a job, keeping its record |
+//! | `DELETE /v1/jobs/{id}` | cancel and forget a job |
 //! | `GET /v1/recordings`, `GET /v1/recordings/{id}` | the store's session records |
 //! | `GET /v1/recordings/{id}/export.csv`, `…/export.ndjson` | export a record |
 //! | `DELETE /v1/recordings/{id}` | delete a closed session's record |
@@ -108,8 +109,9 @@ pub fn api_router() -> OpenApiRouter<AppState> {
         .routes(routes!(
             simulation::start_simulation,
             simulation::get_simulation,
-            simulation::stop_simulation
+            simulation::delete_simulation
         ))
+        .routes(routes!(simulation::stop_simulation))
         .routes(routes!(auth::stream_ticket))
         .routes(routes!(auth::list_keys, auth::create_key))
         .routes(routes!(auth::revoke_key))
@@ -117,7 +119,8 @@ pub fn api_router() -> OpenApiRouter<AppState> {
         .routes(routes!(jobs::create_rho_job))
         .routes(routes!(jobs::create_replay_job))
         .routes(routes!(jobs::list_jobs))
-        .routes(routes!(jobs::get_job, jobs::cancel_job))
+        .routes(routes!(jobs::get_job, jobs::delete_job))
+        .routes(routes!(jobs::cancel_job))
         .routes(routes!(recordings::list_recordings))
         .routes(routes!(
             recordings::get_recording,

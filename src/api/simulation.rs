@@ -92,10 +92,10 @@ pub async fn get_simulation(
     Ok(Json(simulation_of(&app, &caller, &id).await?.status()))
 }
 
-/// Stop a session's simulation (the session and its record stay; the feed ends before its
-/// next frame). Stopping an ended simulation changes nothing.
+/// Stop a session's simulation, keeping its status readable (the session and its record stay;
+/// the feed ends before its next frame). Stopping an ended simulation changes nothing.
 #[utoipa::path(
-    delete, path = "/v1/sessions/{id}/simulation", tag = "simulation",
+    post, path = "/v1/sessions/{id}/simulation/stop", tag = "simulation",
     params(("id" = String, Path, description = "Session id (UUID)")),
     responses(
         (status = 200, description = "Stopping (or already ended): the simulation as it is now", body = SimulationStatus),
@@ -112,6 +112,25 @@ pub async fn stop_simulation(
     Ok(Json(sim.status()))
 }
 
+/// Delete a session's simulation: stop it and forget its status (`GET` answers 404 from then
+/// on). The session, its frames and its record stay, and it cannot be simulated again.
+#[utoipa::path(
+    delete, path = "/v1/sessions/{id}/simulation", tag = "simulation",
+    params(("id" = String, Path, description = "Session id (UUID)")),
+    responses(
+        (status = 204, description = "Stopped and deleted"),
+        (status = 404, description = "Unknown session, or a session never simulated (by this process)", body = Problem, content_type = "application/problem+json"),
+    )
+)]
+pub async fn delete_simulation(
+    State(app): State<AppState>,
+    Caller(caller): Caller,
+    Path(id): Path<String>,
+) -> Result<StatusCode, ApiError> {
+    simulation_of(&app, &caller, &id).await?.delete();
+    Ok(StatusCode::NO_CONTENT)
+}
+
 /// The simulation of session `id` (404 naming `id` for an unknown session or one never
 /// simulated by this process).
 async fn simulation_of(
@@ -120,10 +139,14 @@ async fn simulation_of(
     id: &str,
 ) -> Result<std::sync::Arc<simulation::Simulation>, ApiError> {
     let session = lookup(app, caller, id).await?;
-    session.simulation().cloned().ok_or_else(|| {
+    session
+        .simulation()
+        .filter(|sim| !sim.is_deleted())
+        .cloned()
+        .ok_or_else(|| {
         ApiError::new(
             ProblemType::SimulationNotFound,
-            "the session has no simulation (none was started, or the server restarted since)",
+            "the session has no simulation (none was started, it was deleted, or the server restarted since)",
             "id",
         )
     })

@@ -190,6 +190,8 @@ pub struct Job {
     requeue: AtomicBool,
     /// Shared queue: another replica took the job over; this run's outcome is not written.
     lost: AtomicBool,
+    /// Deleted (`DELETE /v1/jobs/{id}`): no longer found or listed; dropped once finished.
+    deleted: AtomicBool,
     status: Mutex<JobStatus>,
     finished: Mutex<Option<Instant>>,
 }
@@ -238,6 +240,10 @@ impl Job {
 
     fn finished_since(&self) -> Option<Instant> {
         *self.finished.lock().unwrap_or_else(PoisonError::into_inner)
+    }
+
+    fn is_deleted(&self) -> bool {
+        self.deleted.load(Ordering::Acquire)
     }
 }
 
@@ -525,18 +531,18 @@ impl JobManager {
         state
     }
 
-    /// The job `id`.
+    /// The job `id` (not a deleted one).
     pub fn get(&self, id: &JobId) -> Option<Arc<Job>> {
         let mut jobs = self.lock();
         prune(&mut jobs);
-        jobs.get(id).cloned()
+        jobs.get(id).filter(|j| !j.is_deleted()).cloned()
     }
 
-    /// Every job, newest first.
+    /// Every job, newest first (not the deleted ones).
     pub fn list(&self) -> Vec<Arc<Job>> {
         let mut jobs = self.lock();
         prune(&mut jobs);
-        let mut v: Vec<_> = jobs.values().cloned().collect();
+        let mut v: Vec<_> = jobs.values().filter(|j| !j.is_deleted()).cloned().collect();
         drop(jobs);
         v.sort_by_key(|j| std::cmp::Reverse(j.lock().created_at));
         v
@@ -562,6 +568,16 @@ impl JobManager {
         }
     }
 
+    /// Deletes `job`: cancels it ([`JobManager::cancel`]) and forgets it, so that
+    /// [`JobManager::get`] and [`JobManager::list`] no longer answer for it. A running job
+    /// keeps its worker, and counts against the limits, until its next cancellation check;
+    /// its record is dropped once it has finished.
+    pub fn delete(&self, job: &Job) {
+        job.deleted.store(true, Ordering::Release);
+        self.cancel(job);
+        prune(&mut self.lock());
+    }
+
     /// Refuses new jobs and cancels every active one (shutdown). With the shared queue the
     /// jobs running here go back to the queue for another replica instead.
     pub fn close(&self) {
@@ -577,11 +593,12 @@ impl JobManager {
     }
 }
 
-/// Drops finished records past the TTL, then the oldest beyond [`MAX_FINISHED`].
+/// Drops deleted jobs that have finished and finished records past the TTL, then the oldest
+/// beyond [`MAX_FINISHED`].
 fn prune(jobs: &mut HashMap<JobId, Arc<Job>>) {
     jobs.retain(|_, j| {
         j.finished_since()
-            .is_none_or(|t| t.elapsed() < FINISHED_TTL)
+            .is_none_or(|t| !j.is_deleted() && t.elapsed() < FINISHED_TTL)
     });
     let mut finished: Vec<(Instant, JobId)> = jobs
         .values()

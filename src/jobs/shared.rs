@@ -186,7 +186,7 @@ impl JobManager {
                             }
                         }
                         Ok(None) => {
-                            tracing::warn!(job = %job.id, "another replica took the job over; this run stops");
+                            tracing::warn!(job = %job.id, "the job was deleted or another replica took it over; this run stops");
                             job.lost.store(true, Ordering::Release);
                             job.cancel.store(true, Ordering::Release);
                             break;
@@ -357,6 +357,24 @@ impl JobManager {
         let now = unix_ms_now();
         blocking(move || pg(&store).cancel_job(&id, cancelled, now)).await
     }
+
+    /// Deletes shared job `row`: its row goes, so no replica answers for it or claims it; a
+    /// replica running it stops at its next heartbeat (at once when it runs here) without
+    /// writing an outcome. `false`: the row was gone already.
+    pub async fn delete_shared(&self, row: &JobRow) -> Result<bool, StoreError> {
+        if let Some(job) = row
+            .id
+            .parse()
+            .ok()
+            .and_then(|id| self.lock().get(&id).cloned())
+        {
+            job.deleted.store(true, Ordering::Release);
+            job.lost.store(true, Ordering::Release);
+            job.cancel.store(true, Ordering::Release);
+        }
+        let (store, id) = (Arc::clone(&self.queue().store), row.id.clone());
+        blocking(move || pg(&store).delete_job(&id)).await
+    }
 }
 
 impl Job {
@@ -387,6 +405,7 @@ impl Job {
             cancel: AtomicBool::new(false),
             requeue: AtomicBool::new(false),
             lost: AtomicBool::new(false),
+            deleted: AtomicBool::new(false),
             status: std::sync::Mutex::new(JobStatus::queued(created_at)),
             finished: std::sync::Mutex::new(None),
         }

@@ -4,8 +4,9 @@
 //! session with each frame exactly as a stream's frame is stepped (recorded, shown to
 //! observers, commands issued), and in closed loop drives the simulated tubes with the
 //! amplitudes the session answers. While it runs the session counts as streaming (a client
-//! stream gets 409). It ends when the run is over, on `DELETE …/simulation`, when the session
-//! is deleted, expires or moves to another replica, or at shutdown. A restart restores the
+//! stream gets 409). It ends when the run is over, on `POST …/simulation/stop` or
+//! `DELETE …/simulation`, when the session is deleted, expires or moves to another replica, or
+//! at shutdown. A restart restores the
 //! session's record like any other, but not the feed: the simulation is gone with the process.
 
 use std::sync::{Arc, Mutex, PoisonError};
@@ -251,7 +252,7 @@ pub enum SimulationState {
     Running,
     /// Every frame of the run was fed.
     Finished,
-    /// Ended early: `DELETE …/simulation`, the session deleted, expired or moved, or shutdown.
+    /// Ended early: `…/simulation/stop` or `DELETE`, the session deleted, expired or moved, or shutdown.
     Stopped,
     /// A frame's record could not be written (the session is being rebuilt).
     Failed,
@@ -295,6 +296,9 @@ pub struct SimulationStatus {
 pub struct Simulation {
     status: Mutex<SimulationStatus>,
     stop: CancellationToken,
+    /// Deleted (`DELETE …/simulation`): stopped and no longer shown; the session still
+    /// counts as simulated (at most one feed, ever).
+    deleted: std::sync::atomic::AtomicBool,
 }
 
 impl Simulation {
@@ -309,6 +313,18 @@ impl Simulation {
     /// Asks the feed to stop (it ends before its next frame).
     pub fn stop(&self) {
         self.stop.cancel();
+    }
+
+    /// Stops the feed and forgets it: [`Simulation::is_deleted`] from now on.
+    pub fn delete(&self) {
+        self.deleted
+            .store(true, std::sync::atomic::Ordering::Release);
+        self.stop();
+    }
+
+    /// Whether it was deleted.
+    pub fn is_deleted(&self) -> bool {
+        self.deleted.load(std::sync::atomic::Ordering::Acquire)
     }
 
     fn update(&self, f: impl FnOnce(&mut SimulationStatus)) {
@@ -462,6 +478,7 @@ pub fn start(
             spec,
         }),
         stop: CancellationToken::new(),
+        deleted: Default::default(),
     });
     let sim_task = Arc::clone(&sim);
     if session.simulation.set(Arc::clone(&sim)).is_err() {

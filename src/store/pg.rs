@@ -597,6 +597,12 @@ impl PgStore {
         })
     }
 
+    /// Deletes a job's row, whatever its state (`false`: there was none).
+    pub fn delete_job(&self, id: &str) -> Result<bool, StoreError> {
+        let id = id.to_string();
+        self.read(move |c| Ok(c.execute("DELETE FROM jobs WHERE id = $1", &[&id])? == 1))
+    }
+
     /// One job.
     pub fn job(&self, id: &str) -> Result<Option<JobRow>, StoreError> {
         let id = id.to_string();

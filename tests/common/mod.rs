@@ -207,11 +207,11 @@ pub async fn job(app: &TestApp, id: &str) -> Value {
     res.json().await.unwrap()
 }
 
-/// DELETE a job (asserting 202).
+/// Cancels a job with `POST /v1/jobs/{id}/cancel` (asserting 202).
 pub async fn cancel_job(app: &TestApp, id: &str) -> Value {
     let res = app
         .client
-        .delete(app.url(&format!("/v1/jobs/{id}")))
+        .post(app.url(&format!("/v1/jobs/{id}/cancel")))
         .send()
         .await
         .unwrap();
