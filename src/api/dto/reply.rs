@@ -59,8 +59,9 @@ pub struct EstimateDto {
 }
 
 /// Who produced the command.
+// The wire names are `CommandSource::as_str`'s (tested below).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, ToSchema)]
-#[serde(rename_all = "lowercase")]
+#[serde(rename_all = "snake_case")]
 pub enum CommandSourceDto {
     /// No controller: every tube off.
     None,
@@ -609,4 +610,26 @@ pub enum MeasurementReply {
     Frame(EstimateReply),
     /// Answer to a batch.
     Batch(BatchReply),
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// One name per source: the JSON reply says what the recordings, metrics and logs say.
+    #[test]
+    fn command_sources_have_the_cores_names_on_the_wire() {
+        for source in [
+            CommandSource::None,
+            CommandSource::Controller,
+            CommandSource::ControllerFailed,
+            CommandSource::Unhealthy,
+            CommandSource::Watchdog,
+        ] {
+            let idle = Command::idle(&crate::model::TubeSet::default(), Default::default());
+            let c = idle.held(source);
+            let wire = serde_json::to_value(CommandDto::new(&c).source).unwrap();
+            assert_eq!(wire, source.as_str(), "{source:?}");
+        }
+    }
 }
