@@ -10,7 +10,9 @@
 # Reports: junit.xml and events.ndjson in the report dir (overwritten each run); schemathesis' own state
 # (.hypothesis/, .schemathesis/) is kept there too, not in the repository.
 #
-# Checks: all of them (`--checks all`): no 5xx, declared status codes, content types, headers
+# Checks: all of them (each is on by default, max_response_time at 10 s in the .toml; no --checks
+# is passed, which would override the .toml's per-operation entries): no 5xx, declared status
+# codes, content types, headers
 # and response schemas; schema-valid requests accepted (positive_data_acceptance) and
 # schema-violating ones refused (negative_data_rejection); missing required headers and bad
 # credentials refused; undeclared methods 405 with `Allow`; deleted resources gone and
@@ -46,7 +48,6 @@ MAX_EXAMPLES="${SCHEMATHESIS_MAX_EXAMPLES:-30}"
 SEED="${SCHEMATHESIS_SEED:-1}"
 TIMEOUT="${SCHEMATHESIS_TIMEOUT:-300}"
 REPORT_DIR="${SCHEMATHESIS_REPORT_DIR:-/tmp/microswim-schemathesis}"
-CHECKS=all
 
 AUTH=()
 if [[ -n "${MICROSWIM_API_KEY:-}" ]]; then
@@ -58,7 +59,7 @@ mkdir -p "$REPORT_DIR"
 cd "$REPORT_DIR"
 
 echo "[schemathesis] target $URL/openapi.json, max $MAX_EXAMPLES examples/operation, seed $SEED, limit ${TIMEOUT}s"
-echo "[schemathesis] checks: $CHECKS (per-operation statuses: .ci/schemathesis.toml)"
+echo "[schemathesis] checks: all (set and widened per operation in .ci/schemathesis.toml)"
 echo "[schemathesis] authentication: ${MICROSWIM_API_KEY:+API key (header)}${MICROSWIM_API_KEY:-none}" | sed 's/msk_[0-9a-f_]*/…/' 
 echo "[schemathesis] reports: $REPORT_DIR"
 t0=$SECONDS
@@ -68,7 +69,6 @@ SCHEMATHESIS_HOOKS="$ROOT/.ci/schemathesis_hooks.py" \
   --config-file "$ROOT/.ci/schemathesis.toml" run "$URL/openapi.json" \
   --url "$URL" \
   "${AUTH[@]}" \
-  --checks "$CHECKS" \
   --max-examples "$MAX_EXAMPLES" \
   --seed "$SEED" \
   --workers 1 \
