@@ -630,8 +630,13 @@ fn segments(dir: &std::path::Path) -> Vec<String> {
 fn logged_frames_survive_a_crash_and_deleted_ones_stay_deleted() {
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("db.sqlite");
-    // The last frames must still be only in the log.
-    let opts = no_idle_flush();
+    // The last frames must still be only in the log: no idle flush, and no session due for
+    // one (with the default `flush_frames`, a's first 40 would leave it queued as due, and the
+    // writer's next round could flush its last 5 before the crash: correct, but not this test).
+    let opts = StoreOptions {
+        flush_frames: 1000,
+        ..no_idle_flush()
+    };
     let s = Store::open_with(&path, opts).unwrap();
     s.create_session("a", CFG, 0).wait().unwrap();
     s.create_session("gone", CFG, 0).wait().unwrap();
