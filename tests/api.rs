@@ -100,15 +100,7 @@ async fn session_crud() {
         json!([0.0, 0.0, 0.0])
     );
 
-    let list: Value = app
-        .client
-        .get(app.url("/v1/sessions"))
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let list: Value = app.get_json("/v1/sessions").await;
     validate(&spec, "SessionList", &list).unwrap();
     assert_eq!(list["count"], 4);
     assert_eq!(list["sessions"][0]["id"], id, "oldest first");

@@ -43,6 +43,19 @@ fn body(us: &str, cam: &str, max_evaluations: usize) -> Value {
     })
 }
 
+/// A server with one job worker and one queue slot, and a ρ fit of circle_default that runs
+/// until cancelled (a million evaluations).
+async fn one_worker_and_a_long_fit() -> (common::TestApp, Value) {
+    let app = spawn(microswim::config::ServiceConfig {
+        job_concurrency: 1,
+        job_queue_depth: 1,
+        ..config()
+    })
+    .await;
+    let (us, cam) = pair("circle_default");
+    (app, body(&us, &cam, 1_000_000))
+}
+
 fn percentile(v: &mut [f64], p: f64) -> f64 {
     v.sort_by(f64::total_cmp);
     v[((v.len() - 1) as f64 * p).round() as usize]
@@ -205,14 +218,7 @@ async fn golden_job_succeeds_and_its_rho_applies_to_a_live_session() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn cancellation_is_prompt_and_the_queue_is_bounded() {
-    let app = spawn(microswim::config::ServiceConfig {
-        job_concurrency: 1,
-        job_queue_depth: 1,
-        ..config()
-    })
-    .await;
-    let (us, cam) = pair("circle_default");
-    let big = body(&us, &cam, 1_000_000);
+    let (app, big) = one_worker_and_a_long_fit().await;
     let (s, a) = submit_job(&app, &big).await;
     assert_eq!(s, 202, "{a}");
     let (s, b) = submit_job(&app, &big).await;
@@ -273,14 +279,7 @@ async fn cancellation_is_prompt_and_the_queue_is_bounded() {
 /// and frees its worker for the next, and a finished one is forgotten too.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_deleted_job_is_gone_and_frees_its_worker() {
-    let app = spawn(microswim::config::ServiceConfig {
-        job_concurrency: 1,
-        job_queue_depth: 1,
-        ..config()
-    })
-    .await;
-    let (us, cam) = pair("circle_default");
-    let big = body(&us, &cam, 1_000_000);
+    let (app, big) = one_worker_and_a_long_fit().await;
     let (_, a) = submit_job(&app, &big).await;
     let (_, b) = submit_job(&app, &big).await;
     let (a, b) = (a["id"].as_str().unwrap(), b["id"].as_str().unwrap());
@@ -296,15 +295,7 @@ async fn a_deleted_job_is_gone_and_frees_its_worker() {
     assert_eq!(res.status(), 404);
     let p: Value = res.json().await.unwrap();
     assert_eq!(p["type"], "urn:microswim:problem:job-not-found", "{p}");
-    let list: Value = app
-        .client
-        .get(app.url("/v1/jobs"))
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let list: Value = app.get_json("/v1/jobs").await;
     let ids: Vec<&str> = list["jobs"]
         .as_array()
         .unwrap()
@@ -454,15 +445,7 @@ async fn malformed_datasets_are_refused_and_create_nothing() {
         .await
         .unwrap();
     assert_eq!(res.status(), 400);
-    let list: Value = app
-        .client
-        .get(app.url("/v1/jobs"))
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let list: Value = app.get_json("/v1/jobs").await;
     assert_eq!(list["count"], 0, "{list}");
     let res = app
         .client

@@ -71,15 +71,7 @@ async fn run_job(app: &TestApp, body: Value) -> Value {
     assert_eq!(job["kind"], "replay");
     let id = job["id"].as_str().unwrap().to_string();
     for _ in 0..3000 {
-        let j: Value = app
-            .client
-            .get(app.url(&format!("/v1/jobs/{id}")))
-            .send()
-            .await
-            .unwrap()
-            .json()
-            .await
-            .unwrap();
+        let j: Value = app.get_json(&format!("/v1/jobs/{id}")).await;
         let state = j["state"].as_str().unwrap();
         if state != "queued" && state != "running" {
             return j;
@@ -198,15 +190,7 @@ async fn replay_of_a_recorded_session_with_its_own_and_another_estimator() {
     );
 
     // Listed as replay jobs (results omitted), newest first.
-    let list: Value = app
-        .client
-        .get(app.url("/v1/jobs"))
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let list: Value = app.get_json("/v1/jobs").await;
     validate(&spec, "JobList", &list).unwrap();
     assert_eq!(list["count"], 3);
     let jobs = list["jobs"].as_array().unwrap();
@@ -413,15 +397,7 @@ async fn bad_replay_requests_are_problems_naming_the_field() {
     assert!(status == 400 || status == 422, "{p}");
     assert_eq!(ct, "application/problem+json");
     // Nothing was created.
-    let list: Value = app
-        .client
-        .get(app.url("/v1/jobs"))
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let list: Value = app.get_json("/v1/jobs").await;
     assert_eq!(list["count"], 0, "{list}");
     app.stop().await;
 
@@ -468,15 +444,7 @@ async fn rho_job_on_a_recording_equals_the_inline_dataset() {
         assert_eq!(status, 202, "{job}");
         let jid = job["id"].as_str().unwrap().to_string();
         let done = loop {
-            let j: Value = app
-                .client
-                .get(app.url(&format!("/v1/jobs/{jid}")))
-                .send()
-                .await
-                .unwrap()
-                .json()
-                .await
-                .unwrap();
+            let j: Value = app.get_json(&format!("/v1/jobs/{jid}")).await;
             if j["state"] != "queued" && j["state"] != "running" {
                 break j;
             }

@@ -172,6 +172,18 @@ impl TestApp {
             .unwrap()
     }
 
+    /// GET `path` as JSON (whatever the status).
+    pub async fn get_json(&self, path: &str) -> Value {
+        self.client
+            .get(self.url(path))
+            .send()
+            .await
+            .unwrap()
+            .json()
+            .await
+            .unwrap()
+    }
+
     /// The metrics text.
     pub async fn metrics(&self) -> String {
         self.get_text("/metrics").await
