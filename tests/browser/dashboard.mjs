@@ -46,10 +46,15 @@ const page = await browser.newPage({ viewport: { width: 1500, height: 1100 } });
 page.on("pageerror", (e) => fail("page error: " + e.message));
 const t0 = Date.now();
 await page.goto(URL + "/?session=" + id);
-const paint = await page.evaluate(() => {
-  const p = performance.getEntriesByName("first-contentful-paint")[0] || performance.getEntriesByType("paint")[0];
-  return p ? p.startTime : null;
-});
+// The paint entry is recorded once the frame is presented, possibly after `goto` returns:
+// wait for it (buffered), at most 5 s.
+const paint = await page.evaluate(() => new Promise((resolve) => {
+  const fcp = (list) => list.getEntriesByName("first-contentful-paint")[0] || list.getEntriesByType("paint")[0];
+  const now = fcp(performance);
+  if (now) return resolve(now.startTime);
+  new PerformanceObserver((l) => { const e = fcp(l); if (e) resolve(e.startTime); }).observe({ type: "paint", buffered: true });
+  setTimeout(() => resolve(null), 5000);
+}));
 console.log(`[browser] first paint ${paint === null ? "?" : paint.toFixed(0)} ms after navigation (load took ${Date.now() - t0} ms)`);
 if (KEY) {
   await page.waitForSelector("#key", { state: "visible", timeout: 5000 });
@@ -113,6 +118,33 @@ check(summaryText.startsWith(`${report.replayed} frames replayed`) && report.ser
 const drawn = await page.evaluate(() => ["cmp-traj", "cmp-diff"].map((c) => document.getElementById(c).toDataURL()));
 ["cmp-traj", "cmp-diff"].forEach((c, i) => check(blank[i] !== drawn[i], `the ${c} plot is drawn`));
 await page.locator("#compare").screenshot({ path: `${OUT}/compare.png` });
+
+// A ρ fit: its progress moves in the jobs table, and its cancel button cancels it (POST
+// /v1/jobs/{id}/cancel): the job stays, cancelled, with the best point so far.
+const fit = await api("POST", "/v1/jobs/rho-optimization", {
+  name: "browser", ultrasound_csv: fs.readFileSync(RUN, "utf8"),
+  camera_csv: fs.readFileSync(RUN.replace(".ultrasound.", ".camera."), "utf8"),
+  // A budget it does not reach before the cancel: no tolerance stop, many restarts.
+  spec: { optimizer: { max_evaluations: 1000000, max_wall_time: 600, tolerance: 1e-300, grid_restarts: 50 } },
+});
+// Cell n of the fit's row in the jobs table (null: not listed).
+const fitCell = (n) => page.evaluate(([jid, n]) => {
+  const tr = [...document.querySelectorAll("#jobs tbody tr")].find((r) => r.cells[0].textContent === jid.slice(0, 8));
+  return tr ? tr.cells[n].textContent : null;
+}, [fit.id, n]);
+const until = async (what, ok, ms) => {
+  for (const t0 = Date.now(); !ok(await fitCell(what)); await sleep(100)) if (Date.now() - t0 > ms) fail("timed out: " + ok);
+};
+const evaluations = async () => Number(((await fitCell(3)) || "").match(/^(\d+) evals/)?.[1] ?? -1);
+await until(3, (c) => /^\d+ evals/.test(c || ""), 15000);
+const e1 = await evaluations();
+await sleep(2500); // the tables refresh every 2 s
+const e2 = await evaluations();
+check(e2 > e1, `the ρ fit's progress moves (${e1} → ${e2} evaluations)`);
+await page.click(`#jobs tbody tr:has(td:text-is("${fit.id.slice(0, 8)}")) button:text-is("cancel")`, { timeout: 5000 });
+await until(2, (c) => c === "cancelled", 10000);
+const cancelled = await api("GET", `/v1/jobs/${fit.id}`);
+check(cancelled.state === "cancelled" && cancelled.result !== null, "its cancel button cancels it; the job stays, with a result");
 
 // An unknown session shows an error.
 await page.goto(URL + "/?session=00000000-0000-4000-8000-000000000000");
