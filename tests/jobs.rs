@@ -127,6 +127,32 @@ async fn golden_job_succeeds_and_its_rho_applies_to_a_live_session() {
     assert!(cost <= table6, "J {cost} > Table 6 {table6}");
     let progress = &done["progress"];
     assert!(progress["evaluations"].as_u64().unwrap() >= 4, "{progress}");
+    // The convergence: improvements only, ending at the best cost the last report gave.
+    let conv = done["convergence"].as_array().unwrap();
+    let point = |p: &Value| {
+        (
+            p["evaluations"].as_u64().unwrap(),
+            p["best_cost"].as_f64().unwrap(),
+        )
+    };
+    assert!(!conv.is_empty(), "{done}");
+    assert!(
+        conv.windows(2).all(|w| {
+            let ((e0, c0), (e1, c1)) = (point(&w[0]), point(&w[1]));
+            e0 < e1 && c0 > c1
+        }),
+        "{conv:?}"
+    );
+    assert_eq!(
+        point(conv.last().unwrap()).1,
+        progress["best_cost"].as_f64().unwrap()
+    );
+    let listed = app.get_json("/v1/jobs").await;
+    assert_eq!(
+        listed["jobs"][0]["convergence"],
+        json!([]),
+        "the list leaves it out"
+    );
     let (p50i, p99i) = (percentile(&mut idle, 0.5), percentile(&mut idle, 0.99));
     let (p50b, p99b) = (percentile(&mut busy, 0.5), percentile(&mut busy, 0.99));
     eprintln!(

@@ -104,6 +104,15 @@ pub struct JobProgressDto {
     pub elapsed: f64,
 }
 
+/// One improvement of a ρ fit's best cost.
+#[derive(Debug, Clone, Copy, Serialize, ToSchema)]
+pub struct ConvergencePointDto {
+    /// Objective evaluations so far (baselines included).
+    pub evaluations: usize,
+    /// The best cost J after them.
+    pub best_cost: f64,
+}
+
 /// How far a running replay job is.
 #[derive(Debug, Clone, Serialize, ToSchema)]
 pub struct ReplayProgressDto {
@@ -140,6 +149,9 @@ pub struct JobDto {
     /// Latest progress of a `rho-optimization` job (null before the first evaluation, and
     /// for replays).
     pub progress: Option<JobProgressDto>,
+    /// A `rho-optimization` job's best cost against evaluations: a point each time it
+    /// improved (at most 256, thinned evenly past that; empty for replays, and in the list).
+    pub convergence: Vec<ConvergencePointDto>,
     /// Latest progress of a `replay` job, updated every 100 frames (null before it started,
     /// and for ρ fits).
     pub replay_progress: Option<ReplayProgressDto>,
@@ -187,6 +199,15 @@ impl JobDto {
                 .into(),
                 elapsed: p.elapsed,
             }),
+            convergence: st
+                .convergence
+                .points()
+                .iter()
+                .map(|p| ConvergencePointDto {
+                    evaluations: p.evaluations,
+                    best_cost: p.best_cost,
+                })
+                .collect(),
             replay_progress: st.replay_progress.map(|p| ReplayProgressDto {
                 frames_done: p.frames_done,
                 frames_total: p.frames_total,
@@ -212,7 +233,7 @@ impl JobDto {
 pub struct JobList {
     /// Number of jobs listed.
     pub count: usize,
-    /// Jobs, newest first (results omitted: GET the job).
+    /// Jobs, newest first (results and convergence omitted: GET the job).
     pub jobs: Vec<JobDto>,
 }
 
@@ -428,6 +449,7 @@ pub async fn list_jobs(
                 let mut v = r.status;
                 if let Some(o) = v.as_object_mut() {
                     o.insert("result".into(), serde_json::Value::Null);
+                    o.insert("convergence".into(), serde_json::json!([]));
                 }
                 v
             })
@@ -441,6 +463,7 @@ pub async fn list_jobs(
         .filter(|j| caller.sees(j.tenant()))
         .map(|j| JobDto {
             result: None,
+            convergence: Vec::new(),
             ..JobDto::new(j)
         })
         .collect();

@@ -141,6 +141,8 @@ pub struct JobStatus {
     pub state: JobState,
     /// The latest progress report of a ρ fit (None before the first evaluation).
     pub progress: Option<Progress>,
+    /// A ρ fit's best cost against evaluations, from its progress reports.
+    pub convergence: tuning::Convergence,
     /// The latest progress report of a replay (None before it started).
     pub replay_progress: Option<replay::ReplayProgress>,
     /// The report (succeeded; also kept when cancelled mid-run: the best point so far, or
@@ -166,6 +168,7 @@ impl JobStatus {
         JobStatus {
             state: JobState::Queued,
             progress: None,
+            convergence: tuning::Convergence::default(),
             replay_progress: None,
             result: None,
             error: None,
@@ -480,7 +483,11 @@ impl JobManager {
             match input {
                 JobRequest::Rho(input) => {
                     let JobInput { spec, fit, holdout } = *input;
-                    let progress = |p: &Progress| worker.lock().progress = Some(*p);
+                    let progress = |p: &Progress| {
+                        let mut st = worker.lock();
+                        st.progress = Some(*p);
+                        st.convergence.record(p);
+                    };
                     tuning::run_job(&spec, &fit, holdout.as_ref(), &worker.cancel, progress)
                         .map(|r| {
                             let cancelled = r.fit.termination == Termination::Cancelled;

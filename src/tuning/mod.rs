@@ -43,7 +43,8 @@ pub use job::{
 pub use objective::{EvalError, Objective, ObjectiveConfig, Score};
 pub use optimize::optimize;
 pub use report::{
-    Baselines, GridSummary, OptimizeResult, Phase, Progress, RunSummary, Termination,
+    Baselines, Convergence, ConvergencePoint, GridSummary, OptimizeResult, Phase, Progress,
+    RunSummary, Termination,
 };
 
 /// Serde for costs that may be +∞ (a diverged run): JSON `null` ↔ +∞, since JSON has no

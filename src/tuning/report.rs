@@ -38,6 +38,59 @@ pub struct Progress {
     pub elapsed: f64,
 }
 
+/// One improvement of the best cost: after `evaluations` evaluations (baselines included),
+/// the best J was `best_cost`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct ConvergencePoint {
+    /// Evaluations so far.
+    pub evaluations: usize,
+    /// Best J so far (finite).
+    pub best_cost: f64,
+}
+
+/// The best cost against evaluations, from the progress reports: a point each time the best
+/// improves, at most [`Convergence::MAX_POINTS`] (past that, every other point is dropped; the
+/// first and the latest are always kept). Invariants: evaluations increase and costs
+/// strictly decrease along the points.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct Convergence {
+    points: Vec<ConvergencePoint>,
+}
+
+impl Convergence {
+    /// Points kept at most.
+    pub const MAX_POINTS: usize = 256;
+
+    /// Takes a progress report: a point when its best cost is finite and below the last one.
+    pub fn record(&mut self, p: &Progress) {
+        if !p.best_cost.is_finite()
+            || self.points.last().is_some_and(|last| {
+                p.best_cost >= last.best_cost || p.evaluations < last.evaluations
+            })
+        {
+            return;
+        }
+        if self.points.len() == Self::MAX_POINTS {
+            let last = self.points.len() - 1;
+            let mut i = 0;
+            self.points.retain(|_| {
+                let keep = i % 2 == 0 || i == last;
+                i += 1;
+                keep
+            });
+        }
+        self.points.push(ConvergencePoint {
+            evaluations: p.evaluations,
+            best_cost: p.best_cost,
+        });
+    }
+
+    /// The points, oldest first.
+    pub fn points(&self) -> &[ConvergencePoint] {
+        &self.points
+    }
+}
+
 /// Why the optimiser stopped.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -122,4 +175,55 @@ pub struct OptimizeResult {
     pub wall_time: f64,
     /// Why it stopped.
     pub termination: Termination,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn report(evaluations: usize, best_cost: f64) -> Progress {
+        Progress {
+            evaluations,
+            best_cost,
+            best_rho: Rho::UNIFORM,
+            phase: Phase::Restarts,
+            elapsed: 0.0,
+        }
+    }
+
+    #[test]
+    fn convergence_keeps_the_improvements_within_its_bound() {
+        let mut c = Convergence::default();
+        c.record(&report(1, f64::INFINITY));
+        assert!(c.points().is_empty(), "an infinite cost is not a point");
+        c.record(&report(2, 5.0));
+        c.record(&report(3, 5.0));
+        c.record(&report(4, 6.0));
+        c.record(&report(5, 4.0));
+        assert_eq!(
+            c.points(),
+            [
+                ConvergencePoint {
+                    evaluations: 2,
+                    best_cost: 5.0
+                },
+                ConvergencePoint {
+                    evaluations: 5,
+                    best_cost: 4.0
+                }
+            ]
+        );
+        // Many improvements: bounded, first and latest kept, monotone throughout.
+        for k in 0..10_000 {
+            c.record(&report(6 + k, 4.0 - (k + 1) as f64 * 1e-4));
+        }
+        let pts = c.points();
+        assert!(pts.len() <= Convergence::MAX_POINTS && pts.len() > Convergence::MAX_POINTS / 2);
+        assert_eq!(pts[0].evaluations, 2);
+        assert_eq!(pts.last().unwrap().evaluations, 6 + 9_999);
+        assert!(
+            pts.windows(2)
+                .all(|w| w[0].evaluations < w[1].evaluations && w[0].best_cost > w[1].best_cost)
+        );
+    }
 }

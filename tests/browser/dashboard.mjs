@@ -137,14 +137,25 @@ const until = async (what, ok, ms) => {
 };
 const evaluations = async () => Number(((await fitCell(3)) || "").match(/^(\d+) evals/)?.[1] ?? -1);
 await until(3, (c) => /^\d+ evals/.test(c || ""), 15000);
+const blankFit = await page.evaluate(() => document.getElementById("fit-conv").toDataURL());
 const e1 = await evaluations();
 await sleep(2500); // the tables refresh every 2 s
 const e2 = await evaluations();
 check(e2 > e1, `the ρ fit's progress moves (${e1} → ${e2} evaluations)`);
+const progressText = await fitCell(3);
+check(/best \d/.test(progressText), `its best cost is shown: "${progressText}"`);
 await page.click(`#jobs tbody tr:has(td:text-is("${fit.id.slice(0, 8)}")) button:text-is("cancel")`, { timeout: 5000 });
 await until(2, (c) => c === "cancelled", 10000);
 const cancelled = await api("GET", `/v1/jobs/${fit.id}`);
 check(cancelled.state === "cancelled" && cancelled.result !== null, "its cancel button cancels it; the job stays, with a result");
+const conv = cancelled.convergence;
+check(conv.length > 0 && conv.every((p, i) => i === 0 || (p.evaluations > conv[i - 1].evaluations && p.best_cost < conv[i - 1].best_cost)),
+  `its convergence: ${conv.length} improvements, evaluations up and cost down`);
+await page.waitForFunction((n) => document.getElementById("fit-id").textContent.includes(`cancelled, ${n} improvements`),
+  conv.length, { timeout: 5000 });
+const drawnFit = await page.evaluate(() => document.getElementById("fit-conv").toDataURL());
+check(drawnFit !== blankFit, "the convergence plot (best J against evaluations) is drawn");
+await page.locator("section:has(#fit-conv)").screenshot({ path: `${OUT}/fit.png` });
 
 // An unknown session shows an error.
 await page.goto(URL + "/?session=00000000-0000-4000-8000-000000000000");
