@@ -774,7 +774,13 @@ async fn controller_sessions_issue_commands() {
         validate(&spec, "EstimateReply", &r.2).unwrap();
         let c = &r.2["command"];
         assert_eq!(c["source"], "controller");
-        assert!(c["tracking"]["position_error"].as_f64().unwrap() > 0.0);
+        let err = c["tracking"]["position_error"].as_f64().unwrap();
+        assert!(err > 0.0);
+        // The reference point is the one the error is measured from: |p̂ − p_r| = error.
+        let (e, pr) = (&r.2["estimate"], &c["tracking"]["reference"]);
+        let dist = (e["x"].as_f64().unwrap() - pr[0].as_f64().unwrap())
+            .hypot(e["y"].as_f64().unwrap() - pr[1].as_f64().unwrap());
+        assert!((dist - err).abs() <= 1e-9 * err, "{dist} against {err}");
         let amps = &c["amplitudes"];
         for tube in ["fwd", "ccw", "cw"] {
             let a = amps[tube].as_f64().unwrap();

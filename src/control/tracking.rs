@@ -136,6 +136,8 @@ impl Default for OscillatorLimit {
 /// Tracking errors for logging.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct TrackingErrors {
+    /// The reference position p_r at this evaluation, mm.
+    pub reference: [f64; 2],
     /// ‖p − p_r‖, mm.
     pub position: f64,
     /// φ − φ_r wrapped to (−π, π], rad (0 for `Hold`).
@@ -327,6 +329,7 @@ impl TrackingController {
                 unclipped: GeneralizedForce::default(),
                 thrust_clipped: false,
                 errors: TrackingErrors {
+                    reference: h.point,
                     position: e.norm(),
                     heading: 0.0,
                 },
@@ -388,6 +391,7 @@ impl TrackingController {
             unclipped: GeneralizedForce::new(st.force, torque),
             thrust_clipped: st.force < 0.0,
             errors: TrackingErrors {
+                reference: [q_hat[0] - c.tr.p_err[0], q_hat[2] - c.tr.p_err[1]],
                 position: c.tr.p_err[0].hypot(c.tr.p_err[1]),
                 heading: c.tr.z[0],
             },

@@ -53,6 +53,8 @@ impl CommandSource {
 /// Tracking errors of a controlled frame (SI).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Tracking {
+    /// The reference position p_r, m.
+    pub reference: [f64; 2],
     /// ‖p̂ − p_r‖, m.
     pub position_error: f64,
     /// φ̂ − φ_r wrapped, rad (0 for `hold`).
@@ -247,6 +249,7 @@ impl ControlLoop {
             frequencies: alloc.frequencies,
             saturated,
             tracking: Some(Tracking {
+                reference: out.errors.reference.map(|v| v / units::LENGTH),
                 position_error: out.errors.position / units::LENGTH,
                 heading_error: out.errors.heading,
                 thrust_clipped: out.thrust_clipped,

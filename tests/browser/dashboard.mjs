@@ -66,7 +66,7 @@ if (KEY) {
 await page.waitForSelector(`tr[data-id="${id}"]`, { timeout: 5000 });
 check(true, "the session is listed");
 await sleep(300);
-const canvases = ["traj", "phi"];
+const canvases = ["traj", "phi", "health"];
 const before = await page.evaluate((ids) => ids.map((c) => document.getElementById(c).toDataURL()), canvases);
 
 // Stream 5 s of the run at 30 Hz while the page watches; the renderer's busy time over it.
@@ -99,6 +99,24 @@ check(Math.abs(sx - e.x * 1e3) <= 1e-4 * Math.abs(e.x * 1e3) + 1e-9 && Math.abs(
 const sphi = Number(shown.phi.split("±")[0]);
 check(Math.abs(sphi - e.phi) <= 1e-3 * Math.max(1, Math.abs(e.phi)), `heading shown ${shown.phi} = REST ${e.phi.toPrecision(4)}`);
 await page.screenshot({ path: `${OUT}/live.png` });
+
+// A controlled session: its reference is drawn (the reply's command.tracking.reference,
+// the points the page keeps) and each frame's health is in the timeline.
+const ctl = await api("POST", "/v1/sessions", { initial: { x: first.x, y: first.y }, controller: { reference: { kind: "figure8" } } });
+await page.goto(URL + "/?session=" + ctl.id); // the key, if any, stays in sessionStorage
+await page.waitForSelector(`tr[data-id="${ctl.id}"]`, { timeout: 5000 });
+await sleep(300);
+let last = null;
+for (let k = 0; k < 30; k++) last = await api("POST", `/v1/sessions/${ctl.id}/measurements`, frame(rows[k]));
+await page.waitForFunction(() => document.getElementById("v-frame").textContent === "30", null, { timeout: 10000 });
+const kept = await page.evaluate(() => ({ rx: history.rx[history.rx.length - 1], ry: history.ry[history.ry.length - 1], health: history.health.slice(-1)[0] }));
+const ref = last.command.tracking.reference;
+check(Math.abs(kept.rx - ref[0] * 1e3) < 1e-9 && Math.abs(kept.ry - ref[1] * 1e3) < 1e-9,
+  `the reference drawn is the reply's: (${kept.rx.toPrecision(5)}, ${kept.ry.toPrecision(5)}) mm`);
+check(kept.health === last.diagnostics.health, `the health timeline's last frame is the reply's (${kept.health})`);
+await page.screenshot({ path: `${OUT}/controlled.png` });
+await page.goto(URL + "/?session=" + id);
+await page.waitForSelector(`tr[data-id="${id}"]`, { timeout: 5000 });
 
 // A job's progress shows and moves.
 const job = await api("POST", "/v1/jobs/replay", { recording: id, estimator: { kind: "sdc" }, series: true });

@@ -820,6 +820,7 @@ fn decode_command(r: &mut Reader<'_>) -> Result<CommandDto, WireError> {
             cw,
         },
         tracking: tracked.then_some(TrackingDto {
+            reference: None,
             position_error,
             heading_error,
             thrust_clipped,

@@ -80,6 +80,10 @@ pub enum CommandSourceDto {
 /// Tracking errors of a controlled frame.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, ToSchema)]
 pub struct TrackingDto {
+    /// The reference position `[x, y]` at this frame, m (JSON only: the binary encoding
+    /// does not carry it).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub reference: Option<[f64; 2]>,
     /// Distance of the estimate from the reference, m.
     pub position_error: f64,
     /// Heading error wrapped to (−π, π], rad (0 for `hold`).
@@ -196,6 +200,7 @@ impl CommandDto {
                 cw: c.saturated.cw,
             },
             tracking: c.tracking.map(|t| TrackingDto {
+                reference: Some(t.reference),
                 position_error: t.position_error,
                 heading_error: t.heading_error,
                 thrust_clipped: t.thrust_clipped,

@@ -279,7 +279,9 @@ fn full_reply() -> EstimateReply {
             ccw: true,
             cw: true,
         },
+        // The reference point is JSON only.
         tracking: Some(TrackingDto {
+            reference: None,
             position_error: next(),
             heading_error: next(),
             thrust_clipped: true,
