@@ -171,6 +171,11 @@ check(conv.length > 0 && conv.every((p, i) => i === 0 || (p.evaluations > conv[i
   `its convergence: ${conv.length} improvements, evaluations up and cost down`);
 await page.waitForFunction((n) => document.getElementById("fit-id").textContent.includes(`cancelled, ${n} improvements`),
   conv.length, { timeout: 5000 });
+const fitLabel = await page.textContent("#fit-id");
+const shownRho = fitLabel.match(/ρ = ([^,]+(?:, [^,J]+){4}), J = ([^)]+)\)/);
+check(shownRho && shownRho[1].split(", ").every((w, i) => Math.abs(Number(w) - cancelled.rho[i]) <= 5e-3 * Math.max(1e-3, Math.abs(cancelled.rho[i])) + 1e-12)
+  && Math.abs(Number(shownRho[2]) - cancelled.result.fit.score.cost) <= 1e-3 * cancelled.result.fit.score.cost,
+  `its result is shown: "${fitLabel}"`);
 const drawnFit = await page.evaluate(() => document.getElementById("fit-conv").toDataURL());
 check(drawnFit !== blankFit, "the convergence plot (best J against evaluations) is drawn");
 await page.locator("section:has(#fit-conv)").screenshot({ path: `${OUT}/fit.png` });
