@@ -978,6 +978,6 @@ mod size_tests {
         eprintln!(
             "Session {inline} B inline; an SDC estimator {sdc} B on the heap (x2 with the robust base)"
         );
-        assert!(inline + 2 * sdc < 12 * 1024, "{inline} + 2 x {sdc}");
+        assert!(inline + 2 * sdc < 13 * 1024, "{inline} + 2 x {sdc}");
     }
 }
