@@ -360,20 +360,20 @@ impl JobManager {
 
     /// Deletes shared job `row`: its row goes, so no replica answers for it or claims it; a
     /// replica running it stops at its next heartbeat (at once when it runs here) without
-    /// writing an outcome. `false`: the row was gone already.
-    pub async fn delete_shared(&self, row: &JobRow) -> Result<bool, StoreError> {
+    /// writing an outcome (it stays in this replica's own table, which `list` shows, until its
+    /// worker has stopped).
+    pub async fn delete_shared(&self, row: &JobRow) -> Result<(), StoreError> {
         if let Some(job) = row
             .id
             .parse()
             .ok()
             .and_then(|id| self.lock().get(&id).cloned())
         {
-            job.deleted.store(true, Ordering::Release);
             job.lost.store(true, Ordering::Release);
             job.cancel.store(true, Ordering::Release);
         }
         let (store, id) = (Arc::clone(&self.queue().store), row.id.clone());
-        blocking(move || pg(&store).delete_job(&id)).await
+        blocking(move || pg(&store).delete_job(&id).map(|_| ())).await
     }
 }
 

@@ -6,8 +6,8 @@
 //! amplitudes the session answers. While it runs the session counts as streaming (a client
 //! stream gets 409). It ends when the run is over, on `POST …/simulation/stop` or
 //! `DELETE …/simulation`, when the session is deleted, expires or moves to another replica, or
-//! at shutdown. A restart restores the
-//! session's record like any other, but not the feed: the simulation is gone with the process.
+//! at shutdown. A restart restores the session's record like any other, but not the feed: the
+//! simulation is gone with the process.
 
 use std::sync::{Arc, Mutex, PoisonError};
 
