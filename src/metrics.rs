@@ -63,6 +63,7 @@ pub struct Metrics {
     care_fallback: IntCounter,
     care_failed: IntCounter,
     noise_widened: IntCounter,
+    covariance_faded: IntCounter,
     frames_accepted: IntCounter,
     frames_gated: IntCounter,
     frames_rejected: IntCounter,
@@ -358,6 +359,10 @@ impl Metrics {
                 "microswim_adaptive_noise_frames_total",
                 "Frames whose estimate ran with the process noise widened by the innovation-adaptive noise (the model is off).",
             )?,
+            covariance_faded: counter(
+                "microswim_fading_frames_total",
+                "Frames after which the covariance was faded because the position innovations' mean was off zero (innovation-bias fading).",
+            )?,
             store_flush_failures: counter(
                 "microswim_store_flush_failures_total",
                 "Flushes of logged frames into SQLite that failed (the frames stay in the frame log and are retried).",
@@ -393,6 +398,9 @@ impl Metrics {
         }
         if e.noise_scale > 1.0 {
             self.noise_widened.inc();
+        }
+        if e.fading > 1.0 {
+            self.covariance_faded.inc();
         }
         match e.gain {
             GainMethod::SdcCare => self.care_ok.inc(),

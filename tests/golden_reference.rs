@@ -1,7 +1,8 @@
 //! Performance work must not move an estimate: every kind, with and without online
 //! calibration, on the three golden runs, against `tests/data/reference/estimates.csv` (every
 //! 30th frame and the last) within 1e-9 relative. The file holds the estimates of 75e387c,
-//! before the step's structured products; `MICROSWIM_UPDATE_REFERENCE=1 cargo test --release
+//! before the step's structured products (the uncalibrated kinds on mismatch_public: those of
+//! the innovation-bias fading, which moved only them); `MICROSWIM_UPDATE_REFERENCE=1 cargo test --release
 //! --test golden_reference` rewrites it from today's code, for a change meant to move them.
 
 use microswim::cli::estimate::compare;

@@ -23,7 +23,7 @@ fn golden(name: &str) -> UltrasoundRun {
 
 /// On mismatch_public (thrust 0.93×, torque 1.08× what the lab believes) every kind in its
 /// default configuration beats the raw ultrasound by 2×, the best by 5×, and the gains end
-/// within 2 % of the truth; without calibration both are worse than raw.
+/// within 2 % of the truth; without calibration each is at least 2.5× worse.
 #[test]
 fn calibration_recovers_a_miscalibrated_actuator() {
     let run = golden("mismatch_public.ultrasound.csv");
@@ -44,8 +44,13 @@ fn calibration_recovers_a_miscalibrated_actuator() {
         let (kf, kt) = (r.final_thrust_gain.unwrap(), r.final_torque_gain.unwrap());
         assert!((kf / 0.93 - 1.0).abs() < 0.02, "{kind}: thrust gain {kf}");
         assert!((kt / 1.08 - 1.0).abs() < 0.02, "{kind}: torque gain {kt}");
-        // Without calibration the same filter is worse than no filter at all.
-        assert!(row(&format!("{kind}-nocal")).vs_raw > 1.0);
+        // Without calibration the same filter is far worse (it was worse than raw before the
+        // innovation-bias fading; see `innovation_bias_fading_relearns_only_where_the_model_is_off`).
+        let nocal = row(&format!("{kind}-nocal")).vs_raw;
+        assert!(
+            nocal > 2.5 * r.vs_raw,
+            "{kind}: {nocal} without calibration"
+        );
     }
     assert!(best <= 0.2 * raw, "best {best} vs raw {raw}");
     assert!(
@@ -445,8 +450,8 @@ fn monte_carlo_over_plant_mismatch_and_unknown_heading() {
         assert_eq!(non_finite, 0);
         // Issue 14's targets are ≥ 97 % (EKF, UKF) and ≥ 90 % (SDC) with median ≤ 0.25 × raw;
         // the heading assertion guards against regressions below what this build measured:
-        // EKF 91.3 %, SDC 90.3 %, UKF 94.3 % (seed 14; 85.7, 84.3, 90.7 % on seed 7), medians
-        // 0.198–0.200 × raw. Every failure is a swimmer within 5 % of being stuck by friction;
+        // EKF 93.0 %, SDC 91.3 %, UKF 95.3 % (seed 14; 89.0, 87.7, 90.7 % on seed 7; before the
+        // innovation-bias fading 91.3, 90.3, 94.3 and 85.7, 84.3, 90.7 %), medians 0.198–0.200 × raw. Every failure is a swimmer within 5 % of being stuck by friction;
         // an EKF given the true gains recovers all 300 (`examples/mismatch_mc.rs --oracle`).
         // (The UKF's floor was 0.75 while its sigma points overshot the friction band.)
         assert!(ok as f64 >= 0.85 * runs as f64, "{ok}/{runs}");
@@ -456,12 +461,16 @@ fn monte_carlo_over_plant_mismatch_and_unknown_heading() {
 
 /// Innovation-adaptive process noise: on mismatch_public without calibration the innovations
 /// stay large, the noise widens and the gate stops locking the filter out; with the model
-/// exact (and calibrated) it never widens.
+/// exact (and calibrated) it never widens. (The covariance matching alone: the fading, which
+/// would keep the innovations small, is off in both arms.)
 #[test]
 fn adaptive_noise_widens_the_filter_only_when_the_model_is_off() {
     let run = golden("mismatch_public.ultrasound.csv");
     let (p, [ekf, _], init) = eval::default_setup(&run);
-    let nocal = ekf.without_calibration();
+    let mut nocal = ekf.without_calibration();
+    if let EstimatorConfig::Ekf(c) = &mut nocal {
+        c.filter.adaptive.fading = 0.0;
+    }
     let mut fixed = nocal.clone();
     if let EstimatorConfig::Ekf(c) = &mut fixed {
         c.filter.adaptive.enabled = false;
@@ -500,6 +509,81 @@ fn adaptive_noise_widens_the_filter_only_when_the_model_is_off() {
         let rep = eval::run_config(&exact, &cfg, &init).unwrap();
         let n = rep.estimates.iter().filter(|e| e.noise_scale > 1.0).count();
         assert_eq!(n, 0, "{:?} widened on an exact-model run", cfg.kind());
+    }
+}
+
+/// Innovation-bias fading: without calibration on mismatch_public the position innovations keep
+/// one sign (the filter coasts on a wrong thrust), the covariance fades on most frames and every
+/// kind ends below raw, where without the fading it is above; on the exact-model runs, and on
+/// mismatch_public with calibration, no frame fades (a consistent filter's 2-s mean stays
+/// within 3σ).
+#[test]
+fn innovation_bias_fading_relearns_only_where_the_model_is_off() {
+    let off = golden("mismatch_public.ultrasound.csv");
+    let (p, [ekf, sdc], init) = eval::default_setup(&off);
+    // The UKF with the run's σ, as `microswim estimate` runs it.
+    let ukf_for = |run: &UltrasoundRun| {
+        let mut c = UkfConfig::default();
+        if let Some(s) = run.header.noise.sigma {
+            c.filter.noise.sigma_pos = s;
+        }
+        EstimatorConfig::Ukf(c)
+    };
+    let ukf = ukf_for(&off);
+    let raw = eval::raw_accuracy(&off, 1.0, &p).unwrap().position_rmse;
+    let faded = |r: &eval::RunEstimates| r.estimates.iter().filter(|e| e.fading > 1.0).count();
+    for cfg in [ekf.clone(), sdc.clone(), ukf.clone()] {
+        let kind = cfg.kind();
+        let nocal = cfg.without_calibration();
+        let mut unfaded = nocal.clone();
+        match &mut unfaded {
+            EstimatorConfig::Ekf(c) => c.filter.adaptive.fading = 0.0,
+            EstimatorConfig::Sdc(c) => c.filter.adaptive.fading = 0.0,
+            EstimatorConfig::Ukf(c) => c.filter.adaptive.fading = 0.0,
+        }
+        let with = eval::run_config(&off, &nocal, &init).unwrap();
+        let without = eval::run_config(&off, &unfaded, &init).unwrap();
+        let rmse = |r: &eval::RunEstimates| {
+            eval::accuracy(&off, &r.estimates, 1.0, &p)
+                .unwrap()
+                .position_rmse
+        };
+        let (a, b) = (rmse(&with), rmse(&without));
+        eprintln!(
+            "{kind:?} without calibration: fading {:.1} µm ({} frames faded, {} gated), none {:.1} µm ({} gated); raw {:.1} µm",
+            a * 1e6,
+            faded(&with),
+            with.gated,
+            b * 1e6,
+            without.gated,
+            raw * 1e6
+        );
+        assert!(faded(&with) * 2 > with.estimates.len(), "{kind:?}");
+        assert_eq!(faded(&without), 0);
+        assert!(b > raw, "{kind:?}: without fading {b} vs raw {raw}");
+        assert!(a < 0.7 * raw, "{kind:?}: with fading {a} vs raw {raw}");
+        assert!(
+            with.estimates
+                .iter()
+                .all(|e| e.state.iter().all(|v| v.is_finite()))
+        );
+        // The calibrated default never fades here.
+        let cal = eval::run_config(&off, &cfg, &init).unwrap();
+        assert_eq!(
+            faded(&cal),
+            0,
+            "{kind:?} calibrated faded on mismatch_public"
+        );
+    }
+    for name in ["circle_default", "circle_thesis"] {
+        let exact = golden(&format!("{name}.ultrasound.csv"));
+        let (_, [ekf, sdc], init) = eval::default_setup(&exact);
+        for cfg in [ekf, sdc, ukf_for(&exact)] {
+            for c in [cfg.clone(), cfg.without_calibration()] {
+                let rep = eval::run_config(&exact, &c, &init).unwrap();
+                assert_eq!(faded(&rep), 0, "{:?} faded on {name}", c.kind());
+            }
+        }
     }
 }
 

@@ -94,6 +94,20 @@ impl Default for GateConfig {
 /// believing the measurements instead of gating them away. The mean is an exponentially
 /// weighted average over `window` seconds of every present channel's ν²/s (gated ones included,
 /// each capped at 25).
+///
+/// The mean square misses a model error that the filter absorbs with small, steady corrections
+/// (a torque gain learned wrong while the heading was being acquired: the heading then drifts at
+/// the yaw-rate error and each frame's innovation is a fraction of σ, all of one sign). The
+/// **innovation-bias fading** catches it: the same window's mean of each position channel's
+/// ν/√s is a z-score, `mean / √(β/(2−β))` (β the weight per frame), which a consistent filter
+/// keeps N(0, 1). Above `bias_threshold` the posterior covariance is faded by
+/// λ = 1 + `fading` · min(z²/threshold² − 1, 10) per 1/30 s before the next prediction (a
+/// fading-memory filter, Fagin 1964; the strong tracking filter's use of it, Zhou & Frank 1996),
+/// so that evidence gathered under the wrong model weighs less. No gain's variance grows past
+/// its prior and the heading's past (0.5 rad)²: fading never undoes a heading acquisition. The
+/// threshold 3 fades no frame of the golden runs with calibration on; 2.5 would win a few more
+/// Monte Carlo runs but moved the SDC's figure-8 closed loop on one seed of 20 from 0.20 to 0.39
+/// widths (docs/science.md).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(default, deny_unknown_fields)]
 pub struct AdaptiveNoiseConfig {
@@ -109,6 +123,13 @@ pub struct AdaptiveNoiseConfig {
     /// Largest scale of the process noise, in [1, 10000] (default 100).
     #[schema(minimum = 1.0, maximum = 10000.0)]
     pub max_scale: f64,
+    /// z-score of a position channel's mean normalised innovation over `window` above which
+    /// the covariance fades, in [1, 10] (default 3).
+    #[schema(minimum = 1.0, maximum = 10.0)]
+    pub bias_threshold: f64,
+    /// Fading gain, in [0, 10] (default 0.3; 0 turns the fading off).
+    #[schema(minimum = 0.0, maximum = 10.0)]
+    pub fading: f64,
 }
 
 impl Default for AdaptiveNoiseConfig {
@@ -118,6 +139,8 @@ impl Default for AdaptiveNoiseConfig {
             window: 2.0,
             threshold: 2.0,
             max_scale: 100.0,
+            bias_threshold: 3.0,
+            fading: 0.3,
         }
     }
 }
@@ -129,6 +152,14 @@ impl AdaptiveNoiseConfig {
             ("adaptive.window", self.window, 0.0, 60.0, false),
             ("adaptive.threshold", self.threshold, 1.0, 25.0, true),
             ("adaptive.max_scale", self.max_scale, 1.0, 1e4, true),
+            (
+                "adaptive.bias_threshold",
+                self.bias_threshold,
+                1.0,
+                10.0,
+                true,
+            ),
+            ("adaptive.fading", self.fading, 0.0, 10.0, true),
         ];
         for (name, v, lo, hi, closed) in ranges {
             let above = if closed { v >= lo } else { v > lo };

@@ -215,6 +215,8 @@ pub struct Filter {
     nis_mean: f64,
     /// Current scale of the process noise (1 = as configured).
     noise_scale: f64,
+    /// Exponentially weighted means of the position channels' ν/√s (innovation-bias test).
+    innovation_mean: [f64; 2],
     last: Estimate,
 }
 
@@ -267,6 +269,7 @@ impl Filter {
             care: None,
             heading_observable: false,
             noise_scale: 1.0,
+            fading: 1.0,
         };
         Ok(Filter {
             plant: params.to_plant(),
@@ -280,6 +283,7 @@ impl Filter {
             streak: [0; 4],
             nis_mean: 1.0,
             noise_scale: 1.0,
+            innovation_mean: [0.0; 2],
             last,
         })
     }
@@ -551,21 +555,39 @@ impl Filter {
         predict: impl FnOnce(&Filter, &StepInput) -> Result<Prior, EstimateError>,
     ) -> Result<(Estimate, Prior), EstimateError> {
         let input = self.check(t, u, z)?;
+        // The fading acts on the covariance this prediction starts from; undone on error.
+        let means = self.innovation_mean;
+        let (fading, unfaded) = if input.dt > 0.0 {
+            self.fade(input.dt)
+        } else {
+            (1.0, None)
+        };
         let prior = if input.dt == 0.0 {
-            Prior {
+            Ok(Prior {
                 belief: self.belief,
                 gain: GainMethod::UpdateOnly,
                 care: None,
-            }
+            })
         } else {
-            predict(self, &input)?
+            predict(self, &input)
         };
-        let upd = self.update(prior.belief, z, input.dt);
-        let est = self.commit(t, input.dt, input.u, upd, prior.gain, prior.care)?;
-        Ok((est, prior))
+        let result = prior.and_then(|prior| {
+            let upd = self.update(prior.belief, z, input.dt);
+            let est = self.commit(t, input.dt, input.u, upd, prior.gain, prior.care, fading)?;
+            Ok((est, prior))
+        });
+        if result.is_err() {
+            self.innovation_mean = means;
+            if let Some(p) = unfaded {
+                self.belief.p = p;
+            }
+        }
+        result
     }
 
-    /// Accepts the posterior of a step if it is finite and positive definite.
+    /// Accepts the posterior of a step if it is finite and positive definite; `fading` is the
+    /// factor its prior's starting covariance was faded by (reported).
+    #[allow(clippy::too_many_arguments)]
     pub fn commit(
         &mut self,
         t: f64,
@@ -574,6 +596,7 @@ impl Filter {
         upd: Update,
         gain: GainMethod,
         care: Option<CareStats>,
+        fading: f64,
     ) -> Result<Estimate, EstimateError> {
         let Belief { q, theta, p } = upd.belief;
         if q.iter().chain(theta.iter()).any(|v| !v.is_finite()) {
@@ -617,6 +640,13 @@ impl Filter {
             } else {
                 1.0
             };
+            // The innovation-bias test's means (see `fade`).
+            for (k, mean) in self.innovation_mean.iter_mut().enumerate() {
+                if upd.channels[k] != ChannelOutcome::Absent {
+                    let nu = upd.innovation[k].clamp(-LIKELIHOOD_CAP.sqrt(), LIKELIHOOD_CAP.sqrt());
+                    *mean += beta * (nu - *mean);
+                }
+            }
         }
         let kinematic = upd.belief.kinematic_cov();
         self.last = Estimate {
@@ -633,10 +663,70 @@ impl Filter {
             care,
             heading_observable: heading_observable(&q, &kinematic, u),
             noise_scale: self.noise_scale,
+            fading,
         };
         Ok(self.last)
     }
+
+    /// Innovation-bias fading ([`AdaptiveNoiseConfig`]), before the prediction over `dt` (> 0):
+    /// the position channels' means of ν/√s (weight β per commit, updated in `commit`; a channel
+    /// absent at the last time decays towards 0 here, its evidence growing old) are z-scores
+    /// against the N(0, β/(2−β)) of a consistent filter. Where one fused at the last time is past
+    /// the threshold, the posterior is faded by the congruence D P D (D diagonal, so P stays
+    /// positive definite) with D² = λ, reduced for each gain to keep it within its prior
+    /// variance and for the heading within (0.5 rad)². λ − 1 is per 1/30 s of `dt`, so readings
+    /// of one axis at a time fade no faster than whole frames, and splitting a frame into its
+    /// axes changes nothing. Returns λ (1 = not faded) and the covariance before, if faded.
+    fn fade(&mut self, dt: f64) -> (f64, Option<AugCov>) {
+        let adaptive = &self.cfg.adaptive;
+        if !adaptive.enabled {
+            return (1.0, None);
+        }
+        let beta = -(-dt / adaptive.window).exp_m1();
+        let null_var = beta / (2.0 - beta);
+        let mut z2: f64 = 0.0;
+        for (mean, &fused) in self.innovation_mean.iter_mut().zip(&self.last_channels) {
+            if fused {
+                z2 = z2.max(*mean * *mean / null_var);
+            } else {
+                *mean *= 1.0 - beta;
+            }
+        }
+        let threshold2 = adaptive.bias_threshold * adaptive.bias_threshold;
+        if adaptive.fading == 0.0 || z2 <= threshold2 {
+            return (1.0, None);
+        }
+        let frames = (dt * FADING_RATE).min(1.0);
+        let lambda = 1.0 + adaptive.fading * (z2 / threshold2 - 1.0).min(10.0) * frames;
+        let unfaded = self.belief.p;
+        let (_, prior_var) = self.calibration.prior();
+        let p = &mut self.belief.p;
+        let mut d = [1.0; N_AUG];
+        for (i, di) in d.iter_mut().enumerate() {
+            let cap = match i {
+                4 => MAX_FADED_HEADING_VAR,
+                i if i >= 6 => prior_var[i - 6],
+                _ => f64::INFINITY,
+            };
+            *di = lambda.min(cap / p[(i, i)]).max(1.0).sqrt();
+        }
+        let included = Included::new(&self.active);
+        let idx = included.indices();
+        for &a in idx {
+            for &b in idx {
+                p[(a, b)] *= d[a] * d[b];
+            }
+        }
+        (lambda, Some(unfaded))
+    }
 }
+
+/// Frames per second in which the fading gain is expressed (the ultrasound's 30 Hz).
+const FADING_RATE: f64 = 30.0;
+
+/// Largest heading variance the fading leaves, rad² ((0.5 rad)², well below the 1 rad at
+/// which a heading counts as unknown and a bank is started).
+const MAX_FADED_HEADING_VAR: f64 = 0.25;
 
 /// Joseph form for H = e_jᵀ, in place: P' = (I − K H) P (I − K H)ᵀ + r K Kᵀ
 /// = P − K pⱼᵀ − pⱼ Kᵀ + (P_jj + r) K Kᵀ with pⱼ = P e_j, then symmetrised as ½(P' + P'ᵀ).

@@ -169,6 +169,9 @@ pub struct Estimate {
     /// Scale of the process noise the next prediction uses (adaptive noise; 1 = as
     /// configured, above 1 while the innovations say the model is off).
     pub noise_scale: f64,
+    /// Factor by which the covariance this frame's prediction started from was faded
+    /// (innovation-bias fading, [`AdaptiveNoiseConfig`]; 1 = not faded).
+    pub fading: f64,
 }
 
 impl Estimate {

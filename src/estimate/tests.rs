@@ -312,3 +312,125 @@ fn sdre_mode_solves_the_care_each_frame_and_falls_back_when_undetectable() {
             .all(|e| e.state.iter().all(|v| v.is_finite()))
     );
 }
+
+/// A circle whose real thrust is 0.7× the reported one (6 s).
+fn weak_thrust_circle() -> crate::data::UltrasoundRun {
+    let mut sim = OpenLoop::circle(SwimmerParams::preset(Preset::Default), 3);
+    sim.duration = 6.0;
+    sim.mismatch.thrust = 0.7;
+    sim.run().0
+}
+
+#[test]
+fn innovation_bias_fading_needs_biased_innovations_and_keeps_its_caps() {
+    let exact = circle(4);
+    let weak = weak_thrust_circle();
+    let faded = |cfg: &EstimatorConfig, run: &crate::data::UltrasoundRun| {
+        let mut est = build(cfg, run);
+        let mut out = Vec::new();
+        for f in &run.frames {
+            let e = est
+                .step(
+                    f.t,
+                    input(f),
+                    &Measurement::position(f.x.unwrap(), f.y.unwrap()),
+                )
+                .unwrap();
+            assert!(e.state.iter().all(|v| v.is_finite()));
+            assert!(e.fading >= 1.0);
+            out.push(e);
+        }
+        out
+    };
+    for cfg in configs() {
+        let kind = cfg.kind();
+        let nocal = cfg.without_calibration();
+        // The model exact: a consistent filter's innovations never pass 3σ of their mean.
+        assert!(
+            faded(&nocal, &exact).iter().all(|e| e.fading == 1.0),
+            "{kind:?}"
+        );
+        // 30 % less thrust than reported and nothing calibrated: the innovations keep one sign.
+        let weak_runs = faded(&nocal, &weak);
+        assert!(
+            weak_runs.iter().filter(|e| e.fading > 1.0).count() > 30,
+            "{kind:?}"
+        );
+        // Off, it never fades.
+        let mut off = nocal.clone();
+        match &mut off {
+            EstimatorConfig::Ekf(c) => c.filter.adaptive.fading = 0.0,
+            EstimatorConfig::Sdc(c) => c.filter.adaptive.fading = 0.0,
+            EstimatorConfig::Ukf(c) => c.filter.adaptive.fading = 0.0,
+        }
+        assert!(
+            faded(&off, &weak).iter().all(|e| e.fading == 1.0),
+            "{kind:?}"
+        );
+        // A calibrated thrust gain with a tight, wrong prior: the fading would widen it, but
+        // never past its prior σ (plus one prediction's random walk, 1e-3²/30 per frame, at
+        // most 100× under the adaptive noise).
+        let mut tight = cfg.clone();
+        match &mut tight {
+            EstimatorConfig::Ekf(c) => c.calibration.thrust.prior_sigma = 0.02,
+            EstimatorConfig::Sdc(c) => c.calibration.thrust.prior_sigma = 0.02,
+            EstimatorConfig::Ukf(c) => c.calibration.thrust.prior_sigma = 0.02,
+        }
+        let runs = faded(&tight, &weak);
+        assert!(runs.iter().any(|e| e.fading > 1.0), "{kind:?}");
+        for e in &runs {
+            let sigma = e.calibration.unwrap().get(Gain::Thrust).unwrap().sigma;
+            let bound = (0.02f64.powi(2) + 100.0 * 1e-6 / 30.0).sqrt();
+            assert!(sigma <= bound, "{kind:?}: thrust σ {sigma}");
+        }
+    }
+}
+
+#[test]
+fn a_frame_split_into_its_axes_fades_as_the_whole_frame() {
+    let run = weak_thrust_circle();
+    for cfg in configs() {
+        // The covariance matching's mean ν²/s is updated per reading, so a split frame weighs
+        // its channels differently there; its threshold at the maximum keeps it out of this.
+        let mut cfg = cfg.without_calibration();
+        match &mut cfg {
+            EstimatorConfig::Ekf(c) => c.filter.adaptive.threshold = 25.0,
+            EstimatorConfig::Sdc(c) => c.filter.adaptive.threshold = 25.0,
+            EstimatorConfig::Ukf(c) => c.filter.adaptive.threshold = 25.0,
+        }
+        let mut split = build(&cfg, &run);
+        let mut joint = build(&cfg, &run);
+        let mut faded = 0;
+        for f in &run.frames {
+            let (x, y) = (f.x.unwrap(), f.y.unwrap());
+            let a = joint
+                .step(f.t, input(f), &Measurement::position(x, y))
+                .unwrap();
+            let first = split
+                .step(
+                    f.t,
+                    input(f),
+                    &Measurement {
+                        x: Some(x),
+                        ..Default::default()
+                    },
+                )
+                .unwrap();
+            let b = split
+                .step(
+                    f.t,
+                    input(f),
+                    &Measurement {
+                        y: Some(y),
+                        ..Default::default()
+                    },
+                )
+                .unwrap();
+            assert_eq!(first.fading, a.fading, "{:?}", cfg.kind());
+            assert_eq!(b.fading, 1.0);
+            assert!((a.state - b.state).abs().max() < 1e-9 * a.state.abs().max());
+            faded += usize::from(a.fading > 1.0);
+        }
+        assert!(faded > 30, "{:?}: {faded} frames faded", cfg.kind());
+    }
+}

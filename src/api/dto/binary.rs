@@ -1,5 +1,5 @@
 //! The binary encoding of the stream, negotiated with `Sec-WebSocket-Protocol:
-//! microswim.bin.v1` ([`SUBPROTOCOL`]): fixed little-endian layouts of a frame (client →
+//! microswim.bin.v2` ([`SUBPROTOCOL`]): fixed little-endian layouts of a frame (client →
 //! server, [`FRAME_LEN`] bytes) and of the two answers to it, `estimate`
 //! ([`ESTIMATE_LEN`] bytes, then the covariance and the controller's error when present) and
 //! `overloaded` ([`OVERLOADED_LEN`] bytes). Every other message of a binary session is the
@@ -32,7 +32,7 @@ use crate::api::problem::{ApiError, ProblemType};
 use crate::estimate::{CalibrationEstimate, GainEstimate};
 
 /// The WebSocket subprotocol that selects this encoding.
-pub const SUBPROTOCOL: &str = "microswim.bin.v1";
+pub const SUBPROTOCOL: &str = "microswim.bin.v2";
 
 /// Message types (byte 0 of every binary message).
 pub mod kind {
@@ -83,7 +83,7 @@ pub mod reply_flag {
 /// Length of a frame.
 pub const FRAME_LEN: usize = 80;
 /// Length of an `estimate` without its optional tail.
-pub const ESTIMATE_LEN: usize = 424;
+pub const ESTIMATE_LEN: usize = 432;
 /// Length of the covariance block (36 f64, row-major, state order x, vx, y, vy, φ, ω).
 pub const COVARIANCE_LEN: usize = 288;
 /// Length of an `overloaded` answer.
@@ -587,6 +587,7 @@ impl ReplyEncoder {
             d.nis_window.mean,
             d.nis_window.lower,
             opt(d.nis_window.upper),
+            d.fading,
         ] {
             b.put_f64_le(v);
         }
@@ -908,6 +909,7 @@ fn decode_estimate(b: &[u8]) -> Result<(Option<u64>, EstimateReply), WireError> 
     let noise_scale = r.f64();
     let (force, torque) = (r.f64(), r.f64());
     let (mean, lower, upper) = (r.f64(), r.f64(), r.opt());
+    let fading = r.f64();
     debug_assert_eq!(r.at, ESTIMATE_LEN);
     let covariance = covariance.then(|| std::array::from_fn(|_| std::array::from_fn(|_| r.f64())));
     let controller_error = if with_error {
@@ -968,6 +970,7 @@ fn decode_estimate(b: &[u8]) -> Result<(Option<u64>, EstimateReply), WireError> 
             care_fallback,
             care_fallbacks,
             noise_scale,
+            fading,
             applied: AppliedOutDto {
                 force,
                 torque,

@@ -461,6 +461,10 @@ pub struct DiagnosticsDto {
     /// Scale of the process noise (innovation-adaptive; 1 = as configured, above 1 while the
     /// innovations say the model is off: health is then `degraded`).
     pub noise_scale: f64,
+    /// Factor by which the covariance this frame's prediction started from was faded
+    /// (innovation-bias fading: the position innovations' mean over the adaptive window was off
+    /// zero; 1 = not faded).
+    pub fading: f64,
     /// Input used for the prediction.
     pub applied: AppliedOutDto,
     /// Session health.
@@ -564,6 +568,7 @@ impl EstimateReply {
                 care_fallback: e.gain == GainMethod::SdcCareFallback,
                 care_fallbacks: o.care_fallbacks,
                 noise_scale: e.noise_scale,
+                fading: e.fading,
                 applied: AppliedOutDto {
                     force: o.applied.force,
                     torque: o.applied.torque,

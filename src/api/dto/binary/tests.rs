@@ -349,6 +349,7 @@ fn full_reply() -> EstimateReply {
             care_fallback: true,
             care_fallbacks: 5,
             noise_scale: next(),
+            fading: next(),
             applied: AppliedOutDto {
                 force: next(),
                 torque: next(),
