@@ -5,6 +5,7 @@
 //!   --seeds A-B        seeds (default 1-10)
 //!   --duration S       run length, s (default 14)
 //!   --sdc              SDC estimator instead of the EKF
+//!   --estimator JSON   any estimator configuration, e.g. '{"kind":"ekf","filter":{"adaptive":{"fading":0}}}'
 //!   --truth            true-state feedback
 //!   --offset DX DY DPHI  start offset in mm, mm, rad (the estimator's prior stays on the reference)
 //!   --continuous-yaw   thesis yaw realisation instead of the zero-order-hold one
@@ -38,6 +39,11 @@ fn main() {
                 i += 1;
             }
             "--sdc" => cl.estimator = EstimatorConfig::Sdc(SdcConfig::default()),
+            "--estimator" => {
+                cl.estimator =
+                    serde_json::from_str(&args[i + 1]).expect("--estimator: a configuration");
+                i += 1;
+            }
             "--truth" => cl.feedback = Feedback::Truth,
             "--offset" => {
                 cl.offset = [num(i + 1) * 1e-3, num(i + 2) * 1e-3, num(i + 3)];

@@ -8,7 +8,8 @@
 //!     [--friction]        # calibrate the friction scale as well
 //!     [--all]             # print every run, not only the failures
 //!     [--file RUN.csv]    # instead: that recorded run (its header's σ), from its first truth
-//!     [--trace N]         # run N only, printing truth and estimate every 0.5 s
+//!     [--trace N]         # run N only, printing truth and estimate every 0.5 s (and the
+//!                         # 2-s mean of the position innovations as z-scores)
 //!     [--config JSON]     # any estimator configuration, e.g. '{"kind":"ekf","heading_bank":{"hypotheses":12}}'
 //!     [--oracle [both|plant|heading|medium]]   # the filter is given the plant (its true
 //!                         # gains, drag and friction, calibration off) and/or the true initial
@@ -112,6 +113,8 @@ fn main() {
                     format!("[{a},{b}) {:.2}", (sum / f64::from(n.max(1))).sqrt() * 1e6)
                 })
                 .collect();
+            let faded = rep.estimates.iter().filter(|e| e.fading > 1.0).count();
+            println!("  faded frames: {faded} of {}", rep.estimates.len());
             println!("  by window (µm): {}", windows.join("  "));
             println!(
                 "{path} {kind} calibration {name}: {:.2} µm, φ {:.2}°, gains {:?} {:?} {:?}",
@@ -170,7 +173,12 @@ fn main() {
         };
         let mut history = Vec::new();
         let mut collapsed_at = None;
+        let mut win: std::collections::VecDeque<[f64; 2]> = Default::default();
         for (e, f) in rep.estimates.iter().zip(&run.frames) {
+            win.push_back([e.normalized_innovation[0], e.normalized_innovation[1]]);
+            if win.len() > 60 {
+                win.pop_front();
+            }
             if collapsed_at.is_none() && e.heading_observable {
                 collapsed_at = Some(e.t);
             }
@@ -185,8 +193,18 @@ fn main() {
                 let (ev1, ev2) = sp(e.state[1], e.state[3], e.state[4]);
                 let std = e.std();
                 let cal = e.calibration.unwrap_or_default();
+                let n = win.len() as f64;
+                let mx: f64 = win.iter().map(|w| w[0]).sum::<f64>() / n;
+                let my: f64 = win.iter().map(|w| w[1]).sum::<f64>() / n;
+                // The last 2 s of position innovations as z-scores, and this frame's fading.
+                print!(
+                    "mean ν/√s z {:5.1} {:5.1} fading {:.3} | ",
+                    mx * n.sqrt(),
+                    my * n.sqrt(),
+                    e.fading
+                );
                 println!(
-                    "t {:5.2} Δφ {:7.2}° σφ {:6.2}° | v1 {tv1:.4} est {ev1:.4} (σvx {:.4}) v2 {tv2:.4} est {ev2:.4} mm/s | ω {:.4} est {:.4} | kF {:.3} kτ {:.3} | nis {:.2} noise×{:.1} obs {}",
+                    "t {:5.2} Δφ {:7.2}° σφ {:6.2}° | v1 {tv1:.4} est {ev1:.4} (σvx {:.4}) v2 {tv2:.4} est {ev2:.4} mm/s | ω {:.4} est {:.4} | kF {:.3} kτ {:.3}±{:.3} | nis {:.2} noise×{:.1} obs {}",
                     e.t,
                     wrap_angle(e.state[4] - tr.phi).to_degrees(),
                     std[4].to_degrees(),
@@ -195,6 +213,7 @@ fn main() {
                     e.state[5],
                     cal.thrust.map_or(1.0, |g| g.value),
                     cal.torque.map_or(1.0, |g| g.value),
+                    cal.torque.map_or(0.0, |g| g.sigma),
                     e.nis,
                     e.noise_scale,
                     e.heading_observable,
