@@ -22,6 +22,24 @@ fn build(cfg: &EstimatorConfig, run: &crate::data::UltrasoundRun) -> AnyEstimato
     cfg.build(&run.header.params(), &init).unwrap()
 }
 
+/// One frame as two readings at its time, x then y.
+fn step_axes(
+    est: &mut AnyEstimator,
+    t: f64,
+    u: AppliedInput,
+    x: f64,
+    y: f64,
+) -> (Estimate, Estimate) {
+    let axis = |x, y| Measurement {
+        x,
+        y,
+        ..Default::default()
+    };
+    let first = est.step(t, u, &axis(Some(x), None)).unwrap();
+    let second = est.step(t, u, &axis(None, Some(y))).unwrap();
+    (first, second)
+}
+
 fn input(f: &crate::data::UltrasoundFrame) -> AppliedInput {
     AppliedInput {
         force: f.force,
@@ -92,26 +110,7 @@ fn asynchronous_axes_at_one_timestamp_are_fused_in_order() {
         for f in &run.frames[..90] {
             let (x, y) = (f.x.unwrap(), f.y.unwrap());
             let a = joint.step(f.t, u, &Measurement::position(x, y)).unwrap();
-            split
-                .step(
-                    f.t,
-                    u,
-                    &Measurement {
-                        x: Some(x),
-                        ..Default::default()
-                    },
-                )
-                .unwrap();
-            let b = split
-                .step(
-                    f.t,
-                    u,
-                    &Measurement {
-                        y: Some(y),
-                        ..Default::default()
-                    },
-                )
-                .unwrap();
+            let (_, b) = step_axes(&mut split, f.t, u, x, y);
             assert_eq!(b.gain, GainMethod::UpdateOnly);
             // Sequential scalar updates: splitting the frame gives the same posterior.
             assert!((a.state - b.state).abs().max() < 1e-12, "{:?}", cfg.kind());
@@ -406,26 +405,7 @@ fn a_frame_split_into_its_axes_fades_as_the_whole_frame() {
             let a = joint
                 .step(f.t, input(f), &Measurement::position(x, y))
                 .unwrap();
-            let first = split
-                .step(
-                    f.t,
-                    input(f),
-                    &Measurement {
-                        x: Some(x),
-                        ..Default::default()
-                    },
-                )
-                .unwrap();
-            let b = split
-                .step(
-                    f.t,
-                    input(f),
-                    &Measurement {
-                        y: Some(y),
-                        ..Default::default()
-                    },
-                )
-                .unwrap();
+            let (first, b) = step_axes(&mut split, f.t, input(f), x, y);
             assert_eq!(first.fading, a.fading, "{:?}", cfg.kind());
             assert_eq!(b.fading, 1.0);
             assert!((a.state - b.state).abs().max() < 1e-9 * a.state.abs().max());
