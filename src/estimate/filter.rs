@@ -679,7 +679,8 @@ impl Filter {
     /// axes changes nothing. Returns λ (1 = not faded) and the covariance before, if faded.
     fn fade(&mut self, dt: f64) -> (f64, Option<AugCov>) {
         let adaptive = &self.cfg.adaptive;
-        if !adaptive.enabled {
+        // Off: the means are not read, so nothing here need run on the per-frame path.
+        if !adaptive.enabled || adaptive.fading == 0.0 {
             return (1.0, None);
         }
         let beta = -(-dt / adaptive.window).exp_m1();
@@ -693,7 +694,7 @@ impl Filter {
             }
         }
         let threshold2 = adaptive.bias_threshold * adaptive.bias_threshold;
-        if adaptive.fading == 0.0 || z2 <= threshold2 {
+        if z2 <= threshold2 {
             return (1.0, None);
         }
         let frames = (dt * FADING_RATE).min(1.0);
