@@ -55,8 +55,18 @@ fn bench_steps(c: &mut Criterion) {
         ..init
     };
     // (name, configuration, prior, warm-up frames, frames per cycle).
+    // The calibrated EKF without the reply's averaging over the configured gains: on this
+    // exact-model run the default computes all four models every frame (its worst case).
+    let unaveraged = match ekf.clone() {
+        EstimatorConfig::Ekf(mut c) => {
+            c.calibration.nominal_prior = 0.0;
+            EstimatorConfig::Ekf(c)
+        }
+        other => other,
+    };
     let cases = [
         ("ekf_step", ekf.clone(), init, 300, usize::MAX),
+        ("ekf_unaveraged_step", unaveraged, init, 300, usize::MAX),
         (
             "ekf_nocal_step",
             ekf.without_calibration(),

@@ -23,7 +23,7 @@
 //! not in flight during a pause, and for those sent well after one (the server between pauses).
 //! `--probe-pauses --duration 20` measures the idle machine's pauses alone.
 //!
-//! `--binary` streams binary frames instead of JSON (the subprotocol `microswim.bin.v2`,
+//! `--binary` streams binary frames instead of JSON (the subprotocol `microswim.bin.v3`,
 //! docs/api.md "Binary frames"): the same frames, answered by binary `estimate`s. Both
 //! encodings read only what they need of an answer (the JSON `op` and `seq`, the binary type
 //! and `seq`), so runs with and without it, alternated, compare the server's cost per frame
@@ -86,7 +86,7 @@ struct Args {
     /// Read-only watchers per session (`/watch`), on a client thread of their own (≤ 64).
     #[arg(long, default_value_t = 0)]
     observers: usize,
-    /// Send binary frames and read binary answers (subprotocol `microswim.bin.v2`) instead
+    /// Send binary frames and read binary answers (subprotocol `microswim.bin.v3`) instead
     /// of JSON text.
     #[arg(long)]
     binary: bool,
@@ -255,7 +255,7 @@ async fn run(args: Args) {
         args.warmup,
         args.estimator,
         if args.binary {
-            "binary (microswim.bin.v2)"
+            "binary (microswim.bin.v3)"
         } else {
             "JSON"
         }
@@ -690,7 +690,7 @@ struct StreamCfg {
     stop: Duration,
     rate: f64,
     flood: Option<usize>,
-    /// Binary frames (`microswim.bin.v2`) instead of JSON.
+    /// Binary frames (`microswim.bin.v3`) instead of JSON.
     binary: bool,
 }
 

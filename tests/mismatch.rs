@@ -59,13 +59,14 @@ fn calibration_recovers_a_miscalibrated_actuator() {
     );
 }
 
-/// On exact-model runs calibration costs little: the relative price is printed for both runs
-/// and bounded on circle_default (the §7.6 parameter set with friction).
+/// On exact-model runs calibration costs at most 10 % position RMSE against off (issue 14's
+/// target), every kind, and the reported gains end at 1: the reply is averaged with the
+/// configured gains' model (`calibration.nominal_prior`), which the data favour here.
 #[test]
 fn calibration_costs_little_when_the_model_is_exact() {
     for (name, bound) in [
         ("circle_default.ultrasound.csv", 1.10),
-        ("circle_thesis.ultrasound.csv", 1.35),
+        ("circle_thesis.ultrasound.csv", 1.10),
     ] {
         let run = golden(name);
         let (cmp, _) = compare(&run, name, 1.0).unwrap();
@@ -85,6 +86,152 @@ fn calibration_costs_little_when_the_model_is_exact() {
             assert!(
                 (kf - 1.0).abs() < 0.01 && (kt - 1.0).abs() < 0.02,
                 "{kf} {kt}"
+            );
+        }
+    }
+}
+
+/// The averaging over the configured gains' model ([`NominalAverage`]) on the EKF:
+/// - Savage–Dickey: with constant gains (rate 0) and the same white actuation noise, the
+///   calibrated filter's posterior conditioned on the configured gains is what a filter with
+///   those gains fixed reports, and ln B is the two filters' log-likelihood difference;
+/// - on circle_thesis (exact model) each gain's weight ends above 0.9 and the reply is ≥ 10 %
+///   closer to the truth than with `nominal_prior: 0`; on mismatch_public (gains 0.93 / 1.08) the thrust
+///   gain's falls below 10⁻⁶ within 1.5 s, the torque gain's within 5 s, and the reply is then
+///   the calibrated posterior.
+///
+/// [`NominalAverage`]: microswim::estimate::calibration::NominalAverage
+#[test]
+fn the_reply_averages_over_the_configured_gains_by_their_evidence() {
+    use microswim::estimate::{AppliedInput, Ekf, Estimator, Measurement};
+    let run = golden("circle_default.ultrasound.csv");
+    let (params, _, init) = eval::default_setup(&run);
+    let mut cal = EkfConfig::default();
+    cal.filter.noise.sigma_pos = run.header.noise.sigma.unwrap();
+    cal.filter.adaptive.enabled = false;
+    cal.calibration.thrust.rate = 0.0;
+    cal.calibration.torque.rate = 0.0;
+    let mut fixed = cal;
+    fixed.calibration = CalibrationConfig::OFF;
+    fixed.filter.noise.thrust_noise = cal.calibration.residual_noise;
+    fixed.filter.noise.torque_noise = cal.calibration.residual_noise;
+    let (mut a, mut b) = (
+        Ekf::new(&params, &cal, &init).unwrap(),
+        Ekf::new(&params, &fixed, &init).unwrap(),
+    );
+    let mut u = AppliedInput {
+        force: run.frames[0].force,
+        torque: run.frames[0].torque,
+    };
+    let (mut ll_a, mut ll_b, mut worst_lnb) = (0.0, 0.0, 0.0f64);
+    let mut worst_z = [0.0f64; 6];
+    for f in &run.frames {
+        let z = Measurement {
+            x: f.x,
+            y: f.y,
+            vx: f.vx,
+            vy: f.vy,
+        };
+        ll_a += a.step(f.t, u, &z).unwrap().log_likelihood;
+        ll_b += b.step(f.t, u, &z).unwrap().log_likelihood;
+        u = AppliedInput {
+            force: f.force,
+            torque: f.torque,
+        };
+        let post = a.filter().belief();
+        let nominal = cal
+            .calibration
+            .nominal_posterior(&post.q, &post.theta, &post.p)
+            .unwrap();
+        let fixed_q = b.filter().belief().q;
+        // Exact for a linear model; in the first seconds, while the gains are far from
+        // settled, the two EKFs linearise about different paths (up to 0.34 σ apart in ω).
+        if f.t >= 3.0 {
+            for i in 0..6 {
+                let z = (nominal.q[i] - fixed_q[i]) / nominal.p[(i, i)].sqrt();
+                worst_z[i] = worst_z[i].max(z.abs());
+            }
+            worst_lnb = worst_lnb.max((nominal.ln_bayes_factor - (ll_b - ll_a)).abs());
+        }
+    }
+    eprintln!(
+        "conditioned vs fixed gains: worst |Δq|/σ {worst_z:.3?}, worst |ln B − Δ ln L| {worst_lnb:.3}"
+    );
+    let worst_z = worst_z.iter().fold(0.0f64, |a, b| a.max(*b));
+    assert!(
+        worst_z < 0.15,
+        "conditioned posterior {worst_z} σ from the fixed-gain filter"
+    );
+    assert!(worst_lnb < 0.5, "Savage–Dickey off by {worst_lnb} nats");
+
+    for (name, truth_weight) in [
+        ("circle_thesis.ultrasound.csv", true),
+        ("mismatch_public.ultrasound.csv", false),
+    ] {
+        let run = golden(name);
+        let (_, cfgs, init) = eval::default_setup(&run);
+        let averaged = eval::run_config(&run, &cfgs[0], &init).unwrap();
+        let mut plain_cfg = cfgs[0].clone();
+        let EstimatorConfig::Ekf(c) = &mut plain_cfg else {
+            unreachable!()
+        };
+        c.calibration.nominal_prior = 0.0;
+        let plain = eval::run_config(&run, &plain_cfg, &init).unwrap();
+        let p = run.header.params();
+        let rmse = |e: &[microswim::estimate::Estimate]| {
+            eval::accuracy(&run, e, 1.0, &p).unwrap().position_rmse
+        };
+        let (r_avg, r_plain) = (rmse(&averaged.estimates), rmse(&plain.estimates));
+        // Each gain's weight of being as configured: (smallest, largest).
+        let weights = |e: &microswim::estimate::Estimate| {
+            let c = e.calibration.unwrap();
+            let (a, b) = (
+                c.thrust.unwrap().nominal_weight,
+                c.torque.unwrap().nominal_weight,
+            );
+            (a.min(b), a.max(b))
+        };
+        let last = averaged.estimates.last().unwrap();
+        eprintln!(
+            "{name}: averaged {:.2} µm, calibrated only {:.2} µm, final weight {:.6}",
+            r_avg * 1e6,
+            r_plain * 1e6,
+            weights(last).0
+        );
+        assert_eq!(weights(&plain.estimates[10]).1, 0.0);
+        if truth_weight {
+            assert!(weights(last).0 > 0.9, "{name}: weight {}", weights(last).0);
+            assert!(r_avg < 0.9 * r_plain, "{name}: {r_avg} vs {r_plain}");
+            let k = last.calibration.unwrap();
+            assert!(
+                (k.thrust.unwrap().value - 1.0).abs() < 1e-3
+                    && (k.torque.unwrap().value - 1.0).abs() < 1e-3
+            );
+        } else {
+            for (e, q) in averaged
+                .estimates
+                .iter()
+                .zip(&plain.estimates)
+                .filter(|(e, _)| e.t >= 5.0)
+            {
+                let w = weights(e).1;
+                assert!(w < 1e-6, "{name}: weight {w} at {}", e.t);
+                assert!(
+                    (e.state[0] - q.state[0]).abs() < 1e-9
+                        && (e.state[2] - q.state[2]).abs() < 1e-9
+                );
+            }
+        }
+        // Every reply's covariance stays symmetric positive definite.
+        for e in &averaged.estimates {
+            assert!(
+                e.covariance
+                    .relative_eq(&e.covariance.transpose(), 1e-12, 1e-12)
+            );
+            assert!(
+                e.covariance.cholesky().is_some(),
+                "{name}: P̄ at {} not positive definite",
+                e.t
             );
         }
     }
@@ -363,6 +510,10 @@ fn the_session_api_refuses_calibration_and_bank_settings_out_of_range() {
         (
             r#"{"calibration": {"residual_noise": -1}}"#,
             "estimator.calibration.residual_noise",
+        ),
+        (
+            r#"{"calibration": {"nominal_prior": 1}}"#,
+            "estimator.calibration.nominal_prior",
         ),
         (
             r#"{"kind": "sdc", "heading_bank": {"hypotheses": 1}}"#,

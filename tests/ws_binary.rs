@@ -1,4 +1,4 @@
-//! The binary stream (`Sec-WebSocket-Protocol: microswim.bin.v2`, docs/api.md "Binary
+//! The binary stream (`Sec-WebSocket-Protocol: microswim.bin.v3`, docs/api.md "Binary
 //! frames") against the JSON stream: the golden circle_default run streamed both ways into
 //! twin sessions gets the same answers, bit for bit; refused frames get the JSON path's
 //! problems naming the field and change nothing; what stays JSON text on a binary session.

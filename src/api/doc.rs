@@ -129,7 +129,7 @@ fn upgrade_headers(doc: &mut OpenApi) {
     // The stream's binary encoding is chosen by subprotocol; any other offer leaves it JSON.
     let mut protocol = header(
         "Sec-WebSocket-Protocol",
-        "Subprotocols the client offers (RFC 6455 §4.1). `microswim.bin.v2` selects binary \
+        "Subprotocols the client offers (RFC 6455 §4.1). `microswim.bin.v3` selects binary \
          frames and answers (echoed in the 101 answer; layout in docs/api.md, \"Binary \
          frames\"); without it, or with only others (none is selected), the stream is JSON \
          text.",

@@ -46,7 +46,7 @@ use crate::app::AppState;
 bubble-powered micro-swimmer tracked by ultrasound. SI units throughout. Errors are RFC 9457 \
 `application/problem+json` documents naming the offending field in `errors[].field`. The \
 WebSocket protocol of `/v1/sessions/{id}/stream` is described by the `WsClientMessage` and \
-`WsServerMessage` schemas; with the subprotocol `microswim.bin.v2` its frames and their \
+`WsServerMessage` schemas; with the subprotocol `microswim.bin.v3` its frames and their \
 `estimate` and `overloaded` answers are binary messages instead (fixed little-endian layouts, \
 docs/api.md \"Binary frames\").",
         license(name = "MIT OR Apache-2.0", identifier = "MIT OR Apache-2.0"),

@@ -15,7 +15,7 @@
 //! backlog in the sockets drains at the cost of parsing instead of stepping (rules and
 //! reasons in [`super::overload`]).
 //!
-//! Binary frames: a client that offers the subprotocol `microswim.bin.v2` in the upgrade may
+//! Binary frames: a client that offers the subprotocol `microswim.bin.v3` in the upgrade may
 //! send frames as binary messages ([`super::dto::binary`]); the `estimate` or `overloaded`
 //! answering one is binary too, every other message JSON text. A binary frame is validated and
 //! stepped by the same code as a JSON `frame` ([`Handler::single`]).
@@ -58,7 +58,7 @@ pub mod close_code {
     pub const NORMAL: u16 = 1000;
     /// Server shutting down.
     pub const GOING_AWAY: u16 = 1001;
-    /// A binary message on a session that did not negotiate `microswim.bin.v2`.
+    /// A binary message on a session that did not negotiate `microswim.bin.v3`.
     pub const UNSUPPORTED_DATA: u16 = 1003;
     /// Keepalive timeout.
     pub const POLICY: u16 = 1008;
@@ -113,7 +113,7 @@ const CLOSE_LINGER: Duration = Duration::from_secs(2);
 /// `WsServerMessage`): send `{"op": "frame", "seq": 1, "t": 0.0, "x": 0.0036, "y": 0.0017}`,
 /// receive `{"op": "estimate", "seq": 1, "t": …, "estimate": …, "command": …,
 /// "diagnostics": …}`. One stream per session at a time. A client that offers the subprotocol
-/// `microswim.bin.v2` (`Sec-WebSocket-Protocol`, echoed in the 101 answer) may send frames as
+/// `microswim.bin.v3` (`Sec-WebSocket-Protocol`, echoed in the 101 answer) may send frames as
 /// 80-byte binary messages and gets their `estimate` and `overloaded` answers as binary
 /// messages; every other message stays JSON text (layout: docs/api.md, "Binary frames").
 #[utoipa::path(
@@ -208,7 +208,7 @@ async fn run(
         deadline: app.config.overload_deadline().map(|d| d.as_secs_f64()),
         clock: StreamClock::new(),
     };
-    // The binary answers' encoder, on a session that negotiated `microswim.bin.v2`.
+    // The binary answers' encoder, on a session that negotiated `microswim.bin.v3`.
     let mut encoder = binary.then(ReplyEncoder::new);
     let mut out = Outbox::new(app.config.ws_queue_depth);
     let every = app.config.ws_ping_interval();
@@ -280,7 +280,7 @@ async fn run(
                 }
                 None => close_frame(
                     close_code::UNSUPPORTED_DATA,
-                    "binary messages need the subprotocol microswim.bin.v2; send JSON text",
+                    "binary messages need the subprotocol microswim.bin.v3; send JSON text",
                 ),
             },
             Event::Incoming(Message::Close(_)) | Event::Ended | Event::WriteFailed => break,
@@ -662,7 +662,7 @@ impl Handler<'_> {
         (encode(&answer), seq, pending)
     }
 
-    /// Reads one binary frame (`microswim.bin.v2`) at `arrival` and executes it as
+    /// Reads one binary frame (`microswim.bin.v3`) at `arrival` and executes it as
     /// [`Handler::handle`] does a JSON `frame`: the same validation, overload rule and step.
     /// The answer is a binary `estimate` or `overloaded`, or a JSON `error`.
     fn handle_binary(

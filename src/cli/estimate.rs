@@ -20,7 +20,7 @@ pub struct EstimateArgs {
     pub json: bool,
     /// Write `DIR/ekf.csv`, `DIR/sdc.csv`, `DIR/ukf.csv` (each kind in its default
     /// configuration) and `DIR/<kind>-nocal.csv`: one row per frame, t,x,vx,y,vy,phi,omega
-    /// (SI) and the calibrated gains.
+    /// (SI), the calibrated gains and the posterior probability that each is as configured.
     #[arg(long, value_name = "DIR")]
     pub out: Option<PathBuf>,
     /// Write SVG figures to DIR: `trajectory.svg` (truth, ultrasound, estimates),
@@ -279,9 +279,12 @@ pub fn table(c: &Comparison) -> String {
 }
 
 /// One CSV per estimator: `t,x,vx,y,vy,phi,omega` (SI; φ unwrapped), then the calibrated
-/// gains `k_thrust,k_torque,k_drag,k_friction` (empty when that gain is not calibrated).
+/// gains `k_thrust,k_torque,k_drag,k_friction` and `w_thrust,w_torque,w_drag,w_friction`, the
+/// posterior probability that each is as configured (empty when that gain is not calibrated).
 pub fn estimates_csv(est: &[Estimate]) -> String {
-    let mut s = String::from("t,x,vx,y,vy,phi,omega,k_thrust,k_torque,k_drag,k_friction\n");
+    let mut s = String::from(
+        "t,x,vx,y,vy,phi,omega,k_thrust,k_torque,k_drag,k_friction,w_thrust,w_torque,w_drag,w_friction\n",
+    );
     for e in est {
         let q = e.state;
         let _ = write!(
@@ -293,6 +296,14 @@ pub fn estimates_csv(est: &[Estimate]) -> String {
             match e.calibration.and_then(|c| c.get(g)) {
                 Some(k) => {
                     let _ = write!(s, ",{:.9}", k.value);
+                }
+                None => s.push(','),
+            }
+        }
+        for g in Gain::ALL {
+            match e.calibration.and_then(|c| c.get(g)) {
+                Some(k) => {
+                    let _ = write!(s, ",{:.6}", k.nominal_weight);
                 }
                 None => s.push(','),
             }

@@ -23,7 +23,9 @@ use nalgebra::{SMatrix, SVector};
 use serde::{Deserialize, Serialize};
 
 use super::EstimateError;
-use crate::model::{GeneralizedForce, Plant, State, body_velocity, dynamics::friction_term};
+use crate::model::{
+    GeneralizedForce, Plant, State, StateCov, body_velocity, dynamics::friction_term,
+};
 
 /// Number of calibration parameters the filter can carry.
 pub const N_CAL: usize = 4;
@@ -196,6 +198,14 @@ pub struct CalibrationConfig {
     /// 0.02, in [0, 1]).
     #[schema(minimum = 0.0, maximum = 1.0)]
     pub residual_noise: f64,
+    /// Prior probability that the configured gains (each `initial`) are exact, in [0, 1)
+    /// (default 0.2: a lab's calibration is rarely exact; 0 = off). The reply's state is the average of the calibrated posterior
+    /// and the posterior given the configured gains, weighted by their posterior probabilities
+    /// (`calibration.nominal_weight`, from the Savage–Dickey ratio): on a run the model
+    /// explains, the reply does not pay for gains it need not learn; once the data say the
+    /// gains are off, the weight falls to 0 and the reply is the calibrated posterior.
+    #[schema(minimum = 0.0, exclusive_maximum = 1.0)]
+    pub nominal_prior: f64,
 }
 
 impl Default for CalibrationConfig {
@@ -206,6 +216,7 @@ impl Default for CalibrationConfig {
             drag: GainConfig::off(),
             friction: GainConfig::off(),
             residual_noise: 0.02,
+            nominal_prior: 0.2,
         }
     }
 }
@@ -218,6 +229,7 @@ impl CalibrationConfig {
         drag: GainConfig::off(),
         friction: GainConfig::off(),
         residual_noise: 0.02,
+        nominal_prior: 0.0,
     };
 
     /// The settings of `g`.
@@ -241,6 +253,12 @@ impl CalibrationConfig {
             return Err(EstimateError::field(
                 "calibration.residual_noise",
                 format!("must be in [0, 1] (got {})", short(self.residual_noise)),
+            ));
+        }
+        if !(self.nominal_prior.is_finite() && (0.0..1.0).contains(&self.nominal_prior)) {
+            return Err(EstimateError::field(
+                "calibration.nominal_prior",
+                format!("must be in [0, 1) (got {})", short(self.nominal_prior)),
             ));
         }
         for g in Gain::ALL {
@@ -357,8 +375,316 @@ pub fn sensitivity(
     g
 }
 
+/// The reply averaged over the models in which each calibrated gain either is exactly its
+/// configured value θ₀ᵢ (`initial`) or is free (Bayesian model averaging with a
+/// spike-and-slab prior: each gain exact with probability π = `nominal_prior`, independently).
+/// The model M_S fixing the gains in S is the calibrated model M_∅ (the filter's posterior)
+/// conditioned on θ_S = θ₀_S:
+///
+/// - its posterior is the Gaussian conditional x_S = x + P_{x,S} P_SS⁻¹ d_S,
+///   P_S = P − P_{x,S} P_SS⁻¹ P_{S,x} (x the whole augmented state, d = θ₀ − θ̂); exact for a
+///   linear-Gaussian model with constant gains;
+/// - its Bayes factor against M_∅ is the Savage–Dickey ratio, the posterior density of θ_S at
+///   θ₀_S over its prior density there: B_S = N(θ₀_S; θ̂_S, P_SS) / N(θ₀_S; θ₀_S, P_SS,prior);
+/// - its weight is w_S ∝ π^|S| (1 − π)^(n−|S|) B_S over the 2ⁿ subsets of the n calibrated gains;
+/// - the reply is the mixture's mean Σ w_S x_S and covariance Σ w_S (P_S + (x_S − x̄)(x_S − x̄)ᵀ),
+///   kinematic state and gains alike, and each gain's weight is Σ_{S ∋ i} w_S.
+///
+/// Per gain rather than all-or-nothing, so that a thrust gain known to 0.3 % at its configured
+/// value does not lend its evidence to a torque gain 3 σ off. State and gains are averaged
+/// together so that a controller compensating its commands by the reported gains
+/// ([`command_for`]) uses the gains its reported state assumes. The weights are a function of
+/// the current posterior, not a running product: when the plant drifts off its configured
+/// gains later, they fall as soon as the gains' posterior moves.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct NominalAverage {
+    /// Per gain (indexed by [`Gain`]), the posterior probability that it is exactly as
+    /// configured (0 for gains not calibrated).
+    pub weight: [f64; N_CAL],
+    /// Averaged kinematic mean (internal units).
+    pub q: State,
+    /// Averaged kinematic covariance (internal units).
+    pub p: StateCov,
+    /// Averaged log-gains.
+    pub theta: LogGains,
+    /// Variance of each averaged log-gain.
+    pub theta_var: LogGains,
+}
+
+/// A model whose weight is below this is left out of the average (it would move the reply by
+/// less than a part in 10¹²); with every fixing model below it the reply is the calibrated
+/// posterior exactly.
+const NEGLIGIBLE_WEIGHT: f64 = 1e-12;
+
+/// Number of subsets of the calibrated gains (models of [`NominalAverage`]).
+const N_MODELS: usize = 1 << N_CAL;
+
+/// M_S's conditioning (see [`NominalAverage`]) for S = `members` (gain indices): the
+/// Cholesky factor L of P_SS and z = L⁻¹ d_S. Sizes are at most [`N_CAL`]; loops run over
+/// the members only, so the default two gains cost a 1 × 1 or 2 × 2 factorisation.
+#[derive(Debug, Clone, Copy)]
+struct Fixing {
+    k: usize,
+    members: [usize; N_CAL],
+    l: [[f64; N_CAL]; N_CAL],
+    z: [f64; N_CAL],
+}
+
+impl Fixing {
+    /// `None` when P_SS is not positive definite.
+    fn new(members: &[usize], theta0: &LogGains, theta: &LogGains, p: &AugCov) -> Option<Self> {
+        let k = members.len();
+        let mut f = Fixing {
+            k,
+            members: [0; N_CAL],
+            l: [[0.0; N_CAL]; N_CAL],
+            z: [0.0; N_CAL],
+        };
+        f.members[..k].copy_from_slice(members);
+        for i in 0..k {
+            for j in 0..=i {
+                let mut v = p[(6 + members[i], 6 + members[j])];
+                for r in 0..j {
+                    v -= f.l[i][r] * f.l[j][r];
+                }
+                if i == j {
+                    if !(v > 0.0) {
+                        return None;
+                    }
+                    f.l[i][i] = v.sqrt();
+                } else {
+                    f.l[i][j] = v / f.l[j][j];
+                }
+            }
+            let mut v = theta0[members[i]] - theta[members[i]];
+            for r in 0..i {
+                v -= f.l[i][r] * f.z[r];
+            }
+            f.z[i] = v / f.l[i][i];
+        }
+        Some(f)
+    }
+
+    /// ln B_S: −½ d_Sᵀ P_SS⁻¹ d_S − ½ ln det P_SS + ½ ln det P_SS,prior.
+    fn ln_bayes_factor(&self, prior_var: &[f64; N_CAL]) -> f64 {
+        let mut v = 0.0;
+        for i in 0..self.k {
+            v += -0.5 * self.z[i] * self.z[i] - self.l[i][i].ln()
+                + 0.5 * prior_var[self.members[i]].ln();
+        }
+        v
+    }
+
+    /// Y = L⁻¹ P_{S,c} for the augmented columns `cols`: M_S's shift of component c is
+    /// Σ_r Y[r][c] z[r] and its covariance loses Σ_r Y[r][a] Y[r][b].
+    fn y(&self, p: &AugCov, cols: &[usize]) -> [[f64; N_AUG]; N_CAL] {
+        let mut y = [[0.0; N_AUG]; N_CAL];
+        for i in 0..self.k {
+            for (c, &col) in cols.iter().enumerate() {
+                let mut v = p[(6 + self.members[i], col)];
+                for r in 0..i {
+                    v -= self.l[i][r] * y[r][c];
+                }
+                y[i][c] = v / self.l[i][i];
+            }
+        }
+        y
+    }
+}
+
+/// M_S's posterior alone (see [`NominalAverage`]): what a filter with the gains in S fixed at
+/// their configured values would report, and its log Bayes factor against the calibrated model.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct NominalPosterior {
+    /// ln B_S, B_S = p(data | M_S) / p(data | M_∅) (Savage–Dickey).
+    pub ln_bayes_factor: f64,
+    /// Kinematic mean (internal units).
+    pub q: State,
+    /// Kinematic covariance (internal units).
+    pub p: StateCov,
+}
+
+/// The kinematic columns of the augmented state.
+const KINEMATIC: [usize; 6] = [0, 1, 2, 3, 4, 5];
+
+impl CalibrationConfig {
+    /// The calibrated gains' indices, ascending, and how many there are.
+    fn calibrated(&self) -> ([usize; N_CAL], usize) {
+        let mut gains = [0; N_CAL];
+        let mut n = 0;
+        for (i, on) in self.active().iter().enumerate() {
+            if *on {
+                gains[n] = i;
+                n += 1;
+            }
+        }
+        (gains, n)
+    }
+
+    /// [`NominalPosterior`] of the model fixing every calibrated gain, from the calibrated
+    /// posterior (q, θ, P); `None` when no gain is calibrated or the gains' block is not
+    /// positive definite (never after an accepted step).
+    pub fn nominal_posterior(
+        &self,
+        q: &State,
+        theta: &LogGains,
+        p: &AugCov,
+    ) -> Option<NominalPosterior> {
+        let (gains, n) = self.calibrated();
+        if n == 0 {
+            return None;
+        }
+        let (theta0, prior_var) = self.prior();
+        let f = Fixing::new(&gains[..n], &theta0, theta, p)?;
+        let y = f.y(p, &KINEMATIC);
+        let mut q0 = *q;
+        let mut p0 = p.fixed_view::<6, 6>(0, 0).into_owned();
+        for a in 0..6 {
+            for r in 0..n {
+                q0[a] += y[r][a] * f.z[r];
+            }
+            for b in 0..6 {
+                for r in 0..n {
+                    p0[(a, b)] -= y[r][a] * y[r][b];
+                }
+            }
+        }
+        Some(NominalPosterior {
+            ln_bayes_factor: f.ln_bayes_factor(&prior_var),
+            q: q0,
+            p: p0,
+        })
+    }
+
+    /// [`NominalAverage`] of the calibrated posterior (q, θ, P); `None` when off
+    /// (`nominal_prior` 0 or no gain calibrated) or when the gains' block is not positive
+    /// definite (never after an accepted step).
+    pub fn nominal_average(
+        &self,
+        q: &State,
+        theta: &LogGains,
+        p: &AugCov,
+    ) -> Option<NominalAverage> {
+        let (gains, n) = self.calibrated();
+        if self.nominal_prior == 0.0 || n == 0 {
+            return None;
+        }
+        let (theta0, prior_var) = self.prior();
+        let models = 1usize << n;
+        let (ln_pi, ln_free) = (self.nominal_prior.ln(), (1.0 - self.nominal_prior).ln());
+        // Model m fixes the calibrated gains whose bit (in `gains` order) is set; model 0 is
+        // the calibrated posterior itself (B = 1).
+        let mut ln_w = [f64::NEG_INFINITY; N_MODELS];
+        let mut fixings = [None; N_MODELS];
+        ln_w[0] = n as f64 * ln_free;
+        for m in 1..models {
+            let mut members = [0; N_CAL];
+            let mut k = 0;
+            for (j, g) in gains[..n].iter().enumerate() {
+                if m & (1 << j) != 0 {
+                    members[k] = *g;
+                    k += 1;
+                }
+            }
+            let f = Fixing::new(&members[..k], &theta0, theta, p)?;
+            ln_w[m] = k as f64 * ln_pi + (n - k) as f64 * ln_free + f.ln_bayes_factor(&prior_var);
+            fixings[m] = Some(f);
+        }
+        let top = ln_w.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+        let mut w = ln_w.map(|l| (l - top).exp());
+        let total: f64 = w.iter().sum();
+        // Never after an accepted step (its posterior is finite and positive definite); the
+        // reply then falls back to the calibrated posterior rather than a NaN.
+        if !total.is_finite() {
+            return None;
+        }
+        for wi in &mut w {
+            *wi /= total;
+        }
+        let mut weight = [0.0; N_CAL];
+        for (j, g) in gains[..n].iter().enumerate() {
+            weight[*g] = (0..models)
+                .filter(|m| m & (1 << j) != 0)
+                .map(|m| w[m])
+                .sum();
+        }
+        let p_qq = p.fixed_view::<6, 6>(0, 0).into_owned();
+        let p_tt = p.fixed_view::<N_CAL, N_CAL>(6, 6).diagonal();
+        if (1..models).all(|m| w[m] <= NEGLIGIBLE_WEIGHT) {
+            return Some(NominalAverage {
+                weight,
+                q: *q,
+                p: p_qq,
+                theta: *theta,
+                theta_var: p_tt,
+            });
+        }
+        // The columns that are reported: the kinematic state and the calibrated gains.
+        let mut cols = [0; N_AUG];
+        cols[..6].copy_from_slice(&KINEMATIC);
+        for (j, g) in gains[..n].iter().enumerate() {
+            cols[6 + j] = 6 + g;
+        }
+        let nc = 6 + n;
+        // Per model its shift; over the models Σ w (loss of covariance).
+        let mut shifts = [[0.0; N_AUG]; N_MODELS];
+        let mut mean = [0.0; N_AUG];
+        let mut loss = [[0.0; N_AUG]; N_AUG];
+        for m in (1..models).filter(|&m| w[m] > NEGLIGIBLE_WEIGHT) {
+            let Some(f) = &fixings[m] else { continue };
+            let y = f.y(p, &cols[..nc]);
+            for c in 0..nc {
+                let shift: f64 = (0..f.k).map(|r| y[r][c] * f.z[r]).sum();
+                shifts[m][c] = shift;
+                mean[c] += w[m] * shift;
+            }
+            for a in 0..nc {
+                // The kinematic block in full (upper triangle), the gains' diagonal only.
+                let to = if a < 6 { 6 } else { a + 1 };
+                for b in a.max(if a < 6 { 0 } else { a })..to {
+                    let v: f64 = (0..f.k).map(|r| y[r][a] * y[r][b]).sum();
+                    loss[a][b] += w[m] * v;
+                }
+            }
+        }
+        let spread = |a: usize, b: usize| -> f64 {
+            (0..models)
+                .filter(|&m| m == 0 || w[m] > NEGLIGIBLE_WEIGHT)
+                .map(|m| w[m] * (shifts[m][a] - mean[a]) * (shifts[m][b] - mean[b]))
+                .sum()
+        };
+        let mut pk = p_qq;
+        for a in 0..6 {
+            for b in a..6 {
+                let v = p_qq[(a, b)] - loss[a][b] + spread(a, b);
+                pk[(a, b)] = v;
+                pk[(b, a)] = v;
+            }
+        }
+        let mut q_avg = *q;
+        for a in 0..6 {
+            q_avg[a] += mean[a];
+        }
+        let mut theta_avg = *theta;
+        let mut theta_var = p_tt;
+        for (j, g) in gains[..n].iter().enumerate() {
+            let c = 6 + j;
+            theta_avg[*g] += mean[c];
+            theta_var[*g] = (p_tt[*g] - loss[c][c] + spread(c, c)).max(0.0);
+        }
+        Some(NominalAverage {
+            weight,
+            q: q_avg,
+            p: pk,
+            theta: theta_avg,
+            theta_var,
+        })
+    }
+}
+
 /// The current calibration of a filter, as a reply shows it: per gain, its estimate and the σ
-/// of ln(gain) (≈ the relative σ of the gain); gains not estimated are absent.
+/// of ln(gain) (≈ the relative σ of the gain), averaged over the calibrated model and the
+/// configured gains ([`NominalAverage`]); gains not estimated are absent.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize, utoipa::ToSchema)]
 pub struct CalibrationEstimate {
     /// k_F and σ(ln k_F).
@@ -382,11 +708,24 @@ pub struct GainEstimate {
     pub value: f64,
     /// σ of ln(gain).
     pub sigma: f64,
+    /// Posterior probability that this gain is exactly as configured (`initial`):
+    /// `nominal_prior` updated by the data, 0 when that averaging is off. The reply's state,
+    /// covariance and gains are averaged over the gains' being as configured or not by these
+    /// weights (docs/science.md, "Averaging over the configured gains").
+    #[serde(default)]
+    #[schema(minimum = 0.0, maximum = 1.0)]
+    pub nominal_weight: f64,
 }
 
 impl CalibrationEstimate {
-    /// From the log-gains, their covariance block and which gains are active.
-    pub fn new(theta: &LogGains, p: &AugCov, active: &[bool; N_CAL]) -> Option<Self> {
+    /// From the log-gains, their variances, which gains are active and each gain's weight of
+    /// being as configured ([`NominalAverage`]).
+    pub fn new(
+        theta: &LogGains,
+        theta_var: &LogGains,
+        active: &[bool; N_CAL],
+        nominal_weight: &[f64; N_CAL],
+    ) -> Option<Self> {
         if !active.iter().any(|a| *a) {
             return None;
         }
@@ -394,7 +733,8 @@ impl CalibrationEstimate {
             let i = g as usize;
             active[i].then(|| GainEstimate {
                 value: theta[i].exp(),
-                sigma: p[(6 + i, 6 + i)].max(0.0).sqrt(),
+                sigma: theta_var[i].max(0.0).sqrt(),
+                nominal_weight: nominal_weight[i],
             })
         };
         Some(CalibrationEstimate {

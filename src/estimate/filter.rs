@@ -4,7 +4,7 @@
 
 use super::calibration::{
     AugCov, AugState, CalibrationConfig, CalibrationEstimate, Gain, GainSensitivity, Included,
-    LogGains, MAX_LOG_GAIN, N_AUG, N_CAL, effective, sensitivity,
+    LogGains, MAX_LOG_GAIN, N_AUG, N_CAL, NominalAverage, effective, sensitivity,
 };
 use super::process::ProcessNoise;
 use super::{
@@ -255,11 +255,12 @@ impl Filter {
         }
         let active = calibration.active();
         let belief = Belief { q, theta, p };
+        let avg = reply_average(calibration, &belief);
         let last = Estimate {
             t: f64::NAN,
-            state: units::state_to_si(&q),
-            covariance: units::cov_to_si(&belief.kinematic_cov()),
-            calibration: CalibrationEstimate::new(&theta, &p, &active),
+            state: units::state_to_si(&avg.q),
+            covariance: units::cov_to_si(&avg.p),
+            calibration: CalibrationEstimate::new(&avg.theta, &avg.theta_var, &active, &avg.weight),
             nis: 0.0,
             nis_dof: 0,
             log_likelihood: 0.0,
@@ -648,12 +649,19 @@ impl Filter {
                 }
             }
         }
-        let kinematic = upd.belief.kinematic_cov();
+        // The reply: the posterior averaged with the one given the configured gains (the
+        // belief itself stays the calibrated posterior).
+        let avg = reply_average(&self.calibration, &upd.belief);
         self.last = Estimate {
             t,
-            state: units::state_to_si(&q),
-            covariance: units::cov_to_si(&kinematic),
-            calibration: CalibrationEstimate::new(&theta, &p, &self.active),
+            state: units::state_to_si(&avg.q),
+            covariance: units::cov_to_si(&avg.p),
+            calibration: CalibrationEstimate::new(
+                &avg.theta,
+                &avg.theta_var,
+                &self.active,
+                &avg.weight,
+            ),
             nis: upd.nis,
             nis_dof: upd.dof,
             log_likelihood: upd.log_likelihood,
@@ -661,7 +669,7 @@ impl Filter {
             normalized_innovation: upd.innovation,
             gain,
             care,
-            heading_observable: heading_observable(&q, &kinematic, u),
+            heading_observable: heading_observable(&avg.q, &avg.p, u),
             noise_scale: self.noise_scale,
             fading,
         };
@@ -720,6 +728,21 @@ impl Filter {
         }
         (lambda, Some(unfaded))
     }
+}
+
+/// What a reply shows of `belief`: averaged with the configured gains' model
+/// ([`CalibrationConfig::nominal_average`]), or the posterior itself (weight 0) when that is off.
+fn reply_average(calibration: &CalibrationConfig, belief: &Belief) -> NominalAverage {
+    let Belief { q, theta, p } = belief;
+    calibration
+        .nominal_average(q, theta, p)
+        .unwrap_or_else(|| NominalAverage {
+            weight: [0.0; N_CAL],
+            q: *q,
+            p: belief.kinematic_cov(),
+            theta: *theta,
+            theta_var: p.fixed_view::<N_CAL, N_CAL>(6, 6).diagonal(),
+        })
 }
 
 /// Frames per second in which the fading gain is expressed (the ultrasound's 30 Hz).

@@ -368,12 +368,18 @@ fn innovation_bias_fading_needs_biased_innovations_and_keeps_its_caps() {
         );
         // A calibrated thrust gain with a tight, wrong prior: the fading would widen it, but
         // never past its prior σ (plus one prediction's random walk, 1e-3²/30 per frame, at
-        // most 100× under the adaptive noise).
+        // most 100× under the adaptive noise). The reply shows the filter's own σ with the
+        // averaging over the configured gains off (that average's σ includes the two models'
+        // disagreement).
         let mut tight = cfg.clone();
+        let tighten = |c: &mut crate::estimate::CalibrationConfig| {
+            c.thrust.prior_sigma = 0.02;
+            c.nominal_prior = 0.0;
+        };
         match &mut tight {
-            EstimatorConfig::Ekf(c) => c.calibration.thrust.prior_sigma = 0.02,
-            EstimatorConfig::Sdc(c) => c.calibration.thrust.prior_sigma = 0.02,
-            EstimatorConfig::Ukf(c) => c.calibration.thrust.prior_sigma = 0.02,
+            EstimatorConfig::Ekf(c) => tighten(&mut c.calibration),
+            EstimatorConfig::Sdc(c) => tighten(&mut c.calibration),
+            EstimatorConfig::Ukf(c) => tighten(&mut c.calibration),
         }
         let runs = faded(&tight, &weak);
         assert!(runs.iter().any(|e| e.fading > 1.0), "{kind:?}");

@@ -1,5 +1,5 @@
 //! The binary encoding of the stream, negotiated with `Sec-WebSocket-Protocol:
-//! microswim.bin.v2` ([`SUBPROTOCOL`]): fixed little-endian layouts of a frame (client →
+//! microswim.bin.v3` ([`SUBPROTOCOL`]): fixed little-endian layouts of a frame (client →
 //! server, [`FRAME_LEN`] bytes) and of the two answers to it, `estimate`
 //! ([`ESTIMATE_LEN`] bytes, then the covariance and the controller's error when present) and
 //! `overloaded` ([`OVERLOADED_LEN`] bytes). Every other message of a binary session is the
@@ -32,7 +32,7 @@ use crate::api::problem::{ApiError, ProblemType};
 use crate::estimate::{CalibrationEstimate, GainEstimate};
 
 /// The WebSocket subprotocol that selects this encoding.
-pub const SUBPROTOCOL: &str = "microswim.bin.v2";
+pub const SUBPROTOCOL: &str = "microswim.bin.v3";
 
 /// Message types (byte 0 of every binary message).
 pub mod kind {
@@ -83,7 +83,7 @@ pub mod reply_flag {
 /// Length of a frame.
 pub const FRAME_LEN: usize = 80;
 /// Length of an `estimate` without its optional tail.
-pub const ESTIMATE_LEN: usize = 432;
+pub const ESTIMATE_LEN: usize = 464;
 /// Length of the covariance block (36 f64, row-major, state order x, vx, y, vy, φ, ω).
 pub const COVARIANCE_LEN: usize = 288;
 /// Length of an `overloaded` answer.
@@ -591,6 +591,10 @@ impl ReplyEncoder {
         ] {
             b.put_f64_le(v);
         }
+        // 432
+        for g in gains {
+            b.put_f64_le(g.map_or(f64::NAN, |g| g.nominal_weight));
+        }
         debug_assert_eq!(b.len(), ESTIMATE_LEN);
         if let Some(p) = &e.covariance {
             for v in p.iter().flatten() {
@@ -865,9 +869,14 @@ fn decode_estimate(b: &[u8]) -> Result<(Option<u64>, EstimateReply), WireError> 
     let heading_observable = r.boolean("estimate.heading_observable")?;
     let [calibrated, has @ ..] = r.bits::<5>("estimate.calibration")?;
     r.zeros(6)?;
-    let gains: [Option<GainEstimate>; 4] = std::array::from_fn(|i| {
+    let mut gains: [Option<GainEstimate>; 4] = std::array::from_fn(|i| {
         let (value, sigma) = (r.f64(), r.f64());
-        has[i].then_some(GainEstimate { value, sigma })
+        // The weight follows at 432.
+        has[i].then_some(GainEstimate {
+            value,
+            sigma,
+            nominal_weight: f64::NAN,
+        })
     });
     if !calibrated && gains.iter().any(Option::is_some) {
         return Err(WireError::new(
@@ -910,6 +919,12 @@ fn decode_estimate(b: &[u8]) -> Result<(Option<u64>, EstimateReply), WireError> 
     let (force, torque) = (r.f64(), r.f64());
     let (mean, lower, upper) = (r.f64(), r.f64(), r.opt());
     let fading = r.f64();
+    for g in &mut gains {
+        let w = r.f64();
+        if let Some(g) = g {
+            g.nominal_weight = w;
+        }
+    }
     debug_assert_eq!(r.at, ESTIMATE_LEN);
     let covariance = covariance.then(|| std::array::from_fn(|_| std::array::from_fn(|_| r.f64())));
     let controller_error = if with_error {

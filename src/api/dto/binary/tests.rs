@@ -287,7 +287,13 @@ fn full_reply() -> EstimateReply {
             thrust_clipped: true,
         }),
     };
-    let gain = |value, sigma| Some(GainEstimate { value, sigma });
+    let gain = |value: f64, sigma: f64| {
+        Some(GainEstimate {
+            value,
+            sigma,
+            nominal_weight: 0.5 * sigma,
+        })
+    };
     EstimateReply {
         t: next(),
         frame: 1234,
