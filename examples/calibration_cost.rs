@@ -1,9 +1,10 @@
 //! What online calibration costs on plants that match the model: simulated circles (the
 //! golden runs' scenario, new seeds), each kind's default configuration with calibration on
-//! and off, position RMSE after 1 s.
+//! and off, position RMSE after 1 s. `--mismatch F,T` gives the plant thrust and torque gains
+//! F and T instead (the small mismatches where averaging over the configured gains could cost).
 //!
 //! cargo run --release --example calibration_cost -- [--seeds 1-40] [--preset default|thesis]
-//!     [--kind ekf|sdc|ukf] [--config JSON]
+//!     [--kind ekf|sdc|ukf] [--config JSON] [--mismatch F,T]
 use microswim::estimate::EstimatorConfig;
 use microswim::model::SwimmerParams;
 use microswim::sim::OpenLoop;
@@ -14,6 +15,7 @@ fn main() {
     let mut preset = "thesis".to_string();
     let mut kind = "ekf".to_string();
     let mut config: Option<String> = None;
+    let mut gains = (1.0, 1.0);
     while let Some(a) = args.next() {
         match a.as_str() {
             "--seeds" => {
@@ -24,6 +26,11 @@ fn main() {
             "--preset" => preset = args.next().expect("--preset default|thesis"),
             "--kind" => kind = args.next().expect("--kind ekf|sdc|ukf"),
             "--config" => config = Some(args.next().expect("--config JSON")),
+            "--mismatch" => {
+                let s = args.next().expect("--mismatch F,T");
+                let (f, t) = s.split_once(',').expect("--mismatch F,T");
+                gains = (f.parse().expect("F"), t.parse().expect("T"));
+            }
             other => panic!("unknown argument {other}"),
         }
     }
@@ -56,6 +63,8 @@ fn main() {
         let mut sim = OpenLoop::circle(params, seed);
         sim.ultrasound.sigma = sigma;
         sim.start[2] = 0.2;
+        sim.mismatch.thrust = gains.0;
+        sim.mismatch.torque = gains.1;
         let (run, _) = sim.run();
         let init = microswim::eval::initial_from_run(&run, 0.1);
         let score = |c: &EstimatorConfig| {
