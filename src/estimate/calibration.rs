@@ -448,7 +448,8 @@ impl Fixing {
                     v -= f.l[i][r] * f.l[j][r];
                 }
                 if i == j {
-                    if !(v > 0.0) {
+                    // Not positive (or NaN): no factor.
+                    if v.is_nan() || v <= 0.0 {
                         return None;
                     }
                     f.l[i][i] = v.sqrt();
@@ -481,11 +482,8 @@ impl Fixing {
         let mut y = [[0.0; N_AUG]; N_CAL];
         for i in 0..self.k {
             for (c, &col) in cols.iter().enumerate() {
-                let mut v = p[(6 + self.members[i], col)];
-                for r in 0..i {
-                    v -= self.l[i][r] * y[r][c];
-                }
-                y[i][c] = v / self.l[i][i];
+                let done: f64 = (0..i).map(|r| self.l[i][r] * y[r][c]).sum();
+                y[i][c] = (p[(6 + self.members[i], col)] - done) / self.l[i][i];
             }
         }
         y
@@ -540,13 +538,9 @@ impl CalibrationConfig {
         let mut q0 = *q;
         let mut p0 = p.fixed_view::<6, 6>(0, 0).into_owned();
         for a in 0..6 {
-            for r in 0..n {
-                q0[a] += y[r][a] * f.z[r];
-            }
+            q0[a] += (0..n).map(|r| y[r][a] * f.z[r]).sum::<f64>();
             for b in 0..6 {
-                for r in 0..n {
-                    p0[(a, b)] -= y[r][a] * y[r][b];
-                }
+                p0[(a, b)] -= (0..n).map(|r| y[r][a] * y[r][b]).sum::<f64>();
             }
         }
         Some(NominalPosterior {
@@ -753,5 +747,178 @@ impl CalibrationEstimate {
             Gain::Drag => self.drag,
             Gain::Friction => self.friction,
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::{DMatrix, DVector};
+
+    /// A posterior as a filter would hold it: SPD over the kinematic states and the gains
+    /// `on`, unit uncoupled placeholders elsewhere, θ within a few σ of θ₀.
+    fn posterior(cfg: &CalibrationConfig, seed: u64) -> (State, LogGains, AugCov) {
+        let mut rng = crate::sim::rng::Rng::new(seed);
+        let included = Included::new(&cfg.active());
+        let idx = included.indices();
+        let a = DMatrix::<f64>::from_fn(idx.len(), idx.len(), |_, _| rng.normal());
+        let spd = &a * a.transpose() * 0.05 + DMatrix::<f64>::identity(idx.len(), idx.len()) * 1e-3;
+        let mut p = AugCov::identity();
+        for (i, &r) in idx.iter().enumerate() {
+            for (j, &c) in idx.iter().enumerate() {
+                p[(r, c)] = spd[(i, j)];
+            }
+        }
+        let (theta0, _) = cfg.prior();
+        let mut theta = theta0;
+        for g in 0..N_CAL {
+            if cfg.active()[g] {
+                theta[g] += 1.5 * p[(6 + g, 6 + g)].sqrt() * rng.normal();
+            }
+        }
+        (State::from_fn(|_, _| rng.normal()), theta, p)
+    }
+
+    /// The same average by brute force, with dynamic matrices over the whole augmented state.
+    fn brute_force(
+        cfg: &CalibrationConfig,
+        q: &State,
+        theta: &LogGains,
+        p: &AugCov,
+    ) -> NominalAverage {
+        let (theta0, prior_var) = cfg.prior();
+        let gains: Vec<usize> = (0..N_CAL).filter(|&g| cfg.active()[g]).collect();
+        let n = gains.len();
+        let pi = cfg.nominal_prior;
+        let mut x = DVector::<f64>::zeros(N_AUG);
+        x.rows_mut(0, 6).copy_from(q);
+        x.rows_mut(6, N_CAL).copy_from(theta);
+        let pd = DMatrix::<f64>::from_fn(N_AUG, N_AUG, |i, j| p[(i, j)]);
+        let mut models = Vec::new();
+        for m in 0..(1usize << n) {
+            let s: Vec<usize> = (0..n)
+                .filter(|j| m & (1 << j) != 0)
+                .map(|j| 6 + gains[j])
+                .collect();
+            let k = s.len();
+            let pss = DMatrix::<f64>::from_fn(k, k, |i, j| pd[(s[i], s[j])]);
+            let pxs = DMatrix::<f64>::from_fn(N_AUG, k, |i, j| pd[(i, s[j])]);
+            let d = DVector::<f64>::from_fn(k, |i, _| theta0[s[i] - 6] - theta[s[i] - 6]);
+            let inv = pss.clone().try_inverse().unwrap();
+            let xs = &x + &pxs * &inv * &d;
+            let ps = &pd - &pxs * &inv * pxs.transpose();
+            let ln_b = -0.5 * (d.transpose() * &inv * &d)[0] - 0.5 * pss.determinant().ln()
+                + 0.5 * s.iter().map(|&i| prior_var[i - 6].ln()).sum::<f64>();
+            let prior = (k as f64) * pi.ln() + ((n - k) as f64) * (1.0 - pi).ln();
+            models.push((m, prior + ln_b, xs, ps));
+        }
+        let top = models.iter().map(|m| m.1).fold(f64::NEG_INFINITY, f64::max);
+        let total: f64 = models.iter().map(|m| (m.1 - top).exp()).sum();
+        let w: Vec<f64> = models.iter().map(|m| (m.1 - top).exp() / total).collect();
+        let mean = models
+            .iter()
+            .zip(&w)
+            .fold(DVector::zeros(N_AUG), |acc, (m, w)| acc + &m.2 * *w);
+        let cov = models
+            .iter()
+            .zip(&w)
+            .fold(DMatrix::zeros(N_AUG, N_AUG), |acc, (m, w)| {
+                let e = &m.2 - &mean;
+                acc + (&m.3 + &e * e.transpose()) * *w
+            });
+        let mut weight = [0.0; N_CAL];
+        for (j, &g) in gains.iter().enumerate() {
+            weight[g] = models
+                .iter()
+                .zip(&w)
+                .filter(|(m, _)| m.0 & (1 << j) != 0)
+                .map(|(_, w)| w)
+                .sum();
+        }
+        let mut theta_var = p.fixed_view::<N_CAL, N_CAL>(6, 6).diagonal();
+        for &g in &gains {
+            theta_var[g] = cov[(6 + g, 6 + g)];
+        }
+        NominalAverage {
+            weight,
+            q: State::from_fn(|i, _| mean[i]),
+            p: StateCov::from_fn(|i, j| cov[(i, j)]),
+            theta: LogGains::from_fn(|i, _| mean[6 + i]),
+            theta_var,
+        }
+    }
+
+    /// The hand-written average (loops over the calibrated gains only) equals the brute-force
+    /// mixture for contiguous and scattered gain sets, its covariance is symmetric positive
+    /// definite, and each gain fixed by every model has its configured value and no variance.
+    #[test]
+    fn the_average_over_the_configured_gains_is_the_mixture_of_the_conditioned_models() {
+        let on = |thrust, torque, drag, friction| {
+            let mut c = CalibrationConfig::default();
+            for (g, e) in [
+                (&mut c.thrust, thrust),
+                (&mut c.torque, torque),
+                (&mut c.drag, drag),
+                (&mut c.friction, friction),
+            ] {
+                g.enabled = e;
+            }
+            c.friction.initial = 1.2;
+            c.nominal_prior = 0.3;
+            c
+        };
+        for (cfg, label) in [
+            (on(true, true, false, false), "thrust + torque"),
+            (on(true, false, false, true), "thrust + friction"),
+            (on(true, true, true, true), "all four"),
+        ] {
+            for seed in 1..=5 {
+                let (q, theta, p) = posterior(&cfg, seed);
+                let got = cfg.nominal_average(&q, &theta, &p).unwrap();
+                let want = brute_force(&cfg, &q, &theta, &p);
+                let close = |a: f64, b: f64| (a - b).abs() <= 1e-10 * (1.0 + a.abs().max(b.abs()));
+                for i in 0..N_CAL {
+                    assert!(
+                        close(got.weight[i], want.weight[i]),
+                        "{label} {seed}: weight {i}"
+                    );
+                    assert!(close(got.theta[i], want.theta[i]), "{label} {seed}: θ {i}");
+                    assert!(
+                        close(got.theta_var[i], want.theta_var[i].max(0.0)),
+                        "{label} {seed}: var θ {i}"
+                    );
+                }
+                for i in 0..6 {
+                    assert!(close(got.q[i], want.q[i]), "{label} {seed}: q {i}");
+                    for j in 0..6 {
+                        assert!(
+                            close(got.p[(i, j)], want.p[(i, j)]),
+                            "{label} {seed}: P {i} {j}"
+                        );
+                    }
+                }
+                assert_eq!(got.p, got.p.transpose());
+                assert!(got.p.cholesky().is_some(), "{label} {seed}");
+                assert!(got.weight.iter().all(|w| (0.0..=1.0).contains(w)));
+            }
+        }
+        // A gain far off its configured value gets no weight; the reply is then the posterior.
+        let cfg = on(true, true, false, false);
+        let (q, mut theta, p) = posterior(&cfg, 9);
+        theta[0] += 40.0 * p[(6, 6)].sqrt();
+        theta[1] += 40.0 * p[(7, 7)].sqrt();
+        let got = cfg.nominal_average(&q, &theta, &p).unwrap();
+        assert!(
+            got.weight[0] < 1e-12 && got.weight[1] < 1e-12,
+            "{:?}",
+            got.weight
+        );
+        assert_eq!((got.q, got.theta), (q, theta));
+        // Off: no average at all.
+        let off = CalibrationConfig {
+            nominal_prior: 0.0,
+            ..cfg
+        };
+        assert!(off.nominal_average(&q, &theta, &p).is_none());
     }
 }

@@ -649,7 +649,7 @@ impl Filter {
                 }
             }
         }
-        // The reply: the posterior averaged with the one given the configured gains (the
+        // The reply: the posterior averaged over each gain's being as configured or not (the
         // belief itself stays the calibrated posterior).
         let avg = reply_average(&self.calibration, &upd.belief);
         self.last = Estimate {
@@ -730,8 +730,8 @@ impl Filter {
     }
 }
 
-/// What a reply shows of `belief`: averaged with the configured gains' model
-/// ([`CalibrationConfig::nominal_average`]), or the posterior itself (weight 0) when that is off.
+/// What a reply shows of `belief`: averaged over each gain's being as configured or not
+/// ([`CalibrationConfig::nominal_average`]), or the posterior itself (weights 0) when that is off.
 fn reply_average(calibration: &CalibrationConfig, belief: &Belief) -> NominalAverage {
     let Belief { q, theta, p } = belief;
     calibration
