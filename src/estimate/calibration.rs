@@ -419,7 +419,7 @@ const NEGLIGIBLE_WEIGHT: f64 = 1e-12;
 /// Number of subsets of the calibrated gains (models of [`NominalAverage`]).
 const N_MODELS: usize = 1 << N_CAL;
 
-/// M_S's conditioning (see [`NominalAverage`]) for S = `members` (gain indices): the
+/// M_S's conditioning (see [`NominalAverage`]) for S = `members` (augmented indices): the
 /// Cholesky factor L of P_SS and z = L⁻¹ d_S. Sizes are at most [`N_CAL`]; loops run over
 /// the members only, so the default two gains cost a 1 × 1 or 2 × 2 factorisation.
 #[derive(Debug, Clone, Copy)]
@@ -443,7 +443,7 @@ impl Fixing {
         f.members[..k].copy_from_slice(members);
         for i in 0..k {
             for j in 0..=i {
-                let mut v = p[(6 + members[i], 6 + members[j])];
+                let mut v = p[(members[i], members[j])];
                 for r in 0..j {
                     v -= f.l[i][r] * f.l[j][r];
                 }
@@ -457,7 +457,7 @@ impl Fixing {
                     f.l[i][j] = v / f.l[j][j];
                 }
             }
-            let mut v = theta0[members[i]] - theta[members[i]];
+            let mut v = theta0[members[i] - 6] - theta[members[i] - 6];
             for r in 0..i {
                 v -= f.l[i][r] * f.z[r];
             }
@@ -471,7 +471,7 @@ impl Fixing {
         let mut v = 0.0;
         for i in 0..self.k {
             v += -0.5 * self.z[i] * self.z[i] - self.l[i][i].ln()
-                + 0.5 * prior_var[self.members[i]].ln();
+                + 0.5 * prior_var[self.members[i] - 6].ln();
         }
         v
     }
@@ -483,7 +483,7 @@ impl Fixing {
         for i in 0..self.k {
             for (c, &col) in cols.iter().enumerate() {
                 let done: f64 = (0..i).map(|r| self.l[i][r] * y[r][c]).sum();
-                y[i][c] = (p[(6 + self.members[i], col)] - done) / self.l[i][i];
+                y[i][c] = (p[(self.members[i], col)] - done) / self.l[i][i];
             }
         }
         y
@@ -502,23 +502,7 @@ pub struct NominalPosterior {
     pub p: StateCov,
 }
 
-/// The kinematic columns of the augmented state.
-const KINEMATIC: [usize; 6] = [0, 1, 2, 3, 4, 5];
-
 impl CalibrationConfig {
-    /// The calibrated gains' indices, ascending, and how many there are.
-    fn calibrated(&self) -> ([usize; N_CAL], usize) {
-        let mut gains = [0; N_CAL];
-        let mut n = 0;
-        for (i, on) in self.active().iter().enumerate() {
-            if *on {
-                gains[n] = i;
-                n += 1;
-            }
-        }
-        (gains, n)
-    }
-
     /// [`NominalPosterior`] of the model fixing every calibrated gain, from the calibrated
     /// posterior (q, θ, P); `None` when no gain is calibrated or the gains' block is not
     /// positive definite (never after an accepted step).
@@ -528,13 +512,16 @@ impl CalibrationConfig {
         theta: &LogGains,
         p: &AugCov,
     ) -> Option<NominalPosterior> {
-        let (gains, n) = self.calibrated();
+        // The kinematic states, then the calibrated gains (augmented indices).
+        let included = Included::new(&self.active());
+        let (kinematic, gains) = included.indices().split_at(6);
+        let n = gains.len();
         if n == 0 {
             return None;
         }
         let (theta0, prior_var) = self.prior();
-        let f = Fixing::new(&gains[..n], &theta0, theta, p)?;
-        let y = f.y(p, &KINEMATIC);
+        let f = Fixing::new(gains, &theta0, theta, p)?;
+        let y = f.y(p, kinematic);
         let mut q0 = *q;
         let mut p0 = p.fixed_view::<6, 6>(0, 0).into_owned();
         for a in 0..6 {
@@ -559,7 +546,11 @@ impl CalibrationConfig {
         theta: &LogGains,
         p: &AugCov,
     ) -> Option<NominalAverage> {
-        let (gains, n) = self.calibrated();
+        // The reported columns: the kinematic states, then the calibrated gains.
+        let included = Included::new(&self.active());
+        let cols = included.indices();
+        let gains = &cols[6..];
+        let n = gains.len();
         if self.nominal_prior == 0.0 || n == 0 {
             return None;
         }
@@ -574,7 +565,7 @@ impl CalibrationConfig {
         for m in 1..models {
             let mut members = [0; N_CAL];
             let mut k = 0;
-            for (j, g) in gains[..n].iter().enumerate() {
+            for (j, g) in gains.iter().enumerate() {
                 if m & (1 << j) != 0 {
                     members[k] = *g;
                     k += 1;
@@ -596,8 +587,8 @@ impl CalibrationConfig {
             *wi /= total;
         }
         let mut weight = [0.0; N_CAL];
-        for (j, g) in gains[..n].iter().enumerate() {
-            weight[*g] = (0..models)
+        for (j, g) in gains.iter().enumerate() {
+            weight[*g - 6] = (0..models)
                 .filter(|m| m & (1 << j) != 0)
                 .map(|m| w[m])
                 .sum();
@@ -613,29 +604,23 @@ impl CalibrationConfig {
                 theta_var: p_tt,
             });
         }
-        // The columns that are reported: the kinematic state and the calibrated gains.
-        let mut cols = [0; N_AUG];
-        cols[..6].copy_from_slice(&KINEMATIC);
-        for (j, g) in gains[..n].iter().enumerate() {
-            cols[6 + j] = 6 + g;
-        }
-        let nc = 6 + n;
+        let nc = cols.len();
         // Per model its shift; over the models Σ w (loss of covariance).
         let mut shifts = [[0.0; N_AUG]; N_MODELS];
         let mut mean = [0.0; N_AUG];
         let mut loss = [[0.0; N_AUG]; N_AUG];
         for m in (1..models).filter(|&m| w[m] > NEGLIGIBLE_WEIGHT) {
             let Some(f) = &fixings[m] else { continue };
-            let y = f.y(p, &cols[..nc]);
+            let y = f.y(p, cols);
             for c in 0..nc {
                 let shift: f64 = (0..f.k).map(|r| y[r][c] * f.z[r]).sum();
                 shifts[m][c] = shift;
                 mean[c] += w[m] * shift;
             }
+            // The kinematic block in full (upper triangle), the gains' diagonal only.
             for a in 0..nc {
-                // The kinematic block in full (upper triangle), the gains' diagonal only.
                 let to = if a < 6 { 6 } else { a + 1 };
-                for b in a.max(if a < 6 { 0 } else { a })..to {
+                for b in a..to {
                     let v: f64 = (0..f.k).map(|r| y[r][a] * y[r][b]).sum();
                     loss[a][b] += w[m] * v;
                 }
@@ -661,10 +646,10 @@ impl CalibrationConfig {
         }
         let mut theta_avg = *theta;
         let mut theta_var = p_tt;
-        for (j, g) in gains[..n].iter().enumerate() {
-            let c = 6 + j;
-            theta_avg[*g] += mean[c];
-            theta_var[*g] = (p_tt[*g] - loss[c][c] + spread(c, c)).max(0.0);
+        for (j, g) in gains.iter().enumerate() {
+            let (c, i) = (6 + j, g - 6);
+            theta_avg[i] += mean[c];
+            theta_var[i] = (p_tt[i] - loss[c][c] + spread(c, c)).max(0.0);
         }
         Some(NominalAverage {
             weight,
