@@ -70,6 +70,8 @@ fn main() {
     };
     if let Some(json) = &config {
         cfg = serde_json::from_str(json).expect("--config: an estimator configuration");
+        // The summary names the kind that ran, which `--config` may have changed.
+        kind = cfg.kind().as_str().to_string();
     }
     if friction {
         match &mut cfg {

@@ -1,0 +1,203 @@
+//! How well can *any* estimator know the final heading of issue 14's Monte Carlo runs? For
+//! each run of `microswim::sim::mismatch_monte_carlo` (the test's draws), the Cramér–Rao bound
+//! of the heading at 20 s from that run's ultrasound positions: the plant is deterministic
+//! given θ = (x₀, y₀, φ₀, k_F, k_τ, k_D, k_f) and the positions carry white noise σ per axis
+//! with the run's own drop-outs, so the Fisher information is J = Σ_k Σ_axis ∂p/∂θ ∂p/∂θᵀ / σ²
+//! (sensitivities by central differences of the simulator itself) plus the draws' prior
+//! information (1 / variance of the uniform ±20 % / ±30 %), and var φ(T) ≥ gᵀ J⁻¹ g with
+//! g = ∂φ(T)/∂θ. An efficient estimator's chance of ending within 5° is then
+//! erf(5° / (σ √2)); their sum over the runs is the count such an estimator would reach.
+//!
+//! ```sh
+//! cargo run --release --example heading_bound -- [--seed 14] [--runs 300] [--threshold 5]
+//!     [--known gains|medium|none]   # which of k_F, k_τ / k_D, k_f the estimator is told
+//!                                   # (default none: all four unknown, as in the test)
+//!     [--all]                       # print every run, not only those with σ ≥ threshold / 2
+//!     [--step-scale K]              # central-difference steps × K (the bound should not move)
+//! ```
+//!
+//! The bound is local (linearised at the truth) and for unbiased estimators; it says where
+//! the information is, not what a particular filter does (compare `mismatch_mc --all`).
+
+use microswim::sim::{OpenLoop, PlantMismatch};
+use nalgebra::{SMatrix, SVector};
+
+const N: usize = 7;
+type Theta = SVector<f64, N>;
+
+/// The run's true positions (m) at every frame and its final heading (rad) for `theta`.
+fn trajectory(base: &OpenLoop, theta: &Theta) -> (Vec<[f64; 2]>, f64) {
+    let mut sim = base.clone();
+    sim.start = [theta[0], theta[1], theta[2]];
+    sim.mismatch = PlantMismatch {
+        thrust: theta[3],
+        torque: theta[4],
+        drag: theta[5],
+        friction: theta[6],
+    };
+    // Noise-free sensors: only the truth is used, and drop-outs come from the real run.
+    sim.ultrasound.dropout = 0.0;
+    let (run, _) = sim.run();
+    let pos = run
+        .frames
+        .iter()
+        .map(|f| {
+            let t = f.truth.expect("simulated frames carry the truth");
+            [t.x, t.y]
+        })
+        .collect();
+    let phi = run.frames.last().and_then(|f| f.truth).unwrap().phi;
+    (pos, phi)
+}
+
+fn main() {
+    let mut seed = 14u64;
+    let mut runs = 300usize;
+    let mut threshold_deg = 5.0f64;
+    let mut known = "none".to_string();
+    let mut all = false;
+    let mut step_scale = 1.0f64;
+    let mut args = std::env::args().skip(1);
+    while let Some(a) = args.next() {
+        match a.as_str() {
+            "--seed" => seed = args.next().and_then(|v| v.parse().ok()).expect("--seed N"),
+            "--runs" => runs = args.next().and_then(|v| v.parse().ok()).expect("--runs N"),
+            "--threshold" => {
+                threshold_deg = args
+                    .next()
+                    .and_then(|v| v.parse().ok())
+                    .expect("--threshold DEG")
+            }
+            "--known" => known = args.next().expect("--known gains|medium|none"),
+            "--all" => all = true,
+            "--step-scale" => {
+                step_scale = args
+                    .next()
+                    .and_then(|v| v.parse().ok())
+                    .expect("--step-scale K")
+            }
+            other => panic!("unknown argument {other}"),
+        }
+    }
+    // Prior information per parameter: none on the start (the position's first frame is in
+    // the likelihood already; the heading is anywhere), the uniform draws' variance on the
+    // gains and scales, and "known" as an exact prior.
+    let exact = 1e12;
+    let (gains_info, medium_info) = match known.as_str() {
+        "none" => (1.0 / (0.4f64.powi(2) / 12.0), 1.0 / (0.6f64.powi(2) / 12.0)),
+        "medium" => (1.0 / (0.4f64.powi(2) / 12.0), exact),
+        "gains" => (exact, 1.0 / (0.6f64.powi(2) / 12.0)),
+        other => panic!("--known gains|medium|none, not {other}"),
+    };
+    let prior = Theta::from([
+        0.0,
+        0.0,
+        0.0,
+        gains_info,
+        gains_info,
+        medium_info,
+        medium_info,
+    ]);
+    // Central-difference steps: 0.1 µm, 1e-4 rad, 1e-4 of a gain.
+    let steps = Theta::from([1e-7, 1e-7, 1e-4, 1e-4, 1e-4, 1e-4, 1e-4]) * step_scale;
+    let threshold = threshold_deg.to_radians();
+    let params = microswim::model::SwimmerParams::default_preset();
+    let sims = microswim::sim::mismatch_monte_carlo(&params, seed, runs);
+    let mut expected = 0.0;
+    let mut sigmas = Vec::with_capacity(runs);
+    for (i, sim) in sims.iter().enumerate() {
+        let (run, _) = sim.run();
+        let sigma_pos = sim.ultrasound.sigma;
+        let m = sim.mismatch;
+        let truth = Theta::from([
+            sim.start[0],
+            sim.start[1],
+            sim.start[2],
+            m.thrust,
+            m.torque,
+            m.drag,
+            m.friction,
+        ]);
+        // Sensitivities of every frame's position and of the final heading.
+        let mut dpos: Vec<[Theta; 2]> = vec![[Theta::zeros(); 2]; run.frames.len()];
+        let mut g = Theta::zeros();
+        for j in 0..N {
+            let mut plus = truth;
+            let mut minus = truth;
+            plus[j] += steps[j];
+            minus[j] -= steps[j];
+            let (pp, fp) = trajectory(sim, &plus);
+            let (pm, fm) = trajectory(sim, &minus);
+            for (k, d) in dpos.iter_mut().enumerate() {
+                for axis in 0..2 {
+                    d[axis][j] = (pp[k][axis] - pm[k][axis]) / (2.0 * steps[j]);
+                }
+            }
+            g[j] = (fp - fm) / (2.0 * steps[j]);
+        }
+        let mut info = SMatrix::<f64, N, N>::from_diagonal(&prior);
+        for (f, d) in run.frames.iter().zip(&dpos) {
+            for (axis, present) in [f.x.is_some(), f.y.is_some()].into_iter().enumerate() {
+                if present {
+                    info += d[axis] * d[axis].transpose() / (sigma_pos * sigma_pos);
+                }
+            }
+        }
+        // Scale to unit diagonal before inverting: positions (m) and gains differ by 1e4.
+        let s = Theta::from_fn(|r, _| 1.0 / info[(r, r)].sqrt());
+        let scaled = SMatrix::<f64, N, N>::from_fn(|r, c| info[(r, c)] * s[r] * s[c]);
+        let cov_scaled = scaled
+            .cholesky()
+            .expect("the Fisher information plus the prior is positive definite")
+            .inverse();
+        let gs = g.component_mul(&s);
+        let sigma_phi = (gs.transpose() * cov_scaled * gs)[(0, 0)].max(0.0).sqrt();
+        let p_ok = erf(threshold / (sigma_phi * std::f64::consts::SQRT_2));
+        expected += p_ok;
+        sigmas.push(sigma_phi);
+        let margin = m.thrust * run.frames[0].force / (m.friction * params.friction[0]) - 1.0;
+        if all || sigma_phi >= threshold / 2.0 {
+            println!(
+                "run {i:3} {} plant kF {:.3} kτ {:.3} kD {:.3} kf {:.3} thrust margin {:+.3} | \
+                 bound σφ(20 s) {:6.2}° P(<{threshold_deg}°) {:.3}",
+                if i % 2 == 1 { "LR    " } else { "circle" },
+                m.thrust,
+                m.torque,
+                m.drag,
+                m.friction,
+                margin,
+                sigma_phi.to_degrees(),
+                p_ok
+            );
+        }
+    }
+    sigmas.sort_by(f64::total_cmp);
+    let q = |f: f64| sigmas[((sigmas.len() - 1) as f64 * f).round() as usize].to_degrees();
+    println!(
+        "seed {seed}, {runs} runs, known: {known}: an efficient estimator ends within \
+         {threshold_deg}° in {expected:.1}/{runs} ({:.1} %); bound σφ(20 s) median {:.2}°, \
+         p90 {:.2}°, p97 {:.2}°, max {:.2}°",
+        100.0 * expected / runs as f64,
+        q(0.5),
+        q(0.9),
+        q(0.97),
+        q(1.0)
+    );
+}
+
+/// erf(x) to 1.2e-7 (Numerical Recipes' erfc Chebyshev fit), for x ≥ 0.
+fn erf(x: f64) -> f64 {
+    let t = 1.0 / (1.0 + 0.5 * x.abs());
+    let tau = t
+        * (-x * x - 1.265_512_23
+            + t * (1.000_023_68
+                + t * (0.374_091_96
+                    + t * (0.096_784_18
+                        + t * (-0.186_288_06
+                            + t * (0.278_868_07
+                                + t * (-1.135_203_98
+                                    + t * (1.488_515_87
+                                        + t * (-0.822_152_23 + t * 0.170_872_77)))))))))
+            .exp();
+    if x >= 0.0 { 1.0 - tau } else { tau - 1.0 }
+}
