@@ -159,7 +159,7 @@ fn bench_steps(c: &mut Criterion) {
 criterion_group! {
     name = benches;
     config = Criterion::default().sample_size(60).measurement_time(std::time::Duration::from_secs(3)).warm_up_time(std::time::Duration::from_secs(1));
-    targets = bench_steps, bench_parts
+    targets = bench_steps, bench_parts, bench_nominal_average
 }
 criterion_main!(benches);
 
@@ -191,4 +191,39 @@ fn bench_parts(c: &mut Criterion) {
     c.bench_function("part_exp_and_phi1", |b| {
         b.iter(|| microswim::model::expm::exp_and_phi1(&(std::hint::black_box(a) * (1.0 / 30.0))))
     });
+}
+
+/// The reply's averaging over the configured gains alone, for the default two gains and for
+/// all four, at a posterior whose every model keeps a weight (the averaging's worst case).
+fn bench_nominal_average(c: &mut Criterion) {
+    use microswim::estimate::calibration::{AugCov, LogGains};
+    use microswim::model::State;
+    for (name, four) in [
+        ("part_nominal_average_2", false),
+        ("part_nominal_average_4", true),
+    ] {
+        let mut cal = CalibrationConfig::default();
+        if four {
+            cal.drag.enabled = true;
+            cal.friction.enabled = true;
+        }
+        // An SPD posterior: a fixed, well-conditioned lower-triangular factor, gains σ ≈ 2 %
+        // correlated with the kinematic states, and log-gains 1 σ off their configured zeros.
+        let l = AugCov::from_fn(|r, c| {
+            if c > r {
+                0.0
+            } else if c == r {
+                if r < 6 { 0.05 } else { 0.02 }
+            } else {
+                0.004 * (((r * 7 + c * 3) % 5) as f64 - 2.0)
+            }
+        });
+        let p = l * l.transpose();
+        let q = State::new(3.6, 0.4, 1.7, 0.2, 0.8, 0.25);
+        let theta = LogGains::from_fn(|i, _| 0.02 * (1.0 - 0.5 * i as f64));
+        assert!(cal.nominal_average(&q, &theta, &p).is_some());
+        c.bench_function(name, |b| {
+            b.iter(|| cal.nominal_average(std::hint::black_box(&q), &theta, &p))
+        });
+    }
 }
