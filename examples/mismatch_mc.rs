@@ -131,6 +131,7 @@ fn main() {
     }
     let mut ok = 0;
     let mut ratios = Vec::new();
+    let mut nees = Vec::new();
     for (i, sim) in sims.iter().enumerate() {
         if trace.is_some_and(|n| n != i) {
             continue;
@@ -233,6 +234,7 @@ fn main() {
         let raw = microswim::eval::raw_accuracy(&run, 1.0, &params).unwrap();
         let ratio = acc.position_rmse / raw.position_rmse;
         ratios.push(ratio);
+        nees.push(err / last.std()[4].to_degrees());
         let good = err < 5.0;
         ok += usize::from(good);
         if all || !good {
@@ -246,7 +248,7 @@ fn main() {
             let shape = if i % 2 == 1 { "LR" } else { "circle" };
             println!(
                 "run {i:3} {shape:6} plant kF {:.3} kτ {:.3} kD {:.3} kf {:.3} | est kF {} kτ {} kf {} | \
-                 final {err:6.1}° pos {ratio:.3}×raw noise×{:.1} first observable {} | Δφ every 2 s: {}",
+                 final {err:6.1}° (σφ {:.1}°) pos {ratio:.3}×raw noise×{:.1} first observable {} | Δφ every 2 s: {}",
                 m.thrust,
                 m.torque,
                 m.drag,
@@ -254,6 +256,7 @@ fn main() {
                 g(cal.thrust),
                 g(cal.torque),
                 g(cal.friction),
+                last.std()[4].to_degrees(),
                 last.noise_scale,
                 collapsed_at.map_or("never".into(), |t| format!("{t:.2}s")),
                 history
@@ -265,6 +268,13 @@ fn main() {
         }
     }
     ratios.sort_by(f64::total_cmp);
+    // How honest the final σφ is: a consistent filter has |error| > 3σ in 0.3 % of runs.
+    println!(
+        "final |Δφ| / σφ: > 2 in {} runs, > 3 in {}, > 5 in {} of {runs}",
+        nees.iter().filter(|&&r| r > 2.0).count(),
+        nees.iter().filter(|&&r| r > 3.0).count(),
+        nees.iter().filter(|&&r| r > 5.0).count(),
+    );
     println!(
         "{kind}{}{}: final heading error < 5° in {ok}/{runs} ({:.1} %), median position RMSE {:.3} × raw",
         if friction { " +friction" } else { "" },
