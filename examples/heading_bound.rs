@@ -1,10 +1,12 @@
 //! How well can *any* estimator know the final heading of issue 14's Monte Carlo runs? For
 //! each run of `microswim::sim::mismatch_monte_carlo` (the test's draws), the Cramér–Rao bound
 //! of the heading at 20 s from that run's ultrasound positions: the plant is deterministic
-//! given θ = (x₀, y₀, φ₀, k_F, k_τ, k_D, k_f) and the positions carry white noise σ per axis
-//! with the run's own drop-outs, so the Fisher information is J = Σ_k Σ_axis ∂p/∂θ ∂p/∂θᵀ / σ²
-//! (sensitivities by central differences of the simulator itself) plus the draws' prior
-//! information (1 / variance of the uniform ±20 % / ±30 %), and var φ(T) ≥ gᵀ J⁻¹ g with
+//! given θ = (x₀, y₀, φ₀, k_F, k_τ, k_D, k_f, ẋ₀, ẏ₀, φ̇₀) and the positions carry white noise
+//! σ per axis with the run's own drop-outs, so the Fisher information is
+//! J = Σ_k Σ_axis ∂p/∂θ ∂p/∂θᵀ / σ² (sensitivities by central differences of the simulator's
+//! plant integration) plus the prior information: the draws' (1 / variance of the uniform
+//! ±20 % / ±30 %) and the estimators' own on the start velocities (`InitialState::default()`,
+//! about 0), and var φ(T) ≥ gᵀ J⁻¹ g with
 //! g = ∂φ(T)/∂θ. An efficient estimator's chance of ending within 5° is then
 //! erf(5° / (σ √2)); their sum over the runs is the count such an estimator would reach.
 //!
@@ -14,40 +16,50 @@
 //!                                   # (default none: all four unknown, as in the test)
 //!     [--all]                       # print every run, not only those with σ ≥ threshold / 2
 //!     [--step-scale K]              # central-difference steps × K (the bound should not move)
+//!     [--at-rest]                   # the start velocities known to be 0 (as simulated)
 //! ```
 //!
 //! The bound is local (linearised at the truth) and for unbiased estimators; it says where
 //! the information is, not what a particular filter does (compare `mismatch_mc --all`).
 
-use microswim::sim::{OpenLoop, PlantMismatch};
+use microswim::model::{GeneralizedForce, State, integrate::propagate};
+use microswim::sim::{OpenLoop, SIM_SUBSTEP};
+use microswim::units;
 use nalgebra::{SMatrix, SVector};
 
-const N: usize = 7;
+/// θ = (x₀, y₀, φ₀, k_F, k_τ, k_D, k_f, ẋ₀, ẏ₀, φ̇₀), SI.
+const N: usize = 10;
 type Theta = SVector<f64, N>;
 
-/// The run's true positions (m) at every frame and its final heading (rad) for `theta`.
-fn trajectory(base: &OpenLoop, theta: &Theta) -> (Vec<[f64; 2]>, f64) {
-    let mut sim = base.clone();
-    sim.start = [theta[0], theta[1], theta[2]];
-    sim.mismatch = PlantMismatch {
-        thrust: theta[3],
-        torque: theta[4],
-        drag: theta[5],
-        friction: theta[6],
-    };
-    // Noise-free sensors: only the truth is used, and drop-outs come from the real run.
-    sim.ultrasound.dropout = 0.0;
-    let (run, _) = sim.run();
-    let pos = run
-        .frames
-        .iter()
-        .map(|f| {
-            let t = f.truth.expect("simulated frames carry the truth");
-            [t.x, t.y]
-        })
-        .collect();
-    let phi = run.frames.last().and_then(|f| f.truth).unwrap().phi;
-    (pos, phi)
+/// The run's true positions (m) at every frame and its final heading (rad) for `theta`: the
+/// plant integrated exactly as `OpenLoop::run` does (camera-rate substeps of `SIM_SUBSTEP`),
+/// from the start state in θ.
+fn trajectory(sim: &OpenLoop, theta: &Theta) -> (Vec<[f64; 2]>, f64) {
+    let mut p = sim.params.to_plant();
+    p.xv1 *= theta[5];
+    p.yv2 *= theta[5];
+    p.ffr = p.ffr.map(|f| f * theta[6]);
+    let dt = 1.0 / sim.ultrasound.rate;
+    let n = (sim.duration * sim.ultrasound.rate).round() as usize;
+    let substeps = (sim.camera.rate / sim.ultrasound.rate).round().max(1.0) as usize;
+    let h = dt / substeps as f64;
+    let mut q = units::state_from_si(&State::new(
+        theta[0], theta[7], theta[1], theta[8], theta[2], theta[9],
+    ));
+    let mut pos = Vec::with_capacity(n + 1);
+    for k in 0..=n {
+        let si = units::state_to_si(&q);
+        pos.push([si[0], si[2]]);
+        if k == n {
+            return (pos, si[4]);
+        }
+        let (force, torque) = sim.inputs.at(k as f64 * dt);
+        let u = GeneralizedForce::from_si(force * theta[3], torque * theta[4]);
+        for _ in 0..substeps {
+            q = propagate(&p, &q, u, h, SIM_SUBSTEP);
+        }
+    }
+    unreachable!("the loop returns at its last frame")
 }
 
 fn main() {
@@ -57,6 +69,7 @@ fn main() {
     let mut known = "none".to_string();
     let mut all = false;
     let mut step_scale = 1.0f64;
+    let mut at_rest = false;
     let mut args = std::env::args().skip(1);
     while let Some(a) = args.next() {
         match a.as_str() {
@@ -70,6 +83,7 @@ fn main() {
             }
             "--known" => known = args.next().expect("--known gains|medium|none"),
             "--all" => all = true,
+            "--at-rest" => at_rest = true,
             "--step-scale" => {
                 step_scale = args
                     .next()
@@ -89,6 +103,14 @@ fn main() {
         "gains" => (exact, 1.0 / (0.6f64.powi(2) / 12.0)),
         other => panic!("--known gains|medium|none, not {other}"),
     };
+    // The start velocities: the estimators' own prior (`InitialState::default()`: σ 1 mm/s,
+    // 0.5 rad/s about 0), or known to be 0 with `--at-rest` (as the simulator starts).
+    let init = microswim::estimate::InitialState::default();
+    let (vel_info, omega_info) = if at_rest {
+        (exact, exact)
+    } else {
+        (init.sigma_vel.powi(-2), init.sigma_omega.powi(-2))
+    };
     let prior = Theta::from([
         0.0,
         0.0,
@@ -97,9 +119,13 @@ fn main() {
         gains_info,
         medium_info,
         medium_info,
+        vel_info,
+        vel_info,
+        omega_info,
     ]);
-    // Central-difference steps: 0.1 µm, 1e-4 rad, 1e-4 of a gain.
-    let steps = Theta::from([1e-7, 1e-7, 1e-4, 1e-4, 1e-4, 1e-4, 1e-4]) * step_scale;
+    // Central-difference steps: 0.1 µm, 1e-4 rad, 1e-4 of a gain, 0.1 µm/s, 1e-4 rad/s.
+    let steps =
+        Theta::from([1e-7, 1e-7, 1e-4, 1e-4, 1e-4, 1e-4, 1e-4, 1e-7, 1e-7, 1e-4]) * step_scale;
     let threshold = threshold_deg.to_radians();
     let params = microswim::model::SwimmerParams::default_preset();
     let sims = microswim::sim::mismatch_monte_carlo(&params, seed, runs);
@@ -117,7 +143,20 @@ fn main() {
             m.torque,
             m.drag,
             m.friction,
+            0.0,
+            0.0,
+            0.0,
         ]);
+        // The integration here is the simulator's: same positions, same final heading.
+        let (pos, phi) = trajectory(sim, &truth);
+        for (f, q) in run.frames.iter().zip(&pos) {
+            let t = f.truth.unwrap();
+            assert!(
+                (t.x - q[0]).abs() < 1e-15 && (t.y - q[1]).abs() < 1e-15,
+                "run {i}: positions differ from the simulator's"
+            );
+        }
+        assert!((run.frames.last().unwrap().truth.unwrap().phi - phi).abs() < 1e-12);
         // Sensitivities of every frame's position and of the final heading.
         let mut dpos: Vec<[Theta; 2]> = vec![[Theta::zeros(); 2]; run.frames.len()];
         let mut g = Theta::zeros();
@@ -174,9 +213,10 @@ fn main() {
     sigmas.sort_by(f64::total_cmp);
     let q = |f: f64| sigmas[((sigmas.len() - 1) as f64 * f).round() as usize].to_degrees();
     println!(
-        "seed {seed}, {runs} runs, known: {known}: an efficient estimator ends within \
+        "seed {seed}, {runs} runs, known: {known}{}: an efficient estimator ends within \
          {threshold_deg}° in {expected:.1}/{runs} ({:.1} %); bound σφ(20 s) median {:.2}°, \
          p90 {:.2}°, p97 {:.2}°, max {:.2}°",
+        if at_rest { ", start at rest" } else { "" },
         100.0 * expected / runs as f64,
         q(0.5),
         q(0.9),
