@@ -93,9 +93,9 @@ fn main() {
             other => panic!("unknown argument {other}"),
         }
     }
-    // Prior information per parameter: none on the start (the position's first frame is in
-    // the likelihood already; the heading is anywhere), the uniform draws' variance on the
-    // gains and scales, and "known" as an exact prior.
+    // Prior information per parameter: none on the start pose (the position's first frame is
+    // in the likelihood already; the heading is anywhere), the uniform draws' variance on the
+    // gains and scales, and "known" as a prior of σ 1e-6 of a gain.
     let exact = 1e12;
     let (gains_info, medium_info) = match known.as_str() {
         "none" => (1.0 / (0.4f64.powi(2) / 12.0), 1.0 / (0.6f64.powi(2) / 12.0)),
@@ -107,7 +107,8 @@ fn main() {
     // 0.5 rad/s about 0), or known to be 0 with `--at-rest` (as the simulator starts).
     let init = microswim::estimate::InitialState::default();
     let (vel_info, omega_info) = if at_rest {
-        (exact, exact)
+        // σ 1 nm/s and 1e-6 rad/s: the creeping swimmers move at 20–50 µm/s.
+        (1e18, 1e12)
     } else {
         (init.sigma_vel.powi(-2), init.sigma_omega.powi(-2))
     };

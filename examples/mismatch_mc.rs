@@ -131,7 +131,7 @@ fn main() {
     }
     let mut ok = 0;
     let mut ratios = Vec::new();
-    let mut nees = Vec::new();
+    let mut phi_z = Vec::new();
     for (i, sim) in sims.iter().enumerate() {
         if trace.is_some_and(|n| n != i) {
             continue;
@@ -234,7 +234,7 @@ fn main() {
         let raw = microswim::eval::raw_accuracy(&run, 1.0, &params).unwrap();
         let ratio = acc.position_rmse / raw.position_rmse;
         ratios.push(ratio);
-        nees.push(err / last.std()[4].to_degrees());
+        phi_z.push(err / last.std()[4].to_degrees());
         let good = err < 5.0;
         ok += usize::from(good);
         if all || !good {
@@ -271,9 +271,9 @@ fn main() {
     // How honest the final σφ is: a consistent filter has |error| > 3σ in 0.3 % of runs.
     println!(
         "final |Δφ| / σφ: > 2 in {} runs, > 3 in {}, > 5 in {} of {runs}",
-        nees.iter().filter(|&&r| r > 2.0).count(),
-        nees.iter().filter(|&&r| r > 3.0).count(),
-        nees.iter().filter(|&&r| r > 5.0).count(),
+        phi_z.iter().filter(|&&r| r > 2.0).count(),
+        phi_z.iter().filter(|&&r| r > 3.0).count(),
+        phi_z.iter().filter(|&&r| r > 5.0).count(),
     );
     println!(
         "{kind}{}{}: final heading error < 5° in {ok}/{runs} ({:.1} %), median position RMSE {:.3} × raw",
