@@ -17,11 +17,16 @@
 //!     [--all]                       # print every run, not only those with σ ≥ threshold / 2
 //!     [--step-scale K]              # central-difference steps × K (the bound should not move)
 //!     [--at-rest]                   # the start velocities known to be 0 (as simulated)
+//!     [--map]                       # on the runs printed: the MAP estimate of θ from the
+//!                                   # run's noisy positions (Gauss–Newton from the true pose
+//!                                   # and nominal gains), and its final heading error: is
+//!                                   # the bound attained?
 //! ```
 //!
 //! The bound is local (linearised at the truth) and for unbiased estimators; it says where
 //! the information is, not what a particular filter does (compare `mismatch_mc --all`).
 
+use microswim::data::UltrasoundRun;
 use microswim::model::{GeneralizedForce, State, integrate::propagate};
 use microswim::sim::{OpenLoop, SIM_SUBSTEP};
 use microswim::units;
@@ -30,6 +35,7 @@ use nalgebra::{SMatrix, SVector};
 /// θ = (x₀, y₀, φ₀, k_F, k_τ, k_D, k_f, ẋ₀, ẏ₀, φ̇₀), SI.
 const N: usize = 10;
 type Theta = SVector<f64, N>;
+type Info = SMatrix<f64, N, N>;
 
 /// The run's true positions (m) at every frame and its final heading (rad) for `theta`: the
 /// plant integrated exactly as `OpenLoop::run` does (camera-rate substeps of `SIM_SUBSTEP`),
@@ -70,6 +76,7 @@ fn main() {
     let mut all = false;
     let mut step_scale = 1.0f64;
     let mut at_rest = false;
+    let mut map = false;
     let mut args = std::env::args().skip(1);
     while let Some(a) = args.next() {
         match a.as_str() {
@@ -84,6 +91,7 @@ fn main() {
             "--known" => known = args.next().expect("--known gains|medium|none"),
             "--all" => all = true,
             "--at-rest" => at_rest = true,
+            "--map" => map = true,
             "--step-scale" => {
                 step_scale = args
                     .next()
@@ -131,6 +139,7 @@ fn main() {
     let params = microswim::model::SwimmerParams::default_preset();
     let sims = microswim::sim::mismatch_monte_carlo(&params, seed, runs);
     let mut expected = 0.0;
+    let (mut map_runs, mut map_ok, mut map_expected) = (0usize, 0usize, 0.0);
     let mut sigmas = Vec::with_capacity(runs);
     for (i, sim) in sims.iter().enumerate() {
         let (run, _) = sim.run();
@@ -158,48 +167,37 @@ fn main() {
             );
         }
         assert!((run.frames.last().unwrap().truth.unwrap().phi - phi).abs() < 1e-12);
-        // Sensitivities of every frame's position and of the final heading.
-        let mut dpos: Vec<[Theta; 2]> = vec![[Theta::zeros(); 2]; run.frames.len()];
-        let mut g = Theta::zeros();
-        for j in 0..N {
-            let mut plus = truth;
-            let mut minus = truth;
-            plus[j] += steps[j];
-            minus[j] -= steps[j];
-            let (pp, fp) = trajectory(sim, &plus);
-            let (pm, fm) = trajectory(sim, &minus);
-            for (k, d) in dpos.iter_mut().enumerate() {
-                for axis in 0..2 {
-                    d[axis][j] = (pp[k][axis] - pm[k][axis]) / (2.0 * steps[j]);
-                }
-            }
-            g[j] = (fp - fm) / (2.0 * steps[j]);
-        }
-        let mut info = SMatrix::<f64, N, N>::from_diagonal(&prior);
-        for (f, d) in run.frames.iter().zip(&dpos) {
-            for (axis, present) in [f.x.is_some(), f.y.is_some()].into_iter().enumerate() {
-                if present {
-                    info += d[axis] * d[axis].transpose() / (sigma_pos * sigma_pos);
-                }
-            }
-        }
-        // Scale to unit diagonal before inverting: positions (m) and gains differ by 1e4.
-        let s = Theta::from_fn(|r, _| 1.0 / info[(r, r)].sqrt());
-        let scaled = SMatrix::<f64, N, N>::from_fn(|r, c| info[(r, c)] * s[r] * s[c]);
-        let cov_scaled = scaled
-            .cholesky()
-            .expect("the Fisher information plus the prior is positive definite")
-            .inverse();
-        let gs = g.component_mul(&s);
-        let sigma_phi = (gs.transpose() * cov_scaled * gs)[(0, 0)].max(0.0).sqrt();
+        let (dpos, g) = sensitivities(sim, &truth, &steps);
+        let info = information(&run, &dpos, &prior, sigma_pos);
+        // Positions (m) and gains differ by 1e4: inverted at unit diagonal.
+        let sigma_phi = (g.transpose() * spd_inverse(&info) * g)[(0, 0)]
+            .max(0.0)
+            .sqrt();
         let p_ok = erf(threshold / (sigma_phi * std::f64::consts::SQRT_2));
         expected += p_ok;
         sigmas.push(sigma_phi);
+        let mut map_note = String::new();
+        if map && (all || sigma_phi >= threshold / 2.0) {
+            let mut nominal = truth;
+            for (j, v) in [(3, 1.0), (4, 1.0), (5, 1.0), (6, 1.0)] {
+                nominal[j] = v;
+            }
+            let mut prior_mean = nominal;
+            for j in 0..3 {
+                prior_mean[j] = 0.0;
+            }
+            let (_, phi_map) = map_estimate(sim, &run, &nominal, &prior_mean, &prior, &steps);
+            let err = microswim::estimate::wrap_angle(phi_map - phi).abs();
+            map_runs += 1;
+            map_ok += usize::from(err < threshold);
+            map_expected += p_ok;
+            map_note = format!(" | MAP final error {:5.2}°", err.to_degrees());
+        }
         let margin = m.thrust * run.frames[0].force / (m.friction * params.friction[0]) - 1.0;
         if all || sigma_phi >= threshold / 2.0 {
             println!(
                 "run {i:3} {} plant kF {:.3} kτ {:.3} kD {:.3} kf {:.3} thrust margin {:+.3} | \
-                 bound σφ(20 s) {:6.2}° P(<{threshold_deg}°) {:.3}",
+                 bound σφ(20 s) {:6.2}° P(<{threshold_deg}°) {:.3}{map_note}",
                 if i % 2 == 1 { "LR    " } else { "circle" },
                 m.thrust,
                 m.torque,
@@ -210,6 +208,12 @@ fn main() {
                 p_ok
             );
         }
+    }
+    if map {
+        println!(
+            "MAP within {threshold_deg}° in {map_ok} of the {map_runs} runs printed, where an \
+             efficient estimator would be in {map_expected:.1}"
+        );
     }
     sigmas.sort_by(f64::total_cmp);
     let q = |f: f64| sigmas[((sigmas.len() - 1) as f64 * f).round() as usize].to_degrees();
@@ -224,6 +228,88 @@ fn main() {
         q(0.97),
         q(1.0)
     );
+}
+
+/// ∂p/∂θ of every frame's position and ∂φ(T)/∂θ at `theta`, by central differences.
+fn sensitivities(sim: &OpenLoop, theta: &Theta, steps: &Theta) -> (Vec<[Theta; 2]>, Theta) {
+    let mut dpos: Vec<[Theta; 2]> = Vec::new();
+    let mut g = Theta::zeros();
+    for j in 0..N {
+        let mut plus = *theta;
+        let mut minus = *theta;
+        plus[j] += steps[j];
+        minus[j] -= steps[j];
+        let (pp, fp) = trajectory(sim, &plus);
+        let (pm, fm) = trajectory(sim, &minus);
+        dpos.resize(pp.len(), [Theta::zeros(); 2]);
+        for (k, d) in dpos.iter_mut().enumerate() {
+            for axis in 0..2 {
+                d[axis][j] = (pp[k][axis] - pm[k][axis]) / (2.0 * steps[j]);
+            }
+        }
+        g[j] = (fp - fm) / (2.0 * steps[j]);
+    }
+    (dpos, g)
+}
+
+/// The positions' Fisher information over the axes `run` reported, plus `prior` (diagonal).
+fn information(run: &UltrasoundRun, dpos: &[[Theta; 2]], prior: &Theta, sigma: f64) -> Info {
+    let mut info = Info::from_diagonal(prior);
+    for (f, d) in run.frames.iter().zip(dpos) {
+        for (axis, present) in [f.x.is_some(), f.y.is_some()].into_iter().enumerate() {
+            if present {
+                info += d[axis] * d[axis].transpose() / (sigma * sigma);
+            }
+        }
+    }
+    info
+}
+
+/// (A)⁻¹ for an SPD `a` whose entries span many scales: inverted at unit diagonal.
+fn spd_inverse(a: &Info) -> Info {
+    let s = Theta::from_fn(|r, _| 1.0 / a[(r, r)].sqrt());
+    let scaled = Info::from_fn(|r, c| a[(r, c)] * s[r] * s[c]);
+    let inv = scaled
+        .cholesky()
+        .expect("the Fisher information plus the prior is positive definite")
+        .inverse();
+    Info::from_fn(|r, c| inv[(r, c)] * s[r] * s[c])
+}
+
+/// The MAP estimate of θ from the run's positions and the Gaussian prior (`prior_mean`,
+/// information `prior`), by Gauss–Newton from `start`; returns it and its final heading.
+fn map_estimate(
+    sim: &OpenLoop,
+    run: &UltrasoundRun,
+    start: &Theta,
+    prior_mean: &Theta,
+    prior: &Theta,
+    steps: &Theta,
+) -> (Theta, f64) {
+    let sigma = sim.ultrasound.sigma;
+    let mut theta = *start;
+    for _ in 0..12 {
+        let (pos, _) = trajectory(sim, &theta);
+        let (dpos, _) = sensitivities(sim, &theta, steps);
+        let info = information(run, &dpos, prior, sigma);
+        // The gradient of the log posterior.
+        let mut grad = -prior.component_mul(&(theta - prior_mean));
+        for ((f, d), p) in run.frames.iter().zip(&dpos).zip(&pos) {
+            for (axis, z) in [f.x, f.y].into_iter().enumerate() {
+                if let Some(z) = z {
+                    grad += d[axis] * ((z - p[axis]) / (sigma * sigma));
+                }
+            }
+        }
+        let delta = spd_inverse(&info) * grad;
+        theta += delta;
+        // Converged when the step is below a thousandth of its own σ in every parameter.
+        if (0..N).all(|j| delta[j].abs() * info[(j, j)].sqrt() < 1e-3) {
+            break;
+        }
+    }
+    let (_, phi) = trajectory(sim, &theta);
+    (theta, phi)
 }
 
 /// erf(x) to 1.2e-7 (Numerical Recipes' erfc Chebyshev fit), for x ≥ 0.
