@@ -3,8 +3,8 @@
 //! of the heading at 20 s from that run's ultrasound positions: the plant is deterministic
 //! given θ = (x₀, y₀, φ₀, k_F, k_τ, k_D, k_f, ẋ₀, ẏ₀, φ̇₀) and the positions carry white noise
 //! σ per axis with the run's own drop-outs, so the Fisher information is
-//! J = Σ_k Σ_axis ∂p/∂θ ∂p/∂θᵀ / σ² (sensitivities by central differences of the simulator's
-//! plant integration) plus the prior information: the draws' (1 / variance of the uniform
+//! J = Σ_k Σ_axis ∂p/∂θ ∂p/∂θᵀ / σ² (sensitivities by central differences of the simulator
+//! itself) plus the prior information: the draws' (1 / variance of the uniform
 //! ±20 % / ±30 %) and the estimators' own on the start velocities (`InitialState::default()`,
 //! about 0), and var φ(T) ≥ gᵀ J⁻¹ g with
 //! g = ∂φ(T)/∂θ. An efficient estimator's chance of ending within 5° is then
@@ -27,9 +27,7 @@
 //! the information is, not what a particular filter does (compare `mismatch_mc --all`).
 
 use microswim::data::UltrasoundRun;
-use microswim::model::{GeneralizedForce, State, integrate::propagate};
-use microswim::sim::{OpenLoop, SIM_SUBSTEP};
-use microswim::units;
+use microswim::sim::{OpenLoop, PlantMismatch};
 use nalgebra::{SMatrix, SVector};
 
 /// θ = (x₀, y₀, φ₀, k_F, k_τ, k_D, k_f, ẋ₀, ẏ₀, φ̇₀), SI.
@@ -38,34 +36,26 @@ type Theta = SVector<f64, N>;
 type Info = SMatrix<f64, N, N>;
 
 /// The run's true positions (m) at every frame and its final heading (rad) for `theta`: the
-/// plant integrated exactly as `OpenLoop::run` does (camera-rate substeps of `SIM_SUBSTEP`),
-/// from the start state in θ.
-fn trajectory(sim: &OpenLoop, theta: &Theta) -> (Vec<[f64; 2]>, f64) {
-    let mut p = sim.params.to_plant();
-    p.xv1 *= theta[5];
-    p.yv2 *= theta[5];
-    p.ffr = p.ffr.map(|f| f * theta[6]);
-    let dt = 1.0 / sim.ultrasound.rate;
-    let n = (sim.duration * sim.ultrasound.rate).round() as usize;
-    let substeps = (sim.camera.rate / sim.ultrasound.rate).round().max(1.0) as usize;
-    let h = dt / substeps as f64;
-    let mut q = units::state_from_si(&State::new(
-        theta[0], theta[7], theta[1], theta[8], theta[2], theta[9],
-    ));
-    let mut pos = Vec::with_capacity(n + 1);
-    for k in 0..=n {
-        let si = units::state_to_si(&q);
-        pos.push([si[0], si[2]]);
-        if k == n {
-            return (pos, si[4]);
-        }
-        let (force, torque) = sim.inputs.at(k as f64 * dt);
-        let u = GeneralizedForce::from_si(force * theta[3], torque * theta[4]);
-        for _ in 0..substeps {
-            q = propagate(&p, &q, u, h, SIM_SUBSTEP);
-        }
-    }
-    unreachable!("the loop returns at its last frame")
+/// simulator's own run from the start state and plant in θ.
+fn trajectory(base: &OpenLoop, theta: &Theta) -> (Vec<[f64; 2]>, f64) {
+    let mut sim = base.clone();
+    sim.start = [theta[0], theta[1], theta[2]];
+    sim.start_velocity = [theta[7], theta[8], theta[9]];
+    sim.mismatch = PlantMismatch {
+        thrust: theta[3],
+        torque: theta[4],
+        drag: theta[5],
+        friction: theta[6],
+    };
+    let (run, _) = sim.run();
+    let truth =
+        |f: &microswim::data::UltrasoundFrame| f.truth.expect("simulated frames carry the truth");
+    let pos = run
+        .frames
+        .iter()
+        .map(|f| [truth(f).x, truth(f).y])
+        .collect();
+    (pos, truth(run.frames.last().unwrap()).phi)
 }
 
 fn main() {
@@ -157,16 +147,7 @@ fn main() {
             0.0,
             0.0,
         ]);
-        // The integration here is the simulator's: same positions, same final heading.
-        let (pos, phi) = trajectory(sim, &truth);
-        for (f, q) in run.frames.iter().zip(&pos) {
-            let t = f.truth.unwrap();
-            assert!(
-                (t.x - q[0]).abs() < 1e-15 && (t.y - q[1]).abs() < 1e-15,
-                "run {i}: positions differ from the simulator's"
-            );
-        }
-        assert!((run.frames.last().unwrap().truth.unwrap().phi - phi).abs() < 1e-12);
+        let phi = run.frames.last().and_then(|f| f.truth).unwrap().phi;
         let (dpos, g) = sensitivities(sim, &truth, &steps);
         let info = information(&run, &dpos, &prior, sigma_pos);
         // Positions (m) and gains differ by 1e4: inverted at unit diagonal.
@@ -287,9 +268,25 @@ fn map_estimate(
     steps: &Theta,
 ) -> (Theta, f64) {
     let sigma = sim.ultrasound.sigma;
+    // The negative log posterior (up to a constant); a trajectory that is not finite costs ∞.
+    let cost = |theta: &Theta, pos: &[[f64; 2]]| -> f64 {
+        let mut c = 0.5
+            * (theta - prior_mean)
+                .component_mul(&(theta - prior_mean))
+                .dot(prior);
+        for (f, p) in run.frames.iter().zip(pos) {
+            for (axis, z) in [f.x, f.y].into_iter().enumerate() {
+                if let Some(z) = z {
+                    c += 0.5 * ((z - p[axis]) / sigma).powi(2);
+                }
+            }
+        }
+        if c.is_finite() { c } else { f64::INFINITY }
+    };
     let mut theta = *start;
+    let (mut pos, _) = trajectory(sim, &theta);
+    let mut current = cost(&theta, &pos);
     for _ in 0..12 {
-        let (pos, _) = trajectory(sim, &theta);
         let (dpos, _) = sensitivities(sim, &theta, steps);
         let info = information(run, &dpos, prior, sigma);
         // The gradient of the log posterior.
@@ -301,10 +298,21 @@ fn map_estimate(
                 }
             }
         }
-        let delta = spd_inverse(&info) * grad;
-        theta += delta;
+        // Gauss–Newton, its step halved until the posterior improves.
+        let mut delta = spd_inverse(&info) * grad;
+        let mut improved = false;
+        for _ in 0..20 {
+            let trial = theta + delta;
+            let (trial_pos, _) = trajectory(sim, &trial);
+            let c = cost(&trial, &trial_pos);
+            if c < current {
+                (theta, pos, current, improved) = (trial, trial_pos, c, true);
+                break;
+            }
+            delta *= 0.5;
+        }
         // Converged when the step is below a thousandth of its own σ in every parameter.
-        if (0..N).all(|j| delta[j].abs() * info[(j, j)].sqrt() < 1e-3) {
+        if !improved || (0..N).all(|j| delta[j].abs() * info[(j, j)].sqrt() < 1e-3) {
             break;
         }
     }

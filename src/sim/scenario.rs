@@ -169,8 +169,10 @@ pub fn mismatch_monte_carlo(params: &SwimmerParams, seed: u64, runs: usize) -> V
 pub struct OpenLoop {
     /// Plant parameters.
     pub params: SwimmerParams,
-    /// Initial position (m) and heading (rad); velocities start at zero.
+    /// Initial position (m) and heading (rad).
     pub start: [f64; 3],
+    /// Initial velocity (m/s) and yaw rate (rad/s), [ẋ, ẏ, φ̇]; the experiments start at rest.
+    pub start_velocity: [f64; 3],
     /// Inputs.
     pub inputs: InputSchedule,
     /// Duration, s.
@@ -191,6 +193,7 @@ impl OpenLoop {
         OpenLoop {
             params,
             start: [3.645e-3, 1.645e-3, 0.0],
+            start_velocity: [0.0; 3],
             inputs: InputSchedule::circle(&params),
             duration: 30.0,
             ultrasound: UltrasoundModel::default(),
@@ -212,14 +215,15 @@ impl OpenLoop {
         let cam_per_frame = (self.camera.rate / self.ultrasound.rate).round().max(1.0) as usize;
         let mut tracker = UltrasoundTracker::new(self.ultrasound, self.seed);
         let mut cam_rng = Rng::new(self.seed ^ 0xCA3E_7A11);
-        let mut q = State::new(
-            self.start[0] * units::LENGTH,
-            0.0,
-            self.start[1] * units::LENGTH,
-            0.0,
+        let [vx, vy, omega] = self.start_velocity;
+        let mut q = units::state_from_si(&State::new(
+            self.start[0],
+            vx,
+            self.start[1],
+            vy,
             self.start[2],
-            0.0,
-        );
+            omega,
+        ));
         let mut frames = Vec::with_capacity(n + 1);
         let mut camera = Vec::with_capacity(n * cam_per_frame + 1);
         for k in 0..=n {
