@@ -64,8 +64,32 @@ fn bench_steps(c: &mut Criterion) {
         }
         other => other,
     };
+    // The step benches measure one filter step: the moving-horizon refinement (every 30
+    // frames, on by default) is off there, and measured amortised per frame in `*_refined_step`.
+    let refined = [
+        ("ekf_refined_step", ekf.clone()),
+        (
+            "ukf_refined_step",
+            EstimatorConfig::Ukf(UkfConfig {
+                filter: *ekf.filter(),
+                ..UkfConfig::default()
+            }),
+        ),
+    ];
+    let off = microswim::estimate::calibration::RefinementConfig::OFF;
+    let (ekf, sdc, ukf, unaveraged, bank) = (
+        ekf.with_refinement(off),
+        sdc.with_refinement(off),
+        ukf.with_refinement(off),
+        unaveraged.with_refinement(off),
+        bank.with_refinement(off),
+    );
+    let care = care.with_refinement(off);
+    let thesis_cfg = EstimatorConfig::Sdc(thesis);
     let cases = [
         ("ekf_step", ekf.clone(), init, 300, usize::MAX),
+        (refined[0].0, refined[0].1.clone(), init, 300, usize::MAX),
+        (refined[1].0, refined[1].1.clone(), init, 300, usize::MAX),
         ("ekf_unaveraged_step", unaveraged, init, 300, usize::MAX),
         (
             "ekf_nocal_step",
@@ -82,13 +106,7 @@ fn bench_steps(c: &mut Criterion) {
             300,
             usize::MAX,
         ),
-        (
-            "sdc_thesis_step",
-            EstimatorConfig::Sdc(thesis),
-            init,
-            300,
-            usize::MAX,
-        ),
+        ("sdc_thesis_step", thesis_cfg, init, 300, usize::MAX),
         ("sdc_care_step", care, init, 300, usize::MAX),
         ("ukf_step", ukf, init, 300, usize::MAX),
         // The bank's first second (it may not collapse before 30 frames; given time all

@@ -174,6 +174,12 @@ fn main() {
                 microswim::eval::run_estimator(&delivered, &mut est)
             }
         };
+        if let Some((k, e)) = rep.refused.first() {
+            println!(
+                "run {i}: {} frames refused, first {k}: {e}",
+                rep.refused.len()
+            );
+        }
         let mut history = Vec::new();
         let mut collapsed_at = None;
         let mut win: std::collections::VecDeque<[f64; 2]> = Default::default();

@@ -111,6 +111,9 @@ fn the_reply_averages_over_the_configured_gains_by_their_evidence() {
     cal.filter.adaptive.enabled = false;
     cal.calibration.thrust.rate = 0.0;
     cal.calibration.torque.rate = 0.0;
+    // The identity holds for one linearisation path; the refinement (which relinearises the
+    // calibrated filter only) is tested in `estimate::refine`.
+    cal.calibration.refinement.enabled = false;
     let mut fixed = cal;
     fixed.calibration = CalibrationConfig::OFF;
     fixed.filter.noise.thrust_noise = cal.calibration.residual_noise;
@@ -516,6 +519,18 @@ fn the_session_api_refuses_calibration_and_bank_settings_out_of_range() {
             "estimator.calibration.nominal_prior",
         ),
         (
+            r#"{"calibration": {"refinement": {"window": 10}}}"#,
+            "estimator.calibration.refinement.window",
+        ),
+        (
+            r#"{"kind": "ukf", "calibration": {"refinement": {"window": 60, "every": 61}}}"#,
+            "estimator.calibration.refinement.every",
+        ),
+        (
+            r#"{"kind": "sdc", "calibration": {"refinement": {"iterations": 0}}}"#,
+            "estimator.calibration.refinement.iterations",
+        ),
+        (
             r#"{"kind": "sdc", "heading_bank": {"hypotheses": 1}}"#,
             "estimator.heading_bank.hypotheses",
         ),
@@ -540,6 +555,45 @@ fn the_session_api_refuses_calibration_and_bank_settings_out_of_range() {
         let err = req.resolve().unwrap_err();
         assert_eq!(err.status, 422, "{json}");
         assert_eq!(err.problem.errors[0].field, field, "{json}");
+    }
+}
+
+/// A session's calibration given in part keeps the kind's defaults for the rest: the UKF's
+/// friction scale stays on, the EKF's stays off, and the refinement stays on for both.
+#[test]
+fn calibration_given_in_part_keeps_the_kinds_defaults() {
+    use microswim::api::dto::config::EstimatorRequest;
+    for (json, friction) in [
+        (
+            r#"{"kind": "ukf", "calibration": {"thrust": {"prior_sigma": 0.1}}}"#,
+            true,
+        ),
+        (r#"{"kind": "ukf"}"#, true),
+        (
+            r#"{"kind": "ekf", "calibration": {"thrust": {"prior_sigma": 0.1}}}"#,
+            false,
+        ),
+    ] {
+        let req: EstimatorRequest = serde_json::from_str(json).unwrap();
+        let cfg = req.resolve().unwrap();
+        let (cal, core) = match &cfg {
+            EstimatorConfig::Ukf(c) => (
+                c.calibration,
+                serde_json::from_str::<EstimatorConfig>(json).unwrap(),
+            ),
+            EstimatorConfig::Ekf(c) => (
+                c.calibration,
+                serde_json::from_str::<EstimatorConfig>(json).unwrap(),
+            ),
+            EstimatorConfig::Sdc(_) => unreachable!(),
+        };
+        assert_eq!(cal.friction.enabled, friction, "{json}");
+        assert!(cal.refinement.enabled, "{json}");
+        if json.contains("prior_sigma") {
+            assert_eq!(cal.thrust.prior_sigma, 0.1, "{json}");
+        }
+        // The core's own deserialisation (jobs, `--config`) agrees with the API's.
+        assert_eq!(core, cfg, "{json}");
     }
 }
 
@@ -599,13 +653,18 @@ fn monte_carlo_over_plant_mismatch_and_unknown_heading() {
             ratios[ratios.len() * 9 / 10]
         );
         assert_eq!(non_finite, 0);
-        // Issue 14's targets are ≥ 97 % (EKF, UKF) and ≥ 90 % (SDC) with median ≤ 0.25 × raw;
-        // the heading assertion guards against regressions below what this build measured:
-        // EKF 93.0 %, SDC 91.3 %, UKF 95.3 % (seed 14; 89.0, 87.7, 90.7 % on seed 7; before the
-        // innovation-bias fading 91.3, 90.3, 94.3 and 85.7, 84.3, 90.7 %), medians 0.198–0.200 × raw. Every failure is a swimmer within 5 % of being stuck by friction;
-        // an EKF given the true gains recovers all 300 (`examples/mismatch_mc.rs --oracle`).
-        // (The UKF's floor was 0.75 while its sigma points overshot the friction band.)
-        assert!(ok as f64 >= 0.85 * runs as f64, "{ok}/{runs}");
+        // Issue 14's targets are ≥ 97 % (EKF, UKF) and ≥ 90 % (SDC) with median ≤ 0.25 × raw.
+        // Measured with the moving-horizon refinement (seed 14): EKF 95.0 %, SDC 91.3 %, UKF
+        // 98.7 % (seed 7: 91.0, 86.0, 95.0 %), medians 0.197–0.201 × raw; before it 93.3, 91.0,
+        // 95.3 %. Every failure is a swimmer within 5 % of being stuck by friction, where the
+        // Cramér–Rao bound allows 98.2 % (`examples/heading_bound.rs`). The floors guard what
+        // this build measured: the UKF's is the target, the EKF's is not yet.
+        let floor = match cfg.kind() {
+            microswim::estimate::EstimatorKind::Ukf => 0.97,
+            microswim::estimate::EstimatorKind::Ekf => 0.93,
+            microswim::estimate::EstimatorKind::Sdc => 0.90,
+        };
+        assert!(ok as f64 >= floor * runs as f64, "{ok}/{runs}");
         assert!(median <= 0.25, "median {median}");
     }
 }

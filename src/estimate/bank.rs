@@ -124,6 +124,22 @@ impl HeadingBank {
         self.members.len() == 1
     }
 
+    /// The collapsed bank's filter.
+    pub fn single_mut(&mut self) -> Option<&mut super::filter::Filter> {
+        if self.collapsed() {
+            self.members[0].filter_mut()
+        } else {
+            None
+        }
+    }
+
+    /// After a collapse, the reply is the member's latest.
+    pub fn refresh(&mut self) {
+        if self.collapsed() {
+            self.last = self.members[0].latest();
+        }
+    }
+
     /// Replaces the SDC weights of every member (`false` for an EKF bank).
     pub fn set_rho(&mut self, rho: crate::model::sdc::Rho) -> bool {
         let mut any = false;
@@ -217,8 +233,12 @@ impl Estimator for HeadingBank {
             .map(|(_, l)| l.exp())
             .sum();
         if self.frames >= MIN_FRAMES_BEFORE_COLLAPSE && near / total >= self.cfg.collapse_weight {
+            let collapsing = self.members.len() > 1;
             self.members.swap(0, dom);
             self.members.truncate(1);
+            if collapsing && let Some(f) = self.members[0].filter_mut() {
+                f.set_refining(true);
+            }
             self.log_w.truncate(1);
             self.log_w[0] = 0.0;
             self.last = self.members[0].latest();

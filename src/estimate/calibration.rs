@@ -206,6 +206,73 @@ pub struct CalibrationConfig {
     /// gains are off, the weight falls to 0 and the reply is the calibrated posterior.
     #[schema(minimum = 0.0, exclusive_maximum = 1.0)]
     pub nominal_prior: f64,
+    /// Moving-horizon refinement of the calibrated posterior ([`super::refine`]).
+    pub refinement: RefinementConfig,
+}
+
+/// Moving-horizon refinement (`estimator.calibration.refinement`): every `every` frames, an
+/// iterated extended Kalman smoother over the last `window` frames relinearises the filter
+/// along its smoothed trajectory and replaces the posterior with the result. On by default
+/// for the EKF and the UKF (off for the SDC estimator, where it measured worse), and only
+/// while some gain is calibrated. Costs about 1.5 µs per window frame and iteration.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
+#[serde(default, deny_unknown_fields)]
+pub struct RefinementConfig {
+    /// Refine (default true; false for `kind: "sdc"`).
+    pub enabled: bool,
+    /// Frames in the window (default 600, 20 s at 30 frames/s), in [30, 3000].
+    #[schema(minimum = 30, maximum = 3000)]
+    pub window: u32,
+    /// Frames between refinements (default 30), in [1, `window`].
+    #[schema(minimum = 1)]
+    pub every: u32,
+    /// Smoother iterations per refinement (default 3), in [1, 10].
+    #[schema(minimum = 1, maximum = 10)]
+    pub iterations: u32,
+}
+
+impl Default for RefinementConfig {
+    fn default() -> Self {
+        RefinementConfig {
+            enabled: true,
+            window: 600,
+            every: 30,
+            iterations: 3,
+        }
+    }
+}
+
+impl RefinementConfig {
+    /// Refinement off (the other settings at their defaults).
+    pub const OFF: RefinementConfig = RefinementConfig {
+        enabled: false,
+        window: 600,
+        every: 30,
+        iterations: 3,
+    };
+
+    /// Validates every field; errors name `calibration.refinement.<field>`.
+    pub fn validate(&self) -> Result<(), EstimateError> {
+        if !(30..=3000).contains(&self.window) {
+            return Err(EstimateError::field(
+                "calibration.refinement.window",
+                format!("must be in [30, 3000] frames (got {})", self.window),
+            ));
+        }
+        if !(1..=self.window).contains(&self.every) {
+            return Err(EstimateError::field(
+                "calibration.refinement.every",
+                format!("must be in [1, window] frames (got {})", self.every),
+            ));
+        }
+        if !(1..=10).contains(&self.iterations) {
+            return Err(EstimateError::field(
+                "calibration.refinement.iterations",
+                format!("must be in [1, 10] (got {})", self.iterations),
+            ));
+        }
+        Ok(())
+    }
 }
 
 impl Default for CalibrationConfig {
@@ -217,6 +284,7 @@ impl Default for CalibrationConfig {
             friction: GainConfig::off(),
             residual_noise: 0.02,
             nominal_prior: 0.2,
+            refinement: RefinementConfig::default(),
         }
     }
 }
@@ -230,6 +298,7 @@ impl CalibrationConfig {
         friction: GainConfig::off(),
         residual_noise: 0.02,
         nominal_prior: 0.0,
+        refinement: RefinementConfig::OFF,
     };
 
     /// The settings of `g`.
@@ -249,6 +318,7 @@ impl CalibrationConfig {
 
     /// Validates every field; errors name `calibration.<gain>.<field>`.
     pub fn validate(&self) -> Result<(), EstimateError> {
+        self.refinement.validate()?;
         if !(self.residual_noise.is_finite() && (0.0..=1.0).contains(&self.residual_noise)) {
             return Err(EstimateError::field(
                 "calibration.residual_noise",

@@ -591,6 +591,49 @@ impl InitialState {
     }
 }
 
+/// Deserialises a UKF's `calibration`: fields not given take the UKF's defaults (the friction
+/// scale on), not [`CalibrationConfig::default`]'s.
+pub(crate) fn ukf_calibration<'de, D: serde::Deserializer<'de>>(
+    d: D,
+) -> Result<CalibrationConfig, D::Error> {
+    use super::calibration::{GainConfig, RefinementConfig};
+    #[derive(Deserialize)]
+    #[serde(default, deny_unknown_fields)]
+    struct Partial {
+        thrust: GainConfig,
+        torque: GainConfig,
+        drag: GainConfig,
+        friction: GainConfig,
+        residual_noise: f64,
+        nominal_prior: f64,
+        refinement: RefinementConfig,
+    }
+    impl Default for Partial {
+        fn default() -> Self {
+            let c = super::UkfConfig::default().calibration;
+            Partial {
+                thrust: c.thrust,
+                torque: c.torque,
+                drag: c.drag,
+                friction: c.friction,
+                residual_noise: c.residual_noise,
+                nominal_prior: c.nominal_prior,
+                refinement: c.refinement,
+            }
+        }
+    }
+    let p = Partial::deserialize(d)?;
+    Ok(CalibrationConfig {
+        thrust: p.thrust,
+        torque: p.torque,
+        drag: p.drag,
+        friction: p.friction,
+        residual_noise: p.residual_noise,
+        nominal_prior: p.nominal_prior,
+        refinement: p.refinement,
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

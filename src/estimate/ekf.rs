@@ -31,6 +31,11 @@ impl Ekf {
     pub fn filter(&self) -> &Filter {
         &self.filter
     }
+
+    /// The shared filter, mutable (for a refinement of its posterior).
+    pub fn filter_mut(&mut self) -> &mut Filter {
+        &mut self.filter
+    }
 }
 
 impl Estimator for Ekf {

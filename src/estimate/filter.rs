@@ -2,11 +2,13 @@
 //! (model.md §3.5): input validation, nonlinear prediction, sequential scalar updates with
 //! a χ² gate and the Joseph form, and a commit that refuses non-finite or indefinite results.
 
+use super::calibration::RefinementConfig;
 use super::calibration::{
     AugCov, AugState, CalibrationConfig, CalibrationEstimate, Gain, GainSensitivity, Included,
     LogGains, MAX_LOG_GAIN, N_AUG, N_CAL, NominalAverage, effective, sensitivity,
 };
 use super::process::ProcessNoise;
+use super::refine::MovingHorizon;
 use super::{
     AppliedInput, CareStats, Channel, ChannelOutcome, Estimate, EstimateError, FilterConfig,
     GainMethod, InitialState, Measurement,
@@ -218,6 +220,10 @@ pub struct Filter {
     /// Exponentially weighted means of the position channels' ν/√s (innovation-bias test).
     innovation_mean: [f64; 2],
     last: Estimate,
+    /// The moving-horizon refinement's window ([`super::refine`]).
+    horizon: MovingHorizon,
+    /// Whether the refinement runs (configured, some gain calibrated, not a bank member).
+    refining: bool,
 }
 
 impl Filter {
@@ -254,6 +260,14 @@ impl Filter {
             p[(6 + i, 6 + i)] = *v;
         }
         let active = calibration.active();
+        let refinement = if active.iter().any(|a| *a) {
+            calibration.refinement
+        } else {
+            RefinementConfig::OFF
+        };
+        if refinement.enabled {
+            super::refine::reserve_scratch(refinement.window as usize + 1);
+        }
         let belief = Belief { q, theta, p };
         let avg = reply_average(calibration, &belief);
         let last = Estimate {
@@ -286,7 +300,27 @@ impl Filter {
             noise_scale: 1.0,
             innovation_mean: [0.0; 2],
             last,
+            horizon: MovingHorizon::new(refinement),
+            refining: refinement.enabled,
         })
+    }
+
+    /// Starts (true: a new window from the current posterior) or suspends the moving-horizon
+    /// refinement; it runs only where configured. A bank's members are suspended until the
+    /// bank collapses to one of them.
+    pub fn set_refining(&mut self, on: bool) {
+        self.refining = on && self.horizon_enabled();
+        self.horizon.clear();
+    }
+
+    fn horizon_enabled(&self) -> bool {
+        self.calibration.refinement.enabled && self.active.iter().any(|a| *a)
+    }
+
+    /// Refinements that replaced the posterior since creation (or the last restart of the
+    /// window).
+    pub fn refinements(&self) -> u64 {
+        self.horizon.refinements()
     }
 
     /// Plant coefficients (internal units).
@@ -320,6 +354,17 @@ impl Filter {
     /// Current posterior (internal units).
     pub fn belief(&self) -> &Belief {
         &self.belief
+    }
+
+    /// Replaces the posterior (a refinement of it, [`super::refine`]) and the reply's state,
+    /// covariance and calibration with it; the rest of the last reply stays.
+    pub fn replace_belief(&mut self, belief: Belief) {
+        self.belief = belief;
+        let avg = reply_average(&self.calibration, &belief);
+        self.last.state = units::state_to_si(&avg.q);
+        self.last.covariance = units::cov_to_si(&avg.p);
+        self.last.calibration =
+            CalibrationEstimate::new(&avg.theta, &avg.theta_var, &self.active, &avg.weight);
     }
 
     /// Latest estimate.
@@ -382,9 +427,22 @@ impl Filter {
         dt: f64,
         noise: Option<&ProcessNoise>,
     ) -> Prediction {
+        self.predict_from(&self.belief.q, &self.belief.theta, u, dt, noise)
+    }
+
+    /// [`Filter::predict`] from the state `q` under the log-gains `theta` instead of the
+    /// posterior's mean (the moving-horizon refinement linearises along its own trajectory).
+    pub fn predict_from(
+        &self,
+        q: &State,
+        theta: &LogGains,
+        u: GeneralizedForce,
+        dt: f64,
+        noise: Option<&ProcessNoise>,
+    ) -> Prediction {
         let mut n = (dt / self.cfg.max_substep - 1e-9).ceil().max(1.0) as usize;
         loop {
-            let (pred, friction_reversal) = self.predict_with(u, dt, noise, n);
+            let (pred, friction_reversal) = self.predict_with(q, theta, u, dt, noise, n);
             // A linearised step cannot see Coulomb friction stop the swimmer: it carries the
             // constant friction force past v = 0 and the velocity chatters in sign from frame
             // to frame. When that happens, redo the interval with finer substeps.
@@ -397,14 +455,16 @@ impl Filter {
 
     fn predict_with(
         &self,
+        q0: &State,
+        theta: &LogGains,
         u: GeneralizedForce,
         dt: f64,
         noise: Option<&ProcessNoise>,
         n: usize,
     ) -> (Prediction, bool) {
         let h = dt / n as f64;
-        let (plant, u) = self.effective(u);
-        let mut q = self.belief.q;
+        let (plant, u) = effective(&self.plant, u, theta);
+        let mut q = *q0;
         let mut phi = StateCov::identity();
         let mut gamma = nalgebra::SMatrix::<f64, 6, N_CAL>::zeros();
         let mut qd = noise.map(NoiseSum::new);
@@ -436,8 +496,13 @@ impl Filter {
     /// Process noise for the input `u`: actuation uncertainty as white acceleration noise
     /// (model.md §3.5, "Default tuning"), plus floors.
     pub fn process_noise(&self, u: GeneralizedForce) -> ProcessNoise {
+        self.process_noise_at(&self.belief.theta, u)
+    }
+
+    /// [`Filter::process_noise`] under the log-gains `theta`.
+    pub fn process_noise_at(&self, theta: &LogGains, u: GeneralizedForce) -> ProcessNoise {
         let n = &self.cfg.noise;
-        let (plant, u) = self.effective(u);
+        let (plant, u) = effective(&self.plant, u, theta);
         let p = &plant;
         let l2 = units::LENGTH * units::LENGTH;
         let cal = &self.calibration;
@@ -556,6 +621,18 @@ impl Filter {
         predict: impl FnOnce(&Filter, &StepInput) -> Result<Prior, EstimateError>,
     ) -> Result<(Estimate, Prior), EstimateError> {
         let input = self.check(t, u, z)?;
+        // A new time may first refine the posterior at the last one (undone on error).
+        let before = (self.belief, self.last);
+        let mut arrival = None;
+        if input.dt > 0.0 && self.refining && self.horizon.due() {
+            let mut horizon = std::mem::take(&mut self.horizon);
+            let refined = horizon.refine(self);
+            self.horizon = horizon;
+            if let Some(b) = refined {
+                self.replace_belief(b);
+            }
+            arrival = Some(self.belief);
+        }
         // The fading acts on the covariance this prediction starts from; undone on error.
         let means = self.innovation_mean;
         let (fading, unfaded) = if input.dt > 0.0 {
@@ -577,11 +654,20 @@ impl Filter {
             let est = self.commit(t, input.dt, input.u, upd, prior.gain, prior.care, fading)?;
             Ok((est, prior))
         });
-        if result.is_err() {
-            self.innovation_mean = means;
-            if let Some(p) = unfaded {
-                self.belief.p = p;
+        match &result {
+            Err(_) => {
+                self.innovation_mean = means;
+                if let Some(p) = unfaded {
+                    self.belief.p = p;
+                }
+                (self.belief, self.last) = before;
             }
+            Ok((est, _)) if self.refining => {
+                let mut horizon = std::mem::take(&mut self.horizon);
+                horizon.record(self, t, input.dt, u, z, est, arrival);
+                self.horizon = horizon;
+            }
+            Ok(_) => {}
         }
         result
     }

@@ -13,6 +13,7 @@ pub mod ekf;
 pub mod filter;
 pub mod limits;
 pub mod process;
+pub mod refine;
 pub mod robust;
 pub mod sdc;
 pub mod ukf;
@@ -323,6 +324,17 @@ impl EstimatorConfig {
         c
     }
 
+    /// The same configuration with the moving-horizon refinement `r`.
+    pub fn with_refinement(&self, r: calibration::RefinementConfig) -> Self {
+        let mut c = self.clone();
+        match &mut c {
+            EstimatorConfig::Ekf(e) => e.calibration.refinement = r,
+            EstimatorConfig::Sdc(s) => s.calibration.refinement = r,
+            EstimatorConfig::Ukf(u) => u.calibration.refinement = r,
+        }
+        c
+    }
+
     /// The shared filter settings of this configuration.
     pub fn filter(&self) -> &FilterConfig {
         match self {
@@ -368,7 +380,12 @@ impl EstimatorConfig {
                     sigma_phi: std::f64::consts::PI / f64::from(n),
                     ..*init
                 };
-                members.push(self.build_single(params, &member_init)?);
+                let mut member = self.build_single(params, &member_init)?;
+                // One refinement runs, on the survivor, once the bank collapses.
+                if let Some(f) = member.filter_mut() {
+                    f.set_refining(false);
+                }
+                members.push(member);
             }
             return Ok(AnyEstimator::Bank(Box::new(HeadingBank::new(
                 bank, members,
@@ -420,6 +437,25 @@ impl AnyEstimator {
                 true
             }
             AnyEstimator::Bank(b) => b.set_rho(rho),
+        }
+    }
+}
+
+impl AnyEstimator {
+    /// The single filter behind this estimator; `None` while a bank holds several.
+    pub fn filter_mut(&mut self) -> Option<&mut filter::Filter> {
+        match self {
+            AnyEstimator::Ekf(e) => Some(e.filter_mut()),
+            AnyEstimator::Sdc(e) => Some(e.filter_mut()),
+            AnyEstimator::Ukf(e) => Some(e.filter_mut()),
+            AnyEstimator::Bank(b) => b.single_mut(),
+        }
+    }
+
+    /// Re-reads the reply from the filter after [`filter::Filter::replace_belief`].
+    pub fn refresh(&mut self) {
+        if let AnyEstimator::Bank(b) = self {
+            b.refresh();
         }
     }
 }

@@ -65,6 +65,11 @@ impl SdcEstimator {
         &self.cfg
     }
 
+    /// The shared filter, mutable (for a refinement of its posterior).
+    pub fn filter_mut(&mut self) -> &mut Filter {
+        &mut self.filter
+    }
+
     /// Replaces the SDC weights ρ, keeping the filter state (mean, covariance, time).
     ///
     /// ρ only shapes the gain matrix A(ρ, q̂) and hence P's propagation; the belief is

@@ -80,7 +80,10 @@ pub struct UkfConfig {
     /// `filter` is given in part).
     #[serde(deserialize_with = "super::config::ekf_filter")]
     pub filter: FilterConfig,
-    /// Online calibration (default: thrust and torque gains estimated).
+    /// Online calibration (default: thrust and torque gains, and the friction scale with prior
+    /// σ 0.3, estimated: relinearised by the refinement, the friction scale is what the
+    /// sigma points need to follow a swimmer through the friction band).
+    #[serde(deserialize_with = "super::config::ukf_calibration")]
     pub calibration: CalibrationConfig,
     /// Heading hypotheses while the heading is unknown.
     pub heading_bank: HeadingBankConfig,
@@ -91,7 +94,13 @@ impl Default for UkfConfig {
         UkfConfig {
             sigma_points: SigmaPoints::default(),
             filter: super::EkfConfig::default().filter,
-            calibration: CalibrationConfig::default(),
+            calibration: CalibrationConfig {
+                friction: super::calibration::GainConfig {
+                    prior_sigma: 0.3,
+                    ..Default::default()
+                },
+                ..CalibrationConfig::default()
+            },
             heading_bank: HeadingBankConfig::default(),
         }
     }
@@ -166,6 +175,11 @@ impl Ukf {
     /// The shared filter (posterior in internal units).
     pub fn filter(&self) -> &Filter {
         &self.filter
+    }
+
+    /// The shared filter, mutable (for a refinement of its posterior).
+    pub fn filter_mut(&mut self) -> &mut Filter {
+        &mut self.filter
     }
 }
 

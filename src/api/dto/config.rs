@@ -15,6 +15,7 @@ use crate::estimate::{
     AdaptiveNoiseConfig, AdaptiveRhoConfig, CalibrationConfig, EkfConfig, EstimatorConfig,
     EstimatorKind, FilterConfig, GateConfig, HeadingBankConfig, InitialState, NoiseConfig,
     SdcConfig, SdcGain, SdcMode, SigmaPoints, UkfConfig,
+    calibration::{GainConfig, RefinementConfig},
 };
 use crate::model::sdc::Rho;
 use crate::model::{Preset, SwimmerParams};
@@ -147,8 +148,9 @@ pub struct EstimatorRequest {
     pub gain: Option<SdcGain>,
     /// Shared filter settings.
     pub filter: FilterRequest,
-    /// Online calibration of the actuator gains (default: thrust and torque gains estimated).
-    pub calibration: Option<CalibrationConfig>,
+    /// Online calibration of the actuator gains (default: thrust and torque gains estimated,
+    /// and for the UKF the friction scale); absent members take the kind's defaults.
+    pub calibration: Option<CalibrationRequest>,
     /// Heading hypotheses run while the heading is unknown (`initial.phi` absent or
     /// `initial.sigma_phi` ≥ 1 rad).
     pub heading_bank: Option<HeadingBankConfig>,
@@ -184,19 +186,23 @@ impl EstimatorRequest {
         }
     }
 
+    fn calibration_over(&self, base: CalibrationConfig) -> CalibrationConfig {
+        self.calibration.map_or(base, |c| c.over(base))
+    }
+
     /// The validated core configuration; errors name `estimator.<field>`.
     pub fn resolve(&self) -> Result<EstimatorConfig, ApiError> {
         self.refuse_foreign(self.kind.as_str())?;
         let cfg = match self.kind {
             EstimatorKind::Ekf => EstimatorConfig::Ekf(EkfConfig {
                 filter: self.filter.over(EkfConfig::default().filter),
-                calibration: self.calibration.unwrap_or_default(),
+                calibration: self.calibration_over(EkfConfig::default().calibration),
                 heading_bank: self.heading_bank.unwrap_or_default(),
             }),
             EstimatorKind::Ukf => EstimatorConfig::Ukf(UkfConfig {
                 sigma_points: self.sigma_points.unwrap_or_default(),
                 filter: self.filter.over(UkfConfig::default().filter),
-                calibration: self.calibration.unwrap_or_default(),
+                calibration: self.calibration_over(UkfConfig::default().calibration),
                 heading_bank: self.heading_bank.unwrap_or_default(),
             }),
             EstimatorKind::Sdc => {
@@ -214,13 +220,50 @@ impl EstimatorRequest {
                     gain: self.gain.unwrap_or(d.gain),
                     adaptive_rho: self.adaptive_rho.unwrap_or(d.adaptive_rho),
                     filter: self.filter.over(d.filter),
-                    calibration: self.calibration.unwrap_or_default(),
+                    calibration: self.calibration_over(d.calibration),
                     heading_bank: self.heading_bank.unwrap_or_default(),
                 })
             }
         };
         cfg.validate()?;
         Ok(cfg)
+    }
+}
+
+/// Online calibration of a new session (`estimator.calibration`); absent members take the
+/// kind's defaults. A gain given as an object is on unless it says `"enabled": false`.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize, ToSchema)]
+#[serde(default, deny_unknown_fields)]
+pub struct CalibrationRequest {
+    /// Thrust gain k_F (plant thrust = k_F · F; default on).
+    pub thrust: Option<GainConfig>,
+    /// Torque gain k_τ (plant torque = k_τ · τ; default on).
+    pub torque: Option<GainConfig>,
+    /// Translational drag scale k_D (default off).
+    pub drag: Option<GainConfig>,
+    /// Coulomb friction scale k_f (default off; on with prior σ 0.3 for the UKF).
+    pub friction: Option<GainConfig>,
+    /// Actuation uncertainty left once a gain is estimated, fraction of |F| (default 0.02).
+    #[schema(minimum = 0.0, maximum = 1.0)]
+    pub residual_noise: Option<f64>,
+    /// Prior probability that the configured gains are exact (default 0.2).
+    #[schema(minimum = 0.0, exclusive_maximum = 1.0)]
+    pub nominal_prior: Option<f64>,
+    /// Moving-horizon refinement (default on: window 600, every 30, iterations 3).
+    pub refinement: Option<RefinementConfig>,
+}
+
+impl CalibrationRequest {
+    fn over(&self, base: CalibrationConfig) -> CalibrationConfig {
+        CalibrationConfig {
+            thrust: self.thrust.unwrap_or(base.thrust),
+            torque: self.torque.unwrap_or(base.torque),
+            drag: self.drag.unwrap_or(base.drag),
+            friction: self.friction.unwrap_or(base.friction),
+            residual_noise: self.residual_noise.unwrap_or(base.residual_noise),
+            nominal_prior: self.nominal_prior.unwrap_or(base.nominal_prior),
+            refinement: self.refinement.unwrap_or(base.refinement),
+        }
     }
 }
 
