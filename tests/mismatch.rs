@@ -523,7 +523,7 @@ fn the_session_api_refuses_calibration_and_bank_settings_out_of_range() {
             "estimator.calibration.refinement.window",
         ),
         (
-            r#"{"kind": "ukf", "calibration": {"refinement": {"window": 60, "every": 61}}}"#,
+            r#"{"kind": "ukf", "calibration": {"refinement": {"every": 0}}}"#,
             "estimator.calibration.refinement.every",
         ),
         (

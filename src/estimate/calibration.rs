@@ -214,7 +214,8 @@ pub struct CalibrationConfig {
 /// iterated extended Kalman smoother over the last `window` frames relinearises the filter
 /// along its smoothed trajectory and replaces the posterior with the result. On by default
 /// for the EKF and the UKF (off for the SDC estimator, where it measured worse), and only
-/// while some gain is calibrated. Costs about 1.5 µs per window frame and iteration.
+/// while some gain is calibrated. Costs about 2 µs per window frame and iteration: at the
+/// defaults 2.4 ms (EKF) to 2.7 ms (UKF) once every 90 frames (docs/benchmarks.md).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(default, deny_unknown_fields)]
 pub struct RefinementConfig {
@@ -223,10 +224,10 @@ pub struct RefinementConfig {
     /// Frames in the window (default 600, 20 s at 30 frames/s), in [30, 3000].
     #[schema(minimum = 30, maximum = 3000)]
     pub window: u32,
-    /// Frames between refinements (default 30), in [1, `window`].
-    #[schema(minimum = 1)]
+    /// Frames between refinements (default 90), in [1, 3000]; at most `window` are used.
+    #[schema(minimum = 1, maximum = 3000)]
     pub every: u32,
-    /// Smoother iterations per refinement (default 3), in [1, 10].
+    /// Smoother iterations per refinement (default 2), in [1, 10].
     #[schema(minimum = 1, maximum = 10)]
     pub iterations: u32,
 }
@@ -236,8 +237,8 @@ impl Default for RefinementConfig {
         RefinementConfig {
             enabled: true,
             window: 600,
-            every: 30,
-            iterations: 3,
+            every: 90,
+            iterations: 2,
         }
     }
 }
@@ -247,9 +248,15 @@ impl RefinementConfig {
     pub const OFF: RefinementConfig = RefinementConfig {
         enabled: false,
         window: 600,
-        every: 30,
-        iterations: 3,
+        every: 90,
+        iterations: 2,
     };
+
+    /// Frames between refinements: `every`, at most `window` (each window then starts at the
+    /// previous refinement's posterior or later).
+    pub fn period(&self) -> u32 {
+        self.every.min(self.window)
+    }
 
     /// Validates every field; errors name `calibration.refinement.<field>`.
     pub fn validate(&self) -> Result<(), EstimateError> {
@@ -259,10 +266,10 @@ impl RefinementConfig {
                 format!("must be in [30, 3000] frames (got {})", self.window),
             ));
         }
-        if !(1..=self.window).contains(&self.every) {
+        if !(1..=3000).contains(&self.every) {
             return Err(EstimateError::field(
                 "calibration.refinement.every",
-                format!("must be in [1, window] frames (got {})", self.every),
+                format!("must be in [1, 3000] frames (got {})", self.every),
             ));
         }
         if !(1..=10).contains(&self.iterations) {

@@ -246,14 +246,14 @@ impl Clone for MovingHorizon {
 impl MovingHorizon {
     /// Most arrivals kept: one per refinement within the window, and the one before it.
     fn max_arrivals(&self) -> usize {
-        self.cfg.window as usize / self.cfg.every.max(1) as usize + 2
+        self.cfg.window as usize / self.cfg.period().max(1) as usize + 2
     }
 
     /// An empty window (no capacity when `cfg` is off).
     pub fn new(cfg: RefinementConfig) -> Self {
         let (frames, arrivals) = if cfg.enabled {
             let w = cfg.window as usize;
-            (w + 1, w / cfg.every.max(1) as usize + 2)
+            (w + 1, w / cfg.period().max(1) as usize + 2)
         } else {
             (0, 0)
         };
@@ -285,7 +285,7 @@ impl MovingHorizon {
     /// information, and a relinearisation then must not shrink σ_φ while the reply says the
     /// heading is unobservable.)
     pub fn due(&self) -> bool {
-        self.since >= self.cfg.every
+        self.since >= self.cfg.period()
             && self.observable > 0
             && !self.frames.is_empty()
             && !self.arrivals.is_empty()
@@ -428,9 +428,9 @@ mod tests {
         let mut cfg = EkfConfig::default();
         cfg.filter.gate.enabled = false;
         cfg.filter.adaptive.enabled = false;
-        if !refine {
-            cfg.calibration.refinement.enabled = false;
-        }
+        cfg.calibration.refinement.enabled = refine;
+        cfg.calibration.refinement.every = 30;
+        cfg.calibration.refinement.iterations = 3;
         let init = InitialState {
             x: sim.start[0],
             y: sim.start[1],

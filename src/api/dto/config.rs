@@ -249,7 +249,7 @@ pub struct CalibrationRequest {
     /// Prior probability that the configured gains are exact (default 0.2).
     #[schema(minimum = 0.0, exclusive_maximum = 1.0)]
     pub nominal_prior: Option<f64>,
-    /// Moving-horizon refinement (default on: window 600, every 30, iterations 3).
+    /// Moving-horizon refinement (default on: window 600, every 90, iterations 2).
     pub refinement: Option<RefinementConfig>,
 }
 
