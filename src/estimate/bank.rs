@@ -133,13 +133,6 @@ impl HeadingBank {
         }
     }
 
-    /// After a collapse, the reply is the member's latest.
-    pub fn refresh(&mut self) {
-        if self.collapsed() {
-            self.last = self.members[0].latest();
-        }
-    }
-
     /// Replaces the SDC weights of every member (`false` for an EKF bank).
     pub fn set_rho(&mut self, rho: crate::model::sdc::Rho) -> bool {
         let mut any = false;

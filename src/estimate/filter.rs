@@ -2,10 +2,9 @@
 //! (model.md §3.5): input validation, nonlinear prediction, sequential scalar updates with
 //! a χ² gate and the Joseph form, and a commit that refuses non-finite or indefinite results.
 
-use super::calibration::RefinementConfig;
 use super::calibration::{
     AugCov, AugState, CalibrationConfig, CalibrationEstimate, Gain, GainSensitivity, Included,
-    LogGains, MAX_LOG_GAIN, N_AUG, N_CAL, NominalAverage, effective, sensitivity,
+    LogGains, MAX_LOG_GAIN, N_AUG, N_CAL, NominalAverage, RefinementConfig, effective, sensitivity,
 };
 use super::process::ProcessNoise;
 use super::refine::MovingHorizon;
@@ -358,7 +357,7 @@ impl Filter {
 
     /// Replaces the posterior (a refinement of it, [`super::refine`]) and the reply's state,
     /// covariance and calibration with it; the rest of the last reply stays.
-    pub fn replace_belief(&mut self, belief: Belief) {
+    fn replace_belief(&mut self, belief: Belief) {
         self.belief = belief;
         let avg = reply_average(&self.calibration, &belief);
         self.last.state = units::state_to_si(&avg.q);

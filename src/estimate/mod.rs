@@ -451,13 +451,6 @@ impl AnyEstimator {
             AnyEstimator::Bank(b) => b.single_mut(),
         }
     }
-
-    /// Re-reads the reply from the filter after [`filter::Filter::replace_belief`].
-    pub fn refresh(&mut self) {
-        if let AnyEstimator::Bank(b) = self {
-            b.refresh();
-        }
-    }
 }
 
 impl Estimator for AnyEstimator {
