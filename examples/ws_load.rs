@@ -61,7 +61,8 @@ struct Args {
     /// Warm-up before measuring, s.
     #[arg(long, default_value_t = 3.0)]
     warmup: f64,
-    /// Estimator kind of the sessions (ekf or sdc).
+    /// Estimator of the sessions: a kind (ekf, sdc, ukf), or a whole `estimator` object as JSON
+    /// (e.g. '{"kind":"ekf","calibration":{"refinement":{"enabled":false}}}').
     #[arg(long, default_value = "ekf")]
     estimator: String,
     /// Send as fast as replies come back, with `--window` frames in flight per session.
@@ -204,7 +205,11 @@ async fn create_sessions(
     n: usize,
     kind: &str,
 ) -> Vec<String> {
-    let body = format!(r#"{{"estimator": {{"kind": "{kind}"}}}}"#);
+    let body = if kind.trim_start().starts_with('{') {
+        format!(r#"{{"estimator": {kind}}}"#)
+    } else {
+        format!(r#"{{"estimator": {{"kind": "{kind}"}}}}"#)
+    };
     let mut ids = Vec::with_capacity(n);
     for chunk in (0..n).collect::<Vec<_>>().chunks(64) {
         let futs = chunk.iter().map(|_| {
