@@ -318,6 +318,15 @@ impl CalibrationConfig {
         }
     }
 
+    /// The refinement as it runs: configured, and off while no gain is calibrated.
+    pub fn refinement_in_force(&self) -> RefinementConfig {
+        if self.active().iter().any(|a| *a) {
+            self.refinement
+        } else {
+            RefinementConfig::OFF
+        }
+    }
+
     /// Which gains are estimated, in state order.
     pub fn active(&self) -> [bool; N_CAL] {
         Gain::ALL.map(|g| self.gain(g).enabled)

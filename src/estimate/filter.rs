@@ -4,7 +4,7 @@
 
 use super::calibration::{
     AugCov, AugState, CalibrationConfig, CalibrationEstimate, Gain, GainSensitivity, Included,
-    LogGains, MAX_LOG_GAIN, N_AUG, N_CAL, NominalAverage, RefinementConfig, effective, sensitivity,
+    LogGains, MAX_LOG_GAIN, N_AUG, N_CAL, NominalAverage, effective, sensitivity,
 };
 use super::process::ProcessNoise;
 use super::refine::MovingHorizon;
@@ -259,11 +259,7 @@ impl Filter {
             p[(6 + i, 6 + i)] = *v;
         }
         let active = calibration.active();
-        let refinement = if active.iter().any(|a| *a) {
-            calibration.refinement
-        } else {
-            RefinementConfig::OFF
-        };
+        let refinement = calibration.refinement_in_force();
         if refinement.enabled {
             super::refine::reserve_scratch(refinement.window as usize + 1);
         }
@@ -313,7 +309,7 @@ impl Filter {
     }
 
     fn horizon_enabled(&self) -> bool {
-        self.calibration.refinement.enabled && self.active.iter().any(|a| *a)
+        self.calibration.refinement_in_force().enabled
     }
 
     /// Refinements that replaced the posterior since creation (or the last restart of the
@@ -621,9 +617,10 @@ impl Filter {
     ) -> Result<(Estimate, Prior), EstimateError> {
         let input = self.check(t, u, z)?;
         // A new time may first refine the posterior at the last one (undone on error).
-        let before = (self.belief, self.last);
+        let mut undo = None;
         let mut arrival = None;
         if input.dt > 0.0 && self.refining && self.horizon.due() {
+            undo = Some((self.belief, self.last));
             let mut horizon = std::mem::take(&mut self.horizon);
             let refined = horizon.refine(self);
             self.horizon = horizon;
@@ -659,7 +656,9 @@ impl Filter {
                 if let Some(p) = unfaded {
                     self.belief.p = p;
                 }
-                (self.belief, self.last) = before;
+                if let Some(before) = undo {
+                    (self.belief, self.last) = before;
+                }
             }
             Ok((est, _)) if self.refining => {
                 let mut horizon = std::mem::take(&mut self.horizon);
